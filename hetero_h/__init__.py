@@ -1,0 +1,24 @@
+"""hetero_h: homography estimation under heteroscedastic noise, in JAX.
+
+The science is Chen & Suter, "Homography estimation and heteroscedastic noise — a first order
+perturbation analysis" (Monash MECSE-32-2005); equation numbers in docstrings are the report's.
+float64 is the caller's choice: this package never changes JAX's global configuration.
+"""
+
+from . import datasets as datasets
+from . import montecarlo as montecarlo
+from . import synthetic as synthetic
+from ._validation import Status as Status
+from .dlt import DLTInfo as DLTInfo
+from .dlt import design_matrix as design_matrix
+from .dlt import dlt as dlt
+from .dlt import normalized_dlt as normalized_dlt
+from .dlt import representative as representative
+from .geometry import sampson_error as sampson_error
+from .geometry import symmetric_transfer_error as symmetric_transfer_error
+from .geometry import transfer as transfer
+from .geometry import transfer_error as transfer_error
+from .normalization import normalization_inverse as normalization_inverse
+from .normalization import normalization_transform as normalization_transform
+
+__version__ = "0.1.0"

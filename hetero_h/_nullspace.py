@@ -1,0 +1,74 @@
+"""The smallest right singular vector of a design matrix, with its exact derivative.
+
+`jnp.linalg.svd`'s JVP needs `full_matrices=False`, which for fewer than 9 rows (four points,
+two rows each) loses the null vector, and autodiff through the SVD divides by gaps between *all*
+singular values (NaN at noise-free data, where several vanish together in padded rows). This
+module gives one function with a `jax.custom_jvp` whose tangent is the exact derivative of the
+smallest singular vector (SPEC §3):
+
+$$\\Delta v_9 = -\\sum_{i<9} v_i\\,\\frac{s_i\\,u_i^\\top \\Delta A\\, v_9
+  + s_9\\, u_9^\\top \\Delta A\\, v_i}{s_i^2 - s_9^2}
+  = -V_{1:8}\\,\\mathrm{diag}\\big(\\tfrac{1}{s_i^2 - s_9^2}\\big)\\,V_{1:8}^\\top
+    (\\Delta A^\\top A + A^\\top \\Delta A)\\,v_9 ,$$
+
+finite whenever $s_8 > s_9$; at zero residual it is the report's eq. 16, $-A^+ \\Delta A v_9$.
+"""
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+_HI = jax.lax.Precision.HIGHEST
+
+
+def _svd_right(A: Float[Array, "m k"]):
+    """Singular values (k,) and right singular vectors V (k, k) of A, any m ≥ 1.
+
+    Rows are zero-padded up to k, which changes neither V nor the non-zero singular values.
+    """
+    m, k = A.shape
+    if m < k:
+        A = jnp.concatenate([A, jnp.zeros((k - m, k), A.dtype)], axis=0)
+    _, s, vt = jnp.linalg.svd(A, full_matrices=False)
+    return s, vt.T
+
+
+@jax.custom_jvp
+def null_vector_and_singular_values(A: Float[Array, "m k"]):
+    """`(v, s)`: the unit null vector of `A` (sign arbitrary) and its k singular values.
+
+    **Arguments:** `A` (m, k), any m ≥ 1 (fewer rows than columns is allowed).
+
+    **Returns:** `v` (k,), ‖v‖ = 1, and `s` (k,) in descending order (zeros for padded rows).
+    The tangent of `v` is the exact derivative (module docstring), finite whenever
+    s_{k-1} > s_k; that of `s` is `ds_i = v_iᵀ Aᵀ dA v_i / s_i` (0 where s_i = 0).
+    """
+    s, V = _svd_right(A)
+    return V[:, -1], s
+
+
+def null_vector(A: Float[Array, "m k"]) -> Float[Array, " k"]:
+    """Unit right singular vector of the smallest singular value of `A` (sign arbitrary)."""
+    return null_vector_and_singular_values(A)[0]
+
+
+def null_vector_tangent(A, dA, s, V):
+    """Exact tangent of the null vector for a perturbation `dA` (same shape as `A`)."""
+    v = V[:, -1]
+    Vr = V[:, :-1]
+    g = jnp.matmul(dA.T, jnp.matmul(A, v, precision=_HI), precision=_HI) + jnp.matmul(
+        A.T, jnp.matmul(dA, v, precision=_HI), precision=_HI
+    )
+    w = 1.0 / (s[:-1] ** 2 - s[-1] ** 2)
+    return -jnp.matmul(Vr, w * jnp.matmul(Vr.T, g, precision=_HI), precision=_HI)
+
+
+@null_vector_and_singular_values.defjvp
+def _null_vector_jvp(primals, tangents):
+    (A,), (dA,) = primals, tangents
+    s, V = _svd_right(A)
+    AV = jnp.matmul(A, V, precision=_HI)
+    dAV = jnp.matmul(dA, V, precision=_HI)
+    num = jnp.sum(AV * dAV, axis=0)
+    ds = jnp.where(s > 0, num / jnp.where(s > 0, s, 1.0), 0.0)
+    return (V[:, -1], s), (null_vector_tangent(A, dA, s, V), ds)

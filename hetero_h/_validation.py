@@ -1,0 +1,174 @@
+"""One validation layer for every public function.
+
+**Policy** (also in the README, "Errors and status"):
+
+- *Structure* (shapes, dtypes, counts) is static in JAX, so it is checked at trace time, eagerly
+  and under `jit` alike: `TypeError` for a wrong dtype, `ValueError` for a wrong shape or count.
+- *Values* (finiteness, degeneracy, symmetry, positive semi-definiteness, σ > 0) are checked only
+  when the call is eager (the inputs are concrete arrays): `ValueError` naming the argument.
+- Under `jit` / `vmap` / autodiff the values are tracers and cannot raise. Estimators then return
+  **NaN** for an instance whose input is non-finite or degenerate, and report the reason in a
+  [`Status`][] code (`return_info=True`); iterative solvers do the same with
+  `Status.MAX_STEPS`. Nothing returns a silent wrong number.
+"""
+
+import enum
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Status"]
+
+
+class Status(enum.IntEnum):
+    """Per-instance status codes carried through `jit` (`info.status`)."""
+
+    OK = 0
+    NONFINITE_INPUT = 1
+    DEGENERATE = 2
+    MAX_STEPS = 3
+    NONFINITE_RESULT = 4
+
+
+def is_concrete(*xs) -> bool:
+    """True when no argument is a JAX tracer, i.e. value checks can run eagerly."""
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
+
+
+def degeneracy_tol(dtype) -> float:
+    """Relative tolerance below which a singular value counts as zero for `dtype`."""
+    return float(1e3 * jnp.finfo(dtype).eps)
+
+
+def _dtype_of(x):
+    return x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
+
+
+def float_array(name: str, x) -> jax.Array:
+    """`x` as a floating-point JAX array; `TypeError` for any other dtype or type."""
+    if isinstance(x, (str, bytes)) or x is None:
+        raise TypeError(f"{name} must be a floating-point array, got {type(x).__name__}")
+    try:
+        dtype = _dtype_of(x)
+    except Exception as err:  # noqa: BLE001 - anything that is not array-like
+        raise TypeError(f"{name} must be a floating-point array, got {type(x).__name__}") from err
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise TypeError(
+            f"{name} must have a floating-point dtype, got {dtype}; "
+            f"convert it first, e.g. {name}.astype(float)"
+        )
+    return jnp.asarray(x)
+
+
+def check_finite(name: str, x) -> None:
+    """Eager only: `ValueError` if `x` holds NaN or Inf."""
+    if is_concrete(x):
+        bad = ~np.isfinite(np.asarray(x))
+        if bad.any():
+            idx = np.argwhere(bad)[0].tolist()
+            raise ValueError(
+                f"{name} contains NaN or Inf ({int(bad.sum())} entries, first at index {idx}); "
+                f"remove or repair those points"
+            )
+
+
+def points(name: str, x, *, min_points: int | None = None) -> jax.Array:
+    """Validate an `(n, 2)` array of pixel coordinates."""
+    x = float_array(name, x)
+    if x.ndim != 2 or x.shape[1] != 2:
+        hint = " (a single instance; batch with jax.vmap)" if x.ndim == 3 else ""
+        raise ValueError(f"{name} must have shape (n, 2), got {tuple(x.shape)}{hint}")
+    if min_points is not None and x.shape[0] < min_points:
+        raise ValueError(
+            f"{name} has {x.shape[0]} points; at least {min_points} are needed"
+        )
+    check_finite(name, x)
+    return x
+
+
+def check_not_collinear(name: str, x) -> None:
+    """Eager only: `ValueError` if the points of `x` are coincident or all on one line."""
+    if not is_concrete(x):
+        return
+    xn = np.asarray(x, dtype=np.float64)
+    centred = xn - xn.mean(axis=0)
+    s = np.linalg.svd(centred, compute_uv=False)
+    scale = max(1.0, float(np.abs(xn).max()))
+    tol = degeneracy_tol(_dtype_of(x))
+    if s[0] <= tol * scale * np.sqrt(len(xn)):
+        raise ValueError(f"{name}: all points coincide; a homography needs points in general position")
+    if s[1] <= tol * s[0]:
+        raise ValueError(
+            f"{name}: all points are collinear; a homography needs at least 4 points, "
+            f"no 3 of them collinear"
+        )
+
+
+def point_pair(x, xp, *, min_points: int = 4, names=("x", "xp")) -> tuple[jax.Array, jax.Array]:
+    """Validate a correspondence set: two `(n, 2)` float arrays, same `n ≥ min_points`,
+    finite, not collinear or coincident (eager)."""
+    x = points(names[0], x, min_points=min_points)
+    xp = points(names[1], xp, min_points=min_points)
+    if x.shape[0] != xp.shape[0]:
+        raise ValueError(
+            f"{names[0]} and {names[1]} must hold the same number of points, "
+            f"got {x.shape[0]} and {xp.shape[0]}"
+        )
+    check_not_collinear(names[0], x)
+    check_not_collinear(names[1], xp)
+    return x, xp
+
+
+def rows_arg(rows) -> int:
+    """The DLT row count: 2 (default) or 3 (eq. 10)."""
+    if isinstance(rows, bool) or rows not in (2, 3):
+        raise ValueError(f"rows must be 2 or 3, got {rows!r}")
+    return int(rows)
+
+
+def homography(name: str, H) -> jax.Array:
+    """Validate a `(3, 3)` float homography (finite when eager)."""
+    H = float_array(name, H)
+    if H.shape != (3, 3):
+        raise ValueError(f"{name} must have shape (3, 3), got {tuple(H.shape)}")
+    check_finite(name, H)
+    return H
+
+
+def positive(name: str, v, *, shape=()) -> jax.Array:
+    """Validate a positive scalar (or array of given shape), e.g. a noise level σ."""
+    v = float_array(name, v) if hasattr(v, "dtype") else jnp.asarray(float(_scalar(name, v)))
+    if v.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(v.shape)}")
+    if is_concrete(v):
+        vn = np.asarray(v)
+        if not np.all(np.isfinite(vn)) or np.any(vn <= 0):
+            raise ValueError(f"{name} must be finite and > 0, got {vn.tolist()}")
+    return v
+
+
+def _scalar(name, v):
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.number)):
+        raise TypeError(f"{name} must be a real number, got {type(v).__name__}")
+    return v
+
+
+def covariance(name: str, C, shape: tuple[int, ...]) -> jax.Array:
+    """Validate a (stack of) covariance matrices: shape, symmetric, positive semi-definite (eager)."""
+    C = float_array(name, C)
+    if C.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(C.shape)}")
+    check_finite(name, C)
+    if is_concrete(C):
+        Cn = np.asarray(C, dtype=np.float64)
+        scale = max(np.abs(Cn).max(), np.finfo(np.float64).tiny)
+        tol = degeneracy_tol(_dtype_of(C)) * scale
+        if not np.allclose(Cn, np.swapaxes(Cn, -1, -2), rtol=0, atol=tol):
+            raise ValueError(f"{name} must be symmetric")
+        w = np.linalg.eigvalsh(Cn)
+        if np.any(w < -tol):
+            raise ValueError(
+                f"{name} must be positive semi-definite; smallest eigenvalue {w.min():.3g}"
+            )
+    return C
