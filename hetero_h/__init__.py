@@ -9,6 +9,13 @@ from . import datasets as datasets
 from . import montecarlo as montecarlo
 from . import synthetic as synthetic
 from ._validation import Status as Status
+from .covariance import RadialCorrection as RadialCorrection
+from .covariance import autodiff_noise_jacobian as autodiff_noise_jacobian
+from .covariance import dlt_noise_jacobian as dlt_noise_jacobian
+from .covariance import homography_covariance as homography_covariance
+from .covariance import normalized_dlt_noise_jacobian as normalized_dlt_noise_jacobian
+from .covariance import radial_correction as radial_correction
+from .covariance import transfer_covariance as transfer_covariance
 from .dlt import DLTInfo as DLTInfo
 from .dlt import design_matrix as design_matrix
 from .dlt import dlt as dlt
@@ -18,6 +25,8 @@ from .geometry import sampson_error as sampson_error
 from .geometry import symmetric_transfer_error as symmetric_transfer_error
 from .geometry import transfer as transfer
 from .geometry import transfer_error as transfer_error
+from .noise_level import NoiseLevel as NoiseLevel
+from .noise_level import estimate_noise_level as estimate_noise_level
 from .normalization import normalization_inverse as normalization_inverse
 from .normalization import normalization_transform as normalization_transform
 

@@ -21,16 +21,23 @@ from jaxtyping import Array, Float
 _HI = jax.lax.Precision.HIGHEST
 
 
-def _svd_right(A: Float[Array, "m k"]):
-    """Singular values (k,) and right singular vectors V (k, k) of A, any m ≥ 1.
+def _svd(A: Float[Array, "m k"]):
+    """Thin SVD `(U, s, V)` of A, any m ≥ 1: U (m, k), s (k,), V (k, k).
 
-    Rows are zero-padded up to k, which changes neither V nor the non-zero singular values.
+    Rows are zero-padded up to k, which changes neither V nor the non-zero singular values;
+    the padded rows of U are dropped.
     """
     m, k = A.shape
     if m < k:
         A = jnp.concatenate([A, jnp.zeros((k - m, k), A.dtype)], axis=0)
-    _, s, vt = jnp.linalg.svd(A, full_matrices=False)
-    return s, vt.T
+    u, s, vt = jnp.linalg.svd(A, full_matrices=False)
+    return u[:m], s, vt.T
+
+
+def _svd_right(A: Float[Array, "m k"]):
+    """Singular values (k,) and right singular vectors V (k, k) of A, any m ≥ 1."""
+    _, s, V = _svd(A)
+    return s, V
 
 
 @jax.custom_jvp
@@ -41,7 +48,7 @@ def null_vector_and_singular_values(A: Float[Array, "m k"]):
 
     **Returns:** `v` (k,), ‖v‖ = 1, and `s` (k,) in descending order (zeros for padded rows).
     The tangent of `v` is the exact derivative (module docstring), finite whenever
-    s_{k-1} > s_k; that of `s` is `ds_i = v_iᵀ Aᵀ dA v_i / s_i` (0 where s_i = 0).
+    s_{k-1} > s_k; that of `s` is `ds_i = u_iᵀ dA v_i` (0 for padded rows).
     """
     s, V = _svd_right(A)
     return V[:, -1], s
@@ -52,23 +59,23 @@ def null_vector(A: Float[Array, "m k"]) -> Float[Array, " k"]:
     return null_vector_and_singular_values(A)[0]
 
 
-def null_vector_tangent(A, dA, s, V):
-    """Exact tangent of the null vector for a perturbation `dA` (same shape as `A`)."""
-    v = V[:, -1]
-    Vr = V[:, :-1]
-    g = jnp.matmul(dA.T, jnp.matmul(A, v, precision=_HI), precision=_HI) + jnp.matmul(
-        A.T, jnp.matmul(dA, v, precision=_HI), precision=_HI
-    )
-    w = 1.0 / (s[:-1] ** 2 - s[-1] ** 2)
-    return -jnp.matmul(Vr, w * jnp.matmul(Vr.T, g, precision=_HI), precision=_HI)
+def null_vector_tangent(dA, U, s, V):
+    """Exact tangent of the null vector for a perturbation `dA` (same shape as `A`), from the
+    thin SVD `A = U diag(s) Vᵀ` (no products AᵀA, so the condition number is not squared)."""
+    v, u = V[:, -1], U[:, -1]
+    Vr, Ur, sr = V[:, :-1], U[:, :-1], s[:-1]
+    a = jnp.matmul(Ur.T, jnp.matmul(dA, v, precision=_HI), precision=_HI)  # u_iᵀ dA v9
+    b = jnp.matmul(Vr.T, jnp.matmul(dA.T, u, precision=_HI), precision=_HI)  # u9ᵀ dA v_i
+    coef = (sr * a + s[-1] * b) / (sr**2 - s[-1] ** 2)
+    return -jnp.matmul(Vr, coef, precision=_HI)
 
 
 @null_vector_and_singular_values.defjvp
 def _null_vector_jvp(primals, tangents):
     (A,), (dA,) = primals, tangents
-    s, V = _svd_right(A)
-    AV = jnp.matmul(A, V, precision=_HI)
-    dAV = jnp.matmul(dA, V, precision=_HI)
-    num = jnp.sum(AV * dAV, axis=0)
-    ds = jnp.where(s > 0, num / jnp.where(s > 0, s, 1.0), 0.0)
-    return (V[:, -1], s), (null_vector_tangent(A, dA, s, V), ds)
+    U, s, V = _svd(A)
+    # ds_i = u_iᵀ dA v_i for the singular values that have a left vector (padded rows: 0)
+    k = min(A.shape)
+    ds = jnp.sum(U[:, :k] * jnp.matmul(dA, V[:, :k], precision=_HI), axis=0)
+    ds = jnp.concatenate([ds, jnp.zeros(s.shape[0] - k, s.dtype)])
+    return (V[:, -1], s), (null_vector_tangent(dA, U, s, V), ds)

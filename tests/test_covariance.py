@@ -1,0 +1,312 @@
+"""The analytic first-order covariance (eq. 14–35) against independent routes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hetero_h as hh
+from hetero_h import covariance as cv
+from hetero_h.dlt import design_matrix
+
+SIGMA_NOISY = 0.7
+
+
+def random_homography(rng):
+    """A random pixel homography K'(R − t vᵀ)K⁻¹ for a 640×480 camera pair."""
+    f = rng.uniform(500, 900)
+    K = np.array([[f, 0, 320], [0, f, 240], [0, 0, 1.0]])
+    w = rng.normal(size=3) * np.deg2rad(8)
+    th = np.linalg.norm(w)
+    k = w / th
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    R = np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
+    t = rng.normal(size=3) * 0.2
+    nrm = np.array([0, 0, -1.0]) + rng.normal(size=3) * 0.2
+    v = nrm / np.linalg.norm(nrm) / rng.uniform(2, 6)
+    return K @ (R - np.outer(t, v)) @ np.linalg.inv(K)
+
+
+def scene(rng, n, width=640.0, origin=(0.0, 0.0)):
+    """Noise-free matches: n points uniform in a `width` square at `origin`, and x' = H x."""
+    H = random_homography(rng)
+    x = np.asarray(origin) + rng.uniform(0, width, (n, 2))
+    y = np.c_[x, np.ones(n)] @ H.T
+    return x, y[:, :2] / y[:, 2:], H
+
+
+def rel(a, b):
+    return float(np.linalg.norm(np.asarray(a) - np.asarray(b)) / np.linalg.norm(np.asarray(b)))
+
+
+def ratio(a, b):
+    return float(np.linalg.norm(np.asarray(a)) / np.linalg.norm(np.asarray(b)))
+
+
+ESTIMATORS = {
+    "dlt": (hh.dlt, cv.dlt_noise_jacobian),
+    "normalized_dlt": (hh.normalized_dlt, cv.normalized_dlt_noise_jacobian),
+}
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+@pytest.mark.parametrize("rows", [2, 3])
+@pytest.mark.parametrize("n", [4, 7, 30, 500])
+def test_exact_jacobian_equals_jacfwd_at_noisy_data(name, rows, n):
+    """`exact=True` equals `jax.jacfwd` of the estimator (T recomputed from the perturbed
+    points) to 1e-8 relative, 13 random noisy scenes per size: 52 scenes per (estimator, rows)."""
+    est, jac = ESTIMATORS[name]
+    rng = np.random.default_rng(100 + n)
+    data = [scene(rng, n) for _ in range(13)]
+    x = np.stack([d[0] for d in data]) + SIGMA_NOISY * rng.normal(size=(13, n, 2))
+    xp = np.stack([d[1] for d in data]) + SIGMA_NOISY * rng.normal(size=(13, n, 2))
+    ad = jax.jit(jax.vmap(lambda a, b: cv.autodiff_noise_jacobian(lambda u, w: est(u, w, rows=rows), a, b)))
+    an = jax.jit(jax.vmap(lambda a, b: jac(a, b, rows=rows, exact=True)))
+    A, B = np.asarray(ad(x, xp)), np.asarray(an(x, xp))
+    errs = [rel(B[k], A[k]) for k in range(13)]
+    assert max(errs) <= 1e-8, errs
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+@pytest.mark.parametrize("rows", [2, 3])
+def test_eq16_equals_jacfwd_at_zero_residual(name, rows):
+    """`exact=False` (eq. 16) is the derivative at zero residual: noise-free data and 4 points."""
+    est, jac = ESTIMATORS[name]
+    rng = np.random.default_rng(7)
+    for n in (4, 25):
+        x, xp, _ = scene(rng, n)
+        if n == 4:  # four noisy points still have zero residual
+            x, xp = x + rng.normal(size=x.shape), xp + rng.normal(size=x.shape)
+        ad = cv.autodiff_noise_jacobian(lambda u, w: est(u, w, rows=rows), x, xp)
+        assert rel(jac(x, xp, rows=rows), ad) <= 1e-8
+
+
+def dense_eq16(x, xp, rows):
+    """Unstructured eq. 15–21 for the plain DLT: every E^j as a dense (rows·n, 9) matrix,
+    C^j = Uᵀ E^j V with the full U, ξ_j = −Σ_{i<9} c^j_{i,9} v_i / s_i, then eq. 25 and the sign."""
+    x, xp = np.asarray(x), np.asarray(xp)
+    A = np.asarray(design_matrix(x, xp, rows))
+    U, s, Vt = np.linalg.svd(A, full_matrices=True)
+    V = Vt.T
+    e0 = np.concatenate([x, xp], axis=1)  # (n, 4)
+    cols = []
+    for j in range(e0.size):
+        e = e0.copy().reshape(-1)
+        e[j] += 1.0  # A is affine in each single coordinate, so this difference is exact
+        e = e.reshape(-1, 4)
+        E = np.asarray(design_matrix(e[:, :2], e[:, 2:], rows)) - A
+        C = U.T @ E @ V
+        cols.append(-sum(C[i, 8] * V[:, i] / s[i] for i in range(8)))
+    Xi = np.stack(cols, axis=1)
+    h = V[:, 8]
+    sign = np.sign(np.linalg.det(h.reshape(3, 3)))
+    return sign * (Xi - np.outer(h, h @ Xi))
+
+
+@pytest.mark.parametrize("rows", [2, 3])
+def test_structured_eq16_equals_dense_evaluation(rows):
+    rng = np.random.default_rng(11)
+    for n in (5, 12, 40):
+        x, xp, _ = scene(rng, n)
+        x, xp = x + SIGMA_NOISY * rng.normal(size=x.shape), xp + SIGMA_NOISY * rng.normal(size=x.shape)
+        assert rel(cv.dlt_noise_jacobian(x, xp, rows=rows), dense_eq16(x, xp, rows)) <= 1e-10
+
+
+def test_eq16_differs_from_exact_at_noisy_data():
+    """SPEC §3: at noisy data eq. 16 is not the derivative; the gap is large in raw pixels
+    and small after normalisation."""
+    rng = np.random.default_rng(3)
+    x, xp, _ = scene(rng, 30, width=80.0, origin=(280.0, 200.0))
+    x, xp = x + SIGMA_NOISY * rng.normal(size=x.shape), xp + SIGMA_NOISY * rng.normal(size=x.shape)
+    gap_raw = rel(cv.dlt_noise_jacobian(x, xp), cv.dlt_noise_jacobian(x, xp, exact=True))
+    gap_norm = rel(
+        cv.normalized_dlt_noise_jacobian(x, xp), cv.normalized_dlt_noise_jacobian(x, xp, exact=True)
+    )
+    assert gap_raw > 0.01
+    assert 1e-4 < gap_norm < gap_raw
+
+
+@pytest.mark.parametrize("jac", [cv.dlt_noise_jacobian, cv.normalized_dlt_noise_jacobian])
+def test_covariance_rank_8_with_null_vector_h(jac):
+    rng = np.random.default_rng(5)
+    x, xp, _ = scene(rng, 40)
+    x, xp = x + rng.normal(size=x.shape), xp + rng.normal(size=x.shape)
+    est = hh.dlt if jac is cv.dlt_noise_jacobian else hh.normalized_dlt
+    h = np.asarray(est(x, xp)).reshape(9)
+    Xi = np.asarray(jac(x, xp))
+    C = np.asarray(cv.homography_covariance(Xi, sigma=1.0))
+    # rank from the singular values of Xi (C = Xi Xiᵀ squares its condition number)
+    U, sv, _ = np.linalg.svd(Xi, full_matrices=False)
+    assert sv[8] <= 1e-12 * sv[0] and sv[7] >= 1e-8 * sv[0]
+    assert abs(abs(U[:, 8] @ h) - 1) <= 1e-10
+    assert np.linalg.norm(C @ h) <= 1e-12 * np.linalg.norm(C)
+
+
+def test_T_terms_vanish_at_noise_free_data_only():
+    """SPEC §3: the data dependence of T, T' has no first-order effect at noise-free data;
+    with the exact inner derivative it is O(residual) at noisy data. With the report's eq. 16
+    inner derivative the T-terms cancel identically (eq. 16 treats the data as consistent)."""
+    rng = np.random.default_rng(9)
+    x, xp, _ = scene(rng, 50)
+    _, _, t0 = cv.normalized_dlt_noise_jacobian(x, xp, exact=True, return_parts=True)
+    Xi0 = cv.normalized_dlt_noise_jacobian(x, xp)
+    assert ratio(t0, Xi0) <= 1e-13
+    xn, xpn = x + rng.normal(size=x.shape), xp + rng.normal(size=x.shape)
+    Xi, _, t1 = cv.normalized_dlt_noise_jacobian(xn, xpn, exact=True, return_parts=True)
+    assert 1e-7 < ratio(t1, Xi) < 1e-2
+    _, _, t16 = cv.normalized_dlt_noise_jacobian(xn, xpn, exact=False, return_parts=True)
+    assert ratio(t16, Xi) <= 1e-13
+
+
+def test_T_terms_match_autodiff_through_centroid_and_scale():
+    """The T-part equals jacfwd of H with respect to (c, l, c', l') times their noise Jacobian."""
+    from hetero_h.dlt import _solve, representative
+    from hetero_h.normalization import centroid_and_scale
+
+    rng = np.random.default_rng(13)
+    x, xp, _ = scene(rng, 30)
+    x, xp = x + 2 * rng.normal(size=x.shape), xp + 2 * rng.normal(size=x.shape)
+
+    def with_T(p, a, b):
+        c, l, cp, lp = p[:2], p[2], p[3:5], p[5]
+        Ht, _ = _solve((a - c) / l, (b - cp) / lp, 2)
+        T = jnp.array([[1 / l, 0, -c[0] / l], [0, 1 / l, -c[1] / l], [0, 0, 1.0]])
+        Tpi = jnp.array([[lp, 0, cp[0]], [0, lp, cp[1]], [0, 0, 1.0]])
+        return representative(Tpi @ Ht @ T)
+
+    def params(a, b):
+        (c, l), (cp, lp) = centroid_and_scale(a), centroid_and_scale(b)
+        return jnp.concatenate([c, l[None], cp, lp[None]])
+
+    JF = jax.jacfwd(with_T)(params(x, xp), x, xp).reshape(9, 6)
+    Ja, Jb = jax.jacfwd(params, argnums=(0, 1))(x, xp)
+    dp = jnp.concatenate([Ja, Jb], axis=2).reshape(6, -1)
+    _, _, t = cv.normalized_dlt_noise_jacobian(x, xp, exact=True, return_parts=True)
+    assert rel(t, JF @ dp) <= 1e-8
+
+
+def eq26_measure(rng, exact, sigma=0.05, n=50, trials=40):
+    x, xp, _ = scene(rng, n)
+    h0 = np.asarray(hh.normalized_dlt(x, xp)).reshape(9)
+    _, U0 = np.linalg.eigh(np.asarray(cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp))))
+    out = []
+    for _ in range(trials):
+        xn, xpn = x + sigma * rng.normal(size=x.shape), xp + sigma * rng.normal(size=x.shape)
+        h1 = np.asarray(hh.normalized_dlt(xn, xpn)).reshape(9)
+        C1 = cv.homography_covariance(cv.normalized_dlt_noise_jacobian(xn, xpn, exact=exact))
+        _, U1 = np.linalg.eigh(np.asarray(C1))
+        U1 = U1 * np.sign(np.sum(U1 * U0, axis=0))
+        d = h1 - h0
+        # eigh is ascending; the report's u_1..u_8 are the 8 largest, u_9 the null direction
+        a, b = d @ U0[:, ::-1], d @ U1[:, ::-1]
+        out.append(np.abs(a - b) / np.abs(a))
+    return np.median(np.array(out), axis=0)
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_eq26_below_001_at_small_noise(exact):
+    """§5.1.2: the measure of eq. 26 is < 0.01 for i < 9 (median over trials, σ = 0.05 px,
+    50 points over a 640-px image; SPEC §3 gives ≈ 0.0015 there)."""
+    m = eq26_measure(np.random.default_rng(17), exact)
+    assert np.all(m[:8] < 0.01), m
+
+
+def test_monte_carlo_agreement_normalized_dlt():
+    """First-order covariance of the normalised DLT vs 24000 Monte Carlo trials at σ = 0.5 px.
+
+    Statistic: whiten the samples in the 8 directions ⟂ h with the predicted covariance,
+    `z = Λ^{-1/2} Uᵀ (h − mean)`; under the first-order model `cov(z) = I₈`. With N samples the
+    sampling standard error is `sqrt(2/N)` for a diagonal entry, `sqrt(1/N)` off the diagonal,
+    and `sqrt(2/(8N))` for `tr/8`. Tolerance: 4 standard errors (Bonferroni over 36 entries:
+    false-alarm probability < 0.3%), nothing tuned.
+    """
+    rng = np.random.default_rng(21)
+    n, sigma, N, chunk = 30, 0.5, 24000, 6000
+    x, xp, _ = scene(rng, n)
+    est = jax.jit(jax.vmap(lambda e: hh.normalized_dlt(x + e[:, :2], xp + e[:, 2:]).reshape(9)))
+    keys = jax.random.split(jax.random.PRNGKey(0), N // chunk)
+    hs = np.concatenate([np.asarray(est(sigma * jax.random.normal(k, (chunk, n, 4)))) for k in keys])
+    h0 = np.asarray(hh.normalized_dlt(x, xp)).reshape(9)
+    hs = hs * np.sign(hs @ h0)[:, None]
+    C = np.asarray(cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp), sigma=sigma))
+    w, U = np.linalg.eigh(C)
+    z = (hs - hs.mean(0)) @ U[:, 1:] / np.sqrt(w[1:])
+    S = np.cov(z.T)
+    se = np.where(np.eye(8, dtype=bool), np.sqrt(2 / N), np.sqrt(1 / N))
+    assert np.all(np.abs(S - np.eye(8)) < 4 * se), (S - np.eye(8)) / se
+    assert abs(np.trace(S) / 8 - 1) < 4 * np.sqrt(2 / (8 * N))
+
+
+def test_covariance_forms_agree():
+    rng = np.random.default_rng(23)
+    x, xp, _ = scene(rng, 20)
+    Xi = cv.normalized_dlt_noise_jacobian(x, xp)
+    n = 20
+    C1 = cv.homography_covariance(Xi, sigma=0.8)
+    C2 = cv.homography_covariance(Xi, sigmas=(0.8, 0.8))
+    C3 = cv.homography_covariance(Xi, point_cov=np.broadcast_to(0.64 * np.eye(4), (n, 4, 4)))
+    np.testing.assert_allclose(C1, 0.64 * np.asarray(Xi) @ np.asarray(Xi).T, atol=1e-16, rtol=1e-12)
+    np.testing.assert_allclose(C2, C1, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(C3, C1, rtol=1e-12, atol=1e-18)
+    # per-view: Π = diag(σ1², σ1², σ2², σ2²) per point, eq. 23
+    Pi = np.kron(np.eye(n), np.diag([0.25, 0.25, 4.0, 4.0]))
+    np.testing.assert_allclose(
+        cv.homography_covariance(Xi, sigmas=(0.5, 2.0)), np.asarray(Xi) @ Pi @ np.asarray(Xi).T, rtol=1e-12, atol=1e-18
+    )
+
+
+def test_radial_correction_matches_monte_carlo_along_h():
+    """§5.1.2: the mean of the unit-norm estimate shrinks along h by E(c) = ½ tr C and its
+    variance along h is var(c) = ½ ‖C‖_F² (eq. 27–29)."""
+    rng = np.random.default_rng(29)
+    x, xp, _ = scene(rng, 20)
+    sigma = 0.5
+    h0 = np.asarray(hh.normalized_dlt(x, xp)).reshape(9)
+    C = cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp), sigma=sigma)
+    rc = cv.radial_correction(C, h0)
+    est = jax.jit(jax.vmap(lambda e: hh.normalized_dlt(x + e[:, :2], xp + e[:, 2:]).reshape(9)))
+    hs = np.asarray(est(sigma * jax.random.normal(jax.random.PRNGKey(1), (40000, 20, 4))))
+    hs = hs * np.sign(hs @ h0)[:, None]
+    along = hs @ h0  # = 1 − ½‖h − h0‖² for unit vectors
+    # Monte Carlo standard errors here are ≈ 0.7% (mean) and ≈ 1.5% (variance); the remaining
+    # gap is second order in σ. Measured: 0.3% and 3%.
+    assert abs((1 - float(rc.scale)) / (1 - along.mean()) - 1) < 0.03
+    assert abs(float(rc.var_c) / along.var() - 1) < 0.1
+    np.testing.assert_allclose(float(h0 @ rc.cov @ h0), float(rc.var_c), rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "kwargs, exc, match",
+    [
+        (dict(sigma=-1.0), ValueError, "sigma must be finite and > 0"),
+        (dict(sigma=0.0), ValueError, "sigma must be finite and > 0"),
+        (dict(sigma="1"), TypeError, "sigma must be a real number"),
+        (dict(sigmas=(1.0, -2.0)), ValueError, "sigmas must be finite and > 0"),
+        (dict(sigmas=(1.0, 2.0, 3.0)), ValueError, r"sigmas must have shape \(2,\)"),
+        (dict(point_cov=np.zeros((3, 4, 4))), ValueError, r"point_cov must have shape \(5, 4, 4\)"),
+        (dict(point_cov=np.broadcast_to(-np.eye(4), (5, 4, 4))), ValueError, "positive semi-definite"),
+        (dict(point_cov=np.broadcast_to(np.triu(np.ones((4, 4))), (5, 4, 4))), ValueError, "symmetric"),
+        (dict(sigma=1.0, sigmas=(1.0, 1.0)), ValueError, "at most one of"),
+    ],
+)
+def test_covariance_bad_arguments(kwargs, exc, match):
+    Xi = np.zeros((9, 20))
+    with pytest.raises(exc, match=match):
+        cv.homography_covariance(Xi, **kwargs)
+
+
+def test_covariance_bad_jacobian_shape():
+    with pytest.raises(ValueError, match=r"Xi must have shape \(9, 4n\)"):
+        cv.homography_covariance(np.zeros((8, 20)))
+    with pytest.raises(TypeError, match="Xi must have a floating-point dtype"):
+        cv.homography_covariance(np.zeros((9, 20), int))
+
+
+def test_jacobians_jit_and_vmap():
+    rng = np.random.default_rng(31)
+    data = [scene(rng, 12) for _ in range(3)]
+    x = np.stack([d[0] for d in data]) + rng.normal(size=(3, 12, 2))
+    xp = np.stack([d[1] for d in data]) + rng.normal(size=(3, 12, 2))
+    batched = jax.jit(jax.vmap(lambda a, b: cv.normalized_dlt_noise_jacobian(a, b, exact=True)))(x, xp)
+    for k in range(3):
+        np.testing.assert_allclose(batched[k], cv.normalized_dlt_noise_jacobian(x[k], xp[k], exact=True), rtol=1e-10, atol=1e-14)
