@@ -21,17 +21,38 @@ from jaxtyping import Array, Float
 _HI = jax.lax.Precision.HIGHEST
 
 
+_QR_BLOCK = 256
+
+
+def _thin_qr(A):
+    """Thin QR of a tall `A` (m ≥ k). Above `_QR_BLOCK` rows it is a tall-skinny QR (TSQR:
+    QR of row blocks, then of the stacked R factors, recursively), which is as stable as
+    Householder QR and avoids a slow path of XLA's CPU kernels for tall matrices (measured on
+    jax 0.10.2: 2000×9 SVD 150 ms, TSQR 0.5 ms)."""
+    m, k = A.shape
+    if m <= _QR_BLOCK:
+        return jnp.linalg.qr(A)
+    nb = -(-m // _QR_BLOCK)
+    Ap = jnp.concatenate([A, jnp.zeros((nb * _QR_BLOCK - m, k), A.dtype)], axis=0)
+    Qb, Rb = jnp.linalg.qr(Ap.reshape(nb, _QR_BLOCK, k))
+    Q2, R = _thin_qr(Rb.reshape(nb * k, k))
+    Q = jnp.einsum("bij,bjl->bil", Qb, Q2.reshape(nb, k, k), precision=_HI)
+    return Q.reshape(nb * _QR_BLOCK, k)[:m], R
+
+
 def _svd(A: Float[Array, "m k"]):
     """Thin SVD `(U, s, V)` of A, any m ≥ 1: U (m, k), s (k,), V (k, k).
 
-    Rows are zero-padded up to k, which changes neither V nor the non-zero singular values;
-    the padded rows of U are dropped.
+    Rows are zero-padded up to k, which changes neither V nor the non-zero singular values
+    (the padded rows of U are dropped). Computed as a thin QR followed by the SVD of the k×k
+    factor R, `U = Q U_R`: the same accuracy as a direct SVD and several times faster on CPU.
     """
     m, k = A.shape
     if m < k:
         A = jnp.concatenate([A, jnp.zeros((k - m, k), A.dtype)], axis=0)
-    u, s, vt = jnp.linalg.svd(A, full_matrices=False)
-    return u[:m], s, vt.T
+    Q, R = _thin_qr(A)
+    u, s, vt = jnp.linalg.svd(R)
+    return jnp.matmul(Q, u, precision=_HI)[:m], s, vt.T
 
 
 def _svd_right(A: Float[Array, "m k"]):
