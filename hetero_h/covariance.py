@@ -24,6 +24,8 @@ The analytic route, not autodiff (autodiff is the independent check in the tests
   corrections per view, so this is O(n) as well.
 """
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -36,6 +38,10 @@ from .geometry import residual_jacobian
 from .normalization import centroid_and_scale, normalize_points
 
 _HI = jax.lax.Precision.HIGHEST
+
+
+class PrecisionWarning(UserWarning):
+    """A computation whose accuracy in the given dtype cannot be trusted."""
 
 
 def _null_vector_jacobian(x, xp, rows: int, exact: bool):
@@ -87,6 +93,14 @@ def dlt_noise_jacobian(
     is orthogonal to `h` (so `C_h` has rank 8 with null vector `h`, §5.1.2).
     """
     x, xp, rows = _checked(x, xp, rows)
+    if x.dtype == jnp.float32 or xp.dtype == jnp.float32:
+        warnings.warn(
+            "dlt_noise_jacobian in float32: the raw DLT's design matrix in pixel coordinates has a "
+            "condition number of ~1e6-1e8, so this covariance is not trustworthy in float32; use "
+            "normalized_dlt_noise_jacobian or float64",
+            PrecisionWarning,
+            stacklevel=2,
+        )
     v9, Xi = _null_vector_jacobian(x, xp, rows, exact)
     return _to_representative(v9, Xi).reshape(9, -1)
 
@@ -299,6 +313,7 @@ def transfer_covariance(
 
 
 __all__ = [
+    "PrecisionWarning",
     "dlt_noise_jacobian",
     "normalized_dlt_noise_jacobian",
     "autodiff_noise_jacobian",

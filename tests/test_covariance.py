@@ -310,3 +310,10 @@ def test_jacobians_jit_and_vmap():
     batched = jax.jit(jax.vmap(lambda a, b: cv.normalized_dlt_noise_jacobian(a, b, exact=True)))(x, xp)
     for k in range(3):
         np.testing.assert_allclose(batched[k], cv.normalized_dlt_noise_jacobian(x[k], xp[k], exact=True), rtol=1e-10, atol=1e-14)
+
+
+def test_raw_dlt_covariance_warns_in_float32():
+    rng = np.random.default_rng(37)
+    x, xp, _ = scene(rng, 20)
+    with pytest.warns(cv.PrecisionWarning, match="not trustworthy in float32"):
+        cv.dlt_noise_jacobian(jnp.asarray(x, jnp.float32), jnp.asarray(xp, jnp.float32))
