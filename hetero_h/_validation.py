@@ -58,6 +58,9 @@ def float_array(name: str, x) -> jax.Array:
             f"{name} must have a floating-point dtype, got {dtype}; "
             f"convert it first, e.g. {name}.astype(float)"
         )
+    if jnp.finfo(dtype).bits < 32:
+        # float16 / bfloat16: no LAPACK kernels, and every tolerance here would be ~1.
+        raise TypeError(f"{name} must be float32 or float64, got {dtype}")
     return jnp.asarray(x)
 
 
@@ -87,17 +90,28 @@ def points(name: str, x, *, min_points: int | None = None) -> jax.Array:
     return x
 
 
+def _centred_singular_values(x):
+    xn = np.asarray(x, dtype=np.float64)
+    s = np.linalg.svd(xn - xn.mean(axis=0), compute_uv=False)
+    scale = max(1.0, float(np.abs(xn).max()))
+    return s, scale, degeneracy_tol(_dtype_of(x))
+
+
+def check_not_coincident(name: str, x) -> None:
+    """Eager only: `ValueError` if all points of `x` coincide (a single point included)."""
+    if not is_concrete(x):
+        return
+    s, scale, tol = _centred_singular_values(x)
+    if s[0] <= tol * scale * np.sqrt(x.shape[0]):
+        raise ValueError(f"{name}: all points coincide; a homography needs points in general position")
+
+
 def check_not_collinear(name: str, x) -> None:
     """Eager only: `ValueError` if the points of `x` are coincident or all on one line."""
     if not is_concrete(x):
         return
-    xn = np.asarray(x, dtype=np.float64)
-    centred = xn - xn.mean(axis=0)
-    s = np.linalg.svd(centred, compute_uv=False)
-    scale = max(1.0, float(np.abs(xn).max()))
-    tol = degeneracy_tol(_dtype_of(x))
-    if s[0] <= tol * scale * np.sqrt(len(xn)):
-        raise ValueError(f"{name}: all points coincide; a homography needs points in general position")
+    check_not_coincident(name, x)
+    s, _, tol = _centred_singular_values(x)
     if s[1] <= tol * s[0]:
         raise ValueError(
             f"{name}: all points are collinear; a homography needs at least 4 points, "
@@ -105,9 +119,12 @@ def check_not_collinear(name: str, x) -> None:
         )
 
 
-def point_pair(x, xp, *, min_points: int = 4, names=("x", "xp")) -> tuple[jax.Array, jax.Array]:
+def point_pair(
+    x, xp, *, min_points: int = 4, names=("x", "xp"), general_position: bool = True
+) -> tuple[jax.Array, jax.Array]:
     """Validate a correspondence set: two `(n, 2)` float arrays, same `n ≥ min_points`,
-    finite, not collinear or coincident (eager)."""
+    finite, and (eager, unless `general_position=False`, e.g. for evaluating errors) not
+    collinear or coincident."""
     x = points(names[0], x, min_points=min_points)
     xp = points(names[1], xp, min_points=min_points)
     if x.shape[0] != xp.shape[0]:
@@ -115,8 +132,9 @@ def point_pair(x, xp, *, min_points: int = 4, names=("x", "xp")) -> tuple[jax.Ar
             f"{names[0]} and {names[1]} must hold the same number of points, "
             f"got {x.shape[0]} and {xp.shape[0]}"
         )
-    check_not_collinear(names[0], x)
-    check_not_collinear(names[1], xp)
+    if general_position:
+        check_not_collinear(names[0], x)
+        check_not_collinear(names[1], xp)
     return x, xp
 
 

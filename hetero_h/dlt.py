@@ -42,7 +42,13 @@ def design_matrix(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], rows: int = 2
 
     Rows per point `i`, with `x_h = (x_i1, x_i2, 1)`: `[0, −x_hᵀ, x'_i2 x_hᵀ]`,
     `[x_hᵀ, 0, −x'_i1 x_hᵀ]` and, for `rows=3`, `[−x'_i2 x_hᵀ, x'_i1 x_hᵀ, 0]`.
+    Any n ≥ 1 and any configuration (it is a matrix, not an estimate).
     """
+    x, xp = val.point_pair(x, xp, min_points=1, general_position=False)
+    return _design_matrix(x, xp, val.rows_arg(rows))
+
+
+def _design_matrix(x, xp, rows):
     xh = homogeneous(x)
     z = jnp.zeros_like(xh)
     u, v = xp[:, 0:1], xp[:, 1:2]
@@ -58,21 +64,41 @@ def representative(H: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype) * H / jnp.linalg.norm(H)
 
 
-def _status(x, xp, s):
+def _collinear(x):
+    """Under `jit`: the points coincide or lie on one line (the eager test of `_validation`)."""
+    sp = jnp.linalg.svd(x - jnp.mean(x, axis=0), compute_uv=False)
+    tol = val.degeneracy_tol(x.dtype)
+    scale = jnp.maximum(1.0, jnp.max(jnp.abs(x)))
+    return ~(sp[0] > tol * scale * np.sqrt(x.shape[0])) | ~(sp[1] > tol * sp[0])
+
+
+def _status(x, xp, s, Hn):
+    """`x`, `xp`: the caller's points (normalised ones are NaN when all coincide); `s`: singular
+    values of the design matrix solved; `Hn`: the solution in normalised coordinates.
+
+    DEGENERATE when the null direction is not determined (s8 ≈ 0), when the solution is a
+    singular matrix to within its accuracy (`(s8/s1)·(σ3/σ1 of Hn) ≈ 0`: the data of 3 of 4, or
+    all but one, collinear points with an unrelated partner), or when either view is collinear."""
+    x, xp = jax.lax.stop_gradient((x, xp))
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(xp))
     m = 2 * x.shape[0]
     tol = 30.0 * np.sqrt(m) * float(jnp.finfo(s.dtype).eps)
-    degenerate = ~(s[7] > tol * s[0])
+    sh = jnp.linalg.svd(Hn, compute_uv=False)
+    degenerate = ~(s[7] * sh[2] > tol * s[0] * sh[0]) | _collinear(x) | _collinear(xp)
     return jnp.where(
         ~finite, val.Status.NONFINITE_INPUT, jnp.where(degenerate, val.Status.DEGENERATE, val.Status.OK)
     ).astype(jnp.int32)
 
 
-def _solve(x, xp, rows):
-    """Null vector of the design matrix as H (3, 3) (sign and scale of the SVD), and info."""
-    v, s = null_vector_and_singular_values(design_matrix(x, xp, rows))
+def _solve(x, xp, rows, raw=None):
+    """Null vector of the design matrix as H (3, 3) (sign and scale of the SVD), and info.
+
+    `raw`: the caller's points `(x, xp)` when `x`, `xp` are their normalised versions."""
+    v, s = null_vector_and_singular_values(_design_matrix(x, xp, rows))
     s = jax.lax.stop_gradient(s)
-    return v.reshape(3, 3), DLTInfo(_status(x, xp, s), s)
+    H = v.reshape(3, 3)
+    Hn = jax.lax.stop_gradient(H if raw is not None else _to_normalized(H, x, xp))
+    return H, DLTInfo(_status(*(raw or (x, xp)), s, Hn), s)
 
 
 def _finish(H, info, return_info):
@@ -81,7 +107,8 @@ def _finish(H, info, return_info):
         raise ValueError(
             "x, xp: degenerate configuration, the homography is not determined "
             f"(design matrix s8/s1 = {sv[7] / sv[0]:.2e}); are 3 of 4 points, or all points, "
-            "collinear?"
+            f"collinear? If not, the design matrix is too ill-conditioned for {sv.dtype}: "
+            "use normalized_dlt or float64"
         )
     H = jnp.where(info.status == val.Status.OK, H, jnp.nan)
     return (H, info) if return_info else H
@@ -114,8 +141,16 @@ def normalized_dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int
     """
     x, xp = val.point_pair(x, xp)
     rows = val.rows_arg(rows)
-    Ht, info = _solve(normalize_points(x), normalize_points(xp), rows)
+    Ht, info = _solve(normalize_points(x), normalize_points(xp), rows, raw=(x, xp))
     return _finish(representative(denormalize(Ht, x, xp)), info, return_info)
+
+
+def _to_normalized(H, x, xp):
+    """`T' H T⁻¹` (the inverse of `denormalize`), closed-form."""
+    c, l = centroid_and_scale(x)
+    cp, lp = centroid_and_scale(xp)
+    HTi = jnp.concatenate([H[:, :2] * l, (H[:, 2] + jnp.matmul(H[:, :2], c, precision=_HI))[:, None]], axis=1)
+    return jnp.concatenate([(HTi[:2] - cp[:, None] * HTi[2:3]) / lp, HTi[2:3]], axis=0)
 
 
 def denormalize(Ht: Float[Array, "3 3"], x, xp) -> Float[Array, "3 3"]:
@@ -123,6 +158,7 @@ def denormalize(Ht: Float[Array, "3 3"], x, xp) -> Float[Array, "3 3"]:
     c, l = centroid_and_scale(x)
     cp, lp = centroid_and_scale(xp)
     # H̃ T : scale the first two columns by 1/l and fold the translation into the third.
-    HT = jnp.concatenate([Ht[:, :2] / l, (Ht[:, 2] - Ht[:, :2] @ c / l)[:, None]], axis=1)
+    Htc = jnp.matmul(Ht[:, :2], c, precision=_HI)
+    HT = jnp.concatenate([Ht[:, :2] / l, (Ht[:, 2] - Htc / l)[:, None]], axis=1)
     # T'⁻¹ (·) : rows 1-2 times l' plus c' times row 3.
     return jnp.concatenate([lp * HT[:2] + cp[:, None] * HT[2:3], HT[2:3]], axis=0)

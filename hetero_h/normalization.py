@@ -25,6 +25,7 @@ def centroid_and_scale(x: Float[Array, "n 2"]) -> tuple[Float[Array, " 2"], Floa
 
 
 def _transform(c, l, inverse: bool):
+    l = jnp.where(l > 0, l, jnp.nan)  # coincident points under jit: NaN, not a singular T⁻¹
     one, zero = jnp.ones_like(l), jnp.zeros_like(l)
     if inverse:
         rows = [[l, zero, c[0]], [zero, l, c[1]], [zero, zero, one]]
@@ -36,12 +37,14 @@ def _transform(c, l, inverse: bool):
 def normalization_transform(x: Float[Array, "n 2"]) -> Float[Array, "3 3"]:
     """The normalising transform `T` of eq. 12 for points `x` (n, 2). Returns (3, 3)."""
     x = val.points("x", x, min_points=1)
+    val.check_not_coincident("x", x)  # l = 0: T would hold Inf
     return _transform(*centroid_and_scale(x), inverse=False)
 
 
 def normalization_inverse(x: Float[Array, "n 2"]) -> Float[Array, "3 3"]:
     """`T⁻¹` in closed form for the `T` of [`normalization_transform`][] (3, 3)."""
     x = val.points("x", x, min_points=1)
+    val.check_not_coincident("x", x)  # l = 0: T would hold Inf
     return _transform(*centroid_and_scale(x), inverse=True)
 
 

@@ -1,0 +1,87 @@
+"""Large `jit(vmap(...))` batches complete (SPEC §3: `jnp.linalg.inv` inside `jit(vmap)` of the
+normalised DLT hung for batches ≥ 8000 on jax 0.10.2; the library uses closed-form inverses).
+
+A hang inside XLA cannot be interrupted from Python, so the batch runs in a subprocess with a
+hard `timeout=`; the pytest-timeout marker is a second guard where that plugin is installed.
+"""
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import hetero_h as hh
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SCRIPT = textwrap.dedent(
+    """
+    import time
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    import hetero_h as hh
+
+    B, n = 20000, 10
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 640, (B, n, 2))
+    A = np.eye(3) + rng.normal(scale=0.05, size=(B, 3, 3)) * np.array([1, 1, 20, 1, 1, 20, 1e-4, 1e-4, 0]).reshape(3, 3)
+    y = np.einsum("bij,bnj->bni", A, np.concatenate([x, np.ones((B, n, 1))], axis=-1))
+    xp = y[..., :2] / y[..., 2:] + rng.normal(scale=0.5, size=(B, n, 2))
+    x[7, 3, 0] = np.nan          # one non-finite instance
+    x[11] = x[11, :1]            # one degenerate (coincident) instance
+    for f in (hh.normalized_dlt, hh.dlt):
+        g = jax.jit(jax.vmap(lambda a, b: f(a, b, return_info=True)))
+        t = time.perf_counter()
+        H, info = g(x, xp)
+        H.block_until_ready()
+        status = np.asarray(info.status)
+        assert status[7] == hh.Status.NONFINITE_INPUT and status[11] == hh.Status.DEGENERATE
+        ok = np.delete(np.arange(B), [7, 11])
+        assert (status[ok] == hh.Status.OK).all(), np.unique(status[ok], return_counts=True)
+        assert np.isfinite(np.asarray(H)[ok]).all() and np.isnan(np.asarray(H)[[7, 11]]).all()
+        print(f.__name__, B, "instances", round(time.perf_counter() - t, 3), "s (incl. compile)")
+    """
+)
+
+
+@pytest.mark.timeout(150)
+def test_jit_vmap_batch_of_20000_completes():
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "normalized_dlt 20000 instances" in proc.stdout
+
+
+def test_estimators_have_no_matrix_inverse_in_their_graph():
+    """No LU / triangular solve (what `jnp.linalg.inv` lowers to) in the estimators or their
+    Jacobians."""
+    x = np.random.default_rng(1).uniform(0, 640, (10, 2))
+    xp = x + 1.0
+    for f in (hh.dlt, hh.normalized_dlt):
+        for g in (f, jax.jacfwd(f, argnums=(0, 1))):
+            prims = _primitives(jax.make_jaxpr(g)(x, xp).jaxpr)
+            assert "svd" in prims
+            assert not prims & {"lu", "triangular_solve", "lu_pivots_to_permutation"}, prims
+
+
+def _primitives(jaxpr):
+    """Names of all primitives in `jaxpr`, nested jaxprs (jit, custom_jvp, …) included."""
+    out = set()
+    for eqn in jaxpr.eqns:
+        out.add(eqn.primitive.name)
+        for v in eqn.params.values():
+            for item in v if isinstance(v, (list, tuple)) else [v]:
+                inner = getattr(item, "jaxpr", item)  # ClosedJaxpr → Jaxpr
+                if hasattr(inner, "eqns"):
+                    out |= _primitives(inner)
+    return out
