@@ -1,0 +1,552 @@
+"""Monte Carlo engine: many noisy trials of an estimator, with streaming moments.
+
+One entry point, [`run`][hetero_h.montecarlo.run]:
+
+```python
+import jax, hetero_h
+from hetero_h import montecarlo as mc
+
+est = lambda x, xp: hetero_h.normalized_dlt(x, xp).reshape(9)
+res = mc.run(est, x, xp, mc.iid(1.0), trials=100_000, key=jax.random.key(0), reference=h_true)
+res.mean, res.cov, res.mse, res.n, res.n_failed, res.se_trace()
+```
+
+**How it runs.** Trial `t` (0-based) draws its noise with the key `jax.random.fold_in(key, t)`,
+so the noise of a run depends only on `key` and `t`, never on `chunk_size` (the estimates may
+differ in the last bits, as XLA compiles the estimator for the chunk's batch shape). Trials are
+evaluated in chunks inside a host loop: per chunk one jitted `vmap` draws the noise and one
+evaluates the estimator and the chunk's moments (the last chunk is padded and masked, so one
+compilation serves the whole run; the next chunk is dispatched before the current one is read
+back). Single huge vmapped batches hung on jax 0.10.2 (SPEC §3). Each chunk returns its count, mean and central sums; the host merges them
+into the running state in float64 with the pairwise update of Chan, Golub & LeVeque (1979),
+extended to the fourth-order sums used for standard errors (below). Memory does not grow with
+`trials` (unless `store_samples=True`). Nothing here is device-specific: the same code runs on
+CPU and GPU, in float32 or float64 (the dtype is the one of `x`, `xp` and the estimator).
+
+**Outputs.** The estimator may return any PyTree of floating arrays; it is flattened with
+`jax.flatten_util.ravel_pytree` (row-major for arrays) into a vector of length `d`, and every
+moment refers to that flat vector (`MCResult.unravel` maps a flat vector back).
+
+**Failures.** A trial whose flat output has any NaN or Inf is *failed*: it is counted in
+`n_failed`, its index is kept in `failed`, and it is excluded from every moment. A
+`RuntimeWarning` says how many failed. Nothing is dropped silently.
+
+**Streaming moments.** For a set of `n` finite outputs `y_k` with mean `μ` and deviations
+`d_k = y_k − μ`, the state is `n`, `μ` and the central sums
+
+$$M_2 = \\sum_k d_k d_k^\\top,\\quad S_3[i,j] = \\sum_k d_{k,i}^2 d_{k,j},\\quad
+  S_4[i,j] = \\sum_k d_{k,i}^2 d_{k,j}^2 .$$
+
+Two sets A, B merge with `δ = μ_B − μ_A`, `μ = μ_A + δ n_B / n`: each set's sums are moved to the
+common centre `μ` exactly (a shift `a = μ − μ_X`, e.g. `M_2 → M_2 + n_X a aᵀ`, which for `M_2`
+is Chan's `M_2,A + M_2,B + δδᵀ n_A n_B / n`) and added. Within a chunk the sums are taken about
+the chunk's own mean (two passes), so no large numbers cancel.
+
+**Standard errors** (large-`N`, delta method; `N = n`, `c = M_2/n`, `m_{22} = S_4/n`):
+
+- a covariance entry: `se(C_ij) ≈ sqrt((m22_ij − c_ij²) / N)`, since `C_ij` is a mean of
+  `d_i d_j` whose variance is `E[d_i² d_j²] − C_ij²`;
+- the trace `T = Σ_i var_i = E‖d‖²`: `se(T) ≈ sqrt(Var(‖d‖²) / N)` with
+  `Var(‖d‖²) = Σ_ij m22_ij − (Σ_i c_ii)²`;
+- the MSE trace `E‖y − r‖²` about a reference `r` (bias `b = μ − r`): `‖y − r‖² = ‖d‖² + 2bᵀd
+  + ‖b‖²`, so `Var = Var(‖d‖²) + 4 Σ_ij b_j S3_ij / n + 4 bᵀ c b`;
+- the mean: `se(μ_i) = sqrt(C_ii / N)`.
+
+**Sign alignment.** A homography vector `h` and `−h` are the same homography. With
+`align_sign=True` (needs `reference`) every sample is multiplied by `sign(⟨y, r⟩)` (+1 at 0)
+before it is accumulated or stored, so the moments describe the spread on one sheet. The
+estimators of this package already return the representative `det H > 0` (SPEC §1), so the
+option matters only for estimators that do not fix the sign. It acts on the whole flat output;
+for several homographies at once, align each inside the estimator.
+
+**Checkpoints.** With `checkpoint=path` the running state (moments, trials done, failed indices,
+the key, stored samples) is saved atomically as `.npz` after every chunk. If the file exists and
+was written with the same configuration (key, points, reference, output size and dtype,
+`align_sign`, `store_samples`, noise and estimator names), `run` resumes from it: an interrupted
+run continues, a finished one returns at once, and a larger `trials` extends it. Any other
+mismatch raises `ValueError` rather than overwriting. The check cannot tell two different
+lambdas apart: use one file per configuration. `max_chunks` stops a run early on purpose (e.g.
+to slice it in time); the result then has `complete=False`.
+"""
+
+import dataclasses
+import hashlib
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+__all__ = ["GaussianNoise", "MCResult", "iid", "per_view", "run"]
+
+_HI = jax.lax.Precision.HIGHEST
+DEFAULT_CHUNK = 2048
+_CHECKPOINT_VERSION = 1
+
+
+# --------------------------------------------------------------------------------------------
+# noise models
+
+
+class GaussianNoise(eqx.Module):
+    """Zero-mean Gaussian noise on every coordinate: `σ1` in view 1, `σ2` in view 2 (pixels).
+
+    Called as `noise(key, x, xp) -> (x_noisy, xp_noisy)`. One draw `e = normal(key, (n, 4))`
+    is the SPEC §1 noise vector in point order, `(ε_i1, ε_i2, ε'_i1, ε'_i2)` per point (so
+    `e.reshape(4n)` is eq. 22's `e` before scaling). The σ's are array leaves, so one compiled
+    Monte Carlo serves every noise level. Build it with [`iid`][] or [`per_view`][].
+    """
+
+    sigma1: jax.Array
+    sigma2: jax.Array
+
+    def __call__(self, key, x, xp):
+        e = jax.random.normal(key, (x.shape[0], 4), dtype=x.dtype)
+        s1 = jnp.asarray(self.sigma1, x.dtype)
+        s2 = jnp.asarray(self.sigma2, xp.dtype)
+        return x + s1 * e[:, :2], xp + s2 * e[:, 2:]
+
+    def describe(self) -> str:
+        return f"GaussianNoise(sigma1={float(self.sigma1)!r}, sigma2={float(self.sigma2)!r})"
+
+
+def _sigma(name, s) -> jax.Array:
+    if isinstance(s, bool):
+        raise TypeError(f"{name} must be a real number, got bool")
+    v = float(s)
+    if not math.isfinite(v) or v < 0:
+        raise ValueError(f"{name} must be finite and >= 0, got {v}")
+    return np.asarray(v)
+
+
+def iid(sigma: float) -> GaussianNoise:
+    """i.i.d. Gaussian noise of standard deviation `sigma` px on all four coordinates."""
+    s = _sigma("sigma", sigma)
+    return GaussianNoise(s, s.copy())
+
+
+def per_view(sigma1: float, sigma2: float) -> GaussianNoise:
+    """Gaussian noise with `sigma1` px in view 1 and `sigma2` px in view 2 (SPEC §1, §5.3)."""
+    return GaussianNoise(_sigma("sigma1", sigma1), _sigma("sigma2", sigma2))
+
+
+# --------------------------------------------------------------------------------------------
+# result
+
+
+@dataclasses.dataclass(frozen=True)
+class MCResult:
+    """Result of [`run`][hetero_h.montecarlo.run]. Arrays are NumPy float64 over the flat output.
+
+    - `mean` (d,), `cov` (d, d) unbiased (divisor `n − 1`; NaN when `n < 2`),
+    - `n`: finite trials used in the moments, `n_failed`: non-finite trials (excluded),
+      `trials`: trials done (`n + n_failed`), `failed`: their trial indices (sorted),
+    - `mse` (d, d): `mean((y − r)(y − r)ᵀ)` about `reference` (None without one), `bias` `μ − r`,
+    - `samples` (trials, d) in trial order, failed rows included as computed (after sign
+      alignment), with `store_samples=True`; else None,
+    - `m3` = `S3/n`, `m4` = `S4/n` (d, d): central moments `E[d_i² d_j]`, `E[d_i² d_j²]`,
+    - `complete`: False when `max_chunks` stopped the run early; `seconds`: wall time of the
+      call; `unravel`: maps a flat (d,) vector to the estimator's output structure.
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+    n: int
+    n_failed: int
+    trials: int
+    failed: np.ndarray
+    m3: np.ndarray
+    m4: np.ndarray
+    reference: np.ndarray | None = None
+    mse: np.ndarray | None = None
+    samples: np.ndarray | None = None
+    complete: bool = True
+    seconds: float = float("nan")
+    unravel: Callable | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    @property
+    def bias(self) -> np.ndarray | None:
+        return None if self.reference is None else self.mean - self.reference
+
+    @property
+    def trace(self) -> float:
+        """`tr(cov)`, the total variance (unbiased)."""
+        return float(np.trace(self.cov))
+
+    @property
+    def mse_trace(self) -> float | None:
+        """`E‖y − r‖²` (None without a reference)."""
+        return None if self.mse is None else float(np.trace(self.mse))
+
+    def _c(self):
+        return self.cov * (self.n - 1) / self.n  # biased, M2 / n
+
+    def se_mean(self) -> np.ndarray:
+        """Standard error of each entry of `mean`: `sqrt(C_ii / n)`."""
+        return np.sqrt(np.diag(self.cov) / self.n)
+
+    def se_cov(self) -> np.ndarray:
+        """Standard error (d, d) of each entry of `cov`: `sqrt((E[d_i² d_j²] − C_ij²) / n)`."""
+        c = self._c()
+        return np.sqrt(np.maximum(self.m4 - c**2, 0.0) / self.n)
+
+    def se_trace(self) -> float:
+        """Standard error of `trace`: `sqrt(Var(‖d‖²) / n)`, `Var(‖d‖²) = Σ_ij E[d_i²d_j²] − T²`."""
+        c = self._c()
+        var = float(self.m4.sum() - np.trace(c) ** 2)
+        return math.sqrt(max(var, 0.0) / self.n)
+
+    def se_mse_trace(self) -> float | None:
+        """Standard error of `mse_trace`: `sqrt(Var(‖y − r‖²) / n)` (module docstring)."""
+        if self.reference is None:
+            return None
+        c = self._c()
+        b = self.bias
+        var = float(self.m4.sum() - np.trace(c) ** 2 + 4.0 * (self.m3 @ b).sum() + 4.0 * b @ c @ b)
+        return math.sqrt(max(var, 0.0) / self.n)
+
+    def summary(self) -> str:
+        s = (
+            f"MCResult: {self.trials} trials, {self.n} used, {self.n_failed} failed"
+            f"{'' if self.complete else ' (stopped early)'}; tr(cov) = {self.trace:.6g} "
+            f"± {self.se_trace():.2g}"
+        )
+        if self.mse is not None:
+            s += f"; tr(MSE) = {self.mse_trace:.6g} ± {self.se_mse_trace():.2g}"
+        return s
+
+
+# --------------------------------------------------------------------------------------------
+# streaming moments (host side, float64)
+
+
+@dataclasses.dataclass
+class _Moments:
+    n: int
+    mean: np.ndarray
+    M2: np.ndarray
+    S3: np.ndarray
+    S4: np.ndarray
+
+    @classmethod
+    def empty(cls, d):
+        z = np.zeros((d, d))
+        return cls(0, np.zeros(d), z, z.copy(), z.copy())
+
+    def shifted(self, a):
+        """The same sums about the centre `mean + a` (exact algebra; the first sums are 0)."""
+        n, M2, S3, S4 = self.n, self.M2, self.S3, self.S4
+        m = np.diag(M2)
+        a2 = a * a
+        M2n = M2 + n * np.outer(a, a)
+        S3n = S3 - np.outer(m, a) - 2.0 * a[:, None] * M2 - n * np.outer(a2, a)
+        S4n = (
+            S4
+            - 2.0 * a[None, :] * S3
+            - 2.0 * a[:, None] * S3.T
+            + np.outer(m, a2)
+            + np.outer(a2, m)
+            + 4.0 * np.outer(a, a) * M2
+            + n * np.outer(a2, a2)
+        )
+        return M2n, S3n, S4n
+
+    def merge(self, other: "_Moments") -> "_Moments":
+        if other.n == 0:
+            return self
+        if self.n == 0:
+            return other
+        n = self.n + other.n
+        mean = self.mean + (other.mean - self.mean) * (other.n / n)
+        A = self.shifted(mean - self.mean)
+        B = other.shifted(mean - other.mean)
+        return _Moments(n, mean, A[0] + B[0], A[1] + B[1], A[2] + B[2])
+
+
+# --------------------------------------------------------------------------------------------
+# the jitted chunk
+
+
+@eqx.filter_jit
+def _draw(noise, key, start, x, xp, chunk: int):
+    """The noisy points of trials `start … start + chunk − 1`, trial `t` from `fold_in(key, t)`."""
+    idx = start + jnp.arange(chunk, dtype=jnp.int32)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(idx)
+    return jax.vmap(noise, in_axes=(0, None, None))(keys, x, xp)
+
+
+@eqx.filter_jit
+def _evaluate(estimator, noisy, n_valid, ref, align, samples: bool):
+    """Estimates of one chunk and its count, mean and central sums over the finite ones.
+
+    A separate executable from `_draw`: with the random-number generation fused into the same
+    XLA program the normalised DLT ran 25–30% slower on CPU (jax 0.10.2).
+    `ref` (d,) and `align` (bool) are traced, so runs that differ only there share a compilation.
+    """
+    Y = jax.vmap(lambda a, b: ravel_pytree(estimator(a, b))[0])(*noisy)  # (chunk, d)
+    chunk = Y.shape[0]
+    flip = align & (jnp.matmul(Y, ref.astype(Y.dtype), precision=_HI) < 0)
+    Y = jnp.where(flip[:, None], -Y, Y)
+    valid = jnp.arange(chunk) < n_valid
+    ok = valid & jnp.all(jnp.isfinite(Y), axis=1)
+    w = ok.astype(Y.dtype)
+    n = jnp.sum(ok)
+    Yz = jnp.where(ok[:, None], Y, 0.0)
+    mean = jnp.sum(Yz, axis=0) / jnp.maximum(n, 1).astype(Y.dtype)
+    D = (Yz - mean) * w[:, None]
+    D2 = D * D
+    M2 = jnp.matmul(D.T, D, precision=_HI)
+    S3 = jnp.matmul(D2.T, D, precision=_HI)
+    S4 = jnp.matmul(D2.T, D2, precision=_HI)
+    out = dict(n=n, mean=mean, M2=M2, S3=S3, S4=S4, bad=valid & ~ok)
+    if samples:
+        out["Y"] = Y
+    return out
+
+
+def _chunk(estimator, noise, key, start, n_valid, x, xp, ref, align, chunk: int, samples: bool):
+    return _evaluate(estimator, _draw(noise, key, start, x, xp, chunk), n_valid, ref, align, samples)
+
+
+# --------------------------------------------------------------------------------------------
+# checkpoints
+
+
+def _key_data(key) -> np.ndarray:
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return np.asarray(jax.random.key_data(key))
+    return np.asarray(key)
+
+
+def _name(f) -> str:
+    if hasattr(f, "describe"):
+        return f.describe()
+    return f"{getattr(f, '__module__', '')}.{getattr(f, '__qualname__', type(f).__name__)}"
+
+
+def _fingerprint(*, key, x, xp, ref, d, dtype, align, store_samples, noise, estimator) -> str:
+    h = hashlib.sha256()
+    for a in (_key_data(key), np.asarray(x), np.asarray(xp)):
+        h.update(str(a.dtype).encode() + str(a.shape).encode() + np.ascontiguousarray(a).tobytes())
+    h.update(b"ref:" + (b"none" if ref is None else np.asarray(ref, np.float64).tobytes()))
+    h.update(f"|{d}|{dtype}|{align}|{store_samples}|{_name(noise)}|{_name(estimator)}".encode())
+    h.update(f"|v{_CHECKPOINT_VERSION}".encode())
+    return h.hexdigest()
+
+
+def _save(path: Path, fp: str, trials_done: int, mom: _Moments, failed, samples):
+    tmp = path.with_name(path.name + ".tmp")
+    arrays = dict(
+        fingerprint=np.asarray(fp),
+        trials_done=np.asarray(trials_done),
+        n=np.asarray(mom.n),
+        mean=mom.mean,
+        M2=mom.M2,
+        S3=mom.S3,
+        S4=mom.S4,
+        failed=np.asarray(failed, np.int64),
+    )
+    if samples is not None:
+        arrays["samples"] = samples
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def _load(path: Path, fp: str):
+    with np.load(path, allow_pickle=False) as z:
+        if str(z["fingerprint"]) != fp:
+            raise ValueError(
+                f"checkpoint {path} was written by a different Monte Carlo configuration "
+                "(key, points, reference, noise, estimator, output or options differ); "
+                "delete it or choose another path"
+            )
+        mom = _Moments(int(z["n"]), z["mean"], z["M2"], z["S3"], z["S4"])
+        samples = z["samples"] if "samples" in z else None
+        return int(z["trials_done"]), mom, list(z["failed"]), samples
+
+
+# --------------------------------------------------------------------------------------------
+# run
+
+
+def run(
+    estimator: Callable[[jax.Array, jax.Array], Any],
+    x,
+    xp,
+    noise: Callable,
+    *,
+    trials: int,
+    key,
+    chunk_size: int | None = None,
+    progress: bool = True,
+    store_samples: bool = False,
+    reference=None,
+    align_sign: bool = False,
+    checkpoint: str | os.PathLike | None = None,
+    max_chunks: int | None = None,
+    desc: str | None = None,
+) -> MCResult:
+    """Monte Carlo of `estimator` under `noise` around the points `x`, `xp` (module docstring).
+
+    **Arguments:**
+    - `estimator`: `estimator(x_noisy, xp_noisy) -> PyTree` of float arrays, traceable
+      (`jit`/`vmap`), e.g. `lambda x, xp: hetero_h.normalized_dlt(x, xp).reshape(9)`.
+      Return NaN for a failed instance (the estimators here do); it is counted, not used.
+    - `x`, `xp`: (n, 2) noise-free points (any arrays the noise model accepts).
+    - `noise`: `noise(key, x, xp) -> (x_noisy, xp_noisy)`, e.g. [`iid`][]`(σ)`,
+      [`per_view`][]`(σ1, σ2)`, or any traceable function.
+    - `trials`: number of trials (≥ 1). `key`: a JAX PRNG key (or an int seed); trial `t` uses
+      `jax.random.fold_in(key, t)`.
+    - `chunk_size`: trials per `jit(vmap)` call (default `min(trials, 2048)`). Results do not
+      depend on it.
+    - `progress`: show a tqdm bar. `desc`: its label.
+    - `store_samples`: keep every output, (trials, d), in `MCResult.samples`.
+    - `reference`: a PyTree like the output (e.g. the true `h`): gives `mse`, `bias`,
+      `se_mse_trace()`. `align_sign`: flip each sample to `sign(⟨y, reference⟩)` first.
+    - `checkpoint`: `.npz` path to save to after each chunk and resume from.
+    - `max_chunks`: stop after this many chunks in this call (the checkpoint keeps the state).
+
+    **Returns:** an [`MCResult`][hetero_h.montecarlo.MCResult].
+    """
+    t0 = time.perf_counter()
+    if isinstance(trials, bool) or not isinstance(trials, (int, np.integer)) or trials < 1:
+        raise ValueError(f"trials must be a positive integer, got {trials!r}")
+    trials = int(trials)
+    if trials >= 2**31:
+        raise ValueError(f"trials must be < 2**31, got {trials}")
+    if chunk_size is None:
+        chunk_size = min(trials, DEFAULT_CHUNK)
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+    chunk = int(min(chunk_size, trials))
+    if max_chunks is not None and max_chunks < 1:
+        raise ValueError(f"max_chunks must be >= 1, got {max_chunks!r}")
+    if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
+        key = jax.random.key(int(key))
+    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    x = jnp.asarray(x)
+    xp = jnp.asarray(xp)
+
+    # output structure (no compilation, no FLOPs)
+    probe = jax.eval_shape(lambda k: noise(k, x, xp), jax.random.fold_in(key, 0))
+    out_shape = jax.eval_shape(lambda a, b: estimator(a, b), *probe)
+    leaves = jax.tree_util.tree_leaves(out_shape)
+    if not leaves or not all(jnp.issubdtype(leaf.dtype, jnp.floating) for leaf in leaves):
+        raise TypeError("estimator must return a non-empty PyTree of floating-point arrays")
+    zeros = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), out_shape)
+    flat0, unravel = ravel_pytree(zeros)
+    d, dtype = int(flat0.shape[0]), flat0.dtype
+
+    ref_flat = None
+    if reference is not None:
+        ref_flat = np.asarray(ravel_pytree(reference)[0], np.float64)
+        if ref_flat.shape != (d,):
+            raise ValueError(
+                f"reference must have the estimator's output size {d}, got {ref_flat.shape[0]}"
+            )
+    if align_sign and ref_flat is None:
+        raise ValueError("align_sign=True needs a reference (the sign is taken from ⟨y, reference⟩)")
+    ref_dev = jnp.asarray(ref_flat if ref_flat is not None else np.zeros(d), dtype)
+
+    # state, possibly from a checkpoint
+    done, mom, failed, samples = 0, _Moments.empty(d), [], ([] if store_samples else None)
+    path = fp = None
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        fp = _fingerprint(
+            key=key, x=x, xp=xp, ref=ref_flat, d=d, dtype=dtype, align=align_sign,
+            store_samples=store_samples, noise=noise, estimator=estimator,
+        )
+        if path.exists():
+            done, mom, failed, saved = _load(path, fp)
+            if done > trials:
+                raise ValueError(
+                    f"checkpoint {path} holds {done} trials, more than trials={trials}; "
+                    "ask for at least as many trials or use another path"
+                )
+            if store_samples:
+                samples = [saved] if saved is not None and len(saved) else []
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=trials, initial=done, desc=desc or "Monte Carlo", unit="trial",
+                   disable=done >= trials, dynamic_ncols=True)
+
+    starts = list(range(done, trials, chunk))
+    if max_chunks is not None:
+        starts = starts[:max_chunks]
+
+    def submit(s):
+        return _chunk(estimator, noise, key, jnp.int32(s), jnp.int32(min(chunk, trials - s)),
+                      x, xp, ref_dev, jnp.asarray(bool(align_sign)), chunk, bool(store_samples))
+
+    try:
+        pending = submit(starts[0]) if starts else None
+        for i, s in enumerate(starts):
+            out = pending
+            # dispatch the next chunk before reading this one back (overlaps host and device)
+            pending = submit(starts[i + 1]) if i + 1 < len(starts) else None
+            out = jax.device_get(out)
+            m = min(chunk, trials - s)
+            part = _Moments(int(out["n"]), *(np.asarray(out[k], np.float64)
+                                             for k in ("mean", "M2", "S3", "S4")))
+            mom = mom.merge(part)
+            bad = np.flatnonzero(out["bad"][:m])
+            failed.extend((bad + s).tolist())
+            if store_samples:
+                samples.append(np.asarray(out["Y"][:m]))
+            done = s + m
+            if path is not None:
+                _save(path, fp, done, mom, failed,
+                      np.concatenate(samples) if store_samples else None)
+            if bar is not None:
+                bar.update(m)
+                if failed:
+                    bar.set_postfix(failed=len(failed), refresh=False)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    n = mom.n
+    n_failed = len(failed)
+    if n_failed:
+        warnings.warn(
+            f"Monte Carlo: {n_failed} of {done} trials gave a non-finite output and were "
+            f"excluded from the moments (indices in MCResult.failed)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    nan = np.full((d, d), np.nan)
+    cov = mom.M2 / (n - 1) if n >= 2 else nan
+    mse = None
+    if ref_flat is not None:
+        b = mom.mean - ref_flat
+        mse = (mom.M2 / n + np.outer(b, b)) if n >= 1 else nan
+    return MCResult(
+        mean=mom.mean if n >= 1 else np.full(d, np.nan),
+        cov=cov,
+        n=n,
+        n_failed=n_failed,
+        trials=done,
+        failed=np.asarray(sorted(failed), np.int64),
+        m3=mom.S3 / n if n >= 1 else nan,
+        m4=mom.S4 / n if n >= 1 else nan,
+        reference=ref_flat,
+        mse=mse,
+        samples=np.concatenate(samples) if store_samples and samples else
+        (np.zeros((0, d), dtype) if store_samples else None),
+        complete=done >= trials,
+        seconds=time.perf_counter() - t0,
+        unravel=unravel,
+    )

@@ -1,0 +1,403 @@
+"""Shared machinery for the experiments in `experiments/<name>/run.py`.
+
+**Convention.** One experiment is one folder `experiments/<name>/` whose `run.py` defines
+
+- a module docstring whose first line is the one-line description (shown by `hetero-h list`)
+  and which gives the command that runs it (`hetero-h experiment <name> [--quick]`);
+- `NAME = "<name>"` (a string literal; defaults to the folder name);
+- `main(out_dir: Path, quick: bool = False) -> ExperimentReport`: runs the experiment, writes
+  its results with [`save_results`][] and its figures under `out_dir` (the experiment's own
+  folder, created by the caller), and returns an [`ExperimentReport`][]. `quick=True` is a
+  reduced run of a minute or less that exercises the same code.
+
+Experiments are found by [`list_experiments`][] in `experiments/` next to the package
+(`Path(hetero_h.__file__).resolve().parents[1] / "experiments"`), or in the folder named by the
+environment variable `HETERO_H_EXPERIMENTS`, and imported by path (no package needed).
+[`run_experiment`][] times `main`, and [`write_report`][] writes `report.md` with the table
+"claim of the report — measured here — holds?" and the figures linked. Entry points (the CLI,
+`run.py` scripts) switch on float64; this module does not.
+"""
+
+import ast
+import dataclasses
+import datetime as _dt
+import importlib.util
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "ClaimRow",
+    "ExperimentInfo",
+    "ExperimentReport",
+    "code_version",
+    "experiments_dir",
+    "list_experiments",
+    "load_experiment",
+    "load_results",
+    "run_experiment",
+    "save_results",
+    "write_report",
+]
+
+ENV_VAR = "HETERO_H_EXPERIMENTS"
+
+
+# --------------------------------------------------------------------------------------------
+# report data
+
+
+@dataclasses.dataclass
+class ClaimRow:
+    """One row of the report table: a claim of the report, what was measured, and whether it
+    holds (`None`: not decided, e.g. the claim is only illustrated)."""
+
+    claim: str
+    measured: str
+    holds: bool | None = None
+
+
+@dataclasses.dataclass
+class ExperimentReport:
+    """What an experiment's `main` returns and the report writer uses.
+
+    - `name`: the experiment's `NAME`; `rows`: its claim rows; `figures`: image files it wrote
+      (absolute, or relative to its `out_dir`); `text`: Markdown shown under its section.
+    - `seconds`: wall time of `main`, filled in by [`run_experiment`][];
+      `results_path`: the JSON written by [`save_results`][], if any; `error`: a traceback when
+      the experiment failed (set by `run_experiment(..., catch=True)`).
+    """
+
+    name: str
+    rows: list[ClaimRow] = dataclasses.field(default_factory=list)
+    figures: list[Path] = dataclasses.field(default_factory=list)
+    text: str = ""
+    seconds: float | None = None
+    results_path: Path | None = None
+    error: str | None = None
+    out_dir: Path | None = None
+
+
+# --------------------------------------------------------------------------------------------
+# results files
+
+
+def _repo_root() -> Path:
+    import hetero_h
+
+    return Path(hetero_h.__file__).resolve().parents[1]
+
+
+def code_version() -> dict[str, Any]:
+    """`{"commit": sha or None, "dirty": bool or None}` of the checkout holding the package."""
+    root = _repo_root()
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+            timeout=10, check=True,
+        ).stdout.strip()
+        dirty = bool(
+            subprocess.run(
+                ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True, text=True, timeout=10, check=True,
+            ).stdout.strip()
+        )
+        return {"commit": commit, "dirty": dirty}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+
+
+def _environment() -> dict[str, Any]:
+    import hetero_h
+
+    env: dict[str, Any] = {
+        "hetero_h": getattr(hetero_h, "__version__", None),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+    }
+    try:
+        import jax
+
+        env["jax"] = jax.__version__
+        env["jax_enable_x64"] = bool(jax.config.jax_enable_x64)
+        env["devices"] = [str(d) for d in jax.devices()]
+    except Exception:  # noqa: BLE001 - the metadata must never break a save
+        pass
+    return env
+
+
+def _jsonable(v):
+    """Convert NumPy/JAX arrays and scalars, Paths, dataclasses, tuples and sets for JSON."""
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return _jsonable(dataclasses.asdict(v))
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, set)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, (np.generic,)):
+        return v.item()
+    if hasattr(v, "__array__") and not isinstance(v, (str, bytes)):
+        return np.asarray(v).tolist()
+    return v
+
+
+def save_results(out_dir, name: str, config: dict, seed, results: dict) -> Path:
+    """Write `out_dir/<name>.json` and return its path.
+
+    The file holds `name`, `config`, `seed`, `results` (arrays become nested lists; NaN and
+    Inf are written as the JSON extensions `NaN`/`Infinity`, which Python reads back), and the
+    provenance: `code` (git commit of the package's checkout and whether tracked files were
+    modified), `timestamp` (UTC, ISO 8601), `version` (package), `environment` (Python, NumPy,
+    JAX, x64 flag, devices, platform).
+    """
+    import hetero_h
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "name": name,
+        "config": _jsonable(config),
+        "seed": _jsonable(seed),
+        "results": _jsonable(results),
+        "code": code_version(),
+        "timestamp": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "version": getattr(hetero_h, "__version__", None),
+        "environment": _environment(),
+    }
+    path = out_dir / f"{name}.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, allow_nan=True) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def load_results(path, name: str | None = None) -> dict:
+    """Read a results file: `load_results(file)` or `load_results(out_dir, name)`."""
+    path = Path(path)
+    if name is not None:
+        path = path / f"{name}.json"
+    elif path.is_dir():
+        files = sorted(path.glob("*.json"))
+        if len(files) != 1:
+            raise ValueError(f"{path} holds {len(files)} JSON files; pass the name")
+        path = files[0]
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+# --------------------------------------------------------------------------------------------
+# discovery
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentInfo:
+    """A discovered experiment: `name`, the `path` of its `run.py`, and its one-line
+    `description` (first line of the module docstring), read without importing it."""
+
+    name: str
+    path: Path
+    description: str
+    doc: str
+
+
+def experiments_dir() -> Path:
+    """`$HETERO_H_EXPERIMENTS` if set, else `experiments/` in the package's repository root."""
+    env = os.environ.get(ENV_VAR)
+    return Path(env).expanduser().resolve() if env else _repo_root() / "experiments"
+
+
+def _inspect(path: Path) -> ExperimentInfo:
+    name, doc = path.parent.name, ""
+    try:
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        doc = ast.get_docstring(tree) or ""
+        for node in tree.body:
+            if isinstance(node, ast.Assign) and any(
+                isinstance(t, ast.Name) and t.id == "NAME" for t in node.targets
+            ):
+                if isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
+                    name = node.value.value
+    except (OSError, SyntaxError, UnicodeDecodeError) as err:
+        doc = f"(cannot read: {err})"
+    first = doc.strip().splitlines()[0].strip() if doc.strip() else ""
+    return ExperimentInfo(name=name, path=path, description=first, doc=doc)
+
+
+def list_experiments(root=None) -> list[ExperimentInfo]:
+    """Every `<root>/*/run.py`, sorted by name (`root` defaults to [`experiments_dir`][])."""
+    root = Path(root) if root is not None else experiments_dir()
+    if not root.is_dir():
+        return []
+    found = [_inspect(p) for p in sorted(root.glob("*/run.py")) if not p.parent.name.startswith((".", "_"))]
+    return sorted(found, key=lambda e: e.name)
+
+
+def _find(name: str, root=None) -> ExperimentInfo:
+    exps = list_experiments(root)
+    for e in exps:
+        if e.name == name or e.path.parent.name == name:
+            return e
+    where = Path(root) if root is not None else experiments_dir()
+    known = ", ".join(e.name for e in exps) or "none"
+    raise KeyError(f"no experiment named {name!r} in {where} (known: {known})")
+
+
+def load_experiment(name_or_path, root=None) -> ModuleType:
+    """Import an experiment's `run.py` by path (a name, or a path to the file or its folder)."""
+    p = Path(name_or_path)
+    if p.suffix == ".py" and p.is_file():
+        path = p
+    elif p.is_dir() and (p / "run.py").is_file():
+        path = p / "run.py"
+    else:
+        path = _find(str(name_or_path), root).path
+    mod_name = f"hetero_h_experiments.{path.parent.name}"
+    spec = importlib.util.spec_from_file_location(mod_name, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot import {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[mod_name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        sys.modules.pop(mod_name, None)
+        raise
+    if not callable(getattr(module, "main", None)):
+        raise AttributeError(f"{path} defines no main(out_dir, quick=False)")
+    return module
+
+
+def run_experiment(name_or_path, out_dir, *, quick: bool = False, catch: bool = False,
+                   root=None) -> ExperimentReport:
+    """Import the experiment, call `main(out_dir / NAME, quick)` and time it.
+
+    With `catch=True` an exception becomes a report with one failing row and the traceback
+    in `error` (so `reproduce` can go on with the others); otherwise it propagates.
+    """
+    t0 = time.perf_counter()
+    name = str(name_or_path)
+    try:
+        module = load_experiment(name_or_path, root)
+        name = getattr(module, "NAME", Path(module.__file__).parent.name)
+        exp_dir = Path(out_dir) / name
+        exp_dir.mkdir(parents=True, exist_ok=True)
+        report = module.main(exp_dir, quick=quick)
+        if not isinstance(report, ExperimentReport):
+            raise TypeError(f"{name}: main() returned {type(report).__name__}, not ExperimentReport")
+        report.out_dir = exp_dir
+        if report.results_path is None and (exp_dir / f"{name}.json").exists():
+            report.results_path = exp_dir / f"{name}.json"
+    except Exception:  # noqa: BLE001 - reported, not swallowed
+        if not catch:
+            raise
+        tb = traceback.format_exc()
+        report = ExperimentReport(
+            name=name,
+            rows=[ClaimRow("experiment runs to completion", tb.strip().splitlines()[-1], False)],
+            error=tb,
+            out_dir=Path(out_dir) / name,
+        )
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+# --------------------------------------------------------------------------------------------
+# report
+
+
+def _cell(s: str) -> str:
+    return str(s).replace("|", "\\|").replace("\n", " ")
+
+
+def _holds(h) -> str:
+    return "—" if h is None else ("yes" if h else "**no**")
+
+
+def _fmt_seconds(s) -> str:
+    if s is None or not math.isfinite(s):
+        return "—"
+    return f"{s:.1f} s" if s < 120 else f"{s / 60:.1f} min"
+
+
+def write_report(reports: list[ExperimentReport], out_dir, *, title: str = "hetero_h: reproduction report",
+                 quick: bool | None = None) -> Path:
+    """Write `out_dir/report.md` and return its path.
+
+    The report has the provenance (commit, date, version, quick or full), a table of the
+    experiments with their run time, the table "claim of the report — measured here — holds?"
+    over all experiments, and one section per experiment with its text, figures (linked
+    relative to `out_dir`), results file and, for a failed run, the traceback.
+    """
+    import hetero_h
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    code = code_version()
+    commit = code["commit"] or "unknown"
+    if code["dirty"]:
+        commit += " (with uncommitted changes)"
+    lines = [f"# {title}", ""]
+    lines += [
+        f"- code: `{commit}`, hetero_h {getattr(hetero_h, '__version__', '?')}",
+        f"- written: {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}",
+    ]
+    if quick is not None:
+        lines.append(f"- mode: {'quick (reduced sizes)' if quick else 'full'}")
+    total = sum(r.seconds or 0.0 for r in reports)
+    lines += [f"- total time: {_fmt_seconds(total)}", ""]
+
+    lines += ["## Experiments", "", "| experiment | time | claims | hold | fail | status |",
+              "|---|---|---|---|---|---|"]
+    for r in reports:
+        n_yes = sum(row.holds is True for row in r.rows)
+        n_no = sum(row.holds is False for row in r.rows)
+        status = "error" if r.error else "ok"
+        lines.append(f"| [{_cell(r.name)}](#{_anchor(r.name)}) | {_fmt_seconds(r.seconds)} | "
+                     f"{len(r.rows)} | {n_yes} | {n_no} | {status} |")
+    lines += ["", "## Claims", "", "| experiment | claim of the report | measured here | holds? |",
+              "|---|---|---|---|"]
+    for r in reports:
+        for row in r.rows:
+            lines.append(f"| {_cell(r.name)} | {_cell(row.claim)} | {_cell(row.measured)} | "
+                         f"{_holds(row.holds)} |")
+    lines.append("")
+
+    for r in reports:
+        lines += [f"## {r.name}", "", f"Time: {_fmt_seconds(r.seconds)}.", ""]
+        if r.results_path is not None:
+            lines += [f"Results: [{Path(r.results_path).name}]({_rel(r.results_path, out_dir)})", ""]
+        if r.text:
+            lines += [r.text.rstrip(), ""]
+        for fig in r.figures:
+            fig = Path(fig)
+            if not fig.is_absolute() and r.out_dir is not None:
+                fig = Path(r.out_dir) / fig
+            lines += [f"![{fig.stem}]({_rel(fig, out_dir)})", ""]
+        if r.error:
+            lines += ["```text", r.error.rstrip(), "```", ""]
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    return path
+
+
+def _anchor(name: str) -> str:
+    return "".join(c for c in name.lower().replace(" ", "-") if c.isalnum() or c in "-_")
+
+
+def _rel(p, base: Path) -> str:
+    try:
+        return Path(os.path.relpath(Path(p).resolve(), base.resolve())).as_posix()
+    except ValueError:  # different drives
+        return Path(p).as_posix()
