@@ -22,13 +22,12 @@ _HI = jax.lax.Precision.HIGHEST
 
 
 _QR_BLOCK = 256
+_DIRECT_SVD_ROWS = 1024
 
 
 def _thin_qr(A):
     """Thin QR of a tall `A` (m ≥ k). Above `_QR_BLOCK` rows it is a tall-skinny QR (TSQR:
-    QR of row blocks, then of the stacked R factors, recursively), which is as stable as
-    Householder QR and avoids a slow path of XLA's CPU kernels for tall matrices (measured on
-    jax 0.10.2: 2000×9 SVD 150 ms, TSQR 0.5 ms)."""
+    QR of row blocks, then of the stacked R factors, recursively), as stable as Householder QR."""
     m, k = A.shape
     if m <= _QR_BLOCK:
         return jnp.linalg.qr(A)
@@ -44,12 +43,17 @@ def _svd(A: Float[Array, "m k"]):
     """Thin SVD `(U, s, V)` of A, any m ≥ 1: U (m, k), s (k,), V (k, k).
 
     Rows are zero-padded up to k, which changes neither V nor the non-zero singular values
-    (the padded rows of U are dropped). Computed as a thin QR followed by the SVD of the k×k
-    factor R, `U = Q U_R`: the same accuracy as a direct SVD and several times faster on CPU.
+    (the padded rows of U are dropped). Up to `_DIRECT_SVD_ROWS` rows a direct thin SVD; above,
+    a TSQR followed by the SVD of the k×k factor R, `U = Q U_R`, because XLA's CPU SVD has a
+    cliff for tall matrices (jax 0.10.2, 2 cores, 9 columns: 1000 rows 0.12 ms, 1200 rows 10 ms,
+    2000 rows 64 ms; TSQR path 0.5 ms at 2000 rows). Same accuracy either way.
     """
     m, k = A.shape
     if m < k:
         A = jnp.concatenate([A, jnp.zeros((k - m, k), A.dtype)], axis=0)
+    if A.shape[0] <= _DIRECT_SVD_ROWS:
+        u, s, vt = jnp.linalg.svd(A, full_matrices=False)
+        return u[:m], s, vt.T
     Q, R = _thin_qr(A)
     u, s, vt = jnp.linalg.svd(R)
     return jnp.matmul(Q, u, precision=_HI)[:m], s, vt.T
