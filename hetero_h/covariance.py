@@ -184,10 +184,11 @@ def normalized_dlt_noise_jacobian(
     """
     x, xp, rows = _checked(x, xp, rows)
     h, direct, t_terms = _normalized_parts(x, xp, rows, exact)
+    if not return_parts:  # eq. 25 is linear: apply it once to the sum
+        return _to_representative(h, direct + t_terms).reshape(9, -1)
     direct = _to_representative(h, direct).reshape(9, -1)
     t_terms = _to_representative(h, t_terms).reshape(9, -1)
-    Xi = direct + t_terms
-    return (Xi, direct, t_terms) if return_parts else Xi
+    return direct + t_terms, direct, t_terms
 
 
 def autodiff_noise_jacobian(estimator, x: Float[Array, "n 2"], xp: Float[Array, "n 2"]) -> Float[Array, "9 4n"]:
