@@ -21,22 +21,26 @@ from jaxtyping import Array, Float
 _HI = jax.lax.Precision.HIGHEST
 
 
-_QR_BLOCK = 256
 _DIRECT_SVD_ROWS = 1024
 
 
-def _thin_qr(A):
-    """Thin QR of a tall `A` (m ≥ k). Above `_QR_BLOCK` rows it is a tall-skinny QR (TSQR:
-    QR of row blocks, then of the stacked R factors, recursively), as stable as Householder QR."""
+def _tall_factor(A):
+    """`(Q, R)` with `A = Q R`, Q (m, k) orthonormal columns, R (k, k), for a tall `A`.
+
+    Row blocks of at most `_DIRECT_SVD_ROWS` rows are factored by their thin SVD,
+    `A_b = U_b (S_b V_bᵀ)`, and the stacked k×k factors are reduced again, recursively (a
+    tall-skinny factorisation like TSQR, as stable, but built from `svd` only: batched LAPACK
+    QR calls inside `jit(vmap)` hung intermittently on jax 0.10.2 CPU, as `inv` does)."""
     m, k = A.shape
-    if m <= _QR_BLOCK:
-        return jnp.linalg.qr(A)
-    nb = -(-m // _QR_BLOCK)
-    Ap = jnp.concatenate([A, jnp.zeros((nb * _QR_BLOCK - m, k), A.dtype)], axis=0)
-    Qb, Rb = jnp.linalg.qr(Ap.reshape(nb, _QR_BLOCK, k))
-    Q2, R = _thin_qr(Rb.reshape(nb * k, k))
-    Q = jnp.einsum("bij,bjl->bil", Qb, Q2.reshape(nb, k, k), precision=_HI)
-    return Q.reshape(nb * _QR_BLOCK, k)[:m], R
+    if m <= _DIRECT_SVD_ROWS:
+        u, s, vt = jnp.linalg.svd(A, full_matrices=False)
+        return u, s[:, None] * vt
+    nb = -(-m // _DIRECT_SVD_ROWS)
+    Ap = jnp.concatenate([A, jnp.zeros((nb * _DIRECT_SVD_ROWS - m, k), A.dtype)], axis=0)
+    ub, sb, vtb = jnp.linalg.svd(Ap.reshape(nb, _DIRECT_SVD_ROWS, k), full_matrices=False)
+    Q2, R = _tall_factor((sb[:, :, None] * vtb).reshape(nb * k, k))
+    Q = jnp.einsum("bij,bjl->bil", ub, Q2.reshape(nb, k, k), precision=_HI)
+    return Q.reshape(nb * _DIRECT_SVD_ROWS, k)[:m], R
 
 
 def _svd(A: Float[Array, "m k"]):
@@ -44,9 +48,9 @@ def _svd(A: Float[Array, "m k"]):
 
     Rows are zero-padded up to k, which changes neither V nor the non-zero singular values
     (the padded rows of U are dropped). Up to `_DIRECT_SVD_ROWS` rows a direct thin SVD; above,
-    a TSQR followed by the SVD of the k×k factor R, `U = Q U_R`, because XLA's CPU SVD has a
-    cliff for tall matrices (jax 0.10.2, 2 cores, 9 columns: 1000 rows 0.12 ms, 1200 rows 10 ms,
-    2000 rows 64 ms; TSQR path 0.5 ms at 2000 rows). Same accuracy either way.
+    a blocked factorisation ([`_tall_factor`][]) followed by the SVD of the k×k factor R,
+    `U = Q U_R`, because XLA's CPU SVD has a cliff for tall matrices (jax 0.10.2, 2 cores,
+    9 columns: 1000 rows 0.12 ms, 1200 rows 10 ms, 2000 rows 64 ms). Same accuracy either way.
     """
     m, k = A.shape
     if m < k:
@@ -54,7 +58,7 @@ def _svd(A: Float[Array, "m k"]):
     if A.shape[0] <= _DIRECT_SVD_ROWS:
         u, s, vt = jnp.linalg.svd(A, full_matrices=False)
         return u[:m], s, vt.T
-    Q, R = _thin_qr(A)
+    Q, R = _tall_factor(A)
     u, s, vt = jnp.linalg.svd(R)
     return jnp.matmul(Q, u, precision=_HI)[:m], s, vt.T
 
