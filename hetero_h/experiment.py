@@ -401,3 +401,22 @@ def _rel(p, base: Path) -> str:
         return Path(os.path.relpath(Path(p).resolve(), base.resolve())).as_posix()
     except ValueError:  # different drives
         return Path(p).as_posix()
+
+
+def script_main(main, name: str, doc: str | None = None, argv=None) -> ExperimentReport:
+    """The command-line entry of an experiment script (`python experiments/NAME/run.py`):
+    parses `--quick` and `--out DIR` (default `results/NAME`), enables float64, runs
+    `main(out, quick)` and prints its claim rows. Same as `hetero-h experiment NAME`."""
+    import argparse
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    p = argparse.ArgumentParser(description=(doc or name).strip().splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="small sizes (seconds)")
+    p.add_argument("--out", type=Path, default=Path("results") / name, help="output folder")
+    a = p.parse_args(argv)
+    rep = main(a.out, a.quick)
+    for row in rep.rows:
+        print(f"- {row.claim}: {row.measured} (holds: {row.holds})")
+    return rep

@@ -452,13 +452,6 @@ def main(out_dir: Path, quick: bool = False, config: Config | None = None) -> Ex
 
 
 if __name__ == "__main__":
-    import argparse
+    from hetero_h.experiment import script_main
 
-    jax.config.update("jax_enable_x64", True)
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--out", type=Path, default=Path("results") / NAME)
-    a = p.parse_args()
-    rep = main(a.out, a.quick)
-    for row in rep.rows:
-        print(f"- {row.claim}: {row.measured} (holds: {row.holds})")
+    script_main(main, NAME, __doc__)
