@@ -105,10 +105,10 @@ def dlt_noise_jacobian(
     return _to_representative(v9, Xi).reshape(9, -1)
 
 
-def _normalized_parts(x, xp, rows, exact):
+def _normalized_parts(x, xp, rows, exact, with_t_terms=True):
     """`(h, direct, t_terms)`: the un-normalised `T'⁻¹ H̃ T` (9,), and its noise Jacobian split
     into the part with `T`, `T'` held fixed and the part through the random `T`, `T'`
-    (eq. 31–35), each (9, n, 4)."""
+    (eq. 31–35), each (9, n, 4). `with_t_terms=False` returns `t_terms = None`."""
     n = x.shape[0]
     c, l = centroid_and_scale(x)
     cp, lp = centroid_and_scale(xp)
@@ -125,6 +125,8 @@ def _normalized_parts(x, xp, rows, exact):
     # Direct part: normalised points move by ε/l, ε'/l' (T fixed).
     scale = jnp.stack([1 / l, 1 / l, 1 / lp, 1 / lp])
     direct = sandwich(Xu * scale)
+    if not with_t_terms:
+        return (Tpi @ Ht @ T).reshape(9), direct, None
 
     # Through T, T': Δu_k = −Δc/l + x̲_k Δ(1/l) with Δc = Σε/n (eq. 33) and
     # Δ(1/l) = −Σ x̲ᵀε / (2 n l³) (eq. 31); same for view 2.
@@ -183,9 +185,16 @@ def normalized_dlt_noise_jacobian(
     **Returns:** `Xi` (9, 4n), equal to `jax.jacfwd` of `normalized_dlt` when `exact=True`.
     """
     x, xp, rows = _checked(x, xp, rows)
-    h, direct, t_terms = _normalized_parts(x, xp, rows, exact)
+    # With eq. 16 and two rows the T-terms vanish identically, at any data: T, T' move the
+    # normalised points by an isotropic scaling and a translation, which maps the two-row
+    # residual block of every point to a multiple of itself, so the induced ΔA v9 is A δh plus
+    # a multiple of the residual A v9 = s9 u9, and eq. 16 (Σ_{i<9}) annihilates the latter.
+    # (Tested to 1e-13; with three rows, or the exact derivative, they are O(residual).)
+    skip_t = not (exact or rows == 3 or return_parts)
+    h, direct, t_terms = _normalized_parts(x, xp, rows, exact, with_t_terms=not skip_t)
     if not return_parts:  # eq. 25 is linear: apply it once to the sum
-        return _to_representative(h, direct + t_terms).reshape(9, -1)
+        total = direct if skip_t else direct + t_terms
+        return _to_representative(h, total).reshape(9, -1)
     direct = _to_representative(h, direct).reshape(9, -1)
     t_terms = _to_representative(h, t_terms).reshape(9, -1)
     return direct + t_terms, direct, t_terms

@@ -145,7 +145,7 @@ def test_covariance_rank_8_with_null_vector_h(jac):
 def test_T_terms_vanish_at_noise_free_data_only():
     """SPEC §3: the data dependence of T, T' has no first-order effect at noise-free data;
     with the exact inner derivative it is O(residual) at noisy data. With the report's eq. 16
-    inner derivative the T-terms cancel identically (eq. 16 treats the data as consistent)."""
+    inner derivative and two rows the T-terms cancel identically (see `covariance.py`)."""
     rng = np.random.default_rng(9)
     x, xp, _ = scene(rng, 50)
     _, _, t0 = cv.normalized_dlt_noise_jacobian(x, xp, exact=True, return_parts=True)
@@ -154,8 +154,13 @@ def test_T_terms_vanish_at_noise_free_data_only():
     xn, xpn = x + rng.normal(size=x.shape), xp + rng.normal(size=x.shape)
     Xi, _, t1 = cv.normalized_dlt_noise_jacobian(xn, xpn, exact=True, return_parts=True)
     assert 1e-7 < ratio(t1, Xi) < 1e-2
-    _, _, t16 = cv.normalized_dlt_noise_jacobian(xn, xpn, exact=False, return_parts=True)
+    Xi16, _, t16 = cv.normalized_dlt_noise_jacobian(xn, xpn, exact=False, return_parts=True)
     assert ratio(t16, Xi) <= 1e-13
+    # ... which is why the default call skips them: it equals the full chain
+    assert rel(cv.normalized_dlt_noise_jacobian(xn, xpn), Xi16) <= 1e-13
+    # with three rows the third residual row mixes under T' and the T-terms are O(residual)
+    Xi3, _, t3 = cv.normalized_dlt_noise_jacobian(xn, xpn, rows=3, return_parts=True)
+    assert 1e-7 < ratio(t3, Xi3) < 1e-2
 
 
 def test_T_terms_match_autodiff_through_centroid_and_scale():
