@@ -35,7 +35,7 @@ from . import _validation as val
 from ._nullspace import _svd
 from .dlt import design_matrix
 from .geometry import residual_jacobian
-from .normalization import centroid_and_scale, normalize_points
+from .normalization import _transform, centroid_and_scale, normalize_points
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -115,8 +115,8 @@ def _normalized_parts(x, xp, rows, exact, with_t_terms=True):
     xc, xpc = x - c, xp - cp
     v9, Xu = _null_vector_jacobian(normalize_points(x), normalize_points(xp), rows, exact)
     Ht = v9.reshape(3, 3)
-    T = jnp.array([[1 / l, 0, -c[0] / l], [0, 1 / l, -c[1] / l], [0, 0, 1]], x.dtype)
-    Tpi = jnp.array([[lp, 0, cp[0]], [0, lp, cp[1]], [0, 0, 1]], x.dtype)
+    T = _transform(c, l, inverse=False)
+    Tpi = _transform(cp, lp, inverse=True)
 
     def sandwich(dHt):  # T'⁻¹ ΔH̃ T for a stack (9, n, k) of ΔH̃
         M = dHt.reshape(3, 3, -1)
@@ -151,7 +151,6 @@ def _normalized_parts(x, xp, rows, exact, with_t_terms=True):
 
     dT = delta_T(xc, c, l)
     dTp = delta_T(xpc, cp, lp)
-    Tp = jnp.array([[1 / lp, 0, -cp[0] / lp], [0, 1 / lp, -cp[1] / lp], [0, 0, 1]], x.dtype)
     HtT = Ht @ T
     left = jnp.einsum("ab,bc,pkcd->pkad", Tpi, Ht, dT, precision=_HI)  # T'⁻¹ H̃ ΔT
     right = -jnp.einsum("ab,pkbc,cd,de->pkae", Tpi, dTp, Tpi, HtT, precision=_HI)
