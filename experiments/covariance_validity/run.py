@@ -1,0 +1,488 @@
+"""Covariance validity: the first-order covariance of §5 against Monte Carlo, DLT and normalised DLT.
+
+Command: `hetero-h experiment covariance_validity [--quick] [--out results]`
+(or `python experiments/covariance_validity/run.py [--quick] [--out DIR]`; re-plot the saved
+results with `python experiments/covariance_validity/plot.py results/covariance_validity`).
+
+For each scene (five presets of `hetero_h.synthetic`, several random scenes each), each
+estimator (raw DLT and normalised DLT, 2 and 3 rows per match) and each noise level σ (i.i.d.
+Gaussian on all four coordinates, 0.05–4 px), the first-order covariance at the noise-free data
+(eq. 24 with eq. 16–25 for the DLT, eq. 30–35 for the normalised DLT) is compared with the
+covariance of a Monte Carlo of the estimator. Both are measured in two representations:
+
+- `norm`: Hartley-normalised coordinates, `g(H) = rep(T' H T⁻¹)` with the `T`, `T'` of the
+  *noise-free* data (one fixed coordinate change per scene, the same for every estimator),
+  renormalised to ‖g‖ = 1 and sign-aligned with the truth; the prediction is `G C Gᵀ` with
+  `G = ∂g/∂h`. This is the well-conditioned representation of SPEC §4 and the main one.
+- `raw`: `h` in pixels, ‖H‖_F = 1 (dominated by the translation entries, shown for reference).
+
+Statistics (Monte Carlo standard errors from the engine's fourth moments): the trace ratio
+`tr(C_MC)/tr(C_pred)`, the relative Frobenius error `‖C_MC − C_pred‖_F/‖C_pred‖_F` (with its
+noise floor `sqrt(Σ se(C_ij)²)/‖C_pred‖_F`), the RMS ratio `sqrt(E‖h − h_true‖² / tr C_pred)`
+(actual error, bias included, against the first-order prediction) and the whitened RMS ratio
+`sqrt(tr(C_pred⁺ MSE_MC)/8)` (representation-free to first order). All four estimators see the
+same noise (common random numbers); the noise of one scene is the same standard-normal draw
+scaled by σ, so the curves vs σ are smooth. Monte Carlo runs are checkpointed under
+`out_dir/checkpoints/`, so an interrupted run resumes.
+"""
+
+import importlib.util
+import os
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import hetero_h as hh
+from hetero_h import montecarlo as mc
+from hetero_h import synthetic as syn
+from hetero_h.experiment import ClaimRow, ExperimentReport, save_results
+
+
+def _one_thread_xla_pool() -> None:
+    """Start JAX's CPU backend with a one-thread intra-op pool (if it is not running yet).
+
+    On jax 0.10.2 the batched LAPACK kernels (SVD, QR) split their batch over XLA's CPU
+    intra-op pool and wait for the pieces (`jax::ParallelBatchMap`); when every worker of the
+    pool is such a waiting kernel (two independent batched SVDs of one `jit(vmap)` graph on a
+    2-thread pool) nothing is left to run the pieces and the call never returns. Native stacks
+    of our hung runs show exactly that, with or without `--xla_cpu_multi_thread_eigen=false`.
+    The pool is sized by the CPU affinity when the backend starts: pinning this thread to one
+    CPU for that moment gives a one-thread pool (the affinity is restored at once). Before this,
+    4 of about 8 of our runs hung; with it, none did (every full and quick run and the tests),
+    and the runs were no slower on 2 shared cores. If the backend is already running (e.g. an
+    earlier experiment of `hetero-h reproduce` started it) this does nothing; checkpoints then
+    let a hung run be killed and resumed.
+    """
+    if not hasattr(os, "sched_getaffinity"):
+        return
+    cpus = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {min(cpus)})
+        jax.devices()
+    finally:
+        os.sched_setaffinity(0, cpus)
+
+
+NAME = "covariance_validity"
+#: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
+RUNTIME = {"quick": "about 20 s", "full": "3.5 min"}
+SEED = 2005
+
+#: scene presets: name -> (description, SceneConfig factory)
+SCENES = {
+    "spread50": ("50 points, square region 320–480 px of a 640-px image",
+                 lambda: syn.SceneConfig.single_plane(n=50)),
+    "spread20": ("20 points, square region 320–480 px of a 640-px image",
+                 lambda: syn.SceneConfig.single_plane(n=20)),
+    "small_patch": ("30 points in an 80 × 80 px patch of a 640-px image",
+                    lambda: syn.SceneConfig.small_patch()),
+    "strong_perspective": ("30 points, tilt 45–60°, close plane, wide baseline",
+                           lambda: syn.SceneConfig.strong_perspective()),
+    "near_collinear": ("30 points within ±3 px of a 400-px segment",
+                       lambda: syn.SceneConfig.near_collinear()),
+}
+#: estimators: (name, kind, rows)
+ESTIMATORS = (
+    ("dlt2", "dlt", 2),
+    ("dlt3", "dlt", 3),
+    ("ndlt2", "normalized_dlt", 2),
+    ("ndlt3", "normalized_dlt", 3),
+)
+LABELS = {"dlt2": "DLT, 2 rows", "dlt3": "DLT, 3 rows", "ndlt2": "normalised DLT, 2 rows",
+          "ndlt3": "normalised DLT, 3 rows"}
+REPS = ("norm", "raw")
+SIGMAS = (0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0)
+
+
+def settings(quick: bool = False) -> dict:
+    """The run configuration (saved with the results)."""
+    if quick:
+        return dict(scenes=["spread20", "small_patch"], scenes_per_preset=1,
+                    sigmas=[0.05, 0.5, 1.0, 4.0], trials=400, chunk_size=400, quick=True)
+    return dict(scenes=list(SCENES), scenes_per_preset=3, sigmas=list(SIGMAS), trials=8000,
+                chunk_size=2000, quick=False)
+
+
+# --------------------------------------------------------------------------------------------
+# estimators and representation
+
+
+def to_normalized(H, Tp, Ti):
+    """`rep(T' H T⁻¹)` as a 9-vector: `H` in the Hartley-normalised coordinates of the
+    noise-free data."""
+    return hh.representative(Tp @ H.reshape(3, 3) @ Ti).reshape(9)
+
+
+def _align(y, ref):
+    return jnp.where(y @ ref < 0, -y, y)
+
+
+_ESTIMATE = {"dlt": hh.dlt, "normalized_dlt": hh.normalized_dlt}
+
+
+class AllEstimators(eqx.Module):
+    """Monte Carlo output: for every estimator of `ESTIMATORS` (in order) its estimate in
+    pixels and in normalised coordinates, each (9,) sign-aligned with the truth; flat (72,).
+    The per-scene arrays are leaves, so one compilation serves every scene with the same `n`."""
+
+    Tp: jax.Array
+    Ti: jax.Array
+    h0: jax.Array
+    g0: jax.Array
+
+    def __call__(self, x, xp):
+        out = []
+        for _, kind, rows in ESTIMATORS:
+            H = _ESTIMATE[kind](x, xp, rows=rows)
+            out += [_align(H.reshape(9), self.h0), _align(to_normalized(H, self.Tp, self.Ti), self.g0)]
+        return jnp.concatenate(out)
+
+    def describe(self) -> str:
+        return f"{NAME}.AllEstimators.v1"
+
+
+def _block(k: int, rep: str) -> np.ndarray:
+    """Indices of estimator `k`'s block in the flat output."""
+    start = 18 * k + (0 if rep == "raw" else 9)
+    return np.arange(start, start + 9)
+
+
+def noise_jacobian(kind: str, x, xp, rows: int):
+    f = hh.dlt_noise_jacobian if kind == "dlt" else hh.normalized_dlt_noise_jacobian
+    return f(x, xp, rows=rows)
+
+
+@jax.jit
+def prepare(x, xp, H0):
+    """Per scene, at the noise-free data: `T'`, `T⁻¹`, the truth in both representations,
+    `G = ∂g/∂h` and `Xi Xiᵀ` (4, 9, 9) of every estimator (one compilation per `n`)."""
+    Tp, Ti = hh.normalization_transform(xp), hh.normalization_inverse(x)
+    h0 = H0.reshape(9)
+    g0 = to_normalized(H0, Tp, Ti)
+    G = jax.jacfwd(lambda h: to_normalized(h, Tp, Ti))(h0)
+    XXt = []
+    for _, kind, rows in ESTIMATORS:
+        Xi = noise_jacobian(kind, x, xp, rows)
+        XXt.append(Xi @ Xi.T)
+    return Tp, Ti, h0, g0, G, jnp.stack(XXt)
+
+
+# --------------------------------------------------------------------------------------------
+# statistics
+
+
+def _pinv_rank8(C):
+    w, V = np.linalg.eigh(C)
+    w, V = w[1:], V[:, 1:]  # drop the smallest (the null direction h)
+    return (V / w) @ V.T
+
+
+def block_stats(res: mc.MCResult, idx, C_pred, ref, whitened: bool = True) -> dict:
+    """Monte Carlo vs first-order statistics for one 9-block of the flat output.
+
+    `whitened`: also `sqrt(tr(C_pred⁺ MSE)/8)`; only meaningful where `C_pred` is well
+    conditioned (not in pixels, whose 8th eigenvalue is ~1e-10 of the first)."""
+    n = res.n
+    ix = np.ix_(idx, idx)
+    cov = res.cov[ix]
+    c = cov * (n - 1) / n
+    m3, m4 = res.m3[ix], res.m4[ix]
+    b = res.mean[idx] - ref
+    tr_pred = float(np.trace(C_pred))
+    tr_mc = float(np.trace(cov))
+    var_sq = float(m4.sum() - np.trace(c) ** 2)
+    se_tr = np.sqrt(max(var_sq, 0.0) / n)
+    mse_mat = c + np.outer(b, b)
+    mse = float(np.trace(mse_mat))
+    var_mse = var_sq + 4.0 * float((m3 @ b).sum()) + 4.0 * float(b @ c @ b)
+    se_mse = np.sqrt(max(var_mse, 0.0) / n)
+    nrm = np.linalg.norm(C_pred)
+    se_cov = np.sqrt(np.maximum(m4 - c**2, 0.0) / n)
+    rms = np.sqrt(mse / tr_pred)
+    out = dict(
+        tr_pred=tr_pred,
+        tr_mc=tr_mc,
+        trace_ratio=tr_mc / tr_pred,
+        trace_ratio_se=se_tr / tr_pred,
+        rms_ratio=float(rms),
+        rms_ratio_se=float(0.5 * rms * se_mse / mse) if mse > 0 else float("nan"),
+        frob_err=float(np.linalg.norm(cov - C_pred) / nrm),
+        frob_floor=float(np.linalg.norm(se_cov) / nrm),
+        bias_fraction=float(b @ b / mse) if mse > 0 else float("nan"),
+    )
+    if whitened:
+        whit = float(np.trace(_pinv_rank8(C_pred) @ mse_mat) / 8.0)
+        out["whitened_rms_ratio"] = float(np.sqrt(max(whit, 0.0)))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# run
+
+
+def make_scenes(cfg: dict) -> list[dict]:
+    """The scenes of the run: preset, index, key, noise-free points and truth."""
+    scenes = []
+    base = jax.random.key(SEED)
+    for preset in cfg["scenes"]:
+        scfg = SCENES[preset][1]()
+        for i in range(cfg["scenes_per_preset"]):
+            k = 100 * list(SCENES).index(preset) + i
+            sc = syn.random_scene(jax.random.fold_in(base, k), scfg)
+            if not bool(np.all(sc.visible)):
+                raise RuntimeError(f"scene {preset}/{i}: no visible placement found")
+            x, xp = sc.plane(0)
+            scenes.append(dict(preset=preset, index=i, fold_in=k, x=x, xp=xp, H=sc.Hs[0]))
+    return scenes
+
+
+def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
+    """Run the Monte Carlo cells of `cfg` and return the results dict (JSON-ready)."""
+    out_dir = Path(out_dir)
+    ck_dir = out_dir / "checkpoints" / ("quick" if cfg.get("quick") else "full")
+    ck_dir.mkdir(parents=True, exist_ok=True)
+    scenes = make_scenes(cfg)
+    cells = []
+    scene_info = []
+    n_cells = len(scenes) * len(cfg["sigmas"])
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_cells, desc=NAME, unit="cell", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    for sc in scenes:
+        x, xp, H0 = sc["x"], sc["xp"], sc["H"]
+        Tp, Ti, h0, g0, G, XX = prepare(x, xp, H0)
+        G = np.asarray(G)
+        XXt = {name: np.asarray(XX[k]) for k, (name, _, _) in enumerate(ESTIMATORS)}
+        sid = f"{sc['preset']}/{sc['index']}"
+        scene_info.append(dict(id=sid, preset=sc["preset"], index=sc["index"], fold_in=sc["fold_in"],
+                               n=int(x.shape[0]), H=np.asarray(H0),
+                               cond_representation=float(np.linalg.cond(np.kron(np.asarray(Tp), np.asarray(Ti).T))),
+                               raw_design_sv=np.linalg.svd(np.asarray(hh.design_matrix(x, xp)), compute_uv=False),
+                               tr_pred_unit={r: {e: float(np.trace(G @ XXt[e] @ G.T) if r == "norm"
+                                                          else np.trace(XXt[e]))
+                                                 for e in XXt} for r in REPS}))
+        est = AllEstimators(Tp, Ti, h0, g0)
+        key = jax.random.fold_in(jax.random.key(SEED + 1), sc["fold_in"])
+        for sigma in cfg["sigmas"]:
+            if bar is not None:
+                bar.set_postfix_str(f"{sid} σ={sigma:g}", refresh=True)
+            ck = ck_dir / f"{sc['preset']}_{sc['index']}_s{sigma:g}.npz"
+            res = mc.run(est, x, xp, mc.iid(sigma), trials=cfg["trials"], key=key,
+                         chunk_size=cfg["chunk_size"], progress=False, checkpoint=ck)
+            for k, (name, _, _) in enumerate(ESTIMATORS):
+                C_raw = sigma**2 * XXt[name]
+                preds = {"raw": C_raw, "norm": G @ C_raw @ G.T}
+                refs = {"raw": np.asarray(h0), "norm": np.asarray(g0)}
+                for rep in REPS:
+                    st = block_stats(res, _block(k, rep), preds[rep], refs[rep], whitened=rep == "norm")
+                    cells.append(dict(scene=sid, preset=sc["preset"], sigma=float(sigma),
+                                      estimator=name, rep=rep, n=res.n, n_failed=res.n_failed, **st))
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    return dict(scenes=scene_info, cells=cells, mc_seconds=time.perf_counter() - t0)
+
+
+# --------------------------------------------------------------------------------------------
+# claims
+
+
+def _sel(cells, **kw):
+    return [c for c in cells if all(np.isclose(c[k], v) if isinstance(v, float) else c[k] == v
+                                    for k, v in kw.items())]
+
+
+def _fmt_range(vals, fmt="{:.3f}"):
+    vals = np.asarray(vals, float)
+    if vals.size == 1:
+        return fmt.format(vals[0])
+    return f"{fmt.format(np.median(vals))} (range {fmt.format(vals.min())}–{fmt.format(vals.max())})"
+
+
+def breakdown_sigma(cells, scene, estimator, stat="rms_ratio", tol=0.10, rep="norm"):
+    """Smallest σ from which on `stat` stays more than `tol` away from 1 (None: never)."""
+    rows = sorted(_sel(cells, scene=scene, estimator=estimator, rep=rep), key=lambda c: c["sigma"])
+    bad = [abs(c[stat] - 1.0) > tol for c in rows]
+    for i in range(len(rows)):
+        if all(bad[i:]):
+            return rows[i]["sigma"]
+    return None
+
+
+def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
+    cells = results["cells"]
+    sig = cfg["sigmas"]
+    rows: list[ClaimRow] = []
+    spread = [p for p in ("spread50", "spread20") if p in cfg["scenes"]]
+
+    # 1. normalised DLT ≈ 1.00 at σ = 1 on well-spread points
+    if 1.0 in sig and spread:
+        for est in ("ndlt2", "ndlt3"):
+            c1 = [c for c in _sel(cells, sigma=1.0, estimator=est, rep="norm") if c["preset"] in spread]
+            tr = [c["trace_ratio"] for c in c1]
+            rm = [c["rms_ratio"] for c in c1]
+            se = max(c["trace_ratio_se"] for c in c1)
+            ok = all(abs(t - 1) < max(0.05, 3 * c["trace_ratio_se"]) for t, c in zip(tr, c1, strict=True))
+            rows.append(ClaimRow(
+                f"First-order covariance of the {LABELS[est]} agrees with Monte Carlo at σ = 1 px on "
+                "20–50 well-spread points (SPEC §3: trace ratio ≈ 1.00)",
+                f"trace ratio tr(C_MC)/tr(C_pred) {_fmt_range(tr)} (MC s.e. ≤ {se:.3f}), RMS ratio "
+                f"{_fmt_range(rm)} over {len(c1)} scenes ({', '.join(spread)}), normalised coordinates",
+                bool(ok)))
+
+    # 2. raw DLT breaks down much earlier
+    if spread and 0.5 in sig and 1.0 in sig:
+        parts, earlier = [], True
+        for s in (0.5, 1.0):
+            for rep in ("norm", "raw"):
+                v = [c["rms_ratio"] for c in _sel(cells, sigma=s, estimator="dlt2", rep=rep)
+                     if c["preset"] in spread]
+                parts.append(f"σ = {s:g}: {_fmt_range(v, '{:.2f}')} ({rep})")
+            d = [c["rms_ratio"] for c in _sel(cells, sigma=s, estimator="dlt2", rep="norm")
+                 if c["preset"] in spread]
+            nd = [c["rms_ratio"] for c in _sel(cells, sigma=s, estimator="ndlt2", rep="norm")
+                  if c["preset"] in spread]
+            earlier &= bool(np.median(d) > np.median(nd))
+        rows.append(ClaimRow(
+            "Raw DLT in pixels breaks down much earlier than the normalised DLT: MC RMS ≈ 1.35× "
+            "first-order at σ = 0.5 px, ≈ 2.5× at 1 px (SPEC §3)",
+            "RMS ratio of the 2-row DLT on the well-spread scenes, median (range) over scenes: "
+            + "; ".join(parts) + ". Normalised DLT at σ = 1: "
+            + _fmt_range([c["rms_ratio"] for c in _sel(cells, sigma=1.0, estimator="ndlt2", rep="norm")
+                          if c["preset"] in spread], "{:.3f}")
+            + ". The DLT's excess is mostly bias (second order) and varies strongly from scene to "
+            "scene (it depends on where the points lie relative to the pixel origin)",
+            bool(earlier)))
+
+    # 3. small-noise limit: first order exact as σ → 0
+    s0 = min(sig)
+    for fam, ests in (("normalised DLT", ("ndlt2", "ndlt3")), ("raw DLT (pixels)", ("dlt2", "dlt3"))):
+        c0 = [c for c in _sel(cells, sigma=s0, rep="norm") if c["estimator"] in ests]
+        ok = [abs(c["trace_ratio"] - 1) < max(0.05, 3 * c["trace_ratio_se"]) for c in c0]
+        worst = max(c0, key=lambda c: abs(c["trace_ratio"] - 1))
+        bad = sorted({c["preset"] for c, o in zip(c0, ok, strict=True) if not o})
+        rows.append(ClaimRow(
+            f"§5 assumes small noise: the first-order covariance is exact as σ → 0 — {fam}, "
+            f"checked at σ = {s0:g} px",
+            f"trace ratio within 5 % (or 3 s.e.) of 1 on {sum(ok)}/{len(c0)} scene/estimator pairs"
+            + (f"; fails on {', '.join(bad)}" if bad else "")
+            + f"; worst {worst['scene']} {LABELS[worst['estimator']]}: {worst['trace_ratio']:.4g} ± "
+            f"{worst['trace_ratio_se']:.2g}; relative Frobenius error median "
+            f"{np.median([c['frob_err'] for c in c0]):.3f} (MC noise floor "
+            f"{np.median([c['frob_floor'] for c in c0]):.3f})",
+            bool(all(ok))))
+
+    # 4. where first order breaks down (illustration): breakdown σ for the hard cases
+    parts = []
+    for preset in cfg["scenes"]:
+        for est in ("dlt2", "ndlt2"):
+            bs = [breakdown_sigma(cells, s["id"], est) for s in results["scenes"] if s["preset"] == preset]
+            txt = ", ".join(f"> {max(sig):g}" if b is None else f"{b:g}" for b in bs)
+            parts.append(f"{preset} {est}: {txt}")
+    rows.append(ClaimRow(
+        "Range of validity of the first-order analysis (illustration; the report gives none)",
+        "σ (px) from which the RMS ratio (normalised coordinates) stays > 10 % away from 1, per "
+        f"scene ('> {max(sig):g}': within 10 % over the whole grid): " + "; ".join(parts),
+        None))
+
+    # 5. three rows cost accuracy (SPEC §1): predicted trace, normalised DLT
+    ratio3 = [s["tr_pred_unit"]["norm"]["ndlt3"] / s["tr_pred_unit"]["norm"]["ndlt2"]
+              for s in results["scenes"]]
+    rows.append(ClaimRow(
+        "Three rows per match (eq. 10) re-weight the equations and cost accuracy (SPEC §1)",
+        f"first-order tr(C) of the normalised DLT, 3 rows / 2 rows: {_fmt_range(ratio3)} over "
+        f"{len(ratio3)} scenes; 3-row > 2-row on {sum(r > 1 for r in ratio3)}/{len(ratio3)}",
+        bool(np.median(ratio3) > 1.0)))
+    return rows, _table(results, cfg)
+
+
+def _table(results, cfg) -> str:
+    cells = results["cells"]
+    show = [s for s in (0.2, 0.5, 1.0, 2.0) if s in cfg["sigmas"]] or cfg["sigmas"]
+    head = "| scene | estimator | " + " | ".join(f"σ = {s:g}" for s in show) + " | breakdown σ |"
+    lines = [
+        "Trace ratio tr(C_MC)/tr(C_pred) / RMS ratio sqrt(MSE_MC/tr C_pred), normalised "
+        "coordinates, median over the scenes of each preset; breakdown σ: smallest σ from "
+        "which the RMS ratio stays > 10 % from 1 (per scene).",
+        "",
+        head,
+        "|" + "---|" * (len(show) + 3),
+    ]
+    for preset in cfg["scenes"]:
+        for est, _, _ in ESTIMATORS:
+            vals = []
+            for s in show:
+                c = _sel(cells, preset=preset, sigma=s, estimator=est, rep="norm")
+                vals.append(f"{np.median([x['trace_ratio'] for x in c]):.3f} / "
+                            f"{np.median([x['rms_ratio'] for x in c]):.3f}")
+            bs = [breakdown_sigma(cells, sc["id"], est) for sc in results["scenes"] if sc["preset"] == preset]
+            bt = ", ".join("—" if b is None else f"{b:g}" for b in bs)
+            lines.append(f"| {preset} | {LABELS[est]} | " + " | ".join(vals) + f" | {bt} |")
+    return "\n".join(lines)
+
+
+def _raw_note(results) -> str:
+    cond = [s["cond_representation"] for s in results["scenes"]]
+    by = {}
+    for s in results["scenes"]:
+        by.setdefault(s["preset"], []).append(s["cond_representation"])
+    return (
+        "The pixel representation (‖H‖_F = 1, figure `covariance_validity_raw.png`) is shown for "
+        "reference only: the linear map between it and the normalised one has condition number "
+        f"{min(cond):.1e}–{max(cond):.1e} over these scenes (median per preset: "
+        + ", ".join(f"{p} {np.median(v):.1e}" for p, v in by.items())
+        + "), so errors that are tiny and Gaussian in normalised coordinates become heavy-tailed "
+        "on the unit sphere in pixels (small patch: a normalised error of 1.6e-6 can be a pixel-"
+        "representation error of order 1), and its trace and RMS ratios are not a test of the "
+        "first-order analysis. In normalised coordinates the raw DLT's breakdown is its own: its "
+        "design matrix in pixels has s8 ≈ 0.02–0.07 on the small patch while the noise moves its "
+        "entries by σ·|x′| ≈ 25 at σ = 0.05 px, far outside the range of eq. 16."
+    )
+
+
+def _plot_module():
+    path = Path(__file__).with_name("plot.py")
+    spec = importlib.util.spec_from_file_location(f"{NAME}_plot", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
+    jax.config.update("jax_enable_x64", True)
+    _one_thread_xla_pool()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = cfg or settings(quick)
+    t0 = time.perf_counter()
+    results = run(out_dir, cfg)
+    results["seconds"] = time.perf_counter() - t0
+    config = dict(cfg, scene_presets={k: SCENES[k][0] for k in cfg["scenes"]},
+                  estimators=[list(e) for e in ESTIMATORS], noise="iid Gaussian, all four coordinates",
+                  representation="norm: rep(T' H T^-1) with the noise-free T, T'; raw: pixels, ||H||_F=1")
+    path = save_results(out_dir, NAME, config, SEED, results)
+    figures = _plot_module().plot(results, cfg, out_dir)
+    rows, table = claims(results, cfg)
+    text = (
+        f"{len(results['scenes'])} scenes ({', '.join(cfg['scenes'])}; {cfg['scenes_per_preset']} "
+        f"random scene(s) each), {cfg['trials']} Monte Carlo trials per σ, σ ∈ "
+        f"{{{', '.join(f'{s:g}' for s in cfg['sigmas'])}}} px, seed {SEED}. "
+        f"Monte Carlo time of this run {results['mc_seconds']:.0f} s (cells "
+        f"already in its checkpoints are not recomputed); measured run time: quick "
+        f"{RUNTIME['quick']}, full {RUNTIME['full']} (2 shared CPU cores).\n\n" + table + "\n\n" + _raw_note(results)
+    )
+    return ExperimentReport(NAME, rows, figures, text, results_path=path)
+
+
+if __name__ == "__main__":
+    from hetero_h.experiment import script_main
+
+    script_main(main, NAME, __doc__)

@@ -1,0 +1,553 @@
+"""Noise-free substitution (§5.1.2): covariance from noisy data, eq. 26, and the radial correction.
+
+Command: `hetero-h experiment noise_free_substitution [--quick] [--out results]`
+(or `python experiments/noise_free_substitution/run.py [--quick] [--out DIR]`; re-plot the saved
+results with `python experiments/noise_free_substitution/plot.py results/noise_free_substitution`).
+
+The analysis of §5 is evaluated at the noise-free data; in practice only the noisy data are
+available (§5.1.2). For each scene, noise level σ (i.i.d., all four coordinates) and estimator
+(normalised DLT and raw DLT, 2 rows per match) this experiment measures:
+
+1. **Eq. 26** per trial and direction `i = 1..8`: `|eᵀu_i − eᵀũ_i| / |eᵀu_i|` with
+   `e = h̃ − h` (the estimate's error, pixels, ‖H‖_F = 1), `u_i` the singular vectors of the
+   first-order covariance at the noise-free data and `ũ_i` those at the noisy data (signs
+   aligned with `u_i`, singular vectors of `Xi` rather than eigenvectors of `Xi Xiᵀ`, so that
+   the tiny directions are accurate), for the report's Jacobian (eq. 16, `exact=False`) and the
+   exact one (`exact=True`). Median over trials. The 9th direction needs no simulation: with
+   `ũ_9 = h̃`, `u_9 = h` and unit vectors, `eᵀu_9 = h̃ᵀh − 1 = −eᵀũ_9`, so eq. 26 is exactly 2.
+2. **Radial correction** (eq. 27–29): along `h` the unit-norm estimate is shrunk,
+   `h̃ᵀh = 1 − ½‖e‖²`; the report predicts the shrink `E(c) = ½ tr C` and the variance
+   `var(c) = ½ Σ σ_j⁴` (`hetero_h.radial_correction`), where the uncorrected first-order model
+   predicts 0 and 0. Compared with a large Monte Carlo: shrink `1 − E[h̃ᵀh]`, `var(h̃ᵀh)`, and
+   the full mean `E[h̃]` against `h` and against `(1 − E(c)) h`.
+3. **Which covariance estimate is better**: the first-order covariance at the noise-free data
+   (not available in practice) and at the noisy data of each trial (eq. 16 and exact
+   Jacobian), each against the Monte Carlo covariance; relative Frobenius error and trace
+   ratio in Hartley-normalised coordinates `rep(T' H T⁻¹)` (noise-free `T`, `T'`, SPEC §4),
+   median over trials.
+
+Monte Carlo runs are checkpointed under `out_dir/checkpoints/`, so an interrupted run resumes.
+"""
+
+import importlib.util
+import os
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import hetero_h as hh
+from hetero_h import montecarlo as mc
+from hetero_h import synthetic as syn
+from hetero_h.experiment import ClaimRow, ExperimentReport, save_results
+
+
+def _one_thread_xla_pool() -> None:
+    """Start JAX's CPU backend with a one-thread intra-op pool (if it is not running yet).
+
+    On jax 0.10.2 the batched LAPACK kernels (SVD, QR) split their batch over XLA's CPU
+    intra-op pool and wait for the pieces (`jax::ParallelBatchMap`); when every worker of the
+    pool is such a waiting kernel (two independent batched SVDs of one `jit(vmap)` graph on a
+    2-thread pool) nothing is left to run the pieces and the call never returns. Native stacks
+    of our hung runs show exactly that, with or without `--xla_cpu_multi_thread_eigen=false`.
+    The pool is sized by the CPU affinity when the backend starts: pinning this thread to one
+    CPU for that moment gives a one-thread pool (the affinity is restored at once). Before this,
+    4 of about 8 of our runs hung; with it, none did (every full and quick run and the tests),
+    and the runs were no slower on 2 shared cores. If the backend is already running (e.g. an
+    earlier experiment of `hetero-h reproduce` started it) this does nothing; checkpoints then
+    let a hung run be killed and resumed.
+    """
+    if not hasattr(os, "sched_getaffinity"):
+        return
+    cpus = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {min(cpus)})
+        jax.devices()
+    finally:
+        os.sched_setaffinity(0, cpus)
+
+
+NAME = "noise_free_substitution"
+#: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
+RUNTIME = {"quick": "about 17 s", "full": "3.3 min"}
+SEED = 2605
+
+SCENES = {
+    "spread50": ("50 points, square region 320–480 px of a 640-px image",
+                 lambda: syn.SceneConfig.single_plane(n=50)),
+    "spread20": ("20 points, square region 320–480 px of a 640-px image",
+                 lambda: syn.SceneConfig.single_plane(n=20)),
+    "strong_perspective": ("30 points, tilt 45–60°, close plane, wide baseline",
+                           lambda: syn.SceneConfig.strong_perspective()),
+    "small_patch": ("30 points in an 80 × 80 px patch of a 640-px image",
+                    lambda: syn.SceneConfig.small_patch()),
+    "near_collinear": ("30 points within ±3 px of a 400-px segment",
+                       lambda: syn.SceneConfig.near_collinear()),
+}
+#: (name, kind, rows)
+ESTIMATORS = (("ndlt2", "normalized_dlt", 2), ("dlt2", "dlt", 2))
+LABELS = {"ndlt2": "normalised DLT", "dlt2": "DLT (pixels)"}
+JACOBIANS = (("approx", False), ("exact", True))
+SIGMAS = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
+
+
+def settings(quick: bool = False) -> dict:
+    if quick:
+        return dict(scenes=["spread50"], scenes_per_preset=1, sigmas=[0.05, 1.0],
+                    trials_diag=40, trials_mc=1000, chunk_size=1000, quick=True)
+    return dict(scenes=list(SCENES), scenes_per_preset=2, sigmas=list(SIGMAS),
+                trials_diag=200, trials_mc=40000, chunk_size=5000, quick=False)
+
+
+# --------------------------------------------------------------------------------------------
+# estimators
+
+
+_ESTIMATE = {"dlt": hh.dlt, "normalized_dlt": hh.normalized_dlt}
+_JACOBIAN = {"dlt": hh.dlt_noise_jacobian, "normalized_dlt": hh.normalized_dlt_noise_jacobian}
+
+
+def to_normalized(h, Tp, Ti):
+    """`rep(T' H T⁻¹)` (9,): `H` in the Hartley-normalised coordinates of the noise-free data."""
+    return hh.representative(Tp @ h.reshape(3, 3) @ Ti).reshape(9)
+
+
+def _align(y, ref):
+    return jnp.where(y @ ref < 0, -y, y)
+
+
+def _directions(Xi):
+    """Left singular vectors of `Xi` (9, 9), descending: the principal directions of
+    `C = Xi Xiᵀ` (u_9 is the null direction), computed without squaring the condition number."""
+    U, s, _ = jnp.linalg.svd(Xi, full_matrices=False)
+    return U, s
+
+
+class Estimates(eqx.Module):
+    """Large Monte Carlo: per estimator the estimate in pixels (9), in normalised coordinates
+    (9), `h̃ᵀh` and `g̃ᵀg` (1 each), sign-aligned with the truth; flat (2 · 20,)."""
+
+    Tp: jax.Array
+    Ti: jax.Array
+    h0: jax.Array
+    g0: jax.Array
+
+    def __call__(self, x, xp):
+        out = []
+        for _, kind, rows in ESTIMATORS:
+            h = _align(_ESTIMATE[kind](x, xp, rows=rows).reshape(9), self.h0)
+            g = _align(to_normalized(h, self.Tp, self.Ti), self.g0)
+            out += [h, g, (h @ self.h0)[None], (g @ self.g0)[None]]
+        return jnp.concatenate(out)
+
+    def describe(self) -> str:
+        return f"{NAME}.Estimates.v2"
+
+
+class Diagnostics(eqx.Module):
+    """Per trial, per estimator and Jacobian (order of `ESTIMATORS`, `JACOBIANS`): eq. 26 for
+    i = 1..8 (8), the covariance at the noisy data for unit σ in normalised coordinates (81),
+    and `½ tr C̃` (1, the radial shrink per σ² from the noisy data); flat (2 · 2 · 90,)."""
+
+    Tp: jax.Array
+    Ti: jax.Array
+    h0: jax.Array
+    U0: jax.Array  # (2, 9, 9): directions u_i at the noise-free data, per estimator
+
+    def __call__(self, x, xp):
+        out = []
+        for k, (_, kind, rows) in enumerate(ESTIMATORS):
+            h = _align(_ESTIMATE[kind](x, xp, rows=rows).reshape(9), self.h0)
+            e = h - self.h0
+            G = jax.jacfwd(lambda v: to_normalized(v, self.Tp, self.Ti))(h)
+            U0 = self.U0[k]
+            p0 = e @ U0
+            for _, exact in JACOBIANS:
+                Xi = _JACOBIAN[kind](x, xp, rows=rows, exact=exact)
+                U, _ = _directions(Xi)
+                U = U * jnp.where(jnp.sum(U * U0, axis=0) < 0, -1.0, 1.0)
+                m26 = jnp.abs(p0 - e @ U) / jnp.abs(p0)
+                C = Xi @ Xi.T
+                Cn = G @ C @ G.T
+                out += [m26[:8], Cn.reshape(81), 0.5 * jnp.trace(C)[None]]
+        return jnp.concatenate(out)
+
+    def describe(self) -> str:
+        return f"{NAME}.Diagnostics.v1"
+
+
+def _est_block(k):  # Estimates layout: raw (9), norm (9), h̃ᵀh, g̃ᵀg
+    b = 20 * k
+    return np.arange(b, b + 9), np.arange(b + 9, b + 18), b + 18, b + 19
+
+
+def _diag_block(k, j):  # Diagnostics layout
+    b = 180 * k + 90 * j
+    return np.arange(b, b + 8), np.arange(b + 8, b + 89), b + 89
+
+
+@jax.jit
+def prepare(x, xp, H0):
+    """At the noise-free data: `T'`, `T⁻¹`, the truth (raw, normalised), `G = ∂g/∂h`, and per
+    estimator `Xi Xiᵀ` and the directions `u_i` (one compilation per `n`)."""
+    Tp, Ti = hh.normalization_transform(xp), hh.normalization_inverse(x)
+    h0 = H0.reshape(9)
+    g0 = to_normalized(h0, Tp, Ti)
+    G = jax.jacfwd(lambda v: to_normalized(v, Tp, Ti))(h0)
+    XX, U0 = [], []
+    for _, kind, rows in ESTIMATORS:
+        Xi = _JACOBIAN[kind](x, xp, rows=rows)
+        XX.append(Xi @ Xi.T)
+        U0.append(_directions(Xi)[0])
+    return Tp, Ti, h0, g0, G, jnp.stack(XX), jnp.stack(U0)
+
+
+# --------------------------------------------------------------------------------------------
+# run
+
+
+def make_scenes(cfg: dict) -> list[dict]:
+    scenes = []
+    base = jax.random.key(SEED)
+    for preset in cfg["scenes"]:
+        scfg = SCENES[preset][1]()
+        for i in range(cfg["scenes_per_preset"]):
+            k = 100 * list(SCENES).index(preset) + i
+            sc = syn.random_scene(jax.random.fold_in(base, k), scfg)
+            if not bool(np.all(sc.visible)):
+                raise RuntimeError(f"scene {preset}/{i}: no visible placement found")
+            x, xp = sc.plane(0)
+            scenes.append(dict(preset=preset, index=i, fold_in=k, x=x, xp=xp, H=sc.Hs[0]))
+    return scenes
+
+
+def _q(v, q):
+    return float(np.quantile(v, q))
+
+
+def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
+    out_dir = Path(out_dir)
+    ck_dir = out_dir / "checkpoints" / ("quick" if cfg.get("quick") else "full")
+    ck_dir.mkdir(parents=True, exist_ok=True)
+    scenes = make_scenes(cfg)
+    cells, scene_info = [], []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(scenes) * len(cfg["sigmas"]), desc=NAME, unit="cell", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    for sc in scenes:
+        x, xp = sc["x"], sc["xp"]
+        Tp, Ti, h0, g0, G, XX, U0 = prepare(x, xp, sc["H"])
+        G, XX, h0n, g0n = np.asarray(G), np.asarray(XX), np.asarray(h0), np.asarray(g0)
+        sid = f"{sc['preset']}/{sc['index']}"
+        scene_info.append(dict(id=sid, preset=sc["preset"], index=sc["index"], fold_in=sc["fold_in"],
+                               n=int(x.shape[0]), H=np.asarray(sc["H"])))
+        est_mc = Estimates(Tp, Ti, h0, g0)
+        est_diag = Diagnostics(Tp, Ti, h0, U0)
+        key = jax.random.fold_in(jax.random.key(SEED + 1), sc["fold_in"])
+        key_diag = jax.random.fold_in(jax.random.key(SEED + 2), sc["fold_in"])
+        for sigma in cfg["sigmas"]:
+            if bar is not None:
+                bar.set_postfix_str(f"{sid} σ={sigma:g}", refresh=True)
+            stem = f"{sc['preset']}_{sc['index']}_s{sigma:g}"
+            big = mc.run(est_mc, x, xp, mc.iid(sigma), trials=cfg["trials_mc"], key=key,
+                         chunk_size=cfg["chunk_size"], progress=False, checkpoint=ck_dir / f"{stem}_mc.npz")
+            diag = mc.run(est_diag, x, xp, mc.iid(sigma), trials=cfg["trials_diag"], key=key_diag,
+                          chunk_size=cfg["trials_diag"], progress=False, store_samples=True,
+                          checkpoint=ck_dir / f"{stem}_diag.npz")
+            Y = diag.samples[np.all(np.isfinite(diag.samples), axis=1)]
+            for k, (name, _, _) in enumerate(ESTIMATORS):
+                cells.append(dict(scene=sid, preset=sc["preset"], sigma=float(sigma), estimator=name,
+                                  **_cell_stats(big, Y, k, sigma, G, XX[k], h0n, g0n)))
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    return dict(scenes=scene_info, cells=cells, mc_seconds=time.perf_counter() - t0)
+
+
+def _radial(big: mc.MCResult, a_i: int, C, h) -> dict:
+    """MC along-h statistics of one representation vs the radial correction of `C` at `h`."""
+    n = big.n
+    rc = hh.radial_correction(C, h)
+    var_a = float(big.cov[a_i, a_i])
+    ca = var_a * (n - 1) / n
+    return dict(
+        shrink_mc=1.0 - float(big.mean[a_i]),
+        shrink_mc_se=float(np.sqrt(var_a / n)),
+        shrink_pred=float(1.0 - rc.scale),
+        var_mc=var_a,
+        var_mc_se=float(np.sqrt(max(big.m4[a_i, a_i] - ca**2, 0.0) / n)),
+        var_pred=float(rc.var_c),
+        scale=float(rc.scale),
+        cov=np.asarray(rc.cov),
+    )
+
+
+def _debias(err, floor):
+    """`‖C_true − C‖ / ‖C_MC‖` estimated from `‖C_MC − C‖` by removing the MC noise
+    (`E‖C_MC − C‖² = ‖C_true − C‖² + Σ var(C_MC,ij)`); 0 when within the noise."""
+    return float(np.sqrt(max(err**2 - floor**2, 0.0)))
+
+
+def _cell_stats(big: mc.MCResult, Y: np.ndarray, k: int, sigma: float, G, XX, h0, g0) -> dict:
+    raw, nrm, a_raw, a_nrm = _est_block(k)
+    n = big.n
+    C0 = sigma**2 * XX  # first-order covariance at the noise-free data, pixels
+    C0n = G @ C0 @ G.T
+    C0n = 0.5 * (C0n + C0n.T)
+    Cmc = big.cov[np.ix_(nrm, nrm)]
+    c = Cmc * (n - 1) / n
+    se_cov = np.sqrt(np.maximum(big.m4[np.ix_(nrm, nrm)] - c**2, 0.0) / n)
+    ref = np.linalg.norm(Cmc)
+    out: dict = dict(n_mc=n, n_failed_mc=big.n_failed, n_diag=int(Y.shape[0]))
+    floor = float(np.linalg.norm(se_cov) / ref)
+    out["mc_floor"] = floor
+    out["err_noisefree"] = float(np.linalg.norm(C0n - Cmc) / ref)
+    out["err_noisefree_debiased"] = _debias(out["err_noisefree"], floor)
+    out["trace_noisefree"] = float(np.trace(C0n) / np.trace(Cmc))
+    # radial (9th direction) in pixels (the report's representation) and in normalised coordinates
+    for rep_name, a_i, C, h, idx in (("raw", a_raw, C0, h0, raw), ("norm", a_nrm, C0n, g0, nrm)):
+        r = _radial(big, a_i, C, h)
+        mean = big.mean[idx]
+        Cm = big.cov[np.ix_(idx, idx)]
+        out.update({f"{key}_{rep_name}": r[key] for key in
+                    ("shrink_mc", "shrink_mc_se", "shrink_pred", "var_mc", "var_mc_se", "var_pred")})
+        out[f"bias_uncorrected_{rep_name}"] = float(np.linalg.norm(mean - h))
+        out[f"bias_corrected_{rep_name}"] = float(np.linalg.norm(mean - r["scale"] * h))
+        out[f"bias_perp_{rep_name}"] = float(np.linalg.norm((mean - h) - ((mean - h) @ h) * h))
+        out[f"cov_err_uncorrected_{rep_name}"] = float(np.linalg.norm(C - Cm) / np.linalg.norm(Cm))
+        out[f"cov_err_corrected_{rep_name}"] = float(np.linalg.norm(r["cov"] - Cm) / np.linalg.norm(Cm))
+    for j, (jname, _) in enumerate(JACOBIANS):
+        m_i, c_i, s_i = _diag_block(k, j)
+        M = Y[:, m_i]  # (trials, 8)
+        med = np.median(M, axis=0)
+        out[f"m26_{jname}_median"] = med.tolist()  # per direction
+        out[f"m26_{jname}_pooled_median"] = float(np.median(M))
+        out[f"m26_{jname}_worst_median"] = float(med.max())
+        Cn = sigma**2 * Y[:, c_i].reshape(-1, 9, 9)
+        errs = np.linalg.norm(Cn - Cmc[None], axis=(1, 2)) / ref
+        subst = np.linalg.norm(Cn - C0n[None], axis=(1, 2)) / np.linalg.norm(C0n)
+        trs = np.trace(Cn, axis1=1, axis2=2) / np.trace(Cmc)
+        out[f"err_noisy_{jname}_median"] = float(np.median(errs))
+        out[f"err_noisy_{jname}_debiased"] = _debias(float(np.median(errs)), floor)
+        out[f"err_noisy_{jname}_q25"] = _q(errs, 0.25)
+        out[f"err_noisy_{jname}_q75"] = _q(errs, 0.75)
+        out[f"subst_{jname}_median"] = float(np.median(subst))
+        out[f"trace_noisy_{jname}_median"] = float(np.median(trs))
+        out[f"noisy_{jname}_better_fraction"] = float(np.mean(errs < out["err_noisefree"]))
+        out[f"shrink_noisy_{jname}_mean"] = float(sigma**2 * Y[:, s_i].mean())
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# claims and tables
+
+
+def _sel(cells, **kw):
+    return [c for c in cells if all(np.isclose(c[k], v) if isinstance(v, float) else c[k] == v
+                                    for k, v in kw.items())]
+
+
+def _med(cells, key):
+    return float(np.median([c[key] for c in cells])) if cells else float("nan")
+
+
+def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
+    cells = results["cells"]
+    sig = cfg["sigmas"]
+    rows: list[ClaimRow] = []
+
+    # 1. eq. 26 < 0.01 for i < 9
+    for est in ("ndlt2", "dlt2"):
+        parts, limits = [], []
+        for preset in cfg["scenes"]:
+            meds = [_med(_sel(cells, preset=preset, sigma=s, estimator=est), "m26_approx_pooled_median")
+                    for s in sig]
+            ok = [m < 0.01 for m in meds]
+            lim = None
+            for s, o in zip(sig, ok, strict=True):
+                if not o:
+                    break
+                lim = s
+            limits.append((preset, lim))
+            parts.append(f"{preset}: " + ", ".join(f"{m:.2g}" for m in meds))
+        lim_txt = "; ".join(f"{p} {'never' if lim is None else f'σ ≤ {lim:g}'}" for p, lim in limits)
+        rows.append(ClaimRow(
+            f"Eq. 26 < 0.01 for i < 9: replacing noise-free by noisy data barely moves the error's "
+            f"projections (§5.1.2), {LABELS[est]}",
+            "median over trials and directions i < 9 (eq. 16 Jacobian) at σ = "
+            + ", ".join(f"{s:g}" for s in sig) + " px — " + "; ".join(parts)
+            + f". Below 0.01 only for: {lim_txt}. The exact Jacobian changes these medians by "
+            f"{_exact_change(cells, est):.1%} (median relative change)",
+            bool(all(lim is not None and lim >= max(sig) for _, lim in limits))))
+
+    # 2. 9th direction
+    rows.append(ClaimRow(
+        "The 9th direction is 'quite another matter' (§5.1.2)",
+        "exactly: with ũ_9 = h̃, u_9 = h and unit vectors, eᵀu_9 = h̃ᵀh − 1 = −eᵀũ_9, so eq. 26 "
+        "equals 2 for every trial (no simulation needed)", True))
+
+    # 3. radial correction
+    regular = ("spread50", "spread20", "strong_perspective")
+    hard = ("small_patch", "near_collinear")
+    for est in ("ndlt2", "dlt2"):
+        c_all = _sel(cells, estimator=est)
+        c_reg = [c for c in c_all if c["preset"] in regular and c["sigma"] <= 1.0]
+        c_hard = [c for c in c_all if c["preset"] in hard]
+        parts, ok = [], True
+        for rp, lab in (("norm", "normalised coordinates"), ("raw", "pixels")):
+            sr = np.array([c[f"shrink_mc_{rp}"] / c[f"shrink_pred_{rp}"] for c in c_reg])
+            vr = np.array([c[f"var_mc_{rp}"] / c[f"var_pred_{rp}"] for c in c_reg])
+            if sr.size:
+                parts.append(f"{lab}: shrink MC/E(c) {_rng(sr)}, var MC/var(c) {_rng(vr)}")
+                if rp == "norm":
+                    ok = bool(np.all(np.abs(sr - 1) < 0.1) and np.all(np.abs(vr - 1) < 0.2))
+        if c_hard:
+            sh = np.array([c["shrink_mc_norm"] / c["shrink_pred_norm"] for c in c_hard])
+            parts.append(f"hard cases ({', '.join(p for p in hard if p in cfg['scenes'])}, all σ), "
+                         f"normalised: shrink ratio {sh.min():.3g}–{sh.max():.3g}")
+        better = np.mean([abs(c["shrink_pred_norm"] - c["shrink_mc_norm"]) < c["shrink_mc_norm"] for c in c_all])
+        rows.append(ClaimRow(
+            f"Radial correction (eq. 27–29): shrinking the unit-norm estimate by 1 − E(c) and "
+            f"setting var(c) along h accounts for the 9th direction, {LABELS[est]}",
+            ("on well-spread / strong-perspective scenes at σ ≤ 1 px: " if c_reg else "")
+            + "; ".join(parts)
+            + f". The corrected mean along h is closer to the Monte Carlo than the uncorrected one "
+            f"on {better:.0%} of {len(c_all)} cells (the correction models only the along-h part "
+            "of the bias)",
+            ok if c_reg else None))
+
+    # 4. which covariance is better
+    for est in ("ndlt2", "dlt2"):
+        c_all = _sel(cells, estimator=est)
+        parts = []
+        for preset in cfg["scenes"]:
+            c1 = [c for c in c_all if c["preset"] == preset and c["sigma"] == max(s for s in sig if s <= 1.0)]
+            if not c1:
+                continue
+            parts.append(
+                f"{preset}: ‖C̃−C₀‖/‖C₀‖ {_med(c1, 'subst_approx_median'):.3g} (exact "
+                f"{_med(c1, 'subst_exact_median'):.3g}); vs MC, noise-free {_med(c1, 'err_noisefree_debiased'):.3f}, "
+                f"noisy {_med(c1, 'err_noisy_approx_debiased'):.3f}, noisy exact "
+                f"{_med(c1, 'err_noisy_exact_debiased'):.3f}")
+        s1 = max(s for s in sig if s <= 1.0)
+        reg = [c for c in c_all if c["preset"] in regular and c["sigma"] <= 1.0]
+        worse = [c for c in c_all if c["err_noisy_approx_debiased"] > c["err_noisefree_debiased"] + 0.05]
+        first = {}
+        for c in worse:
+            first[c["preset"]] = min(first.get(c["preset"], np.inf), c["sigma"])
+        where = [f"{p} from σ = {v:g}" for p, v in sorted(first.items())]
+        rows.append(ClaimRow(
+            f"The covariance from the noisy data can replace the one at the noise-free data "
+            f"(§5.1.2), {LABELS[est]}",
+            f"normalised coordinates, σ = {s1:g} px, median over trials and scenes — "
+            + "; ".join(parts)
+            + " (errors vs MC with the MC noise removed). Noisy-data covariance worse than the "
+            f"noise-free one by > 0.05 on {len(worse)}/{len(c_all)} cells"
+            + (f" ({'; '.join(where)})" if where else ""),
+            bool(reg and all(c["subst_approx_median"] < 0.1 for c in reg)) if reg else None))
+    return rows, _tables(results, cfg)
+
+
+def _rng(v):
+    v = np.asarray(v, float)
+    return f"{np.median(v):.3f} ({v.min():.3f}–{v.max():.3f})"
+
+
+def _exact_change(cells, est):
+    r = [abs(c["m26_exact_pooled_median"] / c["m26_approx_pooled_median"] - 1)
+         for c in _sel(cells, estimator=est) if c["m26_approx_pooled_median"] > 0]
+    return float(np.median(r)) if r else float("nan")
+
+
+def _tables(results, cfg) -> str:
+    cells = results["cells"]
+    sig = cfg["sigmas"]
+    cols = " | ".join(f"σ = {s:g}" for s in sig)
+    sep = "|" + "---|" * (len(sig) + 3)
+    out = []
+    out += ["**Eq. 26**, median over trials and directions i < 9 (worst direction's median in "
+            "brackets), median over the scenes of a preset.", "",
+            f"| scene | estimator | Jacobian | {cols} |", sep]
+    for preset in cfg["scenes"]:
+        for est, _, _ in ESTIMATORS:
+            for jname, _ in JACOBIANS:
+                v = [f"{_med(_sel(cells, preset=preset, sigma=s, estimator=est), f'm26_{jname}_pooled_median'):.3g} "
+                     f"({_med(_sel(cells, preset=preset, sigma=s, estimator=est), f'm26_{jname}_worst_median'):.2g})"
+                     for s in sig]
+                out.append(f"| {preset} | {LABELS[est]} | {jname} | " + " | ".join(v) + " |")
+    out += ["", "**Covariance at the noisy data**: ‖C̃ − C₀‖/‖C₀‖ (the substitution itself: C̃ at "
+            "the noisy data of a trial, C₀ at the noise-free data) and the errors against the "
+            "Monte Carlo covariance ‖C − C_MC‖/‖C_MC‖ with the MC noise removed "
+            "(sqrt(err² − floor²)), normalised coordinates; medians over trials and scenes.", "",
+            f"| scene | estimator | quantity | {cols} |", sep]
+    quantities = (("subst_approx_median", "‖C̃ − C₀‖/‖C₀‖, eq. 16"),
+                  ("subst_exact_median", "‖C̃ − C₀‖/‖C₀‖, exact"),
+                  ("err_noisefree_debiased", "vs MC: C₀ (noise-free data)"),
+                  ("err_noisy_approx_debiased", "vs MC: C̃, eq. 16"),
+                  ("err_noisy_exact_debiased", "vs MC: C̃, exact"),
+                  ("mc_floor", "(MC noise floor)"))
+    for preset in cfg["scenes"]:
+        for est, _, _ in ESTIMATORS:
+            for key, lab in quantities:
+                v = [f"{_med(_sel(cells, preset=preset, sigma=s, estimator=est), key):.3g}" for s in sig]
+                out.append(f"| {preset} | {LABELS[est]} | {lab} | " + " | ".join(v) + " |")
+    out += ["", "**Radial correction**: Monte Carlo shrink 1 − E[h̃ᵀh] over the predicted "
+            "E(c) = ½ tr C, and MC var(h̃ᵀh) over var(c), in normalised coordinates and in pixels "
+            "(the report's representation); 1 means the correction is exact, the uncorrected "
+            "first-order model predicts 0 for both. Median over scenes.", "",
+            f"| scene | estimator | ratio | {cols} |", sep]
+    for preset in cfg["scenes"]:
+        for est, _, _ in ESTIMATORS:
+            for rp in ("norm", "raw"):
+                for lab, a, b in (("shrink", "shrink_mc", "shrink_pred"), ("var", "var_mc", "var_pred")):
+                    v = [f"{np.median([c[f'{a}_{rp}'] / c[f'{b}_{rp}'] for c in _sel(cells, preset=preset, sigma=s, estimator=est)]):.3g}"
+                         for s in sig]
+                    out.append(f"| {preset} | {LABELS[est]} | {lab}, {rp} | " + " | ".join(v) + " |")
+    return "\n".join(out)
+
+
+def _plot_module():
+    path = Path(__file__).with_name("plot.py")
+    spec = importlib.util.spec_from_file_location(f"{NAME}_plot", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
+    jax.config.update("jax_enable_x64", True)
+    _one_thread_xla_pool()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = cfg or settings(quick)
+    t0 = time.perf_counter()
+    results = run(out_dir, cfg)
+    results["seconds"] = time.perf_counter() - t0
+    config = dict(cfg, scene_presets={k: SCENES[k][0] for k in cfg["scenes"]},
+                  estimators=[list(e) for e in ESTIMATORS], noise="iid Gaussian, all four coordinates")
+    path = save_results(out_dir, NAME, config, SEED, results)
+    figures = _plot_module().plot(results, cfg, out_dir)
+    rows, tables = claims(results, cfg)
+    text = (
+        f"{len(results['scenes'])} scenes ({', '.join(cfg['scenes'])}; {cfg['scenes_per_preset']} "
+        f"random scene(s) each), σ ∈ {{{', '.join(f'{s:g}' for s in cfg['sigmas'])}}} px; "
+        f"{cfg['trials_diag']} trials for the per-trial quantities (eq. 26, noisy-data covariances), "
+        f"{cfg['trials_mc']} for the Monte Carlo covariance and the radial statistics; seed {SEED}. "
+        f"Monte Carlo time of this run {results['mc_seconds']:.0f} s (cells "
+        f"already in its checkpoints are not recomputed); measured run time: quick "
+        f"{RUNTIME['quick']}, full {RUNTIME['full']} (2 shared CPU cores).\n\n" + tables
+    )
+    return ExperimentReport(NAME, rows, figures, text, results_path=path)
+
+
+if __name__ == "__main__":
+    from hetero_h.experiment import script_main
+
+    script_main(main, NAME, __doc__)
