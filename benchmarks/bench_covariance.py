@@ -17,6 +17,10 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
+from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
+
+start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see _jaxcompat)
+
 import hetero_h as hh  # noqa: E402
 
 

@@ -30,6 +30,10 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
+from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
+
+start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see _jaxcompat)
+
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 

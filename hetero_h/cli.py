@@ -22,9 +22,13 @@ DEFAULT_OUT = Path("results")
 
 
 def _enable_x64() -> None:
+    """Entry-point set-up: float64, and the one-thread CPU pool against the jax 0.10.2 deadlock."""
     import jax
 
+    from ._jaxcompat import start_cpu_backend_single_threaded
+
     jax.config.update("jax_enable_x64", True)
+    start_cpu_backend_single_threaded()
 
 
 def _fmt(seconds: float) -> str:

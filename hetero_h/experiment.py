@@ -411,7 +411,10 @@ def script_main(main, name: str, doc: str | None = None, argv=None) -> Experimen
 
     import jax
 
+    from ._jaxcompat import start_cpu_backend_single_threaded
+
     jax.config.update("jax_enable_x64", True)
+    start_cpu_backend_single_threaded()
     p = argparse.ArgumentParser(description=(doc or name).strip().splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (seconds)")
     p.add_argument("--out", type=Path, default=Path("results") / name, help="output folder")

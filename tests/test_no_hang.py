@@ -25,6 +25,8 @@ SCRIPT = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     import hetero_h as hh
+    from hetero_h._jaxcompat import start_cpu_backend_single_threaded
+    start_cpu_backend_single_threaded()
 
     B, n = 20000, 10
     rng = np.random.default_rng(0)

@@ -27,7 +27,6 @@ scaled by σ, so the curves vs σ are smooth. Monte Carlo runs are checkpointed 
 """
 
 import importlib.util
-import os
 import time
 from pathlib import Path
 
@@ -39,33 +38,8 @@ import numpy as np
 import hetero_h as hh
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
+from hetero_h._jaxcompat import start_cpu_backend_single_threaded
 from hetero_h.experiment import ClaimRow, ExperimentReport, save_results
-
-
-def _one_thread_xla_pool() -> None:
-    """Start JAX's CPU backend with a one-thread intra-op pool (if it is not running yet).
-
-    On jax 0.10.2 the batched LAPACK kernels (SVD, QR) split their batch over XLA's CPU
-    intra-op pool and wait for the pieces (`jax::ParallelBatchMap`); when every worker of the
-    pool is such a waiting kernel (two independent batched SVDs of one `jit(vmap)` graph on a
-    2-thread pool) nothing is left to run the pieces and the call never returns. Native stacks
-    of our hung runs show exactly that, with or without `--xla_cpu_multi_thread_eigen=false`.
-    The pool is sized by the CPU affinity when the backend starts: pinning this thread to one
-    CPU for that moment gives a one-thread pool (the affinity is restored at once). Before this,
-    4 of about 8 of our runs hung; with it, none did (every full and quick run and the tests),
-    and the runs were no slower on 2 shared cores. If the backend is already running (e.g. an
-    earlier experiment of `hetero-h reproduce` started it) this does nothing; checkpoints then
-    let a hung run be killed and resumed.
-    """
-    if not hasattr(os, "sched_getaffinity"):
-        return
-    cpus = os.sched_getaffinity(0)
-    try:
-        os.sched_setaffinity(0, {min(cpus)})
-        jax.devices()
-    finally:
-        os.sched_setaffinity(0, cpus)
-
 
 NAME = "covariance_validity"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
@@ -458,7 +432,7 @@ def _plot_module():
 
 def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
     jax.config.update("jax_enable_x64", True)
-    _one_thread_xla_pool()
+    start_cpu_backend_single_threaded()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = cfg or settings(quick)

@@ -1,0 +1,37 @@
+"""Work-arounds for known JAX problems (explicit calls only: nothing here runs on import)."""
+
+import os
+
+import jax
+
+
+def start_cpu_backend_single_threaded() -> bool:
+    """Start JAX's CPU backend with a one-thread intra-op pool, if it is not running yet.
+
+    On jax 0.10.2 (CPU) the batched LAPACK kernels (SVD, QR) split their batch over XLA's
+    intra-op pool and wait for the pieces (`jax::ParallelBatchMap`); when every worker is such a
+    waiting kernel (two independent batched SVDs of one `jit(vmap)` graph on a 2-thread pool),
+    nothing is left to run the pieces and the call never returns (native stacks of hung runs:
+    `lapack_dgesdd_ffi → ParallelBatchMap → BlockingCounter::Wait`, with or without
+    `--xla_cpu_multi_thread_eigen=false`). The pool is sized by the CPU affinity when the
+    backend starts, so this pins the calling thread to one CPU for that moment and restores the
+    affinity at once. Measured here: 4 of ~8 experiment runs hung without it, none of ≥ 20 with
+    it, and the batched estimators were no slower on 2 cores.
+
+    Call it before the first JAX computation (the CLI, the experiments and the test suite do).
+    **Returns:** True if the backend was started here with one thread, False if it was already
+    running (then this does nothing) or the platform has no CPU affinity.
+    """
+    if not hasattr(os, "sched_getaffinity"):
+        return False
+    from jax._src import xla_bridge
+
+    if getattr(xla_bridge, "_backends", None):
+        return False
+    cpus = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {min(cpus)})
+        jax.devices()
+    finally:
+        os.sched_setaffinity(0, cpus)
+    return True
