@@ -173,7 +173,10 @@ def _scalar(name, v):
 
 
 def covariance(name: str, C, shape: tuple[int, ...]) -> jax.Array:
-    """Validate a (stack of) covariance matrices: shape, symmetric, positive semi-definite (eager)."""
+    """Validate a (stack of) covariance matrices: shape, symmetric, positive semi-definite (eager).
+
+    Symmetry is judged to `sqrt(eps)` of the largest entry, so covariances computed as products
+    (`G C Gᵀ`) pass despite rounding; the symmetric part `(C + Cᵀ)/2` is returned."""
     C = float_array(name, C)
     if C.shape != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(C.shape)}")
@@ -182,11 +185,12 @@ def covariance(name: str, C, shape: tuple[int, ...]) -> jax.Array:
         Cn = np.asarray(C, dtype=np.float64)
         scale = max(np.abs(Cn).max(), np.finfo(np.float64).tiny)
         tol = degeneracy_tol(_dtype_of(C)) * scale
-        if not np.allclose(Cn, np.swapaxes(Cn, -1, -2), rtol=0, atol=tol):
+        sym_tol = float(np.sqrt(jnp.finfo(_dtype_of(C)).eps)) * scale
+        if not np.allclose(Cn, np.swapaxes(Cn, -1, -2), rtol=0, atol=sym_tol):
             raise ValueError(f"{name} must be symmetric")
         w = np.linalg.eigvalsh(Cn)
         if np.any(w < -tol):
             raise ValueError(
                 f"{name} must be positive semi-definite; smallest eigenvalue {w.min():.3g}"
             )
-    return C
+    return 0.5 * (C + jnp.swapaxes(C, -1, -2))

@@ -322,3 +322,17 @@ def test_raw_dlt_covariance_warns_in_float32():
     x, xp, _ = scene(rng, 20)
     with pytest.warns(cv.PrecisionWarning, match="not trustworthy in float32"):
         cv.dlt_noise_jacobian(jnp.asarray(x, jnp.float32), jnp.asarray(xp, jnp.float32))
+
+
+def test_radial_correction_accepts_rounding_asymmetry():
+    """A covariance computed as a product (G C Gᵀ) is symmetric only to rounding: accepted."""
+    rng = np.random.default_rng(41)
+    x, xp, _ = scene(rng, 20)
+    C = np.asarray(cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp), sigma=1.0))
+    G = np.diag(np.logspace(0, 6, 9)) @ np.linalg.qr(rng.normal(size=(9, 9)))[0]
+    h = np.asarray(hh.normalized_dlt(x, xp)).reshape(9)
+    Cg = G @ C @ G.T
+    Cg[0, 1] *= 1 + 1e-11  # rounding-sized asymmetry
+    rc = cv.radial_correction(Cg, G @ h)
+    assert np.isfinite(float(rc.var_c))
+    np.testing.assert_allclose(rc.cov, np.asarray(rc.cov).T, rtol=0, atol=0)
