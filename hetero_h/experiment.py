@@ -423,3 +423,12 @@ def script_main(main, name: str, doc: str | None = None, argv=None) -> Experimen
     for row in rep.rows:
         print(f"- {row.claim}: {row.measured} (holds: {row.holds})")
     return rep
+
+
+def sibling_module(script: str, name: str) -> ModuleType:
+    """Import `name.py` from the folder of `script` (an experiment's `plot.py`, say) by path."""
+    path = Path(script).with_name(f"{name}.py")
+    spec = importlib.util.spec_from_file_location(f"{Path(script).parent.name}_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

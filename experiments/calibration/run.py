@@ -30,7 +30,6 @@ run takes a few minutes at most, so it is not checkpointed.
 """
 
 import dataclasses
-import importlib.util
 import math
 import time
 from pathlib import Path
@@ -42,7 +41,7 @@ from scipy import stats
 
 import hetero_h as hh
 from hetero_h import synthetic as syn
-from hetero_h.experiment import ClaimRow, ExperimentReport, save_results
+from hetero_h.experiment import ClaimRow, ExperimentReport, save_results, sibling_module
 
 NAME = "calibration"
 SEED = 2005
@@ -415,10 +414,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
 
 
 def _plot_module():
-    spec = importlib.util.spec_from_file_location("_calibration_plot", Path(__file__).with_name("plot.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return sibling_module(__file__, "plot")
 
 
 def main(out_dir: Path, quick: bool = False, config: Config | None = None) -> ExperimentReport:

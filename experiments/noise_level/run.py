@@ -28,7 +28,6 @@ Resumable: every (scene type, n) is one Monte Carlo run with a checkpoint under
 """
 
 import dataclasses
-import importlib.util
 import math
 import time
 import warnings
@@ -43,7 +42,7 @@ from scipy import stats
 import hetero_h as hh
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
-from hetero_h.experiment import ClaimRow, ExperimentReport, save_results
+from hetero_h.experiment import ClaimRow, ExperimentReport, save_results, sibling_module
 from hetero_h.noise_level import residual_matrix_norm2
 
 NAME = "noise_level"
@@ -366,10 +365,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
 
 
 def _plot_module():
-    spec = importlib.util.spec_from_file_location("_noise_level_plot", Path(__file__).with_name("plot.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return sibling_module(__file__, "plot")
 
 
 def main(out_dir: Path, quick: bool = False, config: Config | None = None) -> ExperimentReport:

@@ -28,7 +28,6 @@ are defined here (`per_axis_normalized_dlt`), not in the library.
 Monte Carlo runs are checkpointed under `out_dir/checkpoints/`, so an interrupted run resumes.
 """
 
-import importlib.util
 import time
 from pathlib import Path
 
@@ -41,7 +40,7 @@ import hetero_h as hh
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
 from hetero_h._jaxcompat import start_cpu_backend_single_threaded
-from hetero_h.experiment import ClaimRow, ExperimentReport, save_results
+from hetero_h.experiment import ClaimRow, ExperimentReport, save_results, sibling_module
 
 NAME = "normalization_terms"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
@@ -481,11 +480,7 @@ def _tables(results, cfg) -> str:
 
 
 def _plot_module():
-    path = Path(__file__).with_name("plot.py")
-    spec = importlib.util.spec_from_file_location(f"{NAME}_plot", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return sibling_module(__file__, "plot")
 
 
 def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
