@@ -50,7 +50,7 @@ from . import _validation as val
 from .dlt import representative
 from .geometry import homogeneous
 
-__all__ = ["SceneConfig", "Scene", "random_scene", "add_noise", "noise_covariance"]
+__all__ = ["SceneConfig", "Scene", "random_scene", "add_noise", "noise_covariance", "PRESETS"]
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -630,3 +630,18 @@ def _perturb(key, x, xp, p, kind):
         L = _sqrt_psd(p.astype(dtype))
         e = jnp.einsum("nij,nj->ni", L, z, precision=_HI)
     return x + e[:, :2], xp + e[:, 2:]
+
+
+#: The single-plane scenes the experiments use: name -> (description, `SceneConfig` factory).
+PRESETS = {
+    "spread50": ("50 points, square region 320–480 px of a 640-px image",
+                 lambda: SceneConfig.single_plane(n=50)),
+    "spread20": ("20 points, square region 320–480 px of a 640-px image",
+                 lambda: SceneConfig.single_plane(n=20)),
+    "strong_perspective": ("30 points, tilt 45–60°, close plane, wide baseline",
+                           lambda: SceneConfig.strong_perspective()),
+    "small_patch": ("30 points in an 80 × 80 px patch of a 640-px image",
+                    lambda: SceneConfig.small_patch()),
+    "near_collinear": ("30 points within ±3 px of a 400-px segment",
+                       lambda: SceneConfig.near_collinear()),
+}

@@ -46,18 +46,7 @@ RUNTIME = {"quick": "about 20 s", "full": "3.5 min"}
 SEED = 2005
 
 #: scene presets: name -> (description, SceneConfig factory)
-SCENES = {
-    "spread50": ("50 points, square region 320–480 px of a 640-px image",
-                 lambda: syn.SceneConfig.single_plane(n=50)),
-    "spread20": ("20 points, square region 320–480 px of a 640-px image",
-                 lambda: syn.SceneConfig.single_plane(n=20)),
-    "small_patch": ("30 points in an 80 × 80 px patch of a 640-px image",
-                    lambda: syn.SceneConfig.small_patch()),
-    "strong_perspective": ("30 points, tilt 45–60°, close plane, wide baseline",
-                           lambda: syn.SceneConfig.strong_perspective()),
-    "near_collinear": ("30 points within ±3 px of a 400-px segment",
-                       lambda: syn.SceneConfig.near_collinear()),
-}
+SCENES = {k: syn.PRESETS[k] for k in ('spread50', 'spread20', 'small_patch', 'strong_perspective', 'near_collinear')}
 #: estimators: (name, kind, rows)
 ESTIMATORS = (
     ("dlt2", "dlt", 2),

@@ -48,18 +48,7 @@ NAME = "noise_free_substitution"
 RUNTIME = {"quick": "about 17 s", "full": "3.3 min"}
 SEED = 2605
 
-SCENES = {
-    "spread50": ("50 points, square region 320–480 px of a 640-px image",
-                 lambda: syn.SceneConfig.single_plane(n=50)),
-    "spread20": ("20 points, square region 320–480 px of a 640-px image",
-                 lambda: syn.SceneConfig.single_plane(n=20)),
-    "strong_perspective": ("30 points, tilt 45–60°, close plane, wide baseline",
-                           lambda: syn.SceneConfig.strong_perspective()),
-    "small_patch": ("30 points in an 80 × 80 px patch of a 640-px image",
-                    lambda: syn.SceneConfig.small_patch()),
-    "near_collinear": ("30 points within ±3 px of a 400-px segment",
-                       lambda: syn.SceneConfig.near_collinear()),
-}
+SCENES = syn.PRESETS
 #: (name, kind, rows)
 ESTIMATORS = (("ndlt2", "normalized_dlt", 2), ("dlt2", "dlt", 2))
 LABELS = {"ndlt2": "normalised DLT", "dlt2": "DLT (pixels)"}

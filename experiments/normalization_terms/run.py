@@ -47,18 +47,7 @@ NAME = "normalization_terms"
 RUNTIME = {"quick": "about 35 s", "full": "2.4 min"}
 SEED = 3205
 
-SCENES = {
-    "spread50": ("50 points, square region 320–480 px of a 640-px image",
-                 lambda: syn.SceneConfig.single_plane(n=50)),
-    "spread20": ("20 points, square region 320–480 px of a 640-px image",
-                 lambda: syn.SceneConfig.single_plane(n=20)),
-    "strong_perspective": ("30 points, tilt 45–60°, close plane, wide baseline",
-                           lambda: syn.SceneConfig.strong_perspective()),
-    "small_patch": ("30 points in an 80 × 80 px patch of a 640-px image",
-                    lambda: syn.SceneConfig.small_patch()),
-    "near_collinear": ("30 points within ±3 px of a 400-px segment",
-                       lambda: syn.SceneConfig.near_collinear()),
-}
+SCENES = syn.PRESETS
 #: Part B variants: name -> description
 VARIANTS = {
     "isotropic": "isotropic, RMS distance √2 (eq. 12, §5.2.1; ours)",
