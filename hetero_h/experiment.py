@@ -432,3 +432,28 @@ def sibling_module(script: str, name: str) -> ModuleType:
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def single_plane_scenes(catalogue: dict, presets, per_preset: int, base_key, *, stride: int = 100) -> list[dict]:
+    """Noise-free single-plane scenes for an experiment: for each preset name (a key of
+    `catalogue`, name -> (description, `SceneConfig` factory), e.g. `synthetic.PRESETS`) and
+    `i < per_preset`, the scene of key `fold_in(base_key, stride · position_in_catalogue + i)`.
+
+    **Returns:** dicts with `id`, `preset`, `index`, `fold_in`, `x`, `xp`, `H` (plane 0).
+    """
+    import jax
+
+    from . import synthetic as syn
+
+    names = list(catalogue)
+    scenes = []
+    for preset in presets:
+        scfg = catalogue[preset][1]()
+        for i in range(per_preset):
+            k = stride * names.index(preset) + i
+            sc = syn.random_scene(jax.random.fold_in(base_key, k), scfg)
+            if not bool(np.all(sc.visible)):
+                raise RuntimeError(f"scene {preset}/{i}: no visible placement found")
+            x, xp = sc.plane(0)
+            scenes.append(dict(id=f"{preset}/{i}", preset=preset, index=i, fold_in=k, x=x, xp=xp, H=sc.Hs[0]))
+    return scenes

@@ -38,7 +38,13 @@ import hetero_h as hh
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
 from hetero_h._jaxcompat import start_cpu_backend_single_threaded
-from hetero_h.experiment import ClaimRow, ExperimentReport, save_results, sibling_module
+from hetero_h.experiment import (
+    ClaimRow,
+    ExperimentReport,
+    save_results,
+    sibling_module,
+    single_plane_scenes,
+)
 
 NAME = "covariance_validity"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
@@ -188,18 +194,7 @@ def block_stats(res: mc.MCResult, idx, C_pred, ref, whitened: bool = True) -> di
 
 def make_scenes(cfg: dict) -> list[dict]:
     """The scenes of the run: preset, index, key, noise-free points and truth."""
-    scenes = []
-    base = jax.random.key(SEED)
-    for preset in cfg["scenes"]:
-        scfg = SCENES[preset][1]()
-        for i in range(cfg["scenes_per_preset"]):
-            k = 100 * list(SCENES).index(preset) + i
-            sc = syn.random_scene(jax.random.fold_in(base, k), scfg)
-            if not bool(np.all(sc.visible)):
-                raise RuntimeError(f"scene {preset}/{i}: no visible placement found")
-            x, xp = sc.plane(0)
-            scenes.append(dict(preset=preset, index=i, fold_in=k, x=x, xp=xp, H=sc.Hs[0]))
-    return scenes
+    return single_plane_scenes(SCENES, cfg["scenes"], cfg["scenes_per_preset"], jax.random.key(SEED))
 
 
 def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:

@@ -40,7 +40,13 @@ import hetero_h as hh
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
 from hetero_h._jaxcompat import start_cpu_backend_single_threaded
-from hetero_h.experiment import ClaimRow, ExperimentReport, save_results, sibling_module
+from hetero_h.experiment import (
+    ClaimRow,
+    ExperimentReport,
+    save_results,
+    sibling_module,
+    single_plane_scenes,
+)
 
 NAME = "normalization_terms"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
@@ -199,19 +205,8 @@ def _noise_free_tterms(x, xp):
 
 
 def make_scenes(presets, per_preset, salt) -> list[dict]:
-    scenes = []
     base = jax.random.fold_in(jax.random.key(SEED), salt)
-    for preset in presets:
-        scfg = SCENES[preset][1]()
-        for i in range(per_preset):
-            k = 1000 * list(SCENES).index(preset) + i
-            sc = syn.random_scene(jax.random.fold_in(base, k), scfg)
-            if not bool(np.all(sc.visible)):
-                raise RuntimeError(f"scene {preset}/{i}: no visible placement found")
-            x, xp = sc.plane(0)
-            scenes.append(dict(id=f"{preset}/{i}", preset=preset, index=i, fold_in=k, x=x, xp=xp,
-                               H=sc.Hs[0]))
-    return scenes
+    return single_plane_scenes(SCENES, presets, per_preset, base, stride=1000)
 
 
 def _anisotropy(x):
