@@ -7,6 +7,7 @@ float64 is the caller's choice: this package never changes JAX's global configur
 
 from . import datasets as datasets
 from . import montecarlo as montecarlo
+from . import plot as plot
 from . import synthetic as synthetic
 from ._validation import Status as Status
 from .covariance import RadialCorrection as RadialCorrection
@@ -16,11 +17,14 @@ from .covariance import homography_covariance as homography_covariance
 from .covariance import normalized_dlt_noise_jacobian as normalized_dlt_noise_jacobian
 from .covariance import radial_correction as radial_correction
 from .covariance import transfer_covariance as transfer_covariance
+from .covariance import transfer_jacobians as transfer_jacobians
 from .dlt import DLTInfo as DLTInfo
 from .dlt import design_matrix as design_matrix
 from .dlt import dlt as dlt
 from .dlt import normalized_dlt as normalized_dlt
 from .dlt import representative as representative
+from .fit import Fit as Fit
+from .fit import fit as fit
 from .geometry import sampson_error as sampson_error
 from .geometry import symmetric_transfer_error as symmetric_transfer_error
 from .geometry import transfer as transfer
@@ -29,5 +33,7 @@ from .noise_level import NoiseLevel as NoiseLevel
 from .noise_level import estimate_noise_level as estimate_noise_level
 from .normalization import normalization_inverse as normalization_inverse
 from .normalization import normalization_transform as normalization_transform
+from .parameterization import from_h33 as from_h33
+from .parameterization import to_h33 as to_h33
 
 __version__ = "0.1.0"

@@ -13,6 +13,7 @@
 """
 
 import enum
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +31,29 @@ class Status(enum.IntEnum):
     MAX_STEPS = 3
     NONFINITE_RESULT = 4
 
+    def __str__(self) -> str:
+        return self.name
+
+
+def repr_fields(name, **fields) -> str:
+    """`Name(a=0.531, b=…)` for scalar fields (arrays under `vmap` print their shape)."""
+    out = []
+    for k, v in fields.items():
+        try:
+            a = np.asarray(v)
+        except Exception:  # noqa: BLE001 - tracers
+            out.append(f"{k}=<traced>")
+            continue
+        if a.ndim:
+            out.append(f"{k}=<{a.dtype}{list(a.shape)}>")
+        elif k == "status":
+            out.append(f"{k}={Status(int(a)).name}")
+        elif np.issubdtype(a.dtype, np.integer):
+            out.append(f"{k}={int(a)}")
+        else:
+            out.append(f"{k}={float(a):.4g}")
+    return f"{name}({', '.join(out)})"
+
 
 def is_concrete(*xs) -> bool:
     """True when no argument is a JAX tracer, i.e. value checks can run eagerly."""
@@ -43,6 +67,21 @@ def degeneracy_tol(dtype) -> float:
 
 def _dtype_of(x):
     return x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
+
+
+_WARNED_X64 = []
+
+
+def _warn_x64_off(name, dtype) -> None:
+    """Warn once when float64 NumPy input is about to be computed in float32 (x64 off)."""
+    if dtype == np.float64 and not jax.config.jax_enable_x64 and not _WARNED_X64:
+        _WARNED_X64.append(True)
+        warnings.warn(
+            f"{name} is float64 but jax_enable_x64 is off, so hetero_h computes in float32; call "
+            'jax.config.update("jax_enable_x64", True) at the start of your program for float64',
+            UserWarning,
+            stacklevel=4,
+        )
 
 
 def float_array(name: str, x) -> jax.Array:
@@ -61,6 +100,7 @@ def float_array(name: str, x) -> jax.Array:
     if jnp.finfo(dtype).bits < 32:
         # float16 / bfloat16: no LAPACK kernels, and every tolerance here would be ~1.
         raise TypeError(f"{name} must be float32 or float64, got {dtype}")
+    _warn_x64_off(name, dtype)
     return jnp.asarray(x)
 
 
@@ -76,18 +116,49 @@ def check_finite(name: str, x) -> None:
             )
 
 
-def points(name: str, x, *, min_points: int | None = None) -> jax.Array:
-    """Validate an `(n, 2)` array of pixel coordinates."""
+def points(name: str, x, *, min_points: int | None = None, check: bool = True) -> jax.Array:
+    """Validate an `(n, 2)` array of pixel coordinates (`check=False`: structure only)."""
     x = float_array(name, x)
     if x.ndim != 2 or x.shape[1] != 2:
-        hint = " (a single instance; batch with jax.vmap)" if x.ndim == 3 else ""
-        raise ValueError(f"{name} must have shape (n, 2), got {tuple(x.shape)}{hint}")
+        raise ValueError(f"{name} must have shape (n, 2), got {tuple(x.shape)}{_shape_hint(name, x.shape)}")
     if min_points is not None and x.shape[0] < min_points:
         raise ValueError(
             f"{name} has {x.shape[0]} points; at least {min_points} are needed"
         )
-    check_finite(name, x)
+    if check:
+        check_finite(name, x)
     return x
+
+
+def _shape_hint(name, shape) -> str:
+    """A fix for the usual wrong layouts of point arrays."""
+    if len(shape) == 3 and shape[1:] == (1, 2):
+        return f" (OpenCV's layout: use {name}.reshape(-1, 2))"
+    if len(shape) == 2 and shape[0] == 2 and shape[1] != 2:
+        return f" (did you mean {name}.T?)"
+    if len(shape) == 2 and shape[1] == 3:
+        return f" (homogeneous rows? divide by the last column and drop it: {name}[:, :2] / {name}[:, 2:])"
+    if len(shape) == 3:
+        return " (a single instance; batch with jax.vmap)"
+    return ""
+
+
+def mask_arg(mask, n: int, name: str = "mask"):
+    """Validate an optional `(n,)` bool mask of the points to use (`None`: all points)."""
+    if mask is None:
+        return None
+    dtype = _dtype_of(mask)
+    if dtype != np.bool_:
+        raise TypeError(f"{name} must be a bool array of shape ({n},), got dtype {dtype}; use x_valid.astype(bool)")
+    mask = jnp.asarray(mask)
+    if mask.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},) (one flag per point), got {tuple(mask.shape)}")
+    return mask
+
+
+def kept(x, mask):
+    """Eager helper: the rows of `x` that `mask` keeps (all rows for `mask=None`)."""
+    return x if mask is None else np.asarray(x)[np.asarray(mask)]
 
 
 def _centred_singular_values(x):
@@ -120,21 +191,39 @@ def check_not_collinear(name: str, x) -> None:
 
 
 def point_pair(
-    x, xp, *, min_points: int = 4, names=("x", "xp"), general_position: bool = True
+    x, xp, *, min_points: int = 4, names=("x", "xp"), general_position: bool = True, mask=None
 ) -> tuple[jax.Array, jax.Array]:
     """Validate a correspondence set: two `(n, 2)` float arrays, same `n ≥ min_points`,
     finite, and (eager, unless `general_position=False`, e.g. for evaluating errors) not
-    collinear or coincident."""
-    x = points(names[0], x, min_points=min_points)
-    xp = points(names[1], xp, min_points=min_points)
+    collinear or coincident. With a concrete `mask` ((n,) bool) the count, finiteness and
+    position checks apply to the kept points only (masked-out rows may hold any padding)."""
+    if mask is None:
+        x = points(names[0], x, min_points=min_points)
+        xp = points(names[1], xp, min_points=min_points)
+    else:
+        x = points(names[0], x, min_points=None, check=False)
+        xp = points(names[1], xp, min_points=None, check=False)
     if x.shape[0] != xp.shape[0]:
         raise ValueError(
             f"{names[0]} and {names[1]} must hold the same number of points, "
             f"got {x.shape[0]} and {xp.shape[0]}"
         )
+    if mask is not None:
+        mask = mask_arg(mask, x.shape[0])
+        if not is_concrete(mask):
+            return x, xp
+        if int(np.sum(np.asarray(mask))) < min_points:
+            raise ValueError(
+                f"mask keeps {int(np.sum(np.asarray(mask)))} points; at least {min_points} are needed"
+            )
+        xk, xpk = kept(x, mask), kept(xp, mask)
+        check_finite(names[0], xk)
+        check_finite(names[1], xpk)
+    else:
+        xk, xpk = x, xp
     if general_position:
-        check_not_collinear(names[0], x)
-        check_not_collinear(names[1], xp)
+        check_not_collinear(names[0], xk)
+        check_not_collinear(names[1], xpk)
     return x, xp
 
 
@@ -154,6 +243,71 @@ def homography(name: str, H) -> jax.Array:
     return H
 
 
+def representative(H):
+    """The representative of SPEC §1 (`‖H‖_F = 1`, `det H > 0`) of a (3, 3) array."""
+    d = jnp.linalg.det(H)
+    return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype) * H / jnp.linalg.norm(H)
+
+
+def homography_rep(name: str, H) -> jax.Array:
+    """Validate a homography given at any non-zero scale and sign (OpenCV's `H₃₃ = 1`, `−H`)
+    and return its representative (SPEC §1), so that every function taking `H` gives the same
+    answer for `H` and `λH`."""
+    H = homography(name, H)
+    if is_concrete(H) and not np.any(np.asarray(H)):
+        raise ValueError(f"{name} is the zero matrix, not a homography")
+    return representative(H)
+
+
+def consistency_tol(dtype) -> float:
+    """Relative tolerance for `‖C h‖ ≤ tol ‖C‖` (a covariance of the representative `h`)."""
+    return float(10.0 * np.sqrt(jnp.finfo(dtype).eps))
+
+
+def check_cov_of(name_c: str, C, h, name_h: str = "H") -> None:
+    """Eager only: `ValueError` unless `C` (9, 9) is a covariance of the representative `h`
+    (its null vector), i.e. `‖C h‖ ≤ tol ‖C‖` with `h` unit."""
+    if not is_concrete(C, h):
+        return
+    Cn, hn = np.asarray(C, np.float64), np.asarray(h, np.float64).reshape(9)
+    hn = hn / np.linalg.norm(hn)
+    nC = np.linalg.norm(Cn)
+    if nC == 0:
+        return
+    r = np.linalg.norm(Cn @ hn) / nC
+    if r > consistency_tol(_dtype_of(C)):
+        e9 = np.zeros(9)
+        e9[8] = 1.0
+        h33 = np.linalg.norm(Cn @ e9) <= consistency_tol(_dtype_of(C)) * nC
+        how = (
+            f"{name_c} looks like a covariance in the H33 = 1 parameterisation: convert it with "
+            f"hetero_h.from_h33({name_h}, {name_c})"
+            if h33
+            else f"compute {name_c} at this {name_h} (e.g. from its noise Jacobian), or map it with "
+            "hetero_h.from_h33 if it belongs to H / H[2, 2]"
+        )
+        raise ValueError(
+            f"{name_c} is not a covariance of {name_h}'s representative (‖{name_c} h‖/‖{name_c}‖ = "
+            f"{r:.2e} for h = {name_h}/‖{name_h}‖_F, det > 0; SPEC §1): {how}"
+        )
+
+
+def check_jacobian_of(name: str, Xi, h, name_h: str = "H") -> None:
+    """Eager only: `ValueError` unless the noise Jacobian `Xi` (9, k) is one of the
+    representative `h` (every column ⟂ h: `‖hᵀ Xi‖ ≤ tol ‖Xi‖`)."""
+    if not is_concrete(Xi, h):
+        return
+    Xn, hn = np.asarray(Xi, np.float64), np.asarray(h, np.float64).reshape(9)
+    nX = np.linalg.norm(Xn)
+    r = np.linalg.norm(hn @ Xn) / (np.linalg.norm(hn) * nX) if nX > 0 else 0.0
+    if r > consistency_tol(_dtype_of(Xi)):
+        raise ValueError(
+            f"{name} is not a noise Jacobian of {name_h}'s representative (‖hᵀ {name}‖/‖{name}‖ = "
+            f"{r:.2e}; SPEC §1: Δh must be ⟂ h = {name_h}/‖{name_h}‖_F): compute it at this "
+            f"{name_h} with the estimator's noise-Jacobian function"
+        )
+
+
 def positive(name: str, v, *, shape=()) -> jax.Array:
     """Validate a positive scalar (or array of given shape), e.g. a noise level σ."""
     v = float_array(name, v) if hasattr(v, "dtype") else jnp.asarray(float(_scalar(name, v)))
@@ -166,9 +320,18 @@ def positive(name: str, v, *, shape=()) -> jax.Array:
     return v
 
 
+def sigma_arg(name: str, v, *, shape=()):
+    """A noise level σ (standard deviation in pixels, never a variance): a positive number or
+    array, or a `NoiseLevel` (its `.sigma` for a scalar, `(sigma1, sigma2)` for `shape=(2,)`)."""
+    if hasattr(v, "sigma1") and hasattr(v, "sigma2"):
+        v = jnp.stack([v.sigma1, v.sigma2]) if tuple(shape) == (2,) else v.sigma
+    return positive(name, v, shape=shape)
+
+
 def _scalar(name, v):
     if isinstance(v, bool) or not isinstance(v, (int, float, np.number)):
-        raise TypeError(f"{name} must be a real number, got {type(v).__name__}")
+        hint = "; a NoiseLevel's value is its .sigma" if hasattr(v, "sigma") else ""
+        raise TypeError(f"{name} must be a real number, got {type(v).__name__}{hint}")
     return v
 
 

@@ -33,9 +33,9 @@ from jaxtyping import Array, Float
 
 from . import _validation as val
 from ._nullspace import _svd
-from .dlt import design_matrix
-from .geometry import residual_jacobian
-from .normalization import _transform, centroid_and_scale, normalize_points
+from .dlt import DLTInfo, _design_matrix, _status, _to_normalized, degenerate_message
+from .geometry import _adjugate, residual_jacobian
+from .normalization import _transform, centroid_and_scale
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -44,11 +44,12 @@ class PrecisionWarning(UserWarning):
     """A computation whose accuracy in the given dtype cannot be trusted."""
 
 
-def _null_vector_jacobian(x, xp, rows: int, exact: bool):
+def _null_vector_jacobian(x, xp, rows: int, exact: bool, mask=None):
     """`(v9, Xi)`: the raw DLT null vector (SVD sign, unit norm) and its noise Jacobian
-    (9, n, 4) with respect to the coordinates `x`, `xp` given (eq. 14–21)."""
+    (9, n, 4) with respect to the coordinates `x`, `xp` given (eq. 14–21). Masked-out points
+    have zero rows in `A`, hence zero rows in `U` and zero columns in `Xi`."""
     n = x.shape[0]
-    U, s, V = _svd(design_matrix(x, xp, rows))  # padded to 9 rows for four points
+    U, s, V = _svd(_design_matrix(x, xp, rows, mask))  # padded to 9 rows for four points
     Ub = U.reshape(n, rows, 9)
     v9 = V[:, 8]
     J9 = residual_jacobian(v9.reshape(3, 3), x, xp, rows)  # (n, rows, 4): Ē^j v9
@@ -60,7 +61,7 @@ def _null_vector_jacobian(x, xp, rows: int, exact: bool):
     else:
         coef = c9 / s[:8, None, None]  # eq. 21
     Xi = -jnp.einsum("ki,ipj->kpj", V[:, :8], coef, precision=_HI)
-    return v9, Xi
+    return v9, Xi, s
 
 
 def _to_representative(h, dh):
@@ -73,13 +74,26 @@ def _to_representative(h, dh):
     return (sign / nrm * proj).reshape(dh.shape)
 
 
-def _checked(x, xp, rows):
-    x, xp = val.point_pair(x, xp)
-    return x, xp, val.rows_arg(rows)
+def _checked(x, xp, rows, mask):
+    x, xp = val.point_pair(x, xp, mask=mask)
+    mask = val.mask_arg(mask, x.shape[0])
+    if mask is not None:  # padding never reaches the maths
+        x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
+    return x, xp, val.rows_arg(rows), mask
+
+
+def _nan_unless_ok(Xi, status, estimator, x, xp, mask, normalized):
+    """The estimator's status policy for its noise Jacobian: eager `ValueError` on a degenerate
+    configuration (as the estimator raises), NaN under `jit`."""
+    if val.is_concrete(status.status) and int(status.status) == val.Status.DEGENERATE:
+        raise ValueError(degenerate_message(status, x, xp, mask, normalized=normalized))
+    if mask is not None:  # masked-out columns exactly 0
+        Xi = (Xi.reshape(9, -1, 4) * mask.astype(Xi.dtype)[None, :, None]).reshape(Xi.shape)
+    return jnp.where(status.status == val.Status.OK, Xi, jnp.nan)
 
 
 def dlt_noise_jacobian(
-    x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, exact: bool = False
+    x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, exact: bool = False, mask=None
 ) -> Float[Array, "9 4n"]:
     """Noise Jacobian `Xi` (9, 4n) of the plain DLT (eq. 14–22 and 25), `Δh = Xi e`.
 
@@ -88,11 +102,14 @@ def dlt_noise_jacobian(
     - `rows`: 2 or 3 rows per point, as in [`hetero_h.dlt`][].
     - `exact`: `False` for the report's eq. 16 (exact at zero residual); `True` for the exact
       derivative at the data (equals `jax.jacfwd` of `dlt`).
+    - `mask`: optional (n,) bool of the points used; masked-out columns of `Xi` are 0 and the
+      kept columns equal the call on the kept points only.
 
     **Returns:** `Xi` (9, 4n), columns ordered `(ε_i1, ε_i2, ε'_i1, ε'_i2)` per point; `Xi`
-    is orthogonal to `h` (so `C_h` has rank 8 with null vector `h`, §5.1.2).
+    is orthogonal to `h` (so `C_h` has rank 8 with null vector `h`, §5.1.2). Degenerate
+    configurations raise the estimator's `ValueError` when eager and give NaN under `jit`.
     """
-    x, xp, rows = _checked(x, xp, rows)
+    x, xp, rows, mask = _checked(x, xp, rows, mask)
     if x.dtype == jnp.float32 or xp.dtype == jnp.float32:
         warnings.warn(
             "dlt_noise_jacobian in float32: the raw DLT's design matrix in pixel coordinates has a "
@@ -101,65 +118,115 @@ def dlt_noise_jacobian(
             PrecisionWarning,
             stacklevel=2,
         )
-    v9, Xi = _null_vector_jacobian(x, xp, rows, exact)
-    return _to_representative(v9, Xi).reshape(9, -1)
+    v9, Xi, s = _null_vector_jacobian(x, xp, rows, exact, mask)
+    s = jax.lax.stop_gradient(s)
+    Hn = jax.lax.stop_gradient(_to_normalized(v9.reshape(3, 3), x, xp, mask))
+    info = DLTInfo(_status(x, xp, s, Hn, mask), s)
+    Xi = _to_representative(v9, Xi).reshape(9, -1)
+    return _nan_unless_ok(Xi, info, "dlt", x, xp, mask, False)
 
 
-def _normalized_parts(x, xp, rows, exact, with_t_terms=True):
-    """`(h, direct, t_terms)`: the un-normalised `T'⁻¹ H̃ T` (9,), and its noise Jacobian split
-    into the part with `T`, `T'` held fixed and the part through the random `T`, `T'`
-    (eq. 31–35), each (9, n, 4). `with_t_terms=False` returns `t_terms = None`."""
+class NormalizedJacobian(eqx.Module):
+    """The normalised DLT's first-order analysis in its own well-conditioned frame.
+
+    - `frame`: `((c, l), (c', l'))` of eq. 12 (§5.2.1) for the two views, at the data.
+    - `Ht`: the solution in normalised coordinates `T' H T⁻¹` (3, 3), SVD scale and sign.
+    - `direct`, `t_terms`: (9, n, 4) derivatives of `T₀' H T₀⁻¹` (the normalised-frame
+      matrix, `T₀`, `T₀'` frozen at the data, same scale as `Ht`) with respect to the pixel
+      noise: `direct` with `T`, `T'` held fixed, `t_terms` through their data dependence (eq.
+      31–35), or `None` when skipped. Magnitudes are O(1) whatever the pixel offset, so products
+      formed here (the transfer covariance, ‖Q‖² of eq. 40) do not cancel.
+    - `status`: the estimator's `DLTInfo`.
+    """
+
+    frame: tuple
+    Ht: Float[Array, "3 3"]
+    direct: Float[Array, "9 n 4"]
+    t_terms: Float[Array, "9 n 4"] | None
+    info: DLTInfo
+
+    @property
+    def total(self):
+        return self.direct if self.t_terms is None else self.direct + self.t_terms
+
+    def pixel(self, part):
+        """`T₀'⁻¹ Δ T₀` of a normalised-frame stack (9, n, k), then eq. 25 (pixel representative)."""
+        (c, l), (cp, lp) = self.frame
+        Tpi, T = _transform(cp, lp, inverse=True), _transform(c, l, inverse=False)
+        M = part.reshape(3, 3, -1)
+        g = jnp.einsum("ab,bcz,cd->adz", Tpi, M, T, precision=_HI).reshape(part.shape)
+        h = (Tpi @ self.Ht @ T).reshape(9)
+        return _to_representative(h, g).reshape(9, -1)
+
+
+def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True):
+    """The [`NormalizedJacobian`][] of the normalised DLT at `x`, `xp` (eq. 30–35)."""
     n = x.shape[0]
-    c, l = centroid_and_scale(x)
-    cp, lp = centroid_and_scale(xp)
-    xc, xpc = x - c, xp - cp
-    v9, Xu = _null_vector_jacobian(normalize_points(x), normalize_points(xp), rows, exact)
+    w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)
+    k = jnp.sum(w)
+    c, l = centroid_and_scale(x, mask)
+    cp, lp = centroid_and_scale(xp, mask)
+    xc, xpc = (x - c) * w[:, None], (xp - cp) * w[:, None]
+    xn, xpn = xc / l, xpc / lp
+    v9, Xu, s = _null_vector_jacobian(xn, xpn, rows, exact, mask)
     Ht = v9.reshape(3, 3)
-    T = _transform(c, l, inverse=False)
-    Tpi = _transform(cp, lp, inverse=True)
-
-    def sandwich(dHt):  # T'⁻¹ ΔH̃ T for a stack (9, n, k) of ΔH̃
-        M = dHt.reshape(3, 3, -1)
-        return jnp.einsum("ab,bcz,cd->adz", Tpi, M, T, precision=_HI).reshape(dHt.shape)
-
+    info = DLTInfo(_status(x, xp, jax.lax.stop_gradient(s), jax.lax.stop_gradient(Ht), mask), jax.lax.stop_gradient(s))
     # Direct part: normalised points move by ε/l, ε'/l' (T fixed).
-    scale = jnp.stack([1 / l, 1 / l, 1 / lp, 1 / lp])
-    direct = sandwich(Xu * scale)
+    direct = Xu * jnp.stack([1 / l, 1 / l, 1 / lp, 1 / lp])
     if not with_t_terms:
-        return (Tpi @ Ht @ T).reshape(9), direct, None
+        return NormalizedJacobian(((c, l), (cp, lp)), Ht, direct, None, info)
 
     # Through T, T': Δu_k = −Δc/l + x̲_k Δ(1/l) with Δc = Σε/n (eq. 33) and
-    # Δ(1/l) = −Σ x̲ᵀε / (2 n l³) (eq. 31); same for view 2.
+    # Δ(1/l) = −Σ x̲ᵀε / (2 n l³) (eq. 31); same for view 2 (n = the kept points).
     def via_points(B, xcent, lv):  # B (9, n, 2): ∂H̃/∂u for one view
         S = B.sum(axis=1)  # (9, 2)
         g = jnp.einsum("kpa,pa->k", B, xcent, precision=_HI)  # Σ_p B_p x̲_p
-        return -S[:, None, :] / (lv * n) - g[:, None, None] * xcent[None] / (2 * n * lv**3)
+        return (-S[:, None, :] / (lv * k) * w[None, :, None]
+                - g[:, None, None] * xcent[None] / (2 * k * lv**3))
 
-    dHt_T = jnp.concatenate(
+    t_terms = jnp.concatenate(
         [via_points(Xu[:, :, :2], xc, l), via_points(Xu[:, :, 2:], xpc, lp)], axis=2
     )
-    t_terms = sandwich(dHt_T)
 
-    # ΔT for each noise coordinate (eq. 34), and Δ(T'⁻¹) = −T'⁻¹ ΔT' T'⁻¹ (eq. 35).
-    def delta_T(xcent, cv, lv):  # (n, 2, 3, 3)
-        dd = -xcent / (2 * n * lv**3)  # ∂Δ(1/l)/∂ε_{k,a}
-        dc = jnp.eye(2, dtype=x.dtype) / n  # ∂Δc/∂ε_{k,a}
-        z = jnp.zeros_like(dd)
-        r0 = jnp.stack([dd, z, -cv[0] * dd - dc[0][None] / lv], axis=-1)
-        r1 = jnp.stack([z, dd, -cv[1] * dd - dc[1][None] / lv], axis=-1)
+    # Eq. 34–35 in the normalised frame: Δ(T₀' T'⁻¹ H̃ T T₀⁻¹) = H̃ N − N' H̃ with
+    # N = ΔT T₀⁻¹ = [[l Δ(1/l), 0, −Δc₁/l], [0, l Δ(1/l), −Δc₂/l], [0, 0, 0]] (the centroid's
+    # magnitude cancels analytically, so no pixel-sized numbers appear).
+    def n_matrices(xcent, lv):  # (n, 2, 3, 3): N for each noise coordinate of one view
+        a = -xcent / (2 * k * lv**2)  # l Δ(1/l) per ε_{p,a}
+        dc = -(jnp.eye(2, dtype=x.dtype) / (k * lv))[None] * w[:, None, None]  # −Δc/l
+        z = jnp.zeros_like(a)
+        r0 = jnp.stack([a, z, dc[:, :, 0]], axis=-1)
+        r1 = jnp.stack([z, a, dc[:, :, 1]], axis=-1)
         return jnp.stack([r0, r1, jnp.zeros_like(r0)], axis=-2)
 
-    dT = delta_T(xc, c, l)
-    dTp = delta_T(xpc, cp, lp)
-    HtT = Ht @ T
-    left = jnp.einsum("ab,bc,pkcd->pkad", Tpi, Ht, dT, precision=_HI)  # T'⁻¹ H̃ ΔT
-    right = -jnp.einsum("ab,pkbc,cd,de->pkae", Tpi, dTp, Tpi, HtT, precision=_HI)
+    N1, N2 = n_matrices(xc, l), n_matrices(xpc, lp)
+    left = jnp.einsum("bc,pkcd->pkbd", Ht, N1, precision=_HI)  # H̃ N
+    right = -jnp.einsum("pkbc,cd->pkbd", N2, Ht, precision=_HI)  # −N' H̃
     t_terms = t_terms + jnp.concatenate(
         [left.reshape(n, 2, 9).transpose(2, 0, 1), right.reshape(n, 2, 9).transpose(2, 0, 1)],
         axis=2,
     )
-    h = (Tpi @ Ht @ T).reshape(9)
-    return h, direct, t_terms
+    return NormalizedJacobian(((c, l), (cp, lp)), Ht, direct, t_terms, info)
+
+
+def _skip_t(rows, exact, return_parts):
+    # With eq. 16 and two rows the T-terms vanish identically, at any data: T, T' move the
+    # normalised points by an isotropic scaling and a translation, which maps the two-row
+    # residual block of every point to a multiple of itself, so the induced ΔA v9 is A δh plus
+    # a multiple of the residual A v9 = s9 u9, and eq. 16 (Σ_{i<9}) annihilates the latter.
+    # (Tested to 1e-13; with three rows, or the exact derivative, they are O(residual).)
+    return not (exact or rows == 3 or return_parts)
+
+
+def normalized_jacobian(x, xp, *, rows: int = 2, exact: bool = False, mask=None) -> NormalizedJacobian:
+    """The normalised DLT's noise Jacobian in its normalised frame (a [`NormalizedJacobian`][]);
+    what [`normalized_dlt_noise_jacobian`][] maps to pixels. For accurate products at large
+    pixel offsets (transfer covariance, eq. 40)."""
+    x, xp, rows, mask = _checked(x, xp, rows, mask)
+    nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, with_t_terms=not _skip_t(rows, exact, False))
+    _nan_unless_ok(nj.Ht, nj.info, "normalized_dlt", x, xp, mask, True)
+    ok = nj.info.status == val.Status.OK
+    return eqx.tree_at(lambda t: t.Ht, nj, jnp.where(ok, nj.Ht, jnp.nan))
 
 
 def normalized_dlt_noise_jacobian(
@@ -169,34 +236,31 @@ def normalized_dlt_noise_jacobian(
     rows: int = 2,
     exact: bool = False,
     return_parts: bool = False,
+    mask=None,
 ):
     """Noise Jacobian `Xi` (9, 4n) of the normalised DLT (eq. 30–35, then eq. 25).
 
     `ΔH = Δ(T'⁻¹) H̃ T + T'⁻¹ ΔH̃ T + T'⁻¹ H̃ ΔT` (eq. 30), with `ΔH̃ = Ξ P e` (eq. 32) the inner
     DLT's Jacobian (eq. 16, or the exact one with `exact=True`) applied to the noise of the
-    normalised points, and `ΔT`, `Δ(T'⁻¹)` from eq. 31, 33–35.
+    normalised points, and `ΔT`, `Δ(T'⁻¹)` from eq. 31, 33–35. Every term is formed in the
+    normalised frame and mapped to pixels once.
 
-    **Arguments:** as [`dlt_noise_jacobian`][]; `return_parts=True` returns
+    **Arguments:** as [`dlt_noise_jacobian`][] (including `mask`); `return_parts=True` returns
     `(Xi, Xi_direct, Xi_T)` with `Xi = Xi_direct + Xi_T`, where `Xi_T` collects every term that
     comes from the data dependence of `T`, `T'` (the centroid and scale, also as they move the
     normalised points). `Xi_T` vanishes at noise-free data (SPEC §3).
 
     **Returns:** `Xi` (9, 4n), equal to `jax.jacfwd` of `normalized_dlt` when `exact=True`.
+    Degenerate configurations raise when eager and give NaN under `jit`, as the estimator does.
     """
-    x, xp, rows = _checked(x, xp, rows)
-    # With eq. 16 and two rows the T-terms vanish identically, at any data: T, T' move the
-    # normalised points by an isotropic scaling and a translation, which maps the two-row
-    # residual block of every point to a multiple of itself, so the induced ΔA v9 is A δh plus
-    # a multiple of the residual A v9 = s9 u9, and eq. 16 (Σ_{i<9}) annihilates the latter.
-    # (Tested to 1e-13; with three rows, or the exact derivative, they are O(residual).)
-    skip_t = not (exact or rows == 3 or return_parts)
-    h, direct, t_terms = _normalized_parts(x, xp, rows, exact, with_t_terms=not skip_t)
+    x, xp, rows, mask = _checked(x, xp, rows, mask)
+    skip_t = _skip_t(rows, exact, return_parts)
+    nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, with_t_terms=not skip_t)
     if not return_parts:  # eq. 25 is linear: apply it once to the sum
-        total = direct if skip_t else direct + t_terms
-        return _to_representative(h, total).reshape(9, -1)
-    direct = _to_representative(h, direct).reshape(9, -1)
-    t_terms = _to_representative(h, t_terms).reshape(9, -1)
-    return direct + t_terms, direct, t_terms
+        return _nan_unless_ok(nj.pixel(nj.total), nj.info, "normalized_dlt", x, xp, mask, True)
+    direct, t_terms = nj.pixel(nj.direct), nj.pixel(nj.t_terms)
+    parts = (direct + t_terms, direct, t_terms)
+    return tuple(_nan_unless_ok(p, nj.info, "normalized_dlt", x, xp, mask, True) for p in parts)
 
 
 def autodiff_noise_jacobian(estimator, x: Float[Array, "n 2"], xp: Float[Array, "n 2"]) -> Float[Array, "9 4n"]:
@@ -214,13 +278,17 @@ def _noise_cov_blocks(n, dtype, sigma, sigmas, point_cov):
     given = [a is not None for a in (sigma, sigmas, point_cov)]
     if sum(given) > 1:
         raise ValueError("give at most one of sigma, sigmas, point_cov")
+    if hasattr(sigma, "sigma1"):  # a NoiseLevel: its per-view levels (equal when λ = 1)
+        sigma, sigmas = None, sigma
+    if hasattr(sigmas, "sigma1"):
+        sigmas = jnp.stack([sigmas.sigma1, sigmas.sigma2])
     if point_cov is not None:
         return val.covariance("point_cov", point_cov, (n, 4, 4))
     if sigmas is not None:
         s = val.positive("sigmas", jnp.asarray(sigmas, dtype) if not hasattr(sigmas, "dtype") else sigmas, shape=(2,))
         d = jnp.stack([s[0], s[0], s[1], s[1]]) ** 2
     else:
-        s = jnp.asarray(1.0, dtype) if sigma is None else val.positive("sigma", sigma)
+        s = jnp.asarray(1.0, dtype) if sigma is None else val.sigma_arg("sigma", sigma)
         d = jnp.full((4,), s**2, dtype)
     return jnp.broadcast_to(jnp.diag(d.astype(dtype)), (n, 4, 4))
 
@@ -261,6 +329,9 @@ class RadialCorrection(eqx.Module):
     var_c: Float[Array, ""]
     cov: Float[Array, "9 9"]
 
+    def __repr__(self):
+        return val.repr_fields("RadialCorrection", scale=self.scale, var_c=self.var_c)
+
 
 def radial_correction(C: Float[Array, "9 9"], h: Float[Array, " 9"]) -> RadialCorrection:
     """The correction of §5.1.2 for the unit-norm constraint (eq. 27–29).
@@ -270,7 +341,10 @@ def radial_correction(C: Float[Array, "9 9"], h: Float[Array, " 9"]) -> RadialCo
     The report scales the normalised homography by `1 − c` and sets the 9th singular value of
     `C` (direction `h`) to `var(c)`.
 
-    **Arguments:** `C` (9, 9) first-order covariance, `h` (9,) the unit-norm estimate.
+    **Arguments:** `C` (9, 9) first-order covariance of the representative `h` (9,) (any scale
+    and sign of `h` is accepted). Eagerly, `C` must have `h` as its null vector (`ValueError`
+    otherwise: a covariance computed at another `h`, or in the `H₃₃ = 1` parameterisation);
+    under `jit` the part ⟂ h, `P C P` with `P = I − h hᵀ`, is used.
 
     **Returns:** a [`RadialCorrection`][].
     """
@@ -278,8 +352,10 @@ def radial_correction(C: Float[Array, "9 9"], h: Float[Array, " 9"]) -> RadialCo
     h = val.float_array("h", h)
     if h.shape != (9,):
         raise ValueError(f"h must have shape (9,), got {tuple(h.shape)}")
+    val.check_cov_of("C", C, h, name_h="h")
     hn = h / jnp.linalg.norm(h)
-    Cp = C - jnp.outer(hn, hn) * (hn @ C @ hn)  # only the 8 directions ⟂ h carry σ_j²
+    P = jnp.eye(9, dtype=C.dtype) - jnp.outer(hn, hn)
+    Cp = P @ C @ P  # only the 8 directions ⟂ h carry σ_j²
     ec = 0.5 * jnp.trace(Cp)
     var_c = 0.5 * jnp.sum(Cp * Cp)
     return RadialCorrection(1.0 - ec, var_c, Cp + var_c * jnp.outer(hn, hn))
@@ -287,9 +363,16 @@ def radial_correction(C: Float[Array, "9 9"], h: Float[Array, " 9"]) -> RadialCo
 
 def transfer_jacobians(H: Float[Array, "3 3"], x: Float[Array, "n 2"]):
     """`(G, D)`: Jacobians of the transfer `π(H x)` per point with respect to `h` (n, 2, 9)
-    and to `x` (n, 2, 2) (the linearisation of eq. 37–38)."""
+    and to `x` (n, 2, 2) (the linearisation of eq. 37–38), for the representative of `H`
+    (any scale and sign is accepted: `G` belongs to the representative's parameterisation)."""
+    H = val.homography_rep("H", H)
+    x = val.points("x", x, min_points=1)
+    return _transfer_jacobians(H, x)
+
+
+def _transfer_jacobians(H, x):
     xh = jnp.concatenate([x, jnp.ones_like(x[:, :1])], axis=1)
-    a = xh @ H.T
+    a = jnp.matmul(xh, H.T, precision=_HI)
     w = a[:, 2:3]
     y = a[:, :2] / w
     z = jnp.zeros_like(xh)
@@ -301,24 +384,95 @@ def transfer_jacobians(H: Float[Array, "3 3"], x: Float[Array, "n 2"]):
     return G, D
 
 
-def transfer_covariance(
-    H: Float[Array, "3 3"], C: Float[Array, "9 9"], x: Float[Array, "n 2"], *, point_cov=None
-) -> Float[Array, "n 2 2"]:
-    """Predicted covariance (n, 2, 2) of the transferred points `π(H x_i)` in view 2.
+def _inverse_transfer_jacobians(H, y):
+    """`(G, D)` of the inverse transfer `π(H⁻¹ y)` w.r.t. `h` (n, 2, 9) and `y` (n, 2, 2):
+    `Δ(H⁻¹) = −H⁻¹ ΔH H⁻¹`, i.e. `G = −G_inv (H⁻¹ ⊗ H⁻ᵀ)` on row-major `vec`."""
+    Hi = _adjugate(H) / jnp.linalg.det(H)
+    Gi, D = _transfer_jacobians(Hi, y)
+    K = jnp.einsum("ac,db->abcd", Hi, Hi).reshape(9, 9)  # vec(Hi ΔH Hi) = K vec(ΔH)
+    return -jnp.matmul(Gi, K, precision=_HI), D
 
-    `G_i C G_iᵀ` from the uncertainty `C` of `h`, plus `D_i Σ_i D_iᵀ` when `point_cov` (n, 2, 2)
-    gives the noise of the (held-out) points `x` themselves. To compare with an observed
-    `x'_i`, add its own covariance in view 2.
+
+def point_noise_blocks(n, dtype, sigma=None, sigmas=None, point_cov=None):
+    """The per-point noise covariance `Π_p` (n, 4, 4) of the fit points, from at most one of
+    `sigma` (a number or a `NoiseLevel`), `sigmas` (σ1, σ2) or `point_cov` (n, 4, 4); unit
+    noise when none is given. The one place that reads these arguments."""
+    return _noise_cov_blocks(n, dtype, sigma, sigmas, point_cov)
+
+
+def propagate(GX, Pi):
+    """`(G Ξ) Π (G Ξ)ᵀ` per query point: `GX` (q, 2, n, 4), `Π` (n, 4, 4) → (q, 2, 2)."""
+    return jnp.einsum("qanc,ncd,qbnd->qab", GX, Pi, GX, precision=_HI)
+
+
+def transfer_covariance(
+    H: Float[Array, "3 3"],
+    C: Float[Array, "9 9"] | None = None,
+    x: Float[Array, "q 2"] | None = None,
+    *,
+    point_cov=None,
+    Xi: Float[Array, "9 4n"] | None = None,
+    sigma=None,
+    sigmas=None,
+    fit_point_cov=None,
+) -> Float[Array, "q 2 2"]:
+    """Predicted covariance (q, 2, 2) of the transferred points `π(H x_i)` in view 2.
+
+    Two routes:
+    - **from `C`** (9, 9), the covariance of the representative of `H` (checked: a covariance
+      from another `H`, or in the `H₃₃ = 1` parameterisation, raises and says how to convert):
+      `G_i C G_iᵀ`. Its accuracy is limited by `C` itself: far from the origin (≳ 1e4 px in
+      float32, ≳ 1e6 px in float64) a 9×9 pixel-frame `C` already holds the cancellation, and
+      a `PrecisionWarning` is raised in float32.
+    - **from the noise Jacobian** `Xi=` (9, 4n) of the fit (and the fit points' noise: `sigma`,
+      `sigmas` or `fit_point_cov` (n, 4, 4), as in [`homography_covariance`][]): `(G_i Ξ) Π
+      (G_i Ξ)ᵀ`, the product formed in the order that keeps magnitudes together (SPEC, STYLE).
+      `Fit.transfer_covariance` (of [`hetero_h.fit`][]) goes further and works in the fit's
+      normalised frame; pass a `Fit` as `H` to use it (`transfer_covariance(fit, x)`).
+
+    `point_cov` (q, 2, 2) adds `D_i Σ_i D_iᵀ`, the noise of the (held-out) points `x`
+    themselves. To compare with an observed `x'_i`, add its own covariance in view 2.
+    `H` may be given at any scale and sign.
     """
-    H = val.homography("H", H)
-    C = val.covariance("C", C, (9, 9))
+    if hasattr(H, "transfer_covariance") and hasattr(H, "Xi"):  # a Fit
+        if x is None and C is not None:
+            C, x = None, C
+        if C is not None or Xi is not None:
+            raise ValueError("transfer_covariance(fit, x): the Fit carries its own covariance; give no C or Xi")
+        return H.transfer_covariance(x, point_cov=point_cov)
+    H = val.homography_rep("H", H)
+    if x is None:
+        raise TypeError("transfer_covariance needs the points x")
     x = val.points("x", x, min_points=1)
-    G, D = transfer_jacobians(H, x)
-    out = jnp.einsum("pak,kl,pbl->pab", G, C, G, precision=_HI)
+    G, D = _transfer_jacobians(H, x)
+    if (C is None) == (Xi is None):
+        raise ValueError("give exactly one of C (the 9×9 covariance of h) and Xi= (its noise Jacobian)")
+    if C is not None:
+        if sigma is not None or sigmas is not None or fit_point_cov is not None:
+            raise ValueError("sigma, sigmas and fit_point_cov go with Xi=, not with C (already scaled)")
+        C = val.covariance("C", C, (9, 9))
+        val.check_cov_of("C", C, H)
+        if C.dtype == jnp.float32:
+            warnings.warn(
+                "transfer_covariance from a 9×9 pixel-frame C in float32 cancels far from the "
+                "origin (16× the true variance at a 1e4-px offset); pass Xi= or a Fit instead",
+                PrecisionWarning,
+                stacklevel=2,
+            )
+        out = jnp.einsum("pak,kl,pbl->pab", G, C, G, precision=_HI)
+    else:
+        Xi = val.float_array("Xi", Xi)
+        if Xi.ndim != 2 or Xi.shape[0] != 9 or Xi.shape[1] % 4:
+            raise ValueError(f"Xi must have shape (9, 4n), got {tuple(Xi.shape)}")
+        val.check_jacobian_of("Xi", Xi, H)
+        n = Xi.shape[1] // 4
+        Pi = point_noise_blocks(n, Xi.dtype, sigma, sigmas, fit_point_cov)
+        GX = jnp.einsum("qak,knc->qanc", G, Xi.reshape(9, n, 4), precision=_HI)
+        out = propagate(GX, Pi)
     if point_cov is not None:
         S = val.covariance("point_cov", point_cov, (x.shape[0], 2, 2))
         out = out + jnp.einsum("pac,pcd,pbd->pab", D, S, D, precision=_HI)
-    return out
+    return 0.5 * (out + jnp.swapaxes(out, 1, 2))
 
 
 __all__ = [
@@ -331,4 +485,6 @@ __all__ = [
     "RadialCorrection",
     "transfer_covariance",
     "transfer_jacobians",
+    "normalized_jacobian",
+    "NormalizedJacobian",
 ]

@@ -36,6 +36,10 @@ class DLTInfo(eqx.Module):
     def sv_ratio(self):
         return self.singular_values[..., 8] / self.singular_values[..., 7]
 
+    def __repr__(self):
+        return val.repr_fields("DLTInfo", status=self.status, sv_ratio=self.sv_ratio,
+                               s8=self.singular_values[..., 7], s1=self.singular_values[..., 0])
+
 
 def design_matrix(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], rows: int = 2) -> Float[Array, "m 9"]:
     """The DLT matrix `A` (rows·n, 9) of eq. 10–11, point-major (`A_1` first).
@@ -48,115 +52,163 @@ def design_matrix(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], rows: int = 2
     return _design_matrix(x, xp, val.rows_arg(rows))
 
 
-def _design_matrix(x, xp, rows):
+def _design_matrix(x, xp, rows, mask=None):
+    """`A` of eq. 10–11; the rows of masked-out points are zero (they change neither the null
+    vector nor the non-zero singular values)."""
     xh = homogeneous(x)
     z = jnp.zeros_like(xh)
     u, v = xp[:, 0:1], xp[:, 1:2]
     r1 = jnp.concatenate([z, -xh, v * xh], axis=1)
     r2 = jnp.concatenate([xh, z, -u * xh], axis=1)
     blocks = [r1, r2] if rows == 2 else [r1, r2, jnp.concatenate([-v * xh, u * xh, z], axis=1)]
-    return jnp.stack(blocks, axis=1).reshape(-1, 9)
+    A = jnp.stack(blocks, axis=1)
+    if mask is not None:
+        A = A * mask.astype(A.dtype)[:, None, None]
+    return A.reshape(-1, 9)
 
 
-def representative(H: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    """The representative of SPEC §1: `H / ‖H‖_F`, sign chosen so that `det H > 0`."""
-    d = jnp.linalg.det(H)
-    return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype) * H / jnp.linalg.norm(H)
+representative = val.representative
 
 
-def _collinear(x):
-    """Under `jit`: the points coincide or lie on one line (the eager test of `_validation`)."""
-    sp = jnp.linalg.svd(x - jnp.mean(x, axis=0), compute_uv=False)
+def _collinear(x, mask=None):
+    """Under `jit`: the (kept) points coincide or lie on one line (the eager test of
+    `_validation`), from the singular values of the centred point matrix."""
+    w = jnp.ones(x.shape[0], x.dtype) if mask is None else mask.astype(x.dtype)
+    k = jnp.maximum(jnp.sum(w), 1.0)
+    xz = x * w[:, None]
+    c = jnp.sum(xz, axis=0) / k
+    sp = jnp.linalg.svd((x - c) * w[:, None], compute_uv=False)
     tol = val.degeneracy_tol(x.dtype)
-    scale = jnp.maximum(1.0, jnp.max(jnp.abs(x)))
-    return ~(sp[0] > tol * scale * np.sqrt(x.shape[0])) | ~(sp[1] > tol * sp[0])
+    scale = jnp.maximum(1.0, jnp.max(jnp.abs(xz)))
+    return ~(sp[0] > tol * scale * jnp.sqrt(k)) | ~(sp[1] > tol * sp[0])
 
 
-def _status(x, xp, s, Hn):
+def _status(x, xp, s, Hn, mask=None):
     """`x`, `xp`: the caller's points (normalised ones are NaN when all coincide); `s`: singular
     values of the design matrix solved; `Hn`: the solution in normalised coordinates.
 
     DEGENERATE when the null direction is not determined (s8 ≈ 0), when the solution is a
     singular matrix to within its accuracy (`(s8/s1)·(σ3/σ1 of Hn) ≈ 0`: the data of 3 of 4, or
-    all but one, collinear points with an unrelated partner), or when either view is collinear."""
+    all but one, collinear points with an unrelated partner), or when either view is collinear.
+    With a `mask`, only the kept points count (fewer than 4 kept: DEGENERATE)."""
     x, xp = jax.lax.stop_gradient((x, xp))
-    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(xp))
+    keep = jnp.ones(x.shape[0], bool) if mask is None else mask
+    finite = jnp.all(jnp.isfinite(x) | ~keep[:, None]) & jnp.all(jnp.isfinite(xp) | ~keep[:, None])
+    if mask is not None:
+        x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
     m = 2 * x.shape[0]
     tol = 30.0 * np.sqrt(m) * float(jnp.finfo(s.dtype).eps)
     sh = jnp.linalg.svd(Hn, compute_uv=False)
-    degenerate = ~(s[7] * sh[2] > tol * s[0] * sh[0]) | _collinear(x) | _collinear(xp)
+    degenerate = (
+        ~(s[7] * sh[2] > tol * s[0] * sh[0]) | _collinear(x, mask) | _collinear(xp, mask) | (jnp.sum(keep) < 4)
+    )
     return jnp.where(
         ~finite, val.Status.NONFINITE_INPUT, jnp.where(degenerate, val.Status.DEGENERATE, val.Status.OK)
     ).astype(jnp.int32)
 
 
-def _solve(x, xp, rows, raw=None):
+def _solve(x, xp, rows, raw=None, mask=None):
     """Null vector of the design matrix as H (3, 3) (sign and scale of the SVD), and info.
 
     `raw`: the caller's points `(x, xp)` when `x`, `xp` are their normalised versions."""
-    v, s = null_vector_and_singular_values(_design_matrix(x, xp, rows))
+    v, s = null_vector_and_singular_values(_design_matrix(x, xp, rows, mask))
     s = jax.lax.stop_gradient(s)
     H = v.reshape(3, 3)
-    Hn = jax.lax.stop_gradient(H if raw is not None else _to_normalized(H, x, xp))
-    return H, DLTInfo(_status(*(raw or (x, xp)), s, Hn), s)
+    Hn = jax.lax.stop_gradient(H if raw is not None else _to_normalized(H, x, xp, mask))
+    return H, DLTInfo(_status(*(raw or (x, xp)), s, Hn, mask), s)
 
 
-def _finish(H, info, return_info):
+def degenerate_message(info, x, xp, mask, *, normalized: bool) -> str:
+    """The eager error for a DEGENERATE status: the likely causes, and only the fixes the caller
+    is not already using."""
+    sv = np.asarray(info.singular_values)
+    xk, xpk = val.kept(x, mask), val.kept(xp, mask)
+    n = xk.shape[0]
+    distinct = np.unique(np.concatenate([np.asarray(xk), np.asarray(xpk)], axis=1), axis=0).shape[0]
+    causes = "are 3 of 4 points, or all points, collinear"
+    if distinct < n:
+        causes += f", or are matches duplicated (only {distinct} distinct of {n})"
+    fixes = []
+    if not normalized:
+        fixes.append("use normalized_dlt")
+    if sv.dtype != np.float64:
+        fixes.append("float64")
+    tail = (
+        f" If not, the design matrix is too ill-conditioned for {sv.dtype}: " + " or ".join(fixes)
+        + (' (jax.config.update("jax_enable_x64", True))' if sv.dtype != np.float64 else "")
+        if fixes
+        else " The points must include 4 in general position (no 3 collinear) in both views."
+    )
+    return (
+        "x, xp: degenerate configuration, the homography is not determined "
+        f"(design matrix s8/s1 = {sv[7] / sv[0]:.2e}); {causes}?{tail}"
+    )
+
+
+def _finish(H, info, return_info, x=None, xp=None, mask=None, normalized=False):
     if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE:
-        sv = np.asarray(info.singular_values)
-        raise ValueError(
-            "x, xp: degenerate configuration, the homography is not determined "
-            f"(design matrix s8/s1 = {sv[7] / sv[0]:.2e}); are 3 of 4 points, or all points, "
-            f"collinear? If not, the design matrix is too ill-conditioned for {sv.dtype}: "
-            "use normalized_dlt or float64"
-        )
+        raise ValueError(degenerate_message(info, x, xp, mask, normalized=normalized))
     H = jnp.where(info.status == val.Status.OK, H, jnp.nan)
     return (H, info) if return_info else H
 
 
-def dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, return_info: bool = False):
+def dlt(
+    x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, mask=None, return_info: bool = False
+):
     """The DLT estimate of `H` (eq. 10–11) in the coordinates given.
 
     **Arguments:**
     - `x`, `xp`: (n, 2) float arrays, n ≥ 4, `xp ~ H x`.
     - `rows`: 2 (default, the two independent rows of eq. 10) or 3 (the report's three).
+    - `mask`: optional (n,) bool, the points to use (padded point sets under `vmap`); the
+      result equals the call on the kept points only. Masked-out rows may hold any padding.
     - `return_info`: also return a [`DLTInfo`][] (status, singular values).
 
     **Returns:** `H` (3, 3), `‖H‖_F = 1`, `det H > 0`; NaN under `jit` when the status is not OK.
     Differentiable (`jacfwd`, `jacrev`, `grad`) with the exact derivative, also at noise-free
     data and with exactly four points.
     """
-    x, xp = val.point_pair(x, xp)
+    x, xp = val.point_pair(x, xp, mask=mask)
     rows = val.rows_arg(rows)
-    Ht, info = _solve(x, xp, rows)
-    return _finish(representative(Ht), info, return_info)
+    mask = val.mask_arg(mask, x.shape[0])
+    if mask is not None:
+        x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
+    Ht, info = _solve(x, xp, rows, mask=mask)
+    return _finish(representative(Ht), info, return_info, x, xp, mask)
 
 
-def normalized_dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, return_info: bool = False):
+def normalized_dlt(
+    x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, mask=None, return_info: bool = False
+):
     """The normalised DLT (eq. 13): `H = T'⁻¹ H̃ T` with `H̃` the DLT of the normalised points.
 
-    `T`, `T'` are recomputed from the points (so derivatives include their data dependence,
-    eq. 31–35). Arguments and returns as for [`dlt`][]; `info.singular_values` are those of the
-    normalised design matrix.
+    `T`, `T'` are recomputed from the (kept) points (so derivatives include their data
+    dependence, eq. 31–35). Arguments and returns as for [`dlt`][]; `info.singular_values` are
+    those of the normalised design matrix.
     """
-    x, xp = val.point_pair(x, xp)
+    x, xp = val.point_pair(x, xp, mask=mask)
     rows = val.rows_arg(rows)
-    Ht, info = _solve(normalize_points(x), normalize_points(xp), rows, raw=(x, xp))
-    return _finish(representative(denormalize(Ht, x, xp)), info, return_info)
+    mask = val.mask_arg(mask, x.shape[0])
+    Ht, info = _solve(normalize_points(x, mask), normalize_points(xp, mask), rows, raw=(x, xp), mask=mask)
+    return _finish(representative(denormalize(Ht, x, xp, mask)), info, return_info, x, xp, mask, True)
 
 
-def _to_normalized(H, x, xp):
+def _to_normalized(H, x, xp, mask=None):
     """`T' H T⁻¹` (the inverse of `denormalize`), closed-form."""
-    c, l = centroid_and_scale(x)
-    cp, lp = centroid_and_scale(xp)
+    c, l = centroid_and_scale(x, mask)
+    cp, lp = centroid_and_scale(xp, mask)
     HTi = jnp.concatenate([H[:, :2] * l, (H[:, 2] + jnp.matmul(H[:, :2], c, precision=_HI))[:, None]], axis=1)
     return jnp.concatenate([(HTi[:2] - cp[:, None] * HTi[2:3]) / lp, HTi[2:3]], axis=0)
 
 
-def denormalize(Ht: Float[Array, "3 3"], x, xp) -> Float[Array, "3 3"]:
+def denormalize(Ht: Float[Array, "3 3"], x, xp, mask=None) -> Float[Array, "3 3"]:
     """`T'⁻¹ H̃ T` (eq. 13) with `T`, `T'` of `x`, `xp`, written without matrix inverses."""
-    c, l = centroid_and_scale(x)
-    cp, lp = centroid_and_scale(xp)
+    return denormalize_with(Ht, centroid_and_scale(x, mask), centroid_and_scale(xp, mask))
+
+
+def denormalize_with(Ht, frame1, frame2):
+    """`T'⁻¹ H̃ T` for the `(c, l)` of view 1 and `(c', l')` of view 2."""
+    (c, l), (cp, lp) = frame1, frame2
     # H̃ T : scale the first two columns by 1/l and fold the translation into the third.
     Htc = jnp.matmul(Ht[:, :2], c, precision=_HI)
     HT = jnp.concatenate([Ht[:, :2] / l, (Ht[:, 2] - Htc / l)[:, None]], axis=1)

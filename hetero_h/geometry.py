@@ -16,8 +16,8 @@ def homogeneous(x: Float[Array, "n 2"]) -> Float[Array, "n 3"]:
 
 
 def transfer(H: Float[Array, "3 3"], x: Float[Array, "n 2"]) -> Float[Array, "n 2"]:
-    """Map points `x` through `H` and dehomogenise (eq. 36)."""
-    return _transfer(val.homography("H", H), val.points("x", x, min_points=1))
+    """Map points `x` through `H` (any scale and sign) and dehomogenise (eq. 36)."""
+    return _transfer(val.homography_rep("H", H), val.points("x", x, min_points=1))
 
 
 def _transfer(H, x):
@@ -26,8 +26,9 @@ def _transfer(H, x):
 
 
 def _checked(H, x, xp):
-    # Errors are defined for any points, also one, collinear or coincident ones.
-    H = val.homography("H", H)
+    # Errors are defined for any points, also one, collinear or coincident ones; H at any
+    # scale and sign (mapped to the representative of SPEC §1).
+    H = val.homography_rep("H", H)
     x, xp = val.point_pair(x, xp, min_points=1, general_position=False)
     return H, x, xp
 

@@ -16,12 +16,15 @@ formed.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, Float, Int
 
 from . import _validation as val
-from .covariance import normalized_dlt_noise_jacobian, transfer_jacobians
+from ._validation import Status
+from .covariance import _normalized_frame_jacobian, _transfer_jacobians
 from .dlt import normalized_dlt
-from .geometry import transfer
+from .geometry import _transfer as transfer
+from .normalization import _transform
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -32,30 +35,49 @@ class NoiseLevel(eqx.Module):
     - `sigma1`, `sigma2`: σ̂ in view 1 and view 2 (equal when `view_ratio = 1`).
     - `rss`: `‖ς‖²`, the squared transfer residuals; `q_norm2`: `‖Q W‖_F²`, the expected value
       of `rss` per unit σ2² to first order.
+    - `dof`: `2n − 8` for the n (kept) points, the degrees of freedom of σ̂².
+    - `status`: the [`Status`][hetero_h.Status] of the normalised DLT at these points
+      (`DEGENERATE`, NaN σ̂ under `jit`, for collinear points); `sv_ratio`: its `s9/s8` — near 1
+      the homography, hence the residuals, are not determined and σ̂ is unreliable (measured on
+      near-collinear points: σ̂ between 0.2× and 1× the truth). Report it with σ̂.
     """
 
     sigma1: Float[Array, ""]
     sigma2: Float[Array, ""]
     rss: Float[Array, ""]
     q_norm2: Float[Array, ""]
+    dof: Int[Array, ""]
+    status: Int[Array, ""]
+    sv_ratio: Float[Array, ""]
 
     @property
     def sigma(self):
         """The common σ̂ of eq. 40 (`= sigma2`; equals `sigma1` when `view_ratio = 1`)."""
         return self.sigma2
 
+    def __repr__(self):
+        return val.repr_fields("NoiseLevel", sigma=self.sigma, sigma1=self.sigma1, dof=self.dof,
+                     sv_ratio=self.sv_ratio, status=self.status)
 
-def residual_matrix_norm2(H, x, Xi, weights) -> Float[Array, ""]:
-    """`‖Q W‖_F²` for the `Q` of eq. 39 and column weights `W = diag(w, w, 1, 1)` per point.
 
-    `Q_i = [D_i, −I] E_i + G_i Ξ` (2, 4n) where `E_i` selects point `i`'s four columns,
-    `D_i = ∂π/∂x_i`, `G_i = ∂π/∂h`. Expanding the square per point is O(n).
+def residual_matrix_norm2(H, x, Xi, weights, scales=(1.0, 1.0)) -> Float[Array, ""]:
+    """`‖Q W‖_F²` for the `Q` of eq. 39 and column weights `W = diag(w, w, 1, 1)` per point
+    (`weights` (4,) or (n, 4); a row of zeros for a masked-out point).
+
+    `Q_i = [s₁ D_i, −s₂ I] E_i + G_i Ξ` (2, 4n) where `E_i` selects point `i`'s four columns,
+    `D_i = ∂π/∂x_i`, `G_i = ∂π/∂h` and `scales = (s₁, s₂)` (1 in pixels; `(1/l, 1/l')` in the
+    normalised frame). Expanding the square per point is O(n). Accurate when `H`, `x` and `Ξ`
+    are of order one (the normalised frame); in pixels far from the origin the term `G K Gᵀ`
+    cancels (see [`estimate_noise_level`][]).
     """
     n = x.shape[0]
-    G, D = transfer_jacobians(H, x)  # (n, 2, 9), (n, 2, 2)
+    weights = jnp.broadcast_to(weights, (n, 4))
+    G, D = _transfer_jacobians(H, x)  # (n, 2, 9), (n, 2, 2); H at the scale Ξ belongs to
+    G = G * (weights[:, 3] > 0)[:, None, None]  # a masked-out point has no residual
     Xw = Xi.reshape(9, n, 4) * weights  # Ξ W
-    local = jnp.concatenate([D, -jnp.broadcast_to(jnp.eye(2, dtype=x.dtype), D.shape)], axis=2)
-    local = local * weights  # (n, 2, 4): [D_i, −I] W_i
+    eye = jnp.broadcast_to(jnp.eye(2, dtype=x.dtype), D.shape)
+    local = jnp.concatenate([scales[0] * D, -scales[1] * eye], axis=2)
+    local = local * weights[:, None, :]  # (n, 2, 4): [D_i, −I] W_i
     K = jnp.einsum("kpa,lpa->kl", Xw, Xw, precision=_HI)  # Ξ W² Ξᵀ
     GX_own = jnp.einsum("pak,kpb->pab", G, Xw, precision=_HI)  # G_i Ξ_i W_i (n, 2, 4)
     return (
@@ -63,6 +85,18 @@ def residual_matrix_norm2(H, x, Xi, weights) -> Float[Array, ""]:
         + 2.0 * jnp.sum(local * GX_own)
         + jnp.einsum("pak,kl,pal->", G, K, G, precision=_HI)
     )
+
+
+def to_frame(H, Xi, frame1, frame2):
+    """`(T₀' H T₀⁻¹, K Ξ)`: a pixel-frame `H` (3, 3) and noise Jacobian `Ξ` (9, 4n) in the
+    normalised frame of `(c, l)`, `(c', l')`; `K = T₀' ⊗ T₀⁻ᵀ` acts on row-major `vec`."""
+    (c, l), (cp, lp) = frame1, frame2
+    T, Ti = _transform(c, l, inverse=False), _transform(c, l, inverse=True)
+    Tp = _transform(cp, lp, inverse=False)
+    Hn = jnp.matmul(jnp.matmul(Tp, H, precision=_HI), Ti, precision=_HI)
+    M = Xi.reshape(3, 3, -1)
+    Xn = jnp.einsum("ab,bcz,cd->adz", Tp, M, Ti, precision=_HI).reshape(Xi.shape)
+    return Hn, Xn
 
 
 def estimate_noise_level(
@@ -73,34 +107,65 @@ def estimate_noise_level(
     view_ratio=1.0,
     rows: int = 2,
     noise_jacobian: Float[Array, "9 4n"] | None = None,
+    mask=None,
 ) -> NoiseLevel:
     """Estimate the image noise level from the residuals of a fit (eq. 36–40).
 
     **Arguments:**
     - `x`, `xp`: (n, 2) matches, n ≥ 5 (four points leave no residual).
-    - `H`: the estimate; default the [`normalized_dlt`][hetero_h.normalized_dlt] of the data.
+    - `H`: the estimate, at any scale and sign (mapped to the representative inside); default
+      the [`normalized_dlt`][hetero_h.normalized_dlt] of the data.
     - `view_ratio`: λ = σ1/σ2 (> 0), assumed known; 1 for equal noise in both views.
     - `rows`: DLT rows of the estimator (2 or 3), used for the default `H` and `Ξ`.
-    - `noise_jacobian`: `Ξ` (9, 4n) of the estimator that produced `H`, for the `Δh` terms of
-      eq. 37; default the normalised DLT's ([`normalized_dlt_noise_jacobian`][]).
+    - `noise_jacobian`: `Ξ` (9, 4n) of the estimator that produced `H` (a Jacobian of the
+      representative of `H`, checked), for the `Δh` terms of eq. 37; default the normalised
+      DLT's ([`normalized_dlt_noise_jacobian`][]).
+    - `mask`: optional (n,) bool of the points used (the others contribute nothing).
 
     **Returns:** a [`NoiseLevel`][] with `σ̂1 = λ σ̂2` and `σ̂2 = ‖ς‖ / ‖Q W‖_F`.
+
+    **Accuracy.** `‖Q‖²` contains `G Ξ Ξᵀ Gᵀ`, which in pixel coordinates far from the origin
+    cancels catastrophically. Everything is therefore formed in the normalised frame of the data
+    (eq. 12): with the default `Ξ`, natively (the normalised DLT's own frame, `Q` evaluated at its
+    solution: `H` enters through the residuals only); with a given pixel `Ξ`, mapped there
+    first. Translating both views changes σ̂ by ≤ 1e-6 relative up to 1e5 px in float64.
     """
-    x, xp = val.point_pair(x, xp, min_points=5)
+    x, xp = val.point_pair(x, xp, min_points=5, mask=mask)
     rows = val.rows_arg(rows)
+    mask = val.mask_arg(mask, x.shape[0])
     lam = val.positive("view_ratio", view_ratio).astype(x.dtype)
-    H = normalized_dlt(x, xp, rows=rows) if H is None else val.homography("H", H)
+    if H is not None:
+        H = val.homography_rep("H", H)
+    if mask is not None:
+        x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
+    n = x.shape[0]
+    w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)
+    nj = _normalized_frame_jacobian(x, xp, rows, False, mask, with_t_terms=rows == 3)
     if noise_jacobian is None:
-        Xi = normalized_dlt_noise_jacobian(x, xp, rows=rows)
+        Hn, Xn = nj.Ht, nj.total.reshape(9, -1)
     else:
         Xi = val.float_array("noise_jacobian", noise_jacobian)
-        if Xi.shape != (9, 4 * x.shape[0]):
-            raise ValueError(
-                f"noise_jacobian must have shape (9, {4 * x.shape[0]}), got {tuple(Xi.shape)}"
-            )
+        if Xi.shape != (9, 4 * n):
+            raise ValueError(f"noise_jacobian must have shape (9, {4 * n}), got {tuple(Xi.shape)}")
+        Href = H if H is not None else normalized_dlt(x, xp, rows=rows, mask=mask)
+        val.check_jacobian_of("noise_jacobian", Xi, Href)
+        Hn, Xn = to_frame(Href, Xi, *nj.frame)
+    return _noise_level_in_frame(x, xp, w, nj.frame, Hn, Xn, lam, nj.info.status, nj.info.sv_ratio, H=H)
+
+
+def _noise_level_in_frame(x, xp, w, frame, Hn, Xn, lam, status, sv_ratio, H=None) -> NoiseLevel:
+    """Eq. 40 with `Q` formed in the normalised frame `((c, l), (c', l'))`: `Hn`, `Xn` the estimate
+    and its noise Jacobian there; `w` (n,) point weights (0 = masked out); residuals from the
+    pixel-frame `H` when given, else from `Hn` in the frame (ς = l' ς̃)."""
+    (c, l), (cp, lp) = frame
+    xn, xpn = (x - c) / l * w[:, None], (xp - cp) / lp * w[:, None]
+    if H is None:
+        rss = lp**2 * jnp.sum(w[:, None] * (transfer(Hn, xn) - xpn) ** 2)
+    else:
+        rss = jnp.sum(w[:, None] * (transfer(H, x) - xp) ** 2)
     one = jnp.ones((), x.dtype)
-    weights = jnp.stack([lam, lam, one, one])
-    rss = jnp.sum((transfer(H, x) - xp) ** 2)
-    q2 = residual_matrix_norm2(H, x, Xi, weights)
-    s2 = jnp.sqrt(rss / q2)
-    return NoiseLevel(lam * s2, s2, rss, q2)
+    weights = jnp.stack([lam, lam, one, one])[None, :] * w[:, None]
+    q2 = lp**2 * residual_matrix_norm2(Hn, xn, Xn, weights, scales=(1 / l, 1 / lp))
+    s2 = jnp.where(status == Status.OK, jnp.sqrt(rss / q2), jnp.nan)
+    k = jnp.sum(w).astype(jnp.int32)
+    return NoiseLevel(lam * s2, s2, rss, q2, 2 * k - 8, status, sv_ratio)

@@ -17,11 +17,25 @@ from jaxtyping import Array, Float
 from . import _validation as val
 
 
-def centroid_and_scale(x: Float[Array, "n 2"]) -> tuple[Float[Array, " 2"], Float[Array, ""]]:
-    """Centroid `c` (2,) and scale `l` (the RMS distance to `c` divided by √2) of §5.2.1."""
-    c = jnp.mean(x, axis=0)
-    l = jnp.sqrt(jnp.sum((x - c) ** 2) / (2 * x.shape[0]))
+def centroid_and_scale(x: Float[Array, "n 2"], mask=None) -> tuple[Float[Array, " 2"], Float[Array, ""]]:
+    """Centroid `c` (2,) and scale `l` (the RMS distance to `c` divided by √2) of §5.2.1.
+
+    `mask` ((n,) bool, optional): only the kept points count (the others may hold anything)."""
+    if mask is None:
+        c = jnp.mean(x, axis=0)
+        l = jnp.sqrt(jnp.sum((x - c) ** 2) / (2 * x.shape[0]))
+        return c, l
+    w = mask.astype(x.dtype)
+    k = jnp.sum(w)
+    x = jnp.where(mask[:, None], x, 0.0)
+    c = jnp.sum(w[:, None] * x, axis=0) / k
+    l = jnp.sqrt(jnp.sum(w[:, None] * (x - c) ** 2) / (2 * k))
     return c, l
+
+
+def fill_masked(x: Float[Array, "n 2"], mask, c) -> Float[Array, "n 2"]:
+    """`x` with its masked-out rows replaced by the point `c` (padding never reaches the maths)."""
+    return x if mask is None else jnp.where(mask[:, None], x, c)
 
 
 def _transform(c, l, inverse: bool):
@@ -48,7 +62,7 @@ def normalization_inverse(x: Float[Array, "n 2"]) -> Float[Array, "3 3"]:
     return _transform(*centroid_and_scale(x), inverse=True)
 
 
-def normalize_points(x: Float[Array, "n 2"]) -> Float[Array, "n 2"]:
-    """The normalised points `(x − c) / l` (n, 2), i.e. `T` applied to `x`."""
-    c, l = centroid_and_scale(x)
-    return (x - c) / l
+def normalize_points(x: Float[Array, "n 2"], mask=None) -> Float[Array, "n 2"]:
+    """The normalised points `(x − c) / l` (n, 2), i.e. `T` applied to `x` (masked-out rows: 0)."""
+    c, l = centroid_and_scale(x, mask)
+    return (fill_masked(x, mask, c) - c) / l

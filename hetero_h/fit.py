@@ -1,0 +1,237 @@
+"""One call for the common case: `hh.fit(x, xp) -> Fit`, the estimate with its first-order
+covariance (eq. 22–24), its noise level (eq. 40) and its status.
+
+A [`Fit`][] is a PyTree (an `equinox.Module`): `jit`, `vmap` over padded point sets (`mask=`)
+and differentiate through it like any other result. Besides the pixel-frame `H`, `Xi` and `cov`
+it keeps the estimate in the normalised frame of its data (eq. 12), where every product is of
+order one: the transfer covariance of held-out points and σ̂ are formed there, so they are
+invariant to translating both views (≤ 1e-6 relative at a 1e5-px offset in float64, ≤ 1e-2 at
+1e4 px in float32), which the pixel-frame `G C Gᵀ` is not.
+
+Methods (`method=`): single-plane estimators only — `"normalized_dlt"` (default), `"dlt"`,
+and the optimal estimators of [`hetero_h.optimal`][] when it is installed
+(`"gold_standard"`, `"sampson"`, `"fns"`, `"hyper_renormalization"`, `"hyper_least_squares"`).
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _validation as val
+from .covariance import (
+    _checked,
+    _inverse_transfer_jacobians,
+    _nan_unless_ok,
+    _normalized_frame_jacobian,
+    _null_vector_jacobian,
+    _skip_t,
+    _to_representative,
+    _transfer_jacobians,
+    homography_covariance,
+    point_noise_blocks,
+    propagate,
+)
+from .dlt import DLTInfo, _status, _to_normalized, degenerate_message, representative
+from .geometry import _transfer
+from .noise_level import NoiseLevel, _noise_level_in_frame, to_frame
+from .normalization import _transform, centroid_and_scale
+from .parameterization import to_h33
+
+_HI = jax.lax.Precision.HIGHEST
+
+
+class Fit(eqx.Module):
+    """A single-homography estimate with its first-order uncertainty (a PyTree).
+
+    - `H` (3, 3): the representative (SPEC §1); NaN when `info.status` is not OK (under `jit`).
+    - `Xi` (9, 4n): the noise Jacobian `Δh = Ξ e` (eq. 22), masked-out columns 0.
+    - `cov` (9, 9): `Ξ Π Ξᵀ` (eq. 23–24) with the noise `Π` of the fit points: from `sigma`,
+      `sigmas` or `point_cov` when given, else from σ̂ of eq. 40 (absolute units, px²-scaled).
+    - `sigma` (2,): the per-view noise levels (σ1, σ2) used for `cov` (NaN with `point_cov`).
+    - `noise_level`: the [`NoiseLevel`][hetero_h.NoiseLevel] of eq. 40 (always computed).
+    - `info`: the estimator's diagnostics (`status`, ...).
+    - `point_cov` (n, 4, 4): the `Π` used; `frame`: `((c, l), (c', l'))` of eq. 12;
+      `Hn`, `Xn`: the estimate and its noise Jacobian in that normalised frame (same scale).
+    """
+
+    H: Float[Array, "3 3"]
+    Xi: Float[Array, "9 4n"]
+    cov: Float[Array, "9 9"]
+    sigma: Float[Array, " 2"]
+    noise_level: NoiseLevel
+    info: eqx.Module
+    point_cov: Float[Array, "n 4 4"]
+    frame: tuple
+    Hn: Float[Array, "3 3"]
+    Xn: Float[Array, "9 4n"]
+
+    def transfer(self, x: Float[Array, "q 2"], *, inverse: bool = False) -> Float[Array, "q 2"]:
+        """`π(H x)` (view 1 → 2), or with `inverse=True` `π(H⁻¹ x)` (view 2 → 1)."""
+        x = val.points("x", x, min_points=1)
+        frame_in, frame_out = self.frame[::-1] if inverse else self.frame
+        (c, l), (cp, lp) = frame_in, frame_out
+        Hn = self.Hn if not inverse else _adj(self.Hn)
+        return cp + lp * _transfer(Hn, (x - c) / l)
+
+    def transfer_covariance(
+        self, x: Float[Array, "q 2"], *, point_noise: bool = True, inverse: bool = False, point_cov=None
+    ) -> Float[Array, "q 2 2"]:
+        """Predicted covariance (q, 2, 2) of the transferred held-out points.
+
+        **Arguments:**
+        - `x` (q, 2): points of view 1 (view 2 with `inverse=True`), not necessarily fit points.
+        - `point_noise`: add the noise of the points `x` themselves, `D Σ Dᵀ`: `True` with Σ the
+          fit's noise level of their view (σ1² I, or σ2² I with `inverse=True`), a number for
+          Σ = σ² I with that σ (a standard deviation in pixels, never a variance), `False` for
+          none; `point_cov` (q, 2, 2) gives Σ per point instead.
+        - `inverse`: transfer view 2 → 1 through `H⁻¹` (`Δ(H⁻¹) = −H⁻¹ ΔH H⁻¹`).
+
+        **Returns:** (q, 2, 2) in pixels² of the output view: `(G Ξ) Π (G Ξ)ᵀ (+ D Σ Dᵀ)`,
+        formed in the fit's normalised frame (translation-invariant). To predict the residual
+        against an observed point, add that point's own covariance.
+        """
+        x = val.points("x", x, min_points=1)
+        frame_in, frame_out = self.frame[::-1] if inverse else self.frame
+        (c, l), (cp, lp) = frame_in, frame_out
+        xn = (x - c) / l
+        if inverse:
+            G, D = _inverse_transfer_jacobians(self.Hn, xn)
+        else:
+            G, D = _transfer_jacobians(self.Hn, xn)
+        n = self.Xn.shape[1] // 4
+        GX = jnp.einsum("qak,knc->qanc", G, self.Xn.reshape(9, n, 4), precision=_HI)
+        out = lp**2 * propagate(GX, self.point_cov)
+        if point_cov is not None:
+            S = val.covariance("point_cov", point_cov, (x.shape[0], 2, 2))
+        elif point_noise is not False and point_noise is not None:
+            if point_noise is True:
+                s = self.sigma[1] if inverse else self.sigma[0]
+            else:
+                s = val.sigma_arg("point_noise", point_noise)
+            S = jnp.broadcast_to(s**2 * jnp.eye(2, dtype=x.dtype), (x.shape[0], 2, 2))
+        else:
+            S = None
+        if S is not None:
+            out = out + (lp / l) ** 2 * jnp.einsum("pac,pcd,pbd->pab", D, S, D, precision=_HI)
+        return 0.5 * (out + jnp.swapaxes(out, 1, 2))
+
+    def to_h33(self):
+        """`(H / H₃₃, C₃₃)`: the estimate and `cov` in the `H₃₃ = 1` parameterisation."""
+        return to_h33(self.H, self.cov)
+
+    def __repr__(self):
+        status = getattr(self.info, "status", 0)
+        return val.repr_fields("Fit", sigma=self.sigma[..., 1], n=jnp.asarray(self.Xi.shape[-1] // 4),
+                     status=status) + f"\n  H = {jnp.asarray(self.H).tolist()!r}"
+
+
+def _adj(H):
+    c0, c1, c2 = H[:, 0], H[:, 1], H[:, 2]
+    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])
+
+
+def _normalized_dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
+    """`(H, Xi, info, (frame, Hn, Xn))` of the normalised DLT, natively in its frame."""
+    nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, with_t_terms=not _skip_t(rows, exact, False))
+    Xi = nj.pixel(nj.total)
+    (c, l), (cp, lp) = nj.frame
+    Tpi, T = _transform(cp, lp, inverse=True), _transform(c, l, inverse=False)
+    H = representative(Tpi @ nj.Ht @ T)
+    return H, Xi, nj.info, (nj.frame, nj.Ht, nj.total.reshape(9, -1))
+
+
+def _dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
+    v9, Xr, s = _null_vector_jacobian(x, xp, rows, exact, mask)
+    s = jax.lax.stop_gradient(s)
+    Hn = jax.lax.stop_gradient(_to_normalized(v9.reshape(3, 3), x, xp, mask))
+    info = DLTInfo(_status(x, xp, s, Hn, mask), s)
+    return representative(v9.reshape(3, 3)), _to_representative(v9, Xr).reshape(9, -1), info, None
+
+
+_BUILTIN = {"normalized_dlt": _normalized_dlt_method, "dlt": _dlt_method}
+
+
+def methods() -> dict:
+    """The estimators `fit` knows: name → `fn(x, xp, *, mask, ...) -> (H, Xi, info[, frame])`."""
+    table = dict(_BUILTIN)
+    try:
+        from . import optimal
+    except ImportError:
+        return table
+    for name, fn in getattr(optimal, "FIT_METHODS", {}).items():
+        table.setdefault(name, fn)
+    return table
+
+
+def fit(
+    x: Float[Array, "n 2"],
+    xp: Float[Array, "n 2"],
+    *,
+    method: str = "normalized_dlt",
+    sigma=None,
+    sigmas=None,
+    point_cov=None,
+    mask=None,
+    view_ratio=1.0,
+    **options,
+) -> Fit:
+    """Estimate `H` with its first-order covariance, noise level and status, in one call.
+
+    **Arguments:**
+    - `x`, `xp`: (n, 2) matches, n ≥ 5 (σ̂ needs a residual), `xp ~ H x`.
+    - `method`: a single-plane estimator (module docstring; [`methods`][]); joint and robust
+      estimators return their own results, built from `Fit`s.
+    - at most one of `sigma` (σ in pixels, a number or a `NoiseLevel`), `sigmas` (σ1, σ2) or
+      `point_cov` (n, 4, 4): the noise of the fit points. With none, σ̂ of eq. 40.
+    - `mask`: optional (n,) bool of the points used (padded point sets under `vmap`).
+    - `view_ratio`: λ = σ1/σ2 assumed for σ̂ (eq. 40) when no noise is given.
+    - `options`: passed to the estimator (`rows`, `exact` for the DLTs; solver settings for the
+      iterative ones); for the optimal estimators the noise arguments are passed on too.
+
+    **Returns:** a [`Fit`][]. Eager calls raise on bad or degenerate input, as the estimator
+    does; under `jit` the fields are NaN and `info.status` says why.
+    """
+    table = methods()
+    if not isinstance(method, str) or method not in table:
+        raise ValueError(f"method must be one of {sorted(table)}, got {method!r}")
+    rows = options.get("rows", 2)
+    x, xp, rows, mask = _checked(x, xp, rows, mask)
+    val.point_pair(x, xp, min_points=5, mask=mask)
+    options["rows"] = rows
+    n = x.shape[0]
+    if method in _BUILTIN:
+        out = table[method](x, xp, mask=mask, **options)
+    else:
+        out = table[method](x, xp, mask=mask, sigma=sigma, sigmas=sigmas, point_cov=point_cov, **options)
+    H, Xi, info = out[:3]
+    extra = out[3] if len(out) > 3 else None
+    if mask is not None:  # masked-out columns exactly 0
+        Xi = (Xi.reshape(9, n, 4) * mask.astype(Xi.dtype)[None, :, None]).reshape(9, -1)
+    if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE and hasattr(info, "singular_values"):
+        raise ValueError(degenerate_message(info, x, xp, mask, normalized=method != "dlt"))
+    if extra is None:
+        frame = (centroid_and_scale(x, mask), centroid_and_scale(xp, mask))
+        Hn, Xn = to_frame(H, Xi, *frame)
+    else:
+        frame, Hn, Xn = extra
+    w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)
+    lam = val.positive("view_ratio", view_ratio).astype(x.dtype)
+    nl = _noise_level_in_frame(x, xp, w, frame, Hn, Xn, lam, info.status, getattr(info, "sv_ratio", jnp.nan))
+    if sigma is None and sigmas is None and point_cov is None:
+        sig = jnp.stack([nl.sigma1, nl.sigma2])
+        Pi = point_noise_blocks(n, x.dtype, sigmas=sig)
+    else:
+        Pi = point_noise_blocks(n, x.dtype, sigma, sigmas, point_cov)
+        sig = (
+            jnp.full((2,), jnp.nan, x.dtype)
+            if point_cov is not None
+            else jnp.sqrt(jnp.stack([Pi[0, 0, 0], Pi[0, 2, 2]]))
+        )
+    ok = info.status == val.Status.OK
+    H = jnp.where(ok, H, jnp.nan)
+    cov = homography_covariance(Xi, point_cov=Pi)
+    return Fit(H, Xi, cov, sig, nl, info, Pi, frame, Hn, Xn)
+
+
+__all__ = ["Fit", "fit", "methods"]
