@@ -85,6 +85,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from . import _validation as val
+
 __all__ = ["GaussianNoise", "MCResult", "iid", "per_view", "run"]
 
 _HI = jax.lax.Precision.HIGHEST
@@ -103,12 +105,24 @@ class GaussianNoise(eqx.Module):
     is the SPEC §1 noise vector in point order, `(ε_i1, ε_i2, ε'_i1, ε'_i2)` per point (so
     `e.reshape(4n)` is eq. 22's `e` before scaling). The σ's are array leaves, so one compiled
     Monte Carlo serves every noise level. Build it with [`iid`][] or [`per_view`][].
+    For a PyTree of point sets (one (n_k, 2) leaf per plane, `xp` of the same structure) leaf `k`
+    draws with `fold_in(key, k)`, so the planes' noise is independent.
     """
 
     sigma1: jax.Array
     sigma2: jax.Array
 
     def __call__(self, key, x, xp):
+        if isinstance(x, jax.Array | np.ndarray):
+            return self._draw(key, x, xp)
+        # a PyTree of point sets (several planes): leaf `i` draws with `fold_in(key, i)`
+        leaves, tree = jax.tree_util.tree_flatten(x)
+        out = [self._draw(jax.random.fold_in(key, i), a, b)
+               for i, (a, b) in enumerate(zip(leaves, tree.flatten_up_to(xp), strict=True))]
+        return (jax.tree_util.tree_unflatten(tree, [o[0] for o in out]),
+                jax.tree_util.tree_unflatten(tree, [o[1] for o in out]))
+
+    def _draw(self, key, x, xp):
         e = jax.random.normal(key, (x.shape[0], 4), dtype=x.dtype)
         s1 = jnp.asarray(self.sigma1, x.dtype)
         s2 = jnp.asarray(self.sigma2, xp.dtype)
@@ -189,39 +203,70 @@ class MCResult:
     def _c(self):
         return self.cov * (self.n - 1) / self.n  # biased, M2 / n
 
+    def _se(self, var: float) -> float:
+        """`sqrt(var / n)`, NaN when no trial was valid (like `se_mean`, `se_cov`)."""
+        if self.n == 0:
+            return math.nan
+        return math.sqrt(max(var, 0.0) / self.n)
+
     def se_mean(self) -> np.ndarray:
-        """Standard error of each entry of `mean`: `sqrt(C_ii / n)`."""
+        """Standard error of each entry of `mean`: `sqrt(C_ii / n)` (NaN when `n < 2`)."""
+        if self.n == 0:
+            return np.full(self.mean.shape, np.nan)
         return np.sqrt(np.diag(self.cov) / self.n)
 
     def se_cov(self) -> np.ndarray:
-        """Standard error (d, d) of each entry of `cov`: `sqrt((E[d_i² d_j²] − C_ij²) / n)`."""
+        """Standard error (d, d) of each entry of `cov`: `sqrt((E[d_i² d_j²] − C_ij²) / n)`
+        (NaN when `n < 2`)."""
+        if self.n == 0:
+            return np.full(self.cov.shape, np.nan)
         c = self._c()
         return np.sqrt(np.maximum(self.m4 - c**2, 0.0) / self.n)
 
     def se_trace(self) -> float:
         """Standard error of `trace`: `sqrt(Var(‖d‖²) / n)`, `Var(‖d‖²) = Σ_ij E[d_i²d_j²] − T²`."""
+        if self.n == 0:
+            return math.nan
         c = self._c()
-        var = float(self.m4.sum() - np.trace(c) ** 2)
-        return math.sqrt(max(var, 0.0) / self.n)
+        return self._se(float(self.m4.sum() - np.trace(c) ** 2))
 
     def se_mse_trace(self) -> float | None:
         """Standard error of `mse_trace`: `sqrt(Var(‖y − r‖²) / n)` (module docstring)."""
         if self.reference is None:
             return None
+        if self.n == 0:
+            return math.nan
         c = self._c()
         b = self.bias
-        var = float(self.m4.sum() - np.trace(c) ** 2 + 4.0 * (self.m3 @ b).sum() + 4.0 * b @ c @ b)
-        return math.sqrt(max(var, 0.0) / self.n)
+        return self._se(
+            float(self.m4.sum() - np.trace(c) ** 2 + 4.0 * (self.m3 @ b).sum() + 4.0 * b @ c @ b)
+        )
 
     def summary(self) -> str:
+        """One line: trials, valid and failed counts, `tr(cov)` and `tr(MSE)` with their s.e."""
         s = (
-            f"MCResult: {self.trials} trials, {self.n} used, {self.n_failed} failed"
-            f"{'' if self.complete else ' (stopped early)'}; tr(cov) = {self.trace:.6g} "
-            f"± {self.se_trace():.2g}"
+            f"MCResult: {self.trials} trials, {self.n} valid, {self.n_failed} failed"
+            f"{'' if self.complete else ' (stopped early)'}"
         )
+        if self.n == 0:
+            return s + "; 0 valid trials, no moments"
+        s += f"; tr(cov) = {self.trace:.6g} ± {self.se_trace():.2g}"
         if self.mse is not None:
             s += f"; tr(MSE) = {self.mse_trace:.6g} ± {self.se_mse_trace():.2g}"
         return s
+
+    def __repr__(self) -> str:
+        fields = [f"n={self.n}", f"n_failed={self.n_failed}", f"trials={self.trials}",
+                  f"d={self.mean.shape[0]}", f"trace={self.trace:.6g}",
+                  f"se_trace={self.se_trace():.2g}"]
+        if self.mse is not None:
+            fields += [f"mse_trace={self.mse_trace:.6g}", f"se_mse_trace={self.se_mse_trace():.2g}"]
+        if not self.complete:
+            fields.append("complete=False")
+        if self.samples is not None:
+            fields.append(f"samples={self.samples.shape}")
+        fields.append(f"seconds={self.seconds:.3g}")
+        return f"MCResult({', '.join(fields)})"
 
 
 # --------------------------------------------------------------------------------------------
@@ -334,8 +379,11 @@ def _name(f) -> str:
 
 def _fingerprint(*, key, x, xp, ref, d, dtype, align, store_samples, noise, estimator) -> str:
     h = hashlib.sha256()
-    for a in (_key_data(key), np.asarray(x), np.asarray(xp)):
+    for a in (_key_data(key), *jax.tree_util.tree_leaves(x), *jax.tree_util.tree_leaves(xp)):
+        a = np.asarray(a)
         h.update(str(a.dtype).encode() + str(a.shape).encode() + np.ascontiguousarray(a).tobytes())
+    if not isinstance(x, jax.Array):  # several planes: the structure too
+        h.update(str(jax.tree_util.tree_structure(x)).encode())
     h.update(b"ref:" + (b"none" if ref is None else np.asarray(ref, np.float64).tobytes()))
     h.update(f"|{d}|{dtype}|{align}|{store_samples}|{_name(noise)}|{_name(estimator)}".encode())
     h.update(f"|v{_CHECKPOINT_VERSION}".encode())
@@ -378,6 +426,42 @@ def _load(path: Path, fp: str):
 # run
 
 
+def _check_noise(noise) -> None:
+    if callable(noise):
+        return
+    if isinstance(noise, (int, float, np.number)) and not isinstance(noise, bool):
+        raise TypeError(
+            f"noise must be a noise model noise(key, x, xp) -> (x_noisy, xp_noisy), got the number "
+            f"{noise!r}; for i.i.d. Gaussian noise of {noise!r} px use montecarlo.iid({noise!r}) "
+            f"(or montecarlo.per_view(sigma1, sigma2))"
+        )
+    raise TypeError(
+        "noise must be a noise model noise(key, x, xp) -> (x_noisy, xp_noisy), e.g. "
+        f"montecarlo.iid(sigma), got {type(noise).__name__}"
+    )
+
+
+def _point_sets(x, xp):
+    """`x`, `xp` validated as (n, 2) point arrays, or as PyTrees of them with the same structure
+    (several planes; each leaf pair holds the same number of points), named by leaf path."""
+    if isinstance(x, (list, tuple, dict)) or isinstance(xp, (list, tuple, dict)):
+        leaves, tree = jax.tree_util.tree_flatten_with_path(x)
+        _, tree_p = jax.tree_util.tree_flatten(xp)
+        if tree_p != tree or not leaves:
+            raise ValueError(
+                "x and xp must be two (n, 2) arrays or two PyTrees of (n_k, 2) arrays with the same "
+                f"structure, got {jax.tree_util.tree_structure(x)} and {tree_p}"
+            )
+        pairs = [
+            val.point_pair(a, b, min_points=1, general_position=False,
+                           names=(f"x{jax.tree_util.keystr(k)}", f"xp{jax.tree_util.keystr(k)}"))
+            for (k, a), b in zip(leaves, tree.flatten_up_to(xp), strict=True)
+        ]
+        return (jax.tree_util.tree_unflatten(tree, [a for a, _ in pairs]),
+                jax.tree_util.tree_unflatten(tree, [b for _, b in pairs]))
+    return val.point_pair(x, xp, min_points=1, general_position=False)
+
+
 def run(
     estimator: Callable[[jax.Array, jax.Array], Any],
     x,
@@ -401,9 +485,12 @@ def run(
     - `estimator`: `estimator(x_noisy, xp_noisy) -> PyTree` of float arrays, traceable
       (`jit`/`vmap`), e.g. `lambda x, xp: hetero_h.normalized_dlt(x, xp).reshape(9)`.
       Return NaN for a failed instance (the estimators here do); it is counted, not used.
-    - `x`, `xp`: (n, 2) noise-free points (any arrays the noise model accepts).
+    - `x`, `xp`: (n, 2) noise-free points, float32 or float64 (validated: shape, dtype, finite);
+      or, for several-plane estimators, two PyTrees of the same structure with an (n_k, 2) leaf
+      pair per plane (each leaf validated; the error names the leaf, e.g. `x[1]`).
     - `noise`: `noise(key, x, xp) -> (x_noisy, xp_noisy)`, e.g. [`iid`][]`(σ)`,
-      [`per_view`][]`(σ1, σ2)`, or any traceable function.
+      [`per_view`][]`(σ1, σ2)`, or any traceable function (a bare number is refused: use
+      `iid(σ)`).
     - `trials`: number of trials (≥ 1). `key`: a JAX PRNG key (or an int seed); trial `t` uses
       `jax.random.fold_in(key, t)`.
     - `chunk_size`: trials per `jit(vmap)` call (default `min(trials, 2048)`). Results do not
@@ -433,8 +520,10 @@ def run(
     if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
         key = jax.random.key(int(key))
     key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
-    x = jnp.asarray(x)
-    xp = jnp.asarray(xp)
+    if not callable(estimator):
+        raise TypeError(f"estimator must be a function (x, xp) -> PyTree, got {type(estimator).__name__}")
+    _check_noise(noise)
+    x, xp = _point_sets(x, xp)
 
     # output structure (no compilation, no FLOPs)
     probe = jax.eval_shape(lambda k: noise(k, x, xp), jax.random.fold_in(key, 0))
