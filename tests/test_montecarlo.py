@@ -143,8 +143,25 @@ def test_failures_are_counted_and_excluded():
 def test_all_failed_gives_nan_moments():
     with pytest.warns(RuntimeWarning):
         r = mc.run(lambda x, xp: jnp.full(3, jnp.nan), X, XP, mc.iid(SIGMA), trials=10,
-                   key=jax.random.key(0), progress=False)
+                   key=jax.random.key(0), reference=np.zeros(3), progress=False)
     assert r.n == 0 and r.n_failed == 10 and np.isnan(r.mean).all() and np.isnan(r.cov).all()
+    # every standard error agrees: NaN, never ZeroDivisionError
+    assert np.isnan(r.se_mean()).all() and np.isnan(r.se_cov()).all()
+    assert np.isnan(r.se_trace()) and np.isnan(r.se_mse_trace())
+    assert r.summary() == "MCResult: 10 trials, 0 valid, 10 failed; 0 valid trials, no moments"
+    assert repr(r).startswith("MCResult(n=0, n_failed=10, trials=10, d=3, trace=nan")
+
+
+def test_repr_and_summary_print_the_values():
+    r = mc.run(est_cheap, X, XP, mc.iid(SIGMA), trials=40, key=0, reference=np.zeros(6),
+               progress=False)
+    text = repr(r)
+    assert text.startswith(f"MCResult(n=40, n_failed=0, trials=40, d=6, trace={r.trace:.6g}, "
+                           f"se_trace={r.se_trace():.2g}, mse_trace={r.mse_trace:.6g}, ")
+    assert "array" not in text and len(text) < 200
+    assert r.summary() == (f"MCResult: 40 trials, 40 valid, 0 failed; tr(cov) = {r.trace:.6g} "
+                           f"± {r.se_trace():.2g}; tr(MSE) = {r.mse_trace:.6g} "
+                           f"± {r.se_mse_trace():.2g}")
 
 
 def test_checkpoint_resume_equals_uninterrupted(tmp_path):
@@ -183,10 +200,14 @@ def test_sign_alignment():
                 store_samples=True, reference=H_VEC, progress=False)
     r1 = mc.run(signless, X, XP, mc.iid(SIGMA), trials=64, key=jax.random.key(2),
                 store_samples=True, reference=H_VEC, align_sign=True, progress=False)
-    assert (r0.samples @ H_VEC < 0).any()
-    assert (r1.samples @ H_VEC > 0).all()
+    flipped = r0.samples @ H_VEC < 0
+    assert flipped.any() and (r1.samples @ H_VEC > 0).all()
     np.testing.assert_allclose(np.abs(r1.samples), np.abs(r0.samples), rtol=0, atol=1e-15)
-    assert r1.mse_trace < 1e-5 < 1e-2 < r0.mse_trace
+    # aligned: y − h = 1e-4 e[:9], so E‖y − h‖² = 9e-8 σ²; 4 standard errors (k = 4)
+    assert abs(r1.mse_trace - 9e-8 * SIGMA**2) < 4 * r1.se_mse_trace()
+    # not aligned: a flipped sample is 2h + δ away, ‖2h + δ‖² = 4 (1 + ⟨h, δ⟩) + ‖δ‖² with
+    # |⟨h, δ⟩| ≤ ‖δ‖ ≤ 1e-4 ‖e[:9]‖ < 1e-3 (e < 3σ per coordinate)
+    assert r0.mse_trace == pytest.approx(4 * flipped.mean(), rel=1e-3)
     with pytest.raises(ValueError, match="reference"):
         mc.run(signless, X, XP, mc.iid(SIGMA), trials=4, key=0, align_sign=True, progress=False)
 
@@ -195,11 +216,36 @@ def test_noise_models():
     out = lambda x, xp: jnp.concatenate([(x - X).reshape(-1), (xp - XP).reshape(-1)])  # noqa: E731
     r = mc.run(out, X, XP, mc.per_view(0.5, 2.0), trials=400, key=jax.random.key(9),
                store_samples=True, progress=False)
-    n = X.size
-    assert np.std(r.samples[:, :n]) == pytest.approx(0.5, rel=0.05)
-    assert np.std(r.samples[:, n:]) == pytest.approx(2.0, rel=0.05)
-    with pytest.raises(ValueError):
+    _check_noise_samples(r, [0.5] * X.size + [2.0] * XP.size)
+    with pytest.raises(ValueError, match="sigma must be finite and >= 0"):
         mc.iid(-1.0)
+
+
+def _check_noise_samples(r, sigmas, k=5.0):
+    """The samples are the noise: mean 0, covariance diag(σ²), each entry within k standard
+    errors (k = 5: two-sided 6e-7 per entry, < 1e-3 over the ≤ 1200 entries tested here)."""
+    s2 = np.asarray(sigmas) ** 2
+    assert np.all(np.abs(r.mean) < k * r.se_mean())
+    assert np.all(np.abs(r.cov - np.diag(s2)) < k * r.se_cov())
+    # the pooled variance per view level, to k standard errors of its mean (zero-mean noise)
+    for level in np.unique(s2):
+        e2 = r.samples[:, s2 == level] ** 2
+        assert abs(e2.mean() - level) < k * e2.std() / np.sqrt(e2.size)
+
+
+def test_noise_on_a_pytree_of_point_sets():
+    """Several planes: each leaf gets its own independent noise of the model's σ."""
+    xs, xps = [X, X[:5] + 3.0], [XP, XP[:5]]
+    noise = mc.per_view(0.5, 2.0)
+    out = lambda x, xp: jnp.concatenate(  # noqa: E731
+        [(a - b).reshape(-1) for a, b in zip([*x, *xp], [*xs, *xps], strict=True)])
+    r = mc.run(out, xs, xps, noise, trials=400, key=jax.random.key(9), store_samples=True,
+               progress=False)
+    _check_noise_samples(r, [0.5] * (X.size + 10) + [2.0] * (XP.size + 10))
+    # leaf k draws with fold_in(key, k): one trial by hand
+    key = jax.random.fold_in(jax.random.key(9), 3)
+    a = noise(jax.random.fold_in(key, 1), jnp.asarray(xs[1]), jnp.asarray(xps[1]))
+    np.testing.assert_array_equal(r.samples[3, X.size : X.size + 10], np.asarray(a[0] - xs[1]).reshape(-1))
 
 
 def _noise32(key, x, xp):
@@ -214,8 +260,16 @@ def test_float32():
     r32 = mc.run(est_ndlt, X.astype(np.float32), XP.astype(np.float32), _noise32, **kw)
     r64 = mc.run(est_ndlt, X, XP, _noise32, **kw)
     assert r32.samples.dtype == np.float32 and r32.mean.dtype == np.float64
+    # same noise draws; float32 rounding in the normalised solve (measured max 1.5e-5)
     np.testing.assert_allclose(r32.samples, r64.samples, rtol=0, atol=1e-4)
-    assert r32.mse_trace == pytest.approx(r64.mse_trace, rel=1e-2)
+    # a chunk's sums are float32 (64 terms: error ≤ 64 eps32 of the largest), merged in float64
+    S = r32.samples.astype(np.float64)
+    eps = 64 * float(np.finfo(np.float32).eps)
+    np.testing.assert_allclose(r32.mean, S.mean(0), rtol=0, atol=eps * np.abs(S).max())
+    # |‖a‖² − ‖b‖²| ≤ ‖a − b‖ (‖a‖ + ‖b‖) per trial bounds the difference of the two MSEs
+    a, b = S - H_VEC, r64.samples - H_VEC
+    bound = np.mean(np.linalg.norm(a - b, axis=1) * (np.linalg.norm(a, axis=1) + np.linalg.norm(b, axis=1)))
+    assert abs(r32.mse_trace - r64.mse_trace) <= bound + eps * r64.mse_trace
 
 
 def test_pytree_output():
@@ -224,6 +278,34 @@ def test_pytree_output():
     assert r.mean.shape == (3,)
     out = r.unravel(jnp.asarray(r.mean))
     assert out["c"].shape == (2,) and out["m"].shape == ()
+
+
+def test_point_and_noise_errors_are_explained():
+    run = lambda x, xp, noise: mc.run(est_cheap, x, xp, noise, trials=2, key=0, progress=False)  # noqa: E731
+    with pytest.raises(ValueError, match=r"^x must have shape \(n, 2\), got \(2, 12\)"):
+        run(X.T, XP, mc.iid(1.0))
+    with pytest.raises(ValueError, match=r"^xp must have shape \(n, 2\), got \(12, 3\)"):
+        run(X, np.c_[XP, np.ones(12)], mc.iid(1.0))
+    with pytest.raises(ValueError, match="^x and xp must hold the same number of points, got 12 and 5"):
+        run(X, XP[:5], mc.iid(1.0))
+    with pytest.raises(TypeError, match="^x must have a floating-point dtype, got int64"):
+        run(X.astype(np.int64), XP, mc.iid(1.0))
+    with pytest.raises(ValueError, match=r"^xp contains NaN or Inf \(1 entries, first at index \[2, 1\]\)"):
+        run(X, np.where(np.arange(24).reshape(12, 2) == 5, np.nan, XP), mc.iid(1.0))
+    with pytest.raises(TypeError, match=r"got the number 0.5; for i.i.d. Gaussian noise of 0.5 px "
+                                        r"use montecarlo.iid\(0.5\)"):
+        run(X, XP, 0.5)
+    with pytest.raises(TypeError, match="^noise must be a noise model .* got str"):
+        run(X, XP, "iid")
+    with pytest.raises(TypeError, match="^estimator must be a function"):
+        mc.run(None, X, XP, mc.iid(1.0), trials=2, key=0, progress=False)
+    # several planes: each leaf is validated and named by its path
+    with pytest.raises(ValueError, match=r"^x\[1\] must have shape \(n, 2\), got \(2, 12\)"):
+        run([X, X.T], [XP, XP], mc.iid(1.0))
+    with pytest.raises(ValueError, match=r"^x\['b'\] and xp\['b'\] must hold the same number of points"):
+        run({"a": X, "b": X}, {"a": XP, "b": XP[:4]}, mc.iid(1.0))
+    with pytest.raises(ValueError, match="^x and xp must be two .* with the same structure"):
+        run([X, X], [XP], mc.iid(1.0))
 
 
 def test_argument_errors():
