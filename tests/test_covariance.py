@@ -152,42 +152,69 @@ def test_T_terms_vanish_at_noise_free_data_only():
     Xi0 = cv.normalized_dlt_noise_jacobian(x, xp)
     assert ratio(t0, Xi0) <= 1e-13
     xn, xpn = x + rng.normal(size=x.shape), xp + rng.normal(size=x.shape)
-    Xi, _, t1 = cv.normalized_dlt_noise_jacobian(xn, xpn, exact=True, return_parts=True)
-    assert 1e-7 < ratio(t1, Xi) < 1e-2
+    Xi, _, _ = cv.normalized_dlt_noise_jacobian(xn, xpn, exact=True, return_parts=True)
     Xi16, _, t16 = cv.normalized_dlt_noise_jacobian(xn, xpn, exact=False, return_parts=True)
     assert ratio(t16, Xi) <= 1e-13
-    # ... which is why the default call skips them: it equals the full chain
-    assert rel(cv.normalized_dlt_noise_jacobian(xn, xpn), Xi16) <= 1e-13
-    # with three rows the third residual row mixes under T' and the T-terms are O(residual)
-    Xi3, _, t3 = cv.normalized_dlt_noise_jacobian(xn, xpn, rows=3, return_parts=True)
-    assert 1e-7 < ratio(t3, Xi3) < 1e-2
+    # (their values at noisy data: test_T_terms_equal_an_independent_chain_rule)
 
 
-def test_T_terms_match_autodiff_through_centroid_and_scale():
-    """The T-part equals jacfwd of H with respect to (c, l, c', l') times their noise Jacobian."""
-    from hetero_h.dlt import _solve, representative
+def test_default_jacobian_equals_the_sum_of_its_parts():
+    """The default route (which skips the T-terms where they vanish: rows = 2 with eq. 16)
+    equals `Xi_direct + Xi_T` of `return_parts=True` for both row counts and both inner
+    derivatives; skipping them elsewhere changes Xi by 1.6e-4 to 1e-3."""
+    rng = np.random.default_rng(19)
+    x, xp, _ = scene(rng, 30)
+    x, xp = x + rng.normal(size=x.shape), xp + rng.normal(size=x.shape)
+    for rows in (2, 3):
+        for exact in (False, True):
+            Xi = cv.normalized_dlt_noise_jacobian(x, xp, rows=rows, exact=exact)
+            total, direct, t = cv.normalized_dlt_noise_jacobian(x, xp, rows=rows, exact=exact, return_parts=True)
+            assert rel(Xi, total) <= 1e-12, (rows, exact)
+            assert rel(total, direct + t) <= 1e-15, (rows, exact)
+
+
+@pytest.mark.parametrize("rows, exact", [(2, True), (3, False), (3, True)])
+def test_T_terms_equal_an_independent_chain_rule(rows, exact):
+    """`Xi_T` = the tangent map of the representative applied to
+    `∂/∂p [T'(p)⁻¹ (H̃ + ∂H̃/∂u · (u(p) − u)) T(p)] · ∂p/∂e`, with `p = (c, l, c', l')` and the
+    inner derivative `∂H̃/∂u` from an independent route: `jax.jacfwd` of `dlt` (exact) or the
+    dense eq. 16 evaluation above. (rows = 2 with eq. 16: they vanish, tested above.)"""
     from hetero_h.normalization import centroid_and_scale
 
     rng = np.random.default_rng(13)
-    x, xp, _ = scene(rng, 30)
+    n = 30
+    x, xp, _ = scene(rng, n)
     x, xp = x + 2 * rng.normal(size=x.shape), xp + 2 * rng.normal(size=x.shape)
-
-    def with_T(p, a, b):
-        c, l, cp, lp = p[:2], p[2], p[3:5], p[5]
-        Ht, _ = _solve((a - c) / l, (b - cp) / lp, 2)
-        T = jnp.array([[1 / l, 0, -c[0] / l], [0, 1 / l, -c[1] / l], [0, 0, 1.0]])
-        Tpi = jnp.array([[lp, 0, cp[0]], [0, lp, cp[1]], [0, 0, 1.0]])
-        return representative(Tpi @ Ht @ T)
 
     def params(a, b):
         (c, l), (cp, lp) = centroid_and_scale(a), centroid_and_scale(b)
         return jnp.concatenate([c, l[None], cp, lp[None]])
 
-    JF = jax.jacfwd(with_T)(params(x, xp), x, xp).reshape(9, 6)
+    p0 = params(x, xp)
+    u, up = (x - p0[:2]) / p0[2], (xp - p0[3:5]) / p0[5]
+    Ht = np.asarray(hh.dlt(u, up, rows=rows))
+    if exact:
+        Xu = cv.autodiff_noise_jacobian(lambda a, b: hh.dlt(a, b, rows=rows), u, up)
+    else:
+        Xu = dense_eq16(u, up, rows)
+
+    def H_of(p):
+        c, l, cp, lp = p[:2], p[2], p[3:5], p[5]
+        du = jnp.concatenate([(x - c) / l - u, (xp - cp) / lp - up], axis=1).reshape(-1)
+        Hp = Ht + (Xu @ du).reshape(3, 3)
+        T = jnp.array([[1 / l, 0, -c[0] / l], [0, 1 / l, -c[1] / l], [0, 0, 1.0]])
+        Tpi = jnp.array([[lp, 0, cp[0]], [0, lp, cp[1]], [0, 0, 1.0]])
+        return (Tpi @ Hp @ T).reshape(9)
+
+    H0 = np.asarray(H_of(p0))
+    hn = H0 / np.linalg.norm(H0)
+    tangent = np.sign(np.linalg.det(H0.reshape(3, 3))) / np.linalg.norm(H0) * (np.eye(9) - np.outer(hn, hn))
     Ja, Jb = jax.jacfwd(params, argnums=(0, 1))(x, xp)
-    dp = jnp.concatenate([Ja, Jb], axis=2).reshape(6, -1)
-    _, _, t = cv.normalized_dlt_noise_jacobian(x, xp, exact=True, return_parts=True)
-    assert rel(t, JF @ dp) <= 1e-8
+    dp = np.concatenate([Ja, Jb], axis=2).reshape(6, -1)
+    expected = tangent @ np.asarray(jax.jacfwd(H_of)(p0)) @ dp
+    Xi, _, t = cv.normalized_dlt_noise_jacobian(x, xp, rows=rows, exact=exact, return_parts=True)
+    assert 1e-5 < ratio(expected, Xi)  # a real test: the T-terms are not negligible here
+    assert rel(t, expected) <= 1e-8
 
 
 def eq26_measure(rng, exact, sigma=0.05, n=50, trials=40):
@@ -272,11 +299,15 @@ def test_radial_correction_matches_monte_carlo_along_h():
     est = jax.jit(jax.vmap(lambda e: hh.normalized_dlt(x + e[:, :2], xp + e[:, 2:]).reshape(9)))
     hs = np.asarray(est(sigma * jax.random.normal(jax.random.PRNGKey(1), (40000, 20, 4))))
     hs = hs * np.sign(hs @ h0)[:, None]
-    along = hs @ h0  # = 1 − ½‖h − h0‖² for unit vectors
-    # Monte Carlo standard errors here are ≈ 0.7% (mean) and ≈ 1.5% (variance); the remaining
-    # gap is second order in σ. Measured: 0.3% and 3%.
-    assert abs((1 - float(rc.scale)) / (1 - along.mean()) - 1) < 0.03
-    assert abs(float(rc.var_c) / along.var() - 1) < 0.1
+    c = 1 - hs @ h0  # = ½‖h − h0‖² for unit vectors, eq. 29's c
+    N = len(c)
+    # k = 4 Monte Carlo standard errors from the samples (≈ 0.7% for the mean, ≈ 1.9% for the
+    # variance). Measured gaps: −0.3% and −2.6% at σ = 0.5, −0.05% and −1.2% at σ = 0.25 with the
+    # same draws, i.e. within 1.4 s.e.: the second-order gap is below the Monte Carlo error.
+    se_mean = c.std() / np.sqrt(N)
+    assert abs((1 - float(rc.scale)) - c.mean()) < 4 * se_mean
+    se_var = np.sqrt(np.mean((c - c.mean()) ** 4) - c.var() ** 2) / np.sqrt(N)
+    assert abs(float(rc.var_c) - c.var()) < 4 * se_var
     np.testing.assert_allclose(float(h0 @ rc.cov @ h0), float(rc.var_c), rtol=1e-12)
 
 
@@ -331,8 +362,43 @@ def test_radial_correction_accepts_rounding_asymmetry():
     C = np.asarray(cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp), sigma=1.0))
     G = np.diag(np.logspace(0, 6, 9)) @ np.linalg.qr(rng.normal(size=(9, 9)))[0]
     h = np.asarray(hh.normalized_dlt(x, xp)).reshape(9)
-    Cg = G @ C @ G.T
+    Cg = G @ C @ G.T  # the covariance of G h in a reparameterisation; its null vector is G⁻ᵀ h
+    hg = np.linalg.solve(G.T, h)
+    hg = hg / np.linalg.norm(hg)
     Cg[0, 1] *= 1 + 1e-11  # rounding-sized asymmetry
-    rc = cv.radial_correction(Cg, G @ h)
-    assert np.isfinite(float(rc.var_c))
+    rc = cv.radial_correction(Cg, hg)
     np.testing.assert_allclose(rc.cov, np.asarray(rc.cov).T, rtol=0, atol=0)
+    # the values of eq. 27–29 for the symmetric part (C hg = 0 to rounding)
+    Cs = 0.5 * (Cg + Cg.T)
+    P = np.eye(9) - np.outer(hg, hg)
+    var_c = 0.5 * np.sum((P @ Cs @ P) ** 2)
+    np.testing.assert_allclose(float(rc.var_c), var_c, rtol=1e-9)
+    np.testing.assert_allclose(float(rc.scale), 1 - 0.5 * np.trace(P @ Cs @ P), rtol=1e-9)
+    assert rel(rc.cov, P @ Cs @ P + var_c * np.outer(hg, hg)) <= 1e-9
+
+
+def test_transfer_covariance_equals_jacfwd_propagation():
+    """`G C Gᵀ + D Σ Dᵀ` equals `J blockdiag(C, Σ) Jᵀ` with `J` the `jax.jacfwd` of the transfer
+    `π(H x)` with respect to `h` and to the held-out points `x` (a random anisotropic Σ per
+    point, so that `D Σ D` or `Dᵀ Σ D` would differ)."""
+    from hetero_h.geometry import transfer
+
+    rng = np.random.default_rng(43)
+    x, xp, _ = scene(rng, 25)
+    x, xp = x + SIGMA_NOISY * rng.normal(size=x.shape), xp + SIGMA_NOISY * rng.normal(size=x.shape)
+    H = np.asarray(hh.normalized_dlt(x, xp))  # the representative
+    C = np.asarray(cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp), sigma=SIGMA_NOISY))
+    m = 6
+    xq = rng.uniform(0, 640, (m, 2))
+    A = rng.normal(size=(m, 2, 2))
+    S = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(2)
+    Jh, Jx = jax.jacfwd(lambda h, q: transfer(h.reshape(3, 3), q).reshape(-1), argnums=(0, 1))(H.reshape(9), xq)
+    Jh, Jx = np.asarray(Jh), np.asarray(Jx).reshape(2 * m, 2 * m)
+    Sx = np.zeros((2 * m, 2 * m))
+    for i in range(m):
+        Sx[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = S[i]
+    via_h = (Jh @ C @ Jh.T).reshape(m, 2, m, 2)[np.arange(m), :, np.arange(m), :]
+    via_x = (Jx @ Sx @ Jx.T).reshape(m, 2, m, 2)[np.arange(m), :, np.arange(m), :]
+    assert rel(via_x, via_h) > 0.1  # both terms matter
+    np.testing.assert_allclose(cv.transfer_covariance(H, C, xq), via_h, rtol=1e-12, atol=0)
+    assert rel(cv.transfer_covariance(H, C, xq, point_cov=S), via_h + via_x) <= 1e-12
