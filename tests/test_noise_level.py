@@ -1,5 +1,7 @@
 """Noise-level estimate of §5.3 (eq. 36–40)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,30 +36,66 @@ def test_q_norm_equals_dense_jacobian_of_residuals():
         np.testing.assert_allclose(nl.sigma1, lam * nl.sigma2, rtol=1e-12)
 
 
-def _mean_estimate(n, sigmas, lam, trials, seed):
-    rng = np.random.default_rng(seed)
+@functools.cache
+def _monte_carlo_setup(n, trials=400):
+    """A noise-free scene, its first-order residual map `Q0` (2n, 4n) (eq. 39, dense, from the
+    library's per-point blocks), unit normal draws `e` (trials, n, 4) and one compiled σ̂."""
+    rng = np.random.default_rng(n)
     x, xp, _ = scene(rng, n)
-    est = jax.jit(jax.vmap(lambda e: hh.estimate_noise_level(
-        x + sigmas[0] * e[:, :2], xp + sigmas[1] * e[:, 2:], view_ratio=lam)))
-    out = est(jax.random.normal(jax.random.PRNGKey(seed), (trials, n, 4)))
-    return np.asarray(out.sigma1), np.asarray(out.sigma2)
+    H = hh.normalized_dlt(x, xp)
+    G, D = (np.asarray(a) for a in cv.transfer_jacobians(H, x))
+    Q0 = G.reshape(2 * n, 9) @ np.asarray(cv.normalized_dlt_noise_jacobian(x, xp))
+    for i in range(n):
+        Q0[2 * i : 2 * i + 2, 4 * i : 4 * i + 2] += D[i]
+        Q0[2 * i : 2 * i + 2, 4 * i + 2 : 4 * i + 4] -= np.eye(2)
+    e = np.asarray(jax.random.normal(jax.random.PRNGKey(n), (trials, n, 4)))
+    est = jax.jit(jax.vmap(lambda e, s1, s2, lam: hh.estimate_noise_level(
+        x + s1 * e[:, :2], xp + s2 * e[:, 2:], view_ratio=lam), in_axes=(0, None, None, None)))
+    return Q0, e, est
 
 
-@pytest.mark.parametrize("sigma", [0.3, 1.0, 3.0])
+def _bias_and_se(r, Q0, e, w=(1.0, 1.0, 1.0, 1.0)):
+    """`E[r] − 1` and its standard error for `r = σ̂2² / σ2²`, with the control variate
+    `‖Q0 W e‖² / ‖Q0 W‖²` (mean exactly 1 for any fixed `Q0`, and equal to `r` to first order),
+    which cuts the standard error ≈ 300-fold (e.g. 0.29% → 1e-5 at n = 120, σ = 1)."""
+    QW = Q0 * np.tile(np.asarray(w), Q0.shape[1] // 4)
+    cvar = np.sum((e.reshape(len(e), -1) @ QW.T) ** 2, axis=1) / np.sum(QW**2)
+    d = r - cvar
+    return d.mean(), d.std() / np.sqrt(len(d))
+
+
 @pytest.mark.parametrize("n", [50, 120])
-def test_unbiased_within_2_percent(sigma, n):
-    """Mean of σ̂ over 400 trials within 2% of σ (Monte Carlo standard error ≈ 0.4%)."""
-    s1, _ = _mean_estimate(n, (sigma, sigma), 1.0, 400, seed=n)
-    assert abs(s1.mean() / sigma - 1) < 0.02
+def test_sigma2_unbiased_to_4_standard_errors(n):
+    """`E[σ̂²] = σ²` to first order (eq. 40: `E‖ς‖² = σ² ‖Q‖_F²`), at σ = 0.3, 1, 3 px.
+
+    σ̂² rather than σ̂: `E[σ̂] = σ (1 − Var(σ̂²/σ²)/8 + …)` (Jensen, −0.05% at n = 120), which
+    would hide a degrees-of-freedom error. k = 4 standard errors of the control-variate
+    estimate; a dof error 2n − 8 → 2n − 9 shifts σ̂² by 0.43% at n = 120, > 50 s.e."""
+    Q0, e, est = _monte_carlo_setup(n)
+    for sigma in (0.3, 1.0, 3.0):
+        out = est(e, sigma, sigma, 1.0)
+        bias, se = _bias_and_se((np.asarray(out.sigma2) / sigma) ** 2, Q0, e)
+        assert abs(bias) < 4 * se, (sigma, bias, se)
+        assert se < 1e-4  # the bound is tight enough to see a dof error
+        np.testing.assert_array_equal(out.sigma1, out.sigma2)
 
 
 def test_view_ratio_recovers_both_levels():
-    s1, s2 = _mean_estimate(60, (2.0, 0.8), 2.5, 400, seed=3)
-    assert abs(s1.mean() / 2.0 - 1) < 0.02
-    assert abs(s2.mean() / 0.8 - 1) < 0.02
-    # the wrong ratio (equal noise assumed) gets neither right
-    w1, _ = _mean_estimate(60, (2.0, 0.8), 1.0, 200, seed=3)
-    assert abs(w1.mean() / 2.0 - 1) > 0.1 and abs(w1.mean() / 0.8 - 1) > 0.1
+    """σ1 = λ σ2 with λ known: `E[σ̂2²] = σ2²` (k = 4 s.e., as above), `σ̂1 = λ σ̂2`. With the
+    wrong ratio (equal noise assumed) σ̂² converges to `σ2² ‖Q W‖² / ‖Q‖²` instead, which is
+    neither level."""
+    Q0, e, est = _monte_carlo_setup(50)
+    s1, s2, lam = 2.0, 0.8, 2.5
+    out = est(e, s1, s2, lam)
+    bias, se = _bias_and_se((np.asarray(out.sigma2) / s2) ** 2, Q0, e, (lam, lam, 1.0, 1.0))
+    assert abs(bias) < 4 * se, (bias, se)
+    np.testing.assert_allclose(out.sigma1, lam * np.asarray(out.sigma2), rtol=1e-14)
+    wrong = est(e, s1, s2, 1.0)
+    W = np.tile([lam, lam, 1.0, 1.0], 50)
+    limit = s2**2 * np.sum((Q0 * W) ** 2) / np.sum(Q0**2)  # 3.08 px², σ̂ → 1.75 px
+    bias, se = _bias_and_se(np.asarray(wrong.sigma2) ** 2 / limit, Q0 * W, e)
+    assert abs(bias) < 4 * se, (bias, se)
+    assert abs(np.sqrt(limit) / s1 - 1) > 0.1 and abs(np.sqrt(limit) / s2 - 1) > 0.1
 
 
 def test_gross_outlier_inflates_noise_estimate():
@@ -69,7 +107,9 @@ def test_gross_outlier_inflates_noise_estimate():
     xp_bad = xp.copy()
     xp_bad[7] += 50.0
     dirty = float(hh.estimate_noise_level(x, xp_bad).sigma)
-    assert 0.4 < clean < 0.6 and dirty > 4 * clean
+    # one estimate: sd(σ̂/σ) ≈ 1/sqrt(2(2n − 8)) = 7.4% for n = 50; k = 4 of them
+    assert abs(clean / 0.5 - 1) < 4 / np.sqrt(2 * (2 * 50 - 8))
+    assert dirty > 4 * clean
 
 
 @pytest.mark.parametrize(
