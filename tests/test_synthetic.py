@@ -353,12 +353,22 @@ def test_noise_covariance_values():
 
 def test_scene_noisy():
     s = random_scene(jax.random.PRNGKey(1), SceneConfig.szpak())
-    xn, xpn = s.noisy(jax.random.PRNGKey(2), sigma=1.0)
+    sigma = 2.0  # not 1, so that a variance taken for a standard deviation shows
+    xn, xpn = s.noisy(jax.random.PRNGKey(2), sigma=sigma)
     assert xn.shape == s.x.shape and xpn.shape == s.xp.shape
-    e = np.asarray(xn - s.x)
-    assert not np.allclose(e[0], e[1])  # independent planes
-    assert 0.7 < e.std() < 1.3
-    C = np.broadcast_to(np.eye(4), (4, 50, 4, 4))
+    e = np.concatenate([np.asarray(xn - s.x), np.asarray(xpn - s.xp)], axis=-1).reshape(-1, 4)
+    # (4 planes · 50 points, 4 coordinates) zero-mean draws: each coordinate's mean and
+    # variance, and the correlation between planes and coordinates, to k = 4 standard errors
+    N = e.shape[0]
+    assert np.all(np.abs(e.mean(0)) < 4 * sigma / np.sqrt(N))
+    e2 = e**2
+    assert np.all(np.abs(e2.mean(0) - sigma**2) < 4 * e2.std(0) / np.sqrt(N))
+    corr = np.corrcoef(e.T)  # off-diagonal: sd 1/sqrt(N)
+    assert np.all(np.abs(corr - np.eye(4)) < 4 / np.sqrt(N))
+    ep = np.asarray(xn - s.x)  # planes independent: plane k vs plane k + 1, same point
+    r = np.corrcoef(ep[:-1].reshape(-1), ep[1:].reshape(-1))[0, 1]
+    assert abs(r) < 4 / np.sqrt(ep[1:].size)
+    C = np.broadcast_to(sigma**2 * np.eye(4), (4, 50, 4, 4))
     xn2, _ = s.noisy(jax.random.PRNGKey(2), point_cov=C)
     np.testing.assert_allclose(np.asarray(xn2), np.asarray(xn), atol=1e-12)
 
