@@ -16,6 +16,33 @@ environment variable `HETERO_H_EXPERIMENTS`, and imported by path (no package ne
 [`run_experiment`][] times `main`, and [`write_report`][] writes `report.md` with the table
 "claim of the report — measured here — holds?" and the figures linked. Entry points (the CLI,
 `run.py` scripts) switch on float64; this module does not.
+
+**Writing an experiment.** A `run.py` reads: settings → compute (library calls only) → save →
+claim rows → figures. The pieces every experiment needs are here, so that it holds only what
+is its own (see `experiments/covariance_validity/run.py` for a complete example):
+
+- *entry*: `out_dir = start(out_dir)` (float64, the one-thread XLA CPU pool of `_jaxcompat`,
+  folder created) first in `main`; `finish(NAME, out_dir, config, SEED, results, rows, text,
+  plot=plot_module(__file__).plot)` last: saves the results ([`save_results`][]), draws the
+  figures from them and returns the [`ExperimentReport`][]. `script_main(main, NAME, __doc__)`
+  under `if __name__ == "__main__"`; in `plot.py`, `replot_main(plot, NAME)` (a figure script
+  only re-plots saved results: `plot(results, config, out_dir) -> [Path]`).
+- *running cells*: `checkpoint_dir(out_dir, mode)` for `montecarlo.run(..., checkpoint=)`,
+  `Progress(total, NAME, enabled)` (a tqdm bar over the cells, or nothing),
+  [`single_plane_scenes`][] (noise-free scenes of `synthetic.PRESETS`).
+- *coordinates*: [`normalized_representation`][] `rep(T′ H T⁻¹)` (9,), [`normalized_frame`][]
+  (`T′`, `T⁻¹`, the truth in pixels and normalised, `G = ∂g/∂h` at the noise-free data),
+  [`align_sign`][], [`estimator_of`][] / [`noise_jacobian_of`][] (`"dlt"`, `"normalized_dlt"`).
+- *standard errors*: [`mc_block`][] (an `MCResult` restricted to some outputs, so that its
+  `se_mean`, `se_cov`, `se_trace`, `se_mse_trace` serve one estimator's block of a flat output),
+  [`ratio_of_means`][] (paired ratio with its delta-method s.e., common random numbers),
+  [`sqrt_with_se`][] (an RMS from a mean square).
+- *claims*: [`verdict`][] (k s.e. either side of a tolerance: True / False / None),
+  [`consistent_verdict`][] (many cells, χ² test as a whole), [`select`][] / [`median_of`][] /
+  [`series`][] (cells of a results list), [`fmt_range`][] ("median (min–max)"),
+  [`runtime_note`][] (the run-time sentence of the report text).
+- *figures*: `hetero_h._experiment_plot` (matplotlib imported only when called):
+  `pyplot()`, `style_axes(ax, ...)`, `save_figure(fig, path, ...)`.
 """
 
 import ast
@@ -48,6 +75,29 @@ __all__ = [
     "run_experiment",
     "save_results",
     "write_report",
+    # writing an experiment (see "Writing an experiment" above)
+    "Progress",
+    "align_sign",
+    "checkpoint_dir",
+    "consistent_verdict",
+    "finish",
+    "fmt_range",
+    "mc_block",
+    "median_of",
+    "noise_jacobian_of",
+    "normalized_frame",
+    "normalized_representation",
+    "plot_module",
+    "ratio_of_means",
+    "replot_main",
+    "runtime_note",
+    "select",
+    "series",
+    "single_plane_scenes",
+    "sqrt_with_se",
+    "start",
+    "estimator_of",
+    "verdict",
 ]
 
 ENV_VAR = "HETERO_H_EXPERIMENTS"
@@ -457,3 +507,274 @@ def single_plane_scenes(catalogue: dict, presets, per_preset: int, base_key, *, 
             x, xp = sc.plane(0)
             scenes.append(dict(id=f"{preset}/{i}", preset=preset, index=i, fold_in=k, x=x, xp=xp, H=sc.Hs[0]))
     return scenes
+
+
+# --------------------------------------------------------------------------------------------
+# writing an experiment: entry and exit
+
+
+def start(out_dir) -> Path:
+    """First call of an experiment's `main`: float64 on, the one-thread XLA CPU pool
+    (`_jaxcompat.start_cpu_backend_single_threaded`; a no-op once JAX's backend runs), and
+    `out_dir` created. **Returns:** `out_dir` as a `Path`."""
+    import jax
+
+    from ._jaxcompat import start_cpu_backend_single_threaded
+
+    jax.config.update("jax_enable_x64", True)
+    start_cpu_backend_single_threaded()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return out_dir
+
+
+def plot_module(script: str) -> ModuleType:
+    """The `plot.py` beside an experiment's `run.py` (pass `__file__`)."""
+    return sibling_module(script, "plot")
+
+
+def finish(name: str, out_dir, config, seed, results: dict, rows: list[ClaimRow], text: str = "",
+           *, plot=None) -> ExperimentReport:
+    """Last call of an experiment's `main`: [`save_results`][], then the figures
+    `plot(results, config, out_dir)` (from what was saved: the same call re-plots the JSON),
+    then the [`ExperimentReport`][] with `rows` and `text`. `config` may be a dict or a
+    dataclass (saved as a dict either way)."""
+    out_dir = Path(out_dir)
+    path = save_results(out_dir, name, config, seed, results)
+    figures = list(plot(results, config, out_dir)) if plot is not None else []
+    return ExperimentReport(name, rows, figures, text, results_path=path)
+
+
+def replot_main(plot, name: str, argv=None) -> list[Path]:
+    """Command line of an experiment's `plot.py`: `python plot.py [FOLDER | FILE.json]` (default
+    `results/NAME`) re-draws the figures from the saved results, next to them, and prints the
+    paths."""
+    argv = sys.argv[1:] if argv is None else argv
+    where = Path(argv[0]) if argv else Path("results") / name
+    doc = load_results(where, name) if where.is_dir() else load_results(where)
+    folder = where if where.is_dir() else where.parent
+    paths = list(plot(doc["results"], doc["config"], folder))
+    for p in paths:
+        print(p)
+    return paths
+
+
+def runtime_note(mc_seconds: float, runtime: dict) -> str:
+    """The run-time sentence of a checkpointed experiment's report text; `runtime` holds the
+    measured `"quick"` and `"full"` run times (strings)."""
+    return (f"Monte Carlo time of this run {mc_seconds:.0f} s (cells "
+            f"already in its checkpoints are not recomputed); measured run time: quick "
+            f"{runtime['quick']}, full {runtime['full']} (2 shared CPU cores).")
+
+
+# --------------------------------------------------------------------------------------------
+# writing an experiment: running cells
+
+
+def checkpoint_dir(out_dir, mode: str) -> Path:
+    """`out_dir/checkpoints/<mode>` (created): where the Monte Carlo checkpoints of one run
+    size (`"quick"`, `"full"`, ...) live, so that quick and full runs never share one."""
+    d = Path(out_dir) / "checkpoints" / mode
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+class Progress:
+    """A progress bar over the cells of a run (`tqdm`), or nothing when `enabled` is False.
+
+    `cell(label)` names the cell being computed, `done()` counts it; a context manager (closes
+    the bar on exit)."""
+
+    def __init__(self, total: int, desc: str, enabled: bool = True):
+        self._bar = None
+        if enabled:
+            from tqdm.auto import tqdm
+
+            self._bar = tqdm(total=total, desc=desc, unit="cell", dynamic_ncols=True)
+
+    def cell(self, label: str) -> None:
+        if self._bar is not None:
+            self._bar.set_postfix_str(label, refresh=True)
+
+    def done(self) -> None:
+        if self._bar is not None:
+            self._bar.update(1)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+# --------------------------------------------------------------------------------------------
+# writing an experiment: coordinates and estimators
+
+
+def normalized_representation(H, Tp, Ti):
+    """`rep(T′ H T⁻¹)` as a 9-vector (SPEC §1, §4): `H` (3, 3) or (9,) in the coordinates fixed by
+    `Tp = T′` and `Ti = T⁻¹` (typically the Hartley normalisation of the noise-free data)."""
+    import hetero_h as hh
+
+    return hh.representative(Tp @ H.reshape(3, 3) @ Ti).reshape(9)
+
+
+def align_sign(y, ref):
+    """`y` or `−y`, whichever has a non-negative inner product with `ref` (the sign of a
+    homography is not identifiable; Monte Carlo outputs are aligned with the truth)."""
+    import jax.numpy as jnp
+
+    return jnp.where(y @ ref < 0, -y, y)
+
+
+def normalized_frame(x, xp, H0):
+    """The fixed coordinate change of an experiment scene, at its noise-free data `x`, `xp`
+    (n, 2) and truth `H0` (3, 3): `(Tp, Ti, h0, g0, G)` with `Tp = T′` (3, 3), `Ti = T⁻¹` (3, 3)
+    of eq. 12, `h0` = `H0` flat (9,), `g0` = [`normalized_representation`][] of `H0` (9,) and
+    `G = ∂g/∂h` (9, 9) at `h0` (`jax.jacfwd`). Jit-compatible."""
+    import jax
+
+    import hetero_h as hh
+
+    Tp, Ti = hh.normalization_transform(xp), hh.normalization_inverse(x)
+    h0 = H0.reshape(9)
+    g0 = normalized_representation(H0, Tp, Ti)
+    G = jax.jacfwd(lambda h: normalized_representation(h, Tp, Ti))(h0)
+    return Tp, Ti, h0, g0, G
+
+
+def estimator_of(kind: str):
+    """`hetero_h.dlt` or `hetero_h.normalized_dlt` by name (`"dlt"`, `"normalized_dlt"`)."""
+    import hetero_h as hh
+
+    table = {"dlt": hh.dlt, "normalized_dlt": hh.normalized_dlt}
+    if kind not in table:
+        raise ValueError(f"estimator kind must be one of {sorted(table)}, got {kind!r}")
+    return table[kind]
+
+
+def noise_jacobian_of(kind: str):
+    """The noise Jacobian `Ξ` of the estimator `kind` (eq. 16–25 or eq. 30–35):
+    `hetero_h.dlt_noise_jacobian` or `hetero_h.normalized_dlt_noise_jacobian`."""
+    import hetero_h as hh
+
+    table = {"dlt": hh.dlt_noise_jacobian, "normalized_dlt": hh.normalized_dlt_noise_jacobian}
+    if kind not in table:
+        raise ValueError(f"estimator kind must be one of {sorted(table)}, got {kind!r}")
+    return table[kind]
+
+
+# --------------------------------------------------------------------------------------------
+# writing an experiment: standard errors
+
+
+def mc_block(res, idx, reference=None):
+    """The Monte Carlo result `res` (`montecarlo.MCResult`) restricted to the outputs `idx`
+    (one estimator's block of a flat output): `mean`, `cov`, `m3`, `m4` (and `samples`) of
+    those entries, and, with a `reference` (len(idx),), `mse` and `bias` about it. Its
+    `se_mean()`, `se_cov()`, `se_trace()`, `se_mse_trace()` are then the standard errors of
+    the block's statistics."""
+    idx = np.asarray(idx)
+    ix = np.ix_(idx, idx)
+    ref = None if reference is None else np.asarray(reference, dtype=np.float64)
+    mse = None
+    if ref is not None:
+        b = res.mean[idx] - ref
+        mse = res.cov[ix] * (res.n - 1) / res.n + np.outer(b, b)
+    return dataclasses.replace(
+        res, mean=res.mean[idx], cov=res.cov[ix], m3=res.m3[ix], m4=res.m4[ix], reference=ref,
+        mse=mse, samples=None if res.samples is None else res.samples[:, idx], unravel=None,
+    )
+
+
+def ratio_of_means(res, i: int, j: int) -> tuple[float, float]:
+    """`mean_i / mean_j` of two outputs of the same trials (common random numbers) and its
+    delta-method standard error `sqrt((C_ii − 2R C_ij + R² C_jj)/n) / mean_j`."""
+    mi, mj = res.mean[i], res.mean[j]
+    R = mi / mj
+    var = res.cov[i, i] - 2 * R * res.cov[i, j] + R**2 * res.cov[j, j]
+    return float(R), float(np.sqrt(max(var, 0.0) / res.n) / mj)
+
+
+def sqrt_with_se(value: float, se: float) -> tuple[float, float]:
+    """`sqrt(value)` and its delta-method standard error `se / (2 sqrt(value))` (an RMS from a
+    mean square, an RMS ratio from a ratio of mean squares)."""
+    r = np.sqrt(value)
+    return float(r), float(0.5 * se / r)
+
+
+# --------------------------------------------------------------------------------------------
+# writing an experiment: claims
+
+
+def verdict(pairs, tol: float, k: float = 2.0) -> bool | None:
+    """Joint verdict on `|b| < tol` for every `(b, se)` in `pairs`: True when each holds with
+    `k` s.e. to spare, False when any fails by more than `k` s.e., None (undecided, or no
+    pairs) otherwise. For a value against a reference: `verdict([(value − ref, se)], tol)`."""
+    pairs = list(pairs)
+    if any(abs(b) - k * se > tol for b, se in pairs):
+        return False
+    if pairs and all(abs(b) + k * se < tol for b, se in pairs):
+        return True
+    return None
+
+
+def consistent_verdict(pairs, tol: float, k: float = 2.0, p_min: float = 0.01) -> bool | None:
+    """Verdict on "no deviation beyond `tol`" over many cells `(b, se)`: True when every
+    `|b| < tol` and the deviations are consistent with zero as a whole (`Σ (b/se)²` against
+    χ² with len(pairs) dof, p > `p_min`); False when any cell fails by more than `k` s.e.;
+    None otherwise."""
+    from scipy import stats
+
+    pairs = list(pairs)
+    if any(abs(b) - k * se > tol for b, se in pairs):
+        return False
+    chi2 = sum((b / se) ** 2 for b, se in pairs)
+    p = float(stats.chi2.sf(chi2, len(pairs)))
+    if all(abs(b) < tol for b, _ in pairs) and p > p_min:
+        return True
+    return None
+
+
+def _matches(value, wanted) -> bool:
+    if isinstance(wanted, float):
+        return bool(np.isclose(value, wanted))
+    return value == wanted
+
+
+def select(cells, *, sort_by: str | None = None, **where) -> list[dict]:
+    """The cells (dicts) whose entries equal `where` (floats compared with `np.isclose`),
+    in their order or sorted by the entry `sort_by`."""
+    out = [c for c in cells if all(_matches(c[k], v) for k, v in where.items())]
+    return sorted(out, key=lambda c: c[sort_by]) if sort_by is not None else out
+
+
+def median_of(cells, key: str) -> float:
+    """Median of `cell[key]` over `cells` (NaN for none)."""
+    return float(np.median([c[key] for c in cells])) if cells else float("nan")
+
+
+def series(cells, x: str, y: str, se: str | None = None, **where):
+    """A curve from the cells matching `where` ([`select`][]), sorted by `x`: arrays `(xs, ys)`,
+    or `(xs, ys, ses)` when the entry `se` is named (NaN where a cell lacks it)."""
+    c = select(cells, sort_by=x, **where)
+    xs = np.array([v[x] for v in c])
+    ys = np.array([v[y] for v in c])
+    if se is None:
+        return xs, ys
+    return xs, ys, np.array([v.get(se, np.nan) for v in c])
+
+
+def fmt_range(vals, fmt: str = "{:.3f}", *, word: str = "", single: bool = False) -> str:
+    """`"median (word min–max)"` of `vals`, each with `fmt`; with `single`, one value alone is
+    printed as itself."""
+    vals = np.asarray(vals, float)
+    if single and vals.size == 1:
+        return fmt.format(vals[0])
+    return f"{fmt.format(np.median(vals))} ({word}{fmt.format(vals.min())}–{fmt.format(vals.max())})"

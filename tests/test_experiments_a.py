@@ -46,7 +46,7 @@ SCRIPT = textwrap.dedent(
         doc = ex.load_results(rep.results_path)
         rdir = out / name / "replot"
         rdir.mkdir(parents=True)
-        replot = mod._plot_module().plot(doc["results"], doc["config"], rdir)
+        replot = ex.plot_module(mod.__file__).plot(doc["results"], doc["config"], rdir)
         summary[name] = {
             "type": type(rep).__name__, "name": rep.name, "text": rep.text,
             "rows": [[c.claim, c.measured, c.holds] for c in rep.rows],

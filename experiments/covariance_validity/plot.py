@@ -4,10 +4,10 @@ Command: `python experiments/covariance_validity/plot.py results/covariance_vali
 (the folder holding `covariance_validity.json`; figures are written next to it).
 """
 
-import sys
 from pathlib import Path
 
-import numpy as np
+from hetero_h._experiment_plot import pyplot, save_figure, style_axes
+from hetero_h.experiment import replot_main, series
 
 NAME = "covariance_validity"
 COLORS = {"dlt2": "tab:red", "dlt3": "tab:orange", "ndlt2": "tab:blue", "ndlt3": "tab:green"}
@@ -15,21 +15,8 @@ LABELS = {"dlt2": "DLT, 2 rows", "dlt3": "DLT, 3 rows", "ndlt2": "normalised DLT
           "ndlt3": "normalised DLT, 3 rows"}
 
 
-def _series(cells, scene, est, rep, stat):
-    c = sorted((x for x in cells if x["scene"] == scene and x["estimator"] == est and x["rep"] == rep),
-               key=lambda x: x["sigma"])
-    s = np.array([x["sigma"] for x in c])
-    v = np.array([x[stat] for x in c])
-    e = np.array([x.get(stat + "_se", np.nan) for x in c])
-    return s, v, e
-
-
 def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     out_dir = Path(out_dir)
     cells = results["cells"]
     presets = list(cfg["scenes"])
@@ -47,7 +34,7 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
                 ax = axes[i, j]
                 for est in ests:
                     for k, sid in enumerate(ids):
-                        s, v, e = _series(cells, sid, est, rep, stat)
+                        s, v, e = series(cells, "sigma", stat, stat + "_se", scene=sid, estimator=est, rep=rep)
                         if s.size == 0:
                             continue
                         ax.errorbar(s, v, yerr=e, color=COLORS[est], lw=1.2, marker="o", ms=2.5,
@@ -55,32 +42,18 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
                                     alpha=0.9 if k == 0 else 0.5,
                                     label=LABELS[est] if (k == 0 and i == 0 and j == 0) else None)
                 ax.axhline(1.0, color="k", lw=0.7)
-                ax.set_xscale("log")
                 ax.set_yscale(yscale)
-                if i == 0:
-                    ax.set_title(f"{preset} ({len(ids)} scene{'s' if len(ids) > 1 else ''})", fontsize=9)
-                if i == len(stats) - 1:
-                    ax.set_xlabel("σ (px)")
-                if j == 0:
-                    ax.set_ylabel(ylabel)
-                ax.grid(True, which="both", lw=0.3, alpha=0.5)
+                style_axes(ax, ylog=False,
+                           title=f"{preset} ({len(ids)} scene{'s' if len(ids) > 1 else ''})" if i == 0 else None,
+                           xlabel="σ (px)" if i == len(stats) - 1 else None, ylabel=ylabel if j == 0 else None)
         where = ("normalised coordinates rep(T' H T⁻¹)" if rep == "norm"
                  else "pixels, ‖H‖_F = 1 (ill-conditioned, for reference)")
-        fig.suptitle(f"First-order covariance vs Monte Carlo ({cfg['trials']} trials per point), "
-                     f"{where}; error bars: MC standard error", fontsize=10)
-        fig.legend(loc="lower center", ncol=4, fontsize=8, frameon=False)
-        fig.tight_layout(rect=(0, 0.03, 1, 0.97))
-        p = out_dir / f"{NAME}_{rep}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(save_figure(
+            fig, out_dir / f"{NAME}_{rep}.png", legend_ncol=4, rect=(0, 0.03, 1, 0.97),
+            title=f"First-order covariance vs Monte Carlo ({cfg['trials']} trials per point), "
+                  f"{where}; error bars: MC standard error"))
     return paths
 
 
 if __name__ == "__main__":
-    from hetero_h.experiment import load_results
-
-    folder = Path(sys.argv[1] if len(sys.argv) > 1 else Path("results") / NAME)
-    doc = load_results(folder, NAME)
-    for p in plot(doc["results"], doc["config"], folder):
-        print(p)
+    replot_main(plot, NAME)

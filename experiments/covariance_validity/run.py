@@ -35,16 +35,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import hetero_h as hh
+from hetero_h import experiment as ex
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
-from hetero_h._jaxcompat import start_cpu_backend_single_threaded
-from hetero_h.experiment import (
-    ClaimRow,
-    ExperimentReport,
-    save_results,
-    sibling_module,
-    single_plane_scenes,
-)
+from hetero_h.experiment import ClaimRow, ExperimentReport, fmt_range, select
 
 NAME = "covariance_validity"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
@@ -79,19 +73,6 @@ def settings(quick: bool = False) -> dict:
 # estimators and representation
 
 
-def to_normalized(H, Tp, Ti):
-    """`rep(T' H T⁻¹)` as a 9-vector: `H` in the Hartley-normalised coordinates of the
-    noise-free data."""
-    return hh.representative(Tp @ H.reshape(3, 3) @ Ti).reshape(9)
-
-
-def _align(y, ref):
-    return jnp.where(y @ ref < 0, -y, y)
-
-
-_ESTIMATE = {"dlt": hh.dlt, "normalized_dlt": hh.normalized_dlt}
-
-
 class AllEstimators(eqx.Module):
     """Monte Carlo output: for every estimator of `ESTIMATORS` (in order) its estimate in
     pixels and in normalised coordinates, each (9,) sign-aligned with the truth; flat (72,).
@@ -105,8 +86,9 @@ class AllEstimators(eqx.Module):
     def __call__(self, x, xp):
         out = []
         for _, kind, rows in ESTIMATORS:
-            H = _ESTIMATE[kind](x, xp, rows=rows)
-            out += [_align(H.reshape(9), self.h0), _align(to_normalized(H, self.Tp, self.Ti), self.g0)]
+            H = ex.estimator_of(kind)(x, xp, rows=rows)
+            out += [ex.align_sign(H.reshape(9), self.h0),
+                    ex.align_sign(ex.normalized_representation(H, self.Tp, self.Ti), self.g0)]
         return jnp.concatenate(out)
 
     def describe(self) -> str:
@@ -119,22 +101,14 @@ def _block(k: int, rep: str) -> np.ndarray:
     return np.arange(start, start + 9)
 
 
-def noise_jacobian(kind: str, x, xp, rows: int):
-    f = hh.dlt_noise_jacobian if kind == "dlt" else hh.normalized_dlt_noise_jacobian
-    return f(x, xp, rows=rows)
-
-
 @jax.jit
 def prepare(x, xp, H0):
     """Per scene, at the noise-free data: `T'`, `T⁻¹`, the truth in both representations,
     `G = ∂g/∂h` and `Xi Xiᵀ` (4, 9, 9) of every estimator (one compilation per `n`)."""
-    Tp, Ti = hh.normalization_transform(xp), hh.normalization_inverse(x)
-    h0 = H0.reshape(9)
-    g0 = to_normalized(H0, Tp, Ti)
-    G = jax.jacfwd(lambda h: to_normalized(h, Tp, Ti))(h0)
+    Tp, Ti, h0, g0, G = ex.normalized_frame(x, xp, H0)
     XXt = []
     for _, kind, rows in ESTIMATORS:
-        Xi = noise_jacobian(kind, x, xp, rows)
+        Xi = ex.noise_jacobian_of(kind)(x, xp, rows=rows)
         XXt.append(Xi @ Xi.T)
     return Tp, Ti, h0, g0, G, jnp.stack(XXt)
 
@@ -154,22 +128,16 @@ def block_stats(res: mc.MCResult, idx, C_pred, ref, whitened: bool = True) -> di
 
     `whitened`: also `sqrt(tr(C_pred⁺ MSE)/8)`; only meaningful where `C_pred` is well
     conditioned (not in pixels, whose 8th eigenvalue is ~1e-10 of the first)."""
-    n = res.n
-    ix = np.ix_(idx, idx)
-    cov = res.cov[ix]
-    c = cov * (n - 1) / n
-    m3, m4 = res.m3[ix], res.m4[ix]
-    b = res.mean[idx] - ref
+    blk = ex.mc_block(res, idx, reference=ref)
+    cov, b = blk.cov, blk.bias
     tr_pred = float(np.trace(C_pred))
-    tr_mc = float(np.trace(cov))
-    var_sq = float(m4.sum() - np.trace(c) ** 2)
-    se_tr = np.sqrt(max(var_sq, 0.0) / n)
-    mse_mat = c + np.outer(b, b)
-    mse = float(np.trace(mse_mat))
-    var_mse = var_sq + 4.0 * float((m3 @ b).sum()) + 4.0 * float(b @ c @ b)
-    se_mse = np.sqrt(max(var_mse, 0.0) / n)
+    tr_mc = blk.trace
+    se_tr = blk.se_trace()
+    mse_mat = blk.mse
+    mse = blk.mse_trace
+    se_mse = blk.se_mse_trace()
     nrm = np.linalg.norm(C_pred)
-    se_cov = np.sqrt(np.maximum(m4 - c**2, 0.0) / n)
+    se_cov = blk.se_cov()
     rms = np.sqrt(mse / tr_pred)
     out = dict(
         tr_pred=tr_pred,
@@ -194,23 +162,16 @@ def block_stats(res: mc.MCResult, idx, C_pred, ref, whitened: bool = True) -> di
 
 def make_scenes(cfg: dict) -> list[dict]:
     """The scenes of the run: preset, index, key, noise-free points and truth."""
-    return single_plane_scenes(SCENES, cfg["scenes"], cfg["scenes_per_preset"], jax.random.key(SEED))
+    return ex.single_plane_scenes(SCENES, cfg["scenes"], cfg["scenes_per_preset"], jax.random.key(SEED))
 
 
 def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
     """Run the Monte Carlo cells of `cfg` and return the results dict (JSON-ready)."""
-    out_dir = Path(out_dir)
-    ck_dir = out_dir / "checkpoints" / ("quick" if cfg.get("quick") else "full")
-    ck_dir.mkdir(parents=True, exist_ok=True)
+    ck_dir = ex.checkpoint_dir(out_dir, "quick" if cfg.get("quick") else "full")
     scenes = make_scenes(cfg)
     cells = []
     scene_info = []
-    n_cells = len(scenes) * len(cfg["sigmas"])
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n_cells, desc=NAME, unit="cell", dynamic_ncols=True)
+    bar = ex.Progress(len(scenes) * len(cfg["sigmas"]), NAME, progress)
     t0 = time.perf_counter()
     for sc in scenes:
         x, xp, H0 = sc["x"], sc["xp"], sc["H"]
@@ -228,8 +189,7 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
         est = AllEstimators(Tp, Ti, h0, g0)
         key = jax.random.fold_in(jax.random.key(SEED + 1), sc["fold_in"])
         for sigma in cfg["sigmas"]:
-            if bar is not None:
-                bar.set_postfix_str(f"{sid} σ={sigma:g}", refresh=True)
+            bar.cell(f"{sid} σ={sigma:g}")
             ck = ck_dir / f"{sc['preset']}_{sc['index']}_s{sigma:g}.npz"
             res = mc.run(est, x, xp, mc.iid(sigma), trials=cfg["trials"], key=key,
                          chunk_size=cfg["chunk_size"], progress=False, checkpoint=ck)
@@ -241,10 +201,8 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
                     st = block_stats(res, _block(k, rep), preds[rep], refs[rep], whitened=rep == "norm")
                     cells.append(dict(scene=sid, preset=sc["preset"], sigma=float(sigma),
                                       estimator=name, rep=rep, n=res.n, n_failed=res.n_failed, **st))
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
+            bar.done()
+    bar.close()
     return dict(scenes=scene_info, cells=cells, mc_seconds=time.perf_counter() - t0)
 
 
@@ -252,21 +210,13 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
 # claims
 
 
-def _sel(cells, **kw):
-    return [c for c in cells if all(np.isclose(c[k], v) if isinstance(v, float) else c[k] == v
-                                    for k, v in kw.items())]
-
-
 def _fmt_range(vals, fmt="{:.3f}"):
-    vals = np.asarray(vals, float)
-    if vals.size == 1:
-        return fmt.format(vals[0])
-    return f"{fmt.format(np.median(vals))} (range {fmt.format(vals.min())}–{fmt.format(vals.max())})"
+    return fmt_range(vals, fmt, word="range ", single=True)
 
 
 def breakdown_sigma(cells, scene, estimator, stat="rms_ratio", tol=0.10, rep="norm"):
     """Smallest σ from which on `stat` stays more than `tol` away from 1 (None: never)."""
-    rows = sorted(_sel(cells, scene=scene, estimator=estimator, rep=rep), key=lambda c: c["sigma"])
+    rows = select(cells, sort_by="sigma", scene=scene, estimator=estimator, rep=rep)
     bad = [abs(c[stat] - 1.0) > tol for c in rows]
     for i in range(len(rows)):
         if all(bad[i:]):
@@ -283,7 +233,7 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
     # 1. normalised DLT ≈ 1.00 at σ = 1 on well-spread points
     if 1.0 in sig and spread:
         for est in ("ndlt2", "ndlt3"):
-            c1 = [c for c in _sel(cells, sigma=1.0, estimator=est, rep="norm") if c["preset"] in spread]
+            c1 = [c for c in select(cells, sigma=1.0, estimator=est, rep="norm") if c["preset"] in spread]
             tr = [c["trace_ratio"] for c in c1]
             rm = [c["rms_ratio"] for c in c1]
             se = max(c["trace_ratio_se"] for c in c1)
@@ -300,12 +250,12 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
         parts, earlier = [], True
         for s in (0.5, 1.0):
             for rep in ("norm", "raw"):
-                v = [c["rms_ratio"] for c in _sel(cells, sigma=s, estimator="dlt2", rep=rep)
+                v = [c["rms_ratio"] for c in select(cells, sigma=s, estimator="dlt2", rep=rep)
                      if c["preset"] in spread]
                 parts.append(f"σ = {s:g}: {_fmt_range(v, '{:.2f}')} ({rep})")
-            d = [c["rms_ratio"] for c in _sel(cells, sigma=s, estimator="dlt2", rep="norm")
+            d = [c["rms_ratio"] for c in select(cells, sigma=s, estimator="dlt2", rep="norm")
                  if c["preset"] in spread]
-            nd = [c["rms_ratio"] for c in _sel(cells, sigma=s, estimator="ndlt2", rep="norm")
+            nd = [c["rms_ratio"] for c in select(cells, sigma=s, estimator="ndlt2", rep="norm")
                   if c["preset"] in spread]
             earlier &= bool(np.median(d) > np.median(nd))
         rows.append(ClaimRow(
@@ -313,7 +263,7 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
             "first-order at σ = 0.5 px, ≈ 2.5× at 1 px (SPEC §3)",
             "RMS ratio of the 2-row DLT on the well-spread scenes, median (range) over scenes: "
             + "; ".join(parts) + ". Normalised DLT at σ = 1: "
-            + _fmt_range([c["rms_ratio"] for c in _sel(cells, sigma=1.0, estimator="ndlt2", rep="norm")
+            + _fmt_range([c["rms_ratio"] for c in select(cells, sigma=1.0, estimator="ndlt2", rep="norm")
                           if c["preset"] in spread], "{:.3f}")
             + ". The DLT's excess is mostly bias (second order) and varies strongly from scene to "
             "scene (it depends on where the points lie relative to the pixel origin)",
@@ -322,7 +272,7 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
     # 3. small-noise limit: first order exact as σ → 0
     s0 = min(sig)
     for fam, ests in (("normalised DLT", ("ndlt2", "ndlt3")), ("raw DLT (pixels)", ("dlt2", "dlt3"))):
-        c0 = [c for c in _sel(cells, sigma=s0, rep="norm") if c["estimator"] in ests]
+        c0 = [c for c in select(cells, sigma=s0, rep="norm") if c["estimator"] in ests]
         ok = [abs(c["trace_ratio"] - 1) < max(0.05, 3 * c["trace_ratio_se"]) for c in c0]
         worst = max(c0, key=lambda c: abs(c["trace_ratio"] - 1))
         bad = sorted({c["preset"] for c, o in zip(c0, ok, strict=True) if not o})
@@ -377,7 +327,7 @@ def _table(results, cfg) -> str:
         for est, _, _ in ESTIMATORS:
             vals = []
             for s in show:
-                c = _sel(cells, preset=preset, sigma=s, estimator=est, rep="norm")
+                c = select(cells, preset=preset, sigma=s, estimator=est, rep="norm")
                 vals.append(f"{np.median([x['trace_ratio'] for x in c]):.3f} / "
                             f"{np.median([x['rms_ratio'] for x in c]):.3f}")
             bs = [breakdown_sigma(cells, sc["id"], est) for sc in results["scenes"] if sc["preset"] == preset]
@@ -405,15 +355,8 @@ def _raw_note(results) -> str:
     )
 
 
-def _plot_module():
-    return sibling_module(__file__, "plot")
-
-
 def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
-    jax.config.update("jax_enable_x64", True)
-    start_cpu_backend_single_threaded()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = ex.start(out_dir)
     cfg = cfg or settings(quick)
     t0 = time.perf_counter()
     results = run(out_dir, cfg)
@@ -421,21 +364,15 @@ def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> Experim
     config = dict(cfg, scene_presets={k: SCENES[k][0] for k in cfg["scenes"]},
                   estimators=[list(e) for e in ESTIMATORS], noise="iid Gaussian, all four coordinates",
                   representation="norm: rep(T' H T^-1) with the noise-free T, T'; raw: pixels, ||H||_F=1")
-    path = save_results(out_dir, NAME, config, SEED, results)
-    figures = _plot_module().plot(results, cfg, out_dir)
     rows, table = claims(results, cfg)
     text = (
         f"{len(results['scenes'])} scenes ({', '.join(cfg['scenes'])}; {cfg['scenes_per_preset']} "
         f"random scene(s) each), {cfg['trials']} Monte Carlo trials per σ, σ ∈ "
         f"{{{', '.join(f'{s:g}' for s in cfg['sigmas'])}}} px, seed {SEED}. "
-        f"Monte Carlo time of this run {results['mc_seconds']:.0f} s (cells "
-        f"already in its checkpoints are not recomputed); measured run time: quick "
-        f"{RUNTIME['quick']}, full {RUNTIME['full']} (2 shared CPU cores).\n\n" + table + "\n\n" + _raw_note(results)
+        + ex.runtime_note(results["mc_seconds"], RUNTIME) + "\n\n" + table + "\n\n" + _raw_note(results)
     )
-    return ExperimentReport(NAME, rows, figures, text, results_path=path)
+    return ex.finish(NAME, out_dir, config, SEED, results, rows, text, plot=ex.plot_module(__file__).plot)
 
 
 if __name__ == "__main__":
-    from hetero_h.experiment import script_main
-
-    script_main(main, NAME, __doc__)
+    ex.script_main(main, NAME, __doc__)

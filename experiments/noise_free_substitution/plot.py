@@ -4,18 +4,15 @@ Command: `python experiments/noise_free_substitution/plot.py results/noise_free_
 (the folder holding `noise_free_substitution.json`; figures are written next to it).
 """
 
-import sys
 from pathlib import Path
 
 import numpy as np
 
+from hetero_h._experiment_plot import pyplot, save_figure, style_axes
+from hetero_h.experiment import replot_main, select
+
 NAME = "noise_free_substitution"
 LABELS = {"ndlt2": "normalised DLT", "dlt2": "DLT (pixels)"}
-
-
-def _cells(results, **kw):
-    return sorted((c for c in results["cells"] if all(c[k] == v for k, v in kw.items())),
-                  key=lambda c: c["sigma"])
 
 
 def _by_sigma(cells, f):
@@ -25,11 +22,7 @@ def _by_sigma(cells, f):
 
 
 def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     out_dir = Path(out_dir)
     presets = list(cfg["scenes"])
     ests = list(LABELS)
@@ -43,7 +36,7 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
     for r, est in enumerate(ests):
         for j, preset in enumerate(presets):
             ax = axes[r, j]
-            cells = _cells(results, preset=preset, estimator=est)
+            cells = select(results["cells"], sort_by="sigma", preset=preset, estimator=est)
             for i in range(8):
                 s, v = _by_sigma(cells, lambda c, i=i: c["m26_approx_median"][i])
                 ax.plot(s, v, color=cmap(i / 7), marker="o", ms=2.5, lw=1.1,
@@ -51,22 +44,11 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
             s, v = _by_sigma(cells, lambda c: c["m26_exact_pooled_median"])
             ax.plot(s, v, "k--", lw=1.0, label="exact Jacobian, pooled" if (r == 0 and j == 0) else None)
             ax.axhline(0.01, color="r", lw=0.8, ls=":")
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.grid(True, which="both", lw=0.3, alpha=0.5)
-            ax.set_title(f"{preset}, {LABELS[est]}", fontsize=9)
-            if r == len(ests) - 1:
-                ax.set_xlabel("σ (px)")
-            if j == 0:
-                ax.set_ylabel("eq. 26, median over trials")
-    fig.suptitle("Eq. 26 per direction i < 9 (eq. 16 Jacobian; dashed: exact Jacobian, all "
-                 "directions pooled; red: the report's 0.01)", fontsize=10)
-    fig.legend(loc="lower center", ncol=9, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
-    p = out_dir / f"{NAME}_eq26.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+            style_axes(ax, title=f"{preset}, {LABELS[est]}", xlabel="σ (px)" if r == len(ests) - 1 else None,
+                       ylabel="eq. 26, median over trials" if j == 0 else None)
+    paths.append(save_figure(fig, out_dir / f"{NAME}_eq26.png", legend_ncol=9,
+                             title="Eq. 26 per direction i < 9 (eq. 16 Jacobian; dashed: exact Jacobian, "
+                                   "all directions pooled; red: the report's 0.01)"))
 
     # 2. covariance estimates vs Monte Carlo
     fig, axes = plt.subplots(len(ests), len(presets), figsize=(w, 3.0 * len(ests)), squeeze=False,
@@ -79,27 +61,17 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
     for r, est in enumerate(ests):
         for j, preset in enumerate(presets):
             ax = axes[r, j]
-            cells = _cells(results, preset=preset, estimator=est)
+            cells = select(results["cells"], sort_by="sigma", preset=preset, estimator=est)
             for key, lab, col, ls in series:
                 s, v = _by_sigma(cells, lambda c, key=key: c[key])
                 ax.plot(s, np.maximum(v, 1e-4), color=col, ls=ls, marker="o", ms=2.5, lw=1.1,
                         label=lab if (r == 0 and j == 0) else None)
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.grid(True, which="both", lw=0.3, alpha=0.5)
-            ax.set_title(f"{preset}, {LABELS[est]}", fontsize=9)
-            if r == len(ests) - 1:
-                ax.set_xlabel("σ (px)")
-            if j == 0:
-                ax.set_ylabel("relative Frobenius error")
-    fig.suptitle("First-order covariance at the noise-free vs the noisy data, against Monte Carlo "
-                 "with its noise removed (normalised coordinates; medians; floor at 1e-4)", fontsize=10)
-    fig.legend(loc="lower center", ncol=5, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
-    p = out_dir / f"{NAME}_covariance.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+            style_axes(ax, title=f"{preset}, {LABELS[est]}", xlabel="σ (px)" if r == len(ests) - 1 else None,
+                       ylabel="relative Frobenius error" if j == 0 else None)
+    paths.append(save_figure(fig, out_dir / f"{NAME}_covariance.png", legend_ncol=5,
+                             title="First-order covariance at the noise-free vs the noisy data, against "
+                                   "Monte Carlo with its noise removed (normalised coordinates; medians; "
+                                   "floor at 1e-4)"))
 
     # 3. radial correction
     fig, axes = plt.subplots(2, len(presets), figsize=(w, 6.0), squeeze=False, sharex=True)
@@ -108,37 +80,20 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
                                              ("var_mc", "var_pred", "MC var along h / var(c)"))):
             ax = axes[r, j]
             for est, col in zip(ests, ("tab:blue", "tab:red"), strict=True):
-                cells = _cells(results, preset=preset, estimator=est)
+                cells = select(results["cells"], sort_by="sigma", preset=preset, estimator=est)
                 for rp, ls in (("norm", "-"), ("raw", ":")):
                     s, v = _by_sigma(cells, lambda c, num=num, den=den, rp=rp: c[f"{num}_{rp}"] / c[f"{den}_{rp}"])
                     ax.plot(s, v, color=col, ls=ls, marker="o", ms=2.5, lw=1.1,
                             label=f"{LABELS[est]}, {'normalised coords' if rp == 'norm' else 'pixels'}"
                             if (r == 0 and j == 0) else None)
             ax.axhline(1.0, color="k", lw=0.7)
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.grid(True, which="both", lw=0.3, alpha=0.5)
-            if r == 0:
-                ax.set_title(preset, fontsize=9)
-            else:
-                ax.set_xlabel("σ (px)")
-            if j == 0:
-                ax.set_ylabel(lab)
-    fig.suptitle("Radial correction of §5.1.2 (eq. 27–29) against Monte Carlo (1: correction "
-                 "exact; the uncorrected model predicts 0)", fontsize=10)
-    fig.legend(loc="lower center", ncol=4, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
-    p = out_dir / f"{NAME}_radial.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+            style_axes(ax, title=preset if r == 0 else None, xlabel="σ (px)" if r != 0 else None,
+                       ylabel=lab if j == 0 else None)
+    paths.append(save_figure(fig, out_dir / f"{NAME}_radial.png", legend_ncol=4,
+                             title="Radial correction of §5.1.2 (eq. 27–29) against Monte Carlo (1: "
+                                   "correction exact; the uncorrected model predicts 0)"))
     return paths
 
 
 if __name__ == "__main__":
-    from hetero_h.experiment import load_results
-
-    folder = Path(sys.argv[1] if len(sys.argv) > 1 else Path("results") / NAME)
-    doc = load_results(folder, NAME)
-    for p in plot(doc["results"], doc["config"], folder):
-        print(p)
+    replot_main(plot, NAME)

@@ -38,16 +38,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import hetero_h as hh
+from hetero_h import experiment as ex
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
-from hetero_h._jaxcompat import start_cpu_backend_single_threaded
-from hetero_h.experiment import (
-    ClaimRow,
-    ExperimentReport,
-    save_results,
-    sibling_module,
-    single_plane_scenes,
-)
+from hetero_h.experiment import ClaimRow, ExperimentReport, align_sign, fmt_range, median_of, select
 
 NAME = "noise_free_substitution"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
@@ -74,19 +68,6 @@ def settings(quick: bool = False) -> dict:
 # estimators
 
 
-_ESTIMATE = {"dlt": hh.dlt, "normalized_dlt": hh.normalized_dlt}
-_JACOBIAN = {"dlt": hh.dlt_noise_jacobian, "normalized_dlt": hh.normalized_dlt_noise_jacobian}
-
-
-def to_normalized(h, Tp, Ti):
-    """`rep(T' H T⁻¹)` (9,): `H` in the Hartley-normalised coordinates of the noise-free data."""
-    return hh.representative(Tp @ h.reshape(3, 3) @ Ti).reshape(9)
-
-
-def _align(y, ref):
-    return jnp.where(y @ ref < 0, -y, y)
-
-
 def _directions(Xi):
     """Left singular vectors of `Xi` (9, 9), descending: the principal directions of
     `C = Xi Xiᵀ` (u_9 is the null direction), computed without squaring the condition number."""
@@ -106,8 +87,8 @@ class Estimates(eqx.Module):
     def __call__(self, x, xp):
         out = []
         for _, kind, rows in ESTIMATORS:
-            h = _align(_ESTIMATE[kind](x, xp, rows=rows).reshape(9), self.h0)
-            g = _align(to_normalized(h, self.Tp, self.Ti), self.g0)
+            h = align_sign(ex.estimator_of(kind)(x, xp, rows=rows).reshape(9), self.h0)
+            g = align_sign(ex.normalized_representation(h, self.Tp, self.Ti), self.g0)
             out += [h, g, (h @ self.h0)[None], (g @ self.g0)[None]]
         return jnp.concatenate(out)
 
@@ -128,13 +109,13 @@ class Diagnostics(eqx.Module):
     def __call__(self, x, xp):
         out = []
         for k, (_, kind, rows) in enumerate(ESTIMATORS):
-            h = _align(_ESTIMATE[kind](x, xp, rows=rows).reshape(9), self.h0)
+            h = align_sign(ex.estimator_of(kind)(x, xp, rows=rows).reshape(9), self.h0)
             e = h - self.h0
-            G = jax.jacfwd(lambda v: to_normalized(v, self.Tp, self.Ti))(h)
+            G = jax.jacfwd(lambda v: ex.normalized_representation(v, self.Tp, self.Ti))(h)
             U0 = self.U0[k]
             p0 = e @ U0
             for _, exact in JACOBIANS:
-                Xi = _JACOBIAN[kind](x, xp, rows=rows, exact=exact)
+                Xi = ex.noise_jacobian_of(kind)(x, xp, rows=rows, exact=exact)
                 U, _ = _directions(Xi)
                 U = U * jnp.where(jnp.sum(U * U0, axis=0) < 0, -1.0, 1.0)
                 m26 = jnp.abs(p0 - e @ U) / jnp.abs(p0)
@@ -161,13 +142,10 @@ def _diag_block(k, j):  # Diagnostics layout
 def prepare(x, xp, H0):
     """At the noise-free data: `T'`, `T⁻¹`, the truth (raw, normalised), `G = ∂g/∂h`, and per
     estimator `Xi Xiᵀ` and the directions `u_i` (one compilation per `n`)."""
-    Tp, Ti = hh.normalization_transform(xp), hh.normalization_inverse(x)
-    h0 = H0.reshape(9)
-    g0 = to_normalized(h0, Tp, Ti)
-    G = jax.jacfwd(lambda v: to_normalized(v, Tp, Ti))(h0)
+    Tp, Ti, h0, g0, G = ex.normalized_frame(x, xp, H0)
     XX, U0 = [], []
     for _, kind, rows in ESTIMATORS:
-        Xi = _JACOBIAN[kind](x, xp, rows=rows)
+        Xi = ex.noise_jacobian_of(kind)(x, xp, rows=rows)
         XX.append(Xi @ Xi.T)
         U0.append(_directions(Xi)[0])
     return Tp, Ti, h0, g0, G, jnp.stack(XX), jnp.stack(U0)
@@ -178,7 +156,7 @@ def prepare(x, xp, H0):
 
 
 def make_scenes(cfg: dict) -> list[dict]:
-    return single_plane_scenes(SCENES, cfg["scenes"], cfg["scenes_per_preset"], jax.random.key(SEED))
+    return ex.single_plane_scenes(SCENES, cfg["scenes"], cfg["scenes_per_preset"], jax.random.key(SEED))
 
 
 def _q(v, q):
@@ -186,16 +164,10 @@ def _q(v, q):
 
 
 def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
-    out_dir = Path(out_dir)
-    ck_dir = out_dir / "checkpoints" / ("quick" if cfg.get("quick") else "full")
-    ck_dir.mkdir(parents=True, exist_ok=True)
+    ck_dir = ex.checkpoint_dir(out_dir, "quick" if cfg.get("quick") else "full")
     scenes = make_scenes(cfg)
     cells, scene_info = [], []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(scenes) * len(cfg["sigmas"]), desc=NAME, unit="cell", dynamic_ncols=True)
+    bar = ex.Progress(len(scenes) * len(cfg["sigmas"]), NAME, progress)
     t0 = time.perf_counter()
     for sc in scenes:
         x, xp = sc["x"], sc["xp"]
@@ -209,8 +181,7 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
         key = jax.random.fold_in(jax.random.key(SEED + 1), sc["fold_in"])
         key_diag = jax.random.fold_in(jax.random.key(SEED + 2), sc["fold_in"])
         for sigma in cfg["sigmas"]:
-            if bar is not None:
-                bar.set_postfix_str(f"{sid} σ={sigma:g}", refresh=True)
+            bar.cell(f"{sid} σ={sigma:g}")
             stem = f"{sc['preset']}_{sc['index']}_s{sigma:g}"
             big = mc.run(est_mc, x, xp, mc.iid(sigma), trials=cfg["trials_mc"], key=key,
                          chunk_size=cfg["chunk_size"], progress=False, checkpoint=ck_dir / f"{stem}_mc.npz")
@@ -221,25 +192,21 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
             for k, (name, _, _) in enumerate(ESTIMATORS):
                 cells.append(dict(scene=sid, preset=sc["preset"], sigma=float(sigma), estimator=name,
                                   **_cell_stats(big, Y, k, sigma, G, XX[k], h0n, g0n)))
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
+            bar.done()
+    bar.close()
     return dict(scenes=scene_info, cells=cells, mc_seconds=time.perf_counter() - t0)
 
 
 def _radial(big: mc.MCResult, a_i: int, C, h) -> dict:
     """MC along-h statistics of one representation vs the radial correction of `C` at `h`."""
-    n = big.n
     rc = hh.radial_correction(C, h)
-    var_a = float(big.cov[a_i, a_i])
-    ca = var_a * (n - 1) / n
+    a = ex.mc_block(big, [a_i])
     return dict(
-        shrink_mc=1.0 - float(big.mean[a_i]),
-        shrink_mc_se=float(np.sqrt(var_a / n)),
+        shrink_mc=1.0 - float(a.mean[0]),
+        shrink_mc_se=float(a.se_mean()[0]),
         shrink_pred=float(1.0 - rc.scale),
-        var_mc=var_a,
-        var_mc_se=float(np.sqrt(max(big.m4[a_i, a_i] - ca**2, 0.0) / n)),
+        var_mc=float(a.cov[0, 0]),
+        var_mc_se=float(a.se_cov()[0, 0]),
         var_pred=float(rc.var_c),
         scale=float(rc.scale),
         cov=np.asarray(rc.cov),
@@ -259,8 +226,7 @@ def _cell_stats(big: mc.MCResult, Y: np.ndarray, k: int, sigma: float, G, XX, h0
     C0n = G @ C0 @ G.T
     C0n = 0.5 * (C0n + C0n.T)
     Cmc = big.cov[np.ix_(nrm, nrm)]
-    c = Cmc * (n - 1) / n
-    se_cov = np.sqrt(np.maximum(big.m4[np.ix_(nrm, nrm)] - c**2, 0.0) / n)
+    se_cov = ex.mc_block(big, nrm).se_cov()
     ref = np.linalg.norm(Cmc)
     out: dict = dict(n_mc=n, n_failed_mc=big.n_failed, n_diag=int(Y.shape[0]))
     floor = float(np.linalg.norm(se_cov) / ref)
@@ -306,15 +272,6 @@ def _cell_stats(big: mc.MCResult, Y: np.ndarray, k: int, sigma: float, G, XX, h0
 # claims and tables
 
 
-def _sel(cells, **kw):
-    return [c for c in cells if all(np.isclose(c[k], v) if isinstance(v, float) else c[k] == v
-                                    for k, v in kw.items())]
-
-
-def _med(cells, key):
-    return float(np.median([c[key] for c in cells])) if cells else float("nan")
-
-
 def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
     cells = results["cells"]
     sig = cfg["sigmas"]
@@ -324,7 +281,7 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
     for est in ("ndlt2", "dlt2"):
         parts, limits = [], []
         for preset in cfg["scenes"]:
-            meds = [_med(_sel(cells, preset=preset, sigma=s, estimator=est), "m26_approx_pooled_median")
+            meds = [median_of(select(cells, preset=preset, sigma=s, estimator=est), "m26_approx_pooled_median")
                     for s in sig]
             ok = [m < 0.01 for m in meds]
             lim = None
@@ -354,7 +311,7 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
     regular = ("spread50", "spread20", "strong_perspective")
     hard = ("small_patch", "near_collinear")
     for est in ("ndlt2", "dlt2"):
-        c_all = _sel(cells, estimator=est)
+        c_all = select(cells, estimator=est)
         c_reg = [c for c in c_all if c["preset"] in regular and c["sigma"] <= 1.0]
         c_hard = [c for c in c_all if c["preset"] in hard]
         parts, ok = [], True
@@ -362,7 +319,7 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
             sr = np.array([c[f"shrink_mc_{rp}"] / c[f"shrink_pred_{rp}"] for c in c_reg])
             vr = np.array([c[f"var_mc_{rp}"] / c[f"var_pred_{rp}"] for c in c_reg])
             if sr.size:
-                parts.append(f"{lab}: shrink MC/E(c) {_rng(sr)}, var MC/var(c) {_rng(vr)}")
+                parts.append(f"{lab}: shrink MC/E(c) {fmt_range(sr)}, var MC/var(c) {fmt_range(vr)}")
                 if rp == "norm":
                     ok = bool(np.all(np.abs(sr - 1) < 0.1) and np.all(np.abs(vr - 1) < 0.2))
         if c_hard:
@@ -382,17 +339,17 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
 
     # 4. which covariance is better
     for est in ("ndlt2", "dlt2"):
-        c_all = _sel(cells, estimator=est)
+        c_all = select(cells, estimator=est)
         parts = []
         for preset in cfg["scenes"]:
             c1 = [c for c in c_all if c["preset"] == preset and c["sigma"] == max(s for s in sig if s <= 1.0)]
             if not c1:
                 continue
             parts.append(
-                f"{preset}: ‖C̃−C₀‖/‖C₀‖ {_med(c1, 'subst_approx_median'):.3g} (exact "
-                f"{_med(c1, 'subst_exact_median'):.3g}); vs MC, noise-free {_med(c1, 'err_noisefree_debiased'):.3f}, "
-                f"noisy {_med(c1, 'err_noisy_approx_debiased'):.3f}, noisy exact "
-                f"{_med(c1, 'err_noisy_exact_debiased'):.3f}")
+                f"{preset}: ‖C̃−C₀‖/‖C₀‖ {median_of(c1, 'subst_approx_median'):.3g} (exact "
+                f"{median_of(c1, 'subst_exact_median'):.3g}); vs MC, noise-free {median_of(c1, 'err_noisefree_debiased'):.3f}, "
+                f"noisy {median_of(c1, 'err_noisy_approx_debiased'):.3f}, noisy exact "
+                f"{median_of(c1, 'err_noisy_exact_debiased'):.3f}")
         s1 = max(s for s in sig if s <= 1.0)
         reg = [c for c in c_all if c["preset"] in regular and c["sigma"] <= 1.0]
         worse = [c for c in c_all if c["err_noisy_approx_debiased"] > c["err_noisefree_debiased"] + 0.05]
@@ -412,14 +369,9 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
     return rows, _tables(results, cfg)
 
 
-def _rng(v):
-    v = np.asarray(v, float)
-    return f"{np.median(v):.3f} ({v.min():.3f}–{v.max():.3f})"
-
-
 def _exact_change(cells, est):
     r = [abs(c["m26_exact_pooled_median"] / c["m26_approx_pooled_median"] - 1)
-         for c in _sel(cells, estimator=est) if c["m26_approx_pooled_median"] > 0]
+         for c in select(cells, estimator=est) if c["m26_approx_pooled_median"] > 0]
     return float(np.median(r)) if r else float("nan")
 
 
@@ -435,8 +387,8 @@ def _tables(results, cfg) -> str:
     for preset in cfg["scenes"]:
         for est, _, _ in ESTIMATORS:
             for jname, _ in JACOBIANS:
-                v = [f"{_med(_sel(cells, preset=preset, sigma=s, estimator=est), f'm26_{jname}_pooled_median'):.3g} "
-                     f"({_med(_sel(cells, preset=preset, sigma=s, estimator=est), f'm26_{jname}_worst_median'):.2g})"
+                v = [f"{median_of(select(cells, preset=preset, sigma=s, estimator=est), f'm26_{jname}_pooled_median'):.3g} "
+                     f"({median_of(select(cells, preset=preset, sigma=s, estimator=est), f'm26_{jname}_worst_median'):.2g})"
                      for s in sig]
                 out.append(f"| {preset} | {LABELS[est]} | {jname} | " + " | ".join(v) + " |")
     out += ["", "**Covariance at the noisy data**: ‖C̃ − C₀‖/‖C₀‖ (the substitution itself: C̃ at "
@@ -453,7 +405,7 @@ def _tables(results, cfg) -> str:
     for preset in cfg["scenes"]:
         for est, _, _ in ESTIMATORS:
             for key, lab in quantities:
-                v = [f"{_med(_sel(cells, preset=preset, sigma=s, estimator=est), key):.3g}" for s in sig]
+                v = [f"{median_of(select(cells, preset=preset, sigma=s, estimator=est), key):.3g}" for s in sig]
                 out.append(f"| {preset} | {LABELS[est]} | {lab} | " + " | ".join(v) + " |")
     out += ["", "**Radial correction**: Monte Carlo shrink 1 − E[h̃ᵀh] over the predicted "
             "E(c) = ½ tr C, and MC var(h̃ᵀh) over var(c), in normalised coordinates and in pixels "
@@ -464,43 +416,30 @@ def _tables(results, cfg) -> str:
         for est, _, _ in ESTIMATORS:
             for rp in ("norm", "raw"):
                 for lab, a, b in (("shrink", "shrink_mc", "shrink_pred"), ("var", "var_mc", "var_pred")):
-                    v = [f"{np.median([c[f'{a}_{rp}'] / c[f'{b}_{rp}'] for c in _sel(cells, preset=preset, sigma=s, estimator=est)]):.3g}"
+                    v = [f"{np.median([c[f'{a}_{rp}'] / c[f'{b}_{rp}'] for c in select(cells, preset=preset, sigma=s, estimator=est)]):.3g}"
                          for s in sig]
                     out.append(f"| {preset} | {LABELS[est]} | {lab}, {rp} | " + " | ".join(v) + " |")
     return "\n".join(out)
 
 
-def _plot_module():
-    return sibling_module(__file__, "plot")
-
-
 def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
-    jax.config.update("jax_enable_x64", True)
-    start_cpu_backend_single_threaded()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = ex.start(out_dir)
     cfg = cfg or settings(quick)
     t0 = time.perf_counter()
     results = run(out_dir, cfg)
     results["seconds"] = time.perf_counter() - t0
     config = dict(cfg, scene_presets={k: SCENES[k][0] for k in cfg["scenes"]},
                   estimators=[list(e) for e in ESTIMATORS], noise="iid Gaussian, all four coordinates")
-    path = save_results(out_dir, NAME, config, SEED, results)
-    figures = _plot_module().plot(results, cfg, out_dir)
     rows, tables = claims(results, cfg)
     text = (
         f"{len(results['scenes'])} scenes ({', '.join(cfg['scenes'])}; {cfg['scenes_per_preset']} "
         f"random scene(s) each), σ ∈ {{{', '.join(f'{s:g}' for s in cfg['sigmas'])}}} px; "
         f"{cfg['trials_diag']} trials for the per-trial quantities (eq. 26, noisy-data covariances), "
         f"{cfg['trials_mc']} for the Monte Carlo covariance and the radial statistics; seed {SEED}. "
-        f"Monte Carlo time of this run {results['mc_seconds']:.0f} s (cells "
-        f"already in its checkpoints are not recomputed); measured run time: quick "
-        f"{RUNTIME['quick']}, full {RUNTIME['full']} (2 shared CPU cores).\n\n" + tables
+        + ex.runtime_note(results["mc_seconds"], RUNTIME) + "\n\n" + tables
     )
-    return ExperimentReport(NAME, rows, figures, text, results_path=path)
+    return ex.finish(NAME, out_dir, config, SEED, results, rows, text, plot=ex.plot_module(__file__).plot)
 
 
 if __name__ == "__main__":
-    from hetero_h.experiment import script_main
-
-    script_main(main, NAME, __doc__)
+    ex.script_main(main, NAME, __doc__)

@@ -4,21 +4,19 @@ Command: `python experiments/normalization_terms/plot.py results/normalization_t
 (the folder holding `normalization_terms.json`; figures are written next to it).
 """
 
-import sys
 from pathlib import Path
 
 import numpy as np
+
+from hetero_h._experiment_plot import pyplot, save_figure, style_axes
+from hetero_h.experiment import replot_main, select
 
 NAME = "normalization_terms"
 VARIANT_LABELS = {"per_axis_mad": "per axis, MAD = 1 (OpenCV)", "per_axis_rms": "per axis, RMS = 1"}
 
 
 def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     out_dir = Path(out_dir)
     presets = list(cfg["scenes"])
     colors = dict(zip(presets, plt.get_cmap("tab10").colors, strict=False))
@@ -29,7 +27,7 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
     ca = results["cells_a"]
     for preset in presets:
         for sid in sorted({c["scene"] for c in ca if c["preset"] == preset}):
-            c = sorted((x for x in ca if x["scene"] == sid), key=lambda x: x["sigma"])
+            c = select(ca, scene=sid, sort_by="sigma")
             s = np.array([x["sigma"] for x in c])
             first = sid.endswith("/0")
             for ax, key in zip(axes, ("tT_exact", "cov_change_exact"), strict=True):
@@ -53,16 +51,9 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
     axes[1].set_title("Change of the covariance (normalised coordinates)\nwhen the T-terms are "
                       "dropped, exact inner derivative", fontsize=9)
     for ax in axes:
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("σ (px)")
-        ax.grid(True, which="both", lw=0.3, alpha=0.5)
+        style_axes(ax, xlabel="σ (px)")
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    p = out_dir / f"{NAME}_tterms.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, out_dir / f"{NAME}_tterms.png"))
 
     # Part B: per-axis / isotropic RMS ratios per scene
     cb = results["cells_b"]
@@ -73,7 +64,7 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
                                           ("transfer", "RMS transfer error ratio"))):
             ax = axes[i, j]
             for k, preset in enumerate(presets):
-                c = [x for x in cb if x["preset"] == preset and np.isclose(x["sigma"], s)]
+                c = select(cb, preset=preset, sigma=float(s))
                 for v, (name, lab) in enumerate(VARIANT_LABELS.items()):
                     r = np.array([x[f"{name}_vs_isotropic_{stat}"] for x in c])
                     e = np.array([x[f"{name}_vs_isotropic_{stat}_se"] for x in c])
@@ -87,25 +78,13 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
             ax.set_xticks(range(len(presets)))
             ax.set_xticklabels(presets, rotation=30, ha="right", fontsize=8)
             ax.grid(True, axis="y", lw=0.3, alpha=0.5)
-            if i == 0:
-                ax.set_title(f"σ = {s:g} px", fontsize=9)
-            if j == 0:
-                ax.set_ylabel(ylab + "\n(variant / isotropic)")
-    fig.suptitle("Per-axis vs isotropic normalisation, normalised DLT (2 rows), one point per "
-                 "scene (> 1: per-axis worse)", fontsize=10)
-    fig.legend(loc="lower center", ncol=2, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.04, 1, 0.95))
-    p = out_dir / f"{NAME}_per_axis.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+            style_axes(ax, xlog=False, ylog=False, grid=None, title=f"σ = {s:g} px" if i == 0 else None,
+                       ylabel=ylab + "\n(variant / isotropic)" if j == 0 else None)
+    paths.append(save_figure(fig, out_dir / f"{NAME}_per_axis.png", legend_ncol=2, rect=(0, 0.04, 1, 0.95),
+                             title="Per-axis vs isotropic normalisation, normalised DLT (2 rows), one "
+                                   "point per scene (> 1: per-axis worse)"))
     return paths
 
 
 if __name__ == "__main__":
-    from hetero_h.experiment import load_results
-
-    folder = Path(sys.argv[1] if len(sys.argv) > 1 else Path("results") / NAME)
-    doc = load_results(folder, NAME)
-    for p in plot(doc["results"], doc["config"], folder):
-        print(p)
+    replot_main(plot, NAME)

@@ -37,16 +37,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import hetero_h as hh
+from hetero_h import experiment as ex
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
-from hetero_h._jaxcompat import start_cpu_backend_single_threaded
-from hetero_h.experiment import (
-    ClaimRow,
-    ExperimentReport,
-    save_results,
-    sibling_module,
-    single_plane_scenes,
-)
+from hetero_h.experiment import ClaimRow, ExperimentReport, align_sign, fmt_range, select
 
 NAME = "normalization_terms"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
@@ -109,14 +103,6 @@ _VARIANT_FN = {
 }
 
 
-def to_normalized(H, Tp, Ti):
-    return hh.representative(Tp @ H.reshape(3, 3) @ Ti).reshape(9)
-
-
-def _align(y, ref):
-    return jnp.where(y @ ref < 0, -y, y)
-
-
 class VariantErrors(eqx.Module):
     """Part B Monte Carlo output, per variant (order of `VARIANTS`): the squared error in
     normalised coordinates `‖g − g₀‖²` and the mean squared symmetric transfer error over the
@@ -132,7 +118,7 @@ class VariantErrors(eqx.Module):
         out = []
         for name in VARIANTS:
             H = _VARIANT_FN[name](x, xp)
-            g = _align(to_normalized(H, self.Tp, self.Ti), self.g0)
+            g = align_sign(ex.normalized_representation(H, self.Tp, self.Ti), self.g0)
             ste = hh.symmetric_transfer_error(H, self.x0, self.xp0)
             out += [jnp.sum((g - self.g0) ** 2), jnp.mean(ste**2)]
         return jnp.stack(out)
@@ -161,7 +147,7 @@ class TTerms(eqx.Module):
         out = []
         for rows in ROWS_A:
             H = hh.normalized_dlt(x, xp, rows=rows)
-            G = jax.jacfwd(lambda v: to_normalized(v, self.Tp, self.Ti))(H.reshape(9))
+            G = jax.jacfwd(lambda v: ex.normalized_representation(v, self.Tp, self.Ti))(H.reshape(9))
             for exact in (False, True):
                 Xi, Xd, XT = hh.normalized_dlt_noise_jacobian(x, xp, rows=rows, exact=exact,
                                                               return_parts=True)
@@ -186,10 +172,7 @@ A_KEYS = tuple(
 )
 
 
-@jax.jit
-def _prepare(x, xp, H0):
-    Tp, Ti = hh.normalization_transform(xp), hh.normalization_inverse(x)
-    return Tp, Ti, to_normalized(H0, Tp, Ti)
+_frame = jax.jit(ex.normalized_frame)
 
 
 @jax.jit
@@ -206,7 +189,7 @@ def _noise_free_tterms(x, xp):
 
 def make_scenes(presets, per_preset, salt) -> list[dict]:
     base = jax.random.fold_in(jax.random.key(SEED), salt)
-    return single_plane_scenes(SCENES, presets, per_preset, base, stride=1000)
+    return ex.single_plane_scenes(SCENES, presets, per_preset, base, stride=1000)
 
 
 def _anisotropy(x):
@@ -218,24 +201,18 @@ def _anisotropy(x):
 
 
 def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
-    out_dir = Path(out_dir)
-    ck_dir = out_dir / "checkpoints" / ("quick" if cfg.get("quick") else "full")
-    ck_dir.mkdir(parents=True, exist_ok=True)
+    ck_dir = ex.checkpoint_dir(out_dir, "quick" if cfg.get("quick") else "full")
     scenes_a = make_scenes(cfg["scenes"], cfg["scenes_per_preset_a"], 0)
     scenes_b = make_scenes(cfg["scenes"], cfg["scenes_per_preset_b"], 1)
     n_cells = len(scenes_a) * len(cfg["sigmas_a"]) + len(scenes_b) * len(cfg["sigmas_b"])
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n_cells, desc=NAME, unit="cell", dynamic_ncols=True)
+    bar = ex.Progress(n_cells, NAME, progress)
     t0 = time.perf_counter()
 
     # Part A
     cells_a, info_a = [], []
     for sc in scenes_a:
         x, xp = sc["x"], sc["xp"]
-        Tp, Ti, _ = _prepare(x, xp, sc["H"])
+        Tp, Ti, *_ = _frame(x, xp, sc["H"])
         nf = np.asarray(_noise_free_tterms(x, xp))
         info_a.append(dict(id=sc["id"], preset=sc["preset"], fold_in=sc["fold_in"], n=int(x.shape[0]),
                            tT_noise_free_approx=float(nf[0]), tT_noise_free_exact=float(nf[1]),
@@ -243,8 +220,7 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
         est = TTerms(Tp, Ti)
         key = jax.random.fold_in(jax.random.key(SEED + 1), sc["fold_in"])
         for sigma in cfg["sigmas_a"]:
-            if bar is not None:
-                bar.set_postfix_str(f"A {sc['id']} σ={sigma:g}", refresh=True)
+            bar.cell(f"A {sc['id']} σ={sigma:g}")
             ck = ck_dir / f"A_{sc['preset']}_{sc['index']}_s{sigma:g}.npz"
             r = mc.run(est, x, xp, mc.iid(sigma), trials=cfg["trials_a"], key=key,
                        chunk_size=cfg["trials_a"], progress=False, store_samples=True, checkpoint=ck)
@@ -256,23 +232,21 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
                 cell[f"{k}_q75"] = float(np.quantile(Y[:, j], 0.75))
                 cell[f"{k}_max"] = float(np.max(Y[:, j]))
             cells_a.append(cell)
-            if bar is not None:
-                bar.update(1)
+            bar.done()
 
     # Part B
     cells_b, info_b = [], []
     names = list(VARIANTS)
     for sc in scenes_b:
         x, xp = sc["x"], sc["xp"]
-        Tp, Ti, g0 = _prepare(x, xp, sc["H"])
+        Tp, Ti, _, g0, _ = _frame(x, xp, sc["H"])
         an = _anisotropy(x), _anisotropy(xp)
         info_b.append(dict(id=sc["id"], preset=sc["preset"], fold_in=sc["fold_in"], n=int(x.shape[0]),
                            axis_ratio=[an[0][0], an[1][0]], principal_ratio=[an[0][1], an[1][1]]))
         est = VariantErrors(Tp, Ti, g0, x, xp)
         key = jax.random.fold_in(jax.random.key(SEED + 2), sc["fold_in"])
         for sigma in cfg["sigmas_b"]:
-            if bar is not None:
-                bar.set_postfix_str(f"B {sc['id']} σ={sigma:g}", refresh=True)
+            bar.cell(f"B {sc['id']} σ={sigma:g}")
             ck = ck_dir / f"B_{sc['preset']}_{sc['index']}_s{sigma:g}.npz"
             r = mc.run(est, x, xp, mc.iid(sigma), trials=cfg["trials_b"], key=key,
                        chunk_size=cfg["chunk_size"], progress=False, checkpoint=ck)
@@ -282,39 +256,24 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
                 for q, stat in enumerate(("norm_mse", "transfer_ms")):
                     i = 2 * v + q
                     cell[f"{name}_{stat}"] = float(r.mean[i])
-                    cell[f"{name}_{stat}_se"] = float(np.sqrt(r.cov[i, i] / r.n))
+                    cell[f"{name}_{stat}_se"] = float(r.se_mean()[i])
                 cell[f"{name}_norm_rms"] = float(np.sqrt(max(r.mean[2 * v], 0.0)))
                 cell[f"{name}_transfer_rms"] = float(np.sqrt(max(r.mean[2 * v + 1], 0.0)))
             for name in names[1:]:
                 for q, stat in enumerate(("norm_mse", "transfer_ms")):
-                    ratio, se = _paired_ratio(r, 2 * names.index(name) + q, q)
                     # RMS ratio = sqrt(ratio of mean squares); s.e. by the delta method
-                    cell[f"{name}_vs_isotropic_{stat.split('_')[0]}"] = float(np.sqrt(ratio))
-                    cell[f"{name}_vs_isotropic_{stat.split('_')[0]}_se"] = float(0.5 * se / np.sqrt(ratio))
+                    rms, se = ex.sqrt_with_se(*ex.ratio_of_means(r, 2 * names.index(name) + q, q))
+                    cell[f"{name}_vs_isotropic_{stat.split('_')[0]}"] = rms
+                    cell[f"{name}_vs_isotropic_{stat.split('_')[0]}_se"] = se
             cells_b.append(cell)
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
+            bar.done()
+    bar.close()
     return dict(scenes_a=info_a, cells_a=cells_a, scenes_b=info_b, cells_b=cells_b,
                 mc_seconds=time.perf_counter() - t0)
 
 
-def _paired_ratio(r: mc.MCResult, i: int, j: int):
-    """Ratio of the means of outputs `i` and `j` of the same trials, with its delta-method s.e."""
-    mi, mj = r.mean[i], r.mean[j]
-    R = mi / mj
-    var = r.cov[i, i] - 2 * R * r.cov[i, j] + R**2 * r.cov[j, j]
-    return float(R), float(np.sqrt(max(var, 0.0) / r.n) / mj)
-
-
 # --------------------------------------------------------------------------------------------
 # claims
-
-
-def _sel(cells, **kw):
-    return [c for c in cells if all(np.isclose(c[k], v) if isinstance(v, float) else c[k] == v
-                                    for k, v in kw.items())]
 
 
 def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
@@ -332,10 +291,10 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
         "eq. 16 and exact inner derivative)", bool(max(nf) < 1e-10)))
 
     def med_at(key, s):
-        return float(np.median([c[f"{key}_median"] for c in _sel(ca, sigma=s)]))
+        return float(np.median([c[f"{key}_median"] for c in select(ca, sigma=s)]))
 
     ap2 = max(c["tT_approx_max"] for c in ca)
-    cc = max(c[f"cov_change_{j}{_sfx(r)}_median"] for c in _sel(ca, sigma=s1) for r in ROWS_A
+    cc = max(c[f"cov_change_{j}{_sfx(r)}_median"] for c in select(ca, sigma=s1) for r in ROWS_A
              for j in ("approx", "exact"))
     rows.append(ClaimRow(
         "§5.2: T and T' depend on the measurements, so their errors (eq. 31–35) have to be "
@@ -351,10 +310,10 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
 
     parts = []
     for preset in cfg["scenes"]:
-        v = [f"{np.median([x['tT_exact_median'] for x in _sel(ca, preset=preset, sigma=s)]):.2g}" for s in sa]
+        v = [f"{np.median([x['tT_exact_median'] for x in select(ca, preset=preset, sigma=s)]):.2g}" for s in sa]
         parts.append(f"{preset}: " + ", ".join(v))
     grows = all(
-        np.all(np.diff([x[f"tT_exact{_sfx(r)}_median"] for x in sorted(_sel(ca, scene=sid), key=lambda x: x["sigma"])]) > 0)
+        np.all(np.diff([x[f"tT_exact{_sfx(r)}_median"] for x in select(ca, scene=sid, sort_by="sigma")]) > 0)
         for sid in {c["scene"] for c in ca} for r in ROWS_A)
     rows.append(ClaimRow(
         "With the exact inner derivative the T-terms are zero at noise-free data and grow with σ "
@@ -365,7 +324,7 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
         f"{_slope(ca, 'tT_exact_r3'):.2f} (median {med_at('tT_exact_r3', s1):.2g} at σ = {s1:g} px)",
         bool(grows and max(nf) < 1e-10)))
 
-    c1 = [c["cov_change_exact_median"] for c in _sel(ca, sigma=s1)]
+    c1 = [c["cov_change_exact_median"] for c in select(ca, sigma=s1)]
     ad = max(c[f"exact_vs_autodiff{_sfx(r)}_max"] for c in ca for r in ROWS_A)
     rows.append(ClaimRow(
         "Effect of the T-terms on the covariance at noisy data; exact chain of eq. 30–35 = jacfwd "
@@ -381,14 +340,14 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
         parts, worse, medians = [], [], []
         for preset in cfg["scenes"]:
             for s in cfg["sigmas_b"]:
-                c = _sel(cb, preset=preset, sigma=s)
+                c = select(cb, preset=preset, sigma=s)
                 r = np.array([x[f"per_axis_mad_vs_isotropic_{stat}"] for x in c])
                 iso = np.median([x["isotropic_transfer_rms"] for x in c])
                 broken = iso > 20 * s  # the estimator itself has broken down (near-collinear, σ ≥ strip width)
                 if not broken:
                     worse += list(r > 1)
                     medians.append(np.median(r))
-                parts.append(f"{preset} σ={s:g}: {np.median(r):.3f} ({r.min():.3f}–{r.max():.3f})"
+                parts.append(f"{preset} σ={s:g}: {fmt_range(r)}"
                              + (" [both broken down]" if broken else ""))
         rows.append(ClaimRow(
             f"Isotropic normalisation (eq. 12, §4.1) is the right choice: scaling x and y "
@@ -405,7 +364,7 @@ def _slope(ca, key="tT_exact"):
     """Median over scenes of the log-log slope of `key` (median over trials) vs σ, σ ≤ 1."""
     sl = []
     for sid in sorted({c["scene"] for c in ca}):
-        c = sorted(_sel(ca, scene=sid), key=lambda x: x["sigma"])
+        c = select(ca, scene=sid, sort_by="sigma")
         s = np.array([x["sigma"] for x in c])
         v = np.array([x[f"{key}_median"] for x in c])
         ok = (v > 0) & (s <= 1.0)
@@ -428,7 +387,7 @@ def _tables(results, cfg) -> str:
         row2 = [f"{max(x['tT_noise_free_approx'] for x in nf):.1e}"]
         row3 = ["0"]
         for s in sa:
-            c = _sel(ca, preset=preset, sigma=s)
+            c = select(ca, preset=preset, sigma=s)
             row1.append(f"{np.median([x['tT_exact_median'] for x in c]):.3g}")
             row2.append(f"{max(x['tT_approx_max'] for x in c):.1e}")
             row3.append(f"{np.median([x['cov_change_exact_median'] for x in c]):.3g}")
@@ -437,7 +396,7 @@ def _tables(results, cfg) -> str:
         out.append(f"| {preset} | ΔC/C without Xi_T, exact | " + " | ".join(row3) + " |")
         for j, lab in (("approx", "eq. 16"), ("exact", "exact")):
             r = [f"{max(x[f'tT_noise_free_{j}_r3'] for x in nf):.1e}"]
-            r += [f"{np.median([x[f'tT_{j}_r3_median'] for x in _sel(ca, preset=preset, sigma=s)]):.3g}"
+            r += [f"{np.median([x[f'tT_{j}_r3_median'] for x in select(ca, preset=preset, sigma=s)]):.3g}"
                   for s in sa]
             out.append(f"| {preset} | ‖Xi_T‖/‖Xi‖, 3 rows, {lab} | " + " | ".join(r) + " |")
     sb = cfg["sigmas_b"]
@@ -452,47 +411,34 @@ def _tables(results, cfg) -> str:
     for preset in cfg["scenes"]:
         ar = np.median([s["axis_ratio"][0] for s in results["scenes_b"] if s["preset"] == preset])
         for s in sb:
-            c = _sel(cb, preset=preset, sigma=s)
+            c = select(cb, preset=preset, sigma=s)
             iso = np.median([x["isotropic_transfer_rms"] for x in c])
             cols = []
             for n in names:
                 r = np.array([x[f"{n}_vs_isotropic_norm"] for x in c])
                 t = np.array([x[f"{n}_vs_isotropic_transfer"] for x in c])
-                cols.append(f"{np.median(r):.3f} ({r.min():.3f}–{r.max():.3f}) [{np.median(t):.3f}]")
+                cols.append(f"{fmt_range(r)} [{np.median(t):.3f}]")
             out.append(f"| {preset} | {s:g} | {ar:.2f} | {iso:.3g} | " + " | ".join(cols) + " |")
     return "\n".join(out)
 
 
-def _plot_module():
-    return sibling_module(__file__, "plot")
-
-
 def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
-    jax.config.update("jax_enable_x64", True)
-    start_cpu_backend_single_threaded()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = ex.start(out_dir)
     cfg = cfg or settings(quick)
     t0 = time.perf_counter()
     results = run(out_dir, cfg)
     results["seconds"] = time.perf_counter() - t0
     config = dict(cfg, scene_presets={k: SCENES[k][0] for k in cfg["scenes"]}, variants=VARIANTS,
                   noise="iid Gaussian, all four coordinates", rows=2)
-    path = save_results(out_dir, NAME, config, SEED, results)
-    figures = _plot_module().plot(results, cfg, out_dir)
     rows, tables = claims(results, cfg)
     text = (
         f"Part A: {len(results['scenes_a'])} scenes, {cfg['trials_a']} noisy draws per σ. Part B: "
         f"{len(results['scenes_b'])} scenes ({cfg['scenes_per_preset_b']} per preset), "
         f"{cfg['trials_b']} trials per σ with common random numbers; 2 rows per match; seed "
-        f"{SEED}. Monte Carlo time of this run {results['mc_seconds']:.0f} s (cells "
-        f"already in its checkpoints are not recomputed); measured run time: quick "
-        f"{RUNTIME['quick']}, full {RUNTIME['full']} (2 shared CPU cores).\n\n" + tables
+        f"{SEED}. " + ex.runtime_note(results["mc_seconds"], RUNTIME) + "\n\n" + tables
     )
-    return ExperimentReport(NAME, rows, figures, text, results_path=path)
+    return ex.finish(NAME, out_dir, config, SEED, results, rows, text, plot=ex.plot_module(__file__).plot)
 
 
 if __name__ == "__main__":
-    from hetero_h.experiment import script_main
-
-    script_main(main, NAME, __doc__)
+    ex.script_main(main, NAME, __doc__)
