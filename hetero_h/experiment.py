@@ -27,11 +27,14 @@ is its own (see `experiments/covariance_validity/run.py` for a complete example)
   figures from them and returns the [`ExperimentReport`][]. `script_main(main, NAME, __doc__)`
   under `if __name__ == "__main__"`; in `plot.py`, `replot_main(plot, NAME)` (a figure script
   only re-plots saved results: `plot(results, config, out_dir) -> [Path]`).
-- *running cells*: `checkpoint_dir(out_dir, mode)` for `montecarlo.run(..., checkpoint=)`,
+- *running cells*: `results = timed(run, out_dir, cfg)` (adds `"seconds"`),
+  `checkpoint_dir(out_dir, mode)` for `montecarlo.run(..., checkpoint=)`,
   `Progress(total, NAME, enabled)` (a tqdm bar over the cells, or nothing),
-  [`single_plane_scenes`][] (noise-free scenes of `synthetic.PRESETS`).
+  [`single_plane_scenes`][] (noise-free scenes of `synthetic.PRESETS`), [`scene_cell`][] (the
+  Monte Carlo of one scene at one i.i.d. σ, checkpointed, common random numbers over σ).
 - *coordinates*: [`normalized_representation`][] `rep(T′ H T⁻¹)` (9,), [`normalized_frame`][]
-  (`T′`, `T⁻¹`, the truth in pixels and normalised, `G = ∂g/∂h` at the noise-free data),
+  → [`Frame`][] (`T′`, `T⁻¹`, the truth in pixels and normalised, `G = ∂g/∂h` at the
+  noise-free data; a PyTree to hold as one field of an `eqx.Module` estimator),
   [`align_sign`][], [`estimator_of`][] / [`noise_jacobian_of`][] (`"dlt"`, `"normalized_dlt"`).
 - *standard errors*: [`mc_block`][] (an `MCResult` restricted to some outputs, so that its
   `se_mean`, `se_cov`, `se_trace`, `se_mse_trace` serve one estimator's block of a flat output),
@@ -40,6 +43,7 @@ is its own (see `experiments/covariance_validity/run.py` for a complete example)
 - *claims*: [`verdict`][] (k s.e. either side of a tolerance: True / False / None),
   [`consistent_verdict`][] (many cells, χ² test as a whole), [`select`][] / [`median_of`][] /
   [`series`][] (cells of a results list), [`fmt_range`][] ("median (min–max)"),
+  [`table_head`][] / [`table_row`][] (Markdown tables of the report text),
   [`runtime_note`][] (the run-time sentence of the report text).
 - *figures*: `hetero_h._experiment_plot` (matplotlib imported only when called):
   `pyplot()`, `style_axes(ax, ...)`, `save_figure(fig, path, ...)`.
@@ -59,7 +63,7 @@ import time
 import traceback
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -76,6 +80,7 @@ __all__ = [
     "save_results",
     "write_report",
     # writing an experiment (see "Writing an experiment" above)
+    "Frame",
     "Progress",
     "align_sign",
     "checkpoint_dir",
@@ -91,11 +96,15 @@ __all__ = [
     "ratio_of_means",
     "replot_main",
     "runtime_note",
+    "scene_cell",
     "select",
     "series",
     "single_plane_scenes",
     "sqrt_with_se",
     "start",
+    "table_head",
+    "table_row",
+    "timed",
     "estimator_of",
     "verdict",
 ]
@@ -559,6 +568,15 @@ def replot_main(plot, name: str, argv=None) -> list[Path]:
     return paths
 
 
+def timed(run, *args, **kwargs) -> dict:
+    """`run(*args, **kwargs)` (an experiment's compute step, returning its results dict) with its
+    wall time added to the results as `"seconds"`."""
+    t0 = time.perf_counter()
+    results = run(*args, **kwargs)
+    results["seconds"] = time.perf_counter() - t0
+    return results
+
+
 def runtime_note(mc_seconds: float, runtime: dict) -> str:
     """The run-time sentence of a checkpointed experiment's report text; `runtime` holds the
     measured `"quick"` and `"full"` run times (strings)."""
@@ -613,6 +631,26 @@ class Progress:
         return False
 
 
+def scene_cell(estimator, scene: dict, sigma: float, *, seed: int, trials: int, ck_dir,
+               name: str = "{stem}", chunk_size: int | None = None, **kwargs):
+    """The Monte Carlo of `estimator` on one scene of [`single_plane_scenes`][] at i.i.d. noise
+    `sigma` (all four coordinates): `montecarlo.run` with the key
+    `fold_in(key(seed), scene["fold_in"])` (the same standard-normal draws at every σ of a
+    scene: common random numbers) and the checkpoint `ck_dir / (name + ".npz")`, where `{stem}`
+    in `name` stands for `"<preset>_<index>_s<σ>"`. No progress bar (the caller's [`Progress`][]
+    counts cells); further keywords go to `montecarlo.run` (`store_samples`, ...).
+    **Returns:** its `MCResult`."""
+    import jax
+
+    from . import montecarlo as mc
+
+    key = jax.random.fold_in(jax.random.key(seed), scene["fold_in"])
+    stem = f"{scene['preset']}_{scene['index']}_s{sigma:g}"
+    ck = Path(ck_dir) / (name.format(stem=stem) + ".npz")
+    return mc.run(estimator, scene["x"], scene["xp"], mc.iid(sigma), trials=trials, key=key,
+                  chunk_size=chunk_size, progress=False, checkpoint=ck, **kwargs)
+
+
 # --------------------------------------------------------------------------------------------
 # writing an experiment: coordinates and estimators
 
@@ -633,20 +671,40 @@ def align_sign(y, ref):
     return jnp.where(y @ ref < 0, -y, y)
 
 
-def normalized_frame(x, xp, H0):
-    """The fixed coordinate change of an experiment scene, at its noise-free data `x`, `xp`
-    (n, 2) and truth `H0` (3, 3): `(Tp, Ti, h0, g0, G)` with `Tp = T′` (3, 3), `Ti = T⁻¹` (3, 3)
-    of eq. 12, `h0` = `H0` flat (9,), `g0` = [`normalized_representation`][] of `H0` (9,) and
-    `G = ∂g/∂h` (9, 9) at `h0` (`jax.jacfwd`). Jit-compatible."""
-    import jax
+class Frame(NamedTuple):
+    """The fixed coordinate change of an experiment scene (a PyTree, so it can be a field of an
+    `eqx.Module` estimator or pass through `jit`): `Tp = T′` (3, 3) and `Ti = T⁻¹` (3, 3) of
+    eq. 12 at the noise-free data, the truth `h0` (9,) in pixels and `g0` (9,) in normalised
+    coordinates, and `G = ∂g/∂h` (9, 9) at `h0`. Made by [`normalized_frame`][]."""
 
+    Tp: Any
+    Ti: Any
+    h0: Any
+    g0: Any
+    G: Any
+
+    def normalized(self, H):
+        """[`normalized_representation`][] of `H` in this frame, (9,)."""
+        return normalized_representation(H, self.Tp, self.Ti)
+
+    def jacobian(self, h):
+        """`∂g/∂h` (9, 9) at `h` (9,), `g` = [`normalized`][Frame.normalized] (`jax.jacfwd`)."""
+        import jax
+
+        return jax.jacfwd(self.normalized)(h)
+
+
+def normalized_frame(x, xp, H0) -> Frame:
+    """The [`Frame`][] of a scene with noise-free data `x`, `xp` (n, 2) and truth `H0` (3, 3):
+    Hartley's `T′`, `T⁻¹` (eq. 12), `h0` = `H0` flat, `g0` = `rep(T′ H0 T⁻¹)` flat and
+    `G = ∂g/∂h` at `h0`. Jit-compatible."""
     import hetero_h as hh
 
     Tp, Ti = hh.normalization_transform(xp), hh.normalization_inverse(x)
     h0 = H0.reshape(9)
     g0 = normalized_representation(H0, Tp, Ti)
-    G = jax.jacfwd(lambda h: normalized_representation(h, Tp, Ti))(h0)
-    return Tp, Ti, h0, g0, G
+    frame = Frame(Tp, Ti, h0, g0, None)
+    return frame._replace(G=frame.jacobian(h0))
 
 
 def estimator_of(kind: str):
@@ -769,6 +827,16 @@ def series(cells, x: str, y: str, se: str | None = None, **where):
     if se is None:
         return xs, ys
     return xs, ys, np.array([v.get(se, np.nan) for v in c])
+
+
+def table_row(*cells) -> str:
+    """One Markdown table row `| a | b | … |` (cells formatted with `str`)."""
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def table_head(*columns) -> list[str]:
+    """The header row and the separator `|---|---|…|` of a Markdown table."""
+    return [table_row(*columns), "|" + "---|" * len(columns)]
 
 
 def fmt_range(vals, fmt: str = "{:.3f}", *, word: str = "", single: bool = False) -> str:

@@ -310,3 +310,50 @@ def test_plot_helpers_import_no_matplotlib():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_frame_methods_match_the_functions():
+    x, xp, H = _scene()
+    f = ex.normalized_frame(x, xp, H)
+    assert isinstance(f, ex.Frame)
+    H2 = H + 0.01 * jnp.arange(9.0).reshape(3, 3)
+    np.testing.assert_array_equal(f.normalized(H2), ex.normalized_representation(H2, f.Tp, f.Ti))
+    np.testing.assert_allclose(f.jacobian(f.h0), f.G, atol=1e-15)
+    # a PyTree: the leaves pass through jit and tree_map
+    doubled = jax.tree_util.tree_map(lambda a: 2 * a, f)
+    np.testing.assert_array_equal(doubled.g0, 2 * f.g0)
+
+
+def test_timed_adds_seconds():
+    res = ex.timed(lambda a, b=0: {"v": a + b}, 1, b=2)
+    assert res["v"] == 3 and 0.0 <= res["seconds"] < 5.0
+
+
+def test_table_rows():
+    assert ex.table_row("a", 1, "σ = 0.5") == "| a | 1 | σ = 0.5 |"
+    assert ex.table_head("scene", "x") == ["| scene | x |", "|---|---|"]
+
+
+def test_scene_cell_common_random_numbers_and_checkpoint(tmp_path):
+    x = jnp.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]])
+    scene = dict(preset="toy", index=3, fold_in=17, x=x, xp=x + 1.0)
+
+    def est(a, b):
+        return jnp.concatenate([(a - x).reshape(-1), (b - x - 1.0).reshape(-1)])
+
+    r1 = ex.scene_cell(est, scene, 1.0, seed=5, trials=16, ck_dir=tmp_path, store_samples=True)
+    r2 = ex.scene_cell(est, scene, 2.0, seed=5, trials=16, ck_dir=tmp_path, name="B_{stem}",
+                       store_samples=True)
+    assert (tmp_path / "toy_3_s1.npz").is_file() and (tmp_path / "B_toy_3_s2.npz").is_file()
+    # the same standard-normal draws at every σ (common random numbers): samples scale with σ
+    np.testing.assert_allclose(r2.samples, 2.0 * r1.samples, rtol=1e-12, atol=1e-12)
+    # the key is fold_in(key(seed), scene["fold_in"])
+    direct = mc.run(est, x, x + 1.0, mc.iid(1.0), trials=16, progress=False, store_samples=True,
+                    key=jax.random.fold_in(jax.random.key(5), 17))
+    np.testing.assert_array_equal(direct.samples, r1.samples)
+    other = ex.scene_cell(est, dict(scene, fold_in=18), 1.0, seed=5, trials=16, ck_dir=tmp_path,
+                          name="other", store_samples=True)
+    assert np.abs(other.samples - r1.samples).max() > 0.1
+    # resumed from its checkpoint: the same result
+    again = ex.scene_cell(est, scene, 1.0, seed=5, trials=16, ck_dir=tmp_path, store_samples=True)
+    np.testing.assert_array_equal(again.mean, r1.mean)

@@ -1,19 +1,18 @@
-"""Figures of the calibration experiment, from its results (a dict, or the saved JSON).
+"""Figures of the calibration experiment, re-plotted from its saved results.
 
 Command: `python experiments/calibration/plot.py results/calibration/calibration.json`
-(`run.py` calls `make_figures` itself).
+(the JSON or its folder; figures are written next to it; `run.py` calls `plot` itself).
 """
 
-import json
-import sys
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from scipy import stats
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from scipy import stats  # noqa: E402
+from hetero_h._experiment_plot import pyplot, save_figure
+from hetero_h.experiment import replot_main
+
+NAME = "calibration"
 
 
 def _ref(k):
@@ -59,7 +58,9 @@ def _panel_pair(axh, axq, items, k, edges, probs, title):
     axq.legend(fontsize=7)
 
 
-def make_figures(res: dict, out_dir) -> list[Path]:
+def plot(res: dict, cfg, out_dir) -> list[Path]:
+    """The three figures from the results `res` (the configuration is not needed)."""
+    plt = pyplot()
     out_dir = Path(out_dir)
     edges = np.asarray(res["hist_edges"])
     probs = np.asarray(res["qq_probs"])
@@ -78,11 +79,7 @@ def make_figures(res: dict, out_dir) -> list[Path]:
                     f"{ref_setting[0].replace('_', ' ')}, σ = {ref_setting[1]:g} px, n_fit = {r['n_fit']}\n"
                     f"mean σ̂: {r['nees_sigma_hat']['mean']:.2f} (pred {2 * k / (k - 2):.2f}), "
                     f"σ: {r['nees_sigma_true']['mean']:.2f}")
-    fig.tight_layout()
-    p = out_dir / "calibration_synthetic.png"
-    fig.savefig(p, dpi=100)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, out_dir / "calibration_synthetic.png", dpi=100))
 
     # 2: mean and median NEES vs n_fit, every synthetic setting (+ real data)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
@@ -133,11 +130,7 @@ def make_figures(res: dict, out_dir) -> list[Path]:
     if res["real"].get("rows"):
         axes[0].text(0.98, 0.02, "grey: 5%-trimmed mean of 2F(2, 2n−8)", transform=axes[0].transAxes,
                      ha="right", fontsize=7, color="0.4")
-    fig.tight_layout()
-    p = out_dir / "calibration_summary.png"
-    fig.savefig(p, dpi=100)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, out_dir / "calibration_summary.png", dpi=100))
 
     # 3: real data
     rows = res["real"].get("rows", [])
@@ -151,11 +144,7 @@ def make_figures(res: dict, out_dir) -> list[Path]:
             _panel_pair(axes[0, j], axes[1, j], items, k, edges, probs,
                         f"AdelaideRMF, n_fit = {r['n_fit']}: median {r['all']['median']:.2f} "
                         f"(ref {r['all']['reference']['median']:.2f})")
-        fig.tight_layout()
-        p = out_dir / "calibration_real.png"
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(save_figure(fig, out_dir / "calibration_real.png", dpi=100))
     return paths
 
 
@@ -165,7 +154,4 @@ def _trim_ref(k, trim=0.05):
 
 
 if __name__ == "__main__":
-    path = Path(sys.argv[1] if len(sys.argv) > 1 else "results/calibration/calibration.json")
-    doc = json.loads(path.read_text())
-    for p in make_figures(doc["results"], path.parent):
-        print(p)
+    replot_main(plot, NAME)

@@ -40,8 +40,9 @@ import numpy as np
 from scipy import stats
 
 import hetero_h as hh
+from hetero_h import experiment as ex
 from hetero_h import synthetic as syn
-from hetero_h.experiment import ClaimRow, ExperimentReport, save_results, sibling_module
+from hetero_h.experiment import ClaimRow, ExperimentReport, verdict
 
 NAME = "calibration"
 SEED = 2005
@@ -204,6 +205,7 @@ def draw_scenes(key, kind, count):
 
 
 def synthetic(cfg: Config) -> list[dict]:
+    print("calibration: synthetic scenes", flush=True)
     key = jax.random.key(SEED)
     out = []
     valid = np.ones(N_PAD, bool)
@@ -260,6 +262,7 @@ def real_planes(cfg: Config):
 
 
 def real(cfg: Config) -> dict:
+    print("calibration: AdelaideRMF", flush=True)
     try:
         planes = real_planes(cfg)
     except FileNotFoundError as err:
@@ -326,14 +329,9 @@ def _trimmed(v):
 # claims
 
 
-def _verdict(value, se, ref, rel_tol):
+def _within(value, se, ref, rel_tol):
     """True / False when `value` is decidedly within / outside `rel_tol` of `ref` (2 s.e.)."""
-    tol = rel_tol * ref
-    if abs(value - ref) + 2 * se < tol:
-        return True
-    if abs(value - ref) - 2 * se > tol:
-        return False
-    return None
+    return verdict([(value - ref, se)], rel_tol * ref)
 
 
 def claims(res: dict, cfg: Config) -> list[ClaimRow]:
@@ -345,12 +343,9 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
             continue
         k = 2 * n_fit - 8
         pred = 2 * k / (k - 2)
-        parts, verdicts = [], []
-        for r in sel:
-            a = r["nees_sigma_hat"]
-            parts.append(f"σ={r['sigma']:g}: {a['mean']:.3f} ± {a['mean_se']:.3f}")
-            verdicts.append(_verdict(a["mean"], a["mean_se"], pred, 0.05))
-        ok = (False if False in verdicts else None if None in verdicts else True)
+        a = [r["nees_sigma_hat"] for r in sel]
+        parts = [f"σ={r['sigma']:g}: {x['mean']:.3f} ± {x['mean_se']:.3f}" for r, x in zip(sel, a, strict=True)]
+        ok = verdict([(x["mean"] - pred, x["mean_se"]) for x in a], 0.05 * pred)
         out.append(ClaimRow(
             f"SPEC §3: with σ̂ from the same n = {n_fit} points, mean NEES = 2(2n−8)/(2n−10) = "
             f"{pred:.3f} (well-spread scenes)",
@@ -360,14 +355,11 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
         ))
     for n_fit in cfg.n_fits:
         sel = [r for r in syn_rows if r["n_fit"] == n_fit]
-        parts, verdicts = [], []
-        for r in sel:
-            a = r["nees_sigma_true"]
-            parts.append(f"{r['scene']} σ={r['sigma']:g}: {a['mean']:.3f} ± {a['mean_se']:.3f} "
-                         f"(cov95 {a['coverage95']:.3f})")
-            if r["scene"] == "well_spread":
-                verdicts.append(_verdict(a["mean"], a["mean_se"], 2.0, 0.05))
-        ok = (False if False in verdicts else None if None in verdicts or not verdicts else True)
+        parts = [f"{r['scene']} σ={r['sigma']:g}: {r['nees_sigma_true']['mean']:.3f} ± "
+                 f"{r['nees_sigma_true']['mean_se']:.3f} (cov95 {r['nees_sigma_true']['coverage95']:.3f})"
+                 for r in sel]
+        ok = verdict([(r["nees_sigma_true"]["mean"] - 2.0, r["nees_sigma_true"]["mean_se"])
+                      for r in sel if r["scene"] == "well_spread"], 0.05 * 2.0)
         out.append(ClaimRow(
             f"with the true σ the first-order transfer covariance is calibrated: mean NEES = 2 "
             f"(n = {n_fit}; holds? judged on well-spread scenes, 5%)",
@@ -392,7 +384,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
             f"{int(100 * TRIM)}%-trimmed mean {a['trimmed_mean']:.3f} ± {a['trimmed_mean_se']:.3f} "
             f"(reference {ref['trimmed_mean']:.3f}); raw mean {a['mean']:.2f} (reference "
             f"{ref['mean']:.3f}; outliers included); 95% coverage {a['coverage95']:.3f}",
-            _verdict(a["median"], a["median_se"], ref["median"], 0.10),
+            _within(a["median"], a["median_se"], ref["median"], 0.10),
         ))
         c = r.get("clean")
         if c:
@@ -404,7 +396,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
                 f"{c['mean_se']:.3f}, median {c['median']:.3f} ± {c['median_se']:.3f} (reference "
                 f"{ref['median']:.3f}), trimmed mean {c['trimmed_mean']:.3f} (reference "
                 f"{ref['trimmed_mean']:.3f}), 95% coverage {c['coverage95']:.3f}",
-                _verdict(c["mean"], c["mean_se"], ref["mean"], 0.10),
+                _within(c["mean"], c["mean_se"], ref["mean"], 0.10),
             ))
     return out
 
@@ -413,29 +405,16 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
 # entry point
 
 
-def _plot_module():
-    return sibling_module(__file__, "plot")
-
-
 def main(out_dir: Path, quick: bool = False, config: Config | None = None) -> ExperimentReport:
-    jax.config.update("jax_enable_x64", True)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = ex.start(out_dir)
     cfg = config or (QUICK if quick else FULL)
-    t0 = time.perf_counter()
-    print("calibration: synthetic scenes", flush=True)
-    res = {"synthetic": synthetic(cfg)}
-    print("calibration: AdelaideRMF", flush=True)
-    res["real"] = real(cfg)
-    res["seconds"] = time.perf_counter() - t0
+    res = ex.timed(lambda: {"synthetic": synthetic(cfg), "real": real(cfg)})
     res["qq_probs"], res["hist_edges"] = QQ_PROBS.tolist(), HIST_EDGES.tolist()
     conf = dataclasses.asdict(cfg) | {
         "n_pad": N_PAD, "min_points": MIN_POINTS, "trim": TRIM, "quick": quick,
         "estimator": "normalized_dlt (2 rows); C_h = sigma_hat^2 Xi Xi^T with "
                      "normalized_dlt_noise_jacobian (eq. 16); sigma_hat of eq. 40",
     }
-    path = save_results(out_dir, NAME, conf, SEED, res)
-    figures = _plot_module().make_figures(res, out_dir)
     rows = claims(res, cfg)
     text = (
         f"Held-out NEES of the first-order transfer covariance. Synthetic: {cfg.scenes} scenes per "
@@ -444,10 +423,8 @@ def main(out_dir: Path, quick: bool = False, config: Config | None = None) -> Ex
         f"from {len(cfg.sequences)} sequences, {cfg.real_trials} random fit subsets per plane. "
         f"Total time {res['seconds']:.0f} s."
     )
-    return ExperimentReport(NAME, rows, figures, text, results_path=path)
+    return ex.finish(NAME, out_dir, conf, SEED, res, rows, text, plot=ex.plot_module(__file__).plot)
 
 
 if __name__ == "__main__":
-    from hetero_h.experiment import script_main
-
-    script_main(main, NAME, __doc__)
+    ex.script_main(main, NAME, __doc__)

@@ -38,7 +38,7 @@ import hetero_h as hh
 from hetero_h import experiment as ex
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
-from hetero_h.experiment import ClaimRow, ExperimentReport, fmt_range, select
+from hetero_h.experiment import ClaimRow, ExperimentReport, fmt_range, select, table_head, table_row
 
 NAME = "covariance_validity"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
@@ -78,17 +78,14 @@ class AllEstimators(eqx.Module):
     pixels and in normalised coordinates, each (9,) sign-aligned with the truth; flat (72,).
     The per-scene arrays are leaves, so one compilation serves every scene with the same `n`."""
 
-    Tp: jax.Array
-    Ti: jax.Array
-    h0: jax.Array
-    g0: jax.Array
+    frame: ex.Frame
 
     def __call__(self, x, xp):
         out = []
         for _, kind, rows in ESTIMATORS:
             H = ex.estimator_of(kind)(x, xp, rows=rows)
-            out += [ex.align_sign(H.reshape(9), self.h0),
-                    ex.align_sign(ex.normalized_representation(H, self.Tp, self.Ti), self.g0)]
+            out += [ex.align_sign(H.reshape(9), self.frame.h0),
+                    ex.align_sign(self.frame.normalized(H), self.frame.g0)]
         return jnp.concatenate(out)
 
     def describe(self) -> str:
@@ -103,14 +100,14 @@ def _block(k: int, rep: str) -> np.ndarray:
 
 @jax.jit
 def prepare(x, xp, H0):
-    """Per scene, at the noise-free data: `T'`, `T⁻¹`, the truth in both representations,
-    `G = ∂g/∂h` and `Xi Xiᵀ` (4, 9, 9) of every estimator (one compilation per `n`)."""
-    Tp, Ti, h0, g0, G = ex.normalized_frame(x, xp, H0)
+    """Per scene, at the noise-free data: its `ex.Frame` (`T'`, `T⁻¹`, the truth in both
+    representations, `G = ∂g/∂h`) and `Xi Xiᵀ` (4, 9, 9) of every estimator (one compilation
+    per `n`)."""
     XXt = []
     for _, kind, rows in ESTIMATORS:
         Xi = ex.noise_jacobian_of(kind)(x, xp, rows=rows)
         XXt.append(Xi @ Xi.T)
-    return Tp, Ti, h0, g0, G, jnp.stack(XXt)
+    return ex.normalized_frame(x, xp, H0), jnp.stack(XXt)
 
 
 # --------------------------------------------------------------------------------------------
@@ -175,28 +172,26 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     for sc in scenes:
         x, xp, H0 = sc["x"], sc["xp"], sc["H"]
-        Tp, Ti, h0, g0, G, XX = prepare(x, xp, H0)
-        G = np.asarray(G)
+        frame, XX = prepare(x, xp, H0)
+        G = np.asarray(frame.G)
         XXt = {name: np.asarray(XX[k]) for k, (name, _, _) in enumerate(ESTIMATORS)}
         sid = f"{sc['preset']}/{sc['index']}"
         scene_info.append(dict(id=sid, preset=sc["preset"], index=sc["index"], fold_in=sc["fold_in"],
                                n=int(x.shape[0]), H=np.asarray(H0),
-                               cond_representation=float(np.linalg.cond(np.kron(np.asarray(Tp), np.asarray(Ti).T))),
+                               cond_representation=float(np.linalg.cond(np.kron(np.asarray(frame.Tp), np.asarray(frame.Ti).T))),
                                raw_design_sv=np.linalg.svd(np.asarray(hh.design_matrix(x, xp)), compute_uv=False),
                                tr_pred_unit={r: {e: float(np.trace(G @ XXt[e] @ G.T) if r == "norm"
                                                           else np.trace(XXt[e]))
                                                  for e in XXt} for r in REPS}))
-        est = AllEstimators(Tp, Ti, h0, g0)
-        key = jax.random.fold_in(jax.random.key(SEED + 1), sc["fold_in"])
+        est = AllEstimators(frame)
         for sigma in cfg["sigmas"]:
             bar.cell(f"{sid} σ={sigma:g}")
-            ck = ck_dir / f"{sc['preset']}_{sc['index']}_s{sigma:g}.npz"
-            res = mc.run(est, x, xp, mc.iid(sigma), trials=cfg["trials"], key=key,
-                         chunk_size=cfg["chunk_size"], progress=False, checkpoint=ck)
+            res = ex.scene_cell(est, sc, sigma, seed=SEED + 1, trials=cfg["trials"], ck_dir=ck_dir,
+                                chunk_size=cfg["chunk_size"])
             for k, (name, _, _) in enumerate(ESTIMATORS):
                 C_raw = sigma**2 * XXt[name]
                 preds = {"raw": C_raw, "norm": G @ C_raw @ G.T}
-                refs = {"raw": np.asarray(h0), "norm": np.asarray(g0)}
+                refs = {"raw": np.asarray(frame.h0), "norm": np.asarray(frame.g0)}
                 for rep in REPS:
                     st = block_stats(res, _block(k, rep), preds[rep], refs[rep], whitened=rep == "norm")
                     cells.append(dict(scene=sid, preset=sc["preset"], sigma=float(sigma),
@@ -314,14 +309,12 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
 def _table(results, cfg) -> str:
     cells = results["cells"]
     show = [s for s in (0.2, 0.5, 1.0, 2.0) if s in cfg["sigmas"]] or cfg["sigmas"]
-    head = "| scene | estimator | " + " | ".join(f"σ = {s:g}" for s in show) + " | breakdown σ |"
     lines = [
         "Trace ratio tr(C_MC)/tr(C_pred) / RMS ratio sqrt(MSE_MC/tr C_pred), normalised "
         "coordinates, median over the scenes of each preset; breakdown σ: smallest σ from "
         "which the RMS ratio stays > 10 % from 1 (per scene).",
         "",
-        head,
-        "|" + "---|" * (len(show) + 3),
+        *table_head("scene", "estimator", *(f"σ = {s:g}" for s in show), "breakdown σ"),
     ]
     for preset in cfg["scenes"]:
         for est, _, _ in ESTIMATORS:
@@ -332,7 +325,7 @@ def _table(results, cfg) -> str:
                             f"{np.median([x['rms_ratio'] for x in c]):.3f}")
             bs = [breakdown_sigma(cells, sc["id"], est) for sc in results["scenes"] if sc["preset"] == preset]
             bt = ", ".join("—" if b is None else f"{b:g}" for b in bs)
-            lines.append(f"| {preset} | {LABELS[est]} | " + " | ".join(vals) + f" | {bt} |")
+            lines.append(table_row(preset, LABELS[est], *vals, bt))
     return "\n".join(lines)
 
 
@@ -358,9 +351,7 @@ def _raw_note(results) -> str:
 def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
     out_dir = ex.start(out_dir)
     cfg = cfg or settings(quick)
-    t0 = time.perf_counter()
-    results = run(out_dir, cfg)
-    results["seconds"] = time.perf_counter() - t0
+    results = ex.timed(run, out_dir, cfg)
     config = dict(cfg, scene_presets={k: SCENES[k][0] for k in cfg["scenes"]},
                   estimators=[list(e) for e in ESTIMATORS], noise="iid Gaussian, all four coordinates",
                   representation="norm: rep(T' H T^-1) with the noise-free T, T'; raw: pixels, ||H||_F=1")

@@ -19,8 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import hetero_h
+from hetero_h import experiment as ex
 from hetero_h import montecarlo as mc
-from hetero_h.experiment import ClaimRow, ExperimentReport, save_results
+from hetero_h.experiment import ClaimRow, ExperimentReport
 
 NAME = "demo"
 SEED = 0
@@ -102,10 +103,7 @@ def demo(seed: int = SEED, sigma: float = SIGMA, trials: int = 2000, progress: b
     for i, name in enumerate(compared):
         print(f"\nMonte Carlo, {name}: mean RMS transfer error {r.mean[i]:.4f} ± {se[i]:.4f} px "
               f"over {r.n} trials ({r.n_failed} failed)")
-    ratio = r.mean[0] / r.mean[1]
-    # delta method for a ratio of paired means: var ≈ (c00 − 2ρ c01 + ρ² c11) / (n μ1²)
-    c = r.cov
-    se_ratio = np.sqrt(max(c[0, 0] - 2 * ratio * c[0, 1] + ratio**2 * c[1, 1], 0.0) / r.n) / r.mean[1]
+    ratio, se_ratio = ex.ratio_of_means(r, 0, 1)  # paired (same noise): delta-method s.e.
     print(f"\nratio DLT / normalised DLT (mean RMS transfer error): {ratio:.4f} ± {se_ratio:.4f}"
           f"  [Monte Carlo {r.seconds:.1f} s]")
     return {
@@ -125,22 +123,11 @@ def demo(seed: int = SEED, sigma: float = SIGMA, trials: int = 2000, progress: b
     }
 
 
-def main(out_dir: Path, quick: bool = False) -> ExperimentReport:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    trials = 200 if quick else 2000
-    res = demo(SEED, SIGMA, trials)
-    samples = res.pop("_samples")
-    config = {"n_points": N_POINTS, "image_px": IMAGE, "sigma_px": SIGMA, "trials": trials,
-              "noise": "iid Gaussian, all four coordinates", "quick": quick}
-    path = save_results(out_dir, NAME, config, SEED, res)
+def plot_errors(samples: dict, trials: int, out_dir) -> list[Path]:
+    """Histogram of the per-trial RMS transfer errors of both estimators."""
+    from hetero_h._experiment_plot import pyplot, save_figure
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = pyplot().subplots(figsize=(6, 3.5))
     bins = np.linspace(0, np.nanquantile(samples["dlt"], 0.99), 40)
     ax.hist(samples["dlt"], bins=bins, alpha=0.6, label="DLT (pixels)")
     ax.hist(samples["normalized_dlt"], bins=bins, alpha=0.6, label="normalised DLT")
@@ -148,11 +135,16 @@ def main(out_dir: Path, quick: bool = False) -> ExperimentReport:
     ax.set_ylabel("trials")
     ax.set_title(f"{N_POINTS} points, σ = {SIGMA} px, {trials} trials")
     ax.legend()
-    fig.tight_layout()
-    fig_path = out_dir / "demo_errors.png"
-    fig.savefig(fig_path, dpi=100)
-    plt.close(fig)
+    return [save_figure(fig, Path(out_dir) / "demo_errors.png", dpi=100)]
 
+
+def main(out_dir: Path, quick: bool = False) -> ExperimentReport:
+    out_dir = ex.start(out_dir)
+    trials = 200 if quick else 2000
+    res = demo(SEED, SIGMA, trials)
+    samples = res.pop("_samples")
+    config = {"n_points": N_POINTS, "image_px": IMAGE, "sigma_px": SIGMA, "trials": trials,
+              "noise": "iid Gaussian, all four coordinates", "quick": quick}
     mcr = res["monte_carlo"]
     r, se = res["ratio_dlt_over_normalized"], res["ratio_se"]
     nd, dl = mcr["normalized_dlt (2 rows)"], mcr["dlt (2 rows)"]
@@ -173,10 +165,9 @@ def main(out_dir: Path, quick: bool = False) -> ExperimentReport:
         f"One random scene ({N_POINTS} points uniform over a {IMAGE:.0f}-px image), σ = {SIGMA:g} px "
         f"i.i.d., {trials} Monte Carlo trials with the same noise for both estimators (seed {SEED})."
     )
-    return ExperimentReport(NAME, rows, [fig_path], text, results_path=path)
+    return ex.finish(NAME, out_dir, config, SEED, res, rows, text,
+                     plot=lambda results, config, out: plot_errors(samples, trials, out))
 
 
 if __name__ == "__main__":
-    from hetero_h.experiment import script_main
-
-    script_main(main, NAME, __doc__)
+    ex.script_main(main, NAME, __doc__)

@@ -41,7 +41,16 @@ import hetero_h as hh
 from hetero_h import experiment as ex
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
-from hetero_h.experiment import ClaimRow, ExperimentReport, align_sign, fmt_range, median_of, select
+from hetero_h.experiment import (
+    ClaimRow,
+    ExperimentReport,
+    align_sign,
+    fmt_range,
+    median_of,
+    select,
+    table_head,
+    table_row,
+)
 
 NAME = "noise_free_substitution"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
@@ -79,17 +88,15 @@ class Estimates(eqx.Module):
     """Large Monte Carlo: per estimator the estimate in pixels (9), in normalised coordinates
     (9), `h̃ᵀh` and `g̃ᵀg` (1 each), sign-aligned with the truth; flat (2 · 20,)."""
 
-    Tp: jax.Array
-    Ti: jax.Array
-    h0: jax.Array
-    g0: jax.Array
+    frame: ex.Frame
 
     def __call__(self, x, xp):
+        f = self.frame
         out = []
         for _, kind, rows in ESTIMATORS:
-            h = align_sign(ex.estimator_of(kind)(x, xp, rows=rows).reshape(9), self.h0)
-            g = align_sign(ex.normalized_representation(h, self.Tp, self.Ti), self.g0)
-            out += [h, g, (h @ self.h0)[None], (g @ self.g0)[None]]
+            h = align_sign(ex.estimator_of(kind)(x, xp, rows=rows).reshape(9), f.h0)
+            g = align_sign(f.normalized(h), f.g0)
+            out += [h, g, (h @ f.h0)[None], (g @ f.g0)[None]]
         return jnp.concatenate(out)
 
     def describe(self) -> str:
@@ -101,17 +108,15 @@ class Diagnostics(eqx.Module):
     i = 1..8 (8), the covariance at the noisy data for unit σ in normalised coordinates (81),
     and `½ tr C̃` (1, the radial shrink per σ² from the noisy data); flat (2 · 2 · 90,)."""
 
-    Tp: jax.Array
-    Ti: jax.Array
-    h0: jax.Array
+    frame: ex.Frame
     U0: jax.Array  # (2, 9, 9): directions u_i at the noise-free data, per estimator
 
     def __call__(self, x, xp):
         out = []
         for k, (_, kind, rows) in enumerate(ESTIMATORS):
-            h = align_sign(ex.estimator_of(kind)(x, xp, rows=rows).reshape(9), self.h0)
-            e = h - self.h0
-            G = jax.jacfwd(lambda v: ex.normalized_representation(v, self.Tp, self.Ti))(h)
+            h = align_sign(ex.estimator_of(kind)(x, xp, rows=rows).reshape(9), self.frame.h0)
+            e = h - self.frame.h0
+            G = self.frame.jacobian(h)
             U0 = self.U0[k]
             p0 = e @ U0
             for _, exact in JACOBIANS:
@@ -140,15 +145,15 @@ def _diag_block(k, j):  # Diagnostics layout
 
 @jax.jit
 def prepare(x, xp, H0):
-    """At the noise-free data: `T'`, `T⁻¹`, the truth (raw, normalised), `G = ∂g/∂h`, and per
-    estimator `Xi Xiᵀ` and the directions `u_i` (one compilation per `n`)."""
-    Tp, Ti, h0, g0, G = ex.normalized_frame(x, xp, H0)
+    """At the noise-free data: the scene's `ex.Frame` (`T'`, `T⁻¹`, the truth raw and
+    normalised, `G = ∂g/∂h`), and per estimator `Xi Xiᵀ` and the directions `u_i` (one
+    compilation per `n`)."""
     XX, U0 = [], []
     for _, kind, rows in ESTIMATORS:
         Xi = ex.noise_jacobian_of(kind)(x, xp, rows=rows)
         XX.append(Xi @ Xi.T)
         U0.append(_directions(Xi)[0])
-    return Tp, Ti, h0, g0, G, jnp.stack(XX), jnp.stack(U0)
+    return ex.normalized_frame(x, xp, H0), jnp.stack(XX), jnp.stack(U0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -171,23 +176,19 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     for sc in scenes:
         x, xp = sc["x"], sc["xp"]
-        Tp, Ti, h0, g0, G, XX, U0 = prepare(x, xp, sc["H"])
-        G, XX, h0n, g0n = np.asarray(G), np.asarray(XX), np.asarray(h0), np.asarray(g0)
+        frame, XX, U0 = prepare(x, xp, sc["H"])
+        G, XX, h0n, g0n = np.asarray(frame.G), np.asarray(XX), np.asarray(frame.h0), np.asarray(frame.g0)
         sid = f"{sc['preset']}/{sc['index']}"
         scene_info.append(dict(id=sid, preset=sc["preset"], index=sc["index"], fold_in=sc["fold_in"],
                                n=int(x.shape[0]), H=np.asarray(sc["H"])))
-        est_mc = Estimates(Tp, Ti, h0, g0)
-        est_diag = Diagnostics(Tp, Ti, h0, U0)
-        key = jax.random.fold_in(jax.random.key(SEED + 1), sc["fold_in"])
-        key_diag = jax.random.fold_in(jax.random.key(SEED + 2), sc["fold_in"])
+        est_mc = Estimates(frame)
+        est_diag = Diagnostics(frame, U0)
         for sigma in cfg["sigmas"]:
             bar.cell(f"{sid} σ={sigma:g}")
-            stem = f"{sc['preset']}_{sc['index']}_s{sigma:g}"
-            big = mc.run(est_mc, x, xp, mc.iid(sigma), trials=cfg["trials_mc"], key=key,
-                         chunk_size=cfg["chunk_size"], progress=False, checkpoint=ck_dir / f"{stem}_mc.npz")
-            diag = mc.run(est_diag, x, xp, mc.iid(sigma), trials=cfg["trials_diag"], key=key_diag,
-                          chunk_size=cfg["trials_diag"], progress=False, store_samples=True,
-                          checkpoint=ck_dir / f"{stem}_diag.npz")
+            big = ex.scene_cell(est_mc, sc, sigma, seed=SEED + 1, trials=cfg["trials_mc"], ck_dir=ck_dir,
+                                name="{stem}_mc", chunk_size=cfg["chunk_size"])
+            diag = ex.scene_cell(est_diag, sc, sigma, seed=SEED + 2, trials=cfg["trials_diag"], ck_dir=ck_dir,
+                                 name="{stem}_diag", chunk_size=cfg["trials_diag"], store_samples=True)
             Y = diag.samples[np.all(np.isfinite(diag.samples), axis=1)]
             for k, (name, _, _) in enumerate(ESTIMATORS):
                 cells.append(dict(scene=sid, preset=sc["preset"], sigma=float(sigma), estimator=name,
@@ -378,24 +379,23 @@ def _exact_change(cells, est):
 def _tables(results, cfg) -> str:
     cells = results["cells"]
     sig = cfg["sigmas"]
-    cols = " | ".join(f"σ = {s:g}" for s in sig)
-    sep = "|" + "---|" * (len(sig) + 3)
+    cols = [f"σ = {s:g}" for s in sig]
     out = []
     out += ["**Eq. 26**, median over trials and directions i < 9 (worst direction's median in "
             "brackets), median over the scenes of a preset.", "",
-            f"| scene | estimator | Jacobian | {cols} |", sep]
+            *table_head("scene", "estimator", "Jacobian", *cols)]
     for preset in cfg["scenes"]:
         for est, _, _ in ESTIMATORS:
             for jname, _ in JACOBIANS:
                 v = [f"{median_of(select(cells, preset=preset, sigma=s, estimator=est), f'm26_{jname}_pooled_median'):.3g} "
                      f"({median_of(select(cells, preset=preset, sigma=s, estimator=est), f'm26_{jname}_worst_median'):.2g})"
                      for s in sig]
-                out.append(f"| {preset} | {LABELS[est]} | {jname} | " + " | ".join(v) + " |")
+                out.append(table_row(preset, LABELS[est], jname, *v))
     out += ["", "**Covariance at the noisy data**: ‖C̃ − C₀‖/‖C₀‖ (the substitution itself: C̃ at "
             "the noisy data of a trial, C₀ at the noise-free data) and the errors against the "
             "Monte Carlo covariance ‖C − C_MC‖/‖C_MC‖ with the MC noise removed "
             "(sqrt(err² − floor²)), normalised coordinates; medians over trials and scenes.", "",
-            f"| scene | estimator | quantity | {cols} |", sep]
+            *table_head("scene", "estimator", "quantity", *cols)]
     quantities = (("subst_approx_median", "‖C̃ − C₀‖/‖C₀‖, eq. 16"),
                   ("subst_exact_median", "‖C̃ − C₀‖/‖C₀‖, exact"),
                   ("err_noisefree_debiased", "vs MC: C₀ (noise-free data)"),
@@ -406,28 +406,26 @@ def _tables(results, cfg) -> str:
         for est, _, _ in ESTIMATORS:
             for key, lab in quantities:
                 v = [f"{median_of(select(cells, preset=preset, sigma=s, estimator=est), key):.3g}" for s in sig]
-                out.append(f"| {preset} | {LABELS[est]} | {lab} | " + " | ".join(v) + " |")
+                out.append(table_row(preset, LABELS[est], lab, *v))
     out += ["", "**Radial correction**: Monte Carlo shrink 1 − E[h̃ᵀh] over the predicted "
             "E(c) = ½ tr C, and MC var(h̃ᵀh) over var(c), in normalised coordinates and in pixels "
             "(the report's representation); 1 means the correction is exact, the uncorrected "
             "first-order model predicts 0 for both. Median over scenes.", "",
-            f"| scene | estimator | ratio | {cols} |", sep]
+            *table_head("scene", "estimator", "ratio", *cols)]
     for preset in cfg["scenes"]:
         for est, _, _ in ESTIMATORS:
             for rp in ("norm", "raw"):
                 for lab, a, b in (("shrink", "shrink_mc", "shrink_pred"), ("var", "var_mc", "var_pred")):
                     v = [f"{np.median([c[f'{a}_{rp}'] / c[f'{b}_{rp}'] for c in select(cells, preset=preset, sigma=s, estimator=est)]):.3g}"
                          for s in sig]
-                    out.append(f"| {preset} | {LABELS[est]} | {lab}, {rp} | " + " | ".join(v) + " |")
+                    out.append(table_row(preset, LABELS[est], f"{lab}, {rp}", *v))
     return "\n".join(out)
 
 
 def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
     out_dir = ex.start(out_dir)
     cfg = cfg or settings(quick)
-    t0 = time.perf_counter()
-    results = run(out_dir, cfg)
-    results["seconds"] = time.perf_counter() - t0
+    results = ex.timed(run, out_dir, cfg)
     config = dict(cfg, scene_presets={k: SCENES[k][0] for k in cfg["scenes"]},
                   estimators=[list(e) for e in ESTIMATORS], noise="iid Gaussian, all four coordinates")
     rows, tables = claims(results, cfg)

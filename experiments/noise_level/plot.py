@@ -1,24 +1,22 @@
-"""Figures of the noise_level experiment, from its results (a dict, or the saved JSON).
+"""Figures of the noise_level experiment, re-plotted from its saved results.
 
 Command: `python experiments/noise_level/plot.py results/noise_level/noise_level.json`
-(`run.py` calls `make_figures` itself).
+(the JSON or its folder; figures are written next to it; `run.py` calls `plot` itself).
 """
 
-import json
 import math
-import sys
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from hetero_h._experiment_plot import pyplot, save_figure
+from hetero_h.experiment import replot_main, select
+
+NAME = "noise_level"
 
 
 def _series(rows, **kw):
-    sel = [r for r in rows if all(r[k] == v for k, v in kw.items())]
-    return sorted(sel, key=lambda r: r["n"])
+    return select(rows, sort_by="n", **kw)
 
 
 def _jensen(n):
@@ -27,7 +25,9 @@ def _jensen(n):
                   - np.vectorize(math.lgamma)(k / 2))
 
 
-def make_figures(res: dict, out_dir) -> list[Path]:
+def plot(res: dict, cfg, out_dir) -> list[Path]:
+    """The two figures from the results `res` (the configuration is not needed)."""
+    plt = pyplot()
     out_dir = Path(out_dir)
     rows = res["rows"]
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
@@ -58,11 +58,7 @@ def make_figures(res: dict, out_dir) -> list[Path]:
     axes[0, 0].set_ylabel("mean σ̂/σ (eq. 40) ± MC s.e.")
     axes[0, -1].legend(fontsize=8, loc="lower right")
     fig.suptitle("Noise level of eq. 40 vs truth (i.i.d. noise, normalised DLT)")
-    fig.tight_layout()
-    p = out_dir / "noise_level_vs_n.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, out_dir / "noise_level_vs_n.png"))
 
     # 2: estimators compared, unequal views, and σ̂²
     kind = scenes[0]
@@ -122,16 +118,9 @@ def make_figures(res: dict, out_dir) -> list[Path]:
     for a in axes:
         a.set_xticks(ns)
         a.set_xticklabels([str(v) for v in ns])
-    fig.tight_layout()
-    p = out_dir / "noise_level_compare.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, out_dir / "noise_level_compare.png"))
     return paths
 
 
 if __name__ == "__main__":
-    path = Path(sys.argv[1] if len(sys.argv) > 1 else "results/noise_level/noise_level.json")
-    doc = json.loads(path.read_text())
-    for p in make_figures(doc["results"], path.parent):
-        print(p)
+    replot_main(plot, NAME)

@@ -24,12 +24,11 @@ Reported: the bias `mean(σ̂/σ) − 1` pooled over scenes with its Monte Carlo
 the figure shows that reference.
 
 Resumable: every (scene type, n) is one Monte Carlo run with a checkpoint under
-`out_dir/checkpoints_{quick,full}/`; an interrupted run continues where it stopped.
+`out_dir/checkpoints/{quick,full}/`; an interrupted run continues where it stopped.
 """
 
 import dataclasses
 import math
-import time
 import warnings
 from pathlib import Path
 
@@ -37,12 +36,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy import stats
 
 import hetero_h as hh
+from hetero_h import experiment as ex
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
-from hetero_h.experiment import ClaimRow, ExperimentReport, save_results, sibling_module
+from hetero_h.experiment import ClaimRow, ExperimentReport, consistent_verdict, verdict
 from hetero_h.noise_level import residual_matrix_norm2
 
 NAME = "noise_level"
@@ -182,8 +181,7 @@ def simulate(out_dir: Path, cfg: Config) -> dict:
     lam = np.repeat([s[3] for s in settings], S)
     noise = BatchNoise(jnp.asarray(s1), jnp.asarray(s2))
     est = NoiseEstimates(jnp.asarray(lam))
-    ck_dir = Path(out_dir) / f"checkpoints_{cfg.mode}"
-    ck_dir.mkdir(parents=True, exist_ok=True)
+    ck_dir = ex.checkpoint_dir(out_dir, cfg.mode)
     key = jax.random.key(SEED)
     nmax = max(cfg.ns)
     results = []
@@ -228,34 +226,6 @@ def simulate(out_dir: Path, cfg: Config) -> dict:
 # claims
 
 
-def verdict(pairs, tol):
-    """Joint verdict on `|b| < tol` for every (b, se) in `pairs`: True when each holds with 2 s.e.
-    to spare, False when any fails by more than 2 s.e., None (undecided) otherwise."""
-    pairs = list(pairs)
-    if any(abs(b) - 2 * se > tol for b, se in pairs):
-        return False
-    if pairs and all(abs(b) + 2 * se < tol for b, se in pairs):
-        return True
-    return None
-
-
-def consistent_verdict(pairs, tol):
-    """Verdict on "no bias beyond `tol`" over many cells (b, se): True when every |b| < tol and
-    the deviations are consistent with zero as a whole (χ² of b/se, p > 0.01); False when any
-    cell fails by more than 2 s.e.; None otherwise."""
-    if any(abs(b) - 2 * se > tol for b, se in pairs):
-        return False
-    chi2 = sum((b / se) ** 2 for b, se in pairs)
-    p = float(stats.chi2.sf(chi2, len(pairs)))
-    if all(abs(b) < tol for b, _ in pairs) and p > 0.01:
-        return True
-    return None
-
-
-def _pick(rows, **kw):
-    return [r for r in rows if all(r[k] == v for k, v in kw.items())]
-
-
 def _fmt_bias(r, out="eq40_sigma2"):
     return f"{100 * (r['ratio'][out] - 1):+.2f} ± {100 * r['ratio_se'][out]:.2f}%"
 
@@ -268,7 +238,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
 
     # SPEC §3: < 0.5 % at 50 points, σ = 0.3–3 px (well-spread scenes)
     for kind in cfg.scene_types:
-        sel = [r for r in _pick(rows, scene=kind, n=n_ref) if r["setting"].startswith("iid")
+        sel = [r for r in ex.select(rows, scene=kind, n=n_ref) if r["setting"].startswith("iid")
                and r["sigma2"] in big]
         if not sel:
             continue
@@ -313,7 +283,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
 
     # Jensen at the smallest n
     n0 = min(cfg.ns)
-    sel = [r for r in _pick(rows, scene=cfg.scene_types[0], n=n0) if r["setting"].startswith("iid")]
+    sel = [r for r in ex.select(rows, scene=cfg.scene_types[0], n=n0) if r["setting"].startswith("iid")]
     if sel:
         out.append(ClaimRow(
             f"bias of σ̂ at small n is the Jensen bias of an unbiased σ̂² (n = {n0}, "
@@ -327,7 +297,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
     # unequal views
     for a, b in cfg.unequal:
         label = f"s1={a:g},s2={b:g}"
-        sel = _pick(rows, scene=cfg.scene_types[0], n=n_ref, setting=label)
+        sel = ex.select(rows, scene=cfg.scene_types[0], n=n_ref, setting=label)
         if not sel:
             continue
         r = sel[0]
@@ -346,7 +316,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
         ))
 
     # simple estimates
-    sel = [r for r in _pick(rows, scene=cfg.scene_types[0], n=n_ref) if r["setting"] == "iid 1"]
+    sel = [r for r in ex.select(rows, scene=cfg.scene_types[0], n=n_ref) if r["setting"] == "iid 1"]
     if sel:
         r = sel[0]
         t = r["ratio"]["transfer"]
@@ -364,26 +334,16 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
 # entry point
 
 
-def _plot_module():
-    return sibling_module(__file__, "plot")
-
-
 def main(out_dir: Path, quick: bool = False, config: Config | None = None) -> ExperimentReport:
-    jax.config.update("jax_enable_x64", True)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = ex.start(out_dir)
     cfg = config or (QUICK if quick else FULL)
-    t0 = time.perf_counter()
-    res = simulate(out_dir, cfg)
-    res["seconds"] = time.perf_counter() - t0
+    res = ex.timed(simulate, out_dir, cfg)
     conf = dataclasses.asdict(cfg) | {
         "estimator": "normalized_dlt (2 rows), Xi = normalized_dlt_noise_jacobian (eq. 16)",
         "noise": "Gaussian, sigma1 on view 1, sigma2 on view 2; common random numbers",
         "scene_presets": {k: SCENE_TYPES[k] for k in cfg.scene_types},
         "quick": quick,
     }
-    path = save_results(out_dir, NAME, conf, SEED, res)
-    figures = _plot_module().make_figures(res, out_dir)
     rows = claims(res, cfg)
     text = (
         f"σ̂ of eq. 40 from the normalised DLT's transfer residuals, {cfg.scenes} random scenes per "
@@ -391,10 +351,8 @@ def main(out_dir: Path, quick: bool = False, config: Config | None = None) -> Ex
         f"{[list(u) for u in cfg.unequal]} px; bias = mean σ̂/σ − 1 pooled over scenes ± its "
         f"Monte Carlo standard error. Simulation time {res['seconds']:.0f} s."
     )
-    return ExperimentReport(NAME, rows, figures, text, results_path=path)
+    return ex.finish(NAME, out_dir, conf, SEED, res, rows, text, plot=ex.plot_module(__file__).plot)
 
 
 if __name__ == "__main__":
-    from hetero_h.experiment import script_main
-
-    script_main(main, NAME, __doc__)
+    ex.script_main(main, NAME, __doc__)

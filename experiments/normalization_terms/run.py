@@ -38,9 +38,16 @@ import numpy as np
 
 import hetero_h as hh
 from hetero_h import experiment as ex
-from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
-from hetero_h.experiment import ClaimRow, ExperimentReport, align_sign, fmt_range, select
+from hetero_h.experiment import (
+    ClaimRow,
+    ExperimentReport,
+    align_sign,
+    fmt_range,
+    select,
+    table_head,
+    table_row,
+)
 
 NAME = "normalization_terms"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
@@ -108,9 +115,7 @@ class VariantErrors(eqx.Module):
     normalised coordinates `‖g − g₀‖²` and the mean squared symmetric transfer error over the
     noise-free points (px²); flat (2 · len(VARIANTS),)."""
 
-    Tp: jax.Array
-    Ti: jax.Array
-    g0: jax.Array
+    frame: ex.Frame
     x0: jax.Array
     xp0: jax.Array
 
@@ -118,9 +123,9 @@ class VariantErrors(eqx.Module):
         out = []
         for name in VARIANTS:
             H = _VARIANT_FN[name](x, xp)
-            g = align_sign(ex.normalized_representation(H, self.Tp, self.Ti), self.g0)
+            g = align_sign(self.frame.normalized(H), self.frame.g0)
             ste = hh.symmetric_transfer_error(H, self.x0, self.xp0)
-            out += [jnp.sum((g - self.g0) ** 2), jnp.mean(ste**2)]
+            out += [jnp.sum((g - self.frame.g0) ** 2), jnp.mean(ste**2)]
         return jnp.stack(out)
 
     def describe(self) -> str:
@@ -140,14 +145,13 @@ class TTerms(eqx.Module):
     normalised coordinates; and per rows `‖Xi_exact − jacfwd‖/‖jacfwd‖` (flat (14,), order of
     `A_KEYS`)."""
 
-    Tp: jax.Array
-    Ti: jax.Array
+    frame: ex.Frame
 
     def __call__(self, x, xp):
         out = []
         for rows in ROWS_A:
             H = hh.normalized_dlt(x, xp, rows=rows)
-            G = jax.jacfwd(lambda v: ex.normalized_representation(v, self.Tp, self.Ti))(H.reshape(9))
+            G = self.frame.jacobian(H.reshape(9))
             for exact in (False, True):
                 Xi, Xd, XT = hh.normalized_dlt_noise_jacobian(x, xp, rows=rows, exact=exact,
                                                               return_parts=True)
@@ -212,18 +216,16 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
     cells_a, info_a = [], []
     for sc in scenes_a:
         x, xp = sc["x"], sc["xp"]
-        Tp, Ti, *_ = _frame(x, xp, sc["H"])
+        frame = _frame(x, xp, sc["H"])
         nf = np.asarray(_noise_free_tterms(x, xp))
         info_a.append(dict(id=sc["id"], preset=sc["preset"], fold_in=sc["fold_in"], n=int(x.shape[0]),
                            tT_noise_free_approx=float(nf[0]), tT_noise_free_exact=float(nf[1]),
                            tT_noise_free_approx_r3=float(nf[2]), tT_noise_free_exact_r3=float(nf[3])))
-        est = TTerms(Tp, Ti)
-        key = jax.random.fold_in(jax.random.key(SEED + 1), sc["fold_in"])
+        est = TTerms(frame)
         for sigma in cfg["sigmas_a"]:
             bar.cell(f"A {sc['id']} σ={sigma:g}")
-            ck = ck_dir / f"A_{sc['preset']}_{sc['index']}_s{sigma:g}.npz"
-            r = mc.run(est, x, xp, mc.iid(sigma), trials=cfg["trials_a"], key=key,
-                       chunk_size=cfg["trials_a"], progress=False, store_samples=True, checkpoint=ck)
+            r = ex.scene_cell(est, sc, sigma, seed=SEED + 1, trials=cfg["trials_a"], ck_dir=ck_dir,
+                              name="A_{stem}", chunk_size=cfg["trials_a"], store_samples=True)
             Y = r.samples[np.all(np.isfinite(r.samples), axis=1)]
             cell = dict(scene=sc["id"], preset=sc["preset"], sigma=float(sigma), n=int(Y.shape[0]))
             for j, k in enumerate(A_KEYS):
@@ -239,17 +241,15 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
     names = list(VARIANTS)
     for sc in scenes_b:
         x, xp = sc["x"], sc["xp"]
-        Tp, Ti, _, g0, _ = _frame(x, xp, sc["H"])
+        frame = _frame(x, xp, sc["H"])
         an = _anisotropy(x), _anisotropy(xp)
         info_b.append(dict(id=sc["id"], preset=sc["preset"], fold_in=sc["fold_in"], n=int(x.shape[0]),
                            axis_ratio=[an[0][0], an[1][0]], principal_ratio=[an[0][1], an[1][1]]))
-        est = VariantErrors(Tp, Ti, g0, x, xp)
-        key = jax.random.fold_in(jax.random.key(SEED + 2), sc["fold_in"])
+        est = VariantErrors(frame, x, xp)
         for sigma in cfg["sigmas_b"]:
             bar.cell(f"B {sc['id']} σ={sigma:g}")
-            ck = ck_dir / f"B_{sc['preset']}_{sc['index']}_s{sigma:g}.npz"
-            r = mc.run(est, x, xp, mc.iid(sigma), trials=cfg["trials_b"], key=key,
-                       chunk_size=cfg["chunk_size"], progress=False, checkpoint=ck)
+            r = ex.scene_cell(est, sc, sigma, seed=SEED + 2, trials=cfg["trials_b"], ck_dir=ck_dir,
+                              name="B_{stem}", chunk_size=cfg["chunk_size"])
             cell = dict(scene=sc["id"], preset=sc["preset"], sigma=float(sigma), n=r.n,
                         n_failed=r.n_failed)
             for v, name in enumerate(names):
@@ -379,8 +379,7 @@ def _tables(results, cfg) -> str:
     out = ["**T-terms**, median over trials (and scenes) of ‖Xi_T‖/‖Xi‖ (2 rows per match unless "
            "said; eq. 16 with 2 rows: max over trials), and the relative change of C when Xi_T is "
            "dropped (exact, 2 rows).", "",
-           "| scene | quantity | σ = 0 | " + " | ".join(f"σ = {s:g}" for s in sa) + " |",
-           "|" + "---|" * (len(sa) + 3)]
+           *table_head("scene", "quantity", "σ = 0", *(f"σ = {s:g}" for s in sa))]
     for preset in cfg["scenes"]:
         nf = [s for s in results["scenes_a"] if s["preset"] == preset]
         row1 = [f"{max(x['tT_noise_free_exact'] for x in nf):.1e}"]
@@ -391,23 +390,21 @@ def _tables(results, cfg) -> str:
             row1.append(f"{np.median([x['tT_exact_median'] for x in c]):.3g}")
             row2.append(f"{max(x['tT_approx_max'] for x in c):.1e}")
             row3.append(f"{np.median([x['cov_change_exact_median'] for x in c]):.3g}")
-        out.append(f"| {preset} | ‖Xi_T‖/‖Xi‖, exact | " + " | ".join(row1) + " |")
-        out.append(f"| {preset} | ‖Xi_T‖/‖Xi‖, eq. 16 (max) | " + " | ".join(row2) + " |")
-        out.append(f"| {preset} | ΔC/C without Xi_T, exact | " + " | ".join(row3) + " |")
+        out.append(table_row(preset, "‖Xi_T‖/‖Xi‖, exact", *row1))
+        out.append(table_row(preset, "‖Xi_T‖/‖Xi‖, eq. 16 (max)", *row2))
+        out.append(table_row(preset, "ΔC/C without Xi_T, exact", *row3))
         for j, lab in (("approx", "eq. 16"), ("exact", "exact")):
             r = [f"{max(x[f'tT_noise_free_{j}_r3'] for x in nf):.1e}"]
             r += [f"{np.median([x[f'tT_{j}_r3_median'] for x in select(ca, preset=preset, sigma=s)]):.3g}"
                   for s in sa]
-            out.append(f"| {preset} | ‖Xi_T‖/‖Xi‖, 3 rows, {lab} | " + " | ".join(r) + " |")
+            out.append(table_row(preset, f"‖Xi_T‖/‖Xi‖, 3 rows, {lab}", *r))
     sb = cfg["sigmas_b"]
     names = list(VARIANTS)[1:]
     out += ["", "**Per-axis vs isotropic normalisation**: RMS error ratio variant / isotropic "
             "(normalised coordinates; transfer error in brackets), median (min–max) over scenes; "
             "isotropic RMS transfer error in px for scale; axis ratio: median ratio of the "
             "per-axis RMS spreads of the points in view 1.", "",
-            "| scene | σ | axis ratio | isotropic transfer RMS (px) | "
-            + " | ".join(VARIANTS[n] for n in names) + " |",
-            "|" + "---|" * (len(names) + 4)]
+            *table_head("scene", "σ", "axis ratio", "isotropic transfer RMS (px)", *(VARIANTS[n] for n in names))]
     for preset in cfg["scenes"]:
         ar = np.median([s["axis_ratio"][0] for s in results["scenes_b"] if s["preset"] == preset])
         for s in sb:
@@ -418,16 +415,14 @@ def _tables(results, cfg) -> str:
                 r = np.array([x[f"{n}_vs_isotropic_norm"] for x in c])
                 t = np.array([x[f"{n}_vs_isotropic_transfer"] for x in c])
                 cols.append(f"{fmt_range(r)} [{np.median(t):.3f}]")
-            out.append(f"| {preset} | {s:g} | {ar:.2f} | {iso:.3g} | " + " | ".join(cols) + " |")
+            out.append(table_row(preset, f"{s:g}", f"{ar:.2f}", f"{iso:.3g}", *cols))
     return "\n".join(out)
 
 
 def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
     out_dir = ex.start(out_dir)
     cfg = cfg or settings(quick)
-    t0 = time.perf_counter()
-    results = run(out_dir, cfg)
-    results["seconds"] = time.perf_counter() - t0
+    results = ex.timed(run, out_dir, cfg)
     config = dict(cfg, scene_presets={k: SCENES[k][0] for k in cfg["scenes"]}, variants=VARIANTS,
                   noise="iid Gaussian, all four coordinates", rows=2)
     rows, tables = claims(results, cfg)
