@@ -2,22 +2,21 @@
 `normalization_terms` at tiny size: they run, write their results (JSON) and figures (PNG), the
 claim rows are there, the numbers are finite, and re-plotting from the saved JSON works.
 
-The three `main`s run in one subprocess with a hard timeout: XLA's multi-threaded Eigen pool on
-CPU intermittently wedged on jax 0.10.2 (a `jit(vmap)` call never returned), the experiments
-choose the single-threaded pool, and that flag only acts before JAX's backend starts, which in
-this pytest process has already happened.
+The three `main`s run in one subprocess with a hard timeout (`_experiment_runs.run_script`).
+Statistical bounds are `K` Monte Carlo standard errors of the quantity itself, as computed by the
+experiment (`K = 4`: a two-sided normal tail of 6e-5 per check).
 """
 
-import json
 import math
 import os
-import subprocess
-import sys
 import textwrap
 
 import pytest
+from _experiment_runs import finite, load, run_script
 
 from hetero_h import experiment as ex
+
+K = 4.0  # statistical bounds: K standard errors
 
 NAMES = ("covariance_validity", "noise_free_substitution", "normalization_terms")
 
@@ -60,23 +59,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    out = tmp_path_factory.mktemp("experiments_a")
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(out)], env=env, capture_output=True,
-                          text=True, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return json.loads((out / "summary.json").read_text())
-
-
-def _finite(v) -> bool:
-    if isinstance(v, dict):
-        return all(_finite(x) for x in v.values())
-    if isinstance(v, (list, tuple)):
-        return all(_finite(x) for x in v)
-    if isinstance(v, float):
-        return math.isfinite(v)
-    return True
+    return run_script(SCRIPT, tmp_path_factory.mktemp("experiments_a"), timeout=240)
 
 
 def test_discovered_with_docstring_and_command():
@@ -97,46 +80,70 @@ def test_outputs_exist_and_are_finite(runs, name):
     for fig in rep["figures"] + rep["replot"]:
         assert fig.endswith(".png") and os.path.getsize(fig) > 1000
     assert len(rep["replot"]) == len(rep["figures"])
-    doc = json.loads(open(rep["results_path"], encoding="utf-8").read())
+    doc = load(rep["results_path"])
     assert doc["name"] == name and doc["seed"] is not None and "commit" in doc["code"]
     assert doc["config"]["quick"] is True
     res = doc["results"]
     cells = [k for k in res if k.startswith("cells")]
     assert cells and all(res[k] for k in cells)
-    assert _finite(res), f"{name}: non-finite numbers in the results"
+    assert finite(res), f"{name}: non-finite numbers in the results"
 
 
 def test_covariance_validity_numbers_are_sane(runs):
-    doc = json.loads(open(runs["covariance_validity"]["results_path"], encoding="utf-8").read())
-    cells = doc["results"]["cells"]
+    res = load(runs["covariance_validity"]["results_path"])["results"]
+    cells = res["cells"]
+    (scene,) = res["scenes"]
     assert {c["estimator"] for c in cells} == {"dlt2", "dlt3", "ndlt2", "ndlt3"}
     assert {c["rep"] for c in cells} == {"norm", "raw"}
     for c in cells:
         assert c["n"] + c["n_failed"] == 64
-        assert c["tr_pred"] > 0 and c["trace_ratio"] > 0 and c["trace_ratio_se"] > 0
-    # at σ = 0.05 px the first-order covariance of the normalised DLT is right (64 trials: ±35 %)
-    for c in cells:
-        if c["sigma"] == 0.05 and c["estimator"] == "ndlt2" and c["rep"] == "norm":
-            assert 0.65 < c["trace_ratio"] < 1.35
+        # the predicted trace is σ² times the unit-noise one recorded per scene, the ratio is MC/pred
+        assert c["tr_pred"] == pytest.approx(c["sigma"] ** 2 * scene["tr_pred_unit"][c["rep"]][c["estimator"]],
+                                             rel=1e-12)
+        assert c["trace_ratio"] == pytest.approx(c["tr_mc"] / c["tr_pred"], rel=1e-12)
+    # at σ = 0.05 px the first-order covariance of the normalised DLT is right: the trace ratio is 1
+    # within K of its MC standard errors (first-order bias O(σ²) ≈ 1e-3, far below one s.e.), and
+    # that s.e. is the size expected of 64 trials: ≤ sqrt(2/n) for Gaussian errors (all variance in
+    # one direction), up to a factor 2 for the noise of a fourth-moment estimate from 64 trials
+    small = [c for c in cells if c["sigma"] == 0.05 and c["estimator"] in ("ndlt2", "ndlt3") and c["rep"] == "norm"]
+    assert len(small) == 2
+    for c in small:
+        assert abs(c["trace_ratio"] - 1.0) < K * c["trace_ratio_se"]
+        assert c["trace_ratio_se"] < 2.0 * math.sqrt(2 / c["n"]) * c["trace_ratio"]
+        assert abs(c["rms_ratio"] - 1.0) < K * c["rms_ratio_se"]
 
 
 def test_noise_free_substitution_numbers_are_sane(runs):
-    doc = json.loads(open(runs["noise_free_substitution"]["results_path"], encoding="utf-8").read())
+    doc = load(runs["noise_free_substitution"]["results_path"])
     for c in doc["results"]["cells"]:
         assert len(c["m26_approx_median"]) == 8 and len(c["m26_exact_median"]) == 8
-        assert all(v >= 0 for v in c["m26_approx_median"])
-        for rep in ("norm", "raw"):
-            assert c[f"shrink_pred_{rep}"] > 0 and c[f"var_pred_{rep}"] > 0
-        assert c["mc_floor"] > 0 and c["subst_approx_median"] >= 0
+        # the median over all directions lies between the per-direction medians (equal groups)
+        assert min(c["m26_approx_median"]) <= c["m26_approx_pooled_median"] <= c["m26_approx_worst_median"]
+        assert max(c["m26_approx_median"]) == c["m26_approx_worst_median"]
+        assert c["err_noisefree_debiased"] <= c["err_noisefree"]
+        if c["sigma"] == 0.05 and c["estimator"] == "ndlt2":
+            # the radial correction (eq. 27–29) predicts the along-h shrink and variance of the MC,
+            # within K of their MC standard errors, in both representations
+            for rep in ("norm", "raw"):
+                assert abs(c[f"shrink_mc_{rep}"] - c[f"shrink_pred_{rep}"]) < K * c[f"shrink_mc_se_{rep}"]
+                assert abs(c[f"var_mc_{rep}"] - c[f"var_pred_{rep}"]) < K * c[f"var_mc_se_{rep}"]
 
 
 def test_normalization_terms_numbers_are_sane(runs):
-    doc = json.loads(open(runs["normalization_terms"]["results_path"], encoding="utf-8").read())
-    res = doc["results"]
+    res = load(runs["normalization_terms"]["results_path"])["results"]
     for s in res["scenes_a"]:
         assert s["tT_noise_free_approx"] < 1e-10 and s["tT_noise_free_exact"] < 1e-10
     for c in res["cells_a"]:
         assert c["tT_approx_max"] < 1e-10  # eq. 16: the T-terms cancel identically
         assert c["tT_exact_median"] > 0 and c["exact_vs_autodiff_max"] < 1e-8
     for c in res["cells_b"]:
-        assert c["isotropic_transfer_rms"] > 0 and c["per_axis_mad_vs_isotropic_norm"] > 0
+        # RMS values are the square roots of the mean squares, the ratios those of the variants
+        for name in ("isotropic", "per_axis_mad", "per_axis_rms"):
+            assert c[f"{name}_transfer_rms"] == pytest.approx(math.sqrt(c[f"{name}_transfer_ms"]), rel=1e-12)
+            assert c[f"{name}_norm_rms"] == pytest.approx(math.sqrt(c[f"{name}_norm_mse"]), rel=1e-12)
+        for name in ("per_axis_mad", "per_axis_rms"):
+            ratio = c[f"{name}_vs_isotropic_norm"]
+            assert ratio == pytest.approx(c[f"{name}_norm_rms"] / c["isotropic_norm_rms"], rel=1e-12)
+            # the report's claim (§4.1): per-axis scaling is no more accurate than isotropic, i.e.
+            # the paired RMS ratio is not below 1 by more than K of its s.e.
+            assert ratio > 1.0 - K * c[f"{name}_vs_isotropic_norm_se"]

@@ -1,20 +1,22 @@
 """Smoke tests of the experiments `noise_level` and `calibration` at tiny size: they run, write
 their results and figures, the claim rows are there and the numbers are finite.
 
-The two `main`s run in one subprocess with a hard timeout: a hang inside XLA cannot be interrupted
-from Python (batched fits of this kind hung on jax 0.10.2 CPU with an earlier SVD of the library).
+The two `main`s run in one subprocess with a hard timeout (`_experiment_runs.run_script`; batched
+fits of this kind hung on jax 0.10.2 CPU with an earlier SVD of the library). Statistical bounds
+are `K` Monte Carlo standard errors as computed by the experiment (`K = 4`: a two-sided normal
+tail of 6e-5 per check).
 """
 
-import json
 import math
 import os
-import subprocess
-import sys
 import textwrap
 
 import pytest
+from _experiment_runs import finite, load, run_script
 
 from hetero_h import experiment as ex
+
+K = 4.0  # statistical bounds: K standard errors
 
 SCRIPT = textwrap.dedent(
     """
@@ -51,21 +53,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    out = tmp_path_factory.mktemp("experiments_b")
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(out)], capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return json.loads((out / "summary.json").read_text())
-
-
-def _finite(v) -> bool:
-    if isinstance(v, dict):
-        return all(_finite(x) for x in v.values())
-    if isinstance(v, (list, tuple)):
-        return all(_finite(x) for x in v)
-    if isinstance(v, float):
-        return math.isfinite(v)
-    return True
+    return run_script(SCRIPT, tmp_path_factory.mktemp("experiments_b"), timeout=300)
 
 
 def _check_report(rep, name):
@@ -74,7 +62,7 @@ def _check_report(rep, name):
     assert rep["figures"]
     for fig in rep["figures"]:
         assert os.path.getsize(fig) > 1000
-    doc = json.loads(open(rep["results_path"], encoding="utf-8").read())
+    doc = load(rep["results_path"])
     assert doc["name"] == name and "commit" in doc["code"] and doc["seed"] is not None
     return doc
 
@@ -83,11 +71,19 @@ def test_noise_level_tiny(runs):
     doc = _check_report(runs["noise_level"], "noise_level")
     rows = doc["results"]["rows"]
     assert len(rows) == 2 * 2  # scene types × (1 i.i.d. + 1 unequal setting)
-    assert _finite(rows)
+    assert finite(rows)
     for r in rows:
-        assert 0.5 < r["ratio"]["eq40_sigma2"] < 1.5  # σ̂/σ of eq. 40, even with 8 trials
+        # σ̂² of eq. 40 is unbiased, so mean σ̂/σ is the Jensen factor E√(χ²ₖ/k), k = 2n − 8, within
+        # K s.e. (2 scenes × 8 trials: s.e. ≈ 0.06); that s.e. is the spread of 2n − 8 dof:
+        # sd(σ̂/σ) per fit ≈ 1/√(2k) = 0.25, up to a factor 2 (a variance from 16 fits has a
+        # relative sd of ≈ 0.35, the sd ≈ 0.18: factor 2 is > 5 of those)
+        b = r["ratio"]["eq40_sigma2"] - r["jensen"]
+        se = r["ratio_se"]["eq40_sigma2"]
+        assert abs(b) < K * se
+        assert se < 2.0 / math.sqrt(2 * r["dof"]) / math.sqrt(r["scenes"] * r["trials_per_scene"])
+        assert r["jensen"] == pytest.approx(0.9693, abs=1e-4)
     # resumable: the second call read the finished checkpoints and got the same numbers
-    again = json.loads(open(runs["noise_level_again"]["results_path"], encoding="utf-8").read())
+    again = load(runs["noise_level_again"]["results_path"])
     assert again["results"]["rows"][0]["ratio"] == rows[0]["ratio"]
 
 
@@ -95,14 +91,21 @@ def test_calibration_tiny(runs):
     doc = _check_report(runs["calibration"], "calibration")
     res = doc["results"]
     (r,) = res["synthetic"]
-    assert _finite(r)
+    assert finite(r)
     assert r["nees_sigma_hat"]["reference"]["mean"] == pytest.approx(2 * 8 / 6)
-    assert 0.5 < r["nees_sigma_true"]["mean"] < 5.0
+    # NEES with the true σ is χ²₂ (mean 2, median 2 ln 2) and with σ̂ from the 8 fitted points
+    # 2·F(2, 8) (median 8(2^{1/4} − 1)), each within K of its s.e. over whole trials (2 scenes × 8
+    # trials). Not the mean of 2·F(2, 8): heavy-tailed, its s.e. from 16 trials is not reliable.
+    t, h = r["nees_sigma_true"], r["nees_sigma_hat"]
+    assert abs(t["mean"] - 2.0) < K * t["mean_se"]
+    assert abs(t["median"] - 2 * math.log(2)) < K * t["median_se"]
+    assert h["reference"]["median"] == pytest.approx(8 * (2 ** 0.25 - 1))
+    assert abs(h["median"] - h["reference"]["median"]) < K * h["median_se"]
     if "skipped" in res["real"]:
         assert "not found" in res["real"]["skipped"]
     else:
         (rr,) = res["real"]["rows"]
-        assert rr["planes"] >= 1 and _finite(rr["all"])
+        assert rr["planes"] >= 1 and finite(rr["all"])
 
 
 def test_references():

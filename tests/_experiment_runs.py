@@ -1,0 +1,40 @@
+"""Helpers of the experiment smoke tests (`test_experiments_a.py`, `test_experiments_b.py`).
+
+The experiments run in a subprocess with a hard timeout: a hang inside XLA cannot be interrupted
+from Python (jax 0.10.2 CPU: batched LAPACK on a multi-thread pool could wedge), and the
+one-thread pool flag only acts before JAX's backend starts, which in pytest has already happened.
+"""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+
+def run_script(script: str, out, timeout: float) -> dict:
+    """Run `script` (Python source; argv[1] is `out`) with the one-thread XLA CPU pool; it writes
+    `out/summary.json`, which is returned."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+    proc = subprocess.run([sys.executable, "-c", script, str(out)], env=env, capture_output=True,
+                          text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads((out / "summary.json").read_text())
+
+
+def load(path) -> dict:
+    """A results JSON written by `hetero_h.experiment.save_results`."""
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def finite(v) -> bool:
+    """Every float in a nested dict/list structure is finite."""
+    if isinstance(v, dict):
+        return all(finite(x) for x in v.values())
+    if isinstance(v, (list, tuple)):
+        return all(finite(x) for x in v)
+    if isinstance(v, float):
+        return math.isfinite(v)
+    return True
