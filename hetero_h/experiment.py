@@ -39,7 +39,10 @@ is its own (see `experiments/covariance_validity/run.py` for a complete example)
 - *standard errors*: [`mc_block`][] (an `MCResult` restricted to some outputs, so that its
   `se_mean`, `se_cov`, `se_trace`, `se_mse_trace` serve one estimator's block of a flat output),
   [`ratio_of_means`][] (paired ratio with its delta-method s.e., common random numbers),
-  [`sqrt_with_se`][] (an RMS from a mean square).
+  [`sqrt_with_se`][] (an RMS from a mean square), [`covariance_vs_mc`][] (a predicted
+  covariance against the Monte Carlo one: trace and RMS ratios with their s.e., relative
+  Frobenius error with its noise floor, whitened RMS ratio), [`batch_se`][] (s.e. of any pooled
+  statistic, e.g. a median, by batch means over whole trials).
 - *claims*: [`verdict`][] (k s.e. either side of a tolerance: True / False / None),
   [`consistent_verdict`][] (many cells, χ² test as a whole), [`select`][] / [`median_of`][] /
   [`series`][] (cells of a results list), [`fmt_range`][] ("median (min–max)"),
@@ -83,6 +86,8 @@ __all__ = [
     "Frame",
     "Progress",
     "align_sign",
+    "batch_se",
+    "covariance_vs_mc",
     "checkpoint_dir",
     "consistent_verdict",
     "finish",
@@ -765,6 +770,55 @@ def sqrt_with_se(value: float, se: float) -> tuple[float, float]:
     mean square, an RMS ratio from a ratio of mean squares)."""
     r = np.sqrt(value)
     return float(r), float(0.5 * se / r)
+
+
+def covariance_vs_mc(res, idx, C_pred, reference, *, whitened_rank: int | None = None) -> dict:
+    """A predicted (e.g. first-order) covariance `C_pred` (d, d) of the outputs `idx` (d,) of the
+    Monte Carlo `res` against their Monte Carlo statistics about `reference` (d,), the truth.
+
+    **Returns:** a dict of floats: `tr_pred`, `tr_mc` (unbiased), `trace_ratio` = tr_mc/tr_pred
+    and `trace_ratio_se`; `rms_ratio` = sqrt(E‖y − r‖²/tr C_pred) (actual error, bias included,
+    against the prediction) and `rms_ratio_se` (delta method); `frob_err` = ‖C_MC − C_pred‖_F /
+    ‖C_pred‖_F and its Monte Carlo noise floor `frob_floor` = sqrt(Σ se(C_ij)²)/‖C_pred‖_F;
+    `bias_fraction` = ‖bias‖²/E‖y − r‖². With `whitened_rank = r` also `whitened_rms_ratio` =
+    sqrt(tr(C_pred⁺ MSE)/r), with the pseudo-inverse on the r largest eigenvalues of `C_pred`
+    (r = 8 for a homography's 9-vector, whose 9th direction is the null direction h); only
+    meaningful where `C_pred` is well conditioned."""
+    blk = mc_block(res, idx, reference=reference)
+    tr_pred = float(np.trace(C_pred))
+    mse = blk.mse_trace
+    nrm = np.linalg.norm(C_pred)
+    rms = np.sqrt(mse / tr_pred)
+    out = dict(
+        tr_pred=tr_pred,
+        tr_mc=blk.trace,
+        trace_ratio=blk.trace / tr_pred,
+        trace_ratio_se=blk.se_trace() / tr_pred,
+        rms_ratio=float(rms),
+        rms_ratio_se=float(0.5 * rms * blk.se_mse_trace() / mse) if mse > 0 else float("nan"),
+        frob_err=float(np.linalg.norm(blk.cov - C_pred) / nrm),
+        frob_floor=float(np.linalg.norm(blk.se_cov()) / nrm),
+        bias_fraction=float(blk.bias @ blk.bias / mse) if mse > 0 else float("nan"),
+    )
+    if whitened_rank is not None:
+        w, V = np.linalg.eigh(C_pred)
+        w, V = w[-whitened_rank:], V[:, -whitened_rank:]
+        whit = float(np.trace(((V / w) @ V.T) @ blk.mse) / float(whitened_rank))
+        out["whitened_rms_ratio"] = float(np.sqrt(max(whit, 0.0)))
+    return out
+
+
+def batch_se(statistic, per_trial, *, groups: int | None = None, seed: int = 0) -> float:
+    """Standard error of `statistic(pooled values)` by batch means over whole trials, for values
+    that are correlated within a trial (e.g. all held-out points of one fit): the trials
+    `per_trial` (a sequence of 1-D arrays, one per trial) are split at random (`seed`) into
+    `groups` groups (default `min(20, max(2, T // 2))`), the statistic is evaluated on the
+    pooled values of each group, and the s.e. is their sd (ddof 1) / √groups."""
+    T = len(per_trial)
+    G = int(min(20, max(2, T // 2))) if groups is None else int(groups)
+    parts = np.array_split(np.random.default_rng(seed).permutation(T), G)
+    vals = [statistic(np.concatenate([np.asarray(per_trial[i]) for i in g])) for g in parts]
+    return float(np.std(vals, ddof=1) / math.sqrt(G))
 
 
 # --------------------------------------------------------------------------------------------

@@ -357,3 +357,63 @@ def test_scene_cell_common_random_numbers_and_checkpoint(tmp_path):
     # resumed from its checkpoint: the same result
     again = ex.scene_cell(est, scene, 1.0, seed=5, trials=16, ck_dir=tmp_path, store_samples=True)
     np.testing.assert_array_equal(again.mean, r1.mean)
+
+
+def test_covariance_vs_mc_against_numpy(mc_result):
+    ref = np.array([-0.2, 0.5, 2.3])
+    y = mc_result.samples[:, IDX]
+    n = len(y)
+    rng = np.random.default_rng(2)
+    A = rng.standard_normal((3, 3))
+    C_pred = A @ A.T + np.diag([0.5, 0.2, 0.1])
+    st = ex.covariance_vs_mc(mc_result, IDX, C_pred, ref, whitened_rank=3)
+    C_mc = np.cov(y, rowvar=False)
+    e2 = np.sum((y - ref) ** 2, 1)
+    assert st["tr_pred"] == pytest.approx(np.trace(C_pred), rel=1e-14)
+    assert st["trace_ratio"] == pytest.approx(np.trace(C_mc) / np.trace(C_pred), rel=1e-12)
+    d = y - y.mean(0)
+    assert st["trace_ratio_se"] == pytest.approx(np.sum(d**2, 1).std() / math.sqrt(n) / np.trace(C_pred), rel=1e-9)
+    assert st["rms_ratio"] == pytest.approx(math.sqrt(e2.mean() / np.trace(C_pred)), rel=1e-12)
+    # delta method: se(sqrt(m)) = se(m) / (2 sqrt(m)), m the mean square over tr C_pred
+    assert st["rms_ratio_se"] == pytest.approx(
+        e2.std() / math.sqrt(n) / np.trace(C_pred) / (2 * st["rms_ratio"]), rel=1e-9)
+    assert st["frob_err"] == pytest.approx(np.linalg.norm(C_mc - C_pred) / np.linalg.norm(C_pred), rel=1e-12)
+    se_cov = (d[:, :, None] * d[:, None, :]).std(0) / math.sqrt(n)
+    assert st["frob_floor"] == pytest.approx(np.linalg.norm(se_cov) / np.linalg.norm(C_pred), rel=1e-9)
+    bias = y.mean(0) - ref
+    assert st["bias_fraction"] == pytest.approx(bias @ bias / e2.mean(), rel=1e-12)
+    # full rank: the whitened RMS ratio is sqrt(E[eᵀ C⁻¹ e] / d)
+    wh = np.mean(np.einsum("ti,ij,tj->t", y - ref, np.linalg.inv(C_pred), y - ref)) / 3
+    assert st["whitened_rms_ratio"] == pytest.approx(math.sqrt(wh), rel=1e-10)
+    assert "whitened_rms_ratio" not in ex.covariance_vs_mc(mc_result, IDX, C_pred, ref)
+    # rank r: the pseudo-inverse on the r largest eigenvalues (a null direction is ignored)
+    u = np.array([1.0, 2.0, -1.0]) / math.sqrt(6)
+    P = np.eye(3) - np.outer(u, u)
+    C_sing = P @ C_pred @ P
+    st2 = ex.covariance_vs_mc(mc_result, IDX, C_sing, ref, whitened_rank=2)
+    wh2 = np.mean(np.einsum("ti,ij,tj->t", y - ref, np.linalg.pinv(C_sing, rcond=1e-10), y - ref)) / 2
+    assert st2["whitened_rms_ratio"] == pytest.approx(math.sqrt(wh2), rel=1e-8)
+
+
+def test_batch_se_definition_and_calibration():
+    rng = np.random.default_rng(5)
+    trials = [rng.standard_normal(rng.integers(3, 9)) for _ in range(30)]
+    # the definition: 15 groups (T // 2) of whole trials from permutation(seed), sd / √G
+    parts = np.array_split(np.random.default_rng(0).permutation(30), 15)
+    want = np.std([np.median(np.concatenate([trials[i] for i in g])) for g in parts], ddof=1) / math.sqrt(15)
+    assert ex.batch_se(np.median, trials) == pytest.approx(want, rel=1e-14)
+    assert ex.batch_se(np.median, trials, groups=5, seed=1) != pytest.approx(want, rel=1e-3)
+    # calibrated: 1000 replicates of 40 trials × 10 points sharing a per-trial offset (sd 1,
+    # so the points of a trial are correlated); the mean batch s.e. of the pooled mean equals the
+    # sd of the replicates' pooled means within K = 4 of: s.e. of an sd from 1000 replicates
+    # (1/√2000 = 2.2 %), s.e. of the mean of 1000 s.e.s from 19 dof (0.16/√1000 = 0.5 %), plus
+    # 1.4 % for the bias of an sd from 20 groups (c4(20) = 0.987)
+    reps, T, m = 1000, 40, 10
+    vals = rng.standard_normal((reps, T, m)) + rng.standard_normal((reps, T, 1))
+    means = vals.reshape(reps, -1).mean(1)
+    ses = np.array([ex.batch_se(np.mean, list(v)) for v in vals])
+    ratio = ses.mean() / means.std(ddof=1)
+    assert abs(ratio - 1) < 4 * (1 / math.sqrt(2 * reps) + 0.16 / math.sqrt(reps)) + 0.014
+    # ignoring the correlation (s.e. from all 400 points as if independent) is too small: 0.43
+    naive = np.mean([v.std(ddof=1) / math.sqrt(v.size) for v in vals.reshape(reps, -1)])
+    assert naive / means.std(ddof=1) < 0.6

@@ -164,26 +164,18 @@ def summarize(nees: np.ndarray, held: np.ndarray, ref: dict) -> dict:
     """Pooled statistics of NEES over held-out points, SE of the mean over trials."""
     v = nees[held]
     per_trial = np.array([row[h].mean() for row, h in zip(nees, held, strict=True) if h.any()])
-    tm = _trimmed(v)
-    # SE of the median and trimmed mean by batch means over groups of whole trials (the points
-    # of a trial share σ̂ and Ĥ): the statistic on each of G random groups, sd / √G
-    T = nees.shape[0]
-    G = int(min(20, max(2, T // 2)))
-    groups = np.array_split(np.random.default_rng(0).permutation(T), G)
-    meds, tms = [], []
-    for g in groups:
-        vb = nees[g][held[g]]
-        meds.append(np.median(vb))
-        tms.append(_trimmed(vb))
+    # SE of the median and trimmed mean by batch means over whole trials (the points of a trial
+    # share σ̂ and Ĥ)
+    trials = [row[h] for row, h in zip(nees, held, strict=True)]
     return {
         "points": int(v.size),
-        "trials": int(T),
+        "trials": len(trials),
         "mean": float(v.mean()),
         "mean_se": float(per_trial.std(ddof=1) / math.sqrt(per_trial.size)),
         "median": float(np.median(v)),
-        "median_se": float(np.std(meds, ddof=1) / math.sqrt(G)),
-        "trimmed_mean": float(tm),
-        "trimmed_mean_se": float(np.std(tms, ddof=1) / math.sqrt(G)),
+        "median_se": ex.batch_se(np.median, trials),
+        "trimmed_mean": float(_trimmed(v)),
+        "trimmed_mean_se": ex.batch_se(_trimmed, trials),
         "coverage95": float(np.mean(v <= ref["q95"])),
         "quantiles": np.quantile(v, QQ_PROBS).tolist(),
         "hist": np.append(np.histogram(v, HIST_EDGES)[0], np.sum(v >= HIST_EDGES[-1])).tolist(),

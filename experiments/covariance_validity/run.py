@@ -36,7 +36,6 @@ import numpy as np
 
 import hetero_h as hh
 from hetero_h import experiment as ex
-from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
 from hetero_h.experiment import ClaimRow, ExperimentReport, fmt_range, select, table_head, table_row
 
@@ -111,49 +110,6 @@ def prepare(x, xp, H0):
 
 
 # --------------------------------------------------------------------------------------------
-# statistics
-
-
-def _pinv_rank8(C):
-    w, V = np.linalg.eigh(C)
-    w, V = w[1:], V[:, 1:]  # drop the smallest (the null direction h)
-    return (V / w) @ V.T
-
-
-def block_stats(res: mc.MCResult, idx, C_pred, ref, whitened: bool = True) -> dict:
-    """Monte Carlo vs first-order statistics for one 9-block of the flat output.
-
-    `whitened`: also `sqrt(tr(C_pred⁺ MSE)/8)`; only meaningful where `C_pred` is well
-    conditioned (not in pixels, whose 8th eigenvalue is ~1e-10 of the first)."""
-    blk = ex.mc_block(res, idx, reference=ref)
-    cov, b = blk.cov, blk.bias
-    tr_pred = float(np.trace(C_pred))
-    tr_mc = blk.trace
-    se_tr = blk.se_trace()
-    mse_mat = blk.mse
-    mse = blk.mse_trace
-    se_mse = blk.se_mse_trace()
-    nrm = np.linalg.norm(C_pred)
-    se_cov = blk.se_cov()
-    rms = np.sqrt(mse / tr_pred)
-    out = dict(
-        tr_pred=tr_pred,
-        tr_mc=tr_mc,
-        trace_ratio=tr_mc / tr_pred,
-        trace_ratio_se=se_tr / tr_pred,
-        rms_ratio=float(rms),
-        rms_ratio_se=float(0.5 * rms * se_mse / mse) if mse > 0 else float("nan"),
-        frob_err=float(np.linalg.norm(cov - C_pred) / nrm),
-        frob_floor=float(np.linalg.norm(se_cov) / nrm),
-        bias_fraction=float(b @ b / mse) if mse > 0 else float("nan"),
-    )
-    if whitened:
-        whit = float(np.trace(_pinv_rank8(C_pred) @ mse_mat) / 8.0)
-        out["whitened_rms_ratio"] = float(np.sqrt(max(whit, 0.0)))
-    return out
-
-
-# --------------------------------------------------------------------------------------------
 # run
 
 
@@ -193,7 +149,10 @@ def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
                 preds = {"raw": C_raw, "norm": G @ C_raw @ G.T}
                 refs = {"raw": np.asarray(frame.h0), "norm": np.asarray(frame.g0)}
                 for rep in REPS:
-                    st = block_stats(res, _block(k, rep), preds[rep], refs[rep], whitened=rep == "norm")
+                    # whitened RMS ratio in normalised coordinates only: in pixels the 8th
+                    # eigenvalue of C_pred is ~1e-10 of the first
+                    st = ex.covariance_vs_mc(res, _block(k, rep), preds[rep], refs[rep],
+                                             whitened_rank=8 if rep == "norm" else None)
                     cells.append(dict(scene=sid, preset=sc["preset"], sigma=float(sigma),
                                       estimator=name, rep=rep, n=res.n, n_failed=res.n_failed, **st))
             bar.done()
