@@ -50,6 +50,35 @@ is its own (see `experiments/covariance_validity/run.py` for a complete example)
   [`runtime_note`][] (the run-time sentence of the report text).
 - *figures*: `hetero_h._experiment_plot` (matplotlib imported only when called):
   `pyplot()`, `style_axes(ax, ...)`, `save_figure(fig, path, ...)`.
+
+A skeleton (`run.py`; `plot.py` defines `plot(results, config, out_dir)` and ends with
+`replot_main(plot, NAME)`):
+
+```python
+from hetero_h import experiment as ex
+
+def run(out_dir, cfg, progress=True) -> dict:          # compute: library calls only
+    ck = ex.checkpoint_dir(out_dir, "quick" if cfg["quick"] else "full")
+    scenes = ex.single_plane_scenes(syn.PRESETS, cfg["scenes"], 1, jax.random.key(SEED))
+    cells = []
+    with ex.Progress(len(scenes) * len(cfg["sigmas"]), NAME, progress) as bar:
+        for sc in scenes:
+            est = MyEstimator(ex.normalized_frame(sc["x"], sc["xp"], sc["H"]))  # an eqx.Module
+            for sigma in cfg["sigmas"]:
+                bar.cell(f"{sc['id']} σ={sigma:g}")
+                res = ex.scene_cell(est, sc, sigma, seed=SEED + 1, trials=cfg["trials"], ck_dir=ck)
+                cells.append(dict(scene=sc["id"], sigma=sigma, **ex.covariance_vs_mc(res, ...)))
+                bar.done()
+    return dict(cells=cells)
+
+def main(out_dir, quick=False, cfg=None):
+    out_dir = ex.start(out_dir)
+    cfg = cfg or settings(quick)
+    results = ex.timed(run, out_dir, cfg)
+    rows = [ClaimRow("claim of the report", "measured", ex.verdict([(b, se)], tol))]
+    return ex.finish(NAME, out_dir, cfg, SEED, results, rows, text,
+                     plot=ex.plot_module(__file__).plot)
+```
 """
 
 import ast
