@@ -348,11 +348,17 @@ def test_jacobians_jit_and_vmap():
         np.testing.assert_allclose(batched[k], cv.normalized_dlt_noise_jacobian(x[k], xp[k], exact=True), rtol=1e-10, atol=1e-14)
 
 
-def test_raw_dlt_covariance_warns_in_float32():
+def test_raw_dlt_covariance_warns_and_refuses_in_float32():
+    """Raw pixels in float32: the warning, then the estimator's own refusal (dlt raises there
+    too, issue 8: the noise Jacobians no longer skip the degeneracy check); NaN under jit."""
     rng = np.random.default_rng(37)
     x, xp, _ = scene(rng, 20)
+    x32, xp32 = jnp.asarray(x, jnp.float32), jnp.asarray(xp, jnp.float32)
     with pytest.warns(cv.PrecisionWarning, match="not trustworthy in float32"):
-        cv.dlt_noise_jacobian(jnp.asarray(x, jnp.float32), jnp.asarray(xp, jnp.float32))
+        with pytest.raises(ValueError, match="too ill-conditioned for float32"):
+            cv.dlt_noise_jacobian(x32, xp32)
+    with pytest.warns(cv.PrecisionWarning):
+        assert np.all(np.isnan(jax.jit(cv.dlt_noise_jacobian)(x32, xp32)))
 
 
 def test_radial_correction_accepts_rounding_asymmetry():
