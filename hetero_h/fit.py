@@ -195,13 +195,11 @@ def fit(
     table = methods()
     if not isinstance(method, str) or method not in table:
         raise ValueError(f"method must be one of {sorted(table)}, got {method!r}")
-    rows = options.get("rows", 2)
-    x, xp, rows, mask = _checked(x, xp, rows, mask)
+    x, xp, rows, mask = _checked(x, xp, options.get("rows", 2), mask)
     val.point_pair(x, xp, min_points=5, mask=mask)
-    options["rows"] = rows
     n = x.shape[0]
     if method in _BUILTIN:
-        out = table[method](x, xp, mask=mask, **options)
+        out = table[method](x, xp, mask=mask, **{**options, "rows": rows})
     else:
         out = table[method](x, xp, mask=mask, sigma=sigma, sigmas=sigmas, point_cov=point_cov, **options)
     H, Xi, info = out[:3]

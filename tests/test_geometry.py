@@ -141,4 +141,5 @@ def test_singular_H_gives_nonfinite_not_wrong_numbers():
     H = np.outer([1.0, 2.0, 1.0], [0.0, 0.0, 1.0])
     assert np.isfinite(np.asarray(hh.transfer_error(H, x, xp))).all()
     assert not np.isfinite(np.asarray(hh.symmetric_transfer_error(H, x, xp))).any()
-    assert not np.isfinite(np.asarray(hh.sampson_error(np.zeros((3, 3)), x, xp))).any()
+    with pytest.raises(ValueError, match="H is the zero matrix, not a homography"):
+        hh.sampson_error(np.zeros((3, 3)), x, xp)  # no representative: refused (issue 8)
