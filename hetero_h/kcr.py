@@ -1,0 +1,265 @@
+"""The KCR lower bound of a single homography and the per-point algebra of the optimal estimators (SPEC §4).
+
+Notation (two DLT rows per match, eq. 10): for point `α` with data `ξ_α = (x, y, x', y')`,
+`A_α` (2, 9) its design rows, `e_α = A_α h` the algebraic residual, `J_α = ∂e_α/∂ξ_α` (2, 4)
+([`hetero_h.geometry.residual_jacobian`][]), `Σ_α` (4, 4) the noise covariance of `ξ_α` and
+`W_α = (J_α Σ_α J_αᵀ)⁻¹` (2, 2). The KCR bound is
+
+$$V_{KCR} = \\Big(\\sum_\\alpha A_\\alpha^\\top W_\\alpha A_\\alpha\\Big)^+_8 ,$$
+
+evaluated at the true `h` and the noise-free points; it has rank 8 and `h` in its null space.
+With three rows per match `J Σ Jᵀ` has rank 2 and `W_α` is its rank-2 pseudo-inverse: the same
+bound (a test).
+
+**Coordinates.** Every computation here runs in Hartley-normalised coordinates (eq. 12, `T`,
+`T'` from the kept points) where `Σ A_αᵀ W_α A_α` is well conditioned; the results are mapped to
+the SPEC §1 representative in pixels by the Jacobian of `h̃ ↦ rep(T'⁻¹ H̃ T)` (and the noise by
+the scales `1/l`, `1/l'`). The bound does not depend on that choice (it is the bound of the
+pixel-representative parameterisation).
+
+Small symmetric positive-definite systems (2×2, 4×4, 9×9) are solved with a written-out
+Cholesky factorisation ([`spd_solve`][]): no LAPACK call per instance inside `vmap` (SPEC §3).
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from . import _validation as val
+from .covariance import _noise_cov_blocks, _to_representative
+from .dlt import _design_matrix, representative
+from .geometry import residual_jacobian
+from .normalization import _transform
+
+_HI = jax.lax.Precision.HIGHEST
+
+__all__ = ["kcr_bound"]
+
+
+# --------------------------------------------------------------------------------------------
+# small dense linear algebra, written out (no LAPACK inside vmap)
+
+
+def cholesky(S: Float[Array, "... k k"]) -> Float[Array, "... k k"]:
+    """Lower Cholesky factor of a (stack of) small SPD matrices, written out column by column."""
+    k = S.shape[-1]
+    L = [[None] * k for _ in range(k)]
+    for j in range(k):
+        d = S[..., j, j] - sum((L[j][p] ** 2 for p in range(j)), jnp.zeros_like(S[..., 0, 0]))
+        L[j][j] = jnp.sqrt(d)
+        for i in range(j + 1, k):
+            s = S[..., i, j] - sum((L[i][p] * L[j][p] for p in range(j)), jnp.zeros_like(S[..., 0, 0]))
+            L[i][j] = s / L[j][j]
+    z = jnp.zeros_like(S[..., 0, 0])
+    return jnp.stack([jnp.stack([L[i][j] if j <= i else z for j in range(k)], -1) for i in range(k)], -2)
+
+
+def lower_solve(L, B):
+    """`L⁻¹ B` for lower-triangular `L` (..., k, k) and `B` (..., k, m), by forward substitution."""
+    k = L.shape[-1]
+    rows = []
+    for i in range(k):
+        r = B[..., i, :]
+        for p in range(i):
+            r = r - L[..., i, p, None] * rows[p]
+        rows.append(r / L[..., i, i, None])
+    return jnp.stack(rows, -2)
+
+
+def upper_solve_t(L, B):
+    """`L⁻ᵀ B` for lower-triangular `L` (..., k, k), by back substitution."""
+    k = L.shape[-1]
+    rows = [None] * k
+    for i in reversed(range(k)):
+        r = B[..., i, :]
+        for p in range(i + 1, k):
+            r = r - L[..., p, i, None] * rows[p]
+        rows[i] = r / L[..., i, i, None]
+    return jnp.stack(rows, -2)
+
+
+def spd_solve(S: Float[Array, "k k"], B: Float[Array, "k m"]) -> Float[Array, "k m"]:
+    """`S⁻¹ B` for a symmetric positive-definite `S` (Cholesky, then two triangular solves)."""
+    L = jnp.linalg.cholesky(S)
+    Y = jax.lax.linalg.triangular_solve(L, B, left_side=True, lower=True)
+    return jax.lax.linalg.triangular_solve(L, Y, left_side=True, lower=True, transpose_a=True)
+
+
+def inv2(C: Float[Array, "... 2 2"]) -> Float[Array, "... 2 2"]:
+    """Closed-form inverse of (a stack of) 2×2 matrices."""
+    a, b, c, d = C[..., 0, 0], C[..., 0, 1], C[..., 1, 0], C[..., 1, 1]
+    det = a * d - b * c
+    return jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-c, a], -1)], -2) / det[..., None, None]
+
+
+def pinv_perp(M: Float[Array, "9 9"], h: Float[Array, " 9"]) -> Float[Array, "9 9"]:
+    """Pseudo-inverse of `M` restricted to the complement of `h`: `Q (Q M Q + ĥĥᵀ)⁻¹ Q`,
+    `Q = I − ĥĥᵀ`. Equals the rank-8 pseudo-inverse `M⁺₈` when `M h = 0` (true `h`, noise-free
+    points); at an estimate it is the covariance of the 8 directions the estimate can move in."""
+    hn = h / jnp.linalg.norm(h)
+    Q = jnp.eye(9, dtype=M.dtype) - jnp.outer(hn, hn)
+    P = Q @ M @ Q
+    P = 0.5 * (P + P.T) + jnp.outer(hn, hn) * jnp.trace(M) / 9.0
+    return Q @ spd_solve(P, Q)
+
+
+# --------------------------------------------------------------------------------------------
+# masks and normalisation
+
+
+def kept(mask, n: int, dtype):
+    """The mask as weights (n,) of `dtype` (ones when `mask` is None)."""
+    return jnp.ones((n,), dtype) if mask is None else mask.astype(dtype)
+
+
+def masked_centroid_and_scale(x, w):
+    """Centroid and Hartley scale `l` (§5.2.1) of the points with weight 1 (w ∈ {0, 1})."""
+    m = jnp.sum(w)
+    c = jnp.sum(w[:, None] * x, axis=0) / m
+    l = jnp.sqrt(jnp.sum(w[:, None] * (x - c) ** 2) / (2 * m))
+    return c, l
+
+
+def sanitize(x, w, c):
+    """Masked points replaced by the centroid `c` of the kept ones (so that NaN-free junk in
+    them cannot reach any result, and derivatives with respect to them are exactly zero)."""
+    return jnp.where(w[:, None] > 0, x, jax.lax.stop_gradient(c))
+
+
+class Frame:
+    """Hartley normalisation of a correspondence set with a mask: normalised points, noise
+    blocks and the maps between normalised and pixel parameterisations. Plain Python holder
+    (built inside the traced function)."""
+
+    def __init__(self, x, xp, w, Pi):
+        self.w = w
+        c, l = masked_centroid_and_scale(x, w)
+        cp, lp = masked_centroid_and_scale(xp, w)
+        self.c, self.l, self.cp, self.lp = c, l, cp, lp
+        self.x = (sanitize(x, w, c) - c) / l
+        self.xp = (sanitize(xp, w, cp) - cp) / lp
+        d = jnp.stack([1 / l, 1 / l, 1 / lp, 1 / lp])
+        self.d = d  # normalised noise = d * pixel noise, per coordinate
+        eye = jnp.eye(4, dtype=x.dtype)
+        Pit = Pi * d[:, None] * d[None, :]
+        self.Pi = jnp.where(w[:, None, None] > 0, Pit, eye)  # masked: harmless unit blocks
+        self.T = _transform(c, l, inverse=False)
+        self.Tpi = _transform(cp, lp, inverse=True)
+        self.Ti = _transform(c, l, inverse=True)
+        self.Tp = _transform(cp, lp, inverse=False)
+
+    def to_pixels(self, ht):
+        """`vec(T'⁻¹ H̃ T)` (9,), not yet the representative."""
+        return jnp.matmul(self.Tpi, jnp.matmul(ht.reshape(3, 3), self.T, precision=_HI), precision=_HI).reshape(9)
+
+    def to_normalized(self, H):
+        """`T' H T⁻¹` as a unit 9-vector (any scale/sign of `H` in, the sign of `rep` kept)."""
+        Ht = jnp.matmul(self.Tp, jnp.matmul(representative(H), self.Ti, precision=_HI), precision=_HI)
+        return (Ht / jnp.linalg.norm(Ht)).reshape(9)
+
+    def tangent(self, ht):
+        """`G` (9, 9): Jacobian of `h̃ ↦ rep(T'⁻¹ H̃ T)` at `h̃` (the map is linear, then eq. 25)."""
+        S = jnp.einsum("ab,cd->acbd", self.Tpi, self.T.T).reshape(9, 9)  # vec(T'⁻¹ E T) columns
+        return _to_representative(self.to_pixels(ht), S)
+
+    def pixel_H(self, ht):
+        return representative(self.to_pixels(ht).reshape(3, 3))
+
+
+# --------------------------------------------------------------------------------------------
+# per-point blocks
+
+
+def blocks(h, x, xp, rows: int = 2):
+    """`(A, J)`: design rows (n, rows, 9) and residual Jacobians (n, rows, 4) at `h`."""
+    n = x.shape[0]
+    A = _design_matrix(x, xp, rows).reshape(n, rows, 9)
+    J = residual_jacobian(h.reshape(3, 3), x, xp, rows)
+    return A, J
+
+
+def weights(J, Pi, w):
+    """`W_α = (J_α Σ_α J_αᵀ)⁻¹` (n, 2, 2), zero for masked points (two rows)."""
+    C = jnp.einsum("pai,pij,pbj->pab", J, Pi, J, precision=_HI)
+    return inv2(C) * w[:, None, None]
+
+
+def moment_matrix(A, W):
+    """`Σ_α A_αᵀ W_α A_α` (9, 9)."""
+    M = jnp.einsum("pai,pab,pbj->ij", A, W, A, precision=_HI)
+    return 0.5 * (M + M.T)
+
+
+def first_order_xi(h, A, J, W, *, M=None):
+    """Normalised-coordinate noise Jacobian (n, 9, 4) of an ML-type estimator at `h`:
+    `Ξ_α = −M⁺ A_αᵀ W_α J_α` (`M = Σ A_αᵀ W_α A_α` unless given). Exact at noise-free data
+    (the zero-residual, Gauss–Newton form at an estimate)."""
+    M = moment_matrix(A, W) if M is None else M
+    Mp = pinv_perp(M, h)
+    B = jnp.einsum("pai,pab,pbj->pij", A, W, J, precision=_HI)  # (n, 9, 4)
+    return -jnp.einsum("ki,pij->pkj", Mp, B, precision=_HI)
+
+
+def to_pixel_xi(frame: Frame, ht, Xi_t):
+    """Map a normalised-coordinate noise Jacobian (n, 9, 4) to the pixel representative
+    (9, 4n): `G Ξ̃_α diag(d)`, masked columns zero."""
+    G = frame.tangent(ht)
+    Xi = jnp.einsum("ki,pij,j->kpj", G, Xi_t, frame.d, precision=_HI) * frame.w[None, :, None]
+    return Xi.reshape(9, -1)
+
+
+# --------------------------------------------------------------------------------------------
+# the bound
+
+
+def kcr_bound(
+    H: Float[Array, "3 3"],
+    x: Float[Array, "n 2"],
+    xp: Float[Array, "n 2"],
+    *,
+    sigma=None,
+    sigmas=None,
+    point_cov=None,
+    mask: Bool[Array, " n"] | None = None,
+    rows: int = 2,
+) -> Float[Array, "9 9"]:
+    """The KCR lower bound on the covariance of an unbiased estimate of `h` (SPEC §4).
+
+    **Arguments:**
+    - `H`: (3, 3) the true homography, any non-zero scale and sign (mapped to the SPEC §1
+      representative first).
+    - `x`, `xp`: (n, 2) the noise-free points, n ≥ 4.
+    - at most one of `sigma` (i.i.d.), `sigmas` = (σ1, σ2) per view, `point_cov` (n, 4, 4)
+      per point over `(x1, x2, x'1, x'2)`, as in [`hetero_h.homography_covariance`][]; none:
+      unit noise.
+    - `mask`: (n,) bool, points to use (default all).
+    - `rows`: 2 (default) or 3: the form of the bound (the same matrix; a consistency check).
+
+    **Returns:** `V` (9, 9) in the parameterisation of the pixel representative
+    (`‖H‖_F = 1`, `det H > 0`): symmetric PSD, rank 8, `V h = 0`.
+    """
+    H = val.homography("H", H)
+    x, xp = val.point_pair(x, xp)
+    rows = val.rows_arg(rows)
+    n = x.shape[0]
+    w = kept(val.point_mask(mask, n), n, x.dtype)
+    Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, point_cov)
+    return _kcr(H, x, xp, w, Pi, rows)
+
+
+@functools.partial(jax.jit, static_argnames=("rows",))
+def _kcr(H, x, xp, w, Pi, rows):
+    fr = Frame(x, xp, w, Pi)
+    ht = fr.to_normalized(H)
+    A, J = blocks(ht, fr.x, fr.xp, rows)
+    if rows == 2:
+        W = weights(J, fr.Pi, w)
+    else:  # rank-2 pseudo-inverse of the 3×3 (rank-2) J Σ Jᵀ
+        C = jnp.einsum("pai,pij,pbj->pab", J, fr.Pi, J, precision=_HI)
+        W = jax.vmap(lambda c: jnp.linalg.pinv(c, hermitian=True, rtol=1e-10))(C) * w[:, None, None]
+    Vt = pinv_perp(moment_matrix(A, W), ht)
+    G = fr.tangent(ht)
+    V = G @ Vt @ G.T
+    return 0.5 * (V + V.T)
