@@ -307,8 +307,8 @@ def _gs_residual(y, p: tuple):
     return R, (h @ h - 1.0)[None]
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol"))
-def _gold_standard(x, xp, H0, w, Pi, max_steps, rtol, atol):
+@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol", "with_xi"))
+def _gold_standard(x, xp, H0, w, Pi, max_steps, rtol, atol, with_xi=False):
     fr, p = _setup(x, xp, H0, w, Pi)
     Linv = _chol_factor_inverse(p.Pi)
     args = (p.x, p.xp, Linv, p.w)
@@ -318,6 +318,8 @@ def _gold_standard(x, xp, H0, w, Pi, max_steps, rtol, atol):
     R, _ = _gs_residual(sol.value, args)
     info = _info(p.status, sol.result, sol.stats["num_steps"], h, jnp.sum(R**2 * p.w[:, None]), p.w)
     H = fr.pixel_H(h)
+    if not with_xi:
+        return H, None, info
     # the Gauss–Newton (Schur-complement) noise Jacobian at the solution
     _, lin = jax.linearize(lambda y: _gs_residual(y, args), sol.value)
     Jh, Jx, gh = _structured_blocks(lin, sol.value)
@@ -378,14 +380,14 @@ def _sampson_residual(h, p: _Problem):
     return r, (h @ h - 1.0)[None]
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol"))
-def _sampson(x, xp, H0, w, Pi, max_steps, rtol, atol):
+@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol", "with_xi"))
+def _sampson(x, xp, H0, w, Pi, max_steps, rtol, atol, with_xi=False):
     fr, p = _setup(x, xp, H0, w, Pi)
     sol = optx.least_squares(_sampson_residual, _BlockLevenbergMarquardt(rtol, atol), p.h0, p,
                              max_steps=max_steps, throw=False)
     h = sol.value
     info = _info(p.status, sol.result, sol.stats["num_steps"], h, _sampson_cost(h, p), p.w)
-    Xi = K.to_pixel_xi(fr, h, _algebraic_xi(h, p))
+    Xi = K.to_pixel_xi(fr, h, _algebraic_xi(h, p)) if with_xi else None
     return fr.pixel_H(h), Xi, info
 
 
@@ -417,13 +419,13 @@ def _fixed_point(fn, h0, args, max_steps, rtol, atol):
                             max_steps=max_steps, throw=False)
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol"))
-def _fns(x, xp, H0, w, Pi, max_steps, rtol, atol):
+@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol", "with_xi"))
+def _fns(x, xp, H0, w, Pi, max_steps, rtol, atol, with_xi=False):
     fr, p = _setup(x, xp, H0, w, Pi)
     sol = _fixed_point(_fns_map, p.h0, (p, _point_row_derivatives(p)), max_steps, rtol, atol)
     h = sol.value
     info = _info(p.status, sol.result, sol.stats["num_steps"], h, _sampson_cost(h, p), p.w)
-    Xi = K.to_pixel_xi(fr, h, _algebraic_xi(h, p))
+    Xi = K.to_pixel_xi(fr, h, _algebraic_xi(h, p)) if with_xi else None
     return fr.pixel_H(h), Xi, info
 
 
@@ -523,19 +525,19 @@ def _hyper_ls_solve(p, T, E, max_steps, rtol, atol):
     return _fixed_point(_hyper_ls_map, p.h0, (M, N), max_steps, rtol, atol)
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol"))
-def _hyper_ls(x, xp, H0, w, Pi, max_steps, rtol, atol):
+@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol", "with_xi"))
+def _hyper_ls(x, xp, H0, w, Pi, max_steps, rtol, atol, with_xi=False):
     del H0  # no start: non-iterative apart from the generalised eigenproblem
     fr, p = _setup(x, xp, None, w, Pi)
     sol = _hyper_ls_solve(p, _point_row_derivatives(p), _second_order_rows(p), max_steps, rtol, atol)
     h = sol.value
     info = _info(p.status, sol.result, sol.stats["num_steps"], h, _sampson_cost(h, p), p.w)
-    Xi = K.to_pixel_xi(fr, h, _algebraic_xi(h, p, unweighted=True))
+    Xi = K.to_pixel_xi(fr, h, _algebraic_xi(h, p, unweighted=True)) if with_xi else None
     return fr.pixel_H(h), Xi, info
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol"))
-def _hyper_renorm(x, xp, H0, w, Pi, max_steps, rtol, atol):
+@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol", "with_xi"))
+def _hyper_renorm(x, xp, H0, w, Pi, max_steps, rtol, atol, with_xi=False):
     fr, p = _setup(x, xp, H0, w, Pi)
     T, E = _point_row_derivatives(p), _second_order_rows(p)
     if H0 is None:  # start from hyper least squares (Kanatani's first iteration)
@@ -544,7 +546,7 @@ def _hyper_renorm(x, xp, H0, w, Pi, max_steps, rtol, atol):
     sol = _fixed_point(_hyper_renorm_map, p.h0, (p, T, E), max_steps, rtol, atol)
     h = sol.value
     info = _info(p.status, sol.result, sol.stats["num_steps"], h, _sampson_cost(h, p), p.w)
-    Xi = K.to_pixel_xi(fr, h, _algebraic_xi(h, p))
+    Xi = K.to_pixel_xi(fr, h, _algebraic_xi(h, p)) if with_xi else None
     return fr.pixel_H(h), Xi, info
 
 
@@ -592,7 +594,7 @@ def _fit_entry(impl, defaults):
         if opts:
             raise TypeError(f"unknown options {sorted(opts)}")
         x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps)
-        H, Xi, info = impl(x, xp, H0, w, Pi, max_steps, float(rtol), float(atol))
+        H, Xi, info = impl(x, xp, H0, w, Pi, max_steps, float(rtol), float(atol), with_xi=True)
         return _finish(H, Xi, info, True, impl.__name__.lstrip("_"))
 
     fn.__doc__ = (f"`(H, Xi, info)` of `{impl.__name__.lstrip('_')}`: `Xi` (9, 4n) its Gauss–Newton "
