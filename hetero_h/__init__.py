@@ -29,5 +29,12 @@ from .noise_level import NoiseLevel as NoiseLevel
 from .noise_level import estimate_noise_level as estimate_noise_level
 from .normalization import normalization_inverse as normalization_inverse
 from .normalization import normalization_transform as normalization_transform
+from .kcr import kcr_bound as kcr_bound
+from .optimal import OptimalInfo as OptimalInfo
+from .optimal import fns as fns
+from .optimal import gold_standard as gold_standard
+from .optimal import hyper_least_squares as hyper_least_squares
+from .optimal import hyper_renormalization as hyper_renormalization
+from .optimal import sampson_fit as sampson_fit
 
 __version__ = "0.1.0"
