@@ -456,11 +456,11 @@ def fns(x, xp, *, H0=None, sigma=None, sigmas=None, point_cov=None, mask=None,
 sampson_fit.__doc__ = ("Minimiser of the Sampson cost `Σ_α e_αᵀ (J_α Σ_α J_αᵀ)⁻¹ e_α` (SPEC §4) by "
                        "Levenberg–Marquardt (optimistix) on the whitened residuals, with a gauge "
                        "residual `‖h̃‖² − 1`.\n" + _DOC_ARGS)
-fns.__doc__ = ("The fundamental numerical scheme (Chojnacki et al. 2000): iterate `θ ←` the "
-               "eigenvector of `X_θ = Σ A_αᵀ W_α A_α − Σ_α T_ηᵀ...` (the Sampson cost's gradient is "
-               "`2 X_θ θ`, with `η_α = W_α A_α θ` and `L_θ = Σ_α (Σ_k η_αk ∂A_αk/∂ξ) Σ_α (·)ᵀ`) of the "
-               "eigenvalue closest to zero (its smallest singular vector) until it is a fixed point "
-               "(optimistix `FixedPointIteration`). Same minimiser as [`sampson_fit`][].\n" + _DOC_ARGS)
+fns.__doc__ = ("The fundamental numerical scheme (Chojnacki et al. 2000): the Sampson cost's gradient is "
+               "`2 X_θ θ` with `X_θ = Σ_α A_αᵀ W_α A_α − Σ_α T_η,α Σ_α T_η,αᵀ`, `η_α = W_α A_α θ`, "
+               "`T_η,α = Σ_k η_αk ∂A_αk/∂ξ_α` (9, 4); iterate `θ ←` the eigenvector of `X_θ` of the "
+               "eigenvalue closest to zero (its smallest singular vector, sign kept) until it is a fixed "
+               "point (optimistix `FixedPointIteration`). Same minimiser as [`sampson_fit`][].\n" + _DOC_ARGS)
 
 
 # --------------------------------------------------------------------------------------------
