@@ -359,22 +359,6 @@ def covariance(name: str, C, shape: tuple[int, ...]) -> jax.Array:
     return 0.5 * (C + jnp.swapaxes(C, -1, -2))
 
 
-def point_mask(mask, n: int, *, min_kept: int = 4):
-    """Validate an optional point mask: `None` (all points) or a bool array (n,); eager only,
-    at least `min_kept` points must be kept. Returns `None` or the mask as a JAX bool array."""
-    if mask is None:
-        return None
-    dtype = _dtype_of(mask)
-    if dtype != np.bool_:
-        raise TypeError(f"mask must be a bool array of shape ({n},), got dtype {dtype}")
-    mask = jnp.asarray(mask)
-    if mask.shape != (n,):
-        raise ValueError(f"mask must have shape ({n},), got {tuple(mask.shape)}")
-    if is_concrete(mask) and int(np.sum(np.asarray(mask))) < min_kept:
-        raise ValueError(f"mask keeps {int(np.sum(np.asarray(mask)))} points; at least {min_kept} are needed")
-    return mask
-
-
 def max_steps_arg(max_steps) -> int:
     """An iteration bound: a positive Python int (static)."""
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:

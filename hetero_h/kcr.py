@@ -31,7 +31,7 @@ from . import _validation as val
 from .covariance import _noise_cov_blocks, _to_representative
 from .dlt import _design_matrix, representative
 from .geometry import residual_jacobian
-from .normalization import _transform
+from .normalization import _transform, centroid_and_scale
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -114,17 +114,9 @@ def kept(mask, n: int, dtype):
     return jnp.ones((n,), dtype) if mask is None else mask.astype(dtype)
 
 
-def masked_centroid_and_scale(x, w):
-    """Centroid and Hartley scale `l` (§5.2.1) of the points with weight 1 (w ∈ {0, 1})."""
-    m = jnp.sum(w)
-    c = jnp.sum(w[:, None] * x, axis=0) / m
-    l = jnp.sqrt(jnp.sum(w[:, None] * (x - c) ** 2) / (2 * m))
-    return c, l
-
-
 def sanitize(x, w, c):
-    """Masked points replaced by the centroid `c` of the kept ones (so that NaN-free junk in
-    them cannot reach any result, and derivatives with respect to them are exactly zero)."""
+    """Masked points replaced by the centroid `c` of the kept ones (so that padding in them,
+    NaN included, cannot reach any result, and derivatives with respect to them are exactly zero)."""
     return jnp.where(w[:, None] > 0, x, jax.lax.stop_gradient(c))
 
 
@@ -135,8 +127,8 @@ class Frame:
 
     def __init__(self, x, xp, w, Pi):
         self.w = w
-        c, l = masked_centroid_and_scale(x, w)
-        cp, lp = masked_centroid_and_scale(xp, w)
+        c, l = centroid_and_scale(x, w > 0)
+        cp, lp = centroid_and_scale(xp, w > 0)
         self.c, self.l, self.cp, self.lp = c, l, cp, lp
         self.x = (sanitize(x, w, c) - c) / l
         self.xp = (sanitize(xp, w, cp) - cp) / lp
@@ -241,10 +233,10 @@ def kcr_bound(
     (`‖H‖_F = 1`, `det H > 0`): symmetric PSD, rank 8, `V h = 0`.
     """
     H = val.homography("H", H)
-    x, xp = val.point_pair(x, xp)
+    x, xp = val.point_pair(x, xp, mask=mask)
     rows = val.rows_arg(rows)
     n = x.shape[0]
-    w = kept(val.point_mask(mask, n), n, x.dtype)
+    w = kept(val.mask_arg(mask, n), n, x.dtype)
     Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, point_cov)
     return _kcr(H, x, xp, w, Pi, rows)
 

@@ -220,9 +220,9 @@ class _Problem(eqx.Module):
 
 def _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps):
     """Eager layer: shapes, dtypes and (when concrete) values; `(x, xp, H0, w, Pi, max_steps)`."""
-    x, xp = val.point_pair(x, xp)
+    x, xp = val.point_pair(x, xp, mask=mask)
     n = x.shape[0]
-    w = K.kept(val.point_mask(mask, n), n, x.dtype)
+    w = K.kept(val.mask_arg(mask, n), n, x.dtype)
     Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, point_cov)
     H0 = None if H0 is None else val.homography("H0", H0)
     return x, xp, H0, w, Pi, val.max_steps_arg(max_steps)
@@ -588,7 +588,8 @@ hyper_least_squares.__doc__ = (
 
 
 def _fit_entry(impl, defaults):
-    def fn(x, xp, *, mask=None, sigma=None, sigmas=None, point_cov=None, **options):
+    def fn(x, xp, *, mask=None, sigma=None, sigmas=None, point_cov=None, rows=2, **options):
+        val.rows_arg(rows)  # hh.fit passes the DLT's row count; these estimators do not depend on it
         opts = dict(defaults, **options)
         H0, max_steps, rtol, atol = (opts.pop(k, None) for k in ("H0", "max_steps", "rtol", "atol"))
         if opts:
