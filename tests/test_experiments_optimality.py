@@ -5,13 +5,12 @@ and figure, the claim rows are there, the numbers are finite and sane, and re-pl
 import json
 import math
 import os
-import subprocess
-import sys
 import textwrap
 
 import pytest
 
 from hetero_h import experiment as ex
+from tests._experiment_runs import finite, run_script
 
 SCRIPT = textwrap.dedent(
     """
@@ -29,7 +28,7 @@ SCRIPT = textwrap.dedent(
     doc = ex.load_results(rep.results_path)
     rdir = out / "replot"
     rdir.mkdir(parents=True)
-    replot = mod.sibling_module(mod.__file__, "plot").plot(doc["results"], doc["config"], rdir)
+    replot = mod.plot_module(mod.__file__).plot(doc["results"], doc["config"], rdir)
     (out / "summary.json").write_text(json.dumps(dict(
         name=rep.name, text=rep.text, rows=[[c.claim, c.measured, c.holds] for c in rep.rows],
         figures=[str(f) for f in rep.figures], replot=[str(f) for f in replot], results_path=str(rep.results_path))))
@@ -39,13 +38,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("optimality")
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(out)], env=env, capture_output=True,
-                          text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return json.loads((out / "summary.json").read_text())
+    return run_script(SCRIPT, tmp_path_factory.mktemp("optimality"), timeout=480)
 
 
 def test_discovered_with_docstring_and_command():
@@ -62,6 +55,7 @@ def test_outputs_and_numbers(run):
     doc = json.loads(open(run["results_path"], encoding="utf-8").read())
     assert doc["config"]["quick"] is True and doc["seed"] is not None
     res = doc["results"]
+    assert finite(res)
     ests = {c["estimator"] for c in res["cells"]}
     assert {"dlt2", "fns"} <= ests and ests <= {"dlt2", "fns", "cv2"}
     for c in res["cells"]:

@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 import hetero_h as hh
-from hetero_h import kcr, montecarlo as mc, optimal as opt
+from hetero_h import kcr
+from hetero_h import montecarlo as mc
+from hetero_h import optimal as opt
 from hetero_h._nullspace import null_vector
 from hetero_h.dlt import design_matrix
 from tests import _scenes as S
@@ -120,12 +122,12 @@ def test_status_max_steps_and_degenerate(scene):
     with pytest.warns(RuntimeWarning, match="max_steps"):
         H, info = opt.fns(xn, xpn, max_steps=1, return_info=True)
     assert int(info.status) == hh.Status.MAX_STEPS and int(info.steps) == 1 and np.all(np.isnan(np.asarray(H)))
-    # kept points collinear (the others are masked): DEGENERATE
+    # kept points collinear (the others are masked): rejected eagerly, naming the argument
     xc = x.copy()
     mask = np.zeros(N, bool)
     mask[:10] = True
     xc[:10] = np.stack([np.linspace(0, 600, 10), 2 * np.linspace(0, 600, 10) + 3], 1)
-    with pytest.raises(ValueError, match="degenerate"):
+    with pytest.raises(ValueError, match="x: all points are collinear"):
         opt.FIT_METHODS["fns"](xc, xp, mask=mask, point_cov=scene["I"])
     with pytest.raises(TypeError, match="unknown options"):
         opt.FIT_METHODS["fns"](x, xp, bogus=1)

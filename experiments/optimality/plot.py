@@ -17,11 +17,9 @@ STYLE = {"dlt2": ("tab:red", "-"), "dlt3": ("tab:red", "--"), "ndlt2": ("tab:blu
 
 
 def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
-    import matplotlib
+    from hetero_h._experiment_plot import pyplot, save_figure, style_axes
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     cells = results["cells"]
     scenes = list(cfg["scenes"])
     ests = [e for e in STYLE if any(c["estimator"] == e for c in cells)]
@@ -36,29 +34,14 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
             axes[1, j].plot(s, [c["bias"] for c in cs], color=color, ls=ls, marker="o", ms=2.5, lw=1.1)
         axes[0, j].axhline(1.0, color="k", lw=0.6)
         axes[0, j].axhline(1.01, color="gray", lw=0.5, ls=":")
-        axes[0, j].set_yscale("log")
-        axes[0, j].set_title(sc, fontsize=9)
-        axes[1, j].set_yscale("log")
-        axes[1, j].set_xlabel("σ (px)")
-        for i in range(2):
-            axes[i, j].set_xscale("log")
-            axes[i, j].grid(True, which="both", lw=0.3, alpha=0.5)
-    axes[0, 0].set_ylabel("RMS error / √tr V_KCR")
-    axes[1, 0].set_ylabel("‖bias‖ / √tr V_KCR")
-    fig.suptitle(f"Distance to the KCR bound, Hartley-normalised coordinates ({cfg['trials']} trials per point)",
-                 fontsize=10)
-    fig.legend(loc="lower center", ncol=5, fontsize=7.5, frameon=False)
-    fig.tight_layout(rect=(0, 0.07, 1, 0.96))
-    p = Path(out_dir) / f"{NAME}.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return [p]
+        style_axes(axes[0, j], title=sc, ylabel="RMS error / √tr V_KCR" if j == 0 else None)
+        style_axes(axes[1, j], xlabel="σ (px)", ylabel="‖bias‖ / √tr V_KCR" if j == 0 else None)
+    title = f"Distance to the KCR bound, Hartley-normalised coordinates ({cfg['trials']} trials per point)"
+    return [save_figure(fig, Path(out_dir) / f"{NAME}.png", title=title, legend_ncol=5, rect=(0, 0.07, 1, 0.96))]
 
 
 if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-    from hetero_h.experiment import load_results
+    from hetero_h.experiment import replot_main
 
-    d = Path(sys.argv[1])
-    doc = load_results(d / f"{NAME}.json")
-    print(plot(doc["results"], doc["config"], d))
+    replot_main(plot, NAME)

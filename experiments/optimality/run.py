@@ -28,10 +28,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import hetero_h as hh
-from hetero_h import kcr, montecarlo as mc, optimal as opt
+from hetero_h import kcr
+from hetero_h import montecarlo as mc
+from hetero_h import optimal as opt
 from hetero_h import synthetic as syn
-from hetero_h._jaxcompat import start_cpu_backend_single_threaded
-from hetero_h.experiment import ClaimRow, ExperimentReport, save_results, sibling_module
+from hetero_h.experiment import ClaimRow, ExperimentReport, finish, plot_module, start, timed
 
 NAME = "optimality"
 RUNTIME = {"quick": "about 1 min", "full": "about 12 min"}
@@ -182,7 +183,7 @@ def run(cfg: dict) -> dict:
         x, xp, H = sc["x"], sc["xp"], sc["H"]
         Tp, Ti = hh.normalization_transform(xp), hh.normalization_inverse(x)
         g0 = _to_g(H, Tp, Ti)
-        G = np.asarray(jax.jacfwd(lambda h: _to_g(h.reshape(3, 3), Tp, Ti))(hh.representative(H).reshape(9)))
+        G = np.asarray(jax.jacfwd(lambda h, Tp=Tp, Ti=Ti: _to_g(h.reshape(3, 3), Tp, Ti))(hh.representative(H).reshape(9)))
         scenes.append(dict(name=sc["name"], n=int(x.shape[0]), H=np.asarray(H)))
         key = jax.random.fold_in(jax.random.key(SEED + 1), len(scenes))
         for sigma in cfg["sigmas"]:
@@ -288,24 +289,17 @@ def _table(results, cfg):
 
 
 def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
-    jax.config.update("jax_enable_x64", True)
-    start_cpu_backend_single_threaded()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = start(out_dir)
     cfg = cfg or settings(quick)
-    t0 = time.perf_counter()
-    results = run(cfg)
-    results["seconds"] = time.perf_counter() - t0
+    results = timed(run, cfg)
     config = dict(cfg, scene_descriptions={k: SCENES[k][0] for k in cfg["scenes"]},
                   representation="rep(T' H T^-1) with the noise-free T, T' (Hartley-normalised)")
-    path = save_results(out_dir, NAME, config, SEED, results)
-    figures = sibling_module(__file__, "plot").plot(results, cfg, out_dir)
     text = (f"{cfg['trials']} Monte Carlo trials per cell, σ ∈ {{{', '.join(f'{s:g}' for s in cfg['sigmas'])}}} px, "
             f"seed {SEED}; run time {results['seconds']:.0f} s (measured: quick {RUNTIME['quick']}, full "
             f"{RUNTIME['full']}, 2 shared CPU cores). Weighted estimators get the true per-point covariances. "
             "Ratios in the Hartley-normalised representation of the noise-free points (SPEC §4).\n\n"
             + _table(results, cfg))
-    return ExperimentReport(NAME, claims(results, cfg), figures, text, results_path=path)
+    return finish(NAME, out_dir, config, SEED, results, claims(results, cfg), text, plot=plot_module(__file__).plot)
 
 
 if __name__ == "__main__":
