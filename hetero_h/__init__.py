@@ -35,5 +35,12 @@ from .normalization import normalization_inverse as normalization_inverse
 from .normalization import normalization_transform as normalization_transform
 from .parameterization import from_h33 as from_h33
 from .parameterization import to_h33 as to_h33
+from .kcr import kcr_bound as kcr_bound
+from .optimal import OptimalInfo as OptimalInfo
+from .optimal import fns as fns
+from .optimal import gold_standard as gold_standard
+from .optimal import hyper_least_squares as hyper_least_squares
+from .optimal import hyper_renormalization as hyper_renormalization
+from .optimal import sampson_fit as sampson_fit
 
 __version__ = "0.1.0"

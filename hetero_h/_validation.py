@@ -357,3 +357,10 @@ def covariance(name: str, C, shape: tuple[int, ...]) -> jax.Array:
                 f"{name} must be positive semi-definite; smallest eigenvalue {w.min():.3g}"
             )
     return 0.5 * (C + jnp.swapaxes(C, -1, -2))
+
+
+def max_steps_arg(max_steps) -> int:
+    """An iteration bound: a positive Python int (static)."""
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+    return int(max_steps)
