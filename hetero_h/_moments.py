@@ -256,6 +256,7 @@ def _orthonormal_columns(z):
     return jnp.stack([p, q / jnp.linalg.norm(q)], axis=1)
 
 
+@functools.partial(jax.jit, static_argnames="max_steps")
 def smallest_eigenpairs(N: Float[Array, "9 9"], max_steps: int = MAX_STEPS):
     """The two smallest eigenpairs of the two-row DLT normal matrix `N` by block inverse iteration.
 
@@ -317,6 +318,7 @@ def _batched_eigenpairs(axis_size, in_batched, N):
     return out, (True,) * len(out)
 
 
+@functools.partial(jax.jit, static_argnames="shift_all")
 def _pseudo_solve(N, v9, lam9, shift_all: bool, B):
     """`−(I − v9 v9ᵀ) K⁻¹ B` for `B` (9, …), `K = N − lam9·(I or v9 v9ᵀ) + μ v9 v9ᵀ`, μ = tr N / 9:
     the exact derivative (`shift_all=True`, denominators λ_i − λ9) or eq. 16 (`False`, λ_i)."""
@@ -353,6 +355,7 @@ def _smallest_eigenvector_jvp(max_steps, primals, tangents):
     return (v9, aux), (dv, jnp.zeros_like(aux))
 
 
+@functools.partial(jax.jit, static_argnames="squarings")
 def second_eigenvalue(N: Float[Array, "9 9"], v9: Float[Array, " 9"], squarings: int = 7):
     """λ8, the second-smallest eigenvalue of `N`, given its smallest eigenvector `v9`.
 

@@ -31,9 +31,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from . import _moments
 from . import _validation as val
 from ._nullspace import _svd
-from .dlt import design_matrix
+from .dlt import _design_matrix, design_matrix
 from .geometry import residual_jacobian
 from .normalization import _transform, centroid_and_scale, normalize_points
 
@@ -61,6 +62,27 @@ def _null_vector_jacobian(x, xp, rows: int, exact: bool):
         coef = c9 / s[:8, None, None]  # eq. 21
     Xi = -jnp.einsum("ki,ipj->kpj", V[:, :8], coef, precision=_HI)
     return v9, Xi
+
+
+def _null_vector_jacobian_moments(x, xp, exact: bool):
+    """As [`_null_vector_jacobian`][] for two rows, from the 9×9 normal matrix `N = AᵀA` of the
+    (normalised) points, with no SVD: `Xi = −(I − v9 v9ᵀ) K⁻¹ B`, where `B` (9, n, 4) holds
+    `Aᵀ Ē^j v9` (`= s_i u_iᵀ Ē^j v9` in the basis of the v_i) and, for `exact`, the residual
+    terms `(Ē^j)ᵀ A v9` (`= s9 u9ᵀ Ē^j v_i`), and `K⁻¹` restricted to v9⊥ is
+    `Σ_{i<9} v_i v_iᵀ / λ_i` (eq. 16) or `/ (λ_i − λ9)` (exact): eq. 21 and SPEC §3 with
+    `λ_i = s_i²`. O(n)."""
+    n = x.shape[0]
+    N = _moments.normal_matrix(x, xp)[0]
+    v9, lam9 = _moments.smallest_eigenpairs(N)[:2]
+    A = _design_matrix(x, xp, 2).reshape(n, 2, 9)
+    J9 = residual_jacobian(v9.reshape(3, 3), x, xp, 2)  # (n, 2, 4): Ē^j v9
+    B = jnp.einsum("pri,prj->ipj", A, J9, precision=_HI)
+    if exact:
+        r9 = jnp.einsum("pri,i->pr", A, v9, precision=_HI)  # A v9 = s9 u9
+        basis = jnp.eye(9, dtype=x.dtype).reshape(9, 3, 3)
+        Jb = jax.vmap(lambda E: residual_jacobian(E, x, xp, 2))(basis)  # (9, n, 2, 4), linear in h
+        B = B + jnp.einsum("pr,kprj->kpj", r9, Jb, precision=_HI)
+    return v9, _moments._pseudo_solve(N, v9, lam9, exact, B)
 
 
 def _to_representative(h, dh):
@@ -105,7 +127,7 @@ def dlt_noise_jacobian(
     return _to_representative(v9, Xi).reshape(9, -1)
 
 
-def _normalized_parts(x, xp, rows, exact, with_t_terms=True):
+def _normalized_parts(x, xp, rows, exact, with_t_terms=True, solver="moments"):
     """`(h, direct, t_terms)`: the un-normalised `T'⁻¹ H̃ T` (9,), and its noise Jacobian split
     into the part with `T`, `T'` held fixed and the part through the random `T`, `T'`
     (eq. 31–35), each (9, n, 4). `with_t_terms=False` returns `t_terms = None`."""
@@ -113,7 +135,11 @@ def _normalized_parts(x, xp, rows, exact, with_t_terms=True):
     c, l = centroid_and_scale(x)
     cp, lp = centroid_and_scale(xp)
     xc, xpc = x - c, xp - cp
-    v9, Xu = _null_vector_jacobian(normalize_points(x), normalize_points(xp), rows, exact)
+    xn, xpn = normalize_points(x), normalize_points(xp)
+    if solver == "moments" and rows == 2:
+        v9, Xu = _null_vector_jacobian_moments(xn, xpn, exact)
+    else:
+        v9, Xu = _null_vector_jacobian(xn, xpn, rows, exact)
     Ht = v9.reshape(3, 3)
     T = _transform(c, l, inverse=False)
     Tpi = _transform(cp, lp, inverse=True)
@@ -169,6 +195,7 @@ def normalized_dlt_noise_jacobian(
     rows: int = 2,
     exact: bool = False,
     return_parts: bool = False,
+    solver: str = "moments",
 ):
     """Noise Jacobian `Xi` (9, 4n) of the normalised DLT (eq. 30–35, then eq. 25).
 
@@ -179,18 +206,23 @@ def normalized_dlt_noise_jacobian(
     **Arguments:** as [`dlt_noise_jacobian`][]; `return_parts=True` returns
     `(Xi, Xi_direct, Xi_T)` with `Xi = Xi_direct + Xi_T`, where `Xi_T` collects every term that
     comes from the data dependence of `T`, `T'` (the centroid and scale, also as they move the
-    normalised points). `Xi_T` vanishes at noise-free data (SPEC §3).
+    normalised points). `Xi_T` vanishes at noise-free data (SPEC §3). `solver`: as for
+    [`hetero_h.normalized_dlt`][]: `"moments"` (default, two rows) takes the inner Jacobian from
+    the 9×9 normal matrix (no SVD; equal to the SVD route to ~1e-13), `"svd"` from the thin
+    SVD of the design matrix (also used for `rows=3`).
 
     **Returns:** `Xi` (9, 4n), equal to `jax.jacfwd` of `normalized_dlt` when `exact=True`.
     """
     x, xp, rows = _checked(x, xp, rows)
+    if solver not in ("moments", "svd"):
+        raise ValueError(f"solver must be 'moments' or 'svd', got {solver!r}")
     # With eq. 16 and two rows the T-terms vanish identically, at any data: T, T' move the
     # normalised points by an isotropic scaling and a translation, which maps the two-row
     # residual block of every point to a multiple of itself, so the induced ΔA v9 is A δh plus
     # a multiple of the residual A v9 = s9 u9, and eq. 16 (Σ_{i<9}) annihilates the latter.
     # (Tested to 1e-13; with three rows, or the exact derivative, they are O(residual).)
     skip_t = not (exact or rows == 3 or return_parts)
-    h, direct, t_terms = _normalized_parts(x, xp, rows, exact, with_t_terms=not skip_t)
+    h, direct, t_terms = _normalized_parts(x, xp, rows, exact, with_t_terms=not skip_t, solver=solver)
     if not return_parts:  # eq. 25 is linear: apply it once to the sum
         total = direct if skip_t else direct + t_terms
         return _to_representative(h, total).reshape(9, -1)

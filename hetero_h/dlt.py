@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from . import _moments
 from . import _validation as val
 from ._nullspace import null_vector_and_singular_values
 from .geometry import homogeneous
@@ -22,19 +23,28 @@ _HI = jax.lax.Precision.HIGHEST
 class DLTInfo(eqx.Module):
     """Diagnostics of one DLT solve (a PyTree: under `vmap` every field gains a batch axis).
 
-    - `status`: a [`Status`][hetero_h.Status] code; `OK`, `NONFINITE_INPUT` or `DEGENERATE`.
-    - `singular_values`: (9,) of the design matrix actually solved (the normalised one for
-      `normalized_dlt`), descending.
+    - `status`: a [`Status`][hetero_h.Status] code; `OK`, `NONFINITE_INPUT`, `DEGENERATE`, or
+      `MAX_STEPS` (the eigen-solver of `solver="moments"` did not converge).
+    - `s8`, `s9`: the two smallest singular values of the design matrix actually solved (the
+      normalised one for `normalized_dlt`). With `solver="moments"` they come from the 9×9
+      normal matrix: `s9` to rounding, `s8` from a Ritz value (an upper bound, measured within
+      rounding typically and ≤ 0.4% when s7 ≈ s8).
+    - `steps`: inverse-iteration steps of `solver="moments"` (0 for the SVD).
+    - `singular_values`: (9,) all of them, descending, with the SVD only (`dlt`,
+      `solver="svd"`); None on the default path of `normalized_dlt`.
     - `sv_ratio`: `s9 / s8` ∈ [0, 1]: 0 at noise-free data, near 1 when the null direction is not
       determined (near-degenerate configuration). Report it with any estimate you trust.
     """
 
     status: Int[Array, ""]
-    singular_values: Float[Array, "9"]
+    s8: Float[Array, ""]
+    s9: Float[Array, ""]
+    steps: Int[Array, ""]
+    singular_values: Float[Array, "9"] | None = None
 
     @property
     def sv_ratio(self):
-        return self.singular_values[..., 8] / self.singular_values[..., 7]
+        return self.s9 / self.s8
 
 
 def design_matrix(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], rows: int = 2) -> Float[Array, "m 9"]:
@@ -98,17 +108,66 @@ def _solve(x, xp, rows, raw=None):
     s = jax.lax.stop_gradient(s)
     H = v.reshape(3, 3)
     Hn = jax.lax.stop_gradient(H if raw is not None else _to_normalized(H, x, xp))
-    return H, DLTInfo(_status(*(raw or (x, xp)), s, Hn), s)
+    status = _status(*(raw or (x, xp)), s, Hn)
+    return H, DLTInfo(status, s[7], s[8], jnp.zeros((), jnp.int32), s)
+
+
+def _solve_moments(x, xp):
+    """The two-row normalised DLT on the LAPACK-free kernel of `_moments` (SPEC §3): `H̃`
+    (3, 3) in normalised coordinates (sign and scale of the eigenvector) and info."""
+    xn, xpn = normalize_points(x), normalize_points(xp)
+    N, sc1, sc2 = _moments.normal_matrix(xn, xpn)
+    v, aux = _moments.smallest_eigenvector(N)
+    aux, N, v0 = jax.lax.stop_gradient((aux, N, v))
+    lam9, lam8_ritz, steps, converged = aux[0], aux[1], aux[2].astype(jnp.int32), aux[3] > 0
+    Ht = v.reshape(3, 3)
+    status = _status_moments(x, xp, N, sc1, sc2, lam9, lam8_ritz, converged, v0.reshape(3, 3))
+    s8 = jnp.sqrt(_moments.second_eigenvalue(N, v0))  # dropped by jit when info is not used
+    return Ht, DLTInfo(status, s8, jnp.sqrt(lam9), steps)
+
+
+def _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, Hn):
+    """Status of the moments path, with no LAPACK call: as [`_status`][] but from closed forms.
+
+    DEGENERATE when either view is coincident or collinear (2×2 scatter eigenvalues of the
+    normalised points, `λ−/λ+ ≤ tol`: the moments resolve no less), when the null direction is
+    not determined (`λ8 − λ9 ≤ tol·tr N`), or when the solution is singular to within its
+    accuracy (`sqrt(λ8 / tr N) · |det H̃| / (‖H̃‖_F ‖adj H̃‖_F) ≤ tol`, the closed-form
+    counterparts of s8/s1 and σ3/σ1); MAX_STEPS when the eigen-solver did not converge."""
+    x, xp = jax.lax.stop_gradient((x, xp))
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(xp))
+    n = x.shape[0]
+    eps = float(jnp.finfo(N.dtype).eps)
+    tol = 30.0 * np.sqrt(2 * n) * eps
+    tr = jnp.trace(N)
+
+    def flat(pts, sc):
+        _, l = centroid_and_scale(pts)
+        lp, lm = _moments.scatter_eigenvalues(sc)
+        scale = jnp.maximum(1.0, jnp.max(jnp.abs(pts)))
+        coincident = ~(l * jnp.sqrt(lp) > val.degeneracy_tol(pts.dtype) * scale * np.sqrt(n))
+        return coincident | ~(lm > tol * lp)
+
+    cond = jnp.sqrt(jnp.maximum(lam8, 0.0) / tr) * _moments.inverse_conditioning(Hn)
+    degenerate = ~(cond > tol) | ~(lam8 - lam9 > tol * tr) | flat(x, sc1) | flat(xp, sc2)
+    status = jnp.where(degenerate, val.Status.DEGENERATE, jnp.where(converged, val.Status.OK, val.Status.MAX_STEPS))
+    return jnp.where(~finite, val.Status.NONFINITE_INPUT, status).astype(jnp.int32)
 
 
 def _finish(H, info, return_info):
     if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE:
-        sv = np.asarray(info.singular_values)
+        sv = info.singular_values
+        cond = "" if sv is None else f" (design matrix s8/s1 = {float(sv[7] / sv[0]):.2e})"
         raise ValueError(
-            "x, xp: degenerate configuration, the homography is not determined "
-            f"(design matrix s8/s1 = {sv[7] / sv[0]:.2e}); are 3 of 4 points, or all points, "
-            f"collinear? If not, the design matrix is too ill-conditioned for {sv.dtype}: "
-            "use normalized_dlt or float64"
+            f"x, xp: degenerate configuration, the homography is not determined{cond}; are 3 of "
+            "4 points, or all points, collinear? If not, the design matrix is too ill-conditioned "
+            f"for {info.s8.dtype}: use normalized_dlt (solver='svd' resolves the most) or float64"
+        )
+    if val.is_concrete(info.status) and int(info.status) == val.Status.MAX_STEPS:
+        raise ValueError(
+            f"x, xp: the eigen-solver did not converge in {int(info.steps)} steps (s9/s8 = "
+            f"{float(info.sv_ratio):.3f}: the null direction is barely determined); "
+            "solver='svd' computes it anyway"
         )
     H = jnp.where(info.status == val.Status.OK, H, jnp.nan)
     return (H, info) if return_info else H
@@ -132,16 +191,36 @@ def dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, retur
     return _finish(representative(Ht), info, return_info)
 
 
-def normalized_dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, return_info: bool = False):
+def normalized_dlt(
+    x: Float[Array, "n 2"],
+    xp: Float[Array, "n 2"],
+    *,
+    rows: int = 2,
+    return_info: bool = False,
+    solver: str = "moments",
+):
     """The normalised DLT (eq. 13): `H = T'⁻¹ H̃ T` with `H̃` the DLT of the normalised points.
 
     `T`, `T'` are recomputed from the points (so derivatives include their data dependence,
-    eq. 31–35). Arguments and returns as for [`dlt`][]; `info.singular_values` are those of the
-    normalised design matrix.
+    eq. 31–35). Arguments and returns as for [`dlt`][], and:
+
+    - `solver`: `"moments"` (default; two rows) solves the 9×9 normal matrix `ÃᵀÃ`, built
+      from 24 point moments, by a written-out Cholesky factorisation and inverse iteration: no
+      LAPACK call, O(n) with small constants, equal to the SVD route to ~1e-13 on well-posed
+      data (in normalised coordinates s1/s8 ≈ 3, so forming `ÃᵀÃ` costs no accuracy, SPEC §3;
+      near-degenerate data lose `eps·‖Ã‖²/(s8² − s9²)`). `"svd"`: the thin SVD of the
+      normalised design matrix (also used for `rows=3`). The exact derivative either way.
+
+    `info` refers to the normalised design matrix; `info.singular_values` only with the SVD.
     """
     x, xp = val.point_pair(x, xp)
     rows = val.rows_arg(rows)
-    Ht, info = _solve(normalize_points(x), normalize_points(xp), rows, raw=(x, xp))
+    if solver not in ("moments", "svd"):
+        raise ValueError(f"solver must be 'moments' or 'svd', got {solver!r}")
+    if solver == "moments" and rows == 2:
+        Ht, info = _solve_moments(x, xp)
+    else:
+        Ht, info = _solve(normalize_points(x), normalize_points(xp), rows, raw=(x, xp))
     return _finish(representative(denormalize(Ht, x, xp)), info, return_info)
 
 
