@@ -15,11 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-jax.config.update("jax_enable_x64", True)
-
 from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
-
-start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see _jaxcompat)
 
 import hetero_h as hh  # noqa: E402
 
@@ -48,6 +44,8 @@ def data(rng, n, batch=None):
 
 
 def main():
+    jax.config.update("jax_enable_x64", True)
+    start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see _jaxcompat)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer sizes, smaller batch")
     args = ap.parse_args()

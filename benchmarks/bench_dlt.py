@@ -28,11 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
-
 from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
-
-start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see _jaxcompat)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -103,6 +99,8 @@ def cv_loop(src, dst):
 
 
 def main(argv=None):
+    jax.config.update("jax_enable_x64", True)
+    start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see _jaxcompat)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small batches, few repeats")
     p.add_argument("--batch", type=int, default=None, help="homographies per batch (default 4096)")

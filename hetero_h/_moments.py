@@ -314,6 +314,8 @@ def _batched_eigenpairs(axis_size, in_batched, N):
     if not batched:
         out = smallest_eigenpairs(N)
         return out, (False,) * len(out)
+    if jax.default_backend() != "cpu":  # accelerators want the whole batch at once
+        return jax.vmap(smallest_eigenpairs)(N), (True,) * 5
     out = jax.lax.map(smallest_eigenpairs, N, batch_size=min(CHUNK, axis_size))
     return out, (True,) * len(out)
 
@@ -326,7 +328,7 @@ def _pseudo_solve(N, v9, lam9, shift_all: bool, B):
     mu = jnp.trace(N) / 9.0
     P = jnp.outer(v9, v9)
     K = N + (mu - (0.0 if shift_all else lam9)) * P - (lam9 * jnp.eye(9, dtype=N.dtype) if shift_all else 0.0)
-    L, inv = _cholesky(_entries(K), _SHIFT * eps * mu)
+    L, inv = _barrier(_cholesky(_entries(K), _SHIFT * eps * mu))
     x = jnp.stack(_solve(L, inv, [B[i] for i in range(9)]))
     return -(x - jnp.tensordot(v9, jnp.tensordot(v9, x, axes=1), axes=0))
 
@@ -369,7 +371,7 @@ def second_eigenvalue(N: Float[Array, "9 9"], v9: Float[Array, " 9"], squarings:
     eps = jnp.finfo(N.dtype).eps
     mu = jnp.trace(N) / 9.0
     P9 = jnp.outer(v9, v9)
-    L, inv = _cholesky(_entries(N + mu * P9), _SHIFT * eps * mu)
+    L, inv = _barrier(_cholesky(_entries(N + mu * P9), _SHIFT * eps * mu))
     P = jnp.stack(_solve(L, inv, [jnp.eye(9, dtype=N.dtype)[i] for i in range(9)])) - P9 / mu
     P = 0.5 * (P + P.T)
     X = P

@@ -14,7 +14,7 @@ from jaxtyping import Array, Float, Int
 from . import _moments
 from . import _validation as val
 from ._nullspace import null_vector_and_singular_values
-from .geometry import homogeneous
+from .geometry import algebraic_residual, homogeneous
 from .normalization import centroid_and_scale, normalize_points
 
 _HI = jax.lax.Precision.HIGHEST
@@ -27,8 +27,8 @@ class DLTInfo(eqx.Module):
       `MAX_STEPS` (the eigen-solver of `solver="moments"` did not converge).
     - `s8`, `s9`: the two smallest singular values of the design matrix actually solved (the
       normalised one for `normalized_dlt`). With `solver="moments"` they come from the 9×9
-      normal matrix: `s9` to rounding, `s8` from a Ritz value (an upper bound, measured within
-      rounding typically and ≤ 0.4% when s7 ≈ s8).
+      normal matrix and the points: `s9 = ‖Ã v9‖` to rounding, `s8` from a Ritz value (an
+      upper bound, at rounding typically and within ≤ 0.4% when s7 ≈ s8).
     - `steps`: inverse-iteration steps of `solver="moments"` (0 for the SVD).
     - `singular_values`: (9,) all of them, descending, with the SVD only (`dlt`,
       `solver="svd"`); None on the default path of `normalized_dlt`.
@@ -122,8 +122,11 @@ def _solve_moments(x, xp):
     lam9, lam8_ritz, steps, converged = aux[0], aux[1], aux[2].astype(jnp.int32), aux[3] > 0
     Ht = v.reshape(3, 3)
     status = _status_moments(x, xp, N, sc1, sc2, lam9, lam8_ritz, converged, v0.reshape(3, 3))
-    s8 = jnp.sqrt(_moments.second_eigenvalue(N, v0))  # dropped by jit when info is not used
-    return Ht, DLTInfo(status, s8, jnp.sqrt(lam9), steps)
+    # dropped by jit when info is not used: s8 refined, s9 = ‖Ã v9‖ from the points (sqrt(λ9)
+    # would carry an absolute error sqrt(eps·tr N))
+    s8 = jnp.sqrt(_moments.second_eigenvalue(N, v0))
+    s9 = jnp.linalg.norm(algebraic_residual(v0.reshape(3, 3), *jax.lax.stop_gradient((xn, xpn))))
+    return Ht, DLTInfo(status, s8, s9, steps)
 
 
 def _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, Hn):

@@ -255,7 +255,7 @@ def test_jit_and_vmap_agree_with_eager(name):
         Hv, info = jax.jit(jax.vmap(functools.partial(f, return_info=True)))(X, XP)
         np.testing.assert_allclose(Hv, eager, rtol=0, atol=1e-13)
         assert info.status.shape == (6,) and (np.asarray(info.status) == Status.OK).all()
-        assert info.singular_values.shape == (6, 9)
+        assert info.s8.shape == (6,) and info.sv_ratio.shape == (6,)
     if name == "normalized_dlt":  # vmap of the Jacobian (one compile is enough)
         Jv = jax.jit(jax.vmap(jax.jacfwd(ESTIMATORS[name], argnums=(0, 1))))(X, XP)
         for k in (0, 5):

@@ -48,7 +48,7 @@ def measured():
     for kind, (_, x, xp) in cases():
         E64 = compiled("normalized_dlt")(x, xp)
         E32, info = normalized_info(f32(x), f32(xp))
-        assert E32.dtype == jnp.float32 and info.singular_values.dtype == jnp.float32
+        assert E32.dtype == jnp.float32 and info.s8.dtype == jnp.float32 and info.s9.dtype == jnp.float32
         assert int(info.status) == Status.OK
         E32, E64 = np.asarray(E32, np.float64), np.asarray(E64)
         px = np.sqrt(np.mean(np.sum((apply_h(E32, x) - apply_h(E64, x)) ** 2, axis=1)))
