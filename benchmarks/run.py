@@ -190,7 +190,7 @@ def bench_jacobian(ctx):
         x, xp = jnp.asarray(x, ctx.dtype), jnp.asarray(xp, ctx.dtype)
         ref = None
         for name, f in routes.items():
-            if n == 1000 and "jacfwd" in name and ctx.quick:
+            if n == 1000 and "jacfwd" in name:  # O(n²): minutes, and the ratio is known to grow
                 continue
             g = jax.jit(f)
             t, c = timed(g, x, xp, reps=ctx.reps)
