@@ -5,6 +5,7 @@
     hetero-h experiment NAME [--quick] [--out DIR]  one experiment -> DIR/NAME/, DIR/NAME/report.md
     hetero-h reproduce [--quick] [--out DIR] [--only NAME ...]
                                                     every experiment -> DIR/report.md
+    hetero-h bench [--quick] [...]                  benchmarks/run.py (the benchmark suite)
 
 Experiments are `experiments/*/run.py` in the repository (or `$HETERO_H_EXPERIMENTS`), see
 `hetero_h.experiment`. This entry point switches on float64 (`jax_enable_x64`); the library
@@ -111,6 +112,18 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    """Run `benchmarks/run.py` of the checkout in a fresh process (it needs XLA's default
+    threads, which this process has already fixed)."""
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "run.py"
+    if not script.exists():
+        print(f"{script} not found: the suite lives in the repository's benchmarks/ folder", file=sys.stderr)
+        return 2
+    return subprocess.call([sys.executable, str(script), *args.bench_args])
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hetero-h",
@@ -149,6 +162,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--sigma", type=float, default=1.0, help="noise level in px (default 1)")
     d.add_argument("--trials", type=int, default=2000, help="Monte Carlo trials (default 2000)")
     d.set_defaults(func=cmd_demo)
+
+    b = sub.add_parser("bench", help="benchmark suite (benchmarks/run.py)", add_help=False,
+                       description="Run benchmarks/run.py; arguments are passed on (--help there).")
+    b.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments of benchmarks/run.py")
+    b.set_defaults(func=cmd_bench)
     return p
 
 
