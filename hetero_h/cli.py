@@ -112,7 +112,7 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def cmd_bench(args) -> int:
+def cmd_bench(bench_args) -> int:
     """Run `benchmarks/run.py` of the checkout in a fresh process (it needs XLA's default
     threads, which this process has already fixed)."""
     import subprocess
@@ -121,7 +121,7 @@ def cmd_bench(args) -> int:
     if not script.exists():
         print(f"{script} not found: the suite lives in the repository's benchmarks/ folder", file=sys.stderr)
         return 2
-    return subprocess.call([sys.executable, str(script), *args.bench_args])
+    return subprocess.call([sys.executable, str(script), *bench_args])
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -165,13 +165,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmark suite (benchmarks/run.py)", add_help=False,
                        description="Run benchmarks/run.py; arguments are passed on (--help there).")
-    b.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments of benchmarks/run.py")
-    b.set_defaults(func=cmd_bench)
+    b.set_defaults(func=lambda args: cmd_bench([]))  # with arguments: handled in main()
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `hetero-h`; returns the exit status (argparse exits on `--help`)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:  # every further argument belongs to benchmarks/run.py
+        return cmd_bench(argv[1:])
     args = build_parser().parse_args(argv)
     _enable_x64()
     return int(args.func(args) or 0)
