@@ -8,30 +8,24 @@ single instance at n = 20, 100, 1000 and for a vmapped batch of 10⁴ instances.
 """
 
 import argparse
-import statistics
-import time
+import sys
+from pathlib import Path
 
-import jax
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax  # noqa: E402
 import jax.numpy as jnp
 import numpy as np
 
-from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
-
 import hetero_h as hh  # noqa: E402
+from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
 
 
 def timeit(f, *args, repeats=7, min_time=0.2):
-    jax.block_until_ready(f(*args))  # compile + warm-up
-    times = []
-    for _ in range(repeats):
-        k, t0 = 0, time.perf_counter()
-        while True:
-            jax.block_until_ready(f(*args))
-            k += 1
-            if time.perf_counter() - t0 >= min_time / repeats:
-                break
-        times.append((time.perf_counter() - t0) / k)
-    return statistics.median(times)
+    """Median seconds per call after a warm-up (the suite's `run.timed`)."""
+    from run import timed
+
+    return timed(f, *args, reps=repeats, min_time=min_time / repeats)[0]
 
 
 def data(rng, n, batch=None):

@@ -27,13 +27,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
-
-from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
-
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import hetero_h  # noqa: E402
+from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
 
 
 def make_batch(B, n, seed=0, size=640.0, sigma=1.0):

@@ -22,14 +22,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
-
-from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
-
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import hetero_h  # noqa: E402
 from hetero_h import montecarlo as mc  # noqa: E402
+from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
 
 GOAL = 1e5
 

@@ -44,12 +44,12 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-import hetero_h as hh  # noqa: E402
 from bench_covariance import data as jacobian_data  # noqa: E402
 from bench_dlt import cv_loop, make_batch, numpy_normalized_dlt  # noqa: E402
 from bench_montecarlo import estimator as mc_estimator  # noqa: E402
 from bench_montecarlo import scene as mc_scene  # noqa: E402
+
+import hetero_h as hh  # noqa: E402
 
 REGISTRY = {}
 

@@ -208,7 +208,7 @@ def _block_factor(a, shift):
     (3×3 blocks): the factor of `A`, `W = A⁻¹ [B1, B2]` and the factor of the Schur complement
     `C = D − B1ᵀ W1 − B2ᵀ W2` (the block form of the same Cholesky factorisation). Each entry of
     `W` is a (2, 3) array (`W1`, `W2` side by side), so the graph stays small."""
-    r0, r1, r2 = range(3), range(3, 6), range(6, 9)
+    r0, r2 = range(3), range(6, 9)
     LA = _cholesky(_sub(a, r0, r0, shift), shift)
     B = [jnp.stack([jnp.stack([a[i][6 + j] for j in r0]), jnp.stack([a[3 + i][6 + j] for j in r0])]) for i in r0]
     W = _solve(*LA, B)  # W[k] (2, 3): rows k of A⁻¹B1 and A⁻¹B2
