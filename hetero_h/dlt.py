@@ -31,7 +31,7 @@ class DLTInfo(eqx.Module):
       upper bound, at rounding typically and within ≤ 0.4% when s7 ≈ s8).
     - `steps`: inverse-iteration steps of `solver="moments"` (0 for the SVD).
     - `singular_values`: (9,) all of them, descending, with the SVD only (`dlt`,
-      `solver="svd"`); None on the default path of `normalized_dlt`.
+      `solver="svd"`, `rows=3`); None on the default path of `normalized_dlt`.
     - `sv_ratio`: `s9 / s8` ∈ [0, 1]: 0 at noise-free data, near 1 when the null direction is not
       determined (near-degenerate configuration). Report it with any estimate you trust.
     """
@@ -46,6 +46,9 @@ class DLTInfo(eqx.Module):
     def sv_ratio(self):
         return self.s9 / self.s8
 
+    def __repr__(self):
+        return val.repr_fields("DLTInfo", status=self.status, sv_ratio=self.sv_ratio, s8=self.s8, s9=self.s9)
+
 
 def design_matrix(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], rows: int = 2) -> Float[Array, "m 9"]:
     """The DLT matrix `A` (rows·n, 9) of eq. 10–11, point-major (`A_1` first).
@@ -58,114 +61,167 @@ def design_matrix(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], rows: int = 2
     return _design_matrix(x, xp, val.rows_arg(rows))
 
 
-def _design_matrix(x, xp, rows):
+def _design_matrix(x, xp, rows, mask=None):
+    """`A` of eq. 10–11; the rows of masked-out points are zero (they change neither the null
+    vector nor the non-zero singular values)."""
     xh = homogeneous(x)
     z = jnp.zeros_like(xh)
     u, v = xp[:, 0:1], xp[:, 1:2]
     r1 = jnp.concatenate([z, -xh, v * xh], axis=1)
     r2 = jnp.concatenate([xh, z, -u * xh], axis=1)
     blocks = [r1, r2] if rows == 2 else [r1, r2, jnp.concatenate([-v * xh, u * xh, z], axis=1)]
-    return jnp.stack(blocks, axis=1).reshape(-1, 9)
+    A = jnp.stack(blocks, axis=1)
+    if mask is not None:
+        A = A * mask.astype(A.dtype)[:, None, None]
+    return A.reshape(-1, 9)
 
 
-def representative(H: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    """The representative of SPEC §1: `H / ‖H‖_F`, sign chosen so that `det H > 0`."""
-    d = jnp.linalg.det(H)
-    return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype) * H / jnp.linalg.norm(H)
+representative = val.representative
 
 
-def _collinear(x):
-    """Under `jit`: the points coincide or lie on one line (the eager test of `_validation`)."""
-    sp = jnp.linalg.svd(x - jnp.mean(x, axis=0), compute_uv=False)
+def _collinear(x, mask=None):
+    """Under `jit`: the (kept) points coincide or lie on one line (the eager test of
+    `_validation`), from the singular values of the centred point matrix."""
+    w = jnp.ones(x.shape[0], x.dtype) if mask is None else mask.astype(x.dtype)
+    k = jnp.maximum(jnp.sum(w), 1.0)
+    xz = x * w[:, None]
+    c = jnp.sum(xz, axis=0) / k
+    sp = jnp.linalg.svd((x - c) * w[:, None], compute_uv=False)
     tol = val.degeneracy_tol(x.dtype)
-    scale = jnp.maximum(1.0, jnp.max(jnp.abs(x)))
-    return ~(sp[0] > tol * scale * np.sqrt(x.shape[0])) | ~(sp[1] > tol * sp[0])
+    scale = jnp.maximum(1.0, jnp.max(jnp.abs(xz)))
+    return ~(sp[0] > tol * scale * jnp.sqrt(k)) | ~(sp[1] > tol * sp[0])
 
 
-def _status(x, xp, s, Hn):
+def _status(x, xp, s, Hn, mask=None):
     """`x`, `xp`: the caller's points (normalised ones are NaN when all coincide); `s`: singular
     values of the design matrix solved; `Hn`: the solution in normalised coordinates.
 
     DEGENERATE when the null direction is not determined (s8 ≈ 0), when the solution is a
     singular matrix to within its accuracy (`(s8/s1)·(σ3/σ1 of Hn) ≈ 0`: the data of 3 of 4, or
-    all but one, collinear points with an unrelated partner), or when either view is collinear."""
+    all but one, collinear points with an unrelated partner), or when either view is collinear.
+    With a `mask`, only the kept points count (fewer than 4 kept: DEGENERATE)."""
     x, xp = jax.lax.stop_gradient((x, xp))
-    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(xp))
+    keep = jnp.ones(x.shape[0], bool) if mask is None else mask
+    finite = jnp.all(jnp.isfinite(x) | ~keep[:, None]) & jnp.all(jnp.isfinite(xp) | ~keep[:, None])
+    if mask is not None:
+        x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
     m = 2 * x.shape[0]
     tol = 30.0 * np.sqrt(m) * float(jnp.finfo(s.dtype).eps)
     sh = jnp.linalg.svd(Hn, compute_uv=False)
-    degenerate = ~(s[7] * sh[2] > tol * s[0] * sh[0]) | _collinear(x) | _collinear(xp)
+    degenerate = (
+        ~(s[7] * sh[2] > tol * s[0] * sh[0]) | _collinear(x, mask) | _collinear(xp, mask) | (jnp.sum(keep) < 4)
+    )
     return jnp.where(
         ~finite, val.Status.NONFINITE_INPUT, jnp.where(degenerate, val.Status.DEGENERATE, val.Status.OK)
     ).astype(jnp.int32)
 
 
-def _solve(x, xp, rows, raw=None):
+def _solve(x, xp, rows, raw=None, mask=None):
     """Null vector of the design matrix as H (3, 3) (sign and scale of the SVD), and info.
 
     `raw`: the caller's points `(x, xp)` when `x`, `xp` are their normalised versions."""
-    v, s = null_vector_and_singular_values(_design_matrix(x, xp, rows))
+    v, s = null_vector_and_singular_values(_design_matrix(x, xp, rows, mask))
     s = jax.lax.stop_gradient(s)
     H = v.reshape(3, 3)
-    Hn = jax.lax.stop_gradient(H if raw is not None else _to_normalized(H, x, xp))
-    status = _status(*(raw or (x, xp)), s, Hn)
-    return H, DLTInfo(status, s[7], s[8], jnp.zeros((), jnp.int32), s)
+    Hn = jax.lax.stop_gradient(H if raw is not None else _to_normalized(H, x, xp, mask))
+    return H, svd_info(_status(*(raw or (x, xp)), s, Hn, mask), s)
 
 
-def _solve_moments(x, xp):
+def svd_info(status, s):
+    """`DLTInfo` of an SVD solve with singular values `s` (9,)."""
+    return DLTInfo(status, s[7], s[8], jnp.zeros((), jnp.int32), s)
+
+
+def _solve_moments(x, xp, mask=None):
     """The two-row normalised DLT on the LAPACK-free kernel of `_moments` (SPEC §3): `H̃`
     (3, 3) in normalised coordinates (sign and scale of the eigenvector) and info."""
-    xn, xpn = normalize_points(x), normalize_points(xp)
-    N, sc1, sc2 = _moments.normal_matrix(xn, xpn)
+    xn, xpn = normalize_points(x, mask), normalize_points(xp, mask)
+    if mask is not None:
+        xn, xpn = jnp.where(mask[:, None], xn, 0.0), jnp.where(mask[:, None], xpn, 0.0)
+    w = None if mask is None else mask.astype(x.dtype)
+    N, sc1, sc2 = _moments.normal_matrix(xn, xpn, w)
     v, aux = _moments.smallest_eigenvector(N)
-    aux, N, v0 = jax.lax.stop_gradient((aux, N, v))
-    lam9, lam8_ritz, steps, converged = aux[0], aux[1], aux[2].astype(jnp.int32), aux[3] > 0
-    Ht = v.reshape(3, 3)
-    status = _status_moments(x, xp, N, sc1, sc2, lam9, lam8_ritz, converged, v0.reshape(3, 3))
-    # dropped by jit when info is not used: s8 refined, s9 = ‖Ã v9‖ from the points (sqrt(λ9)
-    # would carry an absolute error sqrt(eps·tr N))
-    s8 = jnp.sqrt(_moments.second_eigenvalue(N, v0))
-    s9 = jnp.linalg.norm(algebraic_residual(v0.reshape(3, 3), *jax.lax.stop_gradient((xn, xpn))))
-    return Ht, DLTInfo(status, s8, s9, steps)
+    return v.reshape(3, 3), moments_info(x, xp, xn, xpn, N, sc1, sc2, aux, v, mask)
 
 
-def _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, Hn):
+def moments_info(x, xp, xn, xpn, N, sc1, sc2, aux, v, mask=None):
+    """`DLTInfo` of a moments solve: `x`, `xp` the caller's points, `xn`, `xpn` the normalised
+    ones (0 where masked), `N`, `sc1`, `sc2` from `_moments.normal_matrix`, `(v, aux)` from
+    `_moments.smallest_eigenvector`. `s8` (refined) and `s9 = ‖Ã v9‖` are dropped by `jit`
+    when the caller does not use them (sqrt(λ9) would carry an absolute error sqrt(eps·tr N))."""
+    x, xp, xn, xpn, N, sc1, sc2, aux, v = jax.lax.stop_gradient((x, xp, xn, xpn, N, sc1, sc2, aux, v))
+    lam9, lam8, steps, converged = aux[0], aux[1], aux[2].astype(jnp.int32), aux[3] > 0
+    status = _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, v.reshape(3, 3), mask)
+    s8 = jnp.sqrt(_moments.second_eigenvalue(N, v))
+    r = algebraic_residual(v.reshape(3, 3), xn, xpn)
+    s9 = jnp.linalg.norm(r if mask is None else r * mask[:, None])
+    return DLTInfo(status, s8, s9, steps)
+
+
+def _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, Hn, mask=None):
     """Status of the moments path, with no LAPACK call: as [`_status`][] but from closed forms.
 
     DEGENERATE when either view is coincident or collinear (2×2 scatter eigenvalues of the
     normalised points, `λ−/λ+ ≤ tol`: the moments resolve no less), when the null direction is
-    not determined (`λ8 − λ9 ≤ tol·tr N`), or when the solution is singular to within its
+    not determined (`λ8 − λ9 ≤ tol·tr N`), when the solution is singular to within its
     accuracy (`sqrt(λ8 / tr N) · |det H̃| / (‖H̃‖_F ‖adj H̃‖_F) ≤ tol`, the closed-form
-    counterparts of s8/s1 and σ3/σ1); MAX_STEPS when the eigen-solver did not converge."""
-    x, xp = jax.lax.stop_gradient((x, xp))
-    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(xp))
-    n = x.shape[0]
+    counterparts of s8/s1 and σ3/σ1), or fewer than 4 points are kept; MAX_STEPS when the
+    eigen-solver did not converge."""
+    keep = jnp.ones(x.shape[0], bool) if mask is None else mask
+    finite = jnp.all(jnp.isfinite(x) | ~keep[:, None]) & jnp.all(jnp.isfinite(xp) | ~keep[:, None])
+    k = jnp.sum(keep)
     eps = float(jnp.finfo(N.dtype).eps)
-    tol = 30.0 * np.sqrt(2 * n) * eps
+    tol = 30.0 * np.sqrt(2 * x.shape[0]) * eps
     tr = jnp.trace(N)
 
     def flat(pts, sc):
-        _, l = centroid_and_scale(pts)
+        _, l = centroid_and_scale(pts, mask)
         lp, lm = _moments.scatter_eigenvalues(sc)
-        scale = jnp.maximum(1.0, jnp.max(jnp.abs(pts)))
-        coincident = ~(l * jnp.sqrt(lp) > val.degeneracy_tol(pts.dtype) * scale * np.sqrt(n))
+        scale = jnp.maximum(1.0, jnp.max(jnp.where(keep[:, None], jnp.abs(pts), 0.0)))
+        coincident = ~(l * jnp.sqrt(lp) > val.degeneracy_tol(pts.dtype) * scale * jnp.sqrt(k))
         return coincident | ~(lm > tol * lp)
 
     cond = jnp.sqrt(jnp.maximum(lam8, 0.0) / tr) * _moments.inverse_conditioning(Hn)
-    degenerate = ~(cond > tol) | ~(lam8 - lam9 > tol * tr) | flat(x, sc1) | flat(xp, sc2)
+    degenerate = ~(cond > tol) | ~(lam8 - lam9 > tol * tr) | flat(x, sc1) | flat(xp, sc2) | (k < 4)
     status = jnp.where(degenerate, val.Status.DEGENERATE, jnp.where(converged, val.Status.OK, val.Status.MAX_STEPS))
     return jnp.where(~finite, val.Status.NONFINITE_INPUT, status).astype(jnp.int32)
 
 
-def _finish(H, info, return_info):
+def degenerate_message(info, x, xp, mask, *, normalized: bool) -> str:
+    """The eager error for a DEGENERATE status: the likely causes, and only the fixes the caller
+    is not already using."""
+    dtype = np.asarray(info.s8).dtype
+    sv = info.singular_values
+    measure = (f"normalised design matrix s9/s8 = {float(info.sv_ratio):.2e}" if sv is None
+               else f"design matrix s8/s1 = {float(sv[7] / sv[0]):.2e}")
+    xk, xpk = val.kept(x, mask), val.kept(xp, mask)
+    n = xk.shape[0]
+    distinct = np.unique(np.concatenate([np.asarray(xk), np.asarray(xpk)], axis=1), axis=0).shape[0]
+    causes = "are 3 of 4 points, or all points, collinear"
+    if distinct < n:
+        causes += f", or are matches duplicated (only {distinct} distinct of {n})"
+    fixes = []
+    if not normalized:
+        fixes.append("use normalized_dlt")
+    elif sv is None:
+        fixes.append("solver='svd' (it resolves the most)")
+    if dtype != np.float64:
+        fixes.append("float64")
+    tail = (
+        f" If not, the design matrix is too ill-conditioned for {dtype}: " + " or ".join(fixes)
+        + (' (jax.config.update("jax_enable_x64", True))' if dtype != np.float64 else "")
+        if fixes
+        else " The points must include 4 in general position (no 3 collinear) in both views."
+    )
+    return (
+        "x, xp: degenerate configuration, the homography is not determined "
+        f"({measure}); {causes}?{tail}"
+    )
+
+
+def _finish(H, info, return_info, x=None, xp=None, mask=None, normalized=False):
     if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE:
-        sv = info.singular_values
-        cond = "" if sv is None else f" (design matrix s8/s1 = {float(sv[7] / sv[0]):.2e})"
-        raise ValueError(
-            f"x, xp: degenerate configuration, the homography is not determined{cond}; are 3 of "
-            "4 points, or all points, collinear? If not, the design matrix is too ill-conditioned "
-            f"for {info.s8.dtype}: use normalized_dlt (solver='svd' resolves the most) or float64"
-        )
+        raise ValueError(degenerate_message(info, x, xp, mask, normalized=normalized))
     if val.is_concrete(info.status) and int(info.status) == val.Status.MAX_STEPS:
         raise ValueError(
             f"x, xp: the eigen-solver did not converge in {int(info.steps)} steps (s9/s8 = "
@@ -176,22 +232,29 @@ def _finish(H, info, return_info):
     return (H, info) if return_info else H
 
 
-def dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, return_info: bool = False):
+def dlt(
+    x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, mask=None, return_info: bool = False
+):
     """The DLT estimate of `H` (eq. 10–11) in the coordinates given.
 
     **Arguments:**
     - `x`, `xp`: (n, 2) float arrays, n ≥ 4, `xp ~ H x`.
     - `rows`: 2 (default, the two independent rows of eq. 10) or 3 (the report's three).
+    - `mask`: optional (n,) bool, the points to use (padded point sets under `vmap`); the
+      result equals the call on the kept points only. Masked-out rows may hold any padding.
     - `return_info`: also return a [`DLTInfo`][] (status, singular values).
 
     **Returns:** `H` (3, 3), `‖H‖_F = 1`, `det H > 0`; NaN under `jit` when the status is not OK.
     Differentiable (`jacfwd`, `jacrev`, `grad`) with the exact derivative, also at noise-free
     data and with exactly four points.
     """
-    x, xp = val.point_pair(x, xp)
+    x, xp = val.point_pair(x, xp, mask=mask)
     rows = val.rows_arg(rows)
-    Ht, info = _solve(x, xp, rows)
-    return _finish(representative(Ht), info, return_info)
+    mask = val.mask_arg(mask, x.shape[0])
+    if mask is not None:
+        x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
+    Ht, info = _solve(x, xp, rows, mask=mask)
+    return _finish(representative(Ht), info, return_info, x, xp, mask)
 
 
 def normalized_dlt(
@@ -199,13 +262,14 @@ def normalized_dlt(
     xp: Float[Array, "n 2"],
     *,
     rows: int = 2,
+    mask=None,
     return_info: bool = False,
     solver: str = "moments",
 ):
     """The normalised DLT (eq. 13): `H = T'⁻¹ H̃ T` with `H̃` the DLT of the normalised points.
 
-    `T`, `T'` are recomputed from the points (so derivatives include their data dependence,
-    eq. 31–35). Arguments and returns as for [`dlt`][], and:
+    `T`, `T'` are recomputed from the (kept) points (so derivatives include their data
+    dependence, eq. 31–35). Arguments and returns as for [`dlt`][], and:
 
     - `solver`: `"moments"` (default; two rows) solves the 9×9 normal matrix `ÃᵀÃ`, built
       from 24 point moments, by a written-out Cholesky factorisation and inverse iteration: no
@@ -216,29 +280,33 @@ def normalized_dlt(
 
     `info` refers to the normalised design matrix; `info.singular_values` only with the SVD.
     """
-    x, xp = val.point_pair(x, xp)
+    x, xp = val.point_pair(x, xp, mask=mask)
     rows = val.rows_arg(rows)
-    if solver not in ("moments", "svd"):
-        raise ValueError(f"solver must be 'moments' or 'svd', got {solver!r}")
+    mask = val.mask_arg(mask, x.shape[0])
+    solver = val.solver_arg(solver)
     if solver == "moments" and rows == 2:
-        Ht, info = _solve_moments(x, xp)
+        Ht, info = _solve_moments(x, xp, mask)
     else:
-        Ht, info = _solve(normalize_points(x), normalize_points(xp), rows, raw=(x, xp))
-    return _finish(representative(denormalize(Ht, x, xp)), info, return_info)
+        Ht, info = _solve(normalize_points(x, mask), normalize_points(xp, mask), rows, raw=(x, xp), mask=mask)
+    return _finish(representative(denormalize(Ht, x, xp, mask)), info, return_info, x, xp, mask, True)
 
 
-def _to_normalized(H, x, xp):
+def _to_normalized(H, x, xp, mask=None):
     """`T' H T⁻¹` (the inverse of `denormalize`), closed-form."""
-    c, l = centroid_and_scale(x)
-    cp, lp = centroid_and_scale(xp)
+    c, l = centroid_and_scale(x, mask)
+    cp, lp = centroid_and_scale(xp, mask)
     HTi = jnp.concatenate([H[:, :2] * l, (H[:, 2] + jnp.matmul(H[:, :2], c, precision=_HI))[:, None]], axis=1)
     return jnp.concatenate([(HTi[:2] - cp[:, None] * HTi[2:3]) / lp, HTi[2:3]], axis=0)
 
 
-def denormalize(Ht: Float[Array, "3 3"], x, xp) -> Float[Array, "3 3"]:
+def denormalize(Ht: Float[Array, "3 3"], x, xp, mask=None) -> Float[Array, "3 3"]:
     """`T'⁻¹ H̃ T` (eq. 13) with `T`, `T'` of `x`, `xp`, written without matrix inverses."""
-    c, l = centroid_and_scale(x)
-    cp, lp = centroid_and_scale(xp)
+    return denormalize_with(Ht, centroid_and_scale(x, mask), centroid_and_scale(xp, mask))
+
+
+def denormalize_with(Ht, frame1, frame2):
+    """`T'⁻¹ H̃ T` for the `(c, l)` of view 1 and `(c', l')` of view 2."""
+    (c, l), (cp, lp) = frame1, frame2
     # H̃ T : scale the first two columns by 1/l and fold the translation into the third.
     Htc = jnp.matmul(Ht[:, :2], c, precision=_HI)
     HT = jnp.concatenate([Ht[:, :2] / l, (Ht[:, 2] - Htc / l)[:, None]], axis=1)
