@@ -36,6 +36,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import custom_batching
 from jaxtyping import Array, Float
 
@@ -115,13 +116,14 @@ def scatter_eigenvalues(s: Float[Array, " 3"]):
     return lp, lm
 
 
-def inverse_conditioning(H: Float[Array, "3 3"]) -> Float[Array, ""]:
-    """`|det H| / (‖H‖_F ‖adj H‖_F)` = 1/κ_F(H), closed-form; in `[σ3/(3σ1), σ3/σ1]`."""
+def singularity_measure(H: Float[Array, "3 3"]) -> Float[Array, ""]:
+    """`3√3 |det H| / ‖H‖_F³` ∈ [0, 1], closed-form: 1 for a multiple of an orthogonal matrix,
+    `≤ 3√3 (σ2/σ1)(σ3/σ1)` and 0 for a singular H. (`|det|/(‖H‖‖adj H‖)`, closer to σ3/σ1,
+    cannot resolve nearly rank-1 matrices: det and adj are then both rounding.)"""
     c0, c1, c2 = H[:, 0], H[:, 1], H[:, 2]
-    adj = jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])
-    det = jnp.dot(c0, adj[0], precision=_HI)
-    den = jnp.sqrt(jnp.sum(H * H) * jnp.sum(adj * adj))
-    return jnp.abs(det) / jnp.where(den > 0, den, 1.0)
+    det = jnp.dot(c0, jnp.cross(c1, c2), precision=_HI)
+    nrm = jnp.sqrt(jnp.sum(H * H))
+    return 3.0 * np.sqrt(3.0) * jnp.abs(det) / jnp.where(nrm > 0, nrm, 1.0) ** 3
 
 
 # --------------------------------------------------------------------------- written-out 9×9 algebra

@@ -164,9 +164,9 @@ def _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, Hn, mask=None):
     DEGENERATE when either view is coincident or collinear (2×2 scatter eigenvalues of the
     normalised points, `λ−/λ+ ≤ tol`: the moments resolve no less), when the null direction is
     not determined (`λ8 − λ9 ≤ tol·tr N`), when the solution is singular to within its
-    accuracy (`sqrt(λ8 / tr N) · |det H̃| / (‖H̃‖_F ‖adj H̃‖_F) ≤ tol`, the closed-form
-    counterparts of s8/s1 and σ3/σ1), or fewer than 4 points are kept; MAX_STEPS when the
-    eigen-solver did not converge."""
+    accuracy (`3√3 |det H̃| / ‖H̃‖_F³ ≤ 16 eps·tr N/(λ8 − λ9)`: a closed-form measure ≤ σ3/σ1
+    against the eigenvector's error), or fewer than 4 points are kept; MAX_STEPS
+    when the eigen-solver did not converge."""
     keep = jnp.ones(x.shape[0], bool) if mask is None else mask
     finite = jnp.all(jnp.isfinite(x) | ~keep[:, None]) & jnp.all(jnp.isfinite(xp) | ~keep[:, None])
     k = jnp.sum(keep)
@@ -181,8 +181,11 @@ def _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, Hn, mask=None):
         coincident = ~(l * jnp.sqrt(lp) > val.degeneracy_tol(pts.dtype) * scale * jnp.sqrt(k))
         return coincident | ~(lm > tol * lp)
 
-    cond = jnp.sqrt(jnp.maximum(lam8, 0.0) / tr) * _moments.inverse_conditioning(Hn)
-    degenerate = ~(cond > tol) | ~(lam8 - lam9 > tol * tr) | flat(x, sc1) | flat(xp, sc2) | (k < 4)
+    gap = lam8 - lam9
+    # singular to within the accuracy of the eigenvector, eps·tr N/(λ8 − λ9) (the squared
+    # counterpart of the SVD route's (s8/s1)·σ3/σ1 test)
+    singular = ~(_moments.singularity_measure(Hn) * gap > 16.0 * eps * tr)
+    degenerate = singular | ~(gap > tol * tr) | flat(x, sc1) | flat(xp, sc2) | (k < 4)
     status = jnp.where(degenerate, val.Status.DEGENERATE, jnp.where(converged, val.Status.OK, val.Status.MAX_STEPS))
     return jnp.where(~finite, val.Status.NONFINITE_INPUT, status).astype(jnp.int32)
 
