@@ -9,6 +9,7 @@ from . import datasets as datasets
 from . import montecarlo as montecarlo
 from . import plot as plot
 from . import synthetic as synthetic
+from ._jaxcompat import start_cpu_backend_single_threaded as start_cpu_backend_single_threaded
 from ._validation import Status as Status
 from .covariance import RadialCorrection as RadialCorrection
 from .covariance import autodiff_noise_jacobian as autodiff_noise_jacobian

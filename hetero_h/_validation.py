@@ -227,6 +227,13 @@ def point_pair(
     return x, xp
 
 
+def solver_arg(solver) -> str:
+    """The normalised-DLT solver: "moments" (default) or "svd"."""
+    if solver not in ("moments", "svd"):
+        raise ValueError(f"solver must be 'moments' or 'svd', got {solver!r}")
+    return solver
+
+
 def rows_arg(rows) -> int:
     """The DLT row count: 2 (default) or 3 (eq. 10)."""
     if isinstance(rows, bool) or rows not in (2, 3):

@@ -33,7 +33,8 @@ from jaxtyping import Array, Float
 
 from . import _validation as val
 from ._nullspace import _svd
-from .dlt import DLTInfo, _design_matrix, _status, _to_normalized, degenerate_message
+from . import _moments
+from .dlt import DLTInfo, _design_matrix, _status, _to_normalized, degenerate_message, moments_info, svd_info
 from .geometry import _adjugate, residual_jacobian
 from .normalization import _transform, centroid_and_scale
 
@@ -62,6 +63,29 @@ def _null_vector_jacobian(x, xp, rows: int, exact: bool, mask=None):
         coef = c9 / s[:8, None, None]  # eq. 21
     Xi = -jnp.einsum("ki,ipj->kpj", V[:, :8], coef, precision=_HI)
     return v9, Xi, s
+
+
+def _null_vector_jacobian_moments(x, xp, exact: bool, mask=None):
+    """As [`_null_vector_jacobian`][] for two rows, from the 9×9 normal matrix `N = AᵀA` of the
+    (normalised) points, with no SVD: `Xi = −(I − v9 v9ᵀ) K⁻¹ B`, where `B` (9, n, 4) holds
+    `Aᵀ Ē^j v9` (`= s_i u_iᵀ Ē^j v9` in the basis of the v_i) and, for `exact`, the residual
+    terms `(Ē^j)ᵀ A v9` (`= s9 u9ᵀ Ē^j v_i`), and `K⁻¹` restricted to v9⊥ is
+    `Σ_{i<9} v_i v_iᵀ / λ_i` (eq. 16) or `/ (λ_i − λ9)` (exact): eq. 21 and SPEC §3 with
+    `λ_i = s_i²`. O(n). Returns `(v9, Xi, moments)`, `moments` the arguments of
+    `dlt.moments_info` after the points."""
+    n = x.shape[0]
+    N, sc1, sc2 = _moments.normal_matrix(x, xp, None if mask is None else mask.astype(x.dtype))
+    v9, lam9, lam8, steps, ok = _moments.smallest_eigenpairs(N)
+    A = _design_matrix(x, xp, 2, mask).reshape(n, 2, 9)
+    J9 = residual_jacobian(v9.reshape(3, 3), x, xp, 2)  # (n, 2, 4): Ē^j v9
+    B = jnp.einsum("pri,prj->ipj", A, J9, precision=_HI)
+    if exact:
+        r9 = jnp.einsum("pri,i->pr", A, v9, precision=_HI)  # A v9 = s9 u9
+        basis = jnp.eye(9, dtype=x.dtype).reshape(9, 3, 3)
+        Jb = jax.vmap(lambda E: residual_jacobian(E, x, xp, 2))(basis)  # (9, n, 2, 4), linear in h
+        B = B + jnp.einsum("pr,kprj->kpj", r9, Jb, precision=_HI)
+    aux = jnp.stack([lam9, lam8, steps.astype(x.dtype), ok.astype(x.dtype)])
+    return v9, _moments._pseudo_solve(N, v9, lam9, exact, B), (N, sc1, sc2, aux, v9)
 
 
 def _to_representative(h, dh):
@@ -121,7 +145,7 @@ def dlt_noise_jacobian(
     v9, Xi, s = _null_vector_jacobian(x, xp, rows, exact, mask)
     s = jax.lax.stop_gradient(s)
     Hn = jax.lax.stop_gradient(_to_normalized(v9.reshape(3, 3), x, xp, mask))
-    info = DLTInfo(_status(x, xp, s, Hn, mask), s)
+    info = svd_info(_status(x, xp, s, Hn, mask), s)
     Xi = _to_representative(v9, Xi).reshape(9, -1)
     return _nan_unless_ok(Xi, info, "dlt", x, xp, mask, False)
 
@@ -159,8 +183,9 @@ class NormalizedJacobian(eqx.Module):
         return _to_representative(h, g).reshape(9, -1)
 
 
-def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True):
-    """The [`NormalizedJacobian`][] of the normalised DLT at `x`, `xp` (eq. 30–35)."""
+def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True, solver="moments"):
+    """The [`NormalizedJacobian`][] of the normalised DLT at `x`, `xp` (eq. 30–35); the inner
+    Jacobian from the 9×9 normal matrix (`solver="moments"`, two rows) or the SVD."""
     n = x.shape[0]
     w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)
     k = jnp.sum(w)
@@ -168,9 +193,15 @@ def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True)
     cp, lp = centroid_and_scale(xp, mask)
     xc, xpc = (x - c) * w[:, None], (xp - cp) * w[:, None]
     xn, xpn = xc / l, xpc / lp
-    v9, Xu, s = _null_vector_jacobian(xn, xpn, rows, exact, mask)
-    Ht = v9.reshape(3, 3)
-    info = DLTInfo(_status(x, xp, jax.lax.stop_gradient(s), jax.lax.stop_gradient(Ht), mask), jax.lax.stop_gradient(s))
+    if solver == "moments" and rows == 2:
+        v9, Xu, mom = _null_vector_jacobian_moments(xn, xpn, exact, mask)
+        Ht = v9.reshape(3, 3)
+        info = moments_info(x, xp, xn, xpn, *mom, mask)
+    else:
+        v9, Xu, s = _null_vector_jacobian(xn, xpn, rows, exact, mask)
+        Ht = v9.reshape(3, 3)
+        s = jax.lax.stop_gradient(s)
+        info = svd_info(_status(x, xp, s, jax.lax.stop_gradient(Ht), mask), s)
     # Direct part: normalised points move by ε/l, ε'/l' (T fixed).
     direct = Xu * jnp.stack([1 / l, 1 / l, 1 / lp, 1 / lp])
     if not with_t_terms:
@@ -218,12 +249,14 @@ def _skip_t(rows, exact, return_parts):
     return not (exact or rows == 3 or return_parts)
 
 
-def normalized_jacobian(x, xp, *, rows: int = 2, exact: bool = False, mask=None) -> NormalizedJacobian:
+def normalized_jacobian(
+    x, xp, *, rows: int = 2, exact: bool = False, mask=None, solver: str = "moments"
+) -> NormalizedJacobian:
     """The normalised DLT's noise Jacobian in its normalised frame (a [`NormalizedJacobian`][]);
     what [`normalized_dlt_noise_jacobian`][] maps to pixels. For accurate products at large
     pixel offsets (transfer covariance, eq. 40)."""
     x, xp, rows, mask = _checked(x, xp, rows, mask)
-    nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, with_t_terms=not _skip_t(rows, exact, False))
+    nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, not _skip_t(rows, exact, False), val.solver_arg(solver))
     _nan_unless_ok(nj.Ht, nj.info, "normalized_dlt", x, xp, mask, True)
     ok = nj.info.status == val.Status.OK
     return eqx.tree_at(lambda t: t.Ht, nj, jnp.where(ok, nj.Ht, jnp.nan))
@@ -237,6 +270,7 @@ def normalized_dlt_noise_jacobian(
     exact: bool = False,
     return_parts: bool = False,
     mask=None,
+    solver: str = "moments",
 ):
     """Noise Jacobian `Xi` (9, 4n) of the normalised DLT (eq. 30–35, then eq. 25).
 
@@ -248,14 +282,17 @@ def normalized_dlt_noise_jacobian(
     **Arguments:** as [`dlt_noise_jacobian`][] (including `mask`); `return_parts=True` returns
     `(Xi, Xi_direct, Xi_T)` with `Xi = Xi_direct + Xi_T`, where `Xi_T` collects every term that
     comes from the data dependence of `T`, `T'` (the centroid and scale, also as they move the
-    normalised points). `Xi_T` vanishes at noise-free data (SPEC §3).
+    normalised points). `Xi_T` vanishes at noise-free data (SPEC §3). `solver`: as for
+    [`hetero_h.normalized_dlt`][]: `"moments"` (default, two rows) takes the inner Jacobian from
+    the 9×9 normal matrix (no LAPACK; equal to the SVD route to ~1e-13), `"svd"` from the thin
+    SVD of the design matrix (also used for `rows=3`).
 
     **Returns:** `Xi` (9, 4n), equal to `jax.jacfwd` of `normalized_dlt` when `exact=True`.
     Degenerate configurations raise when eager and give NaN under `jit`, as the estimator does.
     """
     x, xp, rows, mask = _checked(x, xp, rows, mask)
     skip_t = _skip_t(rows, exact, return_parts)
-    nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, with_t_terms=not skip_t)
+    nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, not skip_t, val.solver_arg(solver))
     if not return_parts:  # eq. 25 is linear: apply it once to the sum
         return _nan_unless_ok(nj.pixel(nj.total), nj.info, "normalized_dlt", x, xp, mask, True)
     direct, t_terms = nj.pixel(nj.direct), nj.pixel(nj.t_terms)

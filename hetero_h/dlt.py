@@ -11,9 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from . import _moments
 from . import _validation as val
 from ._nullspace import null_vector_and_singular_values
-from .geometry import homogeneous
+from .geometry import algebraic_residual, homogeneous
 from .normalization import centroid_and_scale, normalize_points
 
 _HI = jax.lax.Precision.HIGHEST
@@ -22,23 +23,31 @@ _HI = jax.lax.Precision.HIGHEST
 class DLTInfo(eqx.Module):
     """Diagnostics of one DLT solve (a PyTree: under `vmap` every field gains a batch axis).
 
-    - `status`: a [`Status`][hetero_h.Status] code; `OK`, `NONFINITE_INPUT` or `DEGENERATE`.
-    - `singular_values`: (9,) of the design matrix actually solved (the normalised one for
-      `normalized_dlt`), descending.
+    - `status`: a [`Status`][hetero_h.Status] code; `OK`, `NONFINITE_INPUT`, `DEGENERATE`, or
+      `MAX_STEPS` (the eigen-solver of `solver="moments"` did not converge).
+    - `s8`, `s9`: the two smallest singular values of the design matrix actually solved (the
+      normalised one for `normalized_dlt`). With `solver="moments"` they come from the 9×9
+      normal matrix and the points: `s9 = ‖Ã v9‖` to rounding, `s8` from a Ritz value (an
+      upper bound, at rounding typically and within ≤ 0.4% when s7 ≈ s8).
+    - `steps`: inverse-iteration steps of `solver="moments"` (0 for the SVD).
+    - `singular_values`: (9,) all of them, descending, with the SVD only (`dlt`,
+      `solver="svd"`, `rows=3`); None on the default path of `normalized_dlt`.
     - `sv_ratio`: `s9 / s8` ∈ [0, 1]: 0 at noise-free data, near 1 when the null direction is not
       determined (near-degenerate configuration). Report it with any estimate you trust.
     """
 
     status: Int[Array, ""]
-    singular_values: Float[Array, "9"]
+    s8: Float[Array, ""]
+    s9: Float[Array, ""]
+    steps: Int[Array, ""]
+    singular_values: Float[Array, "9"] | None = None
 
     @property
     def sv_ratio(self):
-        return self.singular_values[..., 8] / self.singular_values[..., 7]
+        return self.s9 / self.s8
 
     def __repr__(self):
-        return val.repr_fields("DLTInfo", status=self.status, sv_ratio=self.sv_ratio,
-                               s8=self.singular_values[..., 7], s1=self.singular_values[..., 0])
+        return val.repr_fields("DLTInfo", status=self.status, sv_ratio=self.sv_ratio, s8=self.s8, s9=self.s9)
 
 
 def design_matrix(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], rows: int = 2) -> Float[Array, "m 9"]:
@@ -115,13 +124,79 @@ def _solve(x, xp, rows, raw=None, mask=None):
     s = jax.lax.stop_gradient(s)
     H = v.reshape(3, 3)
     Hn = jax.lax.stop_gradient(H if raw is not None else _to_normalized(H, x, xp, mask))
-    return H, DLTInfo(_status(*(raw or (x, xp)), s, Hn, mask), s)
+    return H, svd_info(_status(*(raw or (x, xp)), s, Hn, mask), s)
+
+
+def svd_info(status, s):
+    """`DLTInfo` of an SVD solve with singular values `s` (9,)."""
+    return DLTInfo(status, s[7], s[8], jnp.zeros((), jnp.int32), s)
+
+
+def _solve_moments(x, xp, mask=None):
+    """The two-row normalised DLT on the LAPACK-free kernel of `_moments` (SPEC §3): `H̃`
+    (3, 3) in normalised coordinates (sign and scale of the eigenvector) and info."""
+    xn, xpn = normalize_points(x, mask), normalize_points(xp, mask)
+    if mask is not None:
+        xn, xpn = jnp.where(mask[:, None], xn, 0.0), jnp.where(mask[:, None], xpn, 0.0)
+    w = None if mask is None else mask.astype(x.dtype)
+    N, sc1, sc2 = _moments.normal_matrix(xn, xpn, w)
+    v, aux = _moments.smallest_eigenvector(N)
+    return v.reshape(3, 3), moments_info(x, xp, xn, xpn, N, sc1, sc2, aux, v, mask)
+
+
+def moments_info(x, xp, xn, xpn, N, sc1, sc2, aux, v, mask=None):
+    """`DLTInfo` of a moments solve: `x`, `xp` the caller's points, `xn`, `xpn` the normalised
+    ones (0 where masked), `N`, `sc1`, `sc2` from `_moments.normal_matrix`, `(v, aux)` from
+    `_moments.smallest_eigenvector`. `s8` (refined) and `s9 = ‖Ã v9‖` are dropped by `jit`
+    when the caller does not use them (sqrt(λ9) would carry an absolute error sqrt(eps·tr N))."""
+    x, xp, xn, xpn, N, sc1, sc2, aux, v = jax.lax.stop_gradient((x, xp, xn, xpn, N, sc1, sc2, aux, v))
+    lam9, lam8, steps, converged = aux[0], aux[1], aux[2].astype(jnp.int32), aux[3] > 0
+    status = _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, v.reshape(3, 3), mask)
+    s8 = jnp.sqrt(_moments.second_eigenvalue(N, v))
+    r = algebraic_residual(v.reshape(3, 3), xn, xpn)
+    s9 = jnp.linalg.norm(r if mask is None else r * mask[:, None])
+    return DLTInfo(status, s8, s9, steps)
+
+
+def _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, Hn, mask=None):
+    """Status of the moments path, with no LAPACK call: as [`_status`][] but from closed forms.
+
+    DEGENERATE when either view is coincident or collinear (2×2 scatter eigenvalues of the
+    normalised points, `λ−/λ+ ≤ tol`: the moments resolve no less), when the null direction is
+    not determined (`λ8 − λ9 ≤ tol·tr N`), when the solution is singular to within its
+    accuracy (`3√3 |det H̃| / ‖H̃‖_F³ ≤ 16 eps·tr N/(λ8 − λ9)`: a closed-form measure ≤ σ3/σ1
+    against the eigenvector's error), or fewer than 4 points are kept; MAX_STEPS
+    when the eigen-solver did not converge."""
+    keep = jnp.ones(x.shape[0], bool) if mask is None else mask
+    finite = jnp.all(jnp.isfinite(x) | ~keep[:, None]) & jnp.all(jnp.isfinite(xp) | ~keep[:, None])
+    k = jnp.sum(keep)
+    eps = float(jnp.finfo(N.dtype).eps)
+    tol = 30.0 * np.sqrt(2 * x.shape[0]) * eps
+    tr = jnp.trace(N)
+
+    def flat(pts, sc):
+        _, l = centroid_and_scale(pts, mask)
+        lp, lm = _moments.scatter_eigenvalues(sc)
+        scale = jnp.maximum(1.0, jnp.max(jnp.where(keep[:, None], jnp.abs(pts), 0.0)))
+        coincident = ~(l * jnp.sqrt(lp) > val.degeneracy_tol(pts.dtype) * scale * jnp.sqrt(k))
+        return coincident | ~(lm > tol * lp)
+
+    gap = lam8 - lam9
+    # singular to within the accuracy of the eigenvector, eps·tr N/(λ8 − λ9) (the squared
+    # counterpart of the SVD route's (s8/s1)·σ3/σ1 test)
+    singular = ~(_moments.singularity_measure(Hn) * gap > 16.0 * eps * tr)
+    degenerate = singular | ~(gap > tol * tr) | flat(x, sc1) | flat(xp, sc2) | (k < 4)
+    status = jnp.where(degenerate, val.Status.DEGENERATE, jnp.where(converged, val.Status.OK, val.Status.MAX_STEPS))
+    return jnp.where(~finite, val.Status.NONFINITE_INPUT, status).astype(jnp.int32)
 
 
 def degenerate_message(info, x, xp, mask, *, normalized: bool) -> str:
     """The eager error for a DEGENERATE status: the likely causes, and only the fixes the caller
     is not already using."""
-    sv = np.asarray(info.singular_values)
+    dtype = np.asarray(info.s8).dtype
+    sv = info.singular_values
+    measure = (f"normalised design matrix s9/s8 = {float(info.sv_ratio):.2e}" if sv is None
+               else f"design matrix s8/s1 = {float(sv[7] / sv[0]):.2e}")
     xk, xpk = val.kept(x, mask), val.kept(xp, mask)
     n = xk.shape[0]
     distinct = np.unique(np.concatenate([np.asarray(xk), np.asarray(xpk)], axis=1), axis=0).shape[0]
@@ -131,23 +206,31 @@ def degenerate_message(info, x, xp, mask, *, normalized: bool) -> str:
     fixes = []
     if not normalized:
         fixes.append("use normalized_dlt")
-    if sv.dtype != np.float64:
+    elif sv is None:
+        fixes.append("solver='svd' (it resolves the most)")
+    if dtype != np.float64:
         fixes.append("float64")
     tail = (
-        f" If not, the design matrix is too ill-conditioned for {sv.dtype}: " + " or ".join(fixes)
-        + (' (jax.config.update("jax_enable_x64", True))' if sv.dtype != np.float64 else "")
+        f" If not, the design matrix is too ill-conditioned for {dtype}: " + " or ".join(fixes)
+        + (' (jax.config.update("jax_enable_x64", True))' if dtype != np.float64 else "")
         if fixes
         else " The points must include 4 in general position (no 3 collinear) in both views."
     )
     return (
         "x, xp: degenerate configuration, the homography is not determined "
-        f"(design matrix s8/s1 = {sv[7] / sv[0]:.2e}); {causes}?{tail}"
+        f"({measure}); {causes}?{tail}"
     )
 
 
 def _finish(H, info, return_info, x=None, xp=None, mask=None, normalized=False):
     if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE:
         raise ValueError(degenerate_message(info, x, xp, mask, normalized=normalized))
+    if val.is_concrete(info.status) and int(info.status) == val.Status.MAX_STEPS:
+        raise ValueError(
+            f"x, xp: the eigen-solver did not converge in {int(info.steps)} steps (s9/s8 = "
+            f"{float(info.sv_ratio):.3f}: the null direction is barely determined); "
+            "solver='svd' computes it anyway"
+        )
     H = jnp.where(info.status == val.Status.OK, H, jnp.nan)
     return (H, info) if return_info else H
 
@@ -178,18 +261,36 @@ def dlt(
 
 
 def normalized_dlt(
-    x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, mask=None, return_info: bool = False
+    x: Float[Array, "n 2"],
+    xp: Float[Array, "n 2"],
+    *,
+    rows: int = 2,
+    mask=None,
+    return_info: bool = False,
+    solver: str = "moments",
 ):
     """The normalised DLT (eq. 13): `H = T'⁻¹ H̃ T` with `H̃` the DLT of the normalised points.
 
     `T`, `T'` are recomputed from the (kept) points (so derivatives include their data
-    dependence, eq. 31–35). Arguments and returns as for [`dlt`][]; `info.singular_values` are
-    those of the normalised design matrix.
+    dependence, eq. 31–35). Arguments and returns as for [`dlt`][], and:
+
+    - `solver`: `"moments"` (default; two rows) solves the 9×9 normal matrix `ÃᵀÃ`, built
+      from 24 point moments, by a written-out Cholesky factorisation and inverse iteration: no
+      LAPACK call, O(n) with small constants, equal to the SVD route to ~1e-13 on well-posed
+      data (in normalised coordinates s1/s8 ≈ 3, so forming `ÃᵀÃ` costs no accuracy, SPEC §3;
+      near-degenerate data lose `eps·‖Ã‖²/(s8² − s9²)`). `"svd"`: the thin SVD of the
+      normalised design matrix (also used for `rows=3`). The exact derivative either way.
+
+    `info` refers to the normalised design matrix; `info.singular_values` only with the SVD.
     """
     x, xp = val.point_pair(x, xp, mask=mask)
     rows = val.rows_arg(rows)
     mask = val.mask_arg(mask, x.shape[0])
-    Ht, info = _solve(normalize_points(x, mask), normalize_points(xp, mask), rows, raw=(x, xp), mask=mask)
+    solver = val.solver_arg(solver)
+    if solver == "moments" and rows == 2:
+        Ht, info = _solve_moments(x, xp, mask)
+    else:
+        Ht, info = _solve(normalize_points(x, mask), normalize_points(xp, mask), rows, raw=(x, xp), mask=mask)
     return _finish(representative(denormalize(Ht, x, xp, mask)), info, return_info, x, xp, mask, True)
 
 

@@ -32,7 +32,7 @@ from .covariance import (
     point_noise_blocks,
     propagate,
 )
-from .dlt import DLTInfo, _status, _to_normalized, degenerate_message, representative
+from .dlt import DLTInfo, _status, _to_normalized, degenerate_message, representative, svd_info
 from .geometry import _transfer
 from .noise_level import NoiseLevel, _noise_level_in_frame, to_frame
 from .normalization import _transform, centroid_and_scale
@@ -145,7 +145,7 @@ def _dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
     v9, Xr, s = _null_vector_jacobian(x, xp, rows, exact, mask)
     s = jax.lax.stop_gradient(s)
     Hn = jax.lax.stop_gradient(_to_normalized(v9.reshape(3, 3), x, xp, mask))
-    info = DLTInfo(_status(x, xp, s, Hn, mask), s)
+    info = svd_info(_status(x, xp, s, Hn, mask), s)
     return representative(v9.reshape(3, 3)), _to_representative(v9, Xr).reshape(9, -1), info, None
 
 
