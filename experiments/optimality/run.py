@@ -35,7 +35,7 @@ from hetero_h import synthetic as syn
 from hetero_h.experiment import ClaimRow, ExperimentReport, finish, plot_module, start, timed
 
 NAME = "optimality"
-RUNTIME = {"quick": "about 1 min", "full": "about 12 min"}
+RUNTIME = {"quick": "about 40 s CPU (3 min wall on the loaded machine)", "full": "not measured: the one full run was stopped after 22 CPU-min"}
 SEED = 2012
 
 #: scene name -> (description, SceneConfig factory, noise shape)
