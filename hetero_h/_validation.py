@@ -194,3 +194,89 @@ def covariance(name: str, C, shape: tuple[int, ...]) -> jax.Array:
                 f"{name} must be positive semi-definite; smallest eigenvalue {w.min():.3g}"
             )
     return 0.5 * (C + jnp.swapaxes(C, -1, -2))
+
+
+def _where(route):
+    return f" (route {route!r})" if route else ""
+
+
+def _plane_pair(i, x, xp, min_points, where):
+    try:
+        return point_pair(x, xp, min_points=min_points, names=(f"planes[{i}] x", f"planes[{i}] xp"))
+    except (ValueError, TypeError) as err:
+        raise type(err)(f"{err}{where}") from None
+
+
+def planes(planes, *, min_points: int = 4, min_planes: int = 1, route: str | None = None):
+    """Validate a set of planes, each a correspondence set, and return the padded form.
+
+    `planes` is a sequence of `(x, xp)` pairs (each `(n_i, 2)`, n_i may differ) or the padded
+    form `(x, xp, mask)`, `x`, `xp` (m, n_max, 2), `mask` (m, n_max) bool. Errors name the plane
+    index (`planes[i]`) and, if given, the route. Returns `(x, xp, mask)` padded, with the
+    masked-out entries set to 0 (so that NaN padding cannot leak through `0 * NaN`)."""
+    where = _where(route)
+    if isinstance(planes, (str, bytes)) or not isinstance(planes, (list, tuple)):
+        raise TypeError(
+            f"planes must be a sequence of (x, xp) pairs or a tuple (x, xp, mask), "
+            f"got {type(planes).__name__}{where}"
+        )
+    padded = (
+        len(planes) == 3
+        and all(hasattr(p, "ndim") for p in planes)
+        and getattr(planes[0], "ndim", 0) == 3
+    )
+    if padded:
+        x = float_array("planes x", planes[0])
+        xp = float_array("planes xp", planes[1])
+        mask = jnp.asarray(planes[2])
+        if x.ndim != 3 or x.shape[2] != 2 or xp.shape != x.shape:
+            raise ValueError(
+                f"padded planes: x and xp must both have shape (m, n_max, 2), got "
+                f"{tuple(x.shape)} and {tuple(xp.shape)}{where}"
+            )
+        if mask.shape != x.shape[:2]:
+            raise ValueError(f"padded planes: mask must have shape {tuple(x.shape[:2])}, got {tuple(mask.shape)}{where}")
+        if mask.dtype != jnp.bool_:
+            raise TypeError(f"padded planes: mask must be boolean, got {mask.dtype}{where}")
+        if x.shape[1] < min_points:
+            raise ValueError(f"padded planes: n_max = {x.shape[1]} < {min_points} points per plane{where}")
+        m = x.shape[0]
+        if is_concrete(x, xp, mask):
+            mn, xn, xpn = np.asarray(mask), np.asarray(x), np.asarray(xp)
+            for i in range(m):
+                k = int(mn[i].sum())
+                if k < min_points:
+                    raise ValueError(f"planes[{i}] has {k} points; at least {min_points} are needed{where}")
+                _plane_pair(i, xn[i][mn[i]], xpn[i][mn[i]], min_points, where)
+    else:
+        pairs = []
+        for i, p in enumerate(planes):
+            if not isinstance(p, (list, tuple)) or len(p) != 2:
+                raise TypeError(f"planes[{i}] must be a pair (x, xp){where}")
+            pairs.append(_plane_pair(i, p[0], p[1], min_points, where))
+        m = len(pairs)
+        if m == 0:
+            raise ValueError(f"planes is empty{where}")
+        n_max = max(a.shape[0] for a, _ in pairs)
+        dtype = jnp.result_type(*[a for pr in pairs for a in pr])
+        pad = lambda a: jnp.concatenate([a.astype(dtype), jnp.zeros((n_max - a.shape[0], 2), dtype)])  # noqa: E731
+        x = jnp.stack([pad(a) for a, _ in pairs])
+        xp = jnp.stack([pad(b) for _, b in pairs])
+        mask = jnp.stack([jnp.arange(n_max) < a.shape[0] for a, _ in pairs])
+    if m < min_planes:
+        raise ValueError(f"{m} plane(s) given; at least {min_planes} are needed{where}")
+    z = jnp.zeros((), x.dtype)
+    return jnp.where(mask[..., None], x, z), jnp.where(mask[..., None], xp, z), mask
+
+
+def homographies(name: str, Hs, *, min_planes: int = 1, route: str | None = None) -> jax.Array:
+    """Validate a stack `(m, 3, 3)` of homographies, m ≥ `min_planes` (finite when eager)."""
+    Hs = float_array(name, Hs)
+    if Hs.ndim != 3 or Hs.shape[1:] != (3, 3):
+        raise ValueError(f"{name} must have shape (m, 3, 3), got {tuple(Hs.shape)}{_where(route)}")
+    if Hs.shape[0] < min_planes:
+        raise ValueError(
+            f"{name}: {Hs.shape[0]} homographies given; at least {min_planes} are needed{_where(route)}"
+        )
+    check_finite(name, Hs)
+    return Hs
