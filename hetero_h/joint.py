@@ -1,0 +1,745 @@
+"""Joint estimation of the homographies of several planes between the same two views.
+
+The homographies of `m` planes seen by two cameras are `H_i = K'(R − t v_iᵀ)K⁻¹` (eq. 2), i.e.
+in any pair of image frames
+
+$$H_i \\simeq A + b\\, w_i^\\top, \\qquad b = K' t \\ (\\text{up to scale}),$$
+
+with one `A` (3×3) and one `b` (3,) shared by all planes and one `w_i` (3,) per plane (§2: the
+homography matrix has rank 4). Using this *consistency* makes every homography more accurate
+(SPEC §5). This module estimates the `H_i` jointly:
+
+- [`constrained_dlt`][]: the DLT restricted to a subspace, `h = U β` (§4.2);
+- [`joint_homographies`][]: all routes of the report and of SPEC §5 behind one function.
+
+**Parameterisation and gauge.** `(A, b, w_1 … w_m)` has 3m + 12 numbers but 3m + 7 degrees of
+freedom: `b → μ b, w_i → w_i / μ` (1), `A → A + b cᵀ, w_i → w_i − c` (3) and, since each `H_i`
+is only defined up to scale, `A → λA, w_i → λ w_i` (1). The gauge is fixed in the parameters
+used by the solvers: around a reference `(b₀, A₀)` with `‖b₀‖ = 1`, `b₀ᵀA₀ = 0`, `‖A₀‖_F = 1`,
+
+$$b(\\delta_b) = \\frac{b_0 + N_b\\delta_b}{\\lVert b_0 + N_b\\delta_b\\rVert},\\qquad
+  A(\\delta_A) = (I - b b^\\top)\\, N_b (Y_0 + N_Y \\delta_A),$$
+
+`δ_b` (2) in the tangent plane of `b₀`, `δ_A` (5) orthogonal to `A₀` within `{A: b₀ᵀA = 0}`;
+`w_i` (3 each) are free. So every Jacobian below has full column rank 3m + 7 and the normal
+equations and the implicit derivative are regular. All joint fits work in *jointly*
+normalised coordinates (§4.2: one `T` for all view-1 points, one `T'` for all view-2 points) and
+return pixel-frame representatives (SPEC §1).
+
+**The weighted fit ("weighted", SPEC §5).** The per-plane 2-row normalised DLT estimates
+`h_i` and their first-order covariances `C_i = Ξ_i Π_i Ξ_iᵀ` (eq. 23, [`hetero_h.covariance`][])
+are mapped into the joint frame (`h̃_i = rep(T' H_i T⁻¹)`, `C̃_i = J_i C_i J_iᵀ` with the 9×9
+Jacobian `J_i` of that map) and
+
+$$\\min_\\theta \\sum_i (\\tilde h_i - g_i(\\theta))^\\top \\tilde C_i^+ (\\tilde h_i - g_i(\\theta)),
+  \\qquad g_i = \\mathrm{unit}(A + b w_i^\\top),$$
+
+is solved with whitened residuals `W_i (h̃_i − g_i)` (`W_i = S_i⁻¹ U_iᵀ` from the 8 non-zero
+singular pairs of `J_i Ξ_i Π_i^{1/2}`; `C̃_i` has rank 8). The `w_i` are eliminated per plane
+(variable projection: a few Gauss–Newton steps on 3 unknowns each, then one step kept
+differentiable, whose derivative is the Gauss–Newton implicit derivative), so the
+Levenberg–Marquardt problem of `optimistix` has only the 7 gauge-fixed unknowns of `(A, b)`:
+8m residuals, 7 unknowns. The cost is linear in `m`.
+
+**Maximum likelihood ("ml").** Consistent bundle adjustment: the unknowns are `(A, b, w_i)`
+and a corrected point `x̂` per match, the cost `Σ ‖x − x̂‖² + ‖x' − π(H_i x̂)‖²` in pixels
+(whitened by the point covariances when given). The corrected points are eliminated per point
+(2 unknowns, closed-form 2×2 Gauss–Newton steps, the last one differentiable): the Schur
+complement of the per-point blocks. Levenberg–Marquardt then runs on the 3m + 7 unknowns.
+
+**Covariances** (`return_cov`). First order, in the representative's parameterisation of each
+pixel-frame `H_i`. For "ml" the Schur complement `(J_redᵀ J_red)⁻¹` of the whitened problem
+mapped through `∂vec(H_i)/∂θ`; for "weighted" the Gauss–Newton implicit derivative of the fit
+(the `w_i` block eliminated, see `_weighted_cov`), which equals `jax.jacfwd` through the
+solution at noise-free data. Absolute units: the noise level given (`sigma`, `sigmas`,
+`point_cov`) or, when none is given, `σ̂²` of eq. 40 pooled over the independent per-plane fits,
+`σ̂² = Σ_i ‖ς_i‖² / Σ_i ‖Q_i‖_F²` (2N − 8m degrees of freedom for N matches in all).
+"""
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from . import _validation as val
+from ._nullspace import _svd, null_vector_and_singular_values
+from .covariance import normalized_dlt_noise_jacobian
+from .dlt import _design_matrix, normalized_dlt, representative
+from .noise_level import estimate_noise_level
+from .normalization import _transform
+
+__all__ = ["JointInfo", "constrained_dlt", "joint_homographies", "METHODS"]
+
+_HI = jax.lax.Precision.HIGHEST
+
+#: The routes of [`joint_homographies`][] and the fewest planes each needs.
+METHODS = {"independent": 1, "svd": 4, "translation": 3, "wlra": 3, "weighted": 2, "ml": 2}
+_RANK4_ROUTES = ("svd", "translation", "wlra")
+
+
+class JointInfo(eqx.Module):
+    """Diagnostics of a joint fit (a PyTree; under `vmap` every field gains a batch axis).
+
+    - `status`: a [`Status`][hetero_h.Status]: `OK`, `NONFINITE_INPUT`, `DEGENERATE` (a plane's
+      DLT failed), `MAX_STEPS` (the solver hit `max_steps`; the last iterate is returned),
+      `NONFINITE_RESULT`.
+    - `plane_status` (m,): the status of each plane's own normalised DLT.
+    - `steps`: Levenberg–Marquardt steps taken (0 for the closed-form routes).
+    - `cost`: the final cost (whitened sum of squares; for "ml" in units of the noise given,
+      for "weighted" the Mahalanobis cost of SPEC §5); NaN for the closed-form routes.
+    - `sigma`: the noise level the covariances are scaled by (given, or pooled σ̂ of eq. 40;
+      for `sigmas`/`point_cov` 1, as those are absolute already).
+    - `starts`: number of starting points tried.
+    """
+
+    status: Int[Array, ""]
+    plane_status: Int[Array, " m"]
+    steps: Int[Array, ""]
+    cost: Float[Array, ""]
+    sigma: Float[Array, ""]
+    starts: int = eqx.field(static=True, default=1)
+
+
+# --------------------------------------------------------------------------------------------
+# input
+
+
+def _as_padded(planes):
+    """`(x, xp, mask)` (m, n_max, 2), (m, n_max, 2), (m, n_max) bool from either input form."""
+    if isinstance(planes, tuple) and len(planes) == 3 and np.ndim(planes[0]) == 3:
+        x = val.float_array("planes x", planes[0])
+        xp = val.float_array("planes xp", planes[1])
+        mask = jnp.asarray(planes[2])
+        if x.shape != xp.shape or x.shape[-1] != 2 or mask.shape != x.shape[:2]:
+            raise ValueError(
+                "padded planes must be (x, xp, mask) with x, xp (m, n_max, 2) and mask (m, n_max), "
+                f"got {tuple(x.shape)}, {tuple(xp.shape)}, {tuple(mask.shape)}"
+            )
+        if mask.dtype != jnp.bool_:
+            raise TypeError(f"planes mask must be bool, got {mask.dtype}")
+        return x, xp, mask
+    try:
+        planes = list(planes)
+    except TypeError as err:
+        raise TypeError("planes must be a sequence of (x, xp) pairs or a tuple (x, xp, mask)") from err
+    if not planes:
+        raise ValueError("planes is empty")
+    pairs = []
+    for i, p in enumerate(planes):
+        if not (isinstance(p, (tuple, list)) and len(p) == 2):
+            raise TypeError(f"planes[{i}] must be a pair (x, xp)")
+        pairs.append(val.point_pair(p[0], p[1], min_points=1, names=(f"planes[{i}] x", f"planes[{i}] xp"),
+                                    general_position=False))
+    dtype = jnp.result_type(*[a for p in pairs for a in p])
+    nmax = max(p[0].shape[0] for p in pairs)
+    pad = lambda a: jnp.concatenate([a.astype(dtype), jnp.zeros((nmax - a.shape[0], 2), dtype)])  # noqa: E731
+    x = jnp.stack([pad(p[0]) for p in pairs])
+    xp = jnp.stack([pad(p[1]) for p in pairs])
+    mask = jnp.stack([jnp.arange(nmax) < p[0].shape[0] for p in pairs])
+    return x, xp, mask
+
+
+def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
+    """Per-point factors `L` (m, n, 4, 4) with `L Lᵀ = Π_p`, and whether the level is absolute."""
+    given = [a is not None for a in (sigma, sigmas, point_cov)]
+    if sum(given) > 1:
+        raise ValueError("give at most one of sigma, sigmas, point_cov")
+    if point_cov is not None:
+        if not (hasattr(point_cov, "shape") and np.ndim(point_cov) == 4):
+            point_cov = jnp.stack([jnp.concatenate(
+                [jnp.asarray(c, dtype), jnp.broadcast_to(jnp.eye(4, dtype=dtype), (n - np.shape(c)[0], 4, 4))])
+                for c in point_cov])
+        P = val.covariance("point_cov", point_cov, (m, n, 4, 4))
+        from .synthetic import _sqrt_psd
+
+        return _sqrt_psd(P.astype(dtype)), True
+    if sigmas is not None:
+        s = val.positive("sigmas", jnp.asarray(sigmas, dtype), shape=(2,))
+        d = jnp.stack([s[0], s[0], s[1], s[1]])
+        absolute = True
+    else:
+        s = jnp.asarray(1.0, dtype) if sigma is None else val.positive("sigma", sigma).astype(dtype)
+        d = jnp.full((4,), s, dtype)
+        absolute = sigma is not None
+    return jnp.broadcast_to(jnp.diag(d), (m, n, 4, 4)), absolute
+
+
+def _check_counts(mask, method):
+    counts = np.asarray(mask).sum(axis=1) if val.is_concrete(mask) else None
+    m = mask.shape[0]
+    if m < METHODS[method]:
+        raise ValueError(
+            f"method={method!r} needs at least {METHODS[method]} planes, got {m} "
+            f"({'rank-4 projection needs m ≥ 4' if method == 'svd' else 'see METHODS'})"
+        )
+    if counts is not None:
+        for i, c in enumerate(counts):
+            if c < 4:
+                raise ValueError(f"planes[{i}] has {int(c)} points; method={method!r} needs at least 4 per plane")
+    elif mask.shape[1] < 4:
+        raise ValueError(f"planes hold {mask.shape[1]} points each; at least 4 per plane are needed")
+
+
+# --------------------------------------------------------------------------------------------
+# per-plane estimates (2-row normalised DLT), covariances and the noise level
+
+
+def _plane_estimate(x, xp, L):
+    """One plane: `(H, G, status, rss, q2)`: the normalised DLT (pixel representative), the
+    noise-weighted Jacobian `G = Ξ Π^{1/2}` (9, 4n), status, and eq. 40's `‖ς‖²`, `‖Q‖_F²`."""
+    H, info = normalized_dlt(x, xp, return_info=True)
+    Xi = normalized_dlt_noise_jacobian(x, xp)
+    n = x.shape[0]
+    G = jnp.einsum("kpa,pab->kpb", Xi.reshape(9, n, 4), L, precision=_HI).reshape(9, 4 * n)
+    nl = estimate_noise_level(x, xp, H, noise_jacobian=Xi)
+    return H, G, info.status, nl.rss, nl.q_norm2
+
+
+_plane_estimates_all = jax.jit(jax.vmap(_plane_estimate))
+
+
+def _plane_estimates(x, xp, mask, L):
+    """All planes (m, …). Masked points: eager, each plane is fitted on its own points; under
+    `jit` the mask must be all True (no masked DLT in this version)."""
+    m, n = mask.shape
+    if val.is_concrete(mask):
+        mk = np.asarray(mask)
+        if mk.all():
+            return _plane_estimates_all(x, xp, L)
+        outs = []
+        for i in range(m):
+            idx = np.flatnonzero(mk[i])
+            H, G, st, rss, q2 = _plane_estimate(x[i, idx], xp[i, idx], L[i, idx])
+            Gf = jnp.zeros((9, n, 4), G.dtype).at[:, idx].set(G.reshape(9, -1, 4)).reshape(9, 4 * n)
+            outs.append((H, Gf, st, rss, q2))
+        return tuple(jnp.stack(z) for z in zip(*outs))
+    H, G, st, rss, q2 = _plane_estimates_all(x, xp, L)
+    allin = jnp.all(mask)
+    return H, G, jnp.where(allin, st, val.Status.DEGENERATE).astype(jnp.int32), rss, q2
+
+
+def _masked_centroid_scale(x, mask):
+    """Centroid and scale `l` of §5.2.1 over the points of all planes where `mask` is True."""
+    w = mask.astype(x.dtype)[..., None]
+    N = jnp.sum(w)
+    c = jnp.sum(w * x, axis=(0, 1)) / N
+    l = jnp.sqrt(jnp.sum(w * (x - c) ** 2) / (2 * N))
+    return c, l
+
+
+def _joint_frame(x, xp, mask):
+    """`(T, T⁻¹, T', T'⁻¹)` of the joint normalisation (§4.2), closed form."""
+    c, l = _masked_centroid_scale(x, mask)
+    cp, lp = _masked_centroid_scale(xp, mask)
+    return (_transform(c, l, False), _transform(c, l, True), _transform(cp, lp, False), _transform(cp, lp, True))
+
+
+def _unit_aligned(G, ref):
+    """`G / ‖G‖` with the sign of `⟨G, ref⟩` (sign held fixed under differentiation), (9,)."""
+    g = G.reshape(9)
+    s = jax.lax.stop_gradient(jnp.where(jnp.dot(g, ref) < 0, -1.0, 1.0)).astype(g.dtype)
+    return s * g / jnp.linalg.norm(g)
+
+
+def _to_frame(H, Tl, Tr):
+    """`rep(Tl H Tr)` as a vector (9,)."""
+    return representative(jnp.matmul(Tl, jnp.matmul(H, Tr, precision=_HI), precision=_HI)).reshape(9)
+
+
+def _whitening(G):
+    """`W` (8, 9) with `Wᵀ W = (G Gᵀ)⁺` for a rank-8 `G Gᵀ`: `S⁻¹ Uᵀ` of the 8 largest singular
+    pairs of `G` (9, k), from the thin SVD of `Gᵀ` (no product `G Gᵀ` is formed)."""
+    _, s, V = _svd(G.T)
+    return V[:, :8].T / s[:8, None]
+
+
+def _prepare(x, xp, mask, L):
+    """Per-plane estimates, the joint frame, the joint-frame estimates `h̃_i` and whitening `W_i`."""
+    H, G, st, rss, q2 = _plane_estimates(x, xp, mask, L)
+    return dict(H=H, G=G, status=st, **_to_joint_frame(x, xp, mask, H, G, rss, q2))
+
+
+@jax.jit
+def _to_joint_frame(x, xp, mask, H, G, rss, q2):
+    T, Ti, Tp, Tpi = _joint_frame(x, xp, mask)
+    to_joint = lambda h: _to_frame(h.reshape(3, 3), Tp, Ti)  # noqa: E731
+    ht = jax.vmap(to_joint)(H.reshape(-1, 9))
+    J = jax.vmap(jax.jacfwd(to_joint))(H.reshape(-1, 9))  # (m, 9, 9)
+    Gt = jnp.einsum("mij,mjk->mik", J, G, precision=_HI)
+    W = jax.vmap(_whitening)(Gt)
+    sig2 = jnp.sum(rss) / jnp.sum(q2)
+    return dict(ht=ht, W=W, Gt=Gt, sig2=sig2, T=T, Ti=Ti, Tp=Tp, Tpi=Tpi)
+
+
+# --------------------------------------------------------------------------------------------
+# gauge-fixed parameterisation of (A, b)
+
+
+def _householder_basis(u):
+    """Orthonormal basis (k, k−1) of `u⊥` for a unit `u` (k,), closed form (no LAPACK)."""
+    k = u.shape[0]
+    e1 = jnp.zeros_like(u).at[0].set(1.0)
+    s = jnp.where(u[0] >= 0, 1.0, -1.0).astype(u.dtype)
+    v = u + s * e1
+    Hh = jnp.eye(k, dtype=u.dtype) - 2.0 * jnp.outer(v, v) / jnp.dot(v, v)
+    return Hh[:, 1:]
+
+
+class _Frame(eqx.Module):
+    """Reference `(b₀, A₀)` of the gauge-fixed parameters (module docstring)."""
+
+    b0: Array  # (3,)
+    Nb: Array  # (3, 2)
+    Y0: Array  # (6,) A₀ = N_b Y₀ (2×3), unit
+    NY: Array  # (6, 5)
+
+    @staticmethod
+    def make(b, A):
+        b0 = b / jnp.linalg.norm(b)
+        Nb = _householder_basis(b0)
+        Y0 = jnp.matmul(Nb.T, A, precision=_HI).reshape(6)
+        Y0 = Y0 / jnp.linalg.norm(Y0)
+        return _Frame(b0, Nb, Y0, _householder_basis(Y0))
+
+    def ab(self, p):
+        """`(A (3, 3), b (3,))` for the 7 gauge parameters `p = (δ_b, δ_A)`."""
+        b = self.b0 + self.Nb @ p[:2]
+        b = b / jnp.linalg.norm(b)
+        A = self.Nb @ (self.Y0 + self.NY @ p[2:7]).reshape(2, 3)
+        A = A - jnp.outer(b, b @ A)
+        return A, b
+
+
+def _solve_small(S, v):
+    """`S⁻¹ v` for a small symmetric positive definite `S` (2×2 or 3×3), closed form (no
+    batched LAPACK inside large `vmap`s)."""
+    if S.shape[0] == 2:
+        det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+        return jnp.stack([S[1, 1] * v[0] - S[0, 1] * v[1], S[0, 0] * v[1] - S[1, 0] * v[0]]) / det
+    adj = jnp.stack([jnp.cross(S[1], S[2]), jnp.cross(S[2], S[0]), jnp.cross(S[0], S[1])]).T
+    return adj @ v / jnp.dot(S[0], adj[:, 0])
+
+
+# --------------------------------------------------------------------------------------------
+# starting points
+
+
+def _hemisphere(k, dtype):
+    """`k` near-uniform unit vectors with z ≥ 0 (Fibonacci lattice)."""
+    i = np.arange(k) + 0.5
+    z = 1 - i / k
+    r = np.sqrt(1 - z**2)
+    phi = np.pi * (3 - np.sqrt(5)) * i
+    return jnp.asarray(np.stack([r * np.cos(phi), r * np.sin(phi), z], 1), dtype)
+
+
+def _rank1_fit(Q):
+    """Rank-1 fit of the columns of `Q` (k, m): `(residual, unit direction)` by power iteration."""
+    S = jnp.matmul(Q, Q.T, precision=_HI)
+    v = Q[:, jnp.argmax(jnp.sum(Q * Q, 0))]
+
+    def body(_, v):
+        v = S @ v
+        return v / jnp.linalg.norm(v)
+
+    v = jax.lax.fori_loop(0, 30, body, v / jnp.linalg.norm(v))
+    return jnp.trace(S) - v @ S @ v, v
+
+
+def _start_from_b(b, ht):
+    """`(A, b)` for a direction `b`: `A = N_b Y` with `Y` the rank-1 fit of the `N_bᵀ H̃_i`
+    (every `H̃_i ∝ A + b w_iᵀ` projects to a multiple of `N_bᵀ A`)."""
+    Nb = _householder_basis(b / jnp.linalg.norm(b))
+    Q = jnp.einsum("ja,mjk->mak", Nb, ht.reshape(-1, 3, 3)).reshape(-1, 6).T
+    _, y = _rank1_fit(Q)
+    return Nb @ y.reshape(2, 3), b
+
+
+def _grid_starts(ht, k_grid: int, n_starts: int):
+    """The `n_starts` best directions `b` of a hemisphere grid for the unweighted rank-1
+    residual of the projected homographies (local minima taken apart by at least 20°)."""
+    B = _hemisphere(k_grid, ht.dtype)
+
+    def res(b):
+        Nb = _householder_basis(b)
+        Q = jnp.einsum("ja,mjk->mak", Nb, ht.reshape(-1, 3, 3)).reshape(-1, 6).T
+        return _rank1_fit(Q)[0]
+
+    r = jax.vmap(res)(B)
+    picks = []
+    cos_sep = np.cos(np.deg2rad(20.0))
+    for _ in range(n_starts):
+        i = jnp.argmin(r)
+        picks.append(B[i])
+        r = jnp.where(jnp.abs(B @ B[i]) > cos_sep, jnp.inf, r)
+    return jnp.stack(picks)
+
+
+# --------------------------------------------------------------------------------------------
+# the weighted (η-space) fit
+
+
+def _plane_residual(frame, p, w, ht, W):
+    A, b = frame.ab(p)
+    return W @ (ht - _unit_aligned(A + jnp.outer(b, w), ht))
+
+
+def _inner_w(frame, p, ht, W, iters):
+    """`w_i` minimising the whitened residual of one plane for fixed `(A, b)`: a closed-form
+    start, `iters` Gauss–Newton steps (not differentiated), then one differentiable step."""
+    A, b = jax.lax.stop_gradient(frame.ab(p))
+    Hn = ht.reshape(3, 3)
+    lam = jnp.sum(Hn * A) / jnp.sum(A * A)
+    w0 = (b @ Hn) / lam
+
+    def gn(p_, w):
+        r, Jw = _plane_residual(frame, p_, w, ht, W), jax.jacfwd(_plane_residual, argnums=2)(frame, p_, w, ht, W)
+        return w - _solve_small(Jw.T @ Jw, Jw.T @ r)
+
+    ps = jax.lax.stop_gradient(p)
+    w = jax.lax.fori_loop(0, iters, lambda _, w: gn(ps, w), w0)
+    return gn(p, jax.lax.stop_gradient(w))
+
+
+def _weighted_residuals(p, args):
+    frame, ht, W, iters = args
+    w = jax.vmap(lambda h, Wi: _inner_w(frame, p, h, Wi, iters))(ht, W)
+    return jax.vmap(lambda wi, h, Wi: _plane_residual(frame, p, wi, h, Wi))(w, ht, W).reshape(-1)
+
+
+def _lm(fn, y0, args, max_steps, rtol, atol):
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    sol = optx.least_squares(fn, solver, y0, args=args, max_steps=max_steps, throw=False)
+    res = sol.result
+    status = jnp.where(
+        res == optx.RESULTS.successful, val.Status.OK,
+        jnp.where(res == optx.RESULTS.nonlinear_max_steps_reached, val.Status.MAX_STEPS, val.Status.NONFINITE_RESULT),
+    ).astype(jnp.int32)
+    return sol.value, status, sol.stats["num_steps"]
+
+
+def _fit_weighted(ht, W, starts, max_steps, rtol, atol, iters=4):
+    """LM from each start direction; the solution of least cost. Returns `(frame, p, status,
+    steps, cost)`."""
+
+    def one(b):
+        A0, b0 = _start_from_b(b, ht)
+        frame = _Frame.make(b0, A0)
+        p0 = jnp.zeros(7, ht.dtype)
+        p, st, k = _lm(_weighted_residuals, p0, (frame, ht, W, iters), max_steps, rtol, atol)
+        r = _weighted_residuals(p, (frame, ht, W, iters))
+        cost = jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r**2), jnp.inf)
+        A, b = frame.ab(p)
+        return A, b, st, k, cost
+
+    A, b, st, k, cost = jax.vmap(one)(starts)
+    i = jnp.argmin(cost)
+    frame = _Frame.make(b[i], A[i])  # re-centred at the solution: p = 0 there
+    return frame, jnp.zeros(7, ht.dtype), st[i], jnp.sum(k), cost[i]
+
+
+def _weighted_solution(frame, ht, W, iters=8):
+    """`w` (m, 3) at `p = 0`."""
+    p = jnp.zeros(7, ht.dtype)
+    return jax.vmap(lambda h, Wi: _inner_w(frame, p, h, Wi, iters))(ht, W)
+
+
+def _joint_to_pixel(frame, p, w, Ti_p, T):
+    """Pixel-frame representatives (9,) of `A + b wᵀ`: `rep(T'⁻¹ (A + b wᵀ) T)`."""
+    A, b = frame.ab(p)
+    return _to_frame(A + jnp.outer(b, w), Ti_p, T)
+
+
+def _weighted_cov(frame, w, ht, W, Tpi, T):
+    """First-order covariance blocks of the weighted fit (module docstring), in units of the
+    weights: `u_i = W_i Δh̃_i` has unit covariance; eliminating `Δw_i` gives
+    `Δout_i = E_i Δp − F_i u_i`, `Δp = −S⁻¹ Σ_k J_kᵀ u_k` with `J_k = P_k R_pk` and the cross
+    terms vanish (`K_k P_k = 0`), so `Cov_ij = E_i S⁻¹ E_jᵀ + δ_ij F_i F_iᵀ`.
+    Returns `(E (m, 9, 7), S⁻¹ (7, 7), F (m, 9, 3))`."""
+    p = jnp.zeros(7, ht.dtype)
+
+    def blocks(wi, h, Wi):
+        Rp, Rw = jax.jacfwd(_plane_residual, argnums=(1, 2))(frame, p, wi, h, Wi)
+        Op, Ow = jax.jacfwd(_joint_to_pixel, argnums=(1, 2))(frame, p, wi, Tpi, T)
+        K = jnp.stack([_solve_small(Rw.T @ Rw, c) for c in Rw])  # rows of (RwᵀRw)⁻¹ Rwᵀ, transposed
+        K = K.T  # (3, 8)
+        Pm = jnp.eye(8, dtype=h.dtype) - Rw @ K
+        Jr = Pm @ Rp
+        return Op - Ow @ K @ Rp, Ow @ K, Jr.T @ Jr
+
+    E, F, S = jax.vmap(blocks)(w, ht, W)
+    Si = jnp.linalg.inv(jnp.sum(S, 0))  # 7×7, once per fit
+    return E, Si, F
+
+
+# --------------------------------------------------------------------------------------------
+# maximum likelihood (consistent bundle adjustment)
+
+
+def _ml_point_residual(H, u, x, xp, Li, lv):
+    """Whitened pixel residual (4,) of one match for the corrected normalised point `u` (2,)."""
+    (c, l), (cp, lp) = lv
+    y = H @ jnp.append(u, 1.0)
+    r = jnp.concatenate([x - (c + l * u), xp - (cp + lp * y[:2] / y[2])])
+    return Li @ r
+
+
+def _ml_correct(H, x, xp, Li, lv, iters):
+    """Corrected point of one match: Gauss–Newton on 2 unknowns (closed-form 2×2 solves),
+    `iters` steps not differentiated, then one differentiable step."""
+    (c, l), _ = lv
+
+    def gn(H_, u):
+        r = _ml_point_residual(H_, u, x, xp, Li, lv)
+        J = jax.jacfwd(_ml_point_residual, argnums=1)(H_, u, x, xp, Li, lv)
+        return u - _solve_small(J.T @ J, J.T @ r)
+
+    Hs = jax.lax.stop_gradient(H)
+    u = jax.lax.fori_loop(0, iters, lambda _, u: gn(Hs, u), (x - c) / l)
+    return gn(H, jax.lax.stop_gradient(u))
+
+
+def _ml_residuals(q, args):
+    frame, x, xp, mask, Li, lv, iters = args
+    m = x.shape[0]
+    A, b = frame.ab(q[:7])
+    Hs = A[None] + b[None, :, None] * q[7:].reshape(m, 1, 3)
+
+    def plane(H, xi, xpi, Lii):
+        def point(a, ap, La):
+            u = _ml_correct(H, a, ap, La, lv, iters)
+            return _ml_point_residual(H, u, a, ap, La, lv)
+
+        return jax.vmap(point)(xi, xpi, Lii)
+
+    r = jax.vmap(plane)(Hs, x, xp, Li)
+    return jnp.where(mask[..., None], r, 0.0).reshape(-1)
+
+
+# --------------------------------------------------------------------------------------------
+# public functions
+
+
+def constrained_dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], U: Float[Array, "9 k"], *, mask=None,
+                    rows: int = 2) -> Float[Array, "3 3"]:
+    """The DLT restricted to a subspace (§4.2): minimise `‖A U β‖` over `‖β‖ = 1`, `h = U β`.
+
+    Works in the coordinates given: `U` must describe homographies in the frame of `x`, `xp`
+    (for the report's route, jointly normalised coordinates; [`joint_homographies`][] does
+    that). `U` is orthonormalised first (its column space is what counts).
+
+    **Arguments:**
+    - `x`, `xp`: (n, 2) matches of one plane; `mask`: optional (n,) bool, False rows ignored.
+    - `U`: (9, k), 1 ≤ k ≤ 9, full column rank (the subspace of §3, e.g. k = 4).
+    - `rows`: DLT rows per match (2 or 3, eq. 10).
+
+    **Returns:** `H` (3, 3), the representative (SPEC §1) of `U β`. With `k = 9` it is the DLT.
+    """
+    x, xp = val.point_pair(x, xp, min_points=1, general_position=False)
+    U = val.float_array("U", U)
+    if U.ndim != 2 or U.shape[0] != 9 or not 1 <= U.shape[1] <= 9:
+        raise ValueError(f"U must have shape (9, k) with 1 ≤ k ≤ 9, got {tuple(U.shape)}")
+    val.check_finite("U", U)
+    Q, s, _ = _svd(U)
+    if val.is_concrete(s) and not float(s[-1]) > val.degeneracy_tol(U.dtype) * float(s[0]):
+        raise ValueError("U must have full column rank")
+    A = _design_matrix(x, xp, val.rows_arg(rows))
+    if mask is not None:
+        mask = jnp.asarray(mask)
+        if mask.shape != (x.shape[0],):
+            raise ValueError(f"mask must have shape ({x.shape[0]},), got {tuple(mask.shape)}")
+        A = A * jnp.repeat(mask, A.shape[0] // x.shape[0])[:, None].astype(A.dtype)
+    beta, _ = null_vector_and_singular_values(jnp.matmul(A, Q, precision=_HI))
+    return representative(jnp.matmul(Q, beta, precision=_HI).reshape(3, 3))
+
+
+def joint_homographies(
+    planes,
+    *,
+    method: str = "weighted",
+    return_cov=False,
+    sigma=None,
+    sigmas=None,
+    point_cov=None,
+    return_info: bool = False,
+    max_steps: int = 100,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    n_starts: int = 3,
+    throw: bool = True,
+):
+    """Homographies of `m` planes between the same two views, estimated jointly (module docstring).
+
+    **Arguments:**
+    - `planes`: a sequence of `(x, xp)` pairs, each (n_i, 2) pixels (n_i may differ), or the
+      padded form `(x, xp, mask)`: (m, n_max, 2), (m, n_max, 2), (m, n_max) bool (what `jit`/
+      `vmap` over scenes need; in this version the mask must then be all True under `jit`).
+    - `method`: `"independent"` (per-plane 2-row normalised DLT), `"svd"` (rank-4 projection by
+      plain SVD, m ≥ 4), `"translation"` (t from the pair matrix by plain SVD, subspace,
+      constrained DLT, m ≥ 3), `"wlra"` (the report's route: t from the weighted rank-3
+      approximation of the pair matrix with eq. 43's covariance, m ≥ 3), `"weighted"` (default;
+      the η-space fit of SPEC §5, m ≥ 2), `"ml"` (joint maximum likelihood, m ≥ 2; meant for
+      m ≲ 10).
+    - `return_cov`: `True` for the per-plane first-order covariances (m, 9, 9); `"full"` for the
+      whole (9m, 9m) (planes are correlated through `A`, `b`).
+    - at most one of `sigma`, `sigmas = (σ1, σ2)`, `point_cov` (per plane (n_i, 4, 4), or padded
+      (m, n_max, 4, 4)): the noise model. It weights "weighted" and "ml" (a common `sigma` does
+      not change the estimates) and scales the covariances. With none, the covariances are
+      scaled by the pooled σ̂² of eq. 40 over the independent per-plane fits (2N − 8m degrees of
+      freedom).
+    - `return_info`: also return a [`JointInfo`][].
+    - `max_steps`, `rtol`, `atol`: Levenberg–Marquardt bounds and tolerances (optimistix).
+    - `n_starts`: starting directions of `b` for "weighted" (the best of a hemisphere grid for
+      the unweighted rank-1 residual, 20° apart); the fit of least cost is kept.
+    - `throw`: raise a `RuntimeError` (eager) if the solver did not converge; pass `False`
+      under `vmap` and read `info.status`.
+
+    **Returns:** `Hs` (m, 3, 3) pixel-frame representatives; then the covariance and/or info
+    when asked for (`Hs, cov`, `Hs, info` or `Hs, cov, info`).
+    Under `jit`: NaN and a status instead of errors.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
+    if return_cov not in (False, True, "full"):
+        raise ValueError(f"return_cov must be False, True or 'full', got {return_cov!r}")
+    x, xp, mask = _as_padded(planes)
+    _check_counts(mask, method)
+    m, n = mask.shape
+    for name, a in (("x", x), ("xp", xp)):
+        val.check_finite(f"planes {name}", jnp.where(mask[..., None], a, 0.0))
+    L, absolute = _noise_factors(m, n, x.dtype, sigma, sigmas, point_cov)
+    prep = _prepare(x, xp, mask, L)
+    plane_status = prep["status"]
+    if val.is_concrete(plane_status):
+        bad = np.flatnonzero(np.asarray(plane_status) != val.Status.OK)
+        if bad.size:
+            raise ValueError(f"planes[{int(bad[0])}]: degenerate configuration (its own DLT failed; "
+                             f"collinear or coincident points?); method={method!r}")
+    sig2 = jnp.ones((), x.dtype) if absolute else prep["sig2"]
+    if method != "independent":
+        _check_distinct(prep, method, sig2)
+    out = _run(method, x, xp, mask, L, prep, return_cov, max_steps, rtol, atol, n_starts)
+    Hs, cov, status, steps, cost = out
+    status = jnp.where(jnp.any(plane_status != val.Status.OK), val.Status.DEGENERATE, status).astype(jnp.int32)
+    status = jnp.where(jnp.all(jnp.isfinite(Hs)) | (status != val.Status.OK), status,
+                       val.Status.NONFINITE_RESULT).astype(jnp.int32)
+    if throw and val.is_concrete(status) and int(status) != val.Status.OK:
+        raise RuntimeError(
+            f"joint_homographies(method={method!r}): {val.Status(int(status)).name} after {int(steps)} "
+            f"Levenberg–Marquardt steps (max_steps={max_steps}, rtol={rtol}, atol={atol}); pass "
+            "throw=False to get the last iterate and the status"
+        )
+    keep = status == val.Status.OK
+    keep = keep | (status == val.Status.MAX_STEPS)
+    Hs = jnp.where(keep, Hs, jnp.nan)
+    result = [Hs]
+    if return_cov:
+        cov = jnp.where(keep, cov * sig2, jnp.nan)
+        if return_cov is True:
+            cov = jnp.stack([cov[9 * i:9 * i + 9, 9 * i:9 * i + 9] for i in range(m)])
+        result.append(cov)
+    if return_info:
+        result.append(JointInfo(status, plane_status, steps, cost, jnp.sqrt(sig2), n_starts if method == "weighted" else 1))
+    return result[0] if len(result) == 1 else tuple(result)
+
+
+def _check_distinct(prep, method, sig2):
+    """Eager checks on the per-plane estimates `h̃_i` (joint frame) with their covariances
+    `C̃_i` scaled by `sig2`:
+
+    - zero baseline: no pair of planes differs significantly, `d²_ij = Δhᵀ (C̃_i + C̃_j)⁺ Δh`
+      below the 99.9 % point of χ²₉ (27.9) for all pairs, or all equal to rounding: the pair
+      matrix is 0 and `b` (the translation) is not determined;
+    - duplicate planes: two estimates equal to rounding (`‖h̃_i ∓ h̃_j‖ ≤ 1e-9`), fatal for the
+      rank-4 routes (a zero block of the pair matrix, a repeated column) and for any route
+      left with fewer distinct planes than it needs.
+    """
+    ht, Gt = prep["ht"], prep["Gt"]
+    if not (val.is_concrete(ht) and val.is_concrete(sig2)):
+        return
+    h, Gn, s2 = np.asarray(ht, np.float64), np.asarray(Gt, np.float64), float(sig2)
+    m = h.shape[0]
+    C = np.einsum("mik,mjk->mij", Gn, Gn) * s2
+    equal, same = np.zeros((m, m), bool), np.zeros((m, m), bool)
+    for i in range(m):
+        for j in range(i + 1, m):
+            d = h[i] - h[j] if np.dot(h[i], h[j]) >= 0 else h[i] + h[j]
+            equal[i, j] = np.linalg.norm(d) <= 1e-9
+            Ci = C[i] + C[j]
+            d2 = d @ np.linalg.pinv(Ci, rcond=1e-12, hermitian=True) @ d if np.abs(Ci).max() > 0 else np.inf
+            same[i, j] = equal[i, j] or d2 < 27.88
+    iu = np.triu_indices(m, 1)
+    if m > 1 and same[iu].all():
+        raise ValueError(
+            f"zero baseline: all {m} homographies are equal up to scale (within noise), so the "
+            f"pair matrix is 0 and the translation is not determined; method={method!r} needs two "
+            "views with a baseline (use method='independent')"
+        )
+    pairs = [(i, j) for i, j in zip(*iu) if equal[i, j]]
+    distinct = m - len({j for _, j in pairs})
+    if pairs and (method in _RANK4_ROUTES or distinct < METHODS[method]):
+        i, j = pairs[0]
+        raise ValueError(
+            f"planes[{i}] and planes[{j}] are duplicates (the same homography); method={method!r} "
+            "needs distinct planes (merge their points into one plane)"
+        )
+
+
+@functools.partial(jax.jit, static_argnames=("method", "return_cov", "max_steps", "n_starts"))
+def _run(method, x, xp, mask, L, prep, return_cov, max_steps, rtol, atol, n_starts):
+    m = x.shape[0]
+    dtype = x.dtype
+    nan = jnp.full((), jnp.nan, dtype)
+    zero_steps = jnp.zeros((), jnp.int32)
+    ok = jnp.asarray(val.Status.OK, jnp.int32)
+    T, Tpi = prep["T"], prep["Tpi"]
+    if method == "independent":
+        Hs = prep["H"]
+        G = prep["G"]
+        blocks = jnp.einsum("mik,mjk->mij", G, G, precision=_HI)
+        cov = jax.scipy.linalg.block_diag(*[blocks[i] for i in range(m)]) if return_cov else None
+        return Hs, cov, ok, zero_steps, nan
+    ht, W = prep["ht"], prep["W"]
+    if method in _RANK4_ROUTES:
+        raise NotImplementedError(f"method={method!r} needs hetero_h.rank4")
+    starts = _grid_starts(ht, 512, n_starts)
+    frame, p, status, steps, cost = _fit_weighted(ht, W, starts, max_steps, rtol, atol)
+    w = _weighted_solution(frame, ht, W)
+    if method == "weighted":
+        Hs = jax.vmap(lambda wi: _joint_to_pixel(frame, p, wi, Tpi, T))(w).reshape(m, 3, 3)
+        cov = None
+        if return_cov:
+            E, Si, F = _weighted_cov(frame, w, ht, W, Tpi, T)
+            Eh = E.reshape(9 * m, 7)
+            cov = Eh @ Si @ Eh.T
+            FF = jnp.einsum("mia,mja->mij", F, F, precision=_HI)
+            cov = cov + jax.scipy.linalg.block_diag(*[FF[i] for i in range(m)])
+        return Hs, cov, status, steps, cost
+    # "ml": started from the weighted solution
+    Li = jax.vmap(jax.vmap(lambda Lp: jnp.linalg.inv(Lp)))(L)  # 4×4 per point, once
+    c, l = _masked_centroid_scale(x, mask)
+    cp, lp = _masked_centroid_scale(xp, mask)
+    lv = ((c, l), (cp, lp))
+    iters = 4
+    q0 = jnp.concatenate([p, w.reshape(-1)])
+    args = (frame, x, xp, mask, Li, lv, iters)
+    q, status_ml, steps_ml = _lm(_ml_residuals, q0, args, max_steps, rtol, atol)
+    r = _ml_residuals(q, args)
+
+    def out(q):
+        A, b = frame.ab(q[:7])
+        return jax.vmap(lambda wi: _to_frame(A + jnp.outer(b, wi), Tpi, T))(q[7:].reshape(m, 3))
+
+    Hs = out(q).reshape(m, 3, 3)
+    cov = None
+    if return_cov:
+        J = jax.jacfwd(_ml_residuals)(q, args)
+        O = jax.jacfwd(out)(q).reshape(9 * m, -1)
+        S = J.T @ J
+        cov = O @ jnp.linalg.solve(S, O.T)
+    return Hs, cov, status_ml, steps + steps_ml, jnp.sum(r**2)
