@@ -73,7 +73,7 @@ from .dlt import _design_matrix, normalized_dlt, representative
 from .noise_level import estimate_noise_level
 from .normalization import _transform
 
-__all__ = ["JointInfo", "constrained_dlt", "joint_homographies", "METHODS"]
+__all__ = ["JointInfo", "constrained_dlt", "joint_homographies", "joint_normalization", "transfer_mse", "METHODS"]
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -109,43 +109,9 @@ class JointInfo(eqx.Module):
 # input
 
 
-def _as_padded(planes):
-    """`(x, xp, mask)` (m, n_max, 2), (m, n_max, 2), (m, n_max) bool from either input form."""
-    if isinstance(planes, tuple) and len(planes) == 3 and np.ndim(planes[0]) == 3:
-        x = val.float_array("planes x", planes[0])
-        xp = val.float_array("planes xp", planes[1])
-        mask = jnp.asarray(planes[2])
-        if x.shape != xp.shape or x.shape[-1] != 2 or mask.shape != x.shape[:2]:
-            raise ValueError(
-                "padded planes must be (x, xp, mask) with x, xp (m, n_max, 2) and mask (m, n_max), "
-                f"got {tuple(x.shape)}, {tuple(xp.shape)}, {tuple(mask.shape)}"
-            )
-        if mask.dtype != jnp.bool_:
-            raise TypeError(f"planes mask must be bool, got {mask.dtype}")
-        return x, xp, mask
-    try:
-        planes = list(planes)
-    except TypeError as err:
-        raise TypeError("planes must be a sequence of (x, xp) pairs or a tuple (x, xp, mask)") from err
-    if not planes:
-        raise ValueError("planes is empty")
-    pairs = []
-    for i, p in enumerate(planes):
-        if not (isinstance(p, (tuple, list)) and len(p) == 2):
-            raise TypeError(f"planes[{i}] must be a pair (x, xp)")
-        pairs.append(val.point_pair(p[0], p[1], min_points=1, names=(f"planes[{i}] x", f"planes[{i}] xp"),
-                                    general_position=False))
-    dtype = jnp.result_type(*[a for p in pairs for a in p])
-    nmax = max(p[0].shape[0] for p in pairs)
-    pad = lambda a: jnp.concatenate([a.astype(dtype), jnp.zeros((nmax - a.shape[0], 2), dtype)])  # noqa: E731
-    x = jnp.stack([pad(p[0]) for p in pairs])
-    xp = jnp.stack([pad(p[1]) for p in pairs])
-    mask = jnp.stack([jnp.arange(nmax) < p[0].shape[0] for p in pairs])
-    return x, xp, mask
-
-
 def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
-    """Per-point factors `L` (m, n, 4, 4) with `L Lᵀ = Π_p`, and whether the level is absolute."""
+    """Per-point factors `L` (m, n, 4, 4) with `L Lᵀ = Π_p`, their inverses (for whitening the
+    ML residuals), and whether the level is absolute (given) rather than unit."""
     given = [a is not None for a in (sigma, sigmas, point_cov)]
     if sum(given) > 1:
         raise ValueError("give at most one of sigma, sigmas, point_cov")
@@ -157,7 +123,12 @@ def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
         P = val.covariance("point_cov", point_cov, (m, n, 4, 4))
         from .synthetic import _sqrt_psd
 
-        return _sqrt_psd(P.astype(dtype)), True
+        L = _sqrt_psd(P.astype(dtype))
+        if val.is_concrete(L):  # once per call, not inside a large vmap (SPEC §3)
+            Li = jnp.asarray(np.linalg.pinv(np.asarray(L, np.float64)), dtype)
+        else:
+            Li = jnp.linalg.pinv(L)
+        return L, Li, True
     if sigmas is not None:
         s = val.positive("sigmas", jnp.asarray(sigmas, dtype), shape=(2,))
         d = jnp.stack([s[0], s[0], s[1], s[1]])
@@ -166,23 +137,8 @@ def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
         s = jnp.asarray(1.0, dtype) if sigma is None else val.positive("sigma", sigma).astype(dtype)
         d = jnp.full((4,), s, dtype)
         absolute = sigma is not None
-    return jnp.broadcast_to(jnp.diag(d), (m, n, 4, 4)), absolute
-
-
-def _check_counts(mask, method):
-    counts = np.asarray(mask).sum(axis=1) if val.is_concrete(mask) else None
-    m = mask.shape[0]
-    if m < METHODS[method]:
-        raise ValueError(
-            f"method={method!r} needs at least {METHODS[method]} planes, got {m} "
-            f"({'rank-4 projection needs m ≥ 4' if method == 'svd' else 'see METHODS'})"
-        )
-    if counts is not None:
-        for i, c in enumerate(counts):
-            if c < 4:
-                raise ValueError(f"planes[{i}] has {int(c)} points; method={method!r} needs at least 4 per plane")
-    elif mask.shape[1] < 4:
-        raise ValueError(f"planes hold {mask.shape[1]} points each; at least 4 per plane are needed")
+    eye = lambda v: jnp.broadcast_to(jnp.diag(v), (m, n, 4, 4))  # noqa: E731
+    return eye(d), eye(1.0 / d), absolute
 
 
 # --------------------------------------------------------------------------------------------
@@ -271,6 +227,9 @@ def _to_joint_frame(x, xp, mask, H, G, rss, q2):
     ht = jax.vmap(to_joint)(H.reshape(-1, 9))
     J = jax.vmap(jax.jacfwd(to_joint))(H.reshape(-1, 9))  # (m, 9, 9)
     Gt = jnp.einsum("mij,mjk->mik", J, G, precision=_HI)
+    # The weights are held constant under differentiation: their data dependence moves the
+    # estimate only in proportion to the residuals (zero at noise-free data, SPEC §3).
+    Gt = jax.lax.stop_gradient(Gt)
     W = jax.vmap(_whitening)(Gt)
     sig2 = jnp.sum(rss) / jnp.sum(q2)
     return dict(ht=ht, W=W, Gt=Gt, sig2=sig2, T=T, Ti=Ti, Tp=Tp, Tpi=Tpi)
@@ -313,6 +272,12 @@ class _Frame(eqx.Module):
         A = self.Nb @ (self.Y0 + self.NY @ p[2:7]).reshape(2, 3)
         A = A - jnp.outer(b, b @ A)
         return A, b
+
+
+def _block_diag(B):
+    """(m, k, k) → the block-diagonal (m·k, m·k)."""
+    m, k = B.shape[0], B.shape[1]
+    return jnp.einsum("ij,iab->iajb", jnp.eye(m, dtype=B.dtype), B).reshape(m * k, m * k)
 
 
 def _solve_small(S, v):
@@ -389,21 +354,34 @@ def _plane_residual(frame, p, w, ht, W):
     return W @ (ht - _unit_aligned(A + jnp.outer(b, w), ht))
 
 
+def _plane_residual_w(A, b, w, ht, W):
+    """`(r, ∂r/∂w)` of one plane, closed form: `r = W (h̃ − s ĝ)`, `ĝ = g/‖g‖`,
+    `g = vec(A + b wᵀ)`, `∂g/∂w = b ⊗ I₃` (row-major vec)."""
+    g = (A + jnp.outer(b, w)).reshape(9)
+    nrm = jnp.linalg.norm(g)
+    s = jax.lax.stop_gradient(jnp.where(jnp.dot(g, ht) < 0, -1.0, 1.0)).astype(g.dtype)
+    gh = g / nrm
+    r = W @ (ht - s * gh)
+    dg = jnp.kron(b[:, None], jnp.eye(3, dtype=g.dtype))  # (9, 3)
+    dgh = (dg - jnp.outer(gh, gh @ dg)) / nrm
+    return r, -s * (W @ dgh)
+
+
 def _inner_w(frame, p, ht, W, iters):
     """`w_i` minimising the whitened residual of one plane for fixed `(A, b)`: a closed-form
     start, `iters` Gauss–Newton steps (not differentiated), then one differentiable step."""
-    A, b = jax.lax.stop_gradient(frame.ab(p))
+    A, b = frame.ab(p)
+    As, bs = jax.lax.stop_gradient((A, b))
     Hn = ht.reshape(3, 3)
-    lam = jnp.sum(Hn * A) / jnp.sum(A * A)
-    w0 = (b @ Hn) / lam
+    lam = jnp.sum(Hn * As) / jnp.sum(As * As)
+    w0 = (bs @ Hn) / lam
 
-    def gn(p_, w):
-        r, Jw = _plane_residual(frame, p_, w, ht, W), jax.jacfwd(_plane_residual, argnums=2)(frame, p_, w, ht, W)
+    def gn(A_, b_, w):
+        r, Jw = _plane_residual_w(A_, b_, w, ht, W)
         return w - _solve_small(Jw.T @ Jw, Jw.T @ r)
 
-    ps = jax.lax.stop_gradient(p)
-    w = jax.lax.fori_loop(0, iters, lambda _, w: gn(ps, w), w0)
-    return gn(p, jax.lax.stop_gradient(w))
+    w = jax.lax.fori_loop(0, iters, lambda _, w: gn(As, bs, w), w0)
+    return gn(A, b, jax.lax.stop_gradient(w))
 
 
 def _weighted_residuals(p, args):
@@ -464,7 +442,8 @@ def _weighted_cov(frame, w, ht, W, Tpi, T):
     p = jnp.zeros(7, ht.dtype)
 
     def blocks(wi, h, Wi):
-        Rp, Rw = jax.jacfwd(_plane_residual, argnums=(1, 2))(frame, p, wi, h, Wi)
+        Rp = jax.jacfwd(_plane_residual, argnums=1)(frame, p, wi, h, Wi)
+        Rw = _plane_residual_w(*frame.ab(p), wi, h, Wi)[1]
         Op, Ow = jax.jacfwd(_joint_to_pixel, argnums=(1, 2))(frame, p, wi, Tpi, T)
         K = jnp.stack([_solve_small(Rw.T @ Rw, c) for c in Rw])  # rows of (RwᵀRw)⁻¹ Rwᵀ, transposed
         K = K.T  # (3, 8)
@@ -489,6 +468,16 @@ def _ml_point_residual(H, u, x, xp, Li, lv):
     return Li @ r
 
 
+def _ml_point_jacobian(H, u, Li, lv):
+    """`∂r/∂u` (4, 2) of [`_ml_point_residual`][], closed form."""
+    (c, l), (cp, lp) = lv
+    y = H @ jnp.append(u, 1.0)
+    Dpi = jnp.stack([jnp.stack([1 / y[2], 0.0 * y[2], -y[0] / y[2] ** 2]),
+                     jnp.stack([0.0 * y[2], 1 / y[2], -y[1] / y[2] ** 2])])
+    J = jnp.concatenate([-l * jnp.eye(2, dtype=u.dtype), -lp * (Dpi @ H[:, :2])], axis=0)
+    return Li @ J
+
+
 def _ml_correct(H, x, xp, Li, lv, iters):
     """Corrected point of one match: Gauss–Newton on 2 unknowns (closed-form 2×2 solves),
     `iters` steps not differentiated, then one differentiable step."""
@@ -496,7 +485,7 @@ def _ml_correct(H, x, xp, Li, lv, iters):
 
     def gn(H_, u):
         r = _ml_point_residual(H_, u, x, xp, Li, lv)
-        J = jax.jacfwd(_ml_point_residual, argnums=1)(H_, u, x, xp, Li, lv)
+        J = _ml_point_jacobian(H_, u, Li, lv)
         return u - _solve_small(J.T @ J, J.T @ r)
 
     Hs = jax.lax.stop_gradient(H)
@@ -596,8 +585,9 @@ def joint_homographies(
     - `max_steps`, `rtol`, `atol`: Levenberg–Marquardt bounds and tolerances (optimistix).
     - `n_starts`: starting directions of `b` for "weighted" (the best of a hemisphere grid for
       the unweighted rank-1 residual, 20° apart); the fit of least cost is kept.
-    - `throw`: raise a `RuntimeError` (eager) if the solver did not converge; pass `False`
-      under `vmap` and read `info.status`.
+    - `throw`: raise a `RuntimeError` (eager calls) if the solver did not converge or a plane
+      failed; under `jit`/`vmap` it has no effect: read `info.status` (NaN for failed fits, the
+      last iterate for `MAX_STEPS`).
 
     **Returns:** `Hs` (m, 3, 3) pixel-frame representatives; then the covariance and/or info
     when asked for (`Hs, cov`, `Hs, info` or `Hs, cov, info`).
@@ -607,12 +597,11 @@ def joint_homographies(
         raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
     if return_cov not in (False, True, "full"):
         raise ValueError(f"return_cov must be False, True or 'full', got {return_cov!r}")
-    x, xp, mask = _as_padded(planes)
-    _check_counts(mask, method)
+    from .rank4 import as_padded
+
+    x, xp, mask = as_padded(planes, min_points=4, min_planes=METHODS[method], route=method)
     m, n = mask.shape
-    for name, a in (("x", x), ("xp", xp)):
-        val.check_finite(f"planes {name}", jnp.where(mask[..., None], a, 0.0))
-    L, absolute = _noise_factors(m, n, x.dtype, sigma, sigmas, point_cov)
+    L, Linv, absolute = _noise_factors(m, n, x.dtype, sigma, sigmas, point_cov)
     prep = _prepare(x, xp, mask, L)
     plane_status = prep["status"]
     if val.is_concrete(plane_status):
@@ -623,26 +612,35 @@ def joint_homographies(
     sig2 = jnp.ones((), x.dtype) if absolute else prep["sig2"]
     if method != "independent":
         _check_distinct(prep, method, sig2)
-    out = _run(method, x, xp, mask, L, prep, return_cov, max_steps, rtol, atol, n_starts)
+    out = _run(method, x, xp, mask, Linv, prep, max_steps, rtol, atol, n_starts)
     Hs, cov, status, steps, cost = out
-    status = jnp.where(jnp.any(plane_status != val.Status.OK), val.Status.DEGENERATE, status).astype(jnp.int32)
-    status = jnp.where(jnp.all(jnp.isfinite(Hs)) | (status != val.Status.OK), status,
-                       val.Status.NONFINITE_RESULT).astype(jnp.int32)
+    bad = plane_status != val.Status.OK
+    if method == "independent":  # planes are separate: only the failed ones are NaN
+        status = jnp.max(plane_status).astype(jnp.int32)
+        keep = ~bad[:, None, None]
+    else:
+        status = jnp.where(jnp.any(bad), plane_status[jnp.argmax(bad)], status).astype(jnp.int32)
+        status = jnp.where(jnp.all(jnp.isfinite(Hs)) | (status != val.Status.OK), status,
+                           val.Status.NONFINITE_RESULT).astype(jnp.int32)
+        keep = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
     if throw and val.is_concrete(status) and int(status) != val.Status.OK:
         raise RuntimeError(
             f"joint_homographies(method={method!r}): {val.Status(int(status)).name} after {int(steps)} "
             f"Levenberg–Marquardt steps (max_steps={max_steps}, rtol={rtol}, atol={atol}); pass "
             "throw=False to get the last iterate and the status"
         )
-    keep = status == val.Status.OK
-    keep = keep | (status == val.Status.MAX_STEPS)
     Hs = jnp.where(keep, Hs, jnp.nan)
     result = [Hs]
     if return_cov:
-        cov = jnp.where(keep, cov * sig2, jnp.nan)
+        if method == "independent":
+            ok9 = jnp.repeat(~bad, 9)
+            keep_cov = ok9[:, None] & ok9[None, :]
+        else:
+            keep_cov = keep
+        cov = jnp.where(keep_cov, cov * sig2, jnp.nan)
         if return_cov is True:
             cov = jnp.stack([cov[9 * i:9 * i + 9, 9 * i:9 * i + 9] for i in range(m)])
-        result.append(cov)
+        result.append(0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
     if return_info:
         result.append(JointInfo(status, plane_status, steps, cost, jnp.sqrt(sig2), n_starts if method == "weighted" else 1))
     return result[0] if len(result) == 1 else tuple(result)
@@ -690,45 +688,103 @@ def _check_distinct(prep, method, sig2):
         )
 
 
-@functools.partial(jax.jit, static_argnames=("method", "return_cov", "max_steps", "n_starts"))
-def _run(method, x, xp, mask, L, prep, return_cov, max_steps, rtol, atol, n_starts):
-    m = x.shape[0]
-    dtype = x.dtype
-    nan = jnp.full((), jnp.nan, dtype)
-    zero_steps = jnp.zeros((), jnp.int32)
-    ok = jnp.asarray(val.Status.OK, jnp.int32)
-    T, Tpi = prep["T"], prep["Tpi"]
+def _run(method, x, xp, mask, Linv, prep, max_steps, rtol, atol, n_starts):
+    """The fit of `method` and its first-order covariance (9m, 9m) in units of the noise
+    factors (cheap next to the fit, so always computed: one compilation per method and shape).
+    Returns `(Hs, cov, status, steps, cost)`."""
     if method == "independent":
-        Hs = prep["H"]
-        G = prep["G"]
-        blocks = jnp.einsum("mik,mjk->mij", G, G, precision=_HI)
-        cov = jax.scipy.linalg.block_diag(*[blocks[i] for i in range(m)]) if return_cov else None
-        return Hs, cov, ok, zero_steps, nan
-    ht, W = prep["ht"], prep["W"]
+        return _run_independent(prep)
     if method in _RANK4_ROUTES:
-        raise NotImplementedError(f"method={method!r} needs hetero_h.rank4")
-    starts = _grid_starts(ht, 512, n_starts)
+        return _run_rank4(method, x, xp, mask, prep, max_steps)
+    out = _run_weighted(prep, max_steps, rtol, atol, n_starts)
+    if method == "weighted":
+        return out[:5]
+    frame, w, steps = out[5], out[6], out[3]
+    Hs, cov, status, steps_ml, cost = _run_ml(x, xp, mask, Linv, prep, frame, w, max_steps, rtol, atol)
+    return Hs, cov, status, steps + steps_ml, cost
+
+
+def _run_rank4(method, x, xp, mask, prep, max_steps):
+    """The routes through [`hetero_h.rank4`][] in the joint frame (§3–4.2):
+
+    - "svd": the per-plane estimates projected onto the rank-4 subspace of their plain SVD;
+    - "translation": `t` from the pair matrix by plain SVD, the subspace `U_t` plus the 4th
+      direction (`rank4.subspace_from_translation`), then the constrained DLT per plane;
+    - "wlra": the same with `t` from the weighted rank-3 approximation of M, weighted by the
+      joint-frame covariances `C̃_i` (eq. 43 and its second-order term, `rank4`).
+
+    Eager calls run the `rank4` functions eagerly, so their `ValueError`s (parallel, duplicate
+    planes, zero baseline) reach the caller. Covariances are not propagated for these routes
+    (NaN; use "weighted" or "ml")."""
+    from . import rank4
+
+    ht, Gt, T, Tpi = prep["ht"], prep["Gt"], prep["T"], prep["Tpi"]
+    Hs = ht.reshape(-1, 3, 3)
+    m = Hs.shape[0]
+    if method == "svd":
+        U, info = rank4.subspace_svd(Hs, return_info=True)
+        status, steps = info.status, jnp.zeros((), jnp.int32)
+        Hn = jnp.einsum("kj,mj->mk", U, jnp.einsum("kj,mk->mj", U, ht))
+    else:
+        Cs = jnp.einsum("mik,mjk->mij", Gt, Gt) if method == "wlra" else None
+        t, tinfo = rank4.translation_direction(Hs, Cs=Cs, return_info=True, max_steps=max_steps)
+        U, uinfo = rank4.subspace_from_translation(Hs, t, return_info=True)
+        status = jnp.where(tinfo.status != val.Status.OK, tinfo.status, uinfo.status).astype(jnp.int32)
+        steps = jnp.asarray(tinfo.steps, jnp.int32)
+        Hn = _constrained_all(x, xp, mask, U, T, prep["Tp"])
+    Hs_pix = _pixel_all(Hn, Tpi, T)
+    nan = jnp.full((9 * m, 9 * m), jnp.nan, x.dtype)
+    return Hs_pix, nan, status.astype(jnp.int32), steps, jnp.full((), jnp.nan, x.dtype)
+
+
+@jax.jit
+def _constrained_all(x, xp, mask, U, T, Tp):
+    """The constrained DLT of every plane in jointly normalised coordinates, (m, 9)."""
+    apply = lambda P, a: jnp.matmul(a, P[:2, :2].T, precision=_HI) + P[:2, 2]  # noqa: E731
+    return jax.vmap(lambda a, b, mk: constrained_dlt(apply(T, a), apply(Tp, b), U, mask=mk).reshape(9))(
+        x, xp, mask)
+
+
+@jax.jit
+def _pixel_all(Hn, Tpi, T):
+    """Pixel-frame representatives (m, 3, 3) of joint-frame homographies (m, 9)."""
+    return jax.vmap(lambda h: _to_frame(h.reshape(3, 3), Tpi, T))(Hn).reshape(-1, 3, 3)
+
+
+@jax.jit
+def _run_independent(prep):
+    G = prep["G"]
+    cov = _block_diag(jnp.einsum("mik,mjk->mij", G, G, precision=_HI))
+    dtype = G.dtype
+    return (prep["H"], cov, jnp.asarray(val.Status.OK, jnp.int32), jnp.zeros((), jnp.int32),
+            jnp.full((), jnp.nan, dtype))
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps", "n_starts"))
+def _run_weighted(prep, max_steps, rtol, atol, n_starts):
+    ht, W, T, Tpi = prep["ht"], prep["W"], prep["T"], prep["Tpi"]
+    m = ht.shape[0]
+    starts = jax.lax.stop_gradient(_grid_starts(ht, 512, n_starts))
     frame, p, status, steps, cost = _fit_weighted(ht, W, starts, max_steps, rtol, atol)
     w = _weighted_solution(frame, ht, W)
-    if method == "weighted":
-        Hs = jax.vmap(lambda wi: _joint_to_pixel(frame, p, wi, Tpi, T))(w).reshape(m, 3, 3)
-        cov = None
-        if return_cov:
-            E, Si, F = _weighted_cov(frame, w, ht, W, Tpi, T)
-            Eh = E.reshape(9 * m, 7)
-            cov = Eh @ Si @ Eh.T
-            FF = jnp.einsum("mia,mja->mij", F, F, precision=_HI)
-            cov = cov + jax.scipy.linalg.block_diag(*[FF[i] for i in range(m)])
-        return Hs, cov, status, steps, cost
-    # "ml": started from the weighted solution
-    Li = jax.vmap(jax.vmap(lambda Lp: jnp.linalg.inv(Lp)))(L)  # 4×4 per point, once
+    Hs = jax.vmap(lambda wi: _joint_to_pixel(frame, p, wi, Tpi, T))(w).reshape(m, 3, 3)
+    E, Si, F = _weighted_cov(frame, w, ht, W, Tpi, T)
+    Eh = E.reshape(9 * m, 7)
+    FF = jnp.einsum("mia,mja->mij", F, F, precision=_HI)
+    cov = Eh @ Si @ Eh.T + _block_diag(FF)
+    return Hs, cov, status, steps, cost, frame, w
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps",))
+def _run_ml(x, xp, mask, Linv, prep, frame, w, max_steps, rtol, atol):
+    """Joint ML started from the weighted solution `(frame, w)` (its `p = 0`)."""
+    m = x.shape[0]
+    T, Tpi = prep["T"], prep["Tpi"]
     c, l = _masked_centroid_scale(x, mask)
     cp, lp = _masked_centroid_scale(xp, mask)
-    lv = ((c, l), (cp, lp))
-    iters = 4
-    q0 = jnp.concatenate([p, w.reshape(-1)])
-    args = (frame, x, xp, mask, Li, lv, iters)
-    q, status_ml, steps_ml = _lm(_ml_residuals, q0, args, max_steps, rtol, atol)
+    args = (frame, x, xp, mask, Linv, ((c, l), (cp, lp)), 4)
+    q0 = jnp.concatenate([jnp.zeros(7, x.dtype), w.reshape(-1)])
+    q, status, steps = _lm(_ml_residuals, q0, args, max_steps, rtol, atol)
     r = _ml_residuals(q, args)
 
     def out(q):
@@ -736,10 +792,36 @@ def _run(method, x, xp, mask, L, prep, return_cov, max_steps, rtol, atol, n_star
         return jax.vmap(lambda wi: _to_frame(A + jnp.outer(b, wi), Tpi, T))(q[7:].reshape(m, 3))
 
     Hs = out(q).reshape(m, 3, 3)
-    cov = None
-    if return_cov:
-        J = jax.jacfwd(_ml_residuals)(q, args)
-        O = jax.jacfwd(out)(q).reshape(9 * m, -1)
-        S = J.T @ J
-        cov = O @ jnp.linalg.solve(S, O.T)
-    return Hs, cov, status_ml, steps + steps_ml, jnp.sum(r**2)
+    J = jax.jacfwd(_ml_residuals)(q, args)  # the reduced (Schur-complement) Jacobian
+    O = jax.jacfwd(out)(q).reshape(9 * m, -1)
+    cov = O @ jnp.linalg.solve(J.T @ J, O.T)
+    return Hs, cov, status, steps, jnp.sum(r**2)
+
+
+def transfer_mse(Hs: Float[Array, "m 3 3"], planes) -> Float[Array, ""]:
+    """Mean squared symmetric transfer error over all matches of all planes, per point and
+    direction (the measure of SPEC §5: its square root is the RMS symmetric transfer error).
+
+    **Arguments:** `Hs` (m, 3, 3); `planes` as for [`joint_homographies`][] (usually the
+    noise-free matches). **Returns:** a scalar, px².
+    """
+    from .geometry import symmetric_transfer_error
+    from .rank4 import as_padded
+
+    x, xp, mask = as_padded(planes, min_points=1)
+    Hs = val.float_array("Hs", Hs)
+    if Hs.shape != (x.shape[0], 3, 3):
+        raise ValueError(f"Hs must have shape ({x.shape[0]}, 3, 3), got {tuple(Hs.shape)}")
+    e2 = jax.vmap(lambda H, a, b: symmetric_transfer_error(H, a, b) ** 2)(Hs, x, xp)
+    return jnp.sum(jnp.where(mask, e2, 0.0)) / jnp.sum(mask)
+
+
+def joint_normalization(planes) -> tuple[Float[Array, "3 3"], Float[Array, "3 3"]]:
+    """`(T, T′)`: the joint normalisation of §4.2 (eq. 12 with the `l` of §5.2.1 over all
+    view-1 points, resp. all view-2 points, of all planes). The joint routes work in the frame
+    `H̃_i = T′ H_i T⁻¹`. `planes` as for [`joint_homographies`][]."""
+    from .rank4 import as_padded
+
+    x, xp, mask = as_padded(planes, min_points=1)
+    T, _, Tp, _ = _joint_frame(x, xp, mask)
+    return T, Tp

@@ -1,0 +1,176 @@
+"""Several planes jointly: every route of `joint_homographies` on the SPEC §5 protocol, over m and σ.
+
+Command: `hetero-h experiment multiplane_synthetic [--quick] [--out results]`
+(or `python experiments/multiplane_synthetic/run.py [--quick] [--out DIR]`).
+
+Scenes: `hetero_h.synthetic.SceneConfig.szpak(m, 50)` (the protocol of SPEC §5: 500×500 images
+centred on the principal point, f 250–350, rotation ≤ 10°, planes at 650–1300, regions
+80–240 px), one noisy draw per scene (i.i.d. σ on all four coordinates). Every route of
+`hetero_h.joint_homographies` that applies to m planes is run on the same draw; the error is
+the RMS symmetric transfer error on the noise-free matches (`hetero_h.joint.transfer_mse`).
+
+- Part A, the protocol: 4 planes, σ = 1 px, many scenes. Anchors (SPEC §5): ML / independent
+  ≈ 0.793 (published 0.3765 / 0.4748), "weighted" at the ML accuracy.
+- Part B: m = 2 … 10 planes at σ = 1 px. Part C: σ = 0.25 … 4 px at 4 planes.
+
+Ratios are ratios of RMS over scenes with paired (same draw) delta-method standard errors.
+Times are per call of the jitted estimator after compilation (compilation reported apart).
+"""
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import hetero_h as hh
+from hetero_h import experiment as ex
+from hetero_h import synthetic as syn
+from hetero_h.experiment import ClaimRow
+
+NAME = "multiplane_synthetic"
+SEED = 2014
+METHODS = ("independent", "svd", "translation", "wlra", "weighted", "ml")
+ANCHOR = 0.3765 / 0.4748
+
+
+def settings(quick: bool) -> dict:
+    if quick:
+        return dict(protocol_scenes=3, m_values=[3], m_scenes=2, sigmas=[0.5], sigma_scenes=2,
+                    points=50, methods=list(METHODS), quick=True)
+    return dict(protocol_scenes=80, m_values=[2, 3, 5, 6, 8, 10], m_scenes=20,
+                sigmas=[0.25, 0.5, 2.0, 4.0], sigma_scenes=20, points=50, methods=list(METHODS), quick=False)
+
+
+def available(methods, m):
+    return [k for k in methods if m >= hh.joint.METHODS[k]]
+
+
+_FNS = {}
+
+
+def estimator(method, m, n):
+    """The jitted estimator of one route for m planes of n points (compiled once)."""
+    if (method, m, n) not in _FNS:
+        mask = jnp.ones((m, n), bool)
+        _FNS[method, m, n] = jax.jit(lambda x, xp: hh.joint_homographies(
+            (x, xp, mask), method=method, throw=False, return_info=True))
+    return _FNS[method, m, n]
+
+
+def cell(part, idx, m, sigma, cfg, compile_s):
+    """One scene and noisy draw: the MSE, status and time of every applicable route."""
+    key = jax.random.fold_in(jax.random.key(SEED), 100_000 * m + 1000 * int(round(4 * sigma)) + idx)
+    sc = syn.random_scene(key, syn.SceneConfig.szpak(m, cfg["points"]))
+    x, xp = sc.noisy(jax.random.fold_in(key, 7), sigma=sigma)
+    out = dict(part=part, scene=idx, m=m, sigma=sigma, visible=bool(np.all(sc.visible)))
+    for method in available(cfg["methods"], m):
+        f = estimator(method, m, cfg["points"])
+        if (method, m) not in compile_s:
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(x, xp))
+            compile_s[method, m] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        Hs, info = jax.block_until_ready(f(x, xp))
+        out[f"{method}_s"] = time.perf_counter() - t0
+        out[f"{method}_mse"] = float(hh.joint.transfer_mse(Hs, (sc.x, sc.xp, jnp.ones(sc.x.shape[:2], bool))))
+        out[f"{method}_status"] = int(info.status)
+    return out
+
+
+def rms_ratio(cells, a, b):
+    """RMS_a / RMS_b over `cells` (paired) and its standard error (None when < 2 cells)."""
+    cells = [c for c in cells if np.isfinite(c.get(f"{a}_mse", np.nan)) and np.isfinite(c.get(f"{b}_mse", np.nan))]
+    if len(cells) < 2:
+        return float("nan"), float("nan"), len(cells)
+    y = np.array([[c[f"{a}_mse"], c[f"{b}_mse"]] for c in cells])
+    mom = type("Moments", (), dict(mean=y.mean(0), cov=np.cov(y.T), n=len(y)))
+    R, se = ex.ratio_of_means(mom, 0, 1)
+    return (*ex.sqrt_with_se(R, se), len(cells))
+
+
+def run(cfg):
+    compile_s, cells = {}, []
+    jobs = [("A", i, 4, 1.0) for i in range(cfg["protocol_scenes"])]
+    jobs += [("B", i, m, 1.0) for m in cfg["m_values"] for i in range(cfg["m_scenes"])]
+    jobs += [("C", i, 4, s) for s in cfg["sigmas"] for i in range(cfg["sigma_scenes"])]
+    with ex.Progress(len(jobs), NAME, enabled=not cfg["quick"]) as bar:
+        for job in jobs:
+            bar.cell(f"{job[0]} m={job[2]} σ={job[3]}")
+            cells.append(cell(*job, cfg, compile_s))
+            bar.done()
+    return dict(cells=cells, compile_seconds=[dict(method=k, m=m, seconds=s) for (k, m), s in compile_s.items()])
+
+
+def claims(results, cfg):
+    cells = results["cells"]
+    A = [c for c in cells if c["part"] == "A"]
+    at = lambda m, s: [c for c in cells if c["m"] == m and np.isclose(c["sigma"], s)]  # noqa: E731
+    rows, lines = [], ["| route | RMS (px), 4 planes, σ = 1 | / independent | failed |", "|---|---|---|---|"]
+    for k in available(cfg["methods"], 4):
+        mse = np.array([c[f"{k}_mse"] for c in A])
+        r, se, _ = rms_ratio(A, k, "independent")
+        lines.append(f"| {k} | {np.sqrt(np.nanmean(mse)):.4f} | {r:.4f} ± {se:.4f} | "
+                     f"{sum(c[f'{k}_status'] != 0 for c in A)} |")
+    r, se, n = rms_ratio(A, "ml", "independent")
+    rows.append(ClaimRow(
+        "SPEC §5: joint ML removes about 21% of the independent error (ML / independent ≈ 0.793)",
+        f"{r:.4f} ± {se:.4f} over {n} scenes (4 planes, σ = 1 px)",
+        ex.verdict([(r - ANCHOR, se)], 0.02 * ANCHOR) if se < 0.01 else None))
+    worst, pairs = [], []
+    for m in sorted({c["m"] for c in cells if c["m"] >= 3}):
+        rw, sw, n = rms_ratio(at(m, 1.0), "weighted", "ml")
+        if np.isfinite(rw):
+            worst.append(f"m={m}: {rw:.4f} ± {sw:.4f}")
+            pairs.append((rw - 1.0, sw))
+    rows.append(ClaimRow("SPEC §5: \"weighted\" (report covariances only) reaches the joint ML accuracy "
+                         "(within 1%, ≥ 3 planes, σ = 1 px)", "weighted / ML RMS: " + "; ".join(worst),
+                         ex.verdict(pairs, 0.01)))
+    tw = np.median([c["weighted_s"] for c in A])
+    tm = np.median([c["ml_s"] for c in A])
+    rows.append(ClaimRow("\"weighted\" at ≤ 1/10 of the time of ML (issue 9 goal, 4 planes × 50 points)",
+                         f"median per call {1e3 * tw:.1f} ms vs {1e3 * tm:.1f} ms: ratio {tw / tm:.3f}",
+                         bool(tw / tm <= 0.1)))
+    if "svd" in available(cfg["methods"], 4):
+        r, se, n = rms_ratio(A, "svd", "independent")
+        rows.append(ClaimRow("§1, §3.1: no gain from the plain rank-4 projection with 4 planes",
+                             f"svd / independent {r:.4f} ± {se:.4f}", ex.verdict([(r - 1.0, se)], 0.03)))
+    if "translation" in available(cfg["methods"], 4):
+        r, se, n = rms_ratio(A, "translation", "independent")
+        rows.append(ClaimRow("SPEC §5: the unweighted translation route is worse than independent DLT",
+                             f"translation / independent {r:.3f} ± {se:.3f}", bool(r - 2 * se > 1.0)))
+    if "wlra" in available(cfg["methods"], 4):
+        r, se, n = rms_ratio(A, "wlra", "independent")
+        r2, se2, _ = rms_ratio(A, "wlra", "ml")
+        rows.append(ClaimRow("§3–4: the report's route (weighted rank-3 M, subspace, constrained DLT) "
+                             "improves on independent DLT", f"wlra / independent {r:.3f} ± {se:.3f}; "
+                             f"wlra / ML {r2:.3f} ± {se2:.3f}", bool(r + 2 * se < 1.0) if r - 2 * se > 1 or r + 2 * se < 1 else None))
+    ms = sorted({c["m"] for c in cells})
+    gain = [(m, *rms_ratio(at(m, 1.0), "ml", "independent")[:2]) for m in ms]
+    rows.append(ClaimRow("§1: the more planes, the more consistency helps (ML / independent vs m, σ = 1)",
+                         "; ".join(f"m={m}: {r:.3f}" for m, r, _ in gain if np.isfinite(r)),
+                         bool(all(np.diff([r for _, r, _ in gain if np.isfinite(r)]) < 0.02)) if len(gain) > 2 else None))
+    sig = sorted({c["sigma"] for c in cells if c["m"] == 4})
+    gs = [(s, *rms_ratio(at(4, s), "ml", "independent")[:2]) for s in sig]
+    rows.append(ClaimRow("first-order regime: the ML / independent ratio does not depend on σ (4 planes)",
+                         "; ".join(f"σ={s:g}: {r:.3f} ± {e:.3f}" for s, r, e in gs),
+                         ex.consistent_verdict([(r - gs[0][1], np.hypot(e, gs[0][2])) for s, r, e in gs[1:]], 0.05)
+                         if len(gs) > 1 else None))
+    return rows, "\n".join(lines)
+
+
+def main(out_dir, quick: bool = False, cfg: dict | None = None):
+    out_dir = ex.start(out_dir)
+    cfg = cfg or settings(quick)
+    t0 = time.perf_counter()
+    results = run(cfg)
+    results["seconds"] = time.perf_counter() - t0
+    rows, table = claims(results, cfg)
+    comp = ", ".join(f"{c['method']} (m={c['m']}) {c['seconds']:.1f} s" for c in results["compile_seconds"][:6])
+    text = (f"{len(results['cells'])} scenes, one noisy draw each, seed {SEED}; every applicable route on "
+            f"the same draw. Compilation (first call, not in the times): {comp}, ….\n\n{table}")
+    return ex.finish(NAME, out_dir, cfg, SEED, results, rows, text, plot=ex.plot_module(__file__).plot)
+
+
+if __name__ == "__main__":
+    ex.script_main(main, NAME, __doc__)

@@ -1,0 +1,245 @@
+"""Joint estimation of several plane homographies (`hetero_h.joint`, issue 9).
+
+Independent routes for every claim: the true homographies of noise-free scenes, `jax.jacfwd`
+through the optimistix solution for the first-order covariance, Monte Carlo
+(`hetero_h.montecarlo`) for the covariance at finite noise, the pooled eq. 40 by hand, and
+invariances (plane order, translating both views, the two input forms).
+
+Sizes are chosen for compile time: every call uses one of two shapes (3 planes × 20 points,
+or the 2-plane / parallel / duplicate variants), so each route compiles once or twice.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hetero_h as hh
+from hetero_h import joint
+from hetero_h import montecarlo as mc
+from hetero_h import synthetic as syn
+
+M, N = 3, 20
+ROUTES = ("independent", "weighted", "ml")
+
+
+def _rep(H):
+    H = np.asarray(H, np.float64)
+    H = H / np.linalg.norm(H)
+    return -H if np.linalg.det(H) < 0 else H
+
+
+def _scene(seed, **changes):
+    cfg = syn.SceneConfig.szpak(n_planes=M, points_per_plane=N).replace(**changes)
+    sc = syn.random_scene(jax.random.key(seed), cfg)
+    assert bool(np.all(sc.visible))
+    return sc
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return _scene(3)
+
+
+@pytest.fixture(scope="module")
+def noisy(scene):
+    x, xp = scene.noisy(jax.random.key(11), sigma=0.7)
+    return x, xp
+
+
+def _padded(x, xp):
+    return (x, xp, jnp.ones(x.shape[:2], bool))
+
+
+def _err(Hs, Hs_true):
+    return max(np.abs(_rep(a) - _rep(b)).max() for a, b in zip(np.asarray(Hs), np.asarray(Hs_true)))
+
+
+# --------------------------------------------------------------------------------------------
+# noise-free data: every route is exact
+
+
+@pytest.mark.parametrize("method", ROUTES)
+def test_noise_free_exact(scene, method):
+    Hs, info = joint.joint_homographies(_padded(scene.x, scene.xp), method=method, return_info=True)
+    assert int(info.status) == hh.Status.OK
+    assert _err(Hs, scene.Hs) < 1e-9
+    for H in np.asarray(Hs):  # the SPEC §1 representative
+        assert abs(np.linalg.norm(H) - 1) < 1e-12 and np.linalg.det(H) > 0
+
+
+def test_parallel_planes_not_fatal_for_weighted():
+    """All normals equal (tilt 0): the homography matrix has rank 2, yet (A, b, w_i) is
+    determined; "weighted" and "ml" recover the truth."""
+    sc = _scene(5, tilt_range_deg=(0.0, 0.0))
+    for method in ("weighted", "ml"):
+        Hs = joint.joint_homographies(_padded(sc.x, sc.xp), method=method)
+        assert _err(Hs, sc.Hs) < 1e-8, method
+
+
+def test_duplicate_plane_weighted(scene):
+    """A plane given twice is two point sets on one plane: valid for "weighted"."""
+    x = scene.x.at[2].set(scene.x[0])
+    xp = scene.xp.at[2].set(scene.xp[0])
+    Hs = joint.joint_homographies(_padded(x, xp))
+    assert _err(Hs, jnp.stack([scene.Hs[0], scene.Hs[1], scene.Hs[0]])) < 1e-9
+
+
+# --------------------------------------------------------------------------------------------
+# constrained DLT (§4.2)
+
+
+def test_constrained_dlt(scene, noisy):
+    # the true subspace: span{vec(K' R K⁻¹), vec(K' t e_kᵀ K⁻¹)}; any basis of it
+    Ki = np.linalg.inv(np.asarray(scene.K))
+    Kp, R, t = (np.asarray(a) for a in (scene.Kp, scene.R, scene.t))
+    U = np.stack([(Kp @ R @ Ki).ravel()] + [(Kp @ np.outer(t, e) @ Ki).ravel() for e in np.eye(3)], 1)
+    U = U @ np.random.default_rng(0).normal(size=(4, 4))  # column space is what counts
+    for i in range(M):
+        H = hh.constrained_dlt(scene.x[i], scene.xp[i], U)
+        assert np.abs(_rep(H) - _rep(scene.Hs[i])).max() < 1e-10
+    # the whole space: the plain DLT
+    x, xp = noisy
+    Hf = hh.constrained_dlt(x[0], xp[0], np.eye(9))
+    np.testing.assert_allclose(Hf, hh.dlt(x[0], xp[0]), atol=1e-10)
+    # mask: the same as the unmasked subset; and a fixed 4-d subspace gives a member of it
+    mask = np.arange(N) % 3 != 0
+    Hm = hh.constrained_dlt(x[0], xp[0], U, mask=mask)
+    Hs = hh.constrained_dlt(x[0][mask], xp[0][mask], U)
+    np.testing.assert_allclose(Hm, Hs, atol=1e-12)
+    Q = np.linalg.qr(U)[0]
+    h = np.asarray(Hm).ravel()
+    assert np.linalg.norm(h - Q @ (Q.T @ h)) < 1e-12
+    with pytest.raises(ValueError, match="U must have shape"):
+        hh.constrained_dlt(x[0], xp[0], np.eye(8))
+    with pytest.raises(ValueError, match="full column rank"):
+        hh.constrained_dlt(x[0], xp[0], np.ones((9, 2)))
+
+
+# --------------------------------------------------------------------------------------------
+# invariances and input forms
+
+
+def test_forms_order_and_translation(noisy):
+    x, xp = noisy
+    base = np.asarray(joint.joint_homographies(_padded(x, xp)))
+    # plane order
+    perm = np.array([2, 0, 1])
+    Hp = joint.joint_homographies(_padded(x[perm], xp[perm]))
+    np.testing.assert_allclose(Hp, base[perm], atol=1e-9)
+    # translating both views: H' = S' H S⁻¹
+    d, dp = np.array([37.0, -12.5]), np.array([-8.0, 21.0])
+    Ht = np.asarray(joint.joint_homographies(_padded(x + d, xp + dp)))
+    S, Sp = np.eye(3), np.eye(3)
+    S[:2, 2], Sp[:2, 2] = -d, dp  # S⁻¹ maps the moved view-1 points back
+    for i in range(M):
+        np.testing.assert_allclose(_rep(Ht[i]), _rep(Sp @ base[i] @ S), atol=1e-9)
+    # the list form with different n_i equals the padded form with a mask
+    keep = [N, N - 5, N - 2]
+    pairs = [(x[i, :k], xp[i, :k]) for i, k in enumerate(keep)]
+    mask = np.arange(N)[None, :] < np.array(keep)[:, None]
+    H_list = joint.joint_homographies(pairs)
+    H_pad = joint.joint_homographies((x, xp, jnp.asarray(mask)))
+    np.testing.assert_allclose(H_list, H_pad, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# covariances
+
+
+def test_weighted_cov_equals_jacfwd(scene):
+    """At noise-free data the first-order covariance of "weighted" equals Ξ Ξᵀ σ² with Ξ the
+    `jax.jacfwd` of the whole estimator (through the optimistix solution) w.r.t. the points."""
+    sigma = 0.8
+    _, C = joint.joint_homographies(_padded(scene.x, scene.xp), return_cov="full", sigma=sigma)
+    mask = jnp.ones((M, N), bool)
+
+    def est(x, xp):
+        return joint.joint_homographies((x, xp, mask), sigma=sigma, throw=False).reshape(-1)
+
+    Jx, Jxp = jax.jacfwd(est, argnums=(0, 1))(scene.x, scene.xp)
+    J = jnp.concatenate([Jx.reshape(9 * M, -1), Jxp.reshape(9 * M, -1)], axis=1)
+    C_ad = sigma**2 * J @ J.T
+    assert np.abs(C - C_ad).max() < 1e-7 * np.abs(C_ad).max()
+    # blocks of the full matrix are what return_cov=True gives
+    _, Cb = joint.joint_homographies(_padded(scene.x, scene.xp), return_cov=True, sigma=sigma)
+    np.testing.assert_allclose(Cb[1], C[9:18, 9:18], atol=1e-14)
+
+
+@pytest.mark.parametrize("method", ["weighted", "ml"])
+def test_cov_vs_monte_carlo(scene, method):
+    """First-order covariance at the truth vs Monte Carlo at σ = 0.5 px: total trace within
+    k = 4 standard errors, and the estimate is unbiased to first order (mean within k = 4 s.e.
+    per plane-trace); the covariance is smaller than the independent one (consistency gains)."""
+    sigma, trials = 0.5, 400
+    pad = _padded(scene.x, scene.xp)
+    _, C = joint.joint_homographies(pad, method=method, return_cov="full", sigma=sigma)
+    _, Ci = joint.joint_homographies(pad, method="independent", return_cov="full", sigma=sigma)
+    mask = jnp.ones((M, N), bool)
+
+    def est(xf, xpf):
+        return joint.joint_homographies((xf.reshape(M, N, 2), xpf.reshape(M, N, 2), mask), method=method,
+                                        sigma=sigma, throw=False).reshape(-1)
+
+    res = mc.run(est, scene.x.reshape(-1, 2), scene.xp.reshape(-1, 2), mc.iid(sigma), trials=trials,
+                 key=jax.random.key(7), chunk_size=200, reference=scene.Hs.reshape(-1))
+    assert res.n_failed == 0
+    tr, tr_mc = float(np.trace(C)), res.trace
+    assert abs(tr_mc - tr) < 4 * res.se_trace(), (tr, tr_mc, res.se_trace())  # k = 4
+    assert abs(res.mse_trace - tr) < 4 * res.se_mse_trace()  # bias is second order; k = 4
+    assert np.trace(C) < 0.95 * np.trace(Ci)
+
+
+def test_pooled_sigma(noisy):
+    """No noise level given: covariances are scaled by σ̂² of eq. 40 pooled over the per-plane
+    fits, `Σ ‖ς_i‖² / Σ ‖Q_i‖²`; a given `sigma` does not change the weighted estimate."""
+    x, xp = noisy
+    pad = _padded(x, xp)
+    H0, C0, info = joint.joint_homographies(pad, return_cov=True, return_info=True)
+    H1, C1 = joint.joint_homographies(pad, return_cov=True, sigma=1.0)
+    nls = [hh.estimate_noise_level(x[i], xp[i]) for i in range(M)]
+    s2 = sum(float(n.rss) for n in nls) / sum(float(n.q_norm2) for n in nls)
+    assert abs(float(info.sigma) ** 2 - s2) < 1e-12 * s2
+    assert 0.5 < s2 / 0.7**2 < 1.6  # 2N - 8m = 96 degrees of freedom
+    np.testing.assert_allclose(H0, H1, atol=1e-12)
+    np.testing.assert_allclose(C0, s2 * C1, rtol=1e-10, atol=1e-16)
+
+
+# --------------------------------------------------------------------------------------------
+# errors, status, solver bounds
+
+
+def test_errors(scene, noisy):
+    x, xp = noisy
+    with pytest.raises(ValueError, match="ml"):
+        joint.joint_homographies([(x[0], xp[0])], method="ml")
+    with pytest.raises(ValueError, match="svd"):
+        joint.joint_homographies(_padded(x, xp), method="svd")  # needs 4 planes
+    with pytest.raises(ValueError, match=r"planes\[1\].*weighted"):
+        joint.joint_homographies([(x[0], xp[0]), (x[1, :3], xp[1, :3]), (x[2], xp[2])])
+    with pytest.raises(ValueError, match="method must be"):
+        joint.joint_homographies(_padded(x, xp), method="bogus")
+    # zero baseline: every plane related by one homography
+    H0 = np.asarray(scene.Hs[0])
+    xp0 = jnp.stack([hh.transfer(H0, scene.x[i]) for i in range(M)])
+    with pytest.raises(ValueError, match="zero baseline"):
+        joint.joint_homographies(_padded(scene.x, xp0))
+    np.testing.assert_allclose(  # the independent route is fine there
+        joint.joint_homographies(_padded(scene.x, xp0), method="independent")[1], _rep(H0), atol=1e-10)
+
+
+def test_status_under_jit_and_bounds(noisy):
+    x, xp = noisy
+    mask = jnp.ones((M, N), bool)
+    f = jax.jit(lambda x, xp: joint.joint_homographies((x, xp, mask), return_info=True, throw=False))
+    Hs, info = f(x, xp.at[1, 4, 0].set(jnp.nan))
+    assert np.isnan(np.asarray(Hs)).all()
+    assert int(info.status) == hh.Status.NONFINITE_INPUT
+    assert int(info.plane_status[1]) == hh.Status.NONFINITE_INPUT
+    Hs, info = f(x, xp)
+    assert int(info.status) == hh.Status.OK and np.isfinite(np.asarray(Hs)).all()
+    # tolerances that cannot be met: MAX_STEPS, honestly, with the last iterate
+    Hs, info = joint.joint_homographies(_padded(x, xp), rtol=0.0, atol=0.0, return_info=True, throw=False)
+    assert int(info.status) == hh.Status.MAX_STEPS and np.isfinite(np.asarray(Hs)).all()
+    with pytest.raises(RuntimeError, match="MAX_STEPS"):
+        joint.joint_homographies(_padded(x, xp), rtol=0.0, atol=0.0)
