@@ -31,3 +31,7 @@ from .normalization import normalization_inverse as normalization_inverse
 from .normalization import normalization_transform as normalization_transform
 
 __version__ = "0.1.0"
+from . import joint as joint
+from .joint import JointInfo as JointInfo
+from .joint import constrained_dlt as constrained_dlt
+from .joint import joint_homographies as joint_homographies
