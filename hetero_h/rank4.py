@@ -5,11 +5,18 @@ ones, §4.2): `Hs` (m, 3, 3), any non-zero scale and sign per plane (SPEC §1). 
 batch with `jax.vmap`.
 """
 
+import functools
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
 
 from . import _validation as val
+from . import wlra
+from ._nullspace import null_vector, null_vector_and_singular_values
+from .dlt import representative
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -33,3 +40,622 @@ def as_padded(planes, *, min_points: int = 4, min_planes: int = 1, route: str | 
     checked (SPEC §1, README "Errors and status").
     """
     return val.planes(planes, min_points=min_points, min_planes=min_planes, route=route)
+
+
+# --------------------------------------------------------------------------------------------
+# the homography matrix (§2, §3.1)
+
+
+class Rank4Info(eqx.Module):
+    """Diagnostics of a rank-4 computation (a PyTree; under `vmap` every field gains a batch axis).
+
+    - `status`: a [`Status`][hetero_h.Status] code: `OK`, `NONFINITE_INPUT`, `DEGENERATE`
+      (too few independent planes, parallel or duplicate planes, zero baseline), `MAX_STEPS`
+      (weighted routes only).
+    - `singular_values`: those of the matrix whose null space or range was taken (the homography
+      matrix (9, m) for [`subspace_svd`][], M for [`translation_direction`][]), descending.
+    """
+
+    status: Int[Array, ""]
+    singular_values: Float[Array, " k"]
+
+
+def _representatives(Hs):
+    return jax.vmap(representative)(Hs)
+
+
+def homography_matrix(Hs: Float[Array, "m 3 3"]) -> Float[Array, "9 m"]:
+    """The homography matrix of §3.1: columns `h_i = vec(H_i)` (row-major, SPEC §1).
+
+    **Scale (§2).** The report's rank argument needs the canonical form `H_i = R − t v_iᵀ`
+    (eq. 2; `K'(R − t v_iᵀ)K⁻¹` in pixels), but estimates come at unknown scales `λ_i`, so the
+    columns span a 4-dimensional subspace rather than the 3-dimensional affine one of eq. 3. Each
+    column here is the representative of SPEC §1: `‖H_i‖_F = 1` and `det H_i > 0`. The sign rule
+    makes the unknown `λ_i` of all planes positive (sign-consistent columns): `det(R − t vᵀ) =
+    1 − nᵀC'/d > 0` for a plane `nᵀX = d` with both camera centres on the same side of it (which
+    visibility requires), and `det K' / det K > 0`.
+
+    **Arguments:** `Hs` (m, 3, 3), m ≥ 1, each at any non-zero scale and sign.
+
+    **Returns:** (9, m).
+    """
+    Hs = val.homographies("Hs", Hs)
+    return _representatives(Hs).reshape(-1, 9).T
+
+
+def subspace_svd(Hs: Float[Array, "m 3 3"], *, return_info: bool = False):
+    """Orthonormal basis of the rank-4 subspace by plain SVD (§3.1): the left singular vectors of
+    the four largest singular values of [`homography_matrix`][]. Needs m ≥ 4 planes; with exactly
+    four the subspace is their span (no denoising, §1).
+
+    **Arguments:** `Hs` (m, 3, 3), m ≥ 4, any scale and sign; `return_info`: also return a
+    [`Rank4Info`][].
+
+    **Returns:** `U` (9, 4) with orthonormal columns (basis signs arbitrary). Eagerly, a
+    homography matrix of rank < 4 (parallel planes: rank 2) raises `ValueError`; under `jit`,
+    NaN and status `DEGENERATE`.
+    """
+    Hs = val.homographies("Hs", Hs, min_planes=4, route="svd")
+    Hm = _representatives(Hs).reshape(-1, 9).T
+    U, s, _ = jnp.linalg.svd(Hm, full_matrices=False)
+    tol = val.degeneracy_tol(Hm.dtype)
+    status = _status(Hs, ~(s[3] > tol * s[0]))
+    if val.is_concrete(status) and int(status) == val.Status.DEGENERATE:
+        raise ValueError(
+            f"Hs: the homography matrix has rank < 4 (singular values {np.asarray(s).tolist()}); "
+            "parallel planes (rank 2) or dependent planes do not determine the rank-4 subspace "
+            "(route 'svd')"
+        )
+    U = jnp.where(status == val.Status.OK, U[:, :4], jnp.nan)
+    return (U, Rank4Info(status, s)) if return_info else U
+
+
+def _status(Hs, degenerate):
+    finite = jnp.all(jnp.isfinite(jax.lax.stop_gradient(Hs)))
+    return jnp.where(
+        ~finite, val.Status.NONFINITE_INPUT, jnp.where(degenerate, val.Status.DEGENERATE, val.Status.OK)
+    ).astype(jnp.int32)
+
+
+# --------------------------------------------------------------------------------------------
+# the pair matrix M (eq. 7–8, App. B) and its first-order error (eq. 41–43, App. D)
+
+# Row r of M_ij and its column pair (p, q) of (H_iᵀ l, H_jᵀ l): rows are (c_z, −c_y, c_x) of
+# c = [H_iᵀ l]_× H_jᵀ l (SPEC §2); columns of L(l) = (lx², ly², lz², lx ly, lx lz, ly lz).
+_ROW_PQ = ((0, 1), (0, 2), (1, 2))
+_COL_KK = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+def _pair_tensor() -> np.ndarray:
+    """`T` (18, 9, 9) with `vec(M_ij) = T[:, a, b] h_i[a] h_j[b]` (row-major vec), antisymmetric
+    in (a, b). Entry (r, c) of App. B, with its erratum for `M^{3,6}` (SPEC §2):
+    `h_{i,3k+p} h_{j,3k'+q} − h_{j,3k+p} h_{i,3k'+q}`, plus the same with k and k' exchanged
+    when k ≠ k' (0-based, (p, q) the row's pair, (k, k') the column's)."""
+    T = np.zeros((18, 9, 9))
+    for r, (p, q) in enumerate(_ROW_PQ):
+        for c, (k, kk) in enumerate(_COL_KK):
+            terms = [(3 * k + p, 3 * kk + q)] if k == kk else [(3 * k + p, 3 * kk + q), (3 * kk + p, 3 * k + q)]
+            for a, b in terms:
+                T[6 * r + c, a, b] += 1.0
+                T[6 * r + c, b, a] -= 1.0
+    return T
+
+
+_T = _pair_tensor()
+
+
+def pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Plane indices `(i, j)`, i < j, in the order of eq. 8: (0,1), (0,2), …, (0,m−1), (1,2), …"""
+    return np.triu_indices(m, 1)
+
+
+def _pair_blocks(h):
+    """`vec(M_ij)` (P, 18) and the Jacobian blocks ∂/∂h_i, ∂/∂h_j (P, 2, 18, 9) for h (m, 9)."""
+    i, j = pairs(h.shape[0])
+    T = jnp.asarray(_T, h.dtype)
+    Ji = jnp.einsum("pab,kb->kpa", T, h[j], precision=_HI)  # linear in h_j
+    Jj = jnp.einsum("pab,ka->kpb", T, h[i], precision=_HI)  # linear in h_i
+    vecM = jnp.einsum("kpa,ka->kp", Ji, h[i], precision=_HI)
+    return vecM, jnp.stack([Ji, Jj], axis=1)
+
+
+def _checked_pair_hs(Hs, route=None, min_planes=2):
+    Hs = val.homographies("Hs", Hs, min_planes=min_planes, route=route)
+    _check_distinct(Hs, route)
+    return Hs, _representatives(Hs).reshape(-1, 9)
+
+
+def _check_distinct(Hs, route):
+    """Eager: duplicate planes (h_i = ±h_j) give M_ij = 0; all of them duplicates is a zero
+    baseline (M = 0)."""
+    if not val.is_concrete(Hs):
+        return
+    h = np.asarray(Hs, dtype=np.float64).reshape(-1, 9)
+    h = h / np.linalg.norm(h, axis=1, keepdims=True)
+    tol = val.degeneracy_tol(Hs.dtype)
+    i, j = pairs(h.shape[0])
+    dup = 1.0 - np.abs(np.sum(h[i] * h[j], axis=1)) <= tol
+    where = f" (route {route!r})" if route else ""
+    if dup.all():
+        raise ValueError(
+            f"Hs: all homographies are equal up to scale: zero baseline (or one plane seen "
+            f"{h.shape[0]} times); M = 0 and the translation is not determined{where}"
+        )
+    if dup.any():
+        k = int(np.argmax(dup))
+        raise ValueError(f"Hs: planes {int(i[k])} and {int(j[k])} have the same homography (duplicate planes){where}")
+
+
+def pair_matrix(Hs: Float[Array, "m 3 3"]) -> Float[Array, "3P 6"]:
+    """The matrix M of eq. 8: the 3×6 blocks `M_ij` of App. B stacked for i < j (P = C(m, 2)).
+
+    Block `M_ij` is defined by `M_ij L(l) = (c_z, −c_y, c_x)` for every 3-vector `l`, where
+    `c = [H_iᵀ l]_× H_jᵀ l` and `L(l) = (l_x², l_y², l_z², l_x l_y, l_x l_z, l_y l_z)` (eq. 7;
+    App. B with the erratum of SPEC §2). For consistent homographies (common `t`) and `l ⊥ t`,
+    `c = 0` (eq. 6), so `span{L(l_1), L(l_2), L_{1,2}}` is a 3-dimensional null space of M.
+    The `h_i` are the representatives of SPEC §1 (M is bilinear in them).
+
+    **Arguments:** `Hs` (m, 3, 3), m ≥ 2, any scale and sign, no two equal up to scale.
+
+    **Returns:** M (3·C(m,2), 6); `vec(M)` everywhere in this library is the row-major
+    `M.reshape(-1)` (the report's `vec(Mᵀ)` of eq. 41).
+    """
+    _, h = _checked_pair_hs(Hs)
+    return _pair_blocks(h)[0].reshape(-1, 6)
+
+
+class PairJacobian(eqx.Module):
+    """Φ of eq. 41–42 (App. D), factored: `ζ = vec(M) error = Φ η`, `η = (η_1, …, η_m)` the
+    errors of the representatives `h_i` (9m,), `vec(M)` row-major (18·P,).
+
+    Row block of pair p = (i, j) (18 rows, eq. 42) has two non-zero 18×9 blocks
+    (App. D's `φ_{i,j,r,2}` and `φ_{i,j,r,4}`, rows r = 1..3 of `M_ij`): `blocks[p, 0] =
+    ∂vec(M_ij)/∂h_i` (linear in `h_j`) and `blocks[p, 1] = ∂vec(M_ij)/∂h_j` (linear in `h_i`);
+    M is bilinear, so these are exact derivatives, obtained by differentiating App. B.
+
+    - `mv(eta)`: Φ η for η (9m,) → (18P,); `rmv(v)`: Φᵀ v → (9m,).
+    - `as_matrix()`: dense Φ (18P, 9m) (small m only).
+    """
+
+    blocks: Float[Array, "P 2 18 9"]
+    m: int = eqx.field(static=True)
+
+    def mv(self, eta):
+        i, j = pairs(self.m)
+        e = eta.reshape(self.m, 9)
+        out = jnp.einsum("kpa,ka->kp", self.blocks[:, 0], e[i], precision=_HI)
+        out = out + jnp.einsum("kpa,ka->kp", self.blocks[:, 1], e[j], precision=_HI)
+        return out.reshape(-1)
+
+    def rmv(self, v):
+        i, j = pairs(self.m)
+        v = v.reshape(-1, 18)
+        a = jnp.einsum("kpa,kp->ka", self.blocks[:, 0], v, precision=_HI)
+        b = jnp.einsum("kpa,kp->ka", self.blocks[:, 1], v, precision=_HI)
+        w = jnp.zeros((self.m, 9), v.dtype).at[i].add(a).at[j].add(b)
+        return w.reshape(-1)
+
+    def as_matrix(self, *, max_entries: float = 5e7):
+        P = self.blocks.shape[0]
+        _dense_ok("Phi", 18 * P * 9 * self.m, max_entries)
+        i, j = pairs(self.m)
+        F = jnp.zeros((P, 18, self.m, 9), self.blocks.dtype)
+        F = F.at[np.arange(P), :, i].set(self.blocks[:, 0]).at[np.arange(P), :, j].set(self.blocks[:, 1])
+        return F.reshape(18 * P, 9 * self.m)
+
+
+def _dense_ok(name, entries, max_entries):
+    if entries > max_entries:
+        raise ValueError(
+            f"{name}: the dense matrix would hold {entries:.3g} entries (> max_entries = "
+            f"{max_entries:.3g}); use the factored operator (mv) or raise max_entries"
+        )
+
+
+def pair_matrix_jacobian(Hs: Float[Array, "m 3 3"]) -> PairJacobian:
+    """Φ of eq. 41–42 (App. D) at `Hs`, as a factored [`PairJacobian`][]: the derivative of
+    `vec(M)` (row-major, (18·C(m,2),)) with respect to the representatives `h_i` (9m,).
+
+    **Arguments:** `Hs` (m, 3, 3), m ≥ 2, any scale and sign.
+
+    **Returns:** a [`PairJacobian`][] (`mv`, `rmv`, `as_matrix`).
+    """
+    _, h = _checked_pair_hs(Hs)
+    return PairJacobian(_pair_blocks(h)[1], h.shape[0])
+
+
+class PairMatrixCovariance(eqx.Module):
+    """`C_ζ = Φ E(ηηᵀ) Φᵀ` of eq. 43, factored: the Φ blocks and the per-plane covariances
+    `Cs` (m, 9, 9) (E(ηηᵀ) is block diagonal, §5.4). Rank ≤ Σ rank(C_i) ≤ 8m, far below 18·C(m,2).
+
+    - `mv(v)`: `C_ζ v` for v (18P,), in O(P) work; `as_matrix()`: dense (18P, 18P), small m only
+      (at m = 200 it would hold 1.3·10¹¹ entries).
+    - `factor()`: `W` (18P, 9m) with `C_ζ = W Wᵀ`: `W = Φ L`, `L = blockdiag(L_i)`,
+      `C_i = L_i L_iᵀ` (eigen-factor, negative rounding eigenvalues clipped). Its columns span
+      the range of `C_ζ`; [`hetero_h.wlra.weighted_low_rank`][] uses it to keep the correction
+      `vec(M − X) = W z` in that range.
+    """
+
+    jacobian: PairJacobian
+    Cs: Float[Array, "m 9 9"]
+    second_order: Float[Array, "P 18 18"] | None = None
+
+    @property
+    def m(self) -> int:
+        return self.jacobian.m
+
+    def mv(self, v):
+        w = self.jacobian.rmv(v).reshape(self.m, 9)
+        out = self.jacobian.mv(jnp.einsum("kab,kb->ka", self.Cs, w, precision=_HI).reshape(-1))
+        if self.second_order is not None:
+            out = out + jnp.einsum("kpq,kq->kp", self.second_order, v.reshape(-1, 18), precision=_HI).reshape(-1)
+        return out
+
+    def kernel_covariance(self, N):
+        """Covariance of `vec(M N)` for N (6, k): (3Pk, 3Pk), built from the blocks (the
+        operation [`hetero_h.wlra.weighted_low_rank`][] needs; never forms the 18P × 18P matrix)."""
+        P, k = self.jacobian.blocks.shape[0], N.shape[1]
+        i, j = pairs(self.m)
+        G = jnp.einsum("pxrcd,ck->pxrkd", self.jacobian.blocks.reshape(P, 2, 3, 6, 9), N, precision=_HI)
+        G = G.reshape(P, 2, 3 * k, 9)
+        Gd = jnp.zeros((P, 3 * k, self.m, 9), N.dtype)
+        Gd = Gd.at[np.arange(P), :, i].set(G[:, 0]).at[np.arange(P), :, j].set(G[:, 1])
+        Gd = Gd.reshape(3 * k * P, self.m, 9)
+        Cy = jnp.einsum("xka,kab,ykb->xy", Gd, self.Cs, Gd, precision=_HI)
+        if self.second_order is not None:
+            D = jnp.einsum("prcsd,ck,dl->prksl", self.second_order.reshape(P, 3, 6, 3, 6), N, N, precision=_HI)
+            Cy = Cy + jax.scipy.linalg.block_diag(*D.reshape(P, 3 * k, 3 * k))
+        return Cy
+
+    def plane_factors(self):
+        """`L_i` (m, 9, 9) with `C_i = L_i L_iᵀ`."""
+        w, V = jnp.linalg.eigh(self.Cs)
+        return V * jnp.sqrt(jnp.maximum(w, 0.0))[:, None, :]
+
+    def factor(self, *, max_entries: float = 5e7):
+        P = self.jacobian.blocks.shape[0]
+        _dense_ok("factor", 18 * P * 9 * self.m, max_entries)
+        L = self.plane_factors()
+        i, j = pairs(self.m)
+        blocks = jnp.stack(
+            [jnp.matmul(self.jacobian.blocks[:, 0], L[i], precision=_HI),
+             jnp.matmul(self.jacobian.blocks[:, 1], L[j], precision=_HI)], axis=1)
+        return PairJacobian(blocks, self.m).as_matrix(max_entries=max_entries)
+
+    def as_matrix(self, *, max_entries: float = 5e7):
+        P = self.jacobian.blocks.shape[0]
+        _dense_ok("covariance", (18 * P) ** 2, max_entries)
+        W = self.factor(max_entries=max_entries)
+        C = jnp.matmul(W, W.T, precision=_HI)
+        if self.second_order is not None:
+            C = C + jax.scipy.linalg.block_diag(*self.second_order)
+        return C
+
+
+def pair_matrix_covariance(
+    Hs: Float[Array, "m 3 3"], Cs: Float[Array, "m 9 9"], *, second_order: bool = False
+) -> PairMatrixCovariance:
+    """Covariance of `vec(M)`: eq. 43, `C_ζ = Φ E(ηηᵀ) Φᵀ`, factored as a [`PairMatrixCovariance`][].
+
+    **Second order.** M is bilinear in the `h_i`, so with independent zero-mean errors `η_i`,
+    `M(h + η) = M(h) + Φ η + M(η)` exactly, and the two terms are uncorrelated (third moments
+    of independent planes vanish). Hence the exact covariance is eq. 43 plus a block-diagonal
+    term, one 18×18 block per pair: `Cov vec(B(η_i, η_j)) = T (C_i ⊗ C_j) Tᵀ`, with `T` the
+    18×81 bilinear form of App. B. `second_order=True` adds it. It is O(σ⁴) but makes the
+    covariance non-singular: eq. 43 alone has rank ≤ 8m < 18·C(m,2), and weighting M with it is
+    ill-posed (see [`translation_direction`][]).
+
+    **Arguments:**
+    - `Hs` (m, 3, 3), m ≥ 2, any scale and sign (Φ is evaluated at the representatives).
+    - `Cs` (m, 9, 9): covariance of each representative `h_i` (SPEC §1), e.g.
+      `homography_covariance(normalized_dlt_noise_jacobian(x_i, xp_i), sigma=σ)`; planes are
+      independent (§5.4). The coordinates must be those of `Hs`.
+    - `second_order`: add the exact O(σ⁴) term above.
+
+    **Returns:** a [`PairMatrixCovariance`][] (`mv`, `kernel_covariance`, `factor`, `as_matrix`).
+    """
+    Hs, h = _checked_pair_hs(Hs)
+    m = h.shape[0]
+    Cs = val.covariance("Cs", Cs, (m, 9, 9))
+    D = _second_order_blocks(Cs) if second_order else None
+    return PairMatrixCovariance(PairJacobian(_pair_blocks(h)[1], m), Cs, D)
+
+
+def _second_order_blocks(Cs):
+    """`T (C_i ⊗ C_j) Tᵀ` (P, 18, 18): covariance of `vec(B(η_i, η_j))` for each pair."""
+    i, j = pairs(Cs.shape[0])
+    T = jnp.asarray(_T, Cs.dtype)
+    return jnp.einsum("pab,kac,kbd,qcd->kpq", T, Cs[i], Cs[j], T, precision=_HI)
+
+
+# --------------------------------------------------------------------------------------------
+# the translation direction (eq. 9, §3.2.1) and the subspace from it (eq. 4)
+
+
+def _sym(n):
+    """The symmetric 3×3 matrix of a 6-vector in the order of L(l) (§3.2.1): `lᵀ N l = n·L(l)`
+    up to the factor 2 on the off-diagonal entries, which the report's N_i omits (it does not
+    change the null vector: `tᵀ N_i = 0` for both)."""
+    return jnp.stack([
+        jnp.stack([n[0], n[3], n[4]]), jnp.stack([n[3], n[1], n[5]]), jnp.stack([n[4], n[5], n[2]])])
+
+
+def _L(l):
+    return jnp.stack([l[0] ** 2, l[1] ** 2, l[2] ** 2, l[0] * l[1], l[0] * l[2], l[1] * l[2]])
+
+
+def _L12(l1, l2):
+    return jnp.stack([2 * l1[0] * l2[0], 2 * l1[1] * l2[1], 2 * l1[2] * l2[2],
+                      l1[0] * l2[1] + l2[0] * l1[1], l1[0] * l2[2] + l2[0] * l1[2], l1[1] * l2[2] + l2[1] * l1[2]])
+
+
+def translation_kernel(t: Float[Array, " 3"]) -> Float[Array, "6 3"]:
+    """`[L(l₁), L(l₂), L₁₂]` (6, 3) for `l₁, l₂` spanning `t^⊥` (§3.2.1): a basis of the null
+    space of M for consistent homographies with translation direction `t`. Smooth in `t`
+    (`l_k` are the projections of a fixed orthonormal pair onto `t^⊥`, valid away from it)."""
+    t = t / jnp.linalg.norm(t)
+    B = _orth_complement(jax.lax.stop_gradient(t))
+    l1, l2 = (B[:, k] - t * jnp.dot(t, B[:, k]) for k in range(2))
+    return jnp.stack([_L(l1), _L(l2), _L12(l1, l2)], axis=1)
+
+
+def _orth_complement(t):
+    """Orthonormal basis (3, 2) of `t^⊥` (t (3,))."""
+    U = jnp.linalg.svd(t[:, None], full_matrices=True)[0]
+    return U[:, 1:]
+
+
+def _projector_parts(A, k):
+    b = A.shape[1]
+    if A.shape[0] < b:
+        A = jnp.concatenate([A, jnp.zeros((b - A.shape[0], b), A.dtype)])
+    U, s, Vt = jnp.linalg.svd(A, full_matrices=False)
+    V = Vt.T
+    Vb = V[:, b - k:]
+    return jnp.matmul(Vb, Vb.T, precision=_HI), U, s, V
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _trailing_projector(A, k: int):
+    """Orthogonal projector (b, b) onto the span of the `k` trailing right singular vectors of
+    `A` (n, b); rows are zero-padded to b. Its tangent is that of the subspace,
+    `dΠ = −Σ_{a∉, b∈} ω_ab (v_a v_bᵀ + v_b v_aᵀ)`, `ω_ab = (s_a u_aᵀ dA v_b + s_b u_bᵀ dA v_a) /
+    (s_a² − s_b²)` (the null-vector tangent of SPEC §3 per trailing vector): finite when
+    s_{b−k} > s_{b−k+1}, with no division by gaps inside the subspace (zero at noise-free data)."""
+    return _projector_parts(A, k)[0]
+
+
+@_trailing_projector.defjvp
+def _trailing_projector_jvp(k, primals, tangents):
+    (A,), (dA,) = primals, tangents
+    Pi, U, s, V = _projector_parts(A, k)
+    b = V.shape[0]
+    if dA.shape[0] < b:
+        dA = jnp.concatenate([dA, jnp.zeros((b - dA.shape[0], b), dA.dtype)])
+    Va, Vb, Ua, Ub, sa, sb = V[:, : b - k], V[:, b - k:], U[:, : b - k], U[:, b - k:], s[: b - k], s[b - k:]
+    X1 = jnp.matmul(Ua.T, jnp.matmul(dA, Vb, precision=_HI), precision=_HI)  # u_aᵀ dA v_b  (a, b)
+    X2 = jnp.matmul(Ub.T, jnp.matmul(dA, Va, precision=_HI), precision=_HI).T  # u_bᵀ dA v_a  (a, b)
+    W = (sa[:, None] * X1 + sb[None, :] * X2) / (sa[:, None] ** 2 - sb[None, :] ** 2)
+    D = jnp.matmul(Va, jnp.matmul(W, Vb.T, precision=_HI), precision=_HI)
+    return Pi, -(D + D.T)
+
+
+class TranslationInfo(eqx.Module):
+    """Diagnostics of [`translation_direction`][] (a PyTree).
+
+    - `status`: [`Status`][hetero_h.Status]: OK, NONFINITE_INPUT, DEGENERATE (rank M < 3:
+      parallel planes; or t not determined), MAX_STEPS (weighted only).
+    - `singular_values`: of M, descending (noise-free: three non-zero, the rest 0).
+    - `cost`: the weighted cost at the solution (a χ² value with 9·C(m,2) − 2 degrees of freedom
+      when the `Cs` are right), NaN for the plain route.
+    - `steps`: solver steps (0 for the plain route).
+    """
+
+    status: Int[Array, ""]
+    singular_values: Float[Array, " k"]
+    cost: Float[Array, ""]
+    steps: Int[Array, ""]
+
+
+def _sign_fixed(t):
+    """Unit norm, the entry of largest magnitude positive (the convention of this module)."""
+    t = t / jnp.linalg.norm(t)
+    return t * jnp.where(t[jnp.argmax(jnp.abs(t))] < 0, -1.0, 1.0).astype(t.dtype)
+
+
+def translation_direction(
+    Hs: Float[Array, "m 3 3"], *, Cs: Float[Array, "m 9 9"] | None = None, return_info: bool = False,
+    max_steps: int = 256,
+):
+    """The direction of the translation from the homographies of m ≥ 2 planes (§3.2.1, eq. 9).
+
+    **In pixel coordinates this is the epipole direction `K′t` of view 2**, not the camera
+    translation `t`: for `H_i = K′(R − t v_iᵀ)K⁻¹` the common direction is `K′t`. In general it is
+    the direction `b` in `H_i ∝ A + b w_iᵀ` in the coordinates of the `Hs` given (jointly
+    normalised ones: `T′K′t`).
+
+    **Plain** (`Cs=None`): the null space N (6, 3) of M ([`pair_matrix`][]) from its SVD, the
+    matrices `N_k` of §3.2.1 juxtaposed as `S = [N_1 N_2 N_3]` (eq. 9), and `t` the left singular
+    vector of S of the least singular value (computed from the projector onto the null space,
+    so it does not depend on the basis chosen; differentiable). With m = 2 planes M is 3 × 6 and
+    M has rank 2 (not 3) even at noise-free data: `c(l) = (t·l)(H_1ᵀl × w)` is always ⟂ w), so
+    M does not give t; the two-plane route of §1 and §3 used instead is the planar homology
+    `G = H_2 H_1⁻¹ ∝ I + t aᵀ` (from `H_i ∝ A − t v_iᵀ`: `H_2 = H_1 − t(v_2 − v_1)ᵀ`): its double
+    eigenvalue μ solves `3μ² − 2 tr(G) μ + c_2(G) = 0` (`c_2` the sum of principal 2×2 minors; the
+    root making `G − μI` closest to rank 1), and t spans the column space of `G − μI` (leading
+    left singular vector). Exact at noise-free data; `adj(H_1)` replaces the inverse.
+
+    **Weighted** (`Cs` given, the per-plane covariances of the representatives in the same
+    coordinates): the weighted rank-3 approximation of M (§3.2.1, App. A) whose kernel has the
+    structure `span{L(l₁), L(l₂), L₁₂}`, `l_k ⊥ t` ([`translation_kernel`][]), minimising
+    `vec(M N)ᵀ C_y⁻¹ vec(M N)` over the direction t (2 unknowns; [`hetero_h.wlra.weighted_low_rank`][]
+    with `kernel=`), started from the plain t. The covariance of vec(M) is eq. 43 **plus its exact
+    second-order term** ([`pair_matrix_covariance`][] with `second_order=True`). Eq. 43 alone has
+    rank ≤ 8m < 18·C(m, 2) and cannot weight M: the linearised correction `Φ δη` of a rank-3 `X`
+    exists for no generic kernel when m ≥ 4 (9(C(m,2) − 1) conditions, 8m unknowns), and for a
+    structured kernel the only one is `δη_i ∝ h_i/2` restricted to `t^⊥` — M is quadratic in h, so
+    `M − Φ(h/2) = 0` — whose cost says nothing about t (measured: 68° median error at σ = 0.3 px,
+    worse than plain). The O(σ⁴) term weights the components of `M N` that vanish to first order.
+
+    **Sign convention:** `‖t‖ = 1`, its entry of largest magnitude positive.
+
+    **Arguments:**
+    - `Hs` (m, 3, 3), m ≥ 2, any scale and sign, no two equal up to scale, not all parallel.
+    - `Cs` (m, 9, 9) or None.
+    - `return_info`: also return a [`TranslationInfo`][]; `max_steps`: solver bound (weighted).
+
+    **Returns:** `t` (3,). Eagerly, parallel planes (rank M = 2), duplicate planes, a zero
+    baseline (M = 0) or fewer than 2 planes raise `ValueError`; under `jit`, NaN and the status.
+    """
+    route = "translation" if Cs is None else "wlra"
+    Hs, h = _checked_pair_hs(Hs, route=route, min_planes=2 if Cs is None else 3)
+    m = h.shape[0]
+    vecM, J = _pair_blocks(h)
+    M = vecM.reshape(-1, 6)
+    sM = jax.lax.stop_gradient(jnp.linalg.svd(M, compute_uv=False))
+    tol = val.degeneracy_tol(M.dtype)
+    if m == 2:
+        t, gap = _two_plane_translation(h)
+        degenerate = ~(gap > tol)
+    else:
+        Pi = _trailing_projector(M, 3)
+        S = jnp.concatenate([_sym(Pi[:, g]) for g in range(6)], axis=1)  # (3, 18), S Sᵀ = Σ N_k N_kᵀ
+        t, sq = null_vector_and_singular_values(S.T)
+        sq = jax.lax.stop_gradient(sq)
+        degenerate = ~(sM[2] > tol * sM[0]) | ~(sq[1] > tol * sq[0])
+    status = _status(Hs, degenerate)
+    if val.is_concrete(status) and int(status) == val.Status.DEGENERATE:
+        raise ValueError(
+            f"Hs: rank(M) < 3 (singular values of M {np.asarray(sM).tolist()}): the planes are "
+            f"parallel (or all but one coincide); the translation direction is not determined "
+            f"from M (route {route!r})" if m > 2 else
+            f"Hs: the two homographies do not form a planar homology with a distinct eigenvalue "
+            f"(an elation, or numerically equal homographies); the translation direction is not "
+            f"determined (route {route!r})"
+        )
+    cost, steps = jnp.full((), jnp.nan, M.dtype), jnp.zeros((), jnp.int32)
+    if Cs is not None:
+        Cs = val.covariance("Cs", Cs, (m, 9, 9))
+        cov = PairMatrixCovariance(PairJacobian(J, m), Cs, _second_order_blocks(Cs))
+        t0 = jax.lax.stop_gradient(jnp.where(status == val.Status.OK, t, jnp.array([1.0, 0.0, 0.0], t.dtype)))
+        best = None
+        for start in _starts(t0):
+            chart = _TranslationChart(start, _orth_complement(start))
+            res = wlra.weighted_low_rank(M, cov, 3, kernel=(chart, jnp.zeros(2, M.dtype)), max_steps=max_steps)
+            cand = (chart(res.theta, kernel=False), res)
+            if best is None:
+                best = cand
+            else:
+                better = _finite_cost(res) < _finite_cost(best[1])
+                best = jax.tree_util.tree_map(lambda u, v: jnp.where(better, u, v), cand, best)
+        t, res = best
+        cost, steps = res.cost, res.steps
+        status = jnp.where(status == val.Status.OK, res.status, status).astype(jnp.int32)
+    good = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
+    t = jnp.where(good, _sign_fixed(t), jnp.nan)
+    return (t, TranslationInfo(status, sM, cost, steps)) if return_info else t
+
+
+class _TranslationChart(eqx.Module):
+    """`u ↦ N(t0 + B0 u)` (2 unknowns), B0 an orthonormal basis of t0^⊥."""
+
+    t0: Array
+    B0: Array
+
+    def __call__(self, u, kernel: bool = True):
+        t = self.t0 + jnp.matmul(self.B0, u, precision=_HI)
+        return translation_kernel(t) if kernel else t
+
+
+def _starts(t0):
+    """Starts of the weighted fit: the plain t0 and 6 fixed directions spread over the
+    hemisphere around it (the cost has local minima when t0 is far off, e.g. σ = 1 px, 4 planes)."""
+    B = _orth_complement(t0)
+    out = [t0]
+    for k in range(6):
+        a = 2 * np.pi * k / 6
+        out.append(0.5 * t0 + np.sqrt(0.75) * (np.cos(a) * B[:, 0] + np.sin(a) * B[:, 1]))
+    return out
+
+
+def _finite_cost(res):
+    ok = (res.status == val.Status.OK) | (res.status == val.Status.MAX_STEPS)
+    return jnp.where(ok & jnp.isfinite(res.cost), res.cost, jnp.inf)
+
+
+def _two_plane_translation(h):
+    """`(t, gap)`: the two-plane route (see [`translation_direction`][]) for h (2, 9); `gap` is the
+    relative distance of the distinct eigenvalue from the double one (0: not determined)."""
+    from .geometry import _adjugate  # noqa: PLC0415 - private helper of a sibling module
+
+    H1, H2 = h[0].reshape(3, 3), h[1].reshape(3, 3)
+    G = jnp.matmul(H2, _adjugate(H1), precision=_HI)
+    G = G / jnp.linalg.norm(G)
+    tr = jnp.trace(G)
+    c2 = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0] + G[0, 0] * G[2, 2] - G[0, 2] * G[2, 0] + G[1, 1] * G[2, 2] - G[1, 2] * G[2, 1]
+    disc = jnp.maximum(tr**2 - 3.0 * c2, 0.0)
+    roots = (tr + jnp.array([1.0, -1.0], G.dtype) * jnp.sqrt(disc)) / 3.0
+    eye = jnp.eye(3, dtype=G.dtype)
+    s = jax.vmap(lambda mu: jnp.linalg.svd(G - mu * eye, compute_uv=False))(jax.lax.stop_gradient(roots))
+    mu = jnp.where(s[0, 1] / s[0, 0] <= s[1, 1] / s[1, 0], roots[0], roots[1])
+    U = jnp.linalg.svd(G - mu * eye, full_matrices=False)[0]
+    return U[:, 0], jax.lax.stop_gradient(jnp.sqrt(disc))
+
+
+def subspace_from_translation(
+    Hs: Float[Array, "m 3 3"], t: Float[Array, " 3"], *, return_info: bool = False
+):
+    """The rank-4 subspace from the translation direction (§3.2): `U_t` of eq. 4 plus the
+    remaining direction.
+
+    For consistent homographies `h_i = λ_i(vec A + U_t w_i)` (eq. 3, `U_t = [t_1 I; t_2 I; t_3 I]`,
+    the row-major `vec(t e_kᵀ)`), so the components of the `h_i` orthogonal to `span U_t` are all
+    parallel to that of `vec A`: the 4th direction is the leading left singular vector of
+    `(I − U_t U_tᵀ) H` (H the [`homography_matrix`][]), which needs only one plane (the
+    fundamental-matrix-plus-one-plane route, [`subspace_from_fundamental`][]). Unweighted.
+
+    **Arguments:** `Hs` (m, 3, 3), m ≥ 1, any scale and sign; `t` (3,) any non-zero scale, in the
+    coordinates of the `Hs` (for pixel-frame `Hs`, the epipole `K′t`); `return_info`: also return
+    a [`Rank4Info`][] whose singular values are those of `(I − U_t U_tᵀ) H` (noise-free: one
+    non-zero).
+
+    **Returns:** `U` (9, 4), orthonormal: columns 1–3 `U_t/‖t‖`, column 4 the remaining direction
+    (sign: positive mean projection of the `h_i`).
+    """
+    Hs = val.homographies("Hs", Hs)
+    t = val.float_array("t", t)
+    if t.shape != (3,):
+        raise ValueError(f"t must have shape (3,), got {tuple(t.shape)}")
+    val.check_finite("t", t)
+    if val.is_concrete(t) and not np.linalg.norm(np.asarray(t)) > 0:
+        raise ValueError("t must be non-zero")
+    Hm = _representatives(Hs).reshape(-1, 9).T
+    t = t / jnp.linalg.norm(t)
+    Ut = jnp.kron(t[:, None], jnp.eye(3, dtype=t.dtype))
+    R = Hm - jnp.matmul(Ut, jnp.matmul(Ut.T, Hm, precision=_HI), precision=_HI)
+    Ur, s, _ = jnp.linalg.svd(R, full_matrices=False)
+    d = Ur[:, 0]
+    d = d * jnp.where(jnp.sum(jnp.matmul(d, Hm, precision=_HI)) < 0, -1.0, 1.0).astype(d.dtype)
+    status = _status(Hs, ~(s[0] > val.degeneracy_tol(Hm.dtype)) | ~jnp.all(jnp.isfinite(t)))
+    U = jnp.where(status == val.Status.OK, jnp.concatenate([Ut, d[:, None]], axis=1), jnp.nan)
+    return (U, Rank4Info(status, jax.lax.stop_gradient(s))) if return_info else U
+
+
+def subspace_from_fundamental(F: Float[Array, "3 3"], H: Float[Array, "3 3"]) -> Float[Array, "9 4"]:
+    """The rank-4 subspace from the fundamental matrix and one plane (§1, §3).
+
+    Derivation: every plane homography between the two views is `H_π ∝ H + e′ wᵀ` for a fixed
+    one `H` and some `w` (HZ Result 13.1), with `e′` the epipole of view 2; `F = [e′]_× H`, so
+    `e′` is the left null vector of F (`e′ᵀ F = 0`). Hence all `vec(H_π)` lie in
+    `span{vec H, vec(e′ e_kᵀ)}` = `span{h, U_{e′}}` (eq. 4 with t = e′), which is
+    [`subspace_from_translation`][] of the one plane with `t = e′`.
+
+    **Arguments:** `F` (3, 3) with `x′ᵀ F x = 0` (any scale; the smallest left singular vector is
+    used, so a noisy rank-3 F is accepted); `H` (3, 3) a homography of one plane, same pixel frames.
+
+    **Returns:** `U` (9, 4) as in [`subspace_from_translation`][].
+    """
+    F = val.homography("F", F)
+    H = val.homography("H", H)
+    e = null_vector(F.T)
+    return subspace_from_translation(H[None], e)
