@@ -32,6 +32,8 @@ from .normalization import normalization_transform as normalization_transform
 
 __version__ = "0.1.0"
 from . import joint as joint
+from . import rank4 as rank4
+from . import wlra as wlra
 from .joint import JointInfo as JointInfo
 from .joint import constrained_dlt as constrained_dlt
 from .joint import joint_homographies as joint_homographies
