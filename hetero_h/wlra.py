@@ -64,19 +64,15 @@ class DenseCovariance(eqx.Module):
 
     def kernel_covariance(self, N):
         """Covariance of `vec(M N)` for N (b, k): `A_N C A_Nᵀ` (ak, ak)."""
-        a, b = self.shape
-        C4 = self.C.reshape(a, b, a, b)
-        Cy = jnp.einsum("ibjd,bk,dl->ikjl", C4, N, N, precision=_HI)
-        k = N.shape[1]
-        return Cy.reshape(a * k, a * k)
+        return self._sandwich("ibjd,bk,dl->ikjl", N, self.shape[0] * N.shape[1])
 
     def left_kernel_covariance(self, Nl):
         """Covariance of `vec(Nlᵀ M)` for Nl (a, k): (kb, kb)."""
-        a, b = self.shape
-        C4 = self.C.reshape(a, b, a, b)
-        Cy = jnp.einsum("ibjd,ik,jl->kbld", C4, Nl, Nl, precision=_HI)
-        k = Nl.shape[1]
-        return Cy.reshape(k * b, k * b)
+        return self._sandwich("ibjd,ik,jl->kbld", Nl, Nl.shape[1] * self.shape[1])
+
+    def _sandwich(self, spec, N, size):
+        C4 = self.C.reshape(*self.shape, *self.shape)
+        return jnp.einsum(spec, C4, N, N, precision=_HI).reshape(size, size)
 
 
 class WLRAResult(eqx.Module):
