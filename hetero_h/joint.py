@@ -64,7 +64,7 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from ._nullspace import _svd, null_vector_and_singular_values
@@ -149,10 +149,13 @@ def _plane_estimate(x, xp, L):
     """One plane: `(H, G, status, rss, q2)`: the normalised DLT (pixel representative), the
     noise-weighted Jacobian `G = Ξ Π^{1/2}` (9, 4n), status, and eq. 40's `‖ς‖²`, `‖Q‖_F²`."""
     H, info = normalized_dlt(x, xp, return_info=True)
-    Xi = normalized_dlt_noise_jacobian(x, xp)
+    # the weights and the noise level are held constant under differentiation (their data
+    # dependence moves the fit only in proportion to the residuals, SPEC §3)
+    xs, xps, Hs = jax.lax.stop_gradient((x, xp, H))
+    Xi = normalized_dlt_noise_jacobian(xs, xps)
     n = x.shape[0]
     G = jnp.einsum("kpa,pab->kpb", Xi.reshape(9, n, 4), L, precision=_HI).reshape(9, 4 * n)
-    nl = estimate_noise_level(x, xp, H, noise_jacobian=Xi)
+    nl = estimate_noise_level(xs, xps, Hs, noise_jacobian=Xi)
     return H, G, info.status, nl.rss, nl.q_norm2
 
 
@@ -173,7 +176,7 @@ def _plane_estimates(x, xp, mask, L):
             H, G, st, rss, q2 = _plane_estimate(x[i, idx], xp[i, idx], L[i, idx])
             Gf = jnp.zeros((9, n, 4), G.dtype).at[:, idx].set(G.reshape(9, -1, 4)).reshape(9, 4 * n)
             outs.append((H, Gf, st, rss, q2))
-        return tuple(jnp.stack(z) for z in zip(*outs))
+        return tuple(jnp.stack(z) for z in zip(*outs, strict=True))
     H, G, st, rss, q2 = _plane_estimates_all(x, xp, L)
     allin = jnp.all(mask)
     return H, G, jnp.where(allin, st, val.Status.DEGENERATE).astype(jnp.int32), rss, q2
@@ -639,7 +642,7 @@ def joint_homographies(
             keep_cov = keep
         cov = jnp.where(keep_cov, cov * sig2, jnp.nan)
         if return_cov is True:
-            cov = jnp.stack([cov[9 * i:9 * i + 9, 9 * i:9 * i + 9] for i in range(m)])
+            cov = jnp.einsum("iaib->iab", cov.reshape(m, 9, m, 9))
         result.append(0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
     if return_info:
         result.append(JointInfo(status, plane_status, steps, cost, jnp.sqrt(sig2), n_starts if method == "weighted" else 1))
@@ -678,7 +681,7 @@ def _check_distinct(prep, method, sig2):
             f"pair matrix is 0 and the translation is not determined; method={method!r} needs two "
             "views with a baseline (use method='independent')"
         )
-    pairs = [(i, j) for i, j in zip(*iu) if equal[i, j]]
+    pairs = [(i, j) for i, j in zip(*iu, strict=True) if equal[i, j]]
     distinct = m - len({j for _, j in pairs})
     if pairs and (method in _RANK4_ROUTES or distinct < METHODS[method]):
         i, j = pairs[0]

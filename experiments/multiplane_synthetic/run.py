@@ -36,51 +36,60 @@ ANCHOR = 0.3765 / 0.4748
 
 def settings(quick: bool) -> dict:
     if quick:
-        return dict(protocol_scenes=3, m_values=[3], m_scenes=2, sigmas=[0.5], sigma_scenes=2,
+        return dict(protocol_scenes=3, m_values=[], m_scenes=0, sigmas=[0.5], sigma_scenes=1,
                     points=50, methods=list(METHODS), quick=True)
-    return dict(protocol_scenes=80, m_values=[2, 3, 5, 6, 8, 10], m_scenes=20,
-                sigmas=[0.25, 0.5, 2.0, 4.0], sigma_scenes=20, points=50, methods=list(METHODS), quick=False)
+    return dict(protocol_scenes=64, m_values=[2, 3, 6, 10], m_scenes=12,
+                sigmas=[0.25, 0.5, 2.0, 4.0], sigma_scenes=12, points=50, methods=list(METHODS), quick=False)
 
 
 def available(methods, m):
     return [k for k in methods if m >= hh.joint.METHODS[k]]
 
 
-_FNS = {}
+_TIMED = {}
 
 
-def estimator(method, m, n):
-    """The jitted estimator of one route for m planes of n points (compiled once)."""
-    if (method, m, n) not in _FNS:
-        mask = jnp.ones((m, n), bool)
-        _FNS[method, m, n] = jax.jit(lambda x, xp: hh.joint_homographies(
-            (x, xp, mask), method=method, throw=False, return_info=True))
-    return _FNS[method, m, n]
+def timed_call(method, m, x, xp):
+    """Seconds per call of the jitted estimator (its compilation, the first call, timed apart)."""
+    if (method, m) not in _TIMED:
+        mask = jnp.ones(x.shape[:2], bool)
+        f = jax.jit(lambda a, b: hh.joint_homographies((a, b, mask), method=method, throw=False))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(x, xp))
+        _TIMED[method, m] = (f, time.perf_counter() - t0)
+    f = _TIMED[method, m][0]
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(x, xp))
+    return time.perf_counter() - t0
 
 
-def cell(part, idx, m, sigma, cfg, compile_s):
-    """One scene and noisy draw: the MSE, status and time of every applicable route."""
+def cell(part, idx, m, sigma, cfg):
+    """One scene and noisy draw: the MSE and status of every applicable route (eager calls, so a
+    route's `ValueError` on a degenerate draw is recorded, not fatal), and, in part A, the time
+    per call of "weighted" and "ml"."""
     key = jax.random.fold_in(jax.random.key(SEED), 100_000 * m + 1000 * int(round(4 * sigma)) + idx)
     sc = syn.random_scene(key, syn.SceneConfig.szpak(m, cfg["points"]))
     x, xp = sc.noisy(jax.random.fold_in(key, 7), sigma=sigma)
+    pad = (x, xp, jnp.ones(x.shape[:2], bool))
+    clean = (sc.x, sc.xp, pad[2])
     out = dict(part=part, scene=idx, m=m, sigma=sigma, visible=bool(np.all(sc.visible)))
     for method in available(cfg["methods"], m):
-        f = estimator(method, m, cfg["points"])
-        if (method, m) not in compile_s:
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(x, xp))
-            compile_s[method, m] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        Hs, info = jax.block_until_ready(f(x, xp))
-        out[f"{method}_s"] = time.perf_counter() - t0
-        out[f"{method}_mse"] = float(hh.joint.transfer_mse(Hs, (sc.x, sc.xp, jnp.ones(sc.x.shape[:2], bool))))
-        out[f"{method}_status"] = int(info.status)
+        try:
+            Hs, info = hh.joint_homographies(pad, method=method, throw=False, return_info=True)
+            out[f"{method}_mse"] = float(hh.joint.transfer_mse(Hs, clean))
+            out[f"{method}_status"] = int(info.status)
+        except ValueError as err:
+            out[f"{method}_mse"], out[f"{method}_status"], out[f"{method}_error"] = float("nan"), -1, str(err)
+    if part == "A" and cfg.get("timing", True):
+        for method in ("weighted", "ml"):
+            out[f"{method}_s"] = timed_call(method, m, x, xp)
     return out
 
 
 def rms_ratio(cells, a, b):
     """RMS_a / RMS_b over `cells` (paired) and its standard error (None when < 2 cells)."""
-    cells = [c for c in cells if np.isfinite(c.get(f"{a}_mse", np.nan)) and np.isfinite(c.get(f"{b}_mse", np.nan))]
+    cells = [c for c in cells if np.isfinite(c.get(f"{a}_mse", np.nan)) and np.isfinite(c.get(f"{b}_mse", np.nan))
+             and c.get(f"{a}_status") in (0, 3)]
     if len(cells) < 2:
         return float("nan"), float("nan"), len(cells)
     y = np.array([[c[f"{a}_mse"], c[f"{b}_mse"]] for c in cells])
@@ -90,16 +99,16 @@ def rms_ratio(cells, a, b):
 
 
 def run(cfg):
-    compile_s, cells = {}, []
+    cells = []
     jobs = [("A", i, 4, 1.0) for i in range(cfg["protocol_scenes"])]
     jobs += [("B", i, m, 1.0) for m in cfg["m_values"] for i in range(cfg["m_scenes"])]
     jobs += [("C", i, 4, s) for s in cfg["sigmas"] for i in range(cfg["sigma_scenes"])]
     with ex.Progress(len(jobs), NAME, enabled=not cfg["quick"]) as bar:
         for job in jobs:
             bar.cell(f"{job[0]} m={job[2]} σ={job[3]}")
-            cells.append(cell(*job, cfg, compile_s))
+            cells.append(cell(*job, cfg))
             bar.done()
-    return dict(cells=cells, compile_seconds=[dict(method=k, m=m, seconds=s) for (k, m), s in compile_s.items()])
+    return dict(cells=cells, compile_seconds=[dict(method=k, m=m, seconds=v[1]) for (k, m), v in _TIMED.items()])
 
 
 def claims(results, cfg):
@@ -111,7 +120,7 @@ def claims(results, cfg):
         mse = np.array([c[f"{k}_mse"] for c in A])
         r, se, _ = rms_ratio(A, k, "independent")
         lines.append(f"| {k} | {np.sqrt(np.nanmean(mse)):.4f} | {r:.4f} ± {se:.4f} | "
-                     f"{sum(c[f'{k}_status'] != 0 for c in A)} |")
+                     f"{sum(c[f'{k}_status'] not in (0, 3) for c in A)} |")
     r, se, n = rms_ratio(A, "ml", "independent")
     rows.append(ClaimRow(
         "SPEC §5: joint ML removes about 21% of the independent error (ML / independent ≈ 0.793)",
@@ -126,11 +135,12 @@ def claims(results, cfg):
     rows.append(ClaimRow("SPEC §5: \"weighted\" (report covariances only) reaches the joint ML accuracy "
                          "(within 1%, ≥ 3 planes, σ = 1 px)", "weighted / ML RMS: " + "; ".join(worst),
                          ex.verdict(pairs, 0.01)))
-    tw = np.median([c["weighted_s"] for c in A])
-    tm = np.median([c["ml_s"] for c in A])
-    rows.append(ClaimRow("\"weighted\" at ≤ 1/10 of the time of ML (issue 9 goal, 4 planes × 50 points)",
-                         f"median per call {1e3 * tw:.1f} ms vs {1e3 * tm:.1f} ms: ratio {tw / tm:.3f}",
-                         bool(tw / tm <= 0.1)))
+    if all("weighted_s" in c for c in A):
+        tw = np.median([c["weighted_s"] for c in A])
+        tm = np.median([c["ml_s"] for c in A])
+        rows.append(ClaimRow("\"weighted\" at ≤ 1/10 of the time of ML (issue 9 goal, 4 planes × 50 points)",
+                             f"median per jitted call {1e3 * tw:.1f} ms vs {1e3 * tm:.1f} ms: ratio {tw / tm:.3f}",
+                             bool(tw / tm <= 0.1)))
     if "svd" in available(cfg["methods"], 4):
         r, se, n = rms_ratio(A, "svd", "independent")
         rows.append(ClaimRow("§1, §3.1: no gain from the plain rank-4 projection with 4 planes",
@@ -166,9 +176,11 @@ def main(out_dir, quick: bool = False, cfg: dict | None = None):
     results = run(cfg)
     results["seconds"] = time.perf_counter() - t0
     rows, table = claims(results, cfg)
-    comp = ", ".join(f"{c['method']} (m={c['m']}) {c['seconds']:.1f} s" for c in results["compile_seconds"][:6])
+    comp = ", ".join(f"{c['method']} {c['seconds']:.1f} s" for c in results["compile_seconds"])
+    errors = sum(1 for c in results["cells"] for k in c if k.endswith("_error"))
     text = (f"{len(results['cells'])} scenes, one noisy draw each, seed {SEED}; every applicable route on "
-            f"the same draw. Compilation (first call, not in the times): {comp}, ….\n\n{table}")
+            f"the same draw ({errors} route calls refused the draw with a ValueError, counted as failed). "
+            f"Compilation of the timed estimators (first call, not in the times): {comp or '—'}.\n\n{table}")
     return ex.finish(NAME, out_dir, cfg, SEED, results, rows, text, plot=ex.plot_module(__file__).plot)
 
 

@@ -30,7 +30,7 @@ ROUTES = ("independent", "svd", "true_subspace", "true_t", "translation", "weigh
 
 
 def settings(quick: bool) -> dict:
-    return dict(noise_free_scenes=2 if quick else 10, scenes=2 if quick else 30, m_values=[4] if quick else [4, 8],
+    return dict(noise_free_scenes=2 if quick else 10, scenes=2 if quick else 30, m_values=[4] if quick else [4, 10],
                 sigma=1.0, points=50, quick=quick)
 
 
@@ -58,21 +58,11 @@ def noise_free(idx, cfg):
                 subspace_residual=float(np.linalg.norm(Hm - U @ (U.T @ Hm)) / np.linalg.norm(Hm)))
 
 
-_FN = {}
-
-
-def _route(method, m):
-    if (method, m) not in _FN:
-        _FN[method, m] = jax.jit(lambda x, xp: hh.joint_homographies((x, xp, jnp.ones(x.shape[:2], bool)),
-                                                                     method=method, throw=False))
-    return _FN[method, m]
-
-
 @jax.jit
 def _constrained(x, xp, U, T, Tp):
     """Constrained DLT of every plane with the joint-frame subspace `U`, pixel representatives."""
     ap = lambda P, a: a @ P[:2, :2].T + P[:2, 2]  # noqa: E731
-    Ti, Tpi = jnp.linalg.inv(T), jnp.linalg.inv(Tp)
+    Tpi = jnp.linalg.inv(Tp)
     return jax.vmap(lambda a, c: hh.representative(Tpi @ hh.constrained_dlt(ap(T, a), ap(Tp, c), U) @ T))(x, xp)
 
 
@@ -81,7 +71,8 @@ def noisy(idx, m, cfg):
     sc = _scene(key, m, cfg["points"])
     x, xp = sc.noisy(jax.random.fold_in(key, 7), sigma=cfg["sigma"])
     T, Tp, Ht, b = _joint(sc, x, xp)
-    H = {k: _route(k, m)(x, xp) for k in ("independent", "svd", "translation", "weighted")}
+    pad = (x, xp, jnp.ones(x.shape[:2], bool))
+    H = {k: hh.joint_homographies(pad, method=k, throw=False) for k in ("independent", "svd", "translation", "weighted")}
     Hi = jnp.einsum("ab,mbc,cd->mad", Tp, H["independent"], jnp.linalg.inv(T))
     H["true_subspace"] = _constrained(x, xp, rank4.subspace_svd(Ht), T, Tp)
     H["true_t"] = _constrained(x, xp, rank4.subspace_from_translation(Hi, b), T, Tp)

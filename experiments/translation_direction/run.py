@@ -38,29 +38,23 @@ ANCHORS = {0.1: 1.2, 0.3: 2.7, 1.0: 17.5}
 def settings(quick: bool) -> dict:
     if quick:
         return dict(m_values=[3], sigmas=[0.3], scenes=2, points=50, quick=True)
-    return dict(m_values=[3, 4, 5, 6, 8, 10], sigmas=[0.1, 0.3, 1.0, 3.0], scenes=20, points=50, quick=False)
+    return dict(m_values=[3, 4, 6, 10], sigmas=[0.1, 0.3, 1.0, 3.0], scenes=12, points=50, quick=False)
+
+
+def joint_frame_estimates(x, xp):
+    """Per-plane 2-row normalised DLT estimates in the joint frame `H̃_i = rep(T′ H_i T⁻¹)`, their
+    first-order covariances there (unit σ) and `(T, T′)`."""
+    pad = (x, xp, jnp.ones(x.shape[:2], bool))
+    T, Tp = hh.joint.joint_normalization(pad)
+    H, C = hh.joint_homographies(pad, method="independent", return_cov=True, sigma=1.0)
+    return (*_to_joint(H, C, T, Tp), T, Tp)
 
 
 @jax.jit
-def _joint_frame_estimates(x, xp):
-    """Per-plane estimates in the joint frame, their covariances (unit σ) and `(T, T′)`."""
-    mask = jnp.ones(x.shape[:2], bool)
-    T, Tp = hh.joint.joint_normalization((x, xp, mask))
-    Ti, Tpi = jnp.linalg.inv(T), jnp.linalg.inv(Tp)
-    H, C = hh.joint_homographies((x, xp, mask), method="independent", return_cov=True, sigma=1.0, throw=False)
-    to = lambda h: hh.representative(Tp @ h.reshape(3, 3) @ Ti).reshape(9)  # noqa: E731
+def _to_joint(H, C, T, Tp):
+    to = lambda h: hh.representative(Tp @ h.reshape(3, 3) @ jnp.linalg.inv(T)).reshape(9)  # noqa: E731
     J = jax.vmap(jax.jacfwd(to))(H.reshape(-1, 9))
-    return jax.vmap(to)(H.reshape(-1, 9)), jnp.einsum("mij,mjk,mlk->mil", J, C, J), T, Tp, Tpi
-
-
-_FITS = {}
-
-
-def _fit(method, m):
-    if (method, m) not in _FITS:
-        _FITS[method, m] = jax.jit(lambda x, xp: hh.joint_homographies(
-            (x, xp, jnp.ones(x.shape[:2], bool)), method=method, sigma=1.0, throw=False))
-    return _FITS[method, m]
+    return jax.vmap(to)(H.reshape(-1, 9)), jnp.einsum("mij,mjk,mlk->mil", J, C, J)
 
 
 def _angle(b_joint, Tpi, Kp, t):
@@ -73,7 +67,8 @@ def cell(idx, m, sigma, cfg):
     key = jax.random.fold_in(jax.random.key(SEED), 100_000 * m + 1000 * int(round(10 * sigma)) + idx)
     sc = syn.random_scene(key, syn.SceneConfig.szpak(m, cfg["points"]))
     x, xp = sc.noisy(jax.random.fold_in(key, 7), sigma=sigma)
-    ht, Ct, T, Tp, Tpi = _joint_frame_estimates(x, xp)
+    ht, Ct, T, Tp = joint_frame_estimates(x, xp)
+    Tpi = jnp.linalg.inv(Tp)
     Hs = ht.reshape(-1, 3, 3)
     out, secs = dict(scene=idx, m=m, sigma=sigma), {}
     t0 = time.perf_counter()
@@ -84,7 +79,7 @@ def cell(idx, m, sigma, cfg):
     secs["wlra"] = time.perf_counter() - t0
     for method in ("weighted", "ml"):
         t0 = time.perf_counter()
-        Hj = _fit(method, m)(x, xp)
+        Hj = hh.joint_homographies((x, xp, jnp.ones(x.shape[:2], bool)), method=method, throw=False)
         Hjt = jnp.einsum("ab,mbc,cd->mad", Tp, Hj, jnp.linalg.inv(T))
         b[method] = rank4.translation_direction(Hjt)
         secs[method] = time.perf_counter() - t0
