@@ -547,7 +547,7 @@ def translation_direction(
                 best = cand
             else:
                 better = _finite_cost(res) < _finite_cost(best[1])
-                best = jax.tree_util.tree_map(lambda u, v: jnp.where(better, u, v), cand, best)
+                best = jax.tree_util.tree_map(lambda u, v, b=better: jnp.where(b, u, v), cand, best)
         t, res = best
         cost, steps = res.cost, res.steps
         status = jnp.where(status == val.Status.OK, res.status, status).astype(jnp.int32)

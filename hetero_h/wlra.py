@@ -17,8 +17,8 @@ so `X N = 0` exactly and `M − X` lies in `range(C)`. `f` depends on `span(N)` 
 kernel lives on a Grassmann manifold (Manton, Mahony & Hua, IEEE TSP 51(2), 2003): the gauge is
 fixed by the chart `N = N₀ + N₀⊥ K` with `K` (r, b − r) free (X = P B with P orthonormal and B
 eliminated in closed form, on the kernel side), and `f` is minimised over `K` by BFGS
-(optimistix; a least-squares form `L_y⁻¹ y` would need the derivative of a Cholesky factor,
-which was 20× slower here than the LU solve of `C_y⁻¹ y`).
+(optimistix; `C_y⁻¹ y` by an LU solve, whose derivative reuses the factors: a least-squares
+form `L_y⁻¹ y` needs the derivative of the Cholesky factor itself, 20× slower here).
 The problem is well posed when `C_y` is non-singular for the kernels visited, which needs
 `rank C ≥ a(b − r)` for a generic kernel. A structured problem may restrict the kernel to a
 family `N(θ)` (`kernel=(fn, θ₀)`), e.g. the kernels `span{L(l₁), L(l₂), L₁₂}` of the pair matrix
@@ -38,7 +38,6 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
@@ -257,12 +256,18 @@ def _raise_if_degenerate(out, rank, a, b):
 
 
 def _cost(theta, args):
-    """`f = yᵀ C_y⁻¹ y` at the kernel `fn(theta)` (LU solve: its derivative reuses the factors)."""
+    """`f = yᵀ C_y⁻¹ y` at the kernel `fn(theta)`."""
     M, Cop, fn = args
     N = fn(theta)
     y = jnp.matmul(M, N, precision=_HI).reshape(-1)
     Cy = Cop.kernel_covariance(N)
-    return jnp.dot(y, jnp.linalg.solve(0.5 * (Cy + Cy.T), y), precision=_HI)
+    return jnp.dot(y, _solve_pd(Cy, y), precision=_HI)
+
+
+def _solve_pd(Cy, y):
+    """`C_y⁻¹ y` by an LU solve, whose derivative reuses the factors (a singular `C_y` gives
+    Inf/NaN, reported as DEGENERATE; lineax's Cholesky raises there even with `throw=False`)."""
+    return jnp.linalg.solve(0.5 * (Cy + Cy.T), y)
 
 
 @eqx.filter_jit
@@ -283,7 +288,7 @@ def _grassmann(M, Cop, fn, theta0, max_steps, rtol, atol, backend):
     y = jnp.matmul(M, N, precision=_HI).reshape(-1)
     Cy = Cop.kernel_covariance(N)
     Cy = 0.5 * (Cy + Cy.T)
-    w = jnp.linalg.solve(Cy, y)
+    w = _solve_pd(Cy, y)
     D = Cop.mv(jnp.matmul(w.reshape(M.shape[0], N.shape[1]), N.T, precision=_HI).reshape(-1)).reshape(M.shape)
     X = M - D
     cost = jnp.dot(y, w, precision=_HI)

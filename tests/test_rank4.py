@@ -233,7 +233,8 @@ def test_weighting_is_essential_for_t(noisy_sets):
         weighted.append(_angle(tw, e[k]))
         cov = rank4.pair_matrix_covariance(Hs[k], Cs[k], second_order=True)
         M = rank4.pair_matrix(Hs[k])
-        c_true = wlra._cost(jnp.zeros(0), (M, cov, lambda _: rank4.translation_kernel(jnp.asarray(e[k]))))
+        t_true = jnp.asarray(e[k])
+        c_true = wlra._cost(jnp.zeros(0), (M, cov, lambda _, t=t_true: rank4.translation_kernel(t)))
         assert float(info.cost) <= float(c_true) * (1 + 1e-9)
     assert np.median(weighted) < 0.5 * np.median(plain), (plain, weighted)
 

@@ -73,7 +73,7 @@ def test_singular_covariance_unique_and_in_range():
     outs += [wlra.weighted_low_rank(M, C, R_, N0=rng.normal(size=(B_, B_ - R_))) for _ in range(7)]
     assert all(int(o.status) == Status.OK for o in outs)
     costs = np.array([float(o.cost) for o in outs])
-    best_runs = [o for o, c in zip(outs, costs) if c <= costs.min() * (1 + 1e-9)]
+    best_runs = [o for o, c in zip(outs, costs, strict=True) if c <= costs.min() * (1 + 1e-9)]
     assert len(best_runs) >= 3  # the global minimum is reached from several starts ...
     for o in best_runs:  # ... and is one point, not a family
         np.testing.assert_allclose(o.X, best_runs[0].X, atol=1e-7)
@@ -123,7 +123,7 @@ def test_bad_arguments():
 
 
 def test_status_under_jit_and_vmap():
-    Ms, Cs = zip(*[_problem(s) for s in range(3)])
+    Ms, Cs = zip(*[_problem(s) for s in range(3)], strict=True)
     Ms, Cs = np.stack(Ms), np.stack(Cs)
     Ms[1, 0, 0] = np.nan
     f = jax.jit(jax.vmap(lambda M, C: wlra.weighted_low_rank(M, C, R_)))
