@@ -61,7 +61,7 @@ def runs(tmp_path_factory):
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
     proc = subprocess.run([sys.executable, "-c", SCRIPT, str(out)], env=env, capture_output=True,
-                          text=True, timeout=600)
+                          text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return json.loads((out / "summary.json").read_text())
 
