@@ -298,10 +298,14 @@ class PairMatrixCovariance(eqx.Module):
         i, j = pairs(self.m)
         G = jnp.einsum("pxrcd,ck->pxrkd", self.jacobian.blocks.reshape(P, 2, 3, 6, 9), N, precision=_HI)
         G = G.reshape(P, 2, 3 * k, 9)
-        Gd = jnp.zeros((P, 3 * k, self.m, 9), N.dtype)
-        Gd = Gd.at[np.arange(P), :, i].set(G[:, 0]).at[np.arange(P), :, j].set(G[:, 1])
-        Gd = Gd.reshape(3 * k * P, self.m, 9)
-        Cy = jnp.einsum("xka,kab,ykb->xy", Gd, self.Cs, Gd, precision=_HI)
+        # Cy[p, q] = Σ_{planes l of both pairs} G_pl C_l G_qlᵀ, through one-hot plane selectors
+        # (no scatter: scatters and their transposes were the slow part under autodiff)
+        Ei, Ej = (jnp.asarray(np.eye(self.m)[idx], N.dtype) for idx in (i, j))
+        GCi = jnp.einsum("pxb,pl->pxlb", jnp.einsum("pxa,pab->pxb", G[:, 0], self.Cs[i], precision=_HI), Ei)
+        GCj = jnp.einsum("pxb,pl->pxlb", jnp.einsum("pxa,pab->pxb", G[:, 1], self.Cs[j], precision=_HI), Ej)
+        Gi = jnp.einsum("pxb,pl->pxlb", G[:, 0], Ei)
+        Gj = jnp.einsum("pxb,pl->pxlb", G[:, 1], Ej)
+        Cy = jnp.einsum("pxlb,qylb->pxqy", GCi + GCj, Gi + Gj, precision=_HI).reshape(3 * k * P, 3 * k * P)
         if self.second_order is not None:
             D = jnp.einsum("prcsd,ck,dl->prksl", self.second_order.reshape(P, 3, 6, 3, 6), N, N, precision=_HI)
             Cy = Cy + jax.scipy.linalg.block_diag(*D.reshape(P, 3 * k, 3 * k))
@@ -489,7 +493,11 @@ def translation_direction(
     coordinates): the weighted rank-3 approximation of M (§3.2.1, App. A) whose kernel has the
     structure `span{L(l₁), L(l₂), L₁₂}`, `l_k ⊥ t` ([`translation_kernel`][]), minimising
     `vec(M N)ᵀ C_y⁻¹ vec(M N)` over the direction t (2 unknowns; [`hetero_h.wlra.weighted_low_rank`][]
-    with `kernel=`), started from the plain t. The covariance of vec(M) is eq. 43 **plus its exact
+    with `kernel=`), started from the plain t; when the cost there is implausible as a χ² value
+    with 9·C(m,2) − 2 degrees of freedom (> dof + 6·√(2 dof): a local minimum), 6 more starts over
+    the hemisphere and the lowest cost. Cost per evaluation ∝ (9·C(m,2))³: about 0.1 s for m = 4,
+    2 s for m = 6, 40 s for m = 10 (7 starts, loaded 2-core CPU); meant for m ≲ 8 — beyond, use the
+    η-space fit (`joint_homographies(method="weighted")`). The covariance of vec(M) is eq. 43 **plus its exact
     second-order term** ([`pair_matrix_covariance`][] with `second_order=True`). Eq. 43 alone has
     rank ≤ 8m < 18·C(m, 2) and cannot weight M: the linearised correction `Φ δη` of a rank-3 `X`
     exists for no generic kernel when m ≥ 4 (9(C(m,2) − 1) conditions, 8m unknowns), and for a
@@ -538,16 +546,28 @@ def translation_direction(
         Cs = val.covariance("Cs", Cs, (m, 9, 9))
         cov = PairMatrixCovariance(PairJacobian(J, m), Cs, _second_order_blocks(Cs))
         t0 = jax.lax.stop_gradient(jnp.where(status == val.Status.OK, t, jnp.array([1.0, 0.0, 0.0], t.dtype)))
-        best = None
-        for start in _starts(t0):
+
+        def fit(start):
             chart = _TranslationChart(start, _orth_complement(start))
             res = wlra.weighted_low_rank(M, cov, 3, kernel=(chart, jnp.zeros(2, M.dtype)), max_steps=max_steps)
-            cand = (chart(res.theta, kernel=False), res)
-            if best is None:
-                best = cand
-            else:
-                better = _finite_cost(res) < _finite_cost(best[1])
+            return chart(res.theta, kernel=False), res
+
+        def restarts(best):
+            for start in _starts(t0)[1:]:
+                cand = fit(start)
+                better = _finite_cost(cand[1]) < _finite_cost(best[1])
                 best = jax.tree_util.tree_map(lambda u, v, b=better: jnp.where(b, u, v), cand, best)
+            return best
+
+        # restarts only when the fit from the plain t is implausible as a χ² value (a local
+        # minimum: seen with the plain t 58° off at σ = 1 px); dof = 9·C(m,2) − 2
+        best = fit(t0)
+        dof = 9 * M.shape[0] // 3 - 2
+        plausible = _finite_cost(best[1]) <= dof + 6.0 * np.sqrt(2.0 * dof)
+        if val.is_concrete(plausible):
+            best = best if bool(plausible) else restarts(best)
+        else:
+            best = jax.lax.cond(plausible, lambda b: b, restarts, best)
         t, res = best
         cost, steps = res.cost, res.steps
         status = jnp.where(status == val.Status.OK, res.status, status).astype(jnp.int32)
