@@ -52,7 +52,7 @@ def _padded(x, xp):
 
 
 def _err(Hs, Hs_true):
-    return max(np.abs(_rep(a) - _rep(b)).max() for a, b in zip(np.asarray(Hs), np.asarray(Hs_true)))
+    return max(np.abs(_rep(a) - _rep(b)).max() for a, b in zip(np.asarray(Hs), np.asarray(Hs_true), strict=True))
 
 
 # --------------------------------------------------------------------------------------------
