@@ -45,3 +45,9 @@ from .optimal import hyper_renormalization as hyper_renormalization
 from .optimal import sampson_fit as sampson_fit
 
 __version__ = "0.1.0"
+from . import joint as joint
+from . import rank4 as rank4
+from . import wlra as wlra
+from .joint import JointInfo as JointInfo
+from .joint import constrained_dlt as constrained_dlt
+from .joint import joint_homographies as joint_homographies
