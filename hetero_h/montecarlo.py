@@ -453,13 +453,23 @@ def _point_sets(x, xp):
                 f"structure, got {jax.tree_util.tree_structure(x)} and {tree_p}"
             )
         pairs = [
-            val.point_pair(a, b, min_points=1, general_position=False,
-                           names=(f"x{jax.tree_util.keystr(k)}", f"xp{jax.tree_util.keystr(k)}"))
+            _point_set(a, b, (f"x{jax.tree_util.keystr(k)}", f"xp{jax.tree_util.keystr(k)}"))
             for (k, a), b in zip(leaves, tree.flatten_up_to(xp), strict=True)
         ]
         return (jax.tree_util.tree_unflatten(tree, [a for a, _ in pairs]),
                 jax.tree_util.tree_unflatten(tree, [b for _, b in pairs]))
-    return val.point_pair(x, xp, min_points=1, general_position=False)
+    return _point_set(x, xp, ("x", "xp"))
+
+
+def _point_set(x, xp, names):
+    """One leaf pair: (n, 2) arrays, or equal stacks (..., n, 2) of them (an estimator that maps
+    over a batch of scenes), validated point-wise."""
+    shape = getattr(x, "shape", None)
+    if shape is not None and len(shape) > 2 and shape[-1] == 2 and getattr(xp, "shape", None) == shape:
+        a, b = val.point_pair(jnp.reshape(x, (-1, 2)), jnp.reshape(xp, (-1, 2)), min_points=1,
+                              general_position=False, names=names)
+        return a.reshape(shape), b.reshape(shape)
+    return val.point_pair(x, xp, min_points=1, general_position=False, names=names)
 
 
 def run(

@@ -192,7 +192,6 @@ def test_cov_vs_monte_carlo(scene, method):
     assert np.trace(C) < 0.95 * np.trace(Ci)
 
 
-@pytest.mark.skip(reason=UNVERIFIED)
 def test_pooled_sigma(noisy):
     """No noise level given: covariances are scaled by σ̂² of eq. 40 pooled over the per-plane
     fits, `Σ ‖ς_i‖² / Σ ‖Q_i‖²`; a given `sigma` does not change the weighted estimate."""
@@ -212,7 +211,6 @@ def test_pooled_sigma(noisy):
 # errors, status, solver bounds
 
 
-@pytest.mark.skip(reason=UNVERIFIED)
 def test_errors(scene, noisy):
     x, xp = noisy
     with pytest.raises(ValueError, match="ml"):
@@ -232,7 +230,6 @@ def test_errors(scene, noisy):
         joint.joint_homographies(_padded(scene.x, xp0), method="independent")[1], _rep(H0), atol=1e-10)
 
 
-@pytest.mark.skip(reason=UNVERIFIED)
 def test_status_under_jit_and_bounds(noisy):
     x, xp = noisy
     mask = jnp.ones((M, N), bool)

@@ -41,7 +41,8 @@ def test_duplicates_named_and_no_useless_advice(pts):
         hh.normalized_dlt(xd + 1e-13, xpd)
     msg = str(err.value)
     assert "duplicated" in msg or "collinear" in msg
-    assert "use normalized_dlt" not in msg and "float64" not in msg
+    assert "use normalized_dlt" not in msg and "jax_enable_x64" not in msg and ": float64" not in msg
+    assert "duplicated (only 3 distinct of 12)" in msg
 
 
 def test_duplicates_in_message(pts):

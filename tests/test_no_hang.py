@@ -5,6 +5,7 @@ A hang inside XLA cannot be interrupted from Python, so the batch runs in a subp
 hard `timeout=`; the pytest-timeout marker is a second guard where that plugin is installed.
 """
 
+import functools
 import subprocess
 import sys
 import textwrap
@@ -69,10 +70,12 @@ def test_estimators_have_no_matrix_inverse_in_their_graph():
     Jacobians."""
     x = np.random.default_rng(1).uniform(0, 640, (10, 2))
     xp = x + 1.0
-    for f in (hh.dlt, hh.normalized_dlt):
+    svd_route = functools.partial(hh.normalized_dlt, solver="svd")
+    for f, uses_svd in ((hh.dlt, True), (svd_route, True), (hh.normalized_dlt, False)):
         for g in (f, jax.jacfwd(f, argnums=(0, 1))):
             prims = _primitives(jax.make_jaxpr(g)(x, xp).jaxpr)
-            assert "svd" in prims
+            # the default normalised DLT is LAPACK-free (moments kernel, issue 11)
+            assert ("svd" in prims) == uses_svd, prims
             assert not prims & {"lu", "triangular_solve", "lu_pivots_to_permutation"}, prims
 
 
