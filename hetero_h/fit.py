@@ -22,7 +22,6 @@ from . import _validation as val
 from .covariance import (
     _checked,
     _inverse_transfer_jacobians,
-    _nan_unless_ok,
     _normalized_frame_jacobian,
     _null_vector_jacobian,
     _skip_t,
@@ -32,7 +31,7 @@ from .covariance import (
     point_noise_blocks,
     propagate,
 )
-from .dlt import DLTInfo, _status, _to_normalized, degenerate_message, representative, svd_info
+from .dlt import _status, _to_normalized, degenerate_message, representative, svd_info
 from .geometry import _transfer
 from .noise_level import NoiseLevel, _noise_level_in_frame, to_frame
 from .normalization import _transform, centroid_and_scale
@@ -93,7 +92,7 @@ class Fit(eqx.Module):
         """
         x = val.points("x", x, min_points=1)
         frame_in, frame_out = self.frame[::-1] if inverse else self.frame
-        (c, l), (cp, lp) = frame_in, frame_out
+        (c, l), (_, lp) = frame_in, frame_out  # a translation of the output view adds no variance
         xn = (x - c) / l
         if inverse:
             G, D = _inverse_transfer_jacobians(self.Hn, xn)

@@ -16,7 +16,6 @@ formed.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
@@ -91,7 +90,7 @@ def to_frame(H, Xi, frame1, frame2):
     """`(T₀' H T₀⁻¹, K Ξ)`: a pixel-frame `H` (3, 3) and noise Jacobian `Ξ` (9, 4n) in the
     normalised frame of `(c, l)`, `(c', l')`; `K = T₀' ⊗ T₀⁻ᵀ` acts on row-major `vec`."""
     (c, l), (cp, lp) = frame1, frame2
-    T, Ti = _transform(c, l, inverse=False), _transform(c, l, inverse=True)
+    Ti = _transform(c, l, inverse=True)
     Tp = _transform(cp, lp, inverse=False)
     Hn = jnp.matmul(jnp.matmul(Tp, H, precision=_HI), Ti, precision=_HI)
     M = Xi.reshape(3, 3, -1)
