@@ -10,13 +10,13 @@ uses 4 planes of 20 points, so the estimators compile once for all three.
 import json
 import math
 import os
-import subprocess
-import sys
 import textwrap
 
 import pytest
 
 pytestmark = pytest.mark.skip(reason="not yet run to completion on this 2-core machine (XLA compile time under load; issue 9 stays open): enable next session")
+
+from _experiment_runs import run_script
 
 from hetero_h import experiment as ex
 
@@ -59,13 +59,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    out = tmp_path_factory.mktemp("experiments_rank4")
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(out)], env=env, capture_output=True,
-                          text=True, timeout=1200)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return json.loads((out / "summary.json").read_text())
+    return run_script(SCRIPT, tmp_path_factory.mktemp("experiments_rank4"), timeout=1200)
 
 
 def _finite(v) -> bool:
