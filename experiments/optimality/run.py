@@ -31,6 +31,7 @@ import hetero_h as hh
 from hetero_h import kcr
 from hetero_h import montecarlo as mc
 from hetero_h import optimal as opt
+from hetero_h import experiment as ex
 from hetero_h import synthetic as syn
 from hetero_h.experiment import ClaimRow, ExperimentReport, finish, plot_module, start, timed
 
@@ -64,7 +65,7 @@ def settings(quick: bool = False) -> dict:
                     estimators=["dlt2", "ndlt2", "fns"], gn_sigmas=[1.0], gn_samples=1, gn_estimators=["fns"],
                     quick=True)
     return dict(scenes=list(SCENES), sigmas=list(SIGMAS), trials=3000, estimators=list(ESTIMATORS),
-                gn_sigmas=[0.1, 1.0], gn_samples=3, gn_estimators=["gold_standard", "fns"], quick=False)
+                gn_sigmas=[0.1, 1.0], gn_samples=3, gn_estimators=["gold_standard", "fns"], chunk_size=500, quick=False)
 
 
 def _estimate(name, x, xp, Pi):
@@ -176,9 +177,13 @@ def gn_vs_exact(sc, sigma, est, samples, key):
     return out
 
 
-def run(cfg: dict) -> dict:
+def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
+    """Run the Monte Carlo cells of `cfg` (each checkpointed under `out_dir/checkpoints`, so a
+    stopped run resumes where it stopped) and return the results dict (JSON-ready)."""
+    ck_dir = ex.checkpoint_dir(out_dir, "quick" if cfg["quick"] else "full")
     cells, gn, scenes = [], [], []
     t0 = time.perf_counter()
+    bar = ex.Progress(len(cfg["scenes"]) * len(cfg["sigmas"]), NAME, progress)
     for sc in make_scenes(cfg):
         x, xp, H = sc["x"], sc["xp"], sc["H"]
         Tp, Ti = hh.normalization_transform(xp), hh.normalization_inverse(x)
@@ -187,11 +192,14 @@ def run(cfg: dict) -> dict:
         scenes.append(dict(name=sc["name"], n=int(x.shape[0]), H=np.asarray(H)))
         key = jax.random.fold_in(jax.random.key(SEED + 1), len(scenes))
         for sigma in cfg["sigmas"]:
+            bar.cell(f"{sc['name']} σ={sigma:g}")
             Pi = sigma**2 * sc["Pi1"]
             trV = float(np.trace(G @ np.asarray(kcr.kcr_bound(H, x, xp, point_cov=Pi)) @ G.T))
             noise = PointNoise(jnp.linalg.cholesky(jnp.asarray(Pi)))
             est = AllEstimators(tuple(cfg["estimators"]), jnp.asarray(Pi), Tp, Ti, g0)
-            res = mc.run(est, x, xp, noise, trials=cfg["trials"], key=key, progress=False, store_samples=True)
+            res = mc.run(est, x, xp, noise, trials=cfg["trials"], key=key, progress=False, store_samples=True,
+                         chunk_size=cfg.get("chunk_size"),
+                         checkpoint=ck_dir / f"{sc['name']}_sigma{sigma:g}.npz")
             Y = res.samples.reshape(cfg["trials"], -1, 9)
             ok = np.all(np.isfinite(Y), axis=2)
             for k, m in enumerate(cfg["estimators"]):
@@ -203,10 +211,12 @@ def run(cfg: dict) -> dict:
                 okc = np.all(np.isfinite(Yc), axis=1)
                 cells.append(dict(scene=sc["name"], sigma=sigma, estimator="cv2", failed=int((~okc).sum()),
                                   **_stats(Yc[okc], np.asarray(g0), trV)))
+            bar.done()
         for sigma in cfg["gn_sigmas"]:
             for m in cfg["gn_estimators"]:
                 d = gn_vs_exact(sc, sigma, m, cfg["gn_samples"], jax.random.fold_in(key, 10_000))
                 gn.append(dict(scene=sc["name"], sigma=sigma, estimator=m, rel_diff=d))
+    bar.close()
     return dict(scenes=scenes, cells=cells, gn_vs_exact=gn, cv2=any(c["estimator"] == "cv2" for c in cells),
                 mc_seconds=time.perf_counter() - t0)
 
@@ -291,7 +301,7 @@ def _table(results, cfg):
 def main(out_dir: Path, quick: bool = False, cfg: dict | None = None) -> ExperimentReport:
     out_dir = start(out_dir)
     cfg = cfg or settings(quick)
-    results = timed(run, cfg)
+    results = timed(run, out_dir, cfg)
     config = dict(cfg, scene_descriptions={k: SCENES[k][0] for k in cfg["scenes"]},
                   representation="rep(T' H T^-1) with the noise-free T, T' (Hartley-normalised)")
     text = (f"{cfg['trials']} Monte Carlo trials per cell, σ ∈ {{{', '.join(f'{s:g}' for s in cfg['sigmas'])}}} px, "

@@ -1,0 +1,128 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 3. Several planes: the rank-4 constraint and joint estimation
+#
+# The homographies of m planes between the same two views are `H_i = λ_i K'(R − t v_iᵀ)K⁻¹`
+# (eq. 2): all lie in the 4-dimensional span of `vec(K'RK⁻¹)` and `vec(K't vᵀK⁻¹)`, and the
+# 9 × m homography matrix has rank ≤ 4 (§2). Pairs of planes give the matrix `M` (eq. 7–8,
+# App. B) of rank 3 whose null vector is the translation direction (eq. 9). This notebook
+# checks these facts on a synthetic scene, then estimates the homographies jointly.
+
+# %%
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import hetero_h as hh
+
+hh.start_cpu_backend_single_threaded()  # jax 0.10.2 CPU: batched LAPACK (raw DLT, joint solvers) can deadlock on a multi-thread pool
+import matplotlib.pyplot as plt
+import numpy as np
+
+from hetero_h import rank4, synthetic
+
+scene = synthetic.random_scene(jax.random.key(5), synthetic.SceneConfig.szpak(n_planes=6, points_per_plane=40))
+Hs = scene.Hs                                    # (6, 3, 3) true homographies (representatives)
+
+# %% [markdown]
+# ## The rank facts, noise-free
+# Singular values of the 9 × m homography matrix (rank 4 once m ≥ 4) and of `M` (rank 3:
+# its null vector is the epipole direction `K't`, since these `Hs` are in pixels).
+
+# %%
+print("homography matrix:", np.round(np.linalg.svd(np.asarray(rank4.homography_matrix(Hs)), compute_uv=False), 12))
+M = rank4.pair_matrix(Hs)
+print("M", M.shape, ":", np.round(np.linalg.svd(np.asarray(M), compute_uv=False), 12))
+t = np.asarray(rank4.translation_direction(Hs))
+e_true = np.asarray(scene.Kp @ scene.t)
+e_true = e_true / np.linalg.norm(e_true)
+print(f"angle(t, K't) = {np.degrees(np.arccos(min(1.0, abs(t @ e_true)))):.1e}°")
+U = rank4.subspace_from_translation(Hs, t)
+res = np.linalg.norm(np.asarray(rank4.homography_matrix(Hs)) - U @ (U.T @ np.asarray(rank4.homography_matrix(Hs))))
+print(f"every h_i in span(U): residual {res:.1e}")
+
+# %% [markdown]
+# ## With noise: independent versus joint
+# σ = 1 px on every point. `joint_homographies` takes the planes as a list of `(x, x')` pairs
+# (different point counts allowed). Routes (SPEC §5):
+# - `"independent"`: the normalised DLT per plane;
+# - `"svd"`: the rank-4 projection of the stacked estimates by plain SVD;
+# - `"weighted"`: the fit of a consistent family `A + b w_iᵀ` to the per-plane estimates,
+#   weighted by their first-order covariances (the report's covariances put to work);
+# - `"ml"` (joint maximum likelihood, the accuracy anchor) and `"wlra"`/`"translation"` are
+#   measured in `experiments/multiplane_synthetic`; they are left out here to keep the notebook
+#   under a minute. With m = 4 planes the plain SVD projection changes nothing (4 vectors
+#   always span a 4-dimensional space); here m = 6.
+#
+# Error measure: RMS symmetric transfer error on the noise-free points (pixels).
+
+# %%
+xs, xps = scene.noisy(jax.random.key(6), sigma=1.0)
+planes = [(xs[i], xps[i]) for i in range(6)]
+truth = [scene.plane(i) for i in range(6)]
+methods = ["independent", "svd", "weighted"]
+errors = {m: float(np.sqrt(hh.joint.transfer_mse(hh.joint_homographies(planes, method=m), truth)))
+          for m in methods}
+for m, e in errors.items():
+    print(f"{m:>12}: {e:.3f} px   ({e / errors['independent']:.3f} × independent)")
+assert errors["weighted"] < errors["independent"]
+
+# %% [markdown]
+# One scene is one draw; `experiments/multiplane_synthetic` averages 64+ scenes (SPEC §5:
+# joint ML / independent ≈ 0.79). The joint estimate also comes with its covariance:
+# `return_cov=True` (per plane, 9 × 9, scaled by σ̂ pooled over the planes unless σ is given).
+
+# %%
+Hw, Cw = hh.joint_homographies(planes, method="weighted", return_cov=True)
+Hi, Ci = hh.joint_homographies(planes, method="independent", return_cov=True)
+print("√tr C per plane, weighted / independent:",
+      np.round(np.sqrt(np.trace(np.asarray(Cw), axis1=1, axis2=2) / np.trace(np.asarray(Ci), axis1=1, axis2=2)), 3))
+
+# %% [markdown]
+# ## A real sequence (AdelaideRMF)
+# `hh.datasets.load_adelaidermf` reads the labelled matches (set `HETERO_H_DATA`, else
+# `../shared/data` is used). If the data are absent this cell says so and stops.
+
+# %%
+try:
+    seq = hh.datasets.load_adelaidermf("johnsona")
+except (FileNotFoundError, OSError) as err:
+    seq = None
+    print(f"AdelaideRMF not found: {err}")
+if seq is not None:
+    # one rule for every plane (as in the README): trim at 3 σ̂ of the symmetric transfer error,
+    # then fit on every other point and measure the error on the points left out
+    fit_pts, held = [], []
+    for a, b in seq.planes:
+        a, b = np.asarray(a), np.asarray(b)
+        keep = np.ones(len(a), bool)
+        for _ in range(3):
+            f = hh.fit(a, b, mask=keep)
+            keep = np.asarray(hh.symmetric_transfer_error(f.H, a, b)) < 3 * float(f.noise_level.sigma)
+        idx = np.flatnonzero(keep)
+        fit_pts.append((a[idx[::2]], b[idx[::2]]))
+        held.append((a[idx[1::2]], b[idx[1::2]]))
+    print(f"{seq.name}: {len(seq.planes)} labelled planes, points kept "
+          f"{[2 * len(p[0]) for p in fit_pts]} of {[len(p[0]) for p in seq.planes]}")
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    if seq.images is not None:
+        ax.imshow(seq.images[0])
+    for i, (a, _) in enumerate(seq.planes):
+        ax.plot(*np.asarray(a).T, ".", ms=3, label=f"plane {i}")
+    ax.legend(fontsize=7)
+    ax.set_title("labelled planes, view 1")
+    plt.show()
+    for name in ("independent", "weighted"):
+        H_ = hh.joint_homographies(fit_pts, method=name)
+        print(f"{name:>12}: held-out RMS symmetric transfer error {float(np.sqrt(hh.joint.transfer_mse(H_, held))):.3f} px")
