@@ -123,10 +123,12 @@ class GaussianNoise(eqx.Module):
                 jax.tree_util.tree_unflatten(tree, [o[1] for o in out]))
 
     def _draw(self, key, x, xp):
-        e = jax.random.normal(key, (x.shape[0], 4), dtype=x.dtype)
+        # (n, 2) points, or a stack (..., n, 2) of point sets (e.g. a batch of scenes): one
+        # independent draw per coordinate either way (for (n, 2) the draw is unchanged)
+        e = jax.random.normal(key, (*x.shape[:-1], 4), dtype=x.dtype)
         s1 = jnp.asarray(self.sigma1, x.dtype)
         s2 = jnp.asarray(self.sigma2, xp.dtype)
-        return x + s1 * e[:, :2], xp + s2 * e[:, 2:]
+        return x + s1 * e[..., :2], xp + s2 * e[..., 2:]
 
     def describe(self) -> str:
         return f"GaussianNoise(sigma1={float(self.sigma1)!r}, sigma2={float(self.sigma2)!r})"

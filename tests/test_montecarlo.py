@@ -223,7 +223,7 @@ def test_noise_models():
 
 def _check_noise_samples(r, sigmas, k=5.0):
     """The samples are the noise: mean 0, covariance diag(σ²), each entry within k standard
-    errors (k = 5: two-sided 6e-7 per entry, < 1e-3 over the ≤ 1200 entries tested here)."""
+    errors (k = 5: two-sided 6e-7 per entry, < 2e-3 over the ≤ 2304 entries tested here)."""
     s2 = np.asarray(sigmas) ** 2
     assert np.all(np.abs(r.mean) < k * r.se_mean())
     assert np.all(np.abs(r.cov - np.diag(s2)) < k * r.se_cov())
@@ -246,6 +246,19 @@ def test_noise_on_a_pytree_of_point_sets():
     key = jax.random.fold_in(jax.random.key(9), 3)
     a = noise(jax.random.fold_in(key, 1), jnp.asarray(xs[1]), jnp.asarray(xps[1]))
     np.testing.assert_array_equal(r.samples[3, X.size : X.size + 10], np.asarray(a[0] - xs[1]).reshape(-1))
+
+
+def test_noise_on_a_stack_of_point_sets():
+    """A stack (S, n, 2) of scenes: every coordinate of every scene gets its own draw of the
+    model's σ (a draw of shape (n, 4) broadcast over the stack would repeat it per scene, or fail)."""
+    xs = np.stack([X[:4], X[:4] + 100.0, X[:4] - 50.0])  # 48 coordinates: 2304 covariance entries
+    xps = np.stack([XP[:4], XP[:4], XP[:4] + 7.0])
+    noise = mc.per_view(0.5, 2.0)
+    r = mc.run(lambda a, b: jnp.concatenate([(a - xs).reshape(-1), (b - xps).reshape(-1)]), xs, xps, noise,
+               trials=400, key=jax.random.key(4), store_samples=True, progress=False)
+    _check_noise_samples(r, [0.5] * xs.size + [2.0] * xps.size)
+    d = r.samples[:, : xs.size].reshape(400, 3, -1)
+    assert np.abs(np.corrcoef(d[:, 0, 0], d[:, 1, 0])[0, 1]) < 4 / np.sqrt(400)  # scenes independent, k = 4
 
 
 def _noise32(key, x, xp):

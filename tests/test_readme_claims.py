@@ -1,0 +1,49 @@
+"""scripts/readme_claims.py pastes the claims table of a reproduce report into the README."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from hetero_h.experiment import ClaimRow, ExperimentReport, write_report
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("readme_claims", ROOT / "scripts" / "readme_claims.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_paste_replaces_only_the_marked_block(tmp_path):
+    rc = _script()
+    reports = [ExperimentReport("alpha", [ClaimRow("claim A", "1.23 ± 0.01", True), ClaimRow("claim B", "7", False)]),
+               ExperimentReport("beta", [ClaimRow("claim C", "n/a", None)])]
+    report = write_report(reports, tmp_path, quick=True).read_text()
+    block = rc.claims_block(report)
+    for s in ("claim A", "1.23 ± 0.01", "claim B", "claim C", "- mode: quick"):
+        assert s in block
+    assert "## alpha" not in block                       # the per-experiment sections stay out
+    readme = f"intro\n{rc.START}\nold table 0.999\n{rc.END}\ntail\n"
+    new = rc.paste(readme, block)
+    assert new.startswith("intro\n") and new.endswith(f"{rc.END}\ntail\n")
+    assert "old table" not in new and "claim C" in new
+    assert rc.paste(new, block) == new                   # idempotent
+
+
+def test_missing_markers_or_claims_are_errors():
+    rc = _script()
+    with pytest.raises(ValueError, match="markers"):
+        rc.paste("no markers here", "x")
+    with pytest.raises(ValueError, match="Claims"):
+        rc.claims_block("# a report without claims\n")
+
+
+def test_readme_has_the_markers_and_a_pasted_table():
+    rc = _script()
+    text = (ROOT / "README.md").read_text()
+    i, j = text.find(rc.START), text.find(rc.END)
+    assert 0 <= i < j, "README.md lacks the claims markers"
+    assert "Measured by `hetero-h reproduce`" in text[i:j] and "| holds? |" in text[i:j]
