@@ -74,12 +74,13 @@ def generate() -> str:
     sys.path.insert(0, str(ROOT))
     import hetero_h as hh
 
+    # the names hetero_h/__init__.py binds itself (not submodules some other import loaded)
+    exported = set(re.findall(r"^from \.\S* import \w+ as (\w+)$", (ROOT / "hetero_h" / "__init__.py").read_text(), re.M))
     top, modules = [], []
-    for name in sorted(n for n in vars(hh) if not n.startswith("_")):
+    for name in sorted(n for n in exported if not n.startswith("_")):
         obj = getattr(hh, name)
         if inspect.ismodule(obj):
-            if obj.__name__.startswith("hetero_h."):
-                modules.append((name, obj))
+            modules.append((name, obj))
         elif callable(obj):
             top.append((name, obj))
     out = ["# API reference", "",

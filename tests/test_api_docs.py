@@ -1,20 +1,13 @@
 """docs/api.md is generated from the docstrings (scripts/gen_api.py) and must not be stale."""
 
-import importlib.util
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from _scripts import ROOT, load_script
 
 
-def _gen():
-    spec = importlib.util.spec_from_file_location("gen_api", ROOT / "scripts" / "gen_api.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_api_reference_is_current():
-    gen = _gen()
+    gen = load_script("gen_api")
     assert (ROOT / "docs" / "api.md").read_text() == gen.generate(), "docs/api.md is stale: run python scripts/gen_api.py"
 
 

@@ -1,24 +1,18 @@
 """scripts/readme_claims.py pastes the claims table of a reproduce report into the README."""
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 
 from hetero_h.experiment import ClaimRow, ExperimentReport, write_report
 
-ROOT = Path(__file__).resolve().parents[1]
+from _scripts import ROOT, load_script
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("readme_claims", ROOT / "scripts" / "readme_claims.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_paste_replaces_only_the_marked_block(tmp_path):
-    rc = _script()
+    rc = load_script("readme_claims")
     reports = [ExperimentReport("alpha", [ClaimRow("claim A", "1.23 ± 0.01", True), ClaimRow("claim B", "7", False)]),
                ExperimentReport("beta", [ClaimRow("claim C", "n/a", None)])]
     report = write_report(reports, tmp_path, quick=True).read_text()
@@ -34,7 +28,7 @@ def test_paste_replaces_only_the_marked_block(tmp_path):
 
 
 def test_missing_markers_or_claims_are_errors():
-    rc = _script()
+    rc = load_script("readme_claims")
     with pytest.raises(ValueError, match="markers"):
         rc.paste("no markers here", "x")
     with pytest.raises(ValueError, match="Claims"):
@@ -42,7 +36,7 @@ def test_missing_markers_or_claims_are_errors():
 
 
 def test_readme_has_the_markers_and_a_pasted_table():
-    rc = _script()
+    rc = load_script("readme_claims")
     text = (ROOT / "README.md").read_text()
     i, j = text.find(rc.START), text.find(rc.END)
     assert 0 <= i < j, "README.md lacks the claims markers"
