@@ -5,7 +5,7 @@ import os
 import jax
 
 
-def start_cpu_backend_single_threaded() -> bool:
+def start_cpu_backend_single_threaded(cpu: int | None = None) -> bool:
     """Start JAX's CPU backend with a one-thread intra-op pool, if it is not running yet.
 
     On jax 0.10.2 (CPU) the batched LAPACK kernels (SVD, QR) split their batch over XLA's
@@ -18,6 +18,12 @@ def start_cpu_backend_single_threaded() -> bool:
     affinity at once. Measured here: 4 of ~8 experiment runs hung without it, none of ≥ 20 with
     it, and the batched estimators were no slower on 2 cores.
 
+    The threads XLA creates then (its pool, the dispatch threads) inherit that one-CPU affinity;
+    left so, every such process would compute on the same CPU (the lowest one) whatever the
+    number of cores. So, once the backend runs, their affinity is widened again to the
+    process's CPUs (the pool keeps its one thread; the scheduler places it), unless `cpu` is
+    given: then they stay on that CPU (one-thread processes pinned one per core).
+
     Call it before the first JAX computation (the CLI, the experiments and the test suite do).
     **Returns:** True if the backend was started here with one thread, False if it was already
     running (then this does nothing) or the platform has no CPU affinity.
@@ -29,9 +35,26 @@ def start_cpu_backend_single_threaded() -> bool:
     if getattr(xla_bridge, "_backends", None):
         return False
     cpus = os.sched_getaffinity(0)
+    if cpu is not None and cpu not in cpus:
+        raise ValueError(f"cpu must be one of this process's CPUs {sorted(cpus)}, got {cpu!r}")
+    before = _threads()
     try:
-        os.sched_setaffinity(0, {min(cpus)})
+        os.sched_setaffinity(0, {min(cpus) if cpu is None else cpu})
         jax.devices()
     finally:
         os.sched_setaffinity(0, cpus)
+        if cpu is None:
+            for tid in _threads() - before:
+                try:
+                    os.sched_setaffinity(tid, cpus)
+                except OSError:  # a thread that has ended meanwhile
+                    pass
     return True
+
+
+def _threads() -> set[int]:
+    """Ids of this process's threads (Linux; empty elsewhere)."""
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except OSError:
+        return set()
