@@ -1,6 +1,6 @@
 """hetero_h benchmark suite: the project and its peers, one run, same inputs, medians, JSON.
 
-    python benchmarks/run.py [--quick] [--only dlt,jacobian,...] [--dtype float64|float32]
+    python benchmarks/run.py [--quick] [--only dlt,jacobian,montecarlo,scaleout,limit] [--dtype float64|float32]
                              [--scale K] [--json PATH] [--no-child]
     hetero-h bench [same options]
 
@@ -236,6 +236,27 @@ def bench_montecarlo(ctx):
     return rows
 
 
+# --------------------------------------------------------------------------- scale-out
+
+
+@bench("scaleout")
+def bench_scaleout(ctx):
+    """`montecarlo.run` (n = 50 normalised DLT) in four layouts, each in its own worker
+    processes, interleaved repetitions (`bench_scaleout.py`)."""
+    import bench_scaleout as bs
+
+    trials = (8192 if ctx.quick else 32768) * ctx.scale
+    m = bs.measure(trials, max(ctx.reps, 5) if not ctx.quick else 3)
+    rows = []
+    for name, rate in m["rates"].items():
+        base, goal = bs.GOALS.get(name, (None, None))
+        note = f"{rate / m['rates'][base]:.2f}× {base} (goal {goal}×)" if base in m["rates"] else ""
+        threads = "1 thread/process" if "one-thread" in name else "default"
+        rows.append(Row("montecarlo n=50 scale-out", f"trials={trials}", name, 1.0 / rate, trials, None,
+                        threads, note))
+    return rows
+
+
 # --------------------------------------------------------------------------- machine limit
 
 
@@ -342,7 +363,7 @@ def main(argv=None):
     if not a.one_core and not a.no_child and jax.default_backend() == "cpu" and hasattr(os, "sched_setaffinity"):
         cj = a.json.with_name(a.json.stem + ".one_core.json")
         cmd = [sys.executable, str(Path(__file__).resolve()), "--one-core", "--json", str(cj),
-               "--dtype", a.dtype, "--scale", str(a.scale), "--only", ",".join(n for n in names if n != "montecarlo")]
+               "--dtype", a.dtype, "--scale", str(a.scale), "--only", ",".join(n for n in names if n not in ("montecarlo", "scaleout"))]
         cmd += ["--quick"] if a.quick else []
         cmd += ["--reps", str(a.reps)] if a.reps else []
     rows = []

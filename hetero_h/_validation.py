@@ -457,3 +457,42 @@ def homographies(name: str, Hs, *, min_planes: int = 1, route: str | None = None
         )
     check_finite(name, Hs)
     return Hs
+
+
+def device_mesh(devices, name: str = "devices"):
+    """`devices` as a 1-D `jax.sharding.Mesh` (a 1-D mesh is returned as it is; a sequence of
+    JAX devices becomes a mesh with the axis `"trials"`). `ValueError` for an empty sequence, a
+    mesh of another rank, a device listed twice or devices of several platforms (`cpu`, `gpu`,
+    ...); `TypeError` for anything that is not a device."""
+    from jax.sharding import Mesh
+
+    if isinstance(devices, Mesh):
+        if devices.devices.ndim != 1:
+            raise ValueError(
+                f"{name} must be a 1-D mesh (one axis over which the trials are split), got a mesh "
+                f"of shape {dict(devices.shape)}; pass mesh.devices.reshape(-1) for all its devices"
+            )
+        devs = list(devices.devices.flat)
+    else:
+        if isinstance(devices, (str, bytes)) or not hasattr(devices, "__iter__"):
+            raise TypeError(f"{name} must be a sequence of JAX devices or a 1-D Mesh, got "
+                            f"{type(devices).__name__}")
+        devs = list(devices)
+        if np.ndim(np.asarray(devs, dtype=object)) > 1:
+            raise ValueError(f"{name} must be a flat sequence of devices (or a 1-D mesh), got a "
+                             f"nested one of shape {np.shape(np.asarray(devs, dtype=object))}")
+    if not devs:
+        raise ValueError(f"{name} must hold at least one device, got an empty {type(devices).__name__}")
+    for d in devs:
+        if not all(hasattr(d, a) for a in ("platform", "id", "process_index")):
+            raise TypeError(f"{name} must hold JAX devices (e.g. jax.devices()), got {type(d).__name__}")
+    platforms = sorted({d.platform for d in devs})
+    if len(platforms) > 1:
+        raise ValueError(f"{name} must all be of one platform, got {', '.join(platforms)}: one run "
+                         "compiles one program for every device")
+    ids = [d.id for d in devs]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"{name} lists a device twice (ids {ids})")
+    if isinstance(devices, Mesh):
+        return devices
+    return Mesh(np.asarray(devs, dtype=object), ("trials",))

@@ -23,6 +23,34 @@ extended to the fourth-order sums used for standard errors (below). Memory does 
 `trials` (unless `store_samples=True`). Nothing here is device-specific: the same code runs on
 CPU and GPU, in float32 or float64 (the dtype is the one of `x`, `xp` and the estimator).
 
+**Devices and processes.** With `devices=` (a sequence of JAX devices, or a 1-D
+`jax.sharding.Mesh`) a chunk holds `chunk_size` trials per device (`D · chunk_size`, fewer when
+`trials` is small; the rest of the last one masked) and its trial axis is split over the
+devices (`shard_map`, blocks in device order): every device draws its own trials' noise (still from `fold_in(key, t)` alone), runs
+the estimator and its block's moments; the blocks' moments, failed flags (and samples) are
+all-gathered, and the host merges them in device order with the same float64 update as above.
+Counts and failed indices are therefore the same for any number of devices, and the moments
+agree to rounding (≤ 1e-12 relative in float64; the estimates themselves may differ in the last
+bits, as XLA compiles for the block shape). The layout is not part of a checkpoint: a run
+started on one device may resume on two.
+
+Across processes (`jax.distributed.initialize(...)` first; on CPU with
+`jax.config.update("jax_cpu_collectives_implementation", "gloo")`), every process calls `run`
+with the same arguments and `devices=jax.devices()` (the global list; as many devices of each
+process). Process `p` of `P` computes chunks `p, p + P, ...` on its own devices, with no
+collective in between; after every 64 chunks per process (and at the end), or after every `P`
+chunks when a checkpoint is written, one all-gather brings every chunk's result to every
+process, which all merge them in trial order: every process returns the same `MCResult`. Process
+0 alone writes the checkpoint; on resume it sends the file to the others, so no shared file
+system is needed. `hetero_h.scaleout` sets all this up (`hetero-h ... --processes N`).
+
+*LAPACK.* On jax 0.10.2 CPU the batched LAPACK kernels (SVD, Cholesky, LU, QR, triangular
+solves...) can deadlock when several devices of one process share its thread pool
+(`hetero_h._jaxcompat`). `run` traces one batched trial ([`lapack_primitives`][], no
+compilation) and refuses (`ValueError`) a mesh holding two or more CPU devices of one process
+if the trial calls any of `LAPACK_PRIMITIVES`. One CPU device per process (`--processes N`)
+is the way to use every core for those estimators; GPUs are not restricted.
+
 **Outputs.** The estimator may return any PyTree of floating arrays; it is flattened with
 `jax.flatten_util.ravel_pytree` (row-major for arrays) into a vector of length `d`, and every
 moment refers to that flat vector (`MCResult.unravel` maps a flat vector back).
@@ -69,8 +97,10 @@ lambdas apart: use one file per configuration. `max_chunks` stops a run early on
 to slice it in time); the result then has `complete=False`.
 """
 
+import contextlib
 import dataclasses
 import hashlib
+import io
 import math
 import os
 import time
@@ -84,10 +114,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
+from jax.sharding import PartitionSpec as P
 
 from . import _validation as val
 
-__all__ = ["GaussianNoise", "MCResult", "iid", "per_view", "run"]
+__all__ = ["LAPACK_PRIMITIVES", "GaussianNoise", "MCResult", "iid", "lapack_primitives", "per_view",
+           "run", "use_devices"]
 
 _HI = jax.lax.Precision.HIGHEST
 DEFAULT_CHUNK = 2048
@@ -322,27 +354,19 @@ class _Moments:
 # the jitted chunk
 
 
-@eqx.filter_jit
-def _draw(noise, key, start, x, xp, chunk: int):
-    """The noisy points of trials `start … start + chunk − 1`, trial `t` from `fold_in(key, t)`."""
-    idx = start + jnp.arange(chunk, dtype=jnp.int32)
+def _draw_block(noise, key, first, x, xp, count: int):
+    """The noisy points of trials `first … first + count − 1`, trial `t` from `fold_in(key, t)`."""
+    idx = first + jnp.arange(count, dtype=jnp.int32)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(idx)
     return jax.vmap(noise, in_axes=(0, None, None))(keys, x, xp)
 
 
-@eqx.filter_jit
-def _evaluate(estimator, noisy, n_valid, ref, align, samples: bool):
-    """Estimates of one chunk and its count, mean and central sums over the finite ones.
-
-    A separate executable from `_draw`: with the random-number generation fused into the same
-    XLA program the normalised DLT ran 25–30% slower on CPU (jax 0.10.2).
-    `ref` (d,) and `align` (bool) are traced, so runs that differ only there share a compilation.
-    """
-    Y = jax.vmap(lambda a, b: ravel_pytree(estimator(a, b))[0])(*noisy)  # (chunk, d)
-    chunk = Y.shape[0]
+def _block_moments(estimator, noisy, valid, ref, align, samples: bool):
+    """Estimates of a block of trials and the count, mean and central sums of the finite ones
+    among `valid` (about the block's own mean, two passes), and which valid ones failed."""
+    Y = jax.vmap(lambda a, b: ravel_pytree(estimator(a, b))[0])(*noisy)  # (block, d)
     flip = align & (jnp.matmul(Y, ref.astype(Y.dtype), precision=_HI) < 0)
     Y = jnp.where(flip[:, None], -Y, Y)
-    valid = jnp.arange(chunk) < n_valid
     ok = valid & jnp.all(jnp.isfinite(Y), axis=1)
     w = ok.astype(Y.dtype)
     n = jnp.sum(ok)
@@ -359,8 +383,207 @@ def _evaluate(estimator, noisy, n_valid, ref, align, samples: bool):
     return out
 
 
+@eqx.filter_jit
+def _draw(noise, key, start, x, xp, chunk: int):
+    """The noisy points of trials `start … start + chunk − 1` on one device."""
+    return _draw_block(noise, key, start, x, xp, chunk)
+
+
+@eqx.filter_jit
+def _evaluate(estimator, noisy, n_valid, ref, align, samples: bool):
+    """Estimates of one chunk and its count, mean and central sums over the finite ones.
+
+    A separate executable from `_draw`: with the random-number generation fused into the same
+    XLA program the normalised DLT ran 25–30% slower on CPU (jax 0.10.2).
+    `ref` (d,) and `align` (bool) are traced, so runs that differ only there share a compilation.
+    """
+    chunk = jax.tree_util.tree_leaves(noisy)[0].shape[0]
+    return _block_moments(estimator, noisy, jnp.arange(chunk) < n_valid, ref, align, samples)
+
+
 def _chunk(estimator, noise, key, start, n_valid, x, xp, ref, align, chunk: int, samples: bool):
     return _evaluate(estimator, _draw(noise, key, start, x, xp, chunk), n_valid, ref, align, samples)
+
+
+# --------------------------------------------------------------------------------------------
+# the sharded chunk (`devices=`): the trial axis split over a 1-D mesh
+
+
+def _shard(f, mesh, in_specs, out_specs, *args):
+    """`shard_map` of `f(*args)` over `mesh`; the non-array leaves of `args` (functions, static
+    fields of an `eqx.Module`) stay static, the array leaves are split by `in_specs` (one spec
+    prefix per argument)."""
+    dyn, static = eqx.partition(args, eqx.is_array)
+
+    def g(*dyn):
+        return f(*eqx.combine(dyn, static))
+
+    return jax.shard_map(g, mesh=mesh, in_specs=tuple(in_specs), out_specs=out_specs,
+                         check_vma=False)(*dyn)
+
+
+def _unwrap_key(key):
+    """`(key data as NumPy, key implementation or None)`: what crosses a process boundary."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return np.asarray(jax.random.key_data(key)), str(jax.random.key_impl(key))
+    return np.asarray(key), None
+
+
+def _rewrap_key(data, impl):
+    return data if impl is None else jax.random.wrap_key_data(data, impl=impl)
+
+
+@eqx.filter_jit
+def _draw_sharded(noise, key_data, start, x, xp, chunk: int, mesh, impl):
+    """The noisy points of one chunk, its trial axis split over `mesh`: device `k` draws trials
+    `start + k·chunk/D …` (trial `t` from `fold_in(key, t)` as on one device)."""
+    ax, per = mesh.axis_names[0], chunk // mesh.size
+
+    def local(noise, key_data, start, x, xp):
+        first = start + jax.lax.axis_index(ax).astype(jnp.int32) * per
+        return _draw_block(noise, _rewrap_key(key_data, impl), first, x, xp, per)
+
+    return _shard(local, mesh, [P()] * 5, P(ax), noise, key_data, start, x, xp)
+
+
+@eqx.filter_jit
+def _evaluate_sharded(estimator, noisy, n_valid, ref, align, samples: bool, mesh):
+    """Each device's estimates and partial moments of its block of the chunk; the partials
+    (stacked in device order, (D, …)), the failed flags and the samples (in trial order) are
+    then all-gathered, so every device, and every process, holds the whole chunk's result."""
+    ax = mesh.axis_names[0]
+
+    def local(estimator, noisy, n_valid, ref, align):
+        per = jax.tree_util.tree_leaves(noisy)[0].shape[0]
+        pos = jax.lax.axis_index(ax) * per + jnp.arange(per)
+        out = _block_moments(estimator, noisy, pos < n_valid, ref, align, samples)
+        return {k: jax.lax.all_gather(v, ax, tiled=k in ("bad", "Y")) for k, v in out.items()}
+
+    return _shard(local, mesh, [P(), P(ax), P(), P(), P()], P(), estimator, noisy, n_valid, ref,
+                  align)
+
+
+def _chunk_sharded(estimator, noise, key, start, n_valid, x, xp, ref, align, chunk: int,
+                   samples: bool, mesh):
+    key_data, impl = key
+    noisy = _draw_sharded(noise, key_data, start, x, xp, chunk, mesh, impl)
+    return _evaluate_sharded(estimator, noisy, n_valid, ref, align, samples, mesh)
+
+
+_ROUND_CHUNKS = 64  # chunks per process between two gathers of a multi-process run
+
+
+def _local_mesh(mesh):
+    """The devices of `mesh` that belong to this process, as a 1-D mesh (same axis name)."""
+    from jax.sharding import Mesh
+
+    mine = [dev for dev in mesh.devices.flat if dev.process_index == jax.process_index()]
+    counts = {}
+    for dev in mesh.devices.flat:
+        counts[dev.process_index] = counts.get(dev.process_index, 0) + 1
+    if len(set(counts.values())) > 1:
+        raise ValueError(f"devices must hold as many devices of every process, got {counts} "
+                         "(process: devices)")
+    return Mesh(np.asarray(mine, dtype=object), mesh.axis_names)
+
+
+def _gather_rounds(own: list, slots: int, processes: int, shapes) -> list:
+    """Every process's chunk results of a round, in chunk order (`jax.distributed`): `own`
+    holds this process's (chunks `me, me + P, ...`), padded to `slots` with zeros of `shapes`
+    (a callable giving the result's shapes, for a process without a chunk); one all-gather."""
+    from jax.experimental import multihost_utils as mh
+
+    pad = {k: np.zeros(v.shape, v.dtype) for k, v in (own[0] if own else shapes()).items()}
+    stacked = {k: np.stack([np.asarray(o[k]) for o in own] + [pad[k]] * (slots - len(own)))
+               for k in pad}
+    stacked["bad"] = stacked["bad"].astype(np.int8)
+    allp = mh.process_allgather(stacked, tiled=False)  # (P, slots, ...)
+    return [{k: np.asarray(v)[j % processes, j // processes] for k, v in allp.items()}
+            for j in range(slots * processes)]
+
+
+def _fetch(out, sharded: bool):
+    """A chunk's result on the host (a replicated sharded result: this process's first copy)."""
+    if sharded:
+        out = {k: v.addressable_shards[0].data for k, v in out.items()}
+    return jax.device_get(out)
+
+
+def _host_arrays(tree):
+    """JAX array leaves as NumPy (inputs of a program over a mesh that may span processes)."""
+    return jax.tree_util.tree_map(lambda a: np.asarray(a) if isinstance(a, jax.Array) else a, tree)
+
+
+# LAPACK-backed primitives: on jax 0.10.2 CPU their batched kernels split the batch over the
+# intra-op pool and wait for the pieces, which deadlocked with several devices or threads.
+LAPACK_PRIMITIVES = frozenset({
+    "cholesky", "eig", "eigh", "geqp3", "geqrf", "hessenberg", "householder_product", "lu",
+    "orgqr", "qr", "schur", "svd", "triangular_solve", "tridiagonal", "tridiagonal_solve",
+})
+
+
+def _primitives(jaxpr, acc: set) -> set:
+    """Names of every primitive of `jaxpr` and of the jaxprs inside it (loops, conds, calls)."""
+    from jax.extend import core as jcore
+
+    for eqn in jaxpr.eqns:
+        acc.add(eqn.primitive.name)
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else (v,):
+                if isinstance(sub, jcore.ClosedJaxpr):
+                    _primitives(sub.jaxpr, acc)
+                elif isinstance(sub, jcore.Jaxpr):
+                    _primitives(sub, acc)
+    return acc
+
+
+def lapack_primitives(estimator, x, xp, noise) -> list[str]:
+    """The LAPACK-backed primitives (`LAPACK_PRIMITIVES`) that one batched Monte Carlo trial
+    (noise model, then estimator, under `vmap`) calls, found by tracing it once (no compilation,
+    no FLOPs). Empty for the LAPACK-free estimators (e.g. `normalized_dlt` with its default
+    `solver="moments"`); `["svd"]` for `solver="svd"`."""
+    key = jax.random.key(0)
+
+    def trial(k):
+        return ravel_pytree(estimator(*noise(k, x, xp)))[0]
+
+    jaxpr = jax.make_jaxpr(jax.vmap(trial))(jax.random.split(key, 2))
+    return sorted(_primitives(jaxpr.jaxpr, set()) & LAPACK_PRIMITIVES)
+
+
+def _check_layout(mesh, estimator, x, xp, noise) -> None:
+    """Refuse several CPU devices in one process for an estimator that calls batched LAPACK."""
+    per_process: dict[int, int] = {}
+    for dev in mesh.devices.flat:
+        if dev.platform == "cpu":
+            per_process[dev.process_index] = per_process.get(dev.process_index, 0) + 1
+    if max(per_process.values(), default=0) < 2:
+        return
+    found = lapack_primitives(estimator, x, xp, noise)
+    if found:
+        raise ValueError(
+            f"devices: this estimator calls batched LAPACK ({', '.join(found)}), which can deadlock "
+            f"with several CPU devices in one process (jax 0.10.2: the devices share one thread "
+            f"pool); use one CPU device per process instead (jax.distributed, e.g. `hetero-h ... "
+            f"--processes N`; README \"Running on many cores, GPUs and hosts\"), a LAPACK-free "
+            f"estimator (normalized_dlt's default solver), or devices=None"
+        )
+
+
+_DEFAULT_DEVICES: list = []
+
+
+@contextlib.contextmanager
+def use_devices(devices):
+    """Within the `with` block, `run(..., devices=None)` runs on `devices` (a sequence of JAX
+    devices or a 1-D mesh; `None`: one device, as outside). The CLI's `--devices` and
+    `--processes` set it around the experiments, whose calls of `run` then share the layout."""
+    mesh = None if devices is None else val.device_mesh(devices)
+    _DEFAULT_DEVICES.append(mesh)
+    try:
+        yield mesh
+    finally:
+        _DEFAULT_DEVICES.pop()
 
 
 # --------------------------------------------------------------------------------------------
@@ -411,8 +634,9 @@ def _save(path: Path, fp: str, trials_done: int, mom: _Moments, failed, samples)
     os.replace(tmp, path)
 
 
-def _load(path: Path, fp: str):
-    with np.load(path, allow_pickle=False) as z:
+def _load(path: Path, fp: str, src=None):
+    """The state saved at `path` (read from `src`, a file-like object, when given)."""
+    with np.load(path if src is None else src, allow_pickle=False) as z:
         if str(z["fingerprint"]) != fp:
             raise ValueError(
                 f"checkpoint {path} was written by a different Monte Carlo configuration "
@@ -422,6 +646,22 @@ def _load(path: Path, fp: str):
         mom = _Moments(int(z["n"]), z["mean"], z["M2"], z["S3"], z["S4"])
         samples = z["samples"] if "samples" in z else None
         return int(z["trials_done"]), mom, list(z["failed"]), samples
+
+
+def _load_everywhere(path: Path, fp: str):
+    """`_load` in a run whose mesh spans several processes: process 0 reads the file (it alone
+    writes it) and sends its bytes to every process, which all parse them (and raise alike), so
+    every process resumes from the same state without a shared file system. `None` when
+    process 0 has no file."""
+    from jax.experimental import multihost_utils as mh
+
+    raw = path.read_bytes() if jax.process_index() == 0 and path.exists() else None
+    size = int(mh.broadcast_one_to_all(np.int32(-1 if raw is None else len(raw))))
+    if size < 0:
+        return None
+    buf = np.frombuffer(raw, np.uint8) if raw is not None else np.zeros(size, np.uint8)
+    data = np.asarray(mh.broadcast_one_to_all(buf), np.uint8).tobytes()
+    return _load(path, fp, io.BytesIO(data))
 
 
 # --------------------------------------------------------------------------------------------
@@ -490,6 +730,7 @@ def run(
     checkpoint: str | os.PathLike | None = None,
     max_chunks: int | None = None,
     desc: str | None = None,
+    devices=None,
 ) -> MCResult:
     """Monte Carlo of `estimator` under `noise` around the points `x`, `xp` (module docstring).
 
@@ -505,14 +746,19 @@ def run(
       `iid(σ)`).
     - `trials`: number of trials (≥ 1). `key`: a JAX PRNG key (or an int seed); trial `t` uses
       `jax.random.fold_in(key, t)`.
-    - `chunk_size`: trials per `jit(vmap)` call (default `min(trials, 2048)`). Results do not
-      depend on it.
+    - `chunk_size`: trials per `jit(vmap)` call (default `min(trials, 2048)`), per device with
+      `devices` (a step then takes `D · chunk_size` trials). Results do not depend on it.
     - `progress`: show a tqdm bar. `desc`: its label.
     - `store_samples`: keep every output, (trials, d), in `MCResult.samples`.
     - `reference`: a PyTree like the output (e.g. the true `h`): gives `mse`, `bias`,
       `se_mse_trace()`. `align_sign`: flip each sample to `sign(⟨y, reference⟩)` first.
     - `checkpoint`: `.npz` path to save to after each chunk and resume from.
     - `max_chunks`: stop after this many chunks in this call (the checkpoint keeps the state).
+    - `devices`: a sequence of JAX devices or a 1-D `jax.sharding.Mesh`: each chunk's trial axis
+      is split over them (module docstring, "Devices and processes"). `None`: one device, or
+      the layout of an enclosing [`use_devices`][] block. Refused (`ValueError`): an empty
+      sequence, a mesh of another rank, mixed platforms, and several CPU devices in one process
+      for an estimator that calls batched LAPACK ([`lapack_primitives`][]).
 
     **Returns:** an [`MCResult`][hetero_h.montecarlo.MCResult].
     """
@@ -536,10 +782,17 @@ def run(
         raise TypeError(f"estimator must be a function (x, xp) -> PyTree, got {type(estimator).__name__}")
     _check_noise(noise)
     x, xp = _point_sets(x, xp)
+    if devices is None and _DEFAULT_DEVICES:
+        devices = _DEFAULT_DEVICES[-1]
+    mesh = None if devices is None else val.device_mesh(devices)
+    spans = mesh is not None and len({dev.process_index for dev in mesh.devices.flat}) > 1
+    if mesh is not None and jax.process_index() not in {dev.process_index for dev in mesh.devices.flat}:
+        raise ValueError(f"devices holds no device of this process ({jax.process_index()})")
 
     # output structure (no compilation, no FLOPs)
-    probe = jax.eval_shape(lambda k: noise(k, x, xp), jax.random.fold_in(key, 0))
-    out_shape = jax.eval_shape(lambda a, b: estimator(a, b), *probe)
+    # (the functions themselves, not lambdas around them: JAX caches their traces across runs)
+    probe = jax.eval_shape(noise, jax.random.fold_in(key, 0), x, xp)
+    out_shape = jax.eval_shape(estimator, *probe)
     leaves = jax.tree_util.tree_leaves(out_shape)
     if not leaves or not all(jnp.issubdtype(leaf.dtype, jnp.floating) for leaf in leaves):
         raise TypeError("estimator must return a non-empty PyTree of floating-point arrays")
@@ -567,8 +820,9 @@ def run(
             key=key, x=x, xp=xp, ref=ref_flat, d=d, dtype=dtype, align=align_sign,
             store_samples=store_samples, noise=noise, estimator=estimator,
         )
-        if path.exists():
-            done, mom, failed, saved = _load(path, fp)
+        state = _load_everywhere(path, fp) if spans else (_load(path, fp) if path.exists() else None)
+        if state is not None:
+            done, mom, failed, saved = state
             if done > trials:
                 raise ValueError(
                     f"checkpoint {path} holds {done} trials, more than trials={trials}; "
@@ -577,8 +831,20 @@ def run(
             if store_samples:
                 samples = [saved] if saved is not None and len(saved) else []
 
+    sharded = mesh is not None
+    if sharded:  # the trial axis over the mesh: whole chunks of D blocks, inputs as NumPy
+        _check_layout(mesh, estimator, x, xp, noise)
+        if spans:  # each process steps through its own chunks on its own devices
+            mesh = _local_mesh(mesh)
+        # `chunk_size` trials per device and step (at most a fair share of `trials`): D devices
+        # take D·chunk_size trials between two synchronisations
+        chunk = min(int(chunk_size), -(-trials // mesh.size)) * mesh.size
+        estimator, noise, x, xp = _host_arrays((estimator, noise, x, xp))
+        key_arg, ref_dev = _unwrap_key(key), np.asarray(ref_dev)
+    writer = not spans or jax.process_index() == 0  # one process writes the checkpoint
+
     bar = None
-    if progress:
+    if progress and writer:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=trials, initial=done, desc=desc or "Monte Carlo", unit="trial",
@@ -589,32 +855,65 @@ def run(
         starts = starts[:max_chunks]
 
     def submit(s):
+        if sharded:
+            return _chunk_sharded(estimator, noise, key_arg, np.int32(s), np.int32(min(chunk, trials - s)),
+                                  x, xp, ref_dev, np.asarray(bool(align_sign)), chunk,
+                                  bool(store_samples), mesh)
         return _chunk(estimator, noise, key, jnp.int32(s), jnp.int32(min(chunk, trials - s)),
                       x, xp, ref_dev, jnp.asarray(bool(align_sign)), chunk, bool(store_samples))
 
-    try:
-        pending = submit(starts[0]) if starts else None
-        for i, s in enumerate(starts):
+    def absorb(out, s):
+        """Merge one chunk's result (on the host) into the running state."""
+        nonlocal mom, done
+        m = min(chunk, trials - s)
+        # one partial per device, merged in device (= trial) order
+        ns = np.reshape(out["n"], -1)
+        parts = [np.reshape(np.asarray(out[k], np.float64), (len(ns), *shape))
+                 for k, shape in (("mean", (d,)), ("M2", (d, d)), ("S3", (d, d)), ("S4", (d, d)))]
+        for j, nj in enumerate(ns):
+            mom = mom.merge(_Moments(int(nj), *(a[j] for a in parts)))
+        bad = np.flatnonzero(np.asarray(out["bad"])[:m])
+        failed.extend((bad + s).tolist())
+        if store_samples:
+            samples.append(np.asarray(out["Y"][:m]))
+        done = s + m
+        if bar is not None:
+            bar.update(m)
+            if failed:
+                bar.set_postfix(failed=len(failed), refresh=False)
+
+    def save():
+        if path is not None and writer:
+            _save(path, fp, done, mom, failed, np.concatenate(samples) if store_samples else None)
+
+    def results(own):
+        """The fetched results of the chunks starting at `own`, the next one always in flight."""
+        pending = submit(own[0]) if own else None
+        for i in range(len(own)):
             out = pending
             # dispatch the next chunk before reading this one back (overlaps host and device)
-            pending = submit(starts[i + 1]) if i + 1 < len(starts) else None
-            out = jax.device_get(out)
-            m = min(chunk, trials - s)
-            part = _Moments(int(out["n"]), *(np.asarray(out[k], np.float64)
-                                             for k in ("mean", "M2", "S3", "S4")))
-            mom = mom.merge(part)
-            bad = np.flatnonzero(out["bad"][:m])
-            failed.extend((bad + s).tolist())
-            if store_samples:
-                samples.append(np.asarray(out["Y"][:m]))
-            done = s + m
-            if path is not None:
-                _save(path, fp, done, mom, failed,
-                      np.concatenate(samples) if store_samples else None)
-            if bar is not None:
-                bar.update(m)
-                if failed:
-                    bar.set_postfix(failed=len(failed), refresh=False)
+            pending = submit(own[i + 1]) if i + 1 < len(own) else None
+            yield _fetch(out, sharded)
+
+    try:
+        if not spans:
+            for s, out in zip(starts, results(starts), strict=True):
+                absorb(out, s)
+                save()
+        else:
+            # several processes: chunk j of a round is computed by process j mod P, with no
+            # collective until the round's end; then every process gathers every chunk's result
+            # and merges them in trial order. Rounds of 64 chunks per process (bounded memory
+            # for large outputs), or of one when a checkpoint is written after each.
+            P_, me = jax.process_count(), jax.process_index()
+            size = P_ * (1 if path is not None else _ROUND_CHUNKS)
+            for r in range(0, len(starts), size):
+                rnd = starts[r:r + size]
+                own = list(results(rnd[me::P_]))
+                shapes = lambda s0=rnd[0]: jax.eval_shape(lambda: submit(s0))  # noqa: E731
+                for out, s in zip(_gather_rounds(own, -(-len(rnd) // P_), P_, shapes), rnd, strict=False):
+                    absorb(out, s)
+                save()
     finally:
         if bar is not None:
             bar.close()

@@ -167,7 +167,7 @@ def _run_checked(est, X, XP, noise, *, trials, key, chunk, path, desc):
         if "checkpoint" not in str(err):
             raise
         warnings.warn(f"discarding a stale checkpoint: {err}", stacklevel=2)
-        Path(path).unlink()
+        Path(path).unlink(missing_ok=True)  # other processes of a distributed run have none
         return mc.run(est, X, XP, noise, trials=trials, key=key, chunk_size=chunk,
                       checkpoint=path, desc=desc)
 
