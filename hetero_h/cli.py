@@ -7,6 +7,16 @@
                                                     every experiment -> DIR/report.md
     hetero-h bench [--quick] [...]                  benchmarks/run.py (the benchmark suite)
 
+Scale-out (`experiment` and `reproduce`; README "Running on many cores, GPUs and hosts"):
+
+    --devices N|all        split every Monte Carlo over N devices per process (CPU: N devices on
+                           XLA's default threads, LAPACK-free estimators only; or N GPUs)
+    --processes N          N one-thread processes on this machine under jax.distributed
+                           (127.0.0.1, gloo), one CPU each: every estimator, every core
+    --coordinator HOST:PORT --num-processes N --process-id I
+                           the same command on every host (process 0's host is the coordinator)
+    --distributed          jax.distributed with JAX's cluster detection (SLURM, Open MPI, ...)
+
 Experiments are `experiments/*/run.py` in the repository (or `$HETERO_H_EXPERIMENTS`), see
 `hetero_h.experiment`. This entry point switches on float64 (`jax_enable_x64`); the library
 itself never does.
@@ -22,14 +32,43 @@ from . import experiment as ex
 DEFAULT_OUT = Path("results")
 
 
-def _enable_x64() -> None:
-    """Entry-point set-up: float64, and the one-thread CPU pool against the jax 0.10.2 deadlock."""
+def _enable_x64(args=None):
+    """Entry-point set-up: float64, and the one-thread CPU pool against the jax 0.10.2 deadlock,
+    or the layout of the scale-out options (`hetero_h.scaleout.start`). **Returns:** the Monte
+    Carlo devices (None: one device)."""
     import jax
 
-    from ._jaxcompat import start_cpu_backend_single_threaded
+    from . import scaleout
 
     jax.config.update("jax_enable_x64", True)
-    start_cpu_backend_single_threaded()
+    return scaleout.start(getattr(args, "devices", None),
+                          coordinator_address=getattr(args, "coordinator", None),
+                          num_processes=getattr(args, "num_processes", None),
+                          process_id=getattr(args, "process_id", None),
+                          distributed=getattr(args, "distributed", False))
+
+
+def _add_scaleout(p) -> None:
+    from .scaleout import devices_arg
+
+    def devices(text):
+        try:
+            return devices_arg(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    g = p.add_argument_group("scale-out", "README: Running on many cores, GPUs and hosts")
+    g.add_argument("--devices", type=devices, metavar="N|all",
+                   help="split every Monte Carlo over N devices per process, or all (CPU: "
+                   "LAPACK-free estimators only)")
+    g.add_argument("--processes", type=int, metavar="N",
+                   help="launch N one-thread processes on this machine (jax.distributed)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="jax.distributed coordinator "
+                   "(process 0's host and a free port); with --num-processes and --process-id")
+    g.add_argument("--num-processes", type=int, metavar="N", help="processes over all hosts")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process's id, 0 … N-1")
+    g.add_argument("--distributed", action="store_true",
+                   help="jax.distributed with JAX's cluster detection (SLURM, Open MPI, ...)")
 
 
 def _fmt(seconds: float) -> str:
@@ -139,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="DIR",
                    help=f"output folder (default: {DEFAULT_OUT}/)")
     r.add_argument("--only", nargs="+", metavar="NAME", help="run only these experiments")
+    _add_scaleout(r)
     r.set_defaults(func=cmd_reproduce)
 
     e = sub.add_parser("experiment", help="run one experiment",
@@ -148,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--quick", action="store_true", help="reduced sizes")
     e.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="DIR",
                    help=f"output folder (default: {DEFAULT_OUT}/)")
+    _add_scaleout(e)
     e.set_defaults(func=cmd_experiment)
 
     ls = sub.add_parser("list", help="list the experiments", description="List the discovered "
@@ -175,8 +216,18 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["bench"]:  # every further argument belongs to benchmarks/run.py
         return cmd_bench(argv[1:])
     args = build_parser().parse_args(argv)
-    _enable_x64()
-    return int(args.func(args) or 0)
+    if getattr(args, "processes", None):  # the launcher itself starts no JAX
+        from .scaleout import launch
+
+        return launch(argv, args.processes)
+    devices = _enable_x64(args)
+    from . import montecarlo
+    from .scaleout import output_folder
+
+    with montecarlo.use_devices(devices), output_folder(getattr(args, "out", DEFAULT_OUT)) as out:
+        if hasattr(args, "out"):
+            args.out = out
+        return int(args.func(args) or 0)
 
 
 if __name__ == "__main__":
