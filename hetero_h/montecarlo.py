@@ -118,8 +118,7 @@ from jax.sharding import PartitionSpec as P
 
 from . import _validation as val
 
-__all__ = ["LAPACK_PRIMITIVES", "GaussianNoise", "MCResult", "iid", "lapack_primitives", "per_view",
-           "run", "use_devices"]
+__all__ = ["GaussianNoise", "MCResult", "iid", "lapack_primitives", "per_view", "run", "use_devices"]
 
 _HI = jax.lax.Precision.HIGHEST
 DEFAULT_CHUNK = 2048
@@ -538,7 +537,8 @@ def _primitives(jaxpr, acc: set) -> set:
 
 
 def lapack_primitives(estimator, x, xp, noise) -> list[str]:
-    """The LAPACK-backed primitives (`LAPACK_PRIMITIVES`) that one batched Monte Carlo trial
+    """The LAPACK-backed primitives (`montecarlo.LAPACK_PRIMITIVES`: cholesky, eig, eigh, lu, qr
+    and its parts, schur, hessenberg, svd, triangular_solve, tridiagonal) that one batched trial
     (noise model, then estimator, under `vmap`) calls, found by tracing it once (no compilation,
     no FLOPs). Empty for the LAPACK-free estimators (e.g. `normalized_dlt` with its default
     `solver="moments"`); `["svd"]` for `solver="svd"`."""
