@@ -8,6 +8,7 @@ float64 is the caller's choice: this package never changes JAX's global configur
 from . import datasets as datasets
 from . import montecarlo as montecarlo
 from . import plot as plot
+from . import scaleout as scaleout
 from . import synthetic as synthetic
 from ._jaxcompat import start_cpu_backend_single_threaded as start_cpu_backend_single_threaded
 from ._validation import Status as Status
