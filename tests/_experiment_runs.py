@@ -12,9 +12,14 @@ import subprocess
 import sys
 
 
-def run_script(script: str, out, timeout: float) -> dict:
+#: the hang guard of every experiment smoke run: far above a run's time on a quiet machine
+#: (≤ 2 min), so that a loaded machine (4 min measured at load 12) does not fail it
+HANG_GUARD_S = 1200
+
+
+def run_script(script: str, out, timeout: float = HANG_GUARD_S) -> dict:
     """Run `script` (Python source; argv[1] is `out`) with the one-thread XLA CPU pool; it writes
-    `out/summary.json`, which is returned."""
+    `out/summary.json`, which is returned. `timeout` is a hang guard, not a time limit."""
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
     proc = subprocess.run([sys.executable, "-c", script, str(out)], env=env, capture_output=True,

@@ -59,7 +59,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    return run_script(SCRIPT, tmp_path_factory.mktemp("experiments_a"), timeout=240)
+    return run_script(SCRIPT, tmp_path_factory.mktemp("experiments_a"))
 
 
 def test_discovered_with_docstring_and_command():

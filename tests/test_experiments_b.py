@@ -53,7 +53,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    return run_script(SCRIPT, tmp_path_factory.mktemp("experiments_b"), timeout=300)
+    return run_script(SCRIPT, tmp_path_factory.mktemp("experiments_b"))
 
 
 def _check_report(rep, name):

@@ -38,7 +38,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    return run_script(SCRIPT, tmp_path_factory.mktemp("optimality"), timeout=480)
+    return run_script(SCRIPT, tmp_path_factory.mktemp("optimality"))
 
 
 def test_discovered_with_docstring_and_command():

@@ -59,7 +59,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    return run_script(SCRIPT, tmp_path_factory.mktemp("experiments_rank4"), timeout=1200)
+    return run_script(SCRIPT, tmp_path_factory.mktemp("experiments_rank4"))
 
 
 def _finite(v) -> bool:
