@@ -30,6 +30,8 @@ class Status(enum.IntEnum):
     DEGENERATE = 2
     MAX_STEPS = 3
     NONFINITE_RESULT = 4
+    #: a robust estimator found no model supported by enough points (e.g. all outliers)
+    NO_CONSENSUS = 5
 
     def __str__(self) -> str:
         return self.name

@@ -1,0 +1,746 @@
+"""Robust front end: batched RANSAC / MSAC / σ-consensus with σ-consistent thresholds, and the
+detection of several planes in unlabelled matches.
+
+[`robust_homography`][] draws 4-point hypotheses in batches under `vmap`, scores each on all
+points and keeps the best; [`detect_planes`][] fits planes one after the other, re-assigns
+every point to its best plane and refines the planes jointly with
+[`joint_homographies`][hetero_h.joint_homographies].
+
+**Frame.** Everything is computed in the normalised frame of all (kept) points (eq. 12, one
+`T` per view), so the 4-point solves and scores are well conditioned in float32 too; errors
+are converted back to pixels exactly (the per-view scales enter the noise model below).
+
+**Hypotheses.** Four distinct kept points per hypothesis (`jax.random`, uniform without
+replacement). A sample is rejected (counted in `info.rejected`, never scored) when three of
+its points are collinear in either view (the sine of the angle at any vertex of any of the
+four triangles below 1e-3) or when it is orientation-inconsistent: for points of a plane in
+front of both cameras, `sign det[x_a x_b x_c] · sign det[x'_a x'_b x'_c]` is the same (the
+sign of `det H` divided by the product of the depths) for all four triangles (Chum, Werner,
+Matas 2004; OpenCV's USAC does the same). The 4-point homography is closed-form: with `A`
+the matrix of the first three points, `λ = adj(A) x₄` the coordinates of the fourth,
+`M_a = A diag(λ)` maps the projective basis to the points and
+`H ∝ M_b adj(M_a)` with `adj(A diag(λ)) ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂) adj(A)`: no division,
+no LAPACK call (the whole search runs inside `jit(vmap)`).
+
+**Errors and thresholds.** For i.i.d. noise σ on all four coordinates the squared Sampson
+error `d²` (SPEC §4; `error="sampson"`, default) is, to first order, σ² times a χ²₂ variable
+at the true H (the correspondence variety has codimension 2). The inlier threshold is
+therefore `d² < χ²₂(q) σ²` with `q = 0.999` (= 13.8 σ², i.e. 3.72 σ px): a true inlier is
+lost with probability 0.1 %, while a uniform outlier in a 640-px image falls that close to the
+model with probability ~1e-4 (at `q = 0.99`, 3.03 σ, recall would be capped at 99 %). `error="transfer"` scores the
+one-sided transfer residual `r = π(H x) − x'` whitened by its first-order covariance
+`σ² (I + D Dᵀ)`, `D = ∂π(H x)/∂x` (the local scale `s` of H gives `σ²(1 + s²)` per
+coordinate, 2σ² at `s = 1`), so that the same χ²₂ quantile applies: a plain
+`‖r‖² < χ²₂(0.99) σ²` would drop about 10 % of the inliers at `s = 1` (the `1 + s²` factor).
+
+**Scores** (lower is better): `"ransac"`, minus the number of inliers; `"msac"`, the truncated
+quadratic `Σ min(d², t²)`; `"sigma_consensus"` (MAGSAC-style), the MSAC loss (divided by its
+threshold) averaged over `σ` uniform on `(0, σ_max]` (8 levels): the inlier decision is
+marginalised over the noise level instead of fixed at one threshold; inliers for the
+stopping rule and the refit are the points within the threshold of `σ_max`.
+
+**σ unknown** (`sigma=None`, `threshold=None`). The search needs only an upper bound,
+`sigma_max` (default 3 px: the ransac/msac threshold is that of `σ_max`), and σ is then
+estimated by the local optimisation from the inliers it refits on:
+`σ̂² = Σ_inliers d² / (2k − 8) / τ(c)`, `c = t²/σ̂²` the truncation point, with the
+truncation factor `τ(c) = E[χ²₂ | χ²₂ < c] / 2 = 1 − (c/2) e^{−c/2} / (1 − e^{−c/2})`
+(0.953 at the 0.99 quantile, where uncorrected the estimate settles ≈ 2.4 % low in σ; 0.993
+at 0.999), and the threshold re-set to `χ²₂(q) σ̂²`, for `lo_rounds` rounds (a fixed-point iteration that is
+consistent for Gaussian inliers). Why this and not σ-consensus alone: σ̂ is what the
+first-order covariance of the result (eq. 24, [`Fit`][hetero_h.Fit]) needs anyway, and the
+χ²₂ threshold at σ̂ is the same rule as for a known σ. The `Fit` reports σ̂ of eq. 40 on the
+final inliers (not truncation-corrected: its data are the inliers as chosen).
+
+**Stopping.** Batches of `batch` hypotheses (the first one of 16: with few outliers a handful
+suffice), until the standard bound `N = log(1 − confidence) / log(1 − w⁴)`, `w` the inlier
+ratio of the best hypothesis so far, is reached, inside a `jax.lax.while_loop` (jit/vmap-able);
+never more than `max_hypotheses` samples (then `Status.MAX_STEPS`, the estimate kept).
+
+**Local optimisation.** From the best hypothesis, `lo_rounds` (4) rounds of the normalised
+DLT on the current inliers, re-scoring and (σ unknown) re-estimating σ after each; then the
+[`fit`][hetero_h.fit] of the final inliers (normalised DLT, or the Gold Standard with
+`local_optimization="gold_standard"`), whose H is returned.
+
+**Status** (`info.status`): `OK`; `MAX_STEPS` (the bound was not reached within
+`max_hypotheses`; H kept); `NO_CONSENSUS` (fewer than `min_inliers` inliers: e.g. all outliers;
+H is NaN and no point is an inlier); `DEGENERATE` (fewer than 5 kept points, or no
+non-degenerate sample); `NONFINITE_INPUT`.
+"""
+
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from . import _moments
+from . import _validation as val
+from .fit import Fit, fit
+from .geometry import algebraic_residual, homogeneous, residual_jacobian
+from .normalization import centroid_and_scale
+
+__all__ = ["RobustInfo", "PlanesInfo", "robust_homography", "detect_planes", "misclassification_error",
+           "INLIER_QUANTILE", "chi2_2_quantile"]
+
+_HI = jax.lax.Precision.HIGHEST
+
+#: quantile of χ²₂ that sets the inlier threshold from σ
+INLIER_QUANTILE = 0.999
+#: sine of the smallest angle of a sample triangle below which the sample is rejected
+_COLLINEAR_SIN = 1e-3
+#: size of the first batch of hypotheses
+_FIRST_BATCH = 16
+#: σ levels of the σ-consensus marginalisation
+_SIGMA_LEVELS = 8
+#: default upper bound of σ (px) when σ is unknown
+SIGMA_MAX = 3.0
+METHODS = ("ransac", "msac", "sigma_consensus")
+ERRORS = ("sampson", "transfer")
+
+
+def chi2_2_quantile(p: float) -> float:
+    """The `p` quantile of χ²₂, `−2 log(1 − p)` (closed form)."""
+    return -2.0 * math.log1p(-p)
+
+
+def _truncation_factor(c):
+    """`E[χ²₂ | χ²₂ < c] / 2` (1 at c = ∞)."""
+    e = jnp.exp(-0.5 * c)
+    return 1.0 - 0.5 * c * e / jnp.maximum(1.0 - e, 1e-300)
+
+
+class RobustInfo(eqx.Module):
+    """Diagnostics of [`robust_homography`][] (a PyTree; under `vmap` every field gains a batch axis).
+
+    - `status`: a [`Status`][hetero_h.Status] code (module docstring).
+    - `hypotheses`: samples drawn (rejected ones included), ≤ `max_hypotheses`;
+      `rejected`: samples rejected as degenerate or orientation-inconsistent;
+      `required`: the RANSAC bound at the end (`inf` when no hypothesis had inliers).
+    - `n_inliers`: inliers of the final estimate (the consensus found, also for NO_CONSENSUS).
+    - `sigma`: σ behind the final threshold (the given one, or the estimate of the module
+      docstring); `threshold`: the final inlier threshold on the error (px).
+    - `fit`: the [`Fit`][hetero_h.Fit] of the final inliers: `H`, the noise Jacobian, the 9×9
+      covariance (§5) with σ given or σ̂ of eq. 40, and its own status.
+    """
+
+    status: Int[Array, ""]
+    hypotheses: Int[Array, ""]
+    rejected: Int[Array, ""]
+    required: Float[Array, ""]
+    n_inliers: Int[Array, ""]
+    sigma: Float[Array, ""]
+    threshold: Float[Array, ""]
+    fit: Fit
+
+    def __repr__(self):
+        return val.repr_fields("RobustInfo", status=self.status, hypotheses=self.hypotheses,
+                               rejected=self.rejected, n_inliers=self.n_inliers, sigma=self.sigma,
+                               threshold=self.threshold)
+
+
+# --------------------------------------------------------------------------------------------
+# geometry in the normalised frame
+
+
+def _adj(A):
+    c0, c1, c2 = A[:, 0], A[:, 1], A[:, 2]
+    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])
+
+
+def _basis_map(P):
+    """`M` with `M e_k ∝ P_k` (k = 1..3) and `M (1,1,1) ∝ P_4`, and the adjugate-based inverse
+    up to scale: `(M, M⁻¹ ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂) adj(A))`."""
+    A = P[:3].T
+    adjA = _adj(A)
+    lam = jnp.matmul(adjA, P[3], precision=_HI)
+    inv_diag = jnp.stack([lam[1] * lam[2], lam[0] * lam[2], lam[0] * lam[1]])
+    return A * lam[None, :], inv_diag[:, None] * adjA
+
+
+def four_point_homography(p: Float[Array, "4 2"], q: Float[Array, "4 2"]) -> Float[Array, "3 3"]:
+    """The homography through four correspondences `q_k ~ H p_k`, closed-form (module
+    docstring), unit Frobenius norm, sign arbitrary; not finite or singular for degenerate
+    samples (three collinear points)."""
+    Mb, _ = _basis_map(homogeneous(q))
+    _, Ma_inv = _basis_map(homogeneous(p))
+    H = jnp.matmul(Mb, Ma_inv, precision=_HI)
+    return H / jnp.sqrt(jnp.sum(H * H))
+
+
+def _triangles(p):
+    """The four triangles of four points: `(cross (4,), sin (4,))`, the signed doubled areas and
+    the sine of each triangle's smallest angle (`|cross|` over the largest product of two sides)."""
+    tri = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+    a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
+    u, v, w = b - a, c - a, c - b
+    cr = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    nu, nv, nw = (jnp.sqrt(jnp.sum(z * z, axis=1)) for z in (u, v, w))
+    longest = jnp.maximum(jnp.maximum(nu * nv, nu * nw), nv * nw)
+    return cr, jnp.abs(cr) / jnp.where(longest > 0, longest, 1.0)
+
+
+def _sample_ok(p, q):
+    """Neither view has three collinear points, and the sample is orientation-consistent."""
+    c1, s1 = _triangles(p)
+    c2, s2 = _triangles(q)
+    flat = jnp.any(s1 < _COLLINEAR_SIN) | jnp.any(s2 < _COLLINEAR_SIN)
+    prod = jnp.sign(c1) * jnp.sign(c2)
+    return ~flat & jnp.all(prod == prod[0])
+
+
+def _sq_errors(Hn, xn, xpn, scales, error):
+    """Squared errors in pixels² (n,) of `Hn` (normalised frame) for every point.
+
+    `scales = (l, l')` of the frame: pixel noise σ is σ/l, σ/l' there. Sampson: `eᵀ (J S Jᵀ)⁻¹ e`
+    with `S = diag(1/l², 1/l², 1/l'², 1/l'²)`; transfer: `rᵀ (I + D Dᵀ)⁻¹ r` in pixels."""
+    l, lp = scales
+    if error == "sampson":
+        e = algebraic_residual(Hn, xn, xpn)
+        J = residual_jacobian(Hn, xn, xpn)
+        s = jnp.stack([1 / l**2, 1 / l**2, 1 / lp**2, 1 / lp**2])
+        G = jnp.einsum("nak,k,nbk->nab", J, s, J, precision=_HI)
+        num = G[:, 1, 1] * e[:, 0] ** 2 - 2 * G[:, 0, 1] * e[:, 0] * e[:, 1] + G[:, 0, 0] * e[:, 1] ** 2
+    else:
+        y = jnp.matmul(homogeneous(xn), Hn.T, precision=_HI)
+        w = y[:, 2]
+        pi = y[:, :2] / w[:, None]
+        r = lp * (pi - xpn)
+        D = (Hn[None, :2, :2] - pi[:, :, None] * Hn[None, 2:3, :2]) / w[:, None, None] * (lp / l)
+        G = jnp.eye(2, dtype=xn.dtype) + jnp.einsum("nac,nbc->nab", D, D, precision=_HI)
+        num = G[:, 1, 1] * r[:, 0] ** 2 - 2 * G[:, 0, 1] * r[:, 0] * r[:, 1] + G[:, 0, 0] * r[:, 1] ** 2
+        e = r
+    det = G[:, 0, 0] * G[:, 1, 1] - G[:, 0, 1] * G[:, 1, 0]
+    d2 = num / det
+    ok = jnp.isfinite(d2) & (det > 0)
+    return jnp.where(ok, jnp.maximum(d2, 0.0), jnp.inf)
+
+
+def _scores(d2, valid, t2, method, sigma_max, c):
+    """`(score, n_inliers)` of one hypothesis (lower score is better); `method` an index into
+    `METHODS` (a `lax.switch`: a real branch, the index is the same for every hypothesis)."""
+    inl = valid & (d2 < t2)
+    k = jnp.sum(inl)
+
+    def ransac(_):
+        return -k.astype(d2.dtype)
+
+    def msac(_):
+        return jnp.sum(jnp.where(valid, jnp.minimum(d2, t2), 0.0))
+
+    def sigma_consensus(_):
+        levels = sigma_max * jnp.arange(1, _SIGMA_LEVELS + 1, dtype=d2.dtype) / _SIGMA_LEVELS
+        ts = c * levels**2
+        loss = jnp.mean(jnp.minimum(d2[:, None] / ts[None, :], 1.0), axis=1)
+        return jnp.sum(jnp.where(valid, loss, 0.0))
+
+    return jax.lax.switch(method, (ransac, msac, sigma_consensus), None), k
+
+
+def _refit(xn, xpn, inl):
+    """The two-row DLT of the inliers in the (global) normalised frame, on the LAPACK-free
+    moments kernel (`_moments`, SPEC §3): `(Hn, ok)`. The frame of all points is kept (not
+    re-normalised to the inliers): the inliers of a plane span a good part of it."""
+    N, _, _ = _moments.normal_matrix(xn, xpn, inl.astype(xn.dtype))
+    v9, lam9, lam8, _, converged = _moments.smallest_eigenpairs(N)
+    H = v9.reshape(3, 3)
+    ok = converged & (jnp.sum(inl) >= 5) & jnp.all(jnp.isfinite(H)) & (lam8 > lam9)
+    return H, ok
+
+
+# --------------------------------------------------------------------------------------------
+# sampling
+
+
+def _distinct_ranks(u, k):
+    """Four distinct ranks in `[0, k)` from uniforms `u` (4,): the j-th is uniform over the
+    ranks not taken yet (incremented past the taken ones in ascending order)."""
+    r = [jnp.minimum(jnp.floor(u[j] * (k - j)), k - j - 1).astype(jnp.int32) for j in range(4)]
+    taken = []
+    out = []
+    for j in range(4):
+        i = r[j]
+        for t in (jnp.sort(jnp.stack(taken)) if taken else []):
+            i = i + (i >= t)
+        taken.append(i)
+        out.append(i)
+    return jnp.stack(out)
+
+
+# --------------------------------------------------------------------------------------------
+# the jitted core
+
+
+class _Config(eqx.Module):
+    """The static settings (one compilation each); the method, σ and thresholds are traced, so
+    that every method and noise setting shares one compiled program per shape."""
+
+    error: str = eqx.field(static=True)
+    batch: int = eqx.field(static=True)
+    max_hypotheses: int = eqx.field(static=True)
+    lo_rounds: int = eqx.field(static=True)
+    fit_method: str = eqx.field(static=True)
+
+
+class _Settings(eqx.Module):
+    """The traced settings: `method` index into `METHODS`, `sigma` (0 when unknown),
+    `threshold` (0 when not given), `sigma_max`, `confidence`, `min_inliers`."""
+
+    method: Int[Array, ""]
+    sigma: Float[Array, ""]
+    threshold: Float[Array, ""]
+    sigma_max: Float[Array, ""]
+    confidence: Float[Array, ""]
+    min_inliers: Int[Array, ""]
+
+
+def _frame(x, xp, valid):
+    (c, l), (cp, lp) = centroid_and_scale(x, valid), centroid_and_scale(xp, valid)
+    xn = jnp.where(valid[:, None], (x - c) / l, 0.0)
+    xpn = jnp.where(valid[:, None], (xp - cp) / lp, 0.0)
+    return xn, xpn, ((c, l), (cp, lp))
+
+
+def _search(xn, xpn, valid, scales, t2, st: _Settings, c, cfg: _Config):
+    """The hypothesis loop's pieces: `draw(state, size)` (one batch) and `required(count)` (the
+    RANSAC bound for the best inlier count)."""
+    dtype = xn.dtype
+    kv = jnp.sum(valid)
+    order = jnp.argsort(~valid, stable=True)  # kept points first
+    kf = jnp.maximum(kv, 4).astype(dtype)
+    log_fail = jnp.log1p(-st.confidence)
+
+    def required(count):
+        w = count.astype(dtype) / jnp.maximum(kv, 1).astype(dtype)
+        w4 = jnp.minimum(w**4, 1.0)
+        return jnp.where(w4 >= 1.0, 0.0, jnp.where(w4 > 0, log_fail / jnp.log1p(-w4), jnp.inf))
+
+    def one(u):
+        idx = order[_distinct_ranks(u, kf)]
+        p, q = xn[idx], xpn[idx]
+        H = four_point_homography(p, q)
+        ok = _sample_ok(p, q) & jnp.all(jnp.isfinite(H))
+        d2 = _sq_errors(H, xn, xpn, scales, cfg.error)
+        score, k = _scores(d2, valid, t2, st.method, st.sigma_max, c)
+        return H, jnp.where(ok, score, jnp.inf), jnp.where(ok, k, 0), ok
+
+    def draw(state, size):
+        bkey, drawn, rejected, best_score, best_H, best_k = state
+        bkey, sub = jax.random.split(bkey)
+        u = jax.random.uniform(sub, (size, 4), dtype)
+        live = (drawn + jnp.arange(size) < cfg.max_hypotheses) & ((drawn > 0) | (jnp.arange(size) < _FIRST_BATCH))
+        Hs, s, k, ok = jax.vmap(one)(u)
+        s = jnp.where(live, s, jnp.inf)
+        i = jnp.argmin(s)
+        better = s[i] < best_score
+        i32 = jnp.int32
+        return (
+            bkey,
+            (drawn + jnp.sum(live)).astype(i32),
+            (rejected + jnp.sum(live & ~ok)).astype(i32),
+            jnp.where(better, s[i], best_score),
+            jnp.where(better, Hs[i], best_H),
+            jnp.where(better, k[i], best_k).astype(i32),
+        )
+
+    return draw, required
+
+
+def _core(x, xp, key, valid, st: _Settings, cfg: _Config):
+    dtype = x.dtype
+    c = jnp.asarray(chi2_2_quantile(INLIER_QUANTILE), dtype)
+    sigma_given, thr_given = st.sigma > 0, st.threshold > 0
+    estimate_sigma = ~sigma_given & ~thr_given
+    finite = jnp.all(jnp.isfinite(x) | ~valid[:, None]) & jnp.all(jnp.isfinite(xp) | ~valid[:, None])
+    x = jnp.where(valid[:, None], x, 0.0)
+    xp = jnp.where(valid[:, None], xp, 0.0)
+    xn, xpn, frame = _frame(x, xp, valid)
+    scales = (frame[0][1], frame[1][1])
+    kv = jnp.sum(valid)
+    # threshold of the search: given, from σ, or from σ_max
+    t2 = jnp.where(thr_given, st.threshold**2, c * jnp.where(sigma_given, st.sigma, st.sigma_max) ** 2)
+    draw, required = _search(xn, xpn, valid, scales, t2, st, c, cfg)
+
+    inf = jnp.asarray(jnp.inf, dtype)
+    zero = jnp.zeros((), jnp.int32)
+    state = (key, zero, zero, inf, jnp.eye(3, dtype=dtype) / jnp.sqrt(3.0), zero)
+
+    def cond(s):
+        return (s[1] == 0) | ((s[1] < required(s[5])) & (s[1] < cfg.max_hypotheses))
+
+    # one traced batch body (compile time): the first batch uses only its first 16 draws
+    state = jax.lax.while_loop(cond, lambda s: draw(s, cfg.batch), state)
+    _, drawn, rejected, best_score, Hn, best_k = state
+    need = required(best_k)
+    found = jnp.isfinite(best_score)
+
+    # local optimisation: DLT rounds on the inliers (one traced body)
+    def lo_round(_, carry):
+        Hn, t2, s2 = carry
+        d2 = _sq_errors(Hn, xn, xpn, scales, cfg.error)
+        inl = valid & (d2 < t2)
+        Hnew, ok = _refit(xn, xpn, inl)
+        Hn = jnp.where(ok, Hnew, Hn)
+        d2 = _sq_errors(Hn, xn, xpn, scales, cfg.error)
+        inl = valid & (d2 < t2)
+        k = jnp.sum(inl)
+        rss = jnp.sum(jnp.where(inl, d2, 0.0))
+        s2_new = rss / jnp.maximum(2 * k - 8, 1).astype(dtype) / _truncation_factor(t2 / s2)
+        good = estimate_sigma & ok & (k >= 5) & (s2_new > 0) & jnp.isfinite(s2_new)
+        s2 = jnp.where(good, s2_new, s2)
+        t2 = jnp.where(good, c * s2, t2)
+        return Hn, t2, s2
+
+    s2 = t2 / c
+    if cfg.lo_rounds:
+        Hn, t2, s2 = jax.lax.fori_loop(0, cfg.lo_rounds, lo_round, (Hn, t2, s2))
+    d2 = _sq_errors(Hn, xn, xpn, scales, cfg.error)
+    inl = valid & (d2 < t2) & found
+    k = jnp.sum(inl)
+    sig_used = jnp.where(sigma_given, st.sigma, jnp.sqrt(jnp.where(estimate_sigma, s2, t2 / c)))
+
+    kw = {} if cfg.fit_method == "normalized_dlt" else {"max_steps": 50}
+    F = fit(x, xp, mask=inl, method=cfg.fit_method, **kw)
+    F = _with_sigma(F, jnp.where(sigma_given, st.sigma, 1.0), sigma_given)
+    status = jnp.where(
+        ~finite,
+        val.Status.NONFINITE_INPUT,
+        jnp.where(
+            (kv < 5) | ~found,
+            val.Status.DEGENERATE,
+            jnp.where(
+                k < jnp.minimum(st.min_inliers, kv),
+                val.Status.NO_CONSENSUS,
+                jnp.where(F.info.status != val.Status.OK, F.info.status,
+                          jnp.where(drawn < need, val.Status.MAX_STEPS, val.Status.OK)),
+            ),
+        ),
+    ).astype(jnp.int32)
+    usable = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
+    H = jnp.where(usable, F.H, jnp.nan)
+    inliers = inl & usable
+    info = RobustInfo(status, drawn, rejected, need, k.astype(jnp.int32), sig_used, jnp.sqrt(t2), F)
+    return H, inliers, info
+
+
+def _with_sigma(F: Fit, sigma, given):
+    """`F` with its covariance, σ and point noise from the known σ (eq. 24) where `given`."""
+    n = F.Xi.shape[1] // 4
+    Pi = jnp.broadcast_to(sigma**2 * jnp.eye(4, dtype=F.Xi.dtype), (n, 4, 4))
+    Xb = F.Xi.reshape(9, n, 4)
+    cov = sigma**2 * jnp.einsum("kpa,lpa->kl", Xb, Xb, precision=_HI)
+    cov = jnp.where(jnp.isfinite(F.H[0, 0]), 0.5 * (cov + cov.T), jnp.nan)
+    pick = lambda a, b: jnp.where(given, a, b)  # noqa: E731
+    return eqx.tree_at(lambda f: (f.cov, f.sigma, f.point_cov), F,
+                       (pick(cov, F.cov), pick(jnp.stack([sigma, sigma]), F.sigma), pick(Pi, F.point_cov)))
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def _robust(x, xp, key, valid, st, cfg):
+    return _core(x, xp, key, valid, st, cfg)
+
+
+def _key_arg(key):
+    if key is None:
+        raise TypeError("key must be a jax.random key (e.g. jax.random.key(0)), got None")
+    if isinstance(key, (int, np.integer)):
+        raise TypeError("key must be a jax.random key, got an int; use jax.random.key(seed)")
+    return key
+
+
+def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
+             error, sigma_max, min_inliers, dtype):
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if error not in ERRORS:
+        raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
+    if isinstance(confidence, bool) or not (isinstance(confidence, (float, int)) and 0 < confidence < 1):
+        raise ValueError(f"confidence must be a number in (0, 1), got {confidence!r}")
+    max_hypotheses = val.max_steps_arg(max_hypotheses)
+    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
+        raise ValueError(f"batch must be a positive integer, got {batch!r}")
+    if local_optimization not in (True, False, "gold_standard"):
+        raise ValueError(f"local_optimization must be True, False or 'gold_standard', got {local_optimization!r}")
+    sig = None if sigma is None else val.sigma_arg("sigma", sigma).astype(dtype)
+    thr = None if threshold is None else val.positive("threshold", threshold).astype(dtype)
+    smax = sigma_max if sigma_max is not None else (2.0 * sig if sig is not None else SIGMA_MAX)
+    smax = val.positive("sigma_max", smax).astype(dtype)
+    if min_inliers is None:
+        min_inliers = max(10, math.ceil(0.05 * n))
+    if isinstance(min_inliers, bool) or not isinstance(min_inliers, (int, np.integer)) or min_inliers < 5:
+        raise ValueError(f"min_inliers must be an integer >= 5, got {min_inliers!r}")
+    cfg = _Config(
+        error=error,
+        batch=int(batch),
+        max_hypotheses=max_hypotheses,
+        lo_rounds=4 if local_optimization else 0,
+        fit_method="gold_standard" if local_optimization == "gold_standard" else "normalized_dlt",
+    )
+    zero = jnp.zeros((), dtype)
+    st = _Settings(
+        method=jnp.asarray(METHODS.index(method), jnp.int32),
+        sigma=zero if sig is None else sig,
+        threshold=zero if thr is None else thr,
+        sigma_max=smax,
+        confidence=jnp.asarray(confidence, dtype),
+        min_inliers=jnp.asarray(int(min_inliers), jnp.int32),
+    )
+    return cfg, st
+
+
+def robust_homography(
+    x: Float[Array, "n 2"],
+    xp: Float[Array, "n 2"],
+    *,
+    key,
+    sigma=None,
+    method: str = "msac",
+    threshold=None,
+    confidence: float = 0.999,
+    max_hypotheses: int = 20_000,
+    batch: int = 32,
+    local_optimization=True,
+    mask=None,
+    return_info: bool = False,
+    error: str = "sampson",
+    sigma_max=None,
+    min_inliers: int | None = None,
+):
+    """Robust homography from matches with outliers (module docstring).
+
+    **Arguments:**
+    - `x`, `xp`: (n, 2) matches in pixels, n ≥ 5, `xp ~ H x` for the inliers.
+    - `key`: a `jax.random` key; the result is a deterministic function of it.
+    - `sigma`: the noise level σ (px, i.i.d. on all four coordinates) when known: the
+      threshold is `χ²₂(0.999) σ²` on the squared error and the covariance uses σ. `None`: σ
+      is estimated (module docstring).
+    - `method`: `"msac"` (default), `"ransac"` or `"sigma_consensus"` (MAGSAC-style).
+    - `threshold`: an explicit inlier threshold on the error (px), overriding σ's.
+    - `confidence`: of the RANSAC stopping bound.
+    - `max_hypotheses`: hard bound on the samples drawn; `batch`: hypotheses per batch after
+      a first batch of 16 (static).
+    - `local_optimization`: `True` (normalised-DLT rounds on the inliers), `False` (the
+      final fit only), or `"gold_standard"` (DLT rounds, then the Gold Standard fit).
+    - `mask`: optional (n,) bool of the points that exist (padded sets under `vmap`).
+    - `return_info`: also return a [`RobustInfo`][].
+    - `error`: `"sampson"` (default) or `"transfer"` (whitened one-sided transfer error).
+    - `sigma_max`: the largest σ considered (σ-consensus, and the search threshold when σ is
+      unknown); default `2σ` when σ is given, else 3 px.
+    - `min_inliers`: below this many inliers the status is `NO_CONSENSUS` (default
+      `max(10, ⌈0.05 n⌉)`, at most the number of kept points).
+
+    **Returns:** `(H, inliers)`: `H` (3, 3) the representative (SPEC §1) of the final fit, NaN
+    unless the status is OK or MAX_STEPS; `inliers` (n,) bool. With `return_info`,
+    `(H, inliers, info)`. Eager calls raise `ValueError` for bad input (fewer than 5 points,
+    non-finite kept points) and, without `return_info`, when there is no consensus; under
+    `jit`/`vmap` read `info.status`.
+    """
+    x, xp = val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
+    mask = val.mask_arg(mask, x.shape[0])
+    key = _key_arg(key)
+    valid = jnp.ones(x.shape[0], bool) if mask is None else mask
+    cfg, st = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
+                       local_optimization, error, sigma_max, min_inliers, x.dtype)
+    H, inliers, info = _robust(x, xp, key, valid, st, cfg)
+    if val.is_concrete(info.status) and not return_info:
+        st = int(info.status)
+        if st == val.Status.NO_CONSENSUS:
+            raise ValueError(
+                f"x, xp: no consensus: the best model has {int(info.n_inliers)} inliers (< min_inliers = "
+                f"{min(int(st.min_inliers), int(jnp.sum(valid)))}) after {int(info.hypotheses)} hypotheses; the matches may be "
+                "all outliers, or σ / threshold too small. Pass return_info=True to get the status instead"
+            )
+        if st == val.Status.DEGENERATE:
+            raise ValueError("x, xp: degenerate configuration: no sample of 4 points in general position "
+                             "(all points collinear or coincident?)")
+    return (H, inliers, info) if return_info else (H, inliers)
+
+
+# --------------------------------------------------------------------------------------------
+# several planes
+
+
+class PlanesInfo(eqx.Module):
+    """Diagnostics of [`detect_planes`][] (eager; plain arrays).
+
+    - `sequential`: the [`RobustInfo`][] of each sequential fit, in order (the last one is the
+      fit that stopped the search, unless `max_planes` were found).
+    - `thresholds` (m,): the inlier threshold (px) of each detected plane; `sigmas` (m,) its σ.
+    - `joint`: the route used for the final refinement (`"weighted"`, `"ml"`,
+      `"independent"`, or `"none"` for fewer than one plane), and `joint_note`: why a
+      fallback was taken (empty when the requested route ran).
+    """
+
+    sequential: tuple
+    thresholds: Float[Array, " m"]
+    sigmas: Float[Array, " m"]
+    joint: str = eqx.field(static=True)
+    joint_note: str = eqx.field(static=True)
+
+
+@functools.partial(jax.jit, static_argnames="error")
+def _plane_errors(x, xp, valid, Hs, error):
+    """Squared errors (m, n) of every point to every plane, in pixels²."""
+    xn, xpn, ((c, l), (cp, lp)) = _frame(x, xp, valid)
+
+    def one(H):
+        # H (pixels) → the frame: T' H T⁻¹
+        T = jnp.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], x.dtype)
+        Ti = T.at[:2, :2].multiply(l).at[:2, 2].set(c)
+        Tp = T.at[:2, :2].multiply(1 / lp).at[:2, 2].set(-cp / lp)
+        Hn = Tp @ H @ Ti
+        return _sq_errors(Hn / jnp.linalg.norm(Hn), xn, xpn, (l, lp), error)
+
+    return jax.vmap(one)(Hs)
+
+
+def _assign(d2, t2, valid):
+    """Best plane per point among those within their threshold; −1 otherwise."""
+    r = d2 / t2[:, None]
+    best = np.argmin(r, axis=0)
+    lab = np.where((np.min(r, axis=0) < 1.0) & valid, best, -1)
+    return lab
+
+
+def detect_planes(
+    x: Float[Array, "n 2"],
+    xp: Float[Array, "n 2"],
+    *,
+    key,
+    max_planes: int = 8,
+    min_inliers: int | None = None,
+    sigma=None,
+    method: str = "msac",
+    threshold=None,
+    confidence: float = 0.999,
+    max_hypotheses: int = 20_000,
+    batch: int = 32,
+    error: str = "sampson",
+    sigma_max=None,
+    joint: str = "weighted",
+    mask=None,
+    return_info: bool = False,
+):
+    """Planes in *unlabelled* matches of a multi-plane scene.
+
+    1. Sequential robust fitting ([`robust_homography`][] on the points not yet explained,
+       the same compiled program for every fit), stopped at the first fit without consensus
+       (`min_inliers`) or after `max_planes`.
+    2. Each point re-assigned to the plane of smallest error relative to that plane's
+       threshold (a point within no plane's threshold is an outlier, −1); planes left with
+       fewer than `min_inliers` points are dropped.
+    3. The planes refined jointly with [`joint_homographies`][hetero_h.joint_homographies]
+       (`joint`: `"weighted"` (default), `"ml"`, or `"independent"`; one plane: its
+       normalised DLT), then step 2 once more with the refined homographies.
+
+    Eager only (the number of planes found is data-dependent). Arguments as for
+    [`robust_homography`][]; `min_inliers` default `max(10, ⌈0.05 n⌉)`.
+
+    **Returns:** `(labels, Hs)`: `labels` (n,) int, −1 for outliers, `k` for plane `k` (planes
+    ordered by detection); `Hs` (m, 3, 3) the representatives. With `return_info`, also a
+    [`PlanesInfo`][].
+    """
+    from .joint import joint_homographies
+
+    x, xp = val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
+    mask = val.mask_arg(mask, x.shape[0])
+    key = _key_arg(key)
+    if isinstance(max_planes, bool) or not isinstance(max_planes, (int, np.integer)) or max_planes < 1:
+        raise ValueError(f"max_planes must be a positive integer, got {max_planes!r}")
+    if joint not in ("weighted", "ml", "independent"):
+        raise ValueError(f"joint must be 'weighted', 'ml' or 'independent', got {joint!r}")
+    n = x.shape[0]
+    valid = jnp.ones(n, bool) if mask is None else mask
+    cfg, st = _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, True, error, sigma_max,
+                       min_inliers, x.dtype)
+    mi = int(st.min_inliers)
+    # 1. sequential fits (the compiled program of robust_homography, shared)
+    remaining = valid
+    found, infos = [], []
+    for k in jax.random.split(key, int(max_planes)):
+        if int(jnp.sum(remaining)) < max(mi, 5):
+            break
+        H, inl, info = _robust(x, xp, k, remaining, st, cfg)
+        infos.append(info)
+        if int(info.status) not in (val.Status.OK, val.Status.MAX_STEPS) or int(info.n_inliers) < mi:
+            break
+        found.append((np.asarray(H), float(info.threshold), float(info.sigma)))
+        remaining = remaining & ~inl
+    Hs_seq = np.array([f[0] for f in found]).reshape(-1, 3, 3)
+    t2 = np.array([f[1] for f in found]) ** 2
+    sigmas = np.array([f[2] for f in found])
+    vnp = np.asarray(valid)
+    xn_np, xpn_np = np.asarray(x), np.asarray(xp)
+
+    def assign(H_stack, t2):
+        if len(H_stack) == 0:
+            return np.full(n, -1)
+        d2 = np.asarray(_plane_errors(x, xp, valid, jnp.asarray(H_stack, x.dtype), error))
+        return _assign(d2, t2, vnp)
+
+    labels = assign(Hs_seq, t2)
+    keep = [k for k in range(len(Hs_seq)) if np.sum(labels == k) >= mi]
+    Hs_seq, t2, sigmas = Hs_seq[keep], t2[keep], sigmas[keep]
+    labels = assign(Hs_seq, t2)
+    m = len(Hs_seq)
+    route, note = ("none", "") if m == 0 else (joint if m >= 2 else "independent", "")
+    Hs_out = Hs_seq
+    if m >= 1:
+        planes = [(xn_np[labels == k], xpn_np[labels == k]) for k in range(m)]
+        if any(len(p[0]) < 5 for p in planes):
+            note = "a plane has fewer than 5 points after re-assignment: sequential estimates kept"
+            route = "none"
+        else:
+            try:
+                kw = {} if sigma is None else {"sigma": float(st.sigma)}
+                Hj = joint_homographies(planes, method=route, throw=False, **kw)
+                if np.all(np.isfinite(np.asarray(Hj))):
+                    Hs_out = np.asarray(Hj)
+                else:
+                    note = f"joint route {route!r} gave NaN (status not OK): sequential estimates kept"
+                    route = "none"
+            except (ValueError, RuntimeError) as err:
+                note = f"joint route {route!r} failed ({err}); independent normalised DLT used"
+                route = "independent"
+                Hs_out = np.asarray(joint_homographies(planes, method="independent", throw=False))
+        labels = assign(Hs_out, t2)
+    labels = jnp.asarray(labels, jnp.int32)
+    Hs_out = jnp.asarray(Hs_out, x.dtype).reshape(-1, 3, 3)
+    if return_info:
+        info = PlanesInfo(tuple(infos), jnp.sqrt(jnp.asarray(t2, x.dtype)), jnp.asarray(sigmas, x.dtype),
+                          route, note)
+        return labels, Hs_out, info
+    return labels, Hs_out
+
+
+def misclassification_error(labels, truth) -> float:
+    """The usual multi-model fitting measure: the fraction of points whose label is wrong after
+    the best one-to-one matching of the detected planes to the true ones (Hungarian
+    algorithm), outliers counted as a class of their own (matched to the true outliers).
+    `labels` follows [`detect_planes`][] (−1 outlier, planes `0..m−1`), `truth` AdelaideRMF's
+    convention (0 outlier, planes `1..K`).
+
+    **Arguments:** `labels` (n,) int from [`detect_planes`][]; `truth` (n,) int, 0 = outlier.
+
+    **Returns:** a float in [0, 1].
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    lab = np.asarray(labels).astype(int)
+    tru = np.asarray(truth).astype(int)
+    if lab.shape != tru.shape or lab.ndim != 1:
+        raise ValueError(f"labels and truth must be (n,) arrays of one length, got {lab.shape} and {tru.shape}")
+    m = int(lab.max(initial=-1)) + 1
+    K = int(tru.max(initial=0))
+    # overlap[i, j]: points detected in plane i and labelled plane j+1
+    overlap = np.zeros((max(m, 1), max(K, 1)))
+    for i in range(m):
+        for j in range(K):
+            overlap[i, j] = np.sum((lab == i) & (tru == j + 1))
+    correct = np.sum((lab == -1) & (tru == 0))
+    if m and K:
+        r, cidx = linear_sum_assignment(-overlap[:m, :K])
+        correct += overlap[r, cidx].sum()
+    return float(1.0 - correct / len(lab))
