@@ -79,7 +79,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import _moments
 from . import _validation as val
 from .fit import Fit, fit
-from .geometry import algebraic_residual, homogeneous, residual_jacobian
+from .geometry import homogeneous
 from .normalization import centroid_and_scale
 
 __all__ = ["RobustInfo", "PlanesInfo", "robust_homography", "detect_planes", "misclassification_error",
@@ -195,25 +195,35 @@ def _sq_errors(Hn, xn, xpn, scales, error):
     """Squared errors in pixels² (n,) of `Hn` (normalised frame) for every point.
 
     `scales = (l, l')` of the frame: pixel noise σ is σ/l, σ/l' there. Sampson: `eᵀ (J S Jᵀ)⁻¹ e`
-    with `S = diag(1/l², 1/l², 1/l'², 1/l'²)`; transfer: `rᵀ (I + D Dᵀ)⁻¹ r` in pixels."""
+    with the two-row algebraic residual `e` of `x'_h × H x_h`, its Jacobian `J` in
+    `(x, y, x', y')` (as `geometry.sampson_error`) and `S = diag(1/l², 1/l², 1/l'², 1/l'²)`;
+    transfer: `rᵀ (I + D Dᵀ)⁻¹ r` in pixels. Written out in elementwise operations (tiny
+    batched matrix products are slow on CPU)."""
     l, lp = scales
+    a, b, cc, d, e, f, g, h, i = (Hn[k // 3, k % 3] for k in range(9))
+    x, y, u, v = xn[:, 0], xn[:, 1], xpn[:, 0], xpn[:, 1]
+    p = a * x + b * y + cc
+    q = d * x + e * y + f
+    w = g * x + h * y + i
     if error == "sampson":
-        e = algebraic_residual(Hn, xn, xpn)
-        J = residual_jacobian(Hn, xn, xpn)
-        s = jnp.stack([1 / l**2, 1 / l**2, 1 / lp**2, 1 / lp**2])
-        G = jnp.einsum("nak,k,nbk->nab", J, s, J, precision=_HI)
-        num = G[:, 1, 1] * e[:, 0] ** 2 - 2 * G[:, 0, 1] * e[:, 0] * e[:, 1] + G[:, 0, 0] * e[:, 1] ** 2
+        s1, s2 = 1.0 / l**2, 1.0 / lp**2
+        e1, e2 = v * w - q, p - u * w
+        j11, j12 = v * g - d, v * h - e  # ∂e1/∂(x, y); ∂e1/∂(x', y') = (0, w)
+        j21, j22 = a - u * g, b - u * h  # ∂e2/∂(x, y); ∂e2/∂(x', y') = (−w, 0)
+        G11 = s1 * (j11 * j11 + j12 * j12) + s2 * w * w
+        G22 = s1 * (j21 * j21 + j22 * j22) + s2 * w * w
+        G12 = s1 * (j11 * j21 + j12 * j22)
+        r1, r2 = e1, e2
     else:
-        y = jnp.matmul(homogeneous(xn), Hn.T, precision=_HI)
-        w = y[:, 2]
-        pi = y[:, :2] / w[:, None]
-        r = lp * (pi - xpn)
-        D = (Hn[None, :2, :2] - pi[:, :, None] * Hn[None, 2:3, :2]) / w[:, None, None] * (lp / l)
-        G = jnp.eye(2, dtype=xn.dtype) + jnp.einsum("nac,nbc->nab", D, D, precision=_HI)
-        num = G[:, 1, 1] * r[:, 0] ** 2 - 2 * G[:, 0, 1] * r[:, 0] * r[:, 1] + G[:, 0, 0] * r[:, 1] ** 2
-        e = r
-    det = G[:, 0, 0] * G[:, 1, 1] - G[:, 0, 1] * G[:, 1, 0]
-    d2 = num / det
+        pi1, pi2 = p / w, q / w
+        r1, r2 = lp * (pi1 - u), lp * (pi2 - v)
+        k = lp / (l * w)
+        D11, D12, D21, D22 = k * (a - pi1 * g), k * (b - pi1 * h), k * (d - pi2 * g), k * (e - pi2 * h)
+        G11 = 1.0 + D11 * D11 + D12 * D12
+        G22 = 1.0 + D21 * D21 + D22 * D22
+        G12 = D11 * D21 + D12 * D22
+    det = G11 * G22 - G12 * G12
+    d2 = (G22 * r1 * r1 - 2.0 * G12 * r1 * r2 + G11 * r2 * r2) / det
     ok = jnp.isfinite(d2) & (det > 0)
     return jnp.where(ok, jnp.maximum(d2, 0.0), jnp.inf)
 
@@ -541,15 +551,15 @@ def robust_homography(
     mask = val.mask_arg(mask, x.shape[0])
     key = _key_arg(key)
     valid = jnp.ones(x.shape[0], bool) if mask is None else mask
-    cfg, st = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
+    cfg, settings = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
                        local_optimization, error, sigma_max, min_inliers, x.dtype)
-    H, inliers, info = _robust(x, xp, key, valid, st, cfg)
+    H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
     if val.is_concrete(info.status) and not return_info:
         st = int(info.status)
         if st == val.Status.NO_CONSENSUS:
             raise ValueError(
                 f"x, xp: no consensus: the best model has {int(info.n_inliers)} inliers (< min_inliers = "
-                f"{min(int(st.min_inliers), int(jnp.sum(valid)))}) after {int(info.hypotheses)} hypotheses; the matches may be "
+                f"{min(int(settings.min_inliers), int(jnp.sum(valid)))}) after {int(info.hypotheses)} hypotheses; the matches may be "
                 "all outliers, or σ / threshold too small. Pass return_info=True to get the status instead"
             )
         if st == val.Status.DEGENERATE:

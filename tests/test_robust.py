@@ -1,0 +1,269 @@
+"""Robust front end (issue 13): recall/precision, calibration of the final estimate, honest
+status, determinism, jit/vmap with padding, and plane detection.
+
+Compile time dominates here, so every test uses one of two compiled programs: the unbatched
+`robust_homography` on n = 200 matches and its `jit(vmap)` over 24 padded scenes of the same
+size (method and σ are traced settings, so all methods share them).
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hetero_h as hh
+from hetero_h import robust
+from hetero_h import synthetic as syn
+
+N = 200  # matches per pair, every test
+B = 24  # scenes in the batched tests
+SIGMA = 1.0
+IMAGE = 640.0
+
+
+@functools.cache
+def scenes():
+    """B single-plane scenes with N noisy matches (σ = 1 px) and N uniform outliers."""
+    cfg = syn.SceneConfig.single_plane(n=N)
+    keys = jax.random.split(jax.random.key(13), B)
+    sc = jax.vmap(lambda k: syn.random_scene(k, cfg))(keys)
+    x0, xp0 = sc.x[:, 0], sc.xp[:, 0]
+    z = jax.random.normal(jax.random.key(14), (B, N, 4))
+    rng = np.random.default_rng(15)
+    out = rng.uniform(0.0, IMAGE, size=(B, N, 4))
+    return dict(H=np.asarray(sc.Hs[:, 0]), x0=np.asarray(x0), xp0=np.asarray(xp0),
+                x=np.asarray(x0 + SIGMA * z[..., :2]), xp=np.asarray(xp0 + SIGMA * z[..., 2:]),
+                ox=out[..., :2], oxp=out[..., 2:])
+
+
+def contaminated(ratio):
+    """(x, xp, is_inlier) (B, N, ·): the first N(1 − ratio) matches of each scene are inliers,
+    the rest uniform outliers."""
+    s = scenes()
+    k = int(round(N * (1 - ratio)))
+    inl = np.arange(N) < k
+    x = np.where(inl[None, :, None], s["x"], s["ox"])
+    xp = np.where(inl[None, :, None], s["xp"], s["oxp"])
+    return x, xp, np.broadcast_to(inl, (B, N))
+
+
+@functools.cache
+def batched():
+    def one(x, xp, key, mask, sigma, method):
+        return robust.robust_homography(x, xp, key=key, sigma=sigma, method=method, mask=mask, return_info=True)
+
+    # no outer jit: the compiled (batched) program of `robust_homography` takes the method and σ
+    # as arguments, so every setting below shares one compilation
+    def run(x, xp, keys, mask, method="msac", known=True):
+        sig = SIGMA if known else None
+        return jax.vmap(lambda a, b, k, m: one(a, b, k, m, sig, method))(x, xp, keys, mask)
+
+    return run
+
+
+KEYS = jax.random.split(jax.random.key(0), B)
+ALL = np.ones((B, N), bool)
+
+
+def recall_precision(inl, truth):
+    inl, truth = np.asarray(inl), np.asarray(truth)
+    tp = np.sum(inl & truth)
+    return tp / truth.sum(), tp / max(inl.sum(), 1)
+
+
+@pytest.mark.parametrize("ratio", [0.1, 0.5, 0.8])
+def test_recall_precision(ratio):
+    """σ = 1 px known, MSAC: pooled recall and precision ≥ 0.99 at 10–80 % outliers
+    (threshold χ²₂(0.999): expected recall 0.999, s.e. ≤ 0.001 over ≥ 960 inliers)."""
+    x, xp, truth = contaminated(ratio)
+    H, inl, info = batched()(jnp.asarray(x), jnp.asarray(xp), KEYS, jnp.asarray(ALL))
+    assert np.all(np.asarray(info.status) == hh.Status.OK)
+    r, p = recall_precision(inl, truth)
+    assert r >= 0.99 and p >= 0.99, (r, p)
+    assert np.all(np.asarray(info.hypotheses) <= 20_000)
+
+
+@pytest.mark.parametrize("method", ["ransac", "sigma_consensus"])
+def test_other_methods_and_unknown_sigma(method):
+    """The other scores and σ unknown (σ̂ iterated on the inliers, truncation-corrected), 50 %
+    outliers: recall/precision ≥ 0.98, and the pooled σ̂ within 3 s.e. of the true σ
+    (per scene s.e. ≈ σ/√(2(2k − 8)) with k ≈ 100 inliers)."""
+    x, xp, truth = contaminated(0.5)
+    H, inl, info = batched()(jnp.asarray(x), jnp.asarray(xp), KEYS, jnp.asarray(ALL), method=method, known=False)
+    assert np.all(np.asarray(info.status) == hh.Status.OK)
+    r, p = recall_precision(inl, truth)
+    assert r >= 0.98 and p >= 0.99, (r, p)
+    s = np.asarray(info.sigma)
+    k = np.asarray(info.n_inliers)
+    se = np.sqrt(np.mean(SIGMA**2 / (2 * (2 * k - 8)))) / np.sqrt(B)
+    assert abs(s.mean() - SIGMA) <= 3 * se + 0.005, (s.mean(), se)  # k = 3; 0.005: χ² truncation residual
+
+
+def test_final_estimate_within_its_covariance():
+    """NEES of the final H (σ known) in the fit's normalised frame, 9×9 covariance of rank 8:
+    mean over B scenes within 3 s.e. of 8 (s.e. √(16/B))."""
+    x, xp, truth = contaminated(0.5)
+    H, inl, info = batched()(jnp.asarray(x), jnp.asarray(xp), KEYS, jnp.asarray(ALL))
+    F = info.fit
+    nees = []
+    for b in range(B):
+        (c, l), (cp, lp) = [(np.asarray(f[0][b]), float(f[1][b])) for f in F.frame]
+        T = np.array([[1 / l, 0, -c[0] / l], [0, 1 / l, -c[1] / l], [0, 0, 1]])
+        Tpi = np.array([[lp, 0, cp[0]], [0, lp, cp[1]], [0, 0, 1]])
+        Tp = np.array([[1 / lp, 0, -cp[0] / lp], [0, 1 / lp, -cp[1] / lp], [0, 0, 1]])
+        Ti = np.array([[l, 0, c[0]], [0, l, c[1]], [0, 0, 1]])
+        Hn = np.asarray(F.Hn[b]).reshape(9)
+        Xn = np.asarray(F.Xn[b])
+        # the estimate's own pixel H maps to its Hn
+        Hpix = Tpi @ Hn.reshape(3, 3) @ T
+        Hb = np.asarray(H[b])
+        assert np.allclose(Hpix / np.linalg.norm(Hpix) * np.sign(np.sum(Hpix * Hb)), Hb, atol=1e-10)
+        Ht = (Tp @ scenes()["H"][b] @ Ti).reshape(9)
+        Ht = Ht / np.linalg.norm(Ht) * np.linalg.norm(Hn)
+        Ht = Ht * np.sign(Ht @ Hn)
+        C = SIGMA**2 * Xn @ Xn.T
+        w, V = np.linalg.eigh(C)
+        d = V[:, 1:].T @ (Ht - Hn)
+        nees.append(np.sum(d**2 / w[1:]))
+    nees = np.array(nees)
+    assert abs(nees.mean() - 8.0) <= 3 * np.sqrt(16.0 / B), nees.mean()
+
+
+def test_all_outliers_say_so():
+    s = scenes()
+    x, xp = jnp.asarray(s["ox"][0]), jnp.asarray(s["oxp"][0])
+    H, inl, info = robust.robust_homography(x, xp, key=jax.random.key(1), sigma=SIGMA, return_info=True)
+    assert int(info.status) == hh.Status.NO_CONSENSUS
+    assert np.all(np.isnan(np.asarray(H))) and not np.any(np.asarray(inl))
+    assert int(info.hypotheses) == 20_000  # the bound was never met: all hypotheses drawn, no more
+    with pytest.raises(ValueError, match="no consensus"):
+        robust.robust_homography(x, xp, key=jax.random.key(1), sigma=SIGMA)
+
+
+def test_bad_input():
+    s = scenes()
+    with pytest.raises(ValueError, match="at least 5"):
+        robust.robust_homography(jnp.asarray(s["x"][0, :3]), jnp.asarray(s["xp"][0, :3]), key=jax.random.key(0))
+    with pytest.raises(ValueError, match="at least 5"):
+        robust.robust_homography(jnp.asarray(s["x"][0, :4]), jnp.asarray(s["xp"][0, :4]), key=jax.random.key(0))
+    with pytest.raises(ValueError, match="method"):
+        robust.robust_homography(jnp.asarray(s["x"][0]), jnp.asarray(s["xp"][0]), key=jax.random.key(0), method="lmeds")
+    with pytest.raises(TypeError, match="key"):
+        robust.robust_homography(jnp.asarray(s["x"][0]), jnp.asarray(s["xp"][0]), key=0)
+
+
+def test_deterministic_translation_invariant_and_padding():
+    """Same key → the same answer; translating both views changes nothing but H's frame;
+    masked-out rows (NaN padding) are ignored; vmap equals the unbatched calls."""
+    x, xp, truth = contaminated(0.5)
+    x, xp = x[0], xp[0]
+    key = jax.random.key(7)
+    H1, i1 = robust.robust_homography(jnp.asarray(x), jnp.asarray(xp), key=key, sigma=SIGMA)
+    H2, i2 = robust.robust_homography(jnp.asarray(x), jnp.asarray(xp), key=key, sigma=SIGMA)
+    assert np.array_equal(np.asarray(H1), np.asarray(H2)) and np.array_equal(np.asarray(i1), np.asarray(i2))
+    # translation of both views by (t, t'): H ↦ S' H S⁻¹
+    t, tp = np.array([3000.0, -1500.0]), np.array([-800.0, 2500.0])
+    H3, i3 = robust.robust_homography(jnp.asarray(x + t), jnp.asarray(xp + tp), key=key, sigma=SIGMA)
+    assert np.array_equal(np.asarray(i1), np.asarray(i3))
+    S = np.array([[1, 0, t[0]], [0, 1, t[1]], [0, 0, 1.0]])
+    Spi = np.array([[1, 0, -tp[0]], [0, 1, -tp[1]], [0, 0, 1.0]])
+    back = Spi @ np.asarray(H3) @ S
+    back = back / np.linalg.norm(back) * np.sign(np.sum(back * np.asarray(H1)))
+    assert np.max(np.abs(back - np.asarray(H1))) < 1e-8
+    # padding: the last 50 rows masked out and filled with NaN
+    m = np.arange(N) < N - 50
+    xpad, xppad = x.copy(), xp.copy()
+    xpad[~m], xppad[~m] = np.nan, np.nan
+    H4, i4, info4 = robust.robust_homography(jnp.asarray(xpad), jnp.asarray(xppad), key=key, sigma=SIGMA,
+                                             mask=jnp.asarray(m), return_info=True)
+    xz, xpz = x.copy(), xp.copy()
+    xz[~m], xpz[~m] = 0.0, 0.0
+    H5, i5 = robust.robust_homography(jnp.asarray(xz), jnp.asarray(xpz), key=key, sigma=SIGMA, mask=jnp.asarray(m))
+    assert np.all(np.isfinite(np.asarray(H4))) and not np.any(np.asarray(i4)[~m])
+    assert np.array_equal(np.asarray(H4), np.asarray(H5)) and np.array_equal(np.asarray(i4), np.asarray(i5))
+    # vmap over padded pairs equals the unbatched call for each pair
+    xs, xps, _ = contaminated(0.5)
+    masks = np.broadcast_to(m, (B, N)).copy()
+    xs = np.where(masks[..., None], xs, 0.0)
+    xps = np.where(masks[..., None], xps, 0.0)
+    Hb, ib, _ = batched()(jnp.asarray(xs), jnp.asarray(xps), KEYS, jnp.asarray(masks))
+    for b in (0, 5):
+        Hu, iu = robust.robust_homography(jnp.asarray(xs[b]), jnp.asarray(xps[b]), key=KEYS[b], sigma=SIGMA,
+                                          mask=jnp.asarray(masks[b]))
+        assert np.array_equal(np.asarray(ib[b]), np.asarray(iu))
+        assert np.allclose(np.asarray(Hb[b]), np.asarray(Hu), atol=1e-12)
+
+
+def test_misclassification_error():
+    truth = np.array([0, 1, 1, 1, 2, 2, 2, 0, 3, 3])
+    perm = {0: -1, 1: 2, 2: 0, 3: 1}
+    labels = np.array([perm[t] for t in truth])
+    assert robust.misclassification_error(labels, truth) == 0.0
+    labels2 = labels.copy()
+    labels2[[0, 4]] = [1, -1]  # an outlier called a plane, a plane point called an outlier
+    assert robust.misclassification_error(labels2, truth) == pytest.approx(0.2)
+    # merging two true planes into one detected plane costs the smaller one
+    merged = np.where(truth == 3, 2, np.array([perm[t] for t in truth]))
+    assert robust.misclassification_error(merged, truth) == pytest.approx(0.2)
+
+
+def test_detect_planes_four_planes():
+    """A synthetic 4-plane scene (SPEC §5 protocol, 35 points per plane, σ = 1 px) with 30 %
+    outliers (60 of 200): 4 planes found, each within its sequential fit's accuracy of the truth,
+    misclassification ≤ 5 %."""
+    cfg = syn.SceneConfig.szpak(4, 35)
+    sc = syn.random_scene(jax.random.key(3), cfg)
+    xs, xps = sc.noisy(jax.random.key(4), sigma=SIGMA)
+    rng = np.random.default_rng(5)
+    lo, hi = -250.0, 250.0
+    x = np.concatenate([np.asarray(xs).reshape(-1, 2), rng.uniform(lo, hi, (60, 2))])
+    xp = np.concatenate([np.asarray(xps).reshape(-1, 2), rng.uniform(lo, hi, (60, 2))])
+    truth = np.concatenate([np.repeat(np.arange(1, 5), 35), np.zeros(60, int)])
+    perm = rng.permutation(N)  # unlabelled and unordered
+    x, xp, truth = x[perm], xp[perm], truth[perm]
+    labels, Hs, info = robust.detect_planes(jnp.asarray(x), jnp.asarray(xp), key=jax.random.key(8), sigma=SIGMA,
+                                            return_info=True)
+    assert Hs.shape == (4, 3, 3), (Hs.shape, info.joint_note)
+    assert info.joint == "weighted", info.joint_note
+    err = robust.misclassification_error(labels, truth)
+    assert err <= 0.05, err
+    # each detected plane matches one true plane: RMS transfer error on its noise-free points < 1 px
+    for k in range(4):
+        j = np.bincount(truth[np.asarray(labels) == k], minlength=5)[1:].argmax()
+        e = hh.symmetric_transfer_error(Hs[k], sc.x[j], sc.xp[j])
+        assert float(jnp.sqrt(jnp.mean(e**2))) < 1.0
+
+
+def test_errors_match_independent_routes():
+    """The frame-based scores equal `geometry.sampson_error` in pixels (Sampson), and the
+    transfer residual whitened by `I + D Dᵀ` with `D = ∂π(Hx)/∂x` from `jax.jacfwd` (transfer)."""
+    s = scenes()
+    x, xp = jnp.asarray(s["x"][1]), jnp.asarray(s["xp"][1])
+    H = jnp.asarray(s["H"][1]) + 1e-4 * jnp.asarray(np.random.default_rng(2).normal(size=(3, 3)))
+    valid = jnp.ones(N, bool)
+    xn, xpn, ((c, l), (cp, lp)) = robust._frame(x, xp, valid)
+    Ti = jnp.array([[l, 0, c[0]], [0, l, c[1]], [0, 0, 1.0]])
+    Tp = jnp.array([[1 / lp, 0, -cp[0] / lp], [0, 1 / lp, -cp[1] / lp], [0, 0, 1.0]])
+    Hn = -3.0 * Tp @ H @ Ti  # any scale and sign
+    d2 = robust._sq_errors(Hn, xn, xpn, (l, lp), "sampson")
+    assert np.allclose(np.asarray(d2), np.asarray(hh.sampson_error(H, x, xp)) ** 2, rtol=1e-9)
+    t2 = robust._sq_errors(Hn, xn, xpn, (l, lp), "transfer")
+    D = jax.vmap(jax.jacfwd(lambda z: hh.transfer(H, z[None])[0]))(x)
+    r = hh.transfer(H, x) - xp
+    G = jnp.eye(2) + D @ jnp.swapaxes(D, 1, 2)
+    ref = jnp.einsum("na,nab,nb->n", r, jnp.linalg.inv(G), r)
+    assert np.allclose(np.asarray(t2), np.asarray(ref), rtol=1e-9)
+
+
+def test_four_point_homography_exact():
+    """The closed-form 4-point solve reproduces H through the four points (exact data), in any
+    frame; compared with the 8×8 linear system of tests/_scenes.py."""
+    from _scenes import exact_four_point, rep
+
+    s = scenes()
+    p, q = s["x0"][2, :4], s["xp0"][2, :4]
+    H = np.asarray(robust.four_point_homography(jnp.asarray(p), jnp.asarray(q)))
+    assert np.allclose(rep(H), rep(exact_four_point(p, q)), atol=1e-9)
+    assert np.allclose(rep(H), rep(s["H"][2]), atol=1e-8)
