@@ -606,6 +606,18 @@ def _plane_errors(x, xp, valid, Hs, error):
     return jax.vmap(one)(Hs)
 
 
+def _padded(planes, dtype):
+    """The padded form `(x, xp, mask)` of a list of planes, `n_max` rounded up to a power of two
+    (≥ 16) so that the joint fits of different scenes share their compiled programs."""
+    n_max = max(16, 1 << (max(len(p[0]) for p in planes) - 1).bit_length())
+    m = len(planes)
+    X, XP = np.zeros((m, n_max, 2)), np.zeros((m, n_max, 2))
+    M = np.zeros((m, n_max), bool)
+    for i, (a, b) in enumerate(planes):
+        X[i, : len(a)], XP[i, : len(a)], M[i, : len(a)] = a, b, True
+    return jnp.asarray(X, dtype), jnp.asarray(XP, dtype), jnp.asarray(M)
+
+
 def _assign(d2, t2, valid):
     """Best plane per point among those within their threshold; −1 otherwise."""
     r = d2 / t2[:, None]
@@ -705,7 +717,7 @@ def detect_planes(
         else:
             try:
                 kw = {} if sigma is None else {"sigma": float(st.sigma)}
-                Hj = joint_homographies(planes, method=route, throw=False, **kw)
+                Hj = joint_homographies(_padded(planes, x.dtype), method=route, throw=False, **kw)
                 if np.all(np.isfinite(np.asarray(Hj))):
                     Hs_out = np.asarray(Hj)
                 else:
@@ -714,7 +726,7 @@ def detect_planes(
             except (ValueError, RuntimeError) as err:
                 note = f"joint route {route!r} failed ({err}); independent normalised DLT used"
                 route = "independent"
-                Hs_out = np.asarray(joint_homographies(planes, method="independent", throw=False))
+                Hs_out = np.asarray(joint_homographies(_padded(planes, x.dtype), method="independent", throw=False))
         labels = assign(Hs_out, t2)
     labels = jnp.asarray(labels, jnp.int32)
     Hs_out = jnp.asarray(Hs_out, x.dtype).reshape(-1, 3, 3)

@@ -1,0 +1,255 @@
+"""Robust front end: hetero_h's batched MSAC / σ-consensus against OpenCV (RANSAC, LMEDS, USAC_MAGSAC), and plane detection on AdelaideRMF.
+
+Command: `hetero-h experiment robust [--quick] [--out results]`
+(or `python experiments/robust/run.py [--quick] [--out DIR]`).
+
+- Synthetic grid: one plane (`SceneConfig.single_plane`), 100 matches per pair of which a
+  fraction are uniform outliers in both 640-px images (0–80 %), σ = 0.5–4 px on the inliers,
+  the same scenes and draws for every method (common random numbers). Error: RMS symmetric
+  transfer error of the estimate on the noise-free inlier matches; a failed estimate counts
+  as an infinite error (it enters the median). hetero_h with σ known (`msac`,
+  `sigma_consensus`) and unknown (`msac`, σ̂ iterated); OpenCV with the threshold that
+  corresponds to the same χ²₂(0.999) quantile on its one-sided transfer error,
+  `√(2·13.8) σ = 5.26 σ` px, `maxIters = 20000`, `confidence = 0.999`.
+- AdelaideRMF (`HETERO_H_DATA`): `detect_planes` (σ unknown) on all matches of each sequence,
+  labels hidden; misclassification error (best one-to-one matching of planes, outliers a
+  class) against sequential `cv2.findHomography(USAC_MAGSAC)` (fit, remove the inliers,
+  repeat while ≥ `min_inliers`), at two global thresholds.
+"""
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hetero_h import experiment as ex
+from hetero_h import robust
+from hetero_h import synthetic as syn
+from hetero_h.experiment import ClaimRow
+
+NAME = "robust"
+SEED = 1313
+N = 100
+IMAGE = 640.0
+OURS = ("msac", "sigma_consensus", "msac_sigma_unknown")
+CV = ("RANSAC", "LMEDS", "USAC_MAGSAC")
+BUCKETS = (512, 1024, 2560)
+
+
+def settings(quick: bool) -> dict:
+    if quick:
+        return dict(ratios=[0.5], sigmas=[1.0], scenes=4, sequences=["physics"], cv_thresholds=[5.0], quick=True)
+    return dict(ratios=[0.0, 0.2, 0.5, 0.8], sigmas=[0.5, 1.0, 2.0, 4.0], scenes=50,
+                sequences=None, cv_thresholds=[5.0, 10.0], quick=False)
+
+
+# -------------------------------------------------------------------------------------------- synthetic
+
+
+def scenes(count):
+    cfg = syn.SceneConfig.single_plane(n=N)
+    keys = jax.random.split(jax.random.key(SEED), count)
+    sc = jax.vmap(lambda k: syn.random_scene(k, cfg))(keys)
+    z = np.asarray(jax.random.normal(jax.random.key(SEED + 1), (count, N, 4)))
+    out = np.random.default_rng(SEED + 2).uniform(0.0, IMAGE, (count, N, 4))
+    return dict(H=np.asarray(sc.Hs[:, 0]), x0=np.asarray(sc.x[:, 0]), xp0=np.asarray(sc.xp[:, 0]), z=z, out=out)
+
+
+def draw(s, ratio, sigma):
+    k = int(round(N * (1 - ratio)))
+    inl = np.arange(N) < k
+    x = np.where(inl[None, :, None], s["x0"] + sigma * s["z"][..., :2], s["out"][..., :2])
+    xp = np.where(inl[None, :, None], s["xp0"] + sigma * s["z"][..., 2:], s["out"][..., 2:])
+    return x, xp, k
+
+
+def rms_error(H, x0, xp0):
+    """RMS symmetric transfer error (px) of H on noise-free matches (numpy); inf for a failure."""
+    if H is None or not np.all(np.isfinite(H)):
+        return np.inf
+    def tr(A, p):
+        y = np.c_[p, np.ones(len(p))] @ A.T
+        return y[:, :2] / y[:, 2:]
+    adj = np.linalg.inv(H)
+    d = np.sum((tr(H, x0) - xp0) ** 2, 1) + np.sum((tr(adj, xp0) - x0) ** 2, 1)
+    return float(np.sqrt(np.mean(d / 2)))
+
+
+def ours_batch(x, xp, sigma, method):
+    keys = jax.random.split(jax.random.key(SEED + 3), x.shape[0])
+    def one(a, b, k):
+        return robust.robust_homography(a, b, key=k, sigma=sigma, method=method, return_info=True)
+    t0 = time.perf_counter()
+    H, inl, info = jax.block_until_ready(jax.vmap(one)(jnp.asarray(x), jnp.asarray(xp), keys))
+    return np.asarray(H), np.asarray(inl), np.asarray(info.status), time.perf_counter() - t0
+
+
+def cv_one(cv2, x, xp, method, thr):
+    t0 = time.perf_counter()
+    H, m = cv2.findHomography(x.astype(np.float64), xp.astype(np.float64), getattr(cv2, method), thr,
+                              maxIters=20000, confidence=0.999)
+    return H, (None if m is None else m.ravel().astype(bool)), time.perf_counter() - t0
+
+
+def run_grid(cfg, cv2, bar):
+    s = scenes(cfg["scenes"])
+    cells, compile_s = [], None
+    for ratio in cfg["ratios"]:
+        for sigma in cfg["sigmas"]:
+            bar.cell(f"outliers {ratio:.0%} σ={sigma:g}")
+            x, xp, k = draw(s, ratio, sigma)
+            truth = np.arange(N) < k
+            cell = dict(ratio=ratio, sigma=sigma, inliers=k, scenes=cfg["scenes"])
+            for name in OURS:
+                method = "msac" if name.startswith("msac") else name
+                sig = None if name.endswith("unknown") else sigma
+                H, inl, st, sec = ours_batch(x, xp, sig, method)
+                if compile_s is None:  # the first call compiles
+                    compile_s = sec
+                    H, inl, st, sec = ours_batch(x, xp, sig, method)
+                err = [rms_error(H[b], s["x0"][b, :k], s["xp0"][b, :k]) for b in range(len(H))]
+                cell[name] = dict(errors=err, median=float(np.median(err)), pairs_per_s=len(H) / sec,
+                                  recall=float(np.sum(inl & truth) / max(np.sum(truth) * len(H), 1)),
+                                  precision=float(np.sum(inl & truth) / max(np.sum(inl), 1)),
+                                  failed=int(np.sum(~np.isin(st, (0, 3)))))
+            if cv2 is not None:
+                thr = np.sqrt(2 * robust.chi2_2_quantile(robust.INLIER_QUANTILE)) * sigma
+                for name in CV:
+                    out = [cv_one(cv2, x[b], xp[b], name, thr) for b in range(len(x))]
+                    err = [rms_error(o[0], s["x0"][b, :k], s["xp0"][b, :k]) for b, o in enumerate(out)]
+                    cell[name] = dict(errors=err, median=float(np.median(err)),
+                                      pairs_per_s=len(out) / sum(o[2] for o in out),
+                                      failed=int(sum(o[0] is None for o in out)))
+            cells.append(cell)
+            bar.done()
+    return cells, compile_s
+
+
+# -------------------------------------------------------------------------------------------- AdelaideRMF
+
+
+def sequential_cv(cv2, x, xp, thr, min_inliers, max_planes=8):
+    labels = np.full(len(x), -1)
+    remaining = np.ones(len(x), bool)
+    for p in range(max_planes):
+        idx = np.flatnonzero(remaining)
+        if len(idx) < max(min_inliers, 5):
+            break
+        H, m = cv2.findHomography(x[idx], xp[idx], cv2.USAC_MAGSAC, thr, maxIters=20000, confidence=0.999)
+        if H is None or m is None or m.sum() < min_inliers:
+            break
+        inl = idx[m.ravel().astype(bool)]
+        labels[inl] = p
+        remaining[inl] = False
+    return labels
+
+
+def run_adelaide(cfg, cv2, bar):
+    from hetero_h import datasets
+
+    try:
+        names = cfg["sequences"] or datasets.adelaidermf_names()
+        seqs = [datasets.load_adelaidermf(n, images=False) for n in names]
+    except FileNotFoundError as err:
+        return dict(skipped=str(err))
+    rows = []
+    for seq in seqs:
+        bar.cell(seq.name)
+        x, xp, truth = seq.all_points()
+        n = len(x)
+        size = next(b for b in BUCKETS if b >= n)
+        X, XP = np.zeros((size, 2)), np.zeros((size, 2))
+        X[:n], XP[:n] = x, xp
+        mask = np.arange(size) < n
+        t0 = time.perf_counter()
+        labels, Hs, info = robust.detect_planes(jnp.asarray(X), jnp.asarray(XP), key=jax.random.key(SEED),
+                                                mask=jnp.asarray(mask), return_info=True,
+                                                min_inliers=max(10, int(np.ceil(0.05 * n))))
+        sec = time.perf_counter() - t0
+        lab = np.asarray(labels)[:n]
+        row = dict(name=seq.name, n=n, planes=seq.n_planes, outliers=seq.n_outliers, found=int(Hs.shape[0]),
+                   ours=robust.misclassification_error(lab, truth), seconds=sec, joint=info.joint,
+                   joint_note=info.joint_note, sigmas=np.asarray(info.sigmas).tolist())
+        if cv2 is not None:
+            for thr in cfg["cv_thresholds"]:
+                lab_cv = sequential_cv(cv2, x, xp, thr, max(10, int(np.ceil(0.05 * n))))
+                row[f"cv_{thr:g}"] = robust.misclassification_error(lab_cv, truth)
+                row[f"cv_{thr:g}_found"] = int(lab_cv.max() + 1)
+        rows.append(row)
+        bar.done()
+    return dict(sequences=rows)
+
+
+def run(cfg):
+    try:
+        import cv2
+    except ImportError:
+        cv2 = None
+    total = len(cfg["ratios"]) * len(cfg["sigmas"]) + (len(cfg["sequences"]) if cfg["sequences"] else 19)
+    with ex.Progress(total, NAME, enabled=not cfg["quick"]) as bar:
+        cells, compile_s = run_grid(cfg, cv2, bar)
+        adelaide = run_adelaide(cfg, cv2, bar)
+    return dict(cells=cells, compile_seconds=compile_s, adelaide=adelaide, opencv=None if cv2 is None else cv2.__version__)
+
+
+def claims(results, cfg):
+    rows, lines = [], []
+    cells = results["cells"]
+    if results["opencv"] is None:
+        rows.append(ClaimRow("comparison with OpenCV", "cv2 not installed (the `peers` extra): not run", None))
+    else:
+        lines += ["| outliers | σ | " + " | ".join(OURS + CV) + " | best ours / MAGSAC |",
+                  "|---|---|" + "---|" * (len(OURS) + len(CV) + 1)]
+        worst = 0.0
+        for c in cells:
+            med = [c[k]["median"] for k in OURS + CV]
+            r = min(c["msac"]["median"], c["sigma_consensus"]["median"]) / c["USAC_MAGSAC"]["median"]
+            worst = max(worst, r)
+            lines.append(f"| {c['ratio']:.0%} | {c['sigma']:g} | " + " | ".join(f"{v:.3f}" for v in med)
+                         + f" | {r:.3f} |")
+        rows.append(ClaimRow(
+            "issue 13 goal: median error within 5% of USAC_MAGSAC's, or better, on every cell (σ known)",
+            f"worst cell ratio (best of msac / σ-consensus to USAC_MAGSAC) {worst:.3f} over {len(cells)} cells "
+            f"of {cfg['scenes']} scenes", bool(worst <= 1.05) if not cfg["quick"] else None))
+        ours_pps = np.median([c["msac"]["pairs_per_s"] for c in cells if c["ratio"] <= 0.5] or [np.nan])
+        cv_pps = np.median([c["USAC_MAGSAC"]["pairs_per_s"] for c in cells if c["ratio"] <= 0.5] or [np.nan])
+        rows.append(ClaimRow(
+            "issue 13 goal: batched throughput ≥ USAC_MAGSAC's pairs/s on this CPU (≤ 50% outliers)",
+            f"msac vmapped over {cfg['scenes']} pairs × {N} matches: {ours_pps:.0f} pairs/s; USAC_MAGSAC "
+            f"{cv_pps:.0f} pairs/s (ratio {ours_pps / cv_pps:.2f}; see benchmarks/bench_robust.py for 1000 pairs)",
+            bool(ours_pps >= cv_pps) if not cfg["quick"] else None))
+    ad = results["adelaide"]
+    if "skipped" in ad:
+        rows.append(ClaimRow("AdelaideRMF plane detection", f"skipped: {ad['skipped']}", None))
+    elif results["opencv"] is not None:
+        seqs = ad["sequences"]
+        ours = np.mean([r["ours"] for r in seqs])
+        best = min(cfg["cv_thresholds"], key=lambda t: np.mean([r[f"cv_{t:g}"] for r in seqs]))
+        cv = np.mean([r[f"cv_{best:g}"] for r in seqs])
+        wins = sum(r["ours"] < r[f"cv_{best:g}"] for r in seqs)
+        rows.append(ClaimRow(
+            "issue 13 goal: lower misclassification than sequential USAC_MAGSAC on AdelaideRMF",
+            f"mean over {len(seqs)} sequences: detect_planes {ours:.3f}, sequential USAC_MAGSAC (best global "
+            f"threshold {best:g} px) {cv:.3f}; lower on {wins}/{len(seqs)}", bool(ours < cv) if not cfg["quick"] else None))
+        lines += ["", "| sequence | n | planes | found | ours | " + " | ".join(f"cv {t:g} px" for t in cfg["cv_thresholds"])
+                  + " | joint |", "|---|---|---|---|---|" + "---|" * (len(cfg["cv_thresholds"]) + 1)]
+        for r in seqs:
+            lines.append(f"| {r['name']} | {r['n']} | {r['planes']} | {r['found']} | {r['ours']:.3f} | "
+                         + " | ".join(f"{r[f'cv_{t:g}']:.3f} ({r[f'cv_{t:g}_found']})" for t in cfg["cv_thresholds"])
+                         + f" | {r['joint']} |")
+    return rows, "\n".join(lines)
+
+
+def main(out_dir, quick: bool = False, cfg=None):
+    out_dir = ex.start(out_dir)
+    cfg = cfg or settings(quick)
+    results = ex.timed(run, cfg)
+    rows, text = claims(results, cfg)
+    text += (f"\n\nCompilation of the batched program (first call): {results['compile_seconds']:.1f} s; "
+             f"run time {results['seconds']:.0f} s.")
+    return ex.finish(NAME, out_dir, cfg, SEED, results, rows, text, plot=ex.plot_module(__file__).plot)
+
+
+if __name__ == "__main__":
+    ex.script_main(main, NAME, __doc__)
