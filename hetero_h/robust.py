@@ -254,7 +254,7 @@ def _refit(xn, xpn, inl):
     moments kernel (`_moments`, SPEC §3): `(Hn, ok)`. The frame of all points is kept (not
     re-normalised to the inliers): the inliers of a plane span a good part of it."""
     N, _, _ = _moments.normal_matrix(xn, xpn, inl.astype(xn.dtype))
-    v9, lam9, lam8, _, converged = _moments.smallest_eigenpairs(N)
+    v9, lam9, lam8, _, converged = _moments._eigenpairs(N)  # chunked under vmap (SPEC §3)
     H = v9.reshape(3, 3)
     ok = converged & (jnp.sum(inl) >= 5) & jnp.all(jnp.isfinite(H)) & (lam8 > lam9)
     return H, ok

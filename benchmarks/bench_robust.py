@@ -1,0 +1,120 @@
+"""Robust front end: time per pair and batched throughput of `robust_homography` against
+OpenCV's `findHomography(USAC_MAGSAC)` (and `RANSAC`), same inputs, same run.
+
+    python benchmarks/bench_robust.py [--quick] [--pairs 1000] [--ratios 0.3,0.5]
+
+Pairs: one plane (`SceneConfig.single_plane(n=100)`), 100 matches of which a fraction are
+uniform outliers in both 640-px images, σ = 1 px on the inliers. hetero_h: MSAC with σ known
+(threshold χ²₂(0.999) σ²), default settings; per pair as a jitted call on one pair, batched as
+one `jax.vmap` over all pairs (compile timed apart). OpenCV: threshold 5.26 σ on its one-sided
+transfer error (the same χ²₂ quantile), `maxIters = 20000`, `confidence = 0.999`, a Python loop
+over the pairs. Medians of repeated runs; the load average is printed before and after.
+"""
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from hetero_h import robust  # noqa: E402
+from hetero_h import synthetic as syn  # noqa: E402
+
+N = 100
+SIGMA = 1.0
+
+
+def pairs(count, ratio, seed=0):
+    cfg = syn.SceneConfig.single_plane(n=N)
+    sc = jax.vmap(lambda k: syn.random_scene(k, cfg))(jax.random.split(jax.random.key(seed), count))
+    z = np.asarray(jax.random.normal(jax.random.key(seed + 1), (count, N, 4)))
+    out = np.random.default_rng(seed + 2).uniform(0.0, 640.0, (count, N, 4))
+    inl = np.arange(N) < int(round(N * (1 - ratio)))
+    x = np.where(inl[None, :, None], np.asarray(sc.x[:, 0]) + SIGMA * z[..., :2], out[..., :2])
+    xp = np.where(inl[None, :, None], np.asarray(sc.xp[:, 0]) + SIGMA * z[..., 2:], out[..., 2:])
+    return x, xp
+
+
+def one(x, xp, key):
+    return robust.robust_homography(x, xp, key=key, sigma=SIGMA, return_info=True)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--pairs", type=int, default=1000)
+    ap.add_argument("--ratios", default="0.3,0.5")
+    args = ap.parse_args(argv)
+    from hetero_h._jaxcompat import start_cpu_backend_single_threaded
+
+    start_cpu_backend_single_threaded()
+    count = 100 if args.quick else args.pairs
+    reps = 1 if args.quick else 3
+    print(f"load average before: {os.getloadavg()}; devices {jax.devices()}")
+    try:
+        import cv2
+    except ImportError:
+        cv2 = None
+    single = jax.jit(one)
+    batched = jax.jit(jax.vmap(one))
+    rows = []
+    for ratio in (float(r) for r in args.ratios.split(",")):
+        x, xp = pairs(count, ratio)
+        X, XP = jnp.asarray(x), jnp.asarray(xp)
+        keys = jax.random.split(jax.random.key(3), count)
+        t0 = time.perf_counter()
+        jax.block_until_ready(single(X[0], XP[0], keys[0]))
+        c1 = time.perf_counter() - t0
+        per = []
+        for b in range(min(count, 50)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(single(X[b], XP[b], keys[b]))
+            per.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(batched(X, XP, keys))
+        cb = time.perf_counter() - t0
+        tb = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(batched(X, XP, keys))
+            tb.append(time.perf_counter() - t0)
+        hyp = np.asarray(out[2].hypotheses)
+        row = dict(ratio=ratio, pairs=count, ours_pair_ms=1e3 * statistics.median(per),
+                   ours_batched_pairs_s=count / statistics.median(tb), compile_single_s=c1, compile_batched_s=cb,
+                   hypotheses_median=float(np.median(hyp)), hypotheses_max=int(hyp.max()))
+        if cv2 is not None:
+            thr = np.sqrt(2 * robust.chi2_2_quantile(robust.INLIER_QUANTILE)) * SIGMA
+            for name in ("USAC_MAGSAC", "RANSAC"):
+                ts = []
+                for _ in range(reps):
+                    t0 = time.perf_counter()
+                    for b in range(count):
+                        cv2.findHomography(x[b], xp[b], getattr(cv2, name), thr, maxIters=20000, confidence=0.999)
+                    ts.append(time.perf_counter() - t0)
+                row[f"{name}_pairs_s"] = count / statistics.median(ts)
+        rows.append(row)
+    print(f"load average after: {os.getloadavg()}")
+    print("\n| outliers | pairs × matches | ours per pair (ms) | ours batched (pairs/s) | USAC_MAGSAC (pairs/s) | "
+          "RANSAC (pairs/s) | batched / USAC_MAGSAC | hypotheses median / max | compile single / batched (s) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        mag = r.get("USAC_MAGSAC_pairs_s", float("nan"))
+        print(f"| {r['ratio']:.0%} | {r['pairs']} × {N} | {r['ours_pair_ms']:.2f} | {r['ours_batched_pairs_s']:.0f} | "
+              f"{mag:.0f} | {r.get('RANSAC_pairs_s', float('nan')):.0f} | {r['ours_batched_pairs_s'] / mag:.2f} | "
+              f"{r['hypotheses_median']:.0f} / {r['hypotheses_max']} | {r['compile_single_s']:.0f} / "
+              f"{r['compile_batched_s']:.0f} |")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
