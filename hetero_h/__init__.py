@@ -51,3 +51,7 @@ from . import wlra as wlra
 from .joint import JointInfo as JointInfo
 from .joint import constrained_dlt as constrained_dlt
 from .joint import joint_homographies as joint_homographies
+from . import robust as robust
+from .robust import RobustInfo as RobustInfo
+from .robust import detect_planes as detect_planes
+from .robust import robust_homography as robust_homography
