@@ -212,7 +212,7 @@ def point_pair(
         )
     if mask is not None:
         mask = mask_arg(mask, x.shape[0])
-        if not is_concrete(mask):
+        if not is_concrete(mask, x, xp):  # a constant mask with traced points: structure only
             return x, xp
         if int(np.sum(np.asarray(mask))) < min_points:
             raise ValueError(

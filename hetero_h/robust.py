@@ -72,6 +72,7 @@ import math
 
 import equinox as eqx
 import jax
+from jax import custom_batching
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -447,9 +448,50 @@ def _with_sigma(F: Fit, sigma, given):
                        (pick(cov, F.cov), pick(jnp.stack([sigma, sigma]), F.sigma), pick(Pi, F.point_cov)))
 
 
+#: pairs per chunk when `robust_homography` is batched on CPU (see `_batched`)
+CHUNK = 8
+
+
+@functools.cache
+def _batched(cfg: _Config):
+    """`_core` for one static `cfg`, with a batching rule: under `vmap` on CPU the pairs run in
+    chunks of `CHUNK` (`lax.map` over chunks, `vmap` inside), so that each chunk's scores
+    ((chunk, batch, n) arrays) stay in cache and a pair that needs many hypotheses only
+    prolongs the loop of its own chunk (measured 1000 pairs × 100 matches: one vmap streamed
+    every intermediate through memory, ~10× slower per hypothesis than one pair alone)."""
+
+    def plain(x, xp, kd, valid, st):
+        return _core(x, xp, jax.random.wrap_key_data(kd), valid, st, cfg)
+
+    @custom_batching.custom_vmap
+    def f(x, xp, kd, valid, st):
+        return plain(x, xp, kd, valid, st)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, x, xp, kd, valid, st):
+        args = (x, xp, kd, valid, st)
+        args = jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)), args,
+                            tuple(in_batched))
+        if jax.default_backend() != "cpu" or axis_size <= CHUNK:
+            out = jax.vmap(plain)(*args)
+        else:
+            k = -(-axis_size // CHUNK)
+            pad = k * CHUNK - axis_size
+
+            def chunks(a):
+                a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+                return a.reshape((k, CHUNK) + a.shape[1:])
+
+            out = jax.lax.map(lambda c: jax.vmap(plain)(*c), jax.tree.map(chunks, args))
+            out = jax.tree.map(lambda a: a.reshape((k * CHUNK,) + a.shape[2:])[:axis_size], out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return f
+
+
 @functools.partial(jax.jit, static_argnames="cfg")
 def _robust(x, xp, key, valid, st, cfg):
-    return _core(x, xp, key, valid, st, cfg)
+    return _batched(cfg)(x, xp, jax.random.key_data(key), valid, st)
 
 
 def _key_arg(key):
