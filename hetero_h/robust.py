@@ -72,10 +72,10 @@ import math
 
 import equinox as eqx
 import jax
-from jax import custom_batching
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jax import custom_batching
+from jaxtyping import Array, Float, Int
 
 from . import _moments
 from . import _validation as val
