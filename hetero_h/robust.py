@@ -45,7 +45,7 @@ estimated by the local optimisation from the inliers it refits on:
 `σ̂² = Σ_inliers d² / (2k − 8) / τ(c)`, `c = t²/σ̂²` the truncation point, with the
 truncation factor `τ(c) = E[χ²₂ | χ²₂ < c] / 2 = 1 − (c/2) e^{−c/2} / (1 − e^{−c/2})`
 (0.953 at the 0.99 quantile, where uncorrected the estimate settles ≈ 2.4 % low in σ; 0.993
-at 0.999), and the threshold re-set to `χ²₂(q) σ̂²`, for `lo_rounds` rounds (a fixed-point iteration that is
+at 0.999), and the threshold re-set to `χ²₂(q) σ̂²` (σ̂ capped at `σ_max`), for `lo_rounds` rounds (a fixed-point iteration that is
 consistent for Gaussian inliers). Why this and not σ-consensus alone: σ̂ is what the
 first-order covariance of the result (eq. 24, [`Fit`][hetero_h.Fit]) needs anyway, and the
 χ²₂ threshold at σ̂ is the same rule as for a known σ. The `Fit` reports σ̂ of eq. 40 on the
@@ -400,7 +400,9 @@ def _core(x, xp, key, valid, st: _Settings, cfg: _Config):
         rss = jnp.sum(jnp.where(inl, d2, 0.0))
         s2_new = rss / jnp.maximum(2 * k - 8, 1).astype(dtype) / _truncation_factor(t2 / s2)
         good = estimate_sigma & ok & (k >= 5) & (s2_new > 0) & jnp.isfinite(s2_new)
-        s2 = jnp.where(good, s2_new, s2)
+        # σ̂ ≤ σ_max: on points that are mostly outliers the fixed point runs away upwards
+        # (a wider threshold takes more outliers in; measured on AdelaideRMF: σ̂ 26–103 px)
+        s2 = jnp.where(good, jnp.minimum(s2_new, st.sigma_max**2), s2)
         t2 = jnp.where(good, c * s2, t2)
         return Hn, t2, s2
 
