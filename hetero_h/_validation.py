@@ -30,6 +30,8 @@ class Status(enum.IntEnum):
     DEGENERATE = 2
     MAX_STEPS = 3
     NONFINITE_RESULT = 4
+    #: a robust estimator found no model supported by enough points (e.g. all outliers)
+    NO_CONSENSUS = 5
 
     def __str__(self) -> str:
         return self.name
@@ -210,7 +212,7 @@ def point_pair(
         )
     if mask is not None:
         mask = mask_arg(mask, x.shape[0])
-        if not is_concrete(mask):
+        if not is_concrete(mask, x, xp):  # a constant mask with traced points: structure only
             return x, xp
         if int(np.sum(np.asarray(mask))) < min_points:
             raise ValueError(
