@@ -1,0 +1,336 @@
+"""A user's own matches in, homographies with their uncertainty out (`hetero-h estimate`).
+
+[`estimate_matches`][] fits every labelled plane of a correspondence set (jointly, with
+[`hetero_h.joint_homographies`][], when there are several), and returns, per plane, the
+representative `H` (SPEC §1), its first-order 9×9 covariance (eq. 23–24), σ̂ of eq. 40, the
+per-point residuals and the flagged outliers. [`write_result`][] writes `result.json` and a
+figure atomically; [`run_file`][] is the whole command.
+
+**Outlier rule** (the same everywhere in the package, see [`trim_outliers`][]). A match is
+flagged when its symmetric transfer error `e` (`hetero_h.symmetric_transfer_error`, the RMS of
+the two one-sided transfer errors) exceeds `k·σ̂`, `k = OUTLIER_K = 5`, with σ̂ the plane's
+noise level (eq. 40, both views equally noisy) or the `sigma` given. For an inlier with i.i.d.
+noise σ on all four coordinates and a local scale s ≈ 1 of `H`, `e² ≈ 2σ²·χ²₂`, so an inlier is
+flagged with probability ≈ `exp(−k²/4)` = 0.2 % (more where the scale changes: s = 2 gives
+`e² ≈ 3.1σ²χ²₂`, 1.8 %). `estimate` flags only; [`trim_outliers`][] iterates the rule (refit on
+the kept matches until the kept set repeats).
+"""
+
+import json
+import math
+import os
+import platform
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["OUTLIER_K", "estimate_matches", "run_file", "trim_outliers", "write_result", "METHODS"]
+
+OUTLIER_K = 5.0
+"""`k` of the outlier rule `e > k·σ̂` (module docstring)."""
+
+#: `--method` choices: "auto" (joint "weighted" for ≥ 2 planes, else the normalised DLT), the
+#: joint routes of `joint_homographies`, and the single-plane estimators of `hetero_h.fit`.
+METHODS = ("auto", "independent", "svd", "translation", "wlra", "weighted", "ml",
+           "normalized_dlt", "dlt", "gold_standard", "sampson", "fns", "hyper_renormalization",
+           "hyper_least_squares")
+_JOINT = ("independent", "svd", "translation", "wlra", "weighted", "ml")
+
+
+# --------------------------------------------------------------------------------------------
+# the outlier rule
+
+
+def _fit_masked(x, xp, mask):
+    import hetero_h as hh
+
+    f = hh.fit(x, xp, mask=mask)
+    return f.H, f.noise_level.sigma, hh.symmetric_transfer_error(f.H, x, xp)
+
+
+_FIT_MASKED = jax.jit(_fit_masked)
+
+
+def trim_outliers(x, xp, *, k: float = OUTLIER_K, sigma=None, max_rounds: int = 20,
+                  min_points: int = 8, valid=None):
+    """Iterative trimming of one plane's matches at `k·σ̂` of the symmetric transfer error.
+
+    Round r fits the normalised DLT on the kept matches (all at first), estimates σ̂ on them
+    (eq. 40; or uses `sigma`), and keeps every match with `e ≤ k·σ̂` (trimmed matches may come
+    back). It stops when the kept set repeats, after `max_rounds`, or before a round that
+    would keep fewer than `min_points`. Deterministic (no randomness); one compilation per
+    array length (pad with `valid` to reuse it).
+
+    **Arguments:** `x`, `xp` (n, 2); `k`; `sigma` (px) or None for σ̂; `max_rounds`;
+    `min_points`; `valid` (n,) bool: the matches that exist (padding), default all.
+
+    **Returns:** `(keep, info)`: `keep` (n,) NumPy bool (False on padding), `info` a dict with
+    `rounds`, `sigma` (σ̂ of the final kept set, px), `sigma_raw` (σ̂ of all valid matches),
+    `errors` (n,) symmetric transfer errors of the final fit, `converged`.
+    """
+    x, xp = jnp.asarray(x), jnp.asarray(xp)
+    valid = np.ones(x.shape[0], bool) if valid is None else np.asarray(valid, bool)
+    keep = valid.copy()
+    sig_raw, converged, rounds = None, False, 0
+    for rounds in range(1, max_rounds + 1):  # noqa: B007
+        H, s, e = _FIT_MASKED(x, xp, jnp.asarray(keep))
+        s, e = float(s), np.asarray(e)
+        sig_raw = s if sig_raw is None else sig_raw
+        thr = k * (s if sigma is None else float(sigma))
+        new = valid & (e <= thr)
+        if new.sum() < min_points:
+            break
+        if np.array_equal(new, keep):
+            converged = True
+            break
+        keep = new
+    H, s, e = _FIT_MASKED(x, xp, jnp.asarray(keep))
+    return keep, dict(rounds=rounds, sigma=float(s), sigma_raw=sig_raw, errors=np.asarray(e),
+                      converged=converged)
+
+
+# --------------------------------------------------------------------------------------------
+# estimation
+
+
+def _groups(labels):
+    planes = [int(v) for v in np.unique(labels) if v >= 0]
+    return planes, [np.flatnonzero(labels == k) for k in planes]
+
+
+def _transfer_cov(H, C, x, s):
+    """Covariance (q, 2, 2) of `π(H x)`: from `C` and the points' own noise σ = `s`."""
+    import hetero_h as hh
+
+    eye = np.broadcast_to(np.eye(2) * s**2, (len(x), 2, 2))
+    return np.asarray(hh.transfer_covariance(jnp.asarray(H), jnp.asarray(C), jnp.asarray(x),
+                                             point_cov=jnp.asarray(eye)))
+
+
+def estimate_matches(x, xp, labels=None, *, method: str = "auto", sigma=None, k: float = OUTLIER_K):
+    """Estimate the homography of every labelled plane, with covariance, σ̂ and outliers.
+
+    **Arguments:**
+    - `x`, `xp` (N, 2) pixels; `labels` (N,) int (negative: on no plane; default all 0).
+    - `method`: one of [`METHODS`][]: `"auto"` (joint `"weighted"` for ≥ 2 planes, the
+      normalised DLT for one), a route of `joint_homographies` (all planes together), or a
+      single-plane estimator of `hetero_h.fit` (each plane on its own).
+    - `sigma`: the noise level (px, i.i.d. on the four coordinates) if known; else σ̂ (eq. 40).
+    - `k`: the outlier rule `e > k·σ̂` (module docstring).
+
+    **Returns:** a dict (JSON-ready): `method`, `sigma_given`, `outlier_rule`, `planes` (one
+    dict per plane: `label`, `rows` (file rows, 0-based), `n`, `H` (3×3 representative),
+    `covariance` (9×9, or None where the route propagates none), `sigma_hat` (eq. 40, this
+    plane's own normalised-DLT fit), `sigma_used`, `residuals` (N_i × 2, `π(H x) − x'`),
+    `symmetric_transfer_error` (N_i,), `outliers` (rows flagged), `status`), `joint` (the
+    joint fit's status and pooled σ̂, or None).
+    """
+    import hetero_h as hh
+    from . import _validation as val
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    x = np.asarray(x, np.float64)
+    xp = np.asarray(xp, np.float64)
+    labels = np.zeros(len(x), np.int64) if labels is None else np.asarray(labels, np.int64)
+    planes, rows = _groups(labels)
+    m = len(planes)
+    if m == 0:
+        raise ValueError("labels: no match has a plane label ≥ 0")
+    if method == "auto":
+        method = "weighted" if m >= 2 else "normalized_dlt"
+    if method in _JOINT and m < hh.joint.METHODS[method]:
+        raise ValueError(f"method {method!r} needs at least {hh.joint.METHODS[method]} planes, the "
+                         f"file has {m}; use --method normalized_dlt (or weighted for ≥ 2 planes)")
+    fits = [hh.fit(x[r], xp[r], method="normalized_dlt") for r in rows]
+    sig_hat = [float(f.noise_level.sigma) for f in fits]
+    joint = None
+    if method in _JOINT:
+        Hs, C, info = hh.joint_homographies([(x[r], xp[r]) for r in rows], method=method,
+                                            return_cov=True, return_info=True, sigma=sigma, throw=False)
+        Hs, C = np.asarray(Hs), np.asarray(C)
+        status = val.Status(int(info.status)).name
+        joint = dict(method=method, status=status, steps=int(info.steps),
+                     pooled_sigma_hat=float(info.sigma) if sigma is None else None)
+        sig_used = [float(info.sigma) if sigma is None else float(sigma)] * m
+        statuses = [val.Status(int(s)).name if status == "OK" else status for s in np.asarray(info.plane_status)]
+    else:
+        if method == "normalized_dlt":
+            fs = fits if sigma is None else [hh.fit(x[r], xp[r], sigma=sigma) for r in rows]
+        else:
+            fs = [hh.fit(x[r], xp[r], method=method, sigma=sigma) for r in rows]
+        Hs = np.stack([np.asarray(f.H) for f in fs])
+        C = np.stack([np.asarray(f.cov) for f in fs])
+        if sigma is None and method != "normalized_dlt":  # σ̂ of eq. 40 with this estimator's Ξ
+            sig_used = [float(f.noise_level.sigma) for f in fs]
+        else:
+            sig_used = [float(f.sigma[1]) for f in fs]
+        statuses = [val.Status(int(f.info.status)).name for f in fs]
+    out = []
+    for i, r in enumerate(rows):
+        H = Hs[i]
+        cov = C[i] if np.all(np.isfinite(C[i])) else None
+        res = np.asarray(hh.transfer(jnp.asarray(H), jnp.asarray(x[r]))) - xp[r]
+        e = np.asarray(hh.symmetric_transfer_error(jnp.asarray(H), jnp.asarray(x[r]), jnp.asarray(xp[r])))
+        flagged = e > k * sig_used[i]
+        out.append(dict(
+            label=planes[i], rows=r.tolist(), n=int(r.size), H=H.tolist(),
+            covariance=None if cov is None else cov.tolist(), sigma_hat=sig_hat[i],
+            sigma_hat_dof=int(2 * r.size - 8), sigma_used=sig_used[i], residuals=res.tolist(),
+            symmetric_transfer_error=e.tolist(), outliers=r[flagged].tolist(),
+            status=statuses[i],
+        ))
+    ok = all(p["status"] == "OK" for p in out) and all(np.all(np.isfinite(p["H"])) for p in out)
+    return dict(method=method, sigma_given=None if sigma is None else float(sigma),
+                outlier_rule=f"symmetric transfer error > {k:g} * sigma_used (hetero_h.estimate)",
+                outlier_k=float(k), n_matches=int(len(x)), n_unassigned=int(np.sum(labels < 0)),
+                status="OK" if ok else "FAILED", planes=out, joint=joint)
+
+
+def _versions() -> dict:
+    import hetero_h
+    from .experiment import code_version
+
+    return dict(hetero_h=getattr(hetero_h, "__version__", None), jax=jax.__version__,
+                numpy=np.__version__, python=platform.python_version(), code=code_version())
+
+
+# --------------------------------------------------------------------------------------------
+# output
+
+
+def _figure(result, x, xp, path, *, k_sigma: float = 2.0):
+    """The matches of view 2 with the transferred points `π(H x)` and their k-σ ellipses."""
+    from ._experiment_plot import pyplot
+    from .plot import uncertainty_ellipses
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 5.5))
+    span = float(np.ptp(np.r_[x, xp], axis=0).max()) or 1.0
+    covs, means, colors = [], [], []
+    for i, p in enumerate(result["planes"]):
+        r = np.asarray(p["rows"])
+        color = f"C{i % 10}"
+        ax.scatter(xp[r, 0], xp[r, 1], s=6, color=color, label=f"plane {p['label']} ({p['n']})")
+        if p["outliers"]:
+            o = np.asarray(p["outliers"])
+            ax.scatter(xp[o, 0], xp[o, 1], s=40, facecolors="none", edgecolors="k", lw=0.8)
+        if p["covariance"] is not None:
+            import hetero_h as hh
+
+            mu = np.asarray(hh.transfer(jnp.asarray(p["H"]), jnp.asarray(x[r])))
+            covs.append(_transfer_cov(np.asarray(p["H"]), np.asarray(p["covariance"]), x[r], p["sigma_used"]))
+            means.append(mu)
+            colors += [color] * len(r)
+    scale = 1.0
+    title = "matches in view 2 (black rings: flagged outliers)"
+    if covs:
+        S = np.concatenate(covs)
+        med = float(np.median(np.sqrt(np.trace(S, axis1=1, axis2=2))))
+        scale = max(1.0, 0.01 * span / max(k_sigma * med, 1e-12))
+        scale = float(10 ** math.ceil(math.log10(scale))) if scale > 1 else 1.0
+        uncertainty_ellipses(ax, np.concatenate(means), S, k=k_sigma, scale=scale, colors=colors)
+        title += f"; {k_sigma:g}σ ellipses of π(Hx)" + (f", magnified {scale:g}×" if scale > 1 else "")
+    ax.invert_yaxis()
+    ax.set_aspect("equal")
+    ax.set_xlabel("x' (px)")
+    ax.set_ylabel("y' (px)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_result(result: dict, x, xp, out_dir, *, figure: bool = True) -> list[Path]:
+    """Write `out_dir/result.json` (and `out_dir/matches.png`) atomically: everything goes to
+    temporary files in `out_dir` first, renamed into place only when all are complete; on any
+    error the temporaries are removed, and `out_dir` too if this call created it.
+    **Returns:** the paths written."""
+    out_dir = Path(out_dir)
+    created = not out_dir.exists()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    temps, final = [], []
+    try:
+        if figure:
+            fd, tmp = tempfile.mkstemp(prefix=".matches.", suffix=".png", dir=out_dir)
+            os.close(fd)
+            temps.append(tmp)
+            _figure(result, np.asarray(x), np.asarray(xp), tmp)
+            final.append(out_dir / "matches.png")
+        fd, tmp = tempfile.mkstemp(prefix=".result.", suffix=".json", dir=out_dir)
+        temps.append(tmp)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(result, f, indent=1, allow_nan=True)
+        final.append(out_dir / "result.json")
+        for tmp, dst in zip(temps, final, strict=True):
+            os.replace(tmp, dst)
+        temps = []
+    finally:
+        for tmp in temps:
+            Path(tmp).unlink(missing_ok=True)
+        if temps and created:
+            try:
+                out_dir.rmdir()
+            except OSError:
+                pass
+    return final
+
+
+def _detect(x, xp, labels, mode, seed, sigma):
+    """Labels from the robust front end (`hetero_h.robust`) for unlabelled matches."""
+    try:
+        from . import robust
+    except ImportError as err:
+        raise RuntimeError(
+            f"--{mode} needs the robust front end hetero_h.robust (robust_homography, detect_planes), "
+            "which this installation lacks; label the planes in the file instead (--plane-column)"
+        ) from err
+    key = jax.random.key(seed)
+    kw = {} if sigma is None else dict(sigma=sigma)
+    if mode == "detect-planes":
+        lab, _ = robust.detect_planes(jnp.asarray(x), jnp.asarray(xp), key=key, **kw)
+        return np.asarray(lab, np.int64)
+    _, inl = robust.robust_homography(jnp.asarray(x), jnp.asarray(xp), key=key, **kw)
+    return np.where(np.asarray(inl, bool), 0, -1).astype(np.int64)
+
+
+def run_file(path, *, plane_column=None, method: str = "auto", sigma=None, out_dir=None,
+             detect: str | None = None, seed: int = 0, figure: bool = True) -> tuple[dict, list[Path]]:
+    """`hetero-h estimate`: [`read_matches`][hetero_h.io.read_matches] → (robust labelling
+    when `detect` is `"robust"` or `"detect-planes"`) → [`estimate_matches`][] → (with
+    `out_dir`) [`write_result`][]. Nothing is written unless everything before succeeded.
+    **Returns:** `(result, paths written)`."""
+    from .io import read_matches
+
+    if sigma is not None and not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"--sigma must be a positive number of pixels, got {sigma!r}")
+    x, xp, labels = read_matches(path, plane_column=plane_column)
+    if detect is not None:
+        if np.unique(labels).size > 1:
+            raise ValueError(f"{path}: --{detect} is for unlabelled matches, but the file has plane labels")
+        labels = _detect(x, xp, labels, detect, seed, sigma)
+    result = estimate_matches(x, xp, labels, method=method, sigma=sigma)
+    result = dict(file=str(path), **result, detect=detect, versions=_versions())
+    paths = write_result(result, x, xp, out_dir, figure=figure) if out_dir is not None else []
+    return result, paths
+
+
+def summary(result: dict) -> str:
+    """A few lines for the terminal."""
+    lines = [f"{result['file']}: {result['n_matches']} matches, {len(result['planes'])} plane(s), "
+             f"method {result['method']}, status {result['status']}"]
+    for p in result["planes"]:
+        H = np.asarray(p["H"])
+        Hn = H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
+        sd = "n/a" if p["covariance"] is None else f"{float(np.sqrt(np.trace(p['covariance']))):.2e}"
+        lines.append(f"  plane {p['label']}: n={p['n']}, σ̂={p['sigma_hat']:.3g} px "
+                     f"(dof {p['sigma_hat_dof']}), σ used {p['sigma_used']:.3g} px, "
+                     f"sqrt(tr C)={sd}, RMS sym. transfer error "
+                     f"{float(np.sqrt(np.mean(np.square(p['symmetric_transfer_error'])))):.3g} px, "
+                     f"{len(p['outliers'])} flagged (> {result['outlier_k']:g}σ), {p['status']}")
+        lines.append("    H/H33 = " + np.array2string(Hn, precision=5, suppress_small=True).replace("\n", "\n            "))
+    return "\n".join(lines)
