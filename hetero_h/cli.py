@@ -6,6 +6,9 @@
     hetero-h reproduce [--quick] [--out DIR] [--only NAME ...]
                                                     every experiment -> DIR/report.md
     hetero-h bench [--quick] [...]                  benchmarks/run.py (the benchmark suite)
+    hetero-h estimate MATCHES [--plane-column COL] [--method M] [--sigma S] [--out DIR]
+                                                    your matches -> H, covariance, σ̂, outliers
+    hetero-h show adelaidermf NAME --out FILE.png   one AdelaideRMF sequence with its planes
 
 Experiments are `experiments/*/run.py` in the repository (or `$HETERO_H_EXPERIMENTS`), see
 `hetero_h.experiment`. This entry point switches on float64 (`jax_enable_x64`); the library
@@ -124,6 +127,47 @@ def cmd_bench(bench_args) -> int:
     return subprocess.call([sys.executable, str(script), *bench_args])
 
 
+def cmd_estimate(args) -> int:
+    """`hetero-h estimate`: see `hetero_h.estimate.run_file`; errors in the input are printed
+    (exit status 2) and leave no output behind."""
+    from . import estimate as est
+
+    try:
+        result, paths = est.run_file(args.matches, plane_column=args.plane_column, method=args.method,
+                                     sigma=args.sigma, out_dir=args.out, detect=args.detect,
+                                     seed=args.seed)
+    except (ValueError, FileNotFoundError, RuntimeError) as err:
+        print(f"hetero-h estimate: {err}", file=sys.stderr)
+        return 2
+    print(est.summary(result))
+    for p in paths:
+        print(f"wrote {p}")
+    return 0 if result["status"] == "OK" else 1
+
+
+def cmd_show(args) -> int:
+    """`hetero-h show adelaidermf NAME --out FILE.png`."""
+    from ._experiment_plot import save_figure
+    from .datasets import load_adelaidermf
+    from .plot import matches_figure
+
+    try:
+        seq = load_adelaidermf(args.name)
+    except (ValueError, FileNotFoundError, TypeError) as err:
+        print(f"hetero-h show: {err}", file=sys.stderr)
+        return 2
+    x, xp, labels = seq.all_points()
+    labels = labels.astype(int)
+    labels[labels == 0] = -1  # AdelaideRMF's gross outliers
+    what = "images" if seq.images is not None else "no images: points on the image frame"
+    fig = matches_figure(x, xp, labels, images=seq.images, image_size=seq.image_size,
+                         title=f"AdelaideRMF {seq.name}: {seq.n_planes} labelled planes, "
+                         f"{seq.n_outliers} outliers (grey) ({what})")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    print(f"wrote {save_figure(fig, args.out)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hetero-h",
@@ -162,6 +206,39 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--sigma", type=float, default=1.0, help="noise level in px (default 1)")
     d.add_argument("--trials", type=int, default=2000, help="Monte Carlo trials (default 2000)")
     d.set_defaults(func=cmd_demo)
+
+    es = sub.add_parser("estimate", help="homographies with uncertainty from your own matches",
+                        description="Read matches (CSV/TSV/txt: x, y, x', y'[, plane label]; .npy, "
+                        ".npz, .mat), estimate each plane's homography (jointly when there are several), "
+                        "sigma-hat (eq. 40), the 9x9 covariance, residuals and outliers (symmetric "
+                        "transfer error > 5 sigma-hat); print a summary and, with --out, write "
+                        "DIR/result.json and DIR/matches.png.")
+    es.add_argument("matches", type=Path, metavar="MATCHES", help="the file of matches")
+    es.add_argument("--plane-column", metavar="COL", default=None,
+                    help="the plane-label column: a header name or a 0-based index (default: the "
+                    "5th column when there are 5); negative labels: on no plane")
+    from .estimate import METHODS as _EST_METHODS
+
+    es.add_argument("--method", default="auto", choices=_EST_METHODS,
+                    help="estimator (default auto: joint 'weighted' for >= 2 planes, else the "
+                    "normalised DLT)")
+    es.add_argument("--sigma", type=float, default=None, metavar="S",
+                    help="noise level in px if known (default: sigma-hat of eq. 40)")
+    es.add_argument("--out", type=Path, default=None, metavar="DIR",
+                    help="write DIR/result.json and DIR/matches.png (atomically)")
+    es.add_argument("--detect", choices=("robust", "detect-planes"), default=None,
+                    help="unlabelled matches with outliers: one plane by robust_homography, or "
+                    "several by detect_planes (needs hetero_h.robust)")
+    es.add_argument("--seed", type=int, default=0, help="random seed of --detect (default 0)")
+    es.set_defaults(func=cmd_estimate)
+
+    sh = sub.add_parser("show", help="draw a data set's sequence", description="Draw one "
+                        "AdelaideRMF sequence: its image pair with the labelled planes (the points "
+                        "alone on the image frame for johnsona/johnsonb, which ship no images).")
+    sh.add_argument("dataset", choices=("adelaidermf",), help="the data set")
+    sh.add_argument("name", metavar="NAME", help="sequence name (e.g. bonhall)")
+    sh.add_argument("--out", type=Path, required=True, metavar="FILE.png", help="the figure file")
+    sh.set_defaults(func=cmd_show)
 
     b = sub.add_parser("bench", help="benchmark suite (benchmarks/run.py)", add_help=False,
                        description="Run benchmarks/run.py; arguments are passed on (--help there).")
