@@ -6,7 +6,7 @@ view 2, `x' ~ H x`), optionally with a plane label. Supported files:
 - **text** (`.csv`, `.tsv`, `.txt`, `.dat`): comma, tab, semicolon or whitespace separated
   (detected from the first data line); an optional header line (any line whose fields are not
   all numbers, before the first data line); blank lines and lines starting with `#` are
-  skipped. 4 columns, or 5 with the plane label last; with a header, `plane_column` may name
+  skipped (a header line has no numeric field). 4 columns, or 5 with the plane label last; with a header, `plane_column` may name
   the label column (anywhere), else it is a 0-based column index.
 - **NumPy** `.npy`: one (N, 4) or (N, 5) array; `.npz`: the arrays `x`, `xp` (N, 2) and
   optionally `labels` (N,), or one (N, 4) / (N, 5) array.
@@ -103,7 +103,7 @@ def _read_text(path: Path, plane_column):
         if delim is None and ncol is None:
             delim = _delimiter(line, path.suffix.lower())
         fields = _split(line, delim)
-        if ncol is None and header is None and not all(_is_number(f) for f in fields):
+        if ncol is None and header is None and not any(_is_number(f) for f in fields):
             header, hdr_line = fields, lineno
             continue
         if ncol is None:
@@ -150,7 +150,7 @@ def _label_value(s, path, where) -> int:
     except (TypeError, ValueError):
         v = float("nan")
     if not np.isfinite(v) or v != round(v):
-        raise _err(path, where, f"plane label {s!r} is not an integer",
+        raise _err(path, where, f"plane label '{s}' is not an integer",
                    "labels must be integers (a negative label: the match is on no plane)")
     return int(v)
 
@@ -282,7 +282,7 @@ def read_matches(path, *, plane_column=None, min_points: int = 5):
             raise
         raise _err(path, "", f"cannot be read as {suffix} ({err})",
                    f"check that the file is a valid {suffix} file") from err
-    except (OSError, EOFError, NotImplementedError, TypeError) as err:
+    except Exception as err:  # noqa: BLE001 - numpy/scipy raise many kinds for a broken file
         raise _err(path, "", f"cannot be read as {suffix} ({type(err).__name__}: {err})",
                    f"check that the file is a valid {suffix} file") from err
     _check_planes(path, labels, min_points)
