@@ -51,3 +51,6 @@ from . import wlra as wlra
 from .joint import JointInfo as JointInfo
 from .joint import constrained_dlt as constrained_dlt
 from .joint import joint_homographies as joint_homographies
+from . import estimate as estimate
+from . import io as io
+from .io import read_matches as read_matches
