@@ -245,8 +245,20 @@ def _figure(result, x, xp, path, *, k_sigma: float = 2.0):
     plt.close(fig)
 
 
+def _json_ready(v):
+    """Non-finite floats → None (strict JSON), recursively."""
+    if isinstance(v, dict):
+        return {k: _json_ready(a) for k, a in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_ready(a) for a in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
 def write_result(result: dict, x, xp, out_dir, *, figure: bool = True) -> list[Path]:
-    """Write `out_dir/result.json` (and `out_dir/matches.png`) atomically: everything goes to
+    """Write `out_dir/result.json` (strict JSON: non-finite numbers as null) and
+    `out_dir/matches.png` atomically: everything goes to
     temporary files in `out_dir` first, renamed into place only when all are complete; on any
     error the temporaries are removed, and `out_dir` too if this call created it.
     **Returns:** the paths written."""
@@ -264,7 +276,7 @@ def write_result(result: dict, x, xp, out_dir, *, figure: bool = True) -> list[P
         fd, tmp = tempfile.mkstemp(prefix=".result.", suffix=".json", dir=out_dir)
         temps.append(tmp)
         with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(result, f, indent=1, allow_nan=True)
+            json.dump(_json_ready(result), f, indent=1, allow_nan=False)
         final.append(out_dir / "result.json")
         for tmp, dst in zip(temps, final, strict=True):
             os.replace(tmp, dst)

@@ -6,6 +6,10 @@ the joint fit; the error cases never reach JAX.
 
 import importlib.util
 import json
+import re
+import shlex
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -38,6 +42,14 @@ def _scene(rng, planes=1, n=N, sigma=SIGMA):
         xs.append(x + rng.normal(scale=sigma, size=(n, 2)))
         Hs.append(rep(H))
     return Hs, xs, xps
+
+
+def _readme_commands() -> list[list[str]]:
+    """The `hetero-h` command lines of the README's section on `hetero-h estimate`."""
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    m = re.search(r"## Your own matches: `hetero-h estimate`.*?```bash\n(.*?)```", text, re.S)
+    assert m, "README lost its hetero-h estimate example"
+    return [shlex.split(line)[1:] for line in m.group(1).splitlines() if line.startswith("hetero-h ")]
 
 
 def _nees(H, C, H_true):
@@ -175,10 +187,14 @@ def test_write_result_is_atomic(tmp_path, monkeypatch):
 # estimation
 
 
-def test_estimate_single_plane_recovers_truth(tmp_path, one_plane, capsys):
+def test_estimate_single_plane_recovers_truth(tmp_path, one_plane, capsys, monkeypatch):
     H_true, x, xp, path = one_plane
-    out = tmp_path / "res"
-    assert cli.main(["estimate", str(path), "--out", str(out)]) == 0
+    shutil.copy(path, tmp_path / "matches.csv")
+    monkeypatch.chdir(tmp_path)
+    cmd = _readme_commands()[0]
+    assert cmd[:2] == ["estimate", "matches.csv"]
+    out = tmp_path / cmd[cmd.index("--out") + 1]
+    assert cli.main(cmd) == 0  # the README's example, as written
     printed = capsys.readouterr().out
     assert "1 plane(s)" in printed and "σ̂=" in printed
     res = json.loads((out / "result.json").read_text())
@@ -226,15 +242,17 @@ def test_trim_outliers_deterministic(one_plane):
     assert info["converged"] and info["sigma"] < info["sigma_raw"]
 
 
-def test_estimate_joint_two_planes(tmp_path):
+def test_estimate_joint_two_planes(tmp_path, monkeypatch):
     rng = np.random.default_rng(11)
     Hs, xs, xps = _scene(rng, planes=2, n=30)
     lab = np.repeat([3, 8], 30)
-    path = tmp_path / "two.tsv"
-    np.savetxt(path, np.c_[lab, np.concatenate(xs), np.concatenate(xps)], delimiter="\t",
-               header="plane\tx\ty\txp\typ", comments="", fmt="%.12g")
-    out = tmp_path / "res"
-    assert cli.main(["estimate", str(path), "--plane-column", "plane", "--out", str(out)]) == 0
+    np.savetxt(tmp_path / "planes.tsv", np.c_[lab, np.concatenate(xs), np.concatenate(xps)],
+               delimiter="\t", header="plane\tx\ty\txp\typ", comments="", fmt="%.12g")
+    monkeypatch.chdir(tmp_path)
+    cmd = _readme_commands()[1]
+    assert cmd[:2] == ["estimate", "planes.tsv"]
+    out = tmp_path / cmd[cmd.index("--out") + 1]
+    assert cli.main(cmd) == 0  # the README's example, as written
     res = json.loads((out / "result.json").read_text())
     assert res["method"] == "weighted" and res["joint"]["status"] == "OK"
     assert [p["label"] for p in res["planes"]] == [3, 8]
@@ -271,7 +289,11 @@ def test_show_adelaidermf(tmp_path, monkeypatch):
         adelaidermf_dir()
     except FileNotFoundError:
         pytest.skip("AdelaideRMF data not found")
-    out = tmp_path / "f" / "johnsona.png"
+    monkeypatch.chdir(tmp_path)
+    cmd = _readme_commands()[2]
+    assert cmd[:2] == ["show", "adelaidermf"] and cli.main(cmd) == 0  # the README's example
+    assert (tmp_path / cmd[-1]).stat().st_size > 100_000  # the image pair
+    out = tmp_path / "f" / "johnsona.png"  # no images: the points on the frame
     assert cli.main(["show", "adelaidermf", "johnsona", "--out", str(out)]) == 0
     assert out.stat().st_size > 10_000
     assert cli.main(["show", "adelaidermf", "nosuch", "--out", str(out)]) == 2
