@@ -113,7 +113,7 @@ def _table(results, cfg, out_dir) -> Path:
                  and c["method"] == meth and c["plane"] in base and np.isfinite(c["e_median"])]
             if r:
                 R[a, b] = np.median(r)
-    fig, ax = plt.subplots(figsize=(1.2 * len(methods) + 3, 0.38 * len(seqs) + 1.8))
+    fig, ax = plt.subplots(figsize=(max(7.0, 1.2 * len(methods) + 3), 0.38 * len(seqs) + 2.2))
     im = ax.imshow(np.log2(R), cmap="RdBu_r", vmin=-1, vmax=1, aspect="auto")
     for a in range(len(seqs)):
         for b in range(len(methods)):
@@ -123,8 +123,8 @@ def _table(results, cfg, out_dir) -> Path:
     ax.set_yticks(range(len(seqs)), seqs, fontsize=8)
     fig.colorbar(im, ax=ax, label="log₂ ratio")
     return save_figure(fig, Path(out_dir) / "adelaidermf_table.png",
-                       title=f"per sequence: median over planes of held-out median error / normalised DLT, "
-                       f"n = {regime} (blue: better)")
+                       title=f"held-out median error / normalised DLT, n = {regime} points per plane\n"
+                       "(per sequence: median over its planes; blue: better than the normalised DLT)")
 
 
 def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
