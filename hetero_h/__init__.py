@@ -56,3 +56,6 @@ from . import robust as robust
 from .robust import RobustInfo as RobustInfo
 from .robust import detect_planes as detect_planes
 from .robust import robust_homography as robust_homography
+from . import estimate as estimate
+from . import io as io
+from .io import read_matches as read_matches
