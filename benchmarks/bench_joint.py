@@ -5,10 +5,15 @@ range-constrained vec(M) formulation against the η formulation.
 
 Scenes of the SPEC §5 protocol (`SceneConfig.szpak(m, 50)`, σ = 1 px), one noisy draw. Every
 estimator is `jax.jit(lambda x, xp: joint_homographies((x, xp, mask), method=..., throw=False))`
-(covariance included, it is always computed), compiled by a first call that is timed apart,
-then timed as the median of repeated calls with `block_until_ready`. Peak memory: the growth
-of the process's maximum resident set size over the call (the compiled program, its buffers,
-and the intermediate arrays; JAX's own start-up is excluded).
+(so the covariance, not returned, is dropped by XLA), compiled by a first call that is timed
+apart, then timed with `block_until_ready`.
+
+Part 1, the protocol (4 planes × 50 points): "weighted" and "ml" called in turn on 5 scenes,
+many rounds (so machine load hits both alike); the minimum and the median per call, and their
+ratios. Note that "ml" is started from the "weighted" solution, so its time contains it.
+Part 2, scale: "weighted" at m = 3, 10, 50, 200 planes, each m in its own subprocess: compile
+time, median time per call, and peak memory (the process's maximum resident set size after
+the calls, and its growth over compile + calls; JAX's start-up is excluded from the growth).
 
 Part 3 shows that the two formulations of the weighted fit agree to first order: the
 linearised *range-constrained* weighted rank-3 approximation of the pair matrix M (App. A with
@@ -97,25 +102,80 @@ def angle(a, b):
     return float(np.degrees(np.arccos(min(1.0, abs(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b))))))
 
 
+def protocol(rounds):
+    """Part 1: interleaved calls of "weighted" and "ml", 4 planes × 50 points, 5 scenes."""
+    m = 4
+    data = [scene(m, seed=10 * s)[1:] for s in range(5)]
+    fs = {k: estimator(k, m) for k in ("weighted", "ml")}
+    comp = {}
+    for k, f in fs.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*data[0]))
+        comp[k] = time.perf_counter() - t0
+    ts = {k: [] for k in fs}
+    for _ in range(rounds):
+        for x, xp in data:
+            for k, f in fs.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(x, xp))
+                ts[k].append(time.perf_counter() - t0)
+    print(f"\nPart 1: SPEC §5 protocol, 4 planes × 50 points, σ = 1 px, {rounds} rounds × 5 scenes\n")
+    print("| method | compile (s) | min (ms) | median (ms) |\n|---|---|---|---|")
+    for k in fs:
+        print(f"| {k} | {comp[k]:.1f} | {1e3 * min(ts[k]):.2f} | {1e3 * statistics.median(ts[k]):.2f} |")
+    print(f"\nweighted / ml time: {min(ts['weighted']) / min(ts['ml']):.3f} (min), "
+          f"{statistics.median(ts['weighted']) / statistics.median(ts['ml']):.3f} (median)")
+
+
+def one_m(m, repeats):
+    """Part 2 child: "weighted" at m planes, printed as one JSON line."""
+    import json
+
+    _, x, xp = scene(m)
+    r0 = maxrss_mb()
+    c, t, _ = timed(estimator("weighted", m), x, xp, repeats=repeats)
+    print(json.dumps(dict(m=m, compile_s=c, time_s=t, maxrss_mb=maxrss_mb(), growth_mb=maxrss_mb() - r0)))
+
+
+def scale(ms, repeats):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    print("\nPart 2: \"weighted\", 50 points per plane, σ = 1 px, one subprocess per m\n")
+    print("| m | compile (s) | time (ms) | peak RSS (MB) | RSS growth (MB) |\n|---|---|---|---|---|")
+    out = {}
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")]))
+    for m in ms:
+        p = subprocess.run([sys.executable, __file__, "--one-m", str(m), "--repeats", str(repeats)],
+                           capture_output=True, text=True, env=env, check=True)
+        r = json.loads(p.stdout.strip().splitlines()[-1])
+        out[m] = r
+        print(f"| {m} | {r['compile_s']:.1f} | {1e3 * r['time_s']:.1f} | {r['maxrss_mb']:.0f} | {r['growth_mb']:.0f} |")
+    ks = sorted(out)
+    for a, b in zip(ks, ks[1:], strict=False):
+        g = np.log(out[b]["time_s"] / out[a]["time_s"]) / np.log(b / a)
+        print(f"m {a} → {b}: time ×{out[b]['time_s'] / out[a]['time_s']:.2f} for ×{b / a:.1f} planes (exponent {g:.2f})")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="m = 3, 10 only")
+    ap.add_argument("--quick", action="store_true", help="fewer rounds, m = 3, 10 only, no part 3")
+    ap.add_argument("--one-m", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--repeats", type=int, default=5, help=argparse.SUPPRESS)
+    ap.add_argument("--part", type=int, action="append", help="run only these parts (1, 2, 3)")
     args = ap.parse_args()
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float64, 50 points per plane, σ = 1 px")
-    print("\n| method | m | compile (s) | time (ms) | peak memory growth (MB) |\n|---|---|---|---|---|")
-    times = {}
-    for m in ([3, 10] if args.quick else [3, 10, 50, 200]):
-        _, x, xp = scene(m)
-        for method in ["weighted"] + (["ml"] if m <= 10 else []):
-            c, t, mem = timed(estimator(method, m), x, xp)
-            times[method, m] = t
-            print(f"| {method} | {m} | {c:.1f} | {1e3 * t:.1f} | {mem:.0f} |")
-    print("\n| m | ml / weighted time |\n|---|---|")
-    for m in (3, 10):
-        print(f"| {m} | {times['ml', m] / times['weighted', m]:.1f} |")
-    if not args.quick:
-        print(f"\ngrowth 50 → 200 planes: ×{times['weighted', 200] / times['weighted', 50]:.2f} for ×4 planes")
-
+    if args.one_m is not None:
+        return one_m(args.one_m, args.repeats)
+    parts = set(args.part or [1, 2, 3])
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float64")
+    if 1 in parts:
+        protocol(4 if args.quick else 20)
+    if 2 in parts:
+        scale([3, 10] if args.quick else [3, 10, 50, 200], args.repeats)
+    if 3 not in parts or args.quick:
+        return
     print("\nPart 3: range-constrained vec(M) WLRA (linearised) vs the η fit, 3 planes, translation "
           "directions in the joint frame (degrees)\n")
     print("| σ (px) | η fit vs truth | range-constrained vs truth | η vs range-constrained |\n|---|---|---|---|")

@@ -34,12 +34,17 @@ Jacobian `J_i` of that map) and
 $$\\min_\\theta \\sum_i (\\tilde h_i - g_i(\\theta))^\\top \\tilde C_i^+ (\\tilde h_i - g_i(\\theta)),
   \\qquad g_i = \\mathrm{unit}(A + b w_i^\\top),$$
 
-is solved with whitened residuals `W_i (h̃_i − g_i)` (`W_i = S_i⁻¹ U_iᵀ` from the 8 non-zero
-singular pairs of `J_i Ξ_i Π_i^{1/2}`; `C̃_i` has rank 8). The `w_i` are eliminated per plane
-(variable projection: a few Gauss–Newton steps on 3 unknowns each, then one step kept
-differentiable, whose derivative is the Gauss–Newton implicit derivative), so the
-Levenberg–Marquardt problem of `optimistix` has only the 7 gauge-fixed unknowns of `(A, b)`:
-8m residuals, 7 unknowns. The cost is linear in `m`.
+is solved with whitened residuals (`W_i = S_i⁻¹ U_iᵀ` from the 8 non-zero singular pairs of
+`J_i Ξ_i Π_i^{1/2}`; `C̃_i` has rank 8 and `W_i h̃_i = 0`). Each model is taken in the tangent
+plane of its estimate, `g_i = (μ_i A + b ω_iᵀ)` with `h̃_iᵀ g_i = 1` (the same as the unit
+`g_i` to first order; the cost changes by a relative O(σ²)), so the residual `W_i (h̃_i − g_i)`
+is linear in `(μ_i, ω_i)` under one linear constraint and the 4 unknowns of each
+plane are eliminated in closed form (variable projection with the exact derivative,
+[`_plane_fit`][]). The Levenberg–Marquardt problem of `optimistix` has only the 7 gauge-fixed
+unknowns of `(A, b)`: 8m residuals, 7 unknowns, started at the best direction `b` of a
+hemisphere grid; further starts only when the cost is implausible as a χ² value. The cost of
+everything (fit and per-plane covariance blocks) is linear in `m`; no pair matrix and no
+(9m, 9m) array is formed unless `return_cov="full"`.
 
 **Maximum likelihood ("ml").** Consistent bundle adjustment: the unknowns are `(A, b, w_i)`
 and a corrected point `x̂` per match, the cost `Σ ‖x − x̂‖² + ‖x' − π(H_i x̂)‖²` in pixels
@@ -66,6 +71,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
+from . import _moments
 from . import _validation as val
 from ._nullspace import _svd, null_vector_and_singular_values
 from .covariance import normalized_dlt_noise_jacobian
@@ -94,7 +100,8 @@ class JointInfo(eqx.Module):
       for "weighted" the Mahalanobis cost of SPEC §5); NaN for the closed-form routes.
     - `sigma`: the noise level the covariances are scaled by (given, or pooled σ̂ of eq. 40;
       for `sigmas`/`point_cov` 1, as those are absolute already).
-    - `starts`: number of starting points tried.
+    - `starts`: number of starting points tried ("weighted", "ml": 1, or `n_starts` when the
+      cost from the first was implausible as a χ² value; 1 for the other routes).
     """
 
     status: Int[Array, ""]
@@ -102,7 +109,7 @@ class JointInfo(eqx.Module):
     steps: Int[Array, ""]
     cost: Float[Array, ""]
     sigma: Float[Array, ""]
-    starts: int = eqx.field(static=True, default=1)
+    starts: Int[Array, ""]
 
 
 # --------------------------------------------------------------------------------------------
@@ -198,23 +205,17 @@ def _joint_frame(x, xp, mask):
     return (_transform(c, l, False), _transform(c, l, True), _transform(cp, lp, False), _transform(cp, lp, True))
 
 
-def _unit_aligned(G, ref):
-    """`G / ‖G‖` with the sign of `⟨G, ref⟩` (sign held fixed under differentiation), (9,)."""
-    g = G.reshape(9)
-    s = jax.lax.stop_gradient(jnp.where(jnp.dot(g, ref) < 0, -1.0, 1.0)).astype(g.dtype)
-    return s * g / jnp.linalg.norm(g)
-
-
 def _to_frame(H, Tl, Tr):
     """`rep(Tl H Tr)` as a vector (9,)."""
     return representative(jnp.matmul(Tl, jnp.matmul(H, Tr, precision=_HI), precision=_HI)).reshape(9)
 
 
 def _whitening(G):
-    """`W` (8, 9) with `Wᵀ W = (G Gᵀ)⁺` for a rank-8 `G Gᵀ`: `S⁻¹ Uᵀ` of the 8 largest singular
-    pairs of `G` (9, k), from the thin SVD of `Gᵀ` (no product `G Gᵀ` is formed)."""
+    """`(W (8, 9), V (9, 8))` with `Wᵀ W = (G Gᵀ)⁺` and `V Vᵀ = G Gᵀ` for a rank-8 `G Gᵀ`:
+    `S⁻¹ Uᵀ` and `U S` of the 8 largest singular pairs of `G` (9, k), from the thin SVD of `Gᵀ`
+    (no product `G Gᵀ` is formed)."""
     _, s, V = _svd(G.T)
-    return V[:, :8].T / s[:8, None]
+    return V[:, :8].T / s[:8, None], V[:, :8] * s[:8]
 
 
 def _prepare(x, xp, mask, L):
@@ -233,9 +234,9 @@ def _to_joint_frame(x, xp, mask, H, G, rss, q2):
     # The weights are held constant under differentiation: their data dependence moves the
     # estimate only in proportion to the residuals (zero at noise-free data, SPEC §3).
     Gt = jax.lax.stop_gradient(Gt)
-    W = jax.vmap(_whitening)(Gt)
+    W, V = jax.vmap(_whitening)(Gt)
     sig2 = jnp.sum(rss) / jnp.sum(q2)
-    return dict(ht=ht, W=W, Gt=Gt, sig2=sig2, T=T, Ti=Ti, Tp=Tp, Tpi=Tpi)
+    return dict(ht=ht, W=W, V=V, Gt=Gt, sig2=sig2, T=T, Ti=Ti, Tp=Tp, Tpi=Tpi)
 
 
 # --------------------------------------------------------------------------------------------
@@ -315,7 +316,7 @@ def _rank1_fit(Q):
         v = S @ v
         return v / jnp.linalg.norm(v)
 
-    v = jax.lax.fori_loop(0, 30, body, v / jnp.linalg.norm(v))
+    v = jax.lax.fori_loop(0, 8, body, v / jnp.linalg.norm(v))
     return jnp.trace(S) - v @ S @ v, v
 
 
@@ -352,45 +353,36 @@ def _grid_starts(ht, k_grid: int, n_starts: int):
 # the weighted (η-space) fit
 
 
-def _plane_residual(frame, p, w, ht, W):
-    A, b = frame.ab(p)
-    return W @ (ht - _unit_aligned(A + jnp.outer(b, w), ht))
+def _plane_fit(A, b, ht, W):
+    """One plane for fixed `(A, b)`, in closed form: `g = μ A + b ωᵀ` (4 unknowns `u = (μ, ω)`)
+    minimising `‖W (h̃ − g)‖²` subject to `h̃ᵀ g = 1` (the model in the tangent plane of `h̃`).
+    With `y = W h̃` (0 at the data, since `W h̃ = 0`, but not under differentiation: `W` is held
+    fixed), `Z = W [vec A, b ⊗ I₃]` (8, 4), `c = [h̃ᵀ vec A, bᵀ H̃]` and `K = Zᵀ Z`:
+    `u = K⁻¹ Zᵀ y + (1 − cᵀ K⁻¹ Zᵀ y) K⁻¹ c / (cᵀ K⁻¹ c)`, the residual `r = y − Z u`.
+    A written-out 4×4 Cholesky (no batched LAPACK inside large `vmap`s). Returns `(r (8,), u (4,))`."""
+    WB = jnp.einsum("kjc,j->kc", W.reshape(-1, 3, 3), b, precision=_HI)  # W (b ⊗ I₃), row-major vec
+    Z = jnp.concatenate([jnp.matmul(W, A.reshape(9), precision=_HI)[:, None], WB], axis=1)
+    c = jnp.concatenate([jnp.dot(ht, A.reshape(9))[None], b @ ht.reshape(3, 3)])
+    y = jnp.matmul(W, ht, precision=_HI)
+    K = jnp.matmul(Z.T, Z, precision=_HI)
+    Lc, inv = _moments._cholesky(_moments._entries(K), jnp.finfo(K.dtype).eps * jnp.trace(K))
+    solve = lambda v: jnp.stack(_moments._solve(Lc, inv, [v[k] for k in range(4)]))  # noqa: E731
+    xc, xy = solve(c), solve(jnp.matmul(Z.T, y, precision=_HI))
+    u = xy + (1.0 - jnp.dot(c, xy)) / jnp.dot(c, xc) * xc
+    return y - jnp.matmul(Z, u, precision=_HI), u
 
 
-def _plane_residual_w(A, b, w, ht, W):
-    """`(r, ∂r/∂w)` of one plane, closed form: `r = W (h̃ − s ĝ)`, `ĝ = g/‖g‖`,
-    `g = vec(A + b wᵀ)`, `∂g/∂w = b ⊗ I₃` (row-major vec)."""
-    g = (A + jnp.outer(b, w)).reshape(9)
-    nrm = jnp.linalg.norm(g)
-    s = jax.lax.stop_gradient(jnp.where(jnp.dot(g, ht) < 0, -1.0, 1.0)).astype(g.dtype)
-    gh = g / nrm
-    r = W @ (ht - s * gh)
-    dg = jnp.kron(b[:, None], jnp.eye(3, dtype=g.dtype))  # (9, 3)
-    dgh = (dg - jnp.outer(gh, gh @ dg)) / nrm
-    return r, -s * (W @ dgh)
-
-
-def _inner_w(frame, p, ht, W, iters):
-    """`w_i` minimising the whitened residual of one plane for fixed `(A, b)`: a closed-form
-    start, `iters` Gauss–Newton steps (not differentiated), then one differentiable step."""
-    A, b = frame.ab(p)
-    As, bs = jax.lax.stop_gradient((A, b))
-    Hn = ht.reshape(3, 3)
-    lam = jnp.sum(Hn * As) / jnp.sum(As * As)
-    w0 = (bs @ Hn) / lam
-
-    def gn(A_, b_, w):
-        r, Jw = _plane_residual_w(A_, b_, w, ht, W)
-        return w - _solve_small(Jw.T @ Jw, Jw.T @ r)
-
-    w = jax.lax.fori_loop(0, iters, lambda _, w: gn(As, bs, w), w0)
-    return gn(A, b, jax.lax.stop_gradient(w))
+def _plane_model(A, b, u):
+    """`μ A + b ωᵀ` (3, 3) for `u = (μ, ω)`."""
+    return u[0] * A + jnp.outer(b, u[1:])
 
 
 def _weighted_residuals(p, args):
-    frame, ht, W, iters = args
-    w = jax.vmap(lambda h, Wi: _inner_w(frame, p, h, Wi, iters))(ht, W)
-    return jax.vmap(lambda wi, h, Wi: _plane_residual(frame, p, wi, h, Wi))(w, ht, W).reshape(-1)
+    """Reduced residuals (8m,): each plane's `(μ, ω)` eliminated in closed form (variable
+    projection, exact derivative)."""
+    frame, ht, W = args
+    A, b = frame.ab(p)
+    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi)[0])(ht, W).reshape(-1)
 
 
 def _lm(fn, y0, args, max_steps, rtol, atol):
@@ -404,59 +396,99 @@ def _lm(fn, y0, args, max_steps, rtol, atol):
     return sol.value, status, sol.stats["num_steps"]
 
 
-def _fit_weighted(ht, W, starts, max_steps, rtol, atol, iters=4):
-    """LM from each start direction; the solution of least cost. Returns `(frame, p, status,
-    steps, cost)`."""
+def _chi2_plausible(cost, dof):
+    """`cost ≤ dof + 6 √(2 dof)`: a χ²_dof value, not a local minimum (the rule of
+    `rank4.translation_direction`)."""
+    return cost <= dof + 6.0 * np.sqrt(2.0 * dof)
+
+
+def _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol):
+    """LM from the starts in turn (a `scan`, so one compiled solver), each tried only while
+    the best cost so far, in units of `sig2`, is implausible as a χ² value with
+    8m − (3m + 7) degrees of freedom (a local minimum): usually the first start only. The
+    solution of least cost. Returns `(frame, p, status, steps, cost, starts_tried)`."""
+    m = ht.shape[0]
+    dof = 5 * m - 7
 
     def one(b):
         A0, b0 = _start_from_b(b, ht)
         frame = _Frame.make(b0, A0)
-        p0 = jnp.zeros(7, ht.dtype)
-        p, st, k = _lm(_weighted_residuals, p0, (frame, ht, W, iters), max_steps, rtol, atol)
-        r = _weighted_residuals(p, (frame, ht, W, iters))
+        p, st, k = _lm(_weighted_residuals, jnp.zeros(7, ht.dtype), (frame, ht, W), max_steps, rtol, atol)
+        r = _weighted_residuals(p, (frame, ht, W))
         cost = jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r**2), jnp.inf)
         A, b = frame.ab(p)
-        return A, b, st, k, cost
+        return A, b, st, jnp.asarray(k, jnp.int32), cost
 
-    A, b, st, k, cost = jax.vmap(one)(starts)
-    i = jnp.argmin(cost)
-    frame = _Frame.make(b[i], A[i])  # re-centred at the solution: p = 0 there
-    return frame, jnp.zeros(7, ht.dtype), st[i], jnp.sum(k), cost[i]
+    def body(carry, b):
+        best, tried = carry
+        done = (tried > 0) & (_chi2_plausible(best[4] / sig2, dof) | (dof <= 0))
+
+        def run(_):
+            cand = one(b)
+            better = cand[4] < best[4]
+            pick = jax.tree.map(lambda c, o: jnp.where(better, c, o), cand[:3], best[:3])
+            return (*pick, best[3] + cand[3], jnp.minimum(cand[4], best[4])), tried + 1
+
+        return jax.lax.cond(done, lambda _: carry, run, None), None
+
+    d = ht.dtype
+    init = ((jnp.zeros((3, 3), d), starts[0], jnp.asarray(val.Status.NONFINITE_RESULT, jnp.int32),
+             jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf, d)), jnp.zeros((), jnp.int32))
+    ((A, b, st, k, cost), tried), _ = jax.lax.scan(body, init, starts)
+    frame = _Frame.make(b, A)  # re-centred at the solution: p = 0 there
+    return frame, jnp.zeros(7, d), st, k, cost, tried
 
 
-def _weighted_solution(frame, ht, W, iters=8):
-    """`w` (m, 3) at `p = 0`."""
-    p = jnp.zeros(7, ht.dtype)
-    return jax.vmap(lambda h, Wi: _inner_w(frame, p, h, Wi, iters))(ht, W)
+def _weighted_solution(frame, ht, W):
+    """`(μ_i, ω_i)` (m, 4) at `p = 0`."""
+    A, b = frame.ab(jnp.zeros(7, ht.dtype))
+    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi)[1])(ht, W)
 
 
-def _joint_to_pixel(frame, p, w, Ti_p, T):
-    """Pixel-frame representatives (9,) of `A + b wᵀ`: `rep(T'⁻¹ (A + b wᵀ) T)`."""
+def _plane_out(frame, p, h, Wi, Tpi, T):
+    """`(r_i, out_i)`: the reduced residual (8,) and the pixel-frame representative (9,) of
+    one plane as functions of the gauge parameters `p` and the joint-frame estimate `h̃_i`."""
     A, b = frame.ab(p)
-    return _to_frame(A + jnp.outer(b, w), Ti_p, T)
+    r, u = _plane_fit(A, b, h, Wi)
+    return r, _to_frame(_plane_model(A, b, u), Tpi, T)
 
 
-def _weighted_cov(frame, w, ht, W, Tpi, T):
-    """First-order covariance blocks of the weighted fit (module docstring), in units of the
-    weights: `u_i = W_i Δh̃_i` has unit covariance; eliminating `Δw_i` gives
-    `Δout_i = E_i Δp − F_i u_i`, `Δp = −S⁻¹ Σ_k J_kᵀ u_k` with `J_k = P_k R_pk` and the cross
-    terms vanish (`K_k P_k = 0`), so `Cov_ij = E_i S⁻¹ E_jᵀ + δ_ij F_i F_iᵀ`.
-    Returns `(E (m, 9, 7), S⁻¹ (7, 7), F (m, 9, 3))`."""
+def _weighted_cov(frame, ht, W, V, Tpi, T):
+    """First-order covariance factors of the weighted fit, in units of the weights
+    (`Δh̃_i = V_i ζ_i`, `ζ_i` white, `V_i Vᵢᵀ = C̃_i`). With `J_i = ∂r_i/∂p`, `D_i = ∂r_i/∂h̃_i`,
+    `E_i = ∂out_i/∂p`, `F_i = (∂out_i/∂h̃_i) V_i` and `S = Σ J_iᵀ J_i` (Gauss–Newton, exact
+    at zero residual): `Δp = −Σ_k P_k ζ_k` with `P_k = S⁻¹ J_kᵀ D_k V_k` (7, 8), and
+    `Δout_i = −E_i Δp … = Σ_k (δ_ik F_i − E_i P_k) ζ_k`, so
+
+    `Cov_ij = E_i G E_jᵀ − E_i Z_j − Z_iᵀ E_jᵀ + δ_ij F_i F_iᵀ`, `G = Σ_k P_k P_kᵀ`, `Z_k = P_k F_kᵀ`.
+
+    Everything is per plane (O(m)); the (9m, 9m) matrix only when asked for.
+    Returns `(E (m, 9, 7), G (7, 7), Z (m, 7, 9), F (m, 9, 8))`."""
     p = jnp.zeros(7, ht.dtype)
 
-    def blocks(wi, h, Wi):
-        Rp = jax.jacfwd(_plane_residual, argnums=1)(frame, p, wi, h, Wi)
-        Rw = _plane_residual_w(*frame.ab(p), wi, h, Wi)[1]
-        Op, Ow = jax.jacfwd(_joint_to_pixel, argnums=(1, 2))(frame, p, wi, Tpi, T)
-        K = jnp.stack([_solve_small(Rw.T @ Rw, c) for c in Rw])  # rows of (RwᵀRw)⁻¹ Rwᵀ, transposed
-        K = K.T  # (3, 8)
-        Pm = jnp.eye(8, dtype=h.dtype) - Rw @ K
-        Jr = Pm @ Rp
-        return Op - Ow @ K @ Rp, Ow @ K, Jr.T @ Jr
+    def blocks(h, Wi, Vi):
+        (Jp, Jh), (Ep, Eh) = jax.jacfwd(_plane_out, argnums=(1, 2))(frame, p, h, Wi, Tpi, T)
+        return Jp, jnp.matmul(Jh, Vi, precision=_HI), Ep, jnp.matmul(Eh, Vi, precision=_HI)
 
-    E, F, S = jax.vmap(blocks)(w, ht, W)
-    Si = jnp.linalg.inv(jnp.sum(S, 0))  # 7×7, once per fit
-    return E, Si, F
+    J, DV, E, F = jax.vmap(blocks)(ht, W, V)
+    S = jnp.einsum("mra,mrb->ab", J, J, precision=_HI)
+    Si = jnp.linalg.inv(S)  # 7×7, once per fit (not inside a vmap)
+    P = jnp.einsum("ab,mrb,mrk->mak", Si, J, DV, precision=_HI)
+    G = jnp.einsum("mak,mbk->ab", P, P, precision=_HI)
+    Z = jnp.einsum("mak,mik->mai", P, F, precision=_HI)
+    return E, G, Z, F
+
+
+def _weighted_cov_assemble(E, G, Z, F, full: bool):
+    """The covariance of [`_weighted_cov`][]: per-plane blocks (m, 9, 9), or (9m, 9m)."""
+    FF = jnp.einsum("mik,mjk->mij", F, F, precision=_HI)
+    if not full:
+        EZ = jnp.einsum("mia,maj->mij", E, Z, precision=_HI)
+        return jnp.einsum("mia,ab,mjb->mij", E, G, E, precision=_HI) - EZ - jnp.swapaxes(EZ, 1, 2) + FF
+    m = E.shape[0]
+    Ef = E.reshape(9 * m, 7)
+    EZ = Ef @ jnp.swapaxes(Z, 0, 1).reshape(7, 9 * m)
+    return Ef @ G @ Ef.T - EZ - EZ.T + _block_diag(FF)
 
 
 # --------------------------------------------------------------------------------------------
@@ -560,8 +592,8 @@ def joint_homographies(
     point_cov=None,
     return_info: bool = False,
     max_steps: int = 100,
-    rtol: float = 1e-10,
-    atol: float = 1e-12,
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
     n_starts: int = 3,
     throw: bool = True,
 ):
@@ -585,9 +617,18 @@ def joint_homographies(
       scaled by the pooled σ̂² of eq. 40 over the independent per-plane fits (2N − 8m degrees of
       freedom).
     - `return_info`: also return a [`JointInfo`][].
-    - `max_steps`, `rtol`, `atol`: Levenberg–Marquardt bounds and tolerances (optimistix).
+    - `max_steps`, `rtol`, `atol`: Levenberg–Marquardt bounds and tolerances (optimistix's
+      Cauchy test, entry by entry: every parameter change below `atol + rtol·|parameter|` and
+      every whitened residual's change below `atol + rtol·|residual|`; parameters and
+      residuals are O(1) in the normalised frame and the whitened units). Near a minimum the
+      cost resolves the parameters only to about √eps ≈ 1.5e-8 in float64 (it is quadratic
+      there), so much smaller tolerances are not attainable: the solver then rejects steps on
+      rounding noise until the trust region collapses (measured on the SPEC §5 protocol: the
+      weighted fit converged in 5 steps, then 14–25 more at rtol 1e-10, atol 1e-12).
     - `n_starts`: starting directions of `b` for "weighted" (the best of a hemisphere grid for
-      the unweighted rank-1 residual, 20° apart); the fit of least cost is kept.
+      the unweighted rank-1 residual, 20° apart). The fit starts from the first; the others are
+      tried only when its cost, in units of the noise level, exceeds `dof + 6√(2 dof)`
+      (dof = 5m − 7: a local minimum); the fit of least cost is kept.
     - `throw`: raise a `RuntimeError` (eager calls) if the solver did not converge or a plane
       failed; under `jit`/`vmap` it has no effect: read `info.status` (NaN for failed fits, the
       last iterate for `MAX_STEPS`).
@@ -615,8 +656,8 @@ def joint_homographies(
     sig2 = jnp.ones((), x.dtype) if absolute else prep["sig2"]
     if method != "independent":
         _check_distinct(prep, method, sig2)
-    out = _run(method, x, xp, mask, Linv, prep, max_steps, rtol, atol, n_starts)
-    Hs, cov, status, steps, cost = out
+    out = _run(method, x, xp, mask, Linv, prep, sig2, max_steps, rtol, atol, n_starts, return_cov == "full")
+    Hs, cov, status, steps, cost, tried = out
     bad = plane_status != val.Status.OK
     if method == "independent":  # planes are separate: only the failed ones are NaN
         status = jnp.max(plane_status).astype(jnp.int32)
@@ -635,17 +676,15 @@ def joint_homographies(
     Hs = jnp.where(keep, Hs, jnp.nan)
     result = [Hs]
     if return_cov:
-        if method == "independent":
+        if method == "independent" and return_cov == "full":
             ok9 = jnp.repeat(~bad, 9)
             keep_cov = ok9[:, None] & ok9[None, :]
         else:
             keep_cov = keep
         cov = jnp.where(keep_cov, cov * sig2, jnp.nan)
-        if return_cov is True:
-            cov = jnp.einsum("iaib->iab", cov.reshape(m, 9, m, 9))
         result.append(0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
     if return_info:
-        result.append(JointInfo(status, plane_status, steps, cost, jnp.sqrt(sig2), n_starts if method == "weighted" else 1))
+        result.append(JointInfo(status, plane_status, steps, cost, jnp.sqrt(sig2), tried))
     return result[0] if len(result) == 1 else tuple(result)
 
 
@@ -659,29 +698,48 @@ def _check_distinct(prep, method, sig2):
     - duplicate planes: two estimates equal to rounding (`‖h̃_i ∓ h̃_j‖ ≤ 1e-9`), fatal for the
       rank-4 routes (a zero block of the pair matrix, a repeated column) and for any route
       left with fewer distinct planes than it needs.
+
+    Cost O(m log m) for distinct planes with a baseline (the pairs against plane 0 decide the
+    zero-baseline test unless they are all "same"; duplicates are found among neighbours in the
+    order of a fixed projection), so it stays cheap at m = 200.
     """
     ht, Gt = prep["ht"], prep["Gt"]
     if not (val.is_concrete(ht) and val.is_concrete(sig2)):
         return
     h, Gn, s2 = np.asarray(ht, np.float64), np.asarray(Gt, np.float64), float(sig2)
     m = h.shape[0]
+    if m < 2:
+        return
     C = np.einsum("mik,mjk->mij", Gn, Gn) * s2
-    equal, same = np.zeros((m, m), bool), np.zeros((m, m), bool)
-    for i in range(m):
-        for j in range(i + 1, m):
-            d = h[i] - h[j] if np.dot(h[i], h[j]) >= 0 else h[i] + h[j]
-            equal[i, j] = np.linalg.norm(d) <= 1e-9
-            Ci = C[i] + C[j]
-            d2 = d @ np.linalg.pinv(Ci, rcond=1e-12, hermitian=True) @ d if np.abs(Ci).max() > 0 else np.inf
-            same[i, j] = equal[i, j] or d2 < 27.88
-    iu = np.triu_indices(m, 1)
-    if m > 1 and same[iu].all():
+
+    def same(i, js):
+        """Whether plane i and each plane of `js` are equal within noise (or to rounding)."""
+        d = h[js] - np.sign(h[js] @ h[i] + 0.5 * (h[js] @ h[i] == 0))[:, None] * h[i]
+        Cs = C[js] + C[i]
+        d2 = np.einsum("ka,kab,kb->k", d, np.linalg.pinv(Cs, rcond=1e-12, hermitian=True), d)
+        d2 = np.where(np.abs(Cs).max(axis=(1, 2)) > 0, d2, np.inf)
+        return (np.linalg.norm(d, axis=1) <= 1e-9) | (d2 < 27.88)
+
+    if same(0, np.arange(1, m)).all() and all(same(i, np.arange(i + 1, m)).all() for i in range(1, m - 1)):
         raise ValueError(
             f"zero baseline: all {m} homographies are equal up to scale (within noise), so the "
             f"pair matrix is 0 and the translation is not determined; method={method!r} needs two "
             "views with a baseline (use method='independent')"
         )
-    pairs = [(i, j) for i, j in zip(*iu, strict=True) if equal[i, j]]
+    r = np.random.default_rng(0).normal(size=9)
+    r /= np.linalg.norm(r)
+    hs = h * np.where(h @ r < 0, -1.0, 1.0)[:, None]  # a sign fixed by the projection
+    order = np.argsort(hs @ r)
+    proj = (hs @ r)[order]
+    pairs = []
+    for a in range(m):  # neighbours within 1e-9 in the projection (|Δ(h·r)| ≤ ‖Δh‖)
+        for bb in range(a + 1, m):
+            if proj[bb] - proj[a] > 1e-9:
+                break
+            i, j = sorted((int(order[a]), int(order[bb])))
+            if min(np.linalg.norm(h[i] - h[j]), np.linalg.norm(h[i] + h[j])) <= 1e-9:
+                pairs.append((i, j))
+    pairs.sort()
     distinct = m - len({j for _, j in pairs})
     if pairs and (method in _RANK4_ROUTES or distinct < METHODS[method]):
         i, j = pairs[0]
@@ -691,23 +749,25 @@ def _check_distinct(prep, method, sig2):
         )
 
 
-def _run(method, x, xp, mask, Linv, prep, max_steps, rtol, atol, n_starts):
-    """The fit of `method` and its first-order covariance (9m, 9m) in units of the noise
-    factors (cheap next to the fit, so always computed: one compilation per method and shape).
-    Returns `(Hs, cov, status, steps, cost)`."""
+def _run(method, x, xp, mask, Linv, prep, sig2, max_steps, rtol, atol, n_starts, full):
+    """The fit of `method` and its first-order covariance in units of the noise factors: the
+    per-plane blocks (m, 9, 9), or the whole (9m, 9m) when `full` (cheap next to the fit, so
+    always computed: one compilation per method and shape; under `jit` it is dropped when
+    unused). Returns `(Hs, cov, status, steps, cost, starts)`."""
+    one = jnp.ones((), jnp.int32)
     if method == "independent":
-        return _run_independent(prep)
+        return (*_run_independent(prep, full), one)
     if method in _RANK4_ROUTES:
-        return _run_rank4(method, x, xp, mask, prep, max_steps)
-    out = _run_weighted(prep, max_steps, rtol, atol, n_starts)
+        return (*_run_rank4(method, x, xp, mask, prep, max_steps, full), one)
+    out = _run_weighted(prep, sig2, max_steps, rtol, atol, n_starts, full)
     if method == "weighted":
-        return out[:5]
-    frame, w, steps = out[5], out[6], out[3]
-    Hs, cov, status, steps_ml, cost = _run_ml(x, xp, mask, Linv, prep, frame, w, max_steps, rtol, atol)
-    return Hs, cov, status, steps + steps_ml, cost
+        return out[:6]
+    frame, w, steps = out[6], out[7], out[3]
+    Hs, cov, status, steps_ml, cost = _run_ml(x, xp, mask, Linv, prep, frame, w, max_steps, rtol, atol, full)
+    return Hs, cov, status, steps + steps_ml, cost, out[5]
 
 
-def _run_rank4(method, x, xp, mask, prep, max_steps):
+def _run_rank4(method, x, xp, mask, prep, max_steps, full):
     """The routes through [`hetero_h.rank4`][] in the joint frame (§3–4.2):
 
     - "svd": the per-plane estimates projected onto the rank-4 subspace of their plain SVD;
@@ -736,7 +796,7 @@ def _run_rank4(method, x, xp, mask, prep, max_steps):
         steps = jnp.asarray(tinfo.steps, jnp.int32)
         Hn = _constrained_all(x, xp, mask, U, T, prep["Tp"])
     Hs_pix = _pixel_all(Hn, Tpi, T)
-    nan = jnp.full((9 * m, 9 * m), jnp.nan, x.dtype)
+    nan = jnp.full((9 * m, 9 * m) if full else (m, 9, 9), jnp.nan, x.dtype)
     return Hs_pix, nan, status.astype(jnp.int32), steps, jnp.full((), jnp.nan, x.dtype)
 
 
@@ -754,32 +814,30 @@ def _pixel_all(Hn, Tpi, T):
     return jax.vmap(lambda h: _to_frame(h.reshape(3, 3), Tpi, T))(Hn).reshape(-1, 3, 3)
 
 
-@jax.jit
-def _run_independent(prep):
+@functools.partial(jax.jit, static_argnames=("full",))
+def _run_independent(prep, full):
     G = prep["G"]
-    cov = _block_diag(jnp.einsum("mik,mjk->mij", G, G, precision=_HI))
+    cov = jnp.einsum("mik,mjk->mij", G, G, precision=_HI)
     dtype = G.dtype
-    return (prep["H"], cov, jnp.asarray(val.Status.OK, jnp.int32), jnp.zeros((), jnp.int32),
-            jnp.full((), jnp.nan, dtype))
+    return (prep["H"], _block_diag(cov) if full else cov, jnp.asarray(val.Status.OK, jnp.int32),
+            jnp.zeros((), jnp.int32), jnp.full((), jnp.nan, dtype))
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps", "n_starts"))
-def _run_weighted(prep, max_steps, rtol, atol, n_starts):
+@functools.partial(jax.jit, static_argnames=("max_steps", "n_starts", "full"))
+def _run_weighted(prep, sig2, max_steps, rtol, atol, n_starts, full):
     ht, W, T, Tpi = prep["ht"], prep["W"], prep["T"], prep["Tpi"]
     m = ht.shape[0]
-    starts = jax.lax.stop_gradient(_grid_starts(ht, 512, n_starts))
-    frame, p, status, steps, cost = _fit_weighted(ht, W, starts, max_steps, rtol, atol)
-    w = _weighted_solution(frame, ht, W)
-    Hs = jax.vmap(lambda wi: _joint_to_pixel(frame, p, wi, Tpi, T))(w).reshape(m, 3, 3)
-    E, Si, F = _weighted_cov(frame, w, ht, W, Tpi, T)
-    Eh = E.reshape(9 * m, 7)
-    FF = jnp.einsum("mia,mja->mij", F, F, precision=_HI)
-    cov = Eh @ Si @ Eh.T + _block_diag(FF)
-    return Hs, cov, status, steps, cost, frame, w
+    starts = jax.lax.stop_gradient(_grid_starts(ht, 256, n_starts))
+    frame, p, status, steps, cost, tried = _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol)
+    u = _weighted_solution(frame, ht, W)
+    A, b = frame.ab(p)
+    Hs = jax.vmap(lambda ui: _to_frame(_plane_model(A, b, ui), Tpi, T))(u).reshape(m, 3, 3)
+    cov = _weighted_cov_assemble(*_weighted_cov(frame, ht, W, prep["V"], Tpi, T), full)
+    return Hs, cov, status, steps, cost, tried, frame, u[:, 1:] / u[:, :1]
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps",))
-def _run_ml(x, xp, mask, Linv, prep, frame, w, max_steps, rtol, atol):
+@functools.partial(jax.jit, static_argnames=("max_steps", "full"))
+def _run_ml(x, xp, mask, Linv, prep, frame, w, max_steps, rtol, atol, full):
     """Joint ML started from the weighted solution `(frame, w)` (its `p = 0`)."""
     m = x.shape[0]
     T, Tpi = prep["T"], prep["Tpi"]
@@ -797,7 +855,9 @@ def _run_ml(x, xp, mask, Linv, prep, frame, w, max_steps, rtol, atol):
     Hs = out(q).reshape(m, 3, 3)
     J = jax.jacfwd(_ml_residuals)(q, args)  # the reduced (Schur-complement) Jacobian
     O = jax.jacfwd(out)(q).reshape(9 * m, -1)
-    cov = O @ jnp.linalg.solve(J.T @ J, O.T)
+    cov = O @ jnp.linalg.solve(J.T @ J, O.T)  # m ≲ 10: the (9m, 9m) matrix is small
+    if not full:
+        cov = jnp.einsum("iaib->iab", cov.reshape(m, 9, m, 9))
     return Hs, cov, status, steps, jnp.sum(r**2)
 
 

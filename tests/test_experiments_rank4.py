@@ -13,9 +13,6 @@ import os
 import textwrap
 
 import pytest
-
-pytestmark = pytest.mark.skip(reason="not yet run to completion on this 2-core machine (XLA compile time under load; issue 9 stays open): enable next session")
-
 from _experiment_runs import run_script
 
 from hetero_h import experiment as ex

@@ -14,8 +14,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-UNVERIFIED = "not yet run to completion on this 2-core machine (XLA compile time under load; issue 9 stays open): enable next session"
-
 import hetero_h as hh
 from hetero_h import joint
 from hetero_h import montecarlo as mc
@@ -168,12 +166,14 @@ def test_weighted_cov_equals_jacfwd(scene):
     np.testing.assert_allclose(Cb[1], C[9:18, 9:18], atol=1e-14)
 
 
-@pytest.mark.parametrize("method", ["weighted", pytest.param("ml", marks=pytest.mark.skip(reason=UNVERIFIED))])
-def test_cov_vs_monte_carlo(scene, method):
+@pytest.mark.parametrize("method, trials", [("weighted", 400), ("ml", 200)])
+def test_cov_vs_monte_carlo(scene, method, trials):
     """First-order covariance at the truth vs Monte Carlo at σ = 0.5 px: total trace within
     k = 4 standard errors, and the estimate is unbiased to first order (mean within k = 4 s.e.
-    per plane-trace); the covariance is smaller than the independent one (consistency gains)."""
-    sigma, trials = 0.5, 400
+    per plane-trace); the covariance is smaller than the independent one (consistency gains).
+    "ml" (a vmapped bundle adjustment per trial) with 200 trials: the trace's relative s.e. is
+    then about 4%, so k = 4 still separates a wrong covariance by ≥ 16%."""
+    sigma = 0.5
     pad = _padded(scene.x, scene.xp)
     _, C = joint.joint_homographies(pad, method=method, return_cov="full", sigma=sigma)
     _, Ci = joint.joint_homographies(pad, method="independent", return_cov="full", sigma=sigma)
@@ -245,3 +245,88 @@ def test_status_under_jit_and_bounds(noisy):
     assert int(info.status) == hh.Status.MAX_STEPS and np.isfinite(np.asarray(Hs)).all()
     with pytest.raises(RuntimeError, match="MAX_STEPS"):
         joint.joint_homographies(_padded(x, xp), rtol=0.0, atol=0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# the range-constrained vec(M) formulation and the η formulation agree to first order
+
+
+def _range_constrained_t(Ht, Ct, t0, rank):
+    """Linearised range-constrained weighted rank-3 approximation of the pair matrix (App. A,
+    SPEC §6), in numpy: for a direction t, the least `δηᵀ C⁺ δη` with `(M − Φ δη) N(t) = 0`
+    is `rᵀ (A C Aᵀ)⁺ r` (`r = vec(M N)`, `A δη = vec(Φ δη N)`), with the pseudo-inverse kept to
+    `rank` eigenvalues; minimised over t (Nelder–Mead on the tangent plane of `t0`)."""
+    from scipy.optimize import minimize
+
+    from hetero_h import rank4
+
+    M_ = np.asarray(rank4.pair_matrix(Ht))
+    Phi = np.asarray(rank4.pair_matrix_jacobian(Ht).as_matrix())
+    C = np.zeros((Phi.shape[1],) * 2)
+    for i, Ci in enumerate(np.asarray(Ct)):
+        C[9 * i:9 * i + 9, 9 * i:9 * i + 9] = Ci
+    B = np.linalg.svd(np.eye(3) - np.outer(t0, t0))[0][:, :2]
+
+    def cost(u):
+        t = t0 + B @ u
+        Nk = np.asarray(rank4.translation_kernel(jnp.asarray(t / np.linalg.norm(t))))
+        r = (M_ @ Nk).ravel()
+        A = np.einsum("pak,ab->pbk", Phi.reshape(M_.shape[0], 6, -1), Nk).reshape(-1, Phi.shape[1])
+        w, V = np.linalg.eigh(A @ C @ A.T)
+        w, V = w[-rank:], V[:, -rank:]
+        return float(np.sum((V.T @ r) ** 2 / w))
+
+    simplex = np.array([[0.0, 0.0], [1e-3, 0.0], [0.0, 1e-3]])
+    u = minimize(cost, np.zeros(2), method="Nelder-Mead",
+                 options=dict(xatol=1e-14, fatol=1e-16, maxiter=4000, initial_simplex=simplex)).x
+    t = t0 + B @ u
+    return t / np.linalg.norm(t)
+
+
+def _angle(a, b):
+    return np.arccos(min(1.0, abs(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b))))
+
+
+def test_range_constrained_agrees_with_eta_to_first_order(scene):
+    """The two weighted formulations of the issue agree to first order in σ.
+
+    Both minimise the same Mahalanobis distance `Σ δη_iᵀ C̃_i⁺ δη_i` from the per-plane
+    estimates to the consistent set: the η fit over an explicit parameterisation `(A, b, w_i)`,
+    the vec(M) formulation over corrections with `M(h − δη)` of rank 3, kernel `N(t)`. The
+    latter, linearised (`M − Φ δη`), differs from the exact constraint by `M(δη)` = O(σ²), a
+    relative O(σ) change of its cost near the minimum, so its minimiser `t` moves by O(σ²):
+    `angle(t_η, t_rc) = O(σ²)` while each is O(σ) off the truth. One fixed noise draw `ε` scaled
+    by σ (data `x + σ ε`) makes both error terms exact powers of σ at small σ, so dividing σ by
+    4 divides the difference by ≈ 16 (asserted: by more than 8; a first-order disagreement
+    would divide it by ≈ 4).
+
+    How to build the check (and how it goes wrong): the linearised constraint matrix
+    `A = Φ(h)·N(t)` (27 rows for 3 planes) has rank 5m − 5 = 10 on the consistent set (the
+    codimension of "consistent with epipole t" in the 8m-dimensional space of the h_i), but at
+    the *noisy* h its other singular values are O(σ), not 0. A plain pseudo-inverse of
+    `A C Aᵀ` inverts those too and enforces O(σ)-sized spurious constraints: then the
+    difference shrinks only like σ (what an earlier version of this check measured). The
+    pseudo-inverse must keep the 5m − 5 eigenvalues that exist on the consistent set.
+    """
+    from hetero_h import rank4
+
+    eps = jax.random.normal(jax.random.key(11), (2, M, N, 2))
+    diff, err = [], []
+    for sigma in (0.2, 0.05):
+        x, xp = scene.x + sigma * eps[0], scene.xp + sigma * eps[1]
+        pad = _padded(x, xp)
+        T, Tp = joint.joint_normalization(pad)
+        Ti = jnp.linalg.inv(T)
+        to = lambda h, Tp=Tp, Ti=Ti: hh.representative(Tp @ h.reshape(3, 3) @ Ti).reshape(9)  # noqa: E731
+        H, C = joint.joint_homographies(pad, method="independent", return_cov=True, sigma=sigma)
+        J = jax.vmap(jax.jacfwd(to))(H.reshape(-1, 9))
+        Ht = jax.vmap(to)(H.reshape(-1, 9)).reshape(-1, 3, 3)
+        Ct = jnp.einsum("mij,mjk,mlk->mil", J, C, J)
+        Hw = joint.joint_homographies(pad, sigma=sigma, rtol=1e-12, atol=1e-12, throw=False)
+        t_eta = np.asarray(rank4.translation_direction(jnp.einsum("ab,mbc,cd->mad", Tp, Hw, Ti)))
+        t_rc = _range_constrained_t(Ht, Ct, t_eta, rank=5 * M - 5)
+        diff.append(_angle(t_eta, t_rc))
+        err.append(_angle(t_eta, np.asarray(Tp @ scene.Kp @ scene.t)))
+    assert 2.5 < err[0] / err[1] < 6.5  # first order: ≈ 4
+    assert diff[0] / diff[1] > 8.0, (diff, err)  # second order: ≈ 16 (first order would give ≈ 4)
+    assert diff[1] < 0.1 * err[1]

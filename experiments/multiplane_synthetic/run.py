@@ -172,9 +172,7 @@ def claims(results, cfg):
 def main(out_dir, quick: bool = False, cfg: dict | None = None):
     out_dir = ex.start(out_dir)
     cfg = cfg or settings(quick)
-    t0 = time.perf_counter()
-    results = run(cfg)
-    results["seconds"] = time.perf_counter() - t0
+    results = ex.timed(run, cfg)
     rows, table = claims(results, cfg)
     comp = ", ".join(f"{c['method']} {c['seconds']:.1f} s" for c in results["compile_seconds"])
     errors = sum(1 for c in results["cells"] for k in c if k.endswith("_error"))

@@ -12,7 +12,6 @@ with the true t but the 4th direction from the noisy homographies, the unweighte
 route and the weighted fit (SPEC §5), one noisy draw per scene.
 """
 
-import time
 
 import jax
 import jax.numpy as jnp
@@ -139,9 +138,7 @@ def claims(results, cfg):
 def main(out_dir, quick: bool = False, cfg: dict | None = None):
     out_dir = ex.start(out_dir)
     cfg = cfg or settings(quick)
-    t0 = time.perf_counter()
-    results = run(cfg)
-    results["seconds"] = time.perf_counter() - t0
+    results = ex.timed(run, cfg)
     rows, table = claims(results, cfg)
     text = (f"{len(results['noise_free'])} noise-free scenes (m = 6), {len(results['cells'])} noisy scenes "
             f"(σ = {cfg['sigma']} px, one draw each), seed {SEED}. RMS ratios with paired standard errors:"

@@ -137,9 +137,7 @@ def claims(results, cfg):
 def main(out_dir, quick: bool = False, cfg: dict | None = None):
     out_dir = ex.start(out_dir)
     cfg = cfg or settings(quick)
-    t0 = time.perf_counter()
-    results = run(cfg)
-    results["seconds"] = time.perf_counter() - t0
+    results = ex.timed(run, cfg)
     rows, table = claims(results, cfg)
     text = (f"{len(results['cells'])} scenes, one noisy draw each, seed {SEED}; angles between the "
             f"estimated and the true camera translation direction.\n\n{table}")
