@@ -71,7 +71,6 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from . import _moments
 from . import _validation as val
 from ._nullspace import _svd, null_vector_and_singular_values
 from .covariance import normalized_dlt_noise_jacobian
@@ -357,19 +356,21 @@ def _plane_fit(A, b, ht, W):
     """One plane for fixed `(A, b)`, in closed form: `g = μ A + b ωᵀ` (4 unknowns `u = (μ, ω)`)
     minimising `‖W (h̃ − g)‖²` subject to `h̃ᵀ g = 1` (the model in the tangent plane of `h̃`).
     With `y = W h̃` (0 at the data, since `W h̃ = 0`, but not under differentiation: `W` is held
-    fixed), `Z = W [vec A, b ⊗ I₃]` (8, 4), `c = [h̃ᵀ vec A, bᵀ H̃]` and `K = Zᵀ Z`:
-    `u = K⁻¹ Zᵀ y + (1 − cᵀ K⁻¹ Zᵀ y) K⁻¹ c / (cᵀ K⁻¹ c)`, the residual `r = y − Z u`.
-    A written-out 4×4 Cholesky (no batched LAPACK inside large `vmap`s). Returns `(r (8,), u (4,))`."""
+    fixed), `Z = W [vec A, b ⊗ I₃]` (8, 4) and `c = [h̃ᵀ vec A, bᵀ H̃]` the constraint is
+    `cᵀ u = 1`: `u = c/‖c‖² + N_c v` with `N_c` (4, 3) an orthonormal basis of `c⊥` and `v` the
+    least-squares solution of `(Z N_c) v ≈ y − Z c/‖c‖²` (3×3 normal equations, closed form).
+    This stays well conditioned at consistent data, where `Z` has a null vector (the exact
+    model) and `Zᵀ Z` is singular. Returns `(r (8,), u (4,))`, `r = y − Z u`."""
     WB = jnp.einsum("kjc,j->kc", W.reshape(-1, 3, 3), b, precision=_HI)  # W (b ⊗ I₃), row-major vec
     Z = jnp.concatenate([jnp.matmul(W, A.reshape(9), precision=_HI)[:, None], WB], axis=1)
     c = jnp.concatenate([jnp.dot(ht, A.reshape(9))[None], b @ ht.reshape(3, 3)])
-    y = jnp.matmul(W, ht, precision=_HI)
-    K = jnp.matmul(Z.T, Z, precision=_HI)
-    Lc, inv = _moments._cholesky(_moments._entries(K), jnp.finfo(K.dtype).eps * jnp.trace(K))
-    solve = lambda v: jnp.stack(_moments._solve(Lc, inv, [v[k] for k in range(4)]))  # noqa: E731
-    xc, xy = solve(c), solve(jnp.matmul(Z.T, y, precision=_HI))
-    u = xy + (1.0 - jnp.dot(c, xy)) / jnp.dot(c, xc) * xc
-    return y - jnp.matmul(Z, u, precision=_HI), u
+    c2 = jnp.dot(c, c)
+    Nc = _householder_basis(c / jnp.sqrt(c2))
+    u0 = c / c2
+    r0 = jnp.matmul(W, ht, precision=_HI) - jnp.matmul(Z, u0, precision=_HI)
+    B = jnp.matmul(Z, Nc, precision=_HI)
+    v = _solve_small(jnp.matmul(B.T, B, precision=_HI), jnp.matmul(B.T, r0, precision=_HI))
+    return r0 - jnp.matmul(B, v, precision=_HI), u0 + jnp.matmul(Nc, v, precision=_HI)
 
 
 def _plane_model(A, b, u):
