@@ -15,12 +15,9 @@ Part 2, scale: "weighted" at m = 3, 10, 50, 200 planes, each m in its own subpro
 time, median time per call, and peak memory (the process's maximum resident set size after
 the calls, and its growth over compile + calls; JAX's start-up is excluded from the growth).
 
-Part 3 shows that the two formulations of the weighted fit agree to first order: the
-linearised *range-constrained* weighted rank-3 approximation of the pair matrix M (App. A with
-the correction `vec(M − X) = Φ δη` in the range of its covariance, SPEC §6: minimise
-`δηᵀ C_η⁺ δη` subject to `(M − Φ δη) N(t) = 0` with the structured kernel `N(t)`, solved in
-closed form for δη and over t numerically) and the η-space fit of `joint_homographies`. At
-σ → 0 the two translation directions differ by O(σ²) while each is O(σ) off the truth.
+That the range-constrained vec(M) formulation and the η formulation agree to first order is a
+test, not a benchmark: `tests/test_joint.py::test_range_constrained_agrees_with_eta_to_first_order`
+(with the reason an earlier version of that check saw a difference of order σ).
 """
 
 import argparse
@@ -39,7 +36,6 @@ from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
 start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see _jaxcompat)
 
 import hetero_h as hh  # noqa: E402
-from hetero_h import rank4  # noqa: E402
 from hetero_h import synthetic as syn  # noqa: E402
 
 
@@ -69,37 +65,6 @@ def scene(m, n=50, sigma=1.0, seed=0):
 def estimator(method, m, n=50):
     mask = jnp.ones((m, n), bool)
     return jax.jit(lambda x, xp: hh.joint_homographies((x, xp, mask), method=method, throw=False))
-
-
-def range_constrained_t(Ht, Ct, t0):
-    """Linearised range-constrained WLRA of M in the joint frame: for a direction t, the least
-    `δηᵀ C⁺ δη` with `(M − Φ δη) N(t) = 0` is `rᵀ (A C Aᵀ)⁺ r` (`r = vec(M N)`,
-    `A = (Nᵀ-right-multiplication) Φ`); minimised over t on the sphere from `t0`."""
-    from scipy.optimize import minimize
-
-    M = np.asarray(rank4.pair_matrix(Ht))
-    Phi = np.asarray(rank4.pair_matrix_jacobian(Ht).as_matrix())  # (18P, 9m), vec(M) row-major
-    C = np.zeros((Phi.shape[1],) * 2)
-    for i, Ci in enumerate(np.asarray(Ct)):
-        C[9 * i:9 * i + 9, 9 * i:9 * i + 9] = Ci
-    P = M.shape[0]
-    B = np.linalg.svd(np.eye(3) - np.outer(t0, t0))[0][:, :2]
-
-    def cost(u):
-        t = t0 + B @ u
-        N = np.asarray(rank4.translation_kernel(jnp.asarray(t / np.linalg.norm(t))))  # (6, 3)
-        r = (M @ N).ravel()
-        A = np.einsum("pak,ab->pbk", Phi.reshape(P, 6, -1), N).reshape(P * 3, -1)  # vec(Φδη N)
-        S = A @ C @ A.T
-        return float(r @ np.linalg.lstsq(S, r, rcond=1e-12)[0])
-
-    u = minimize(cost, np.zeros(2), method="Nelder-Mead", options=dict(xatol=1e-12, fatol=1e-14, maxiter=4000)).x
-    t = t0 + B @ u
-    return t / np.linalg.norm(t)
-
-
-def angle(a, b):
-    return float(np.degrees(np.arccos(min(1.0, abs(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b))))))
 
 
 def protocol(rounds):
@@ -161,39 +126,19 @@ def scale(ms, repeats):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer rounds, m = 3, 10 only, no part 3")
+    ap.add_argument("--quick", action="store_true", help="fewer rounds, m = 3, 10 only")
     ap.add_argument("--one-m", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--repeats", type=int, default=5, help=argparse.SUPPRESS)
-    ap.add_argument("--part", type=int, action="append", help="run only these parts (1, 2, 3)")
+    ap.add_argument("--part", type=int, action="append", help="run only these parts (1, 2)")
     args = ap.parse_args()
     if args.one_m is not None:
         return one_m(args.one_m, args.repeats)
-    parts = set(args.part or [1, 2, 3])
+    parts = set(args.part or [1, 2])
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float64")
     if 1 in parts:
         protocol(4 if args.quick else 20)
     if 2 in parts:
         scale([3, 10] if args.quick else [3, 10, 50, 200], args.repeats)
-    if 3 not in parts or args.quick:
-        return
-    print("\nPart 3: range-constrained vec(M) WLRA (linearised) vs the η fit, 3 planes, translation "
-          "directions in the joint frame (degrees)\n")
-    print("| σ (px) | η fit vs truth | range-constrained vs truth | η vs range-constrained |\n|---|---|---|---|")
-    for sigma in (0.01, 0.03, 0.1):
-        sc, x, xp = scene(3, sigma=sigma, seed=5)
-        mask = jnp.ones(x.shape[:2], bool)
-        T, Tp = hh.joint.joint_normalization((x, xp, mask))
-        Ti = jnp.linalg.inv(T)
-        H, C = hh.joint_homographies((x, xp, mask), method="independent", return_cov=True, sigma=sigma)
-        to = lambda h, Tp=Tp, Ti=Ti: hh.representative(Tp @ h.reshape(3, 3) @ Ti).reshape(9)  # noqa: E731
-        J = jax.vmap(jax.jacfwd(to))(H.reshape(-1, 9))
-        Ht = jax.vmap(to)(H.reshape(-1, 9)).reshape(-1, 3, 3)
-        Ct = jnp.einsum("mij,mjk,mlk->mil", J, C, J)
-        Hw = hh.joint_homographies((x, xp, mask), sigma=sigma)
-        t_eta = np.asarray(rank4.translation_direction(jnp.einsum("ab,mbc,cd->mad", Tp, Hw, Ti)))
-        t_true = np.asarray(Tp @ sc.Kp @ sc.t)
-        t_rc = range_constrained_t(Ht, Ct, t_eta)
-        print(f"| {sigma:g} | {angle(t_eta, t_true):.4f} | {angle(t_rc, t_true):.4f} | {angle(t_eta, t_rc):.2e} |")
 
 
 if __name__ == "__main__":
