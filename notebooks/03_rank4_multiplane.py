@@ -71,21 +71,21 @@ print(f"every h_i in span(U): residual {res:.1e}")
 xs, xps = scene.noisy(jax.random.key(6), sigma=1.0)
 planes = [(xs[i], xps[i]) for i in range(6)]
 truth = [scene.plane(i) for i in range(6)]
-methods = ["independent", "svd", "weighted"]
-errors = {m: float(np.sqrt(hh.joint.transfer_mse(hh.joint_homographies(planes, method=m), truth)))
-          for m in methods}
+Hi, Ci = hh.joint_homographies(planes, method="independent", return_cov=True)
+Hw, Cw = hh.joint_homographies(planes, method="weighted", return_cov=True)
+Hs_ = {"independent": Hi, "svd": hh.joint_homographies(planes, method="svd"), "weighted": Hw}
+errors = {m: float(np.sqrt(hh.joint.transfer_mse(H_, truth))) for m, H_ in Hs_.items()}
 for m, e in errors.items():
     print(f"{m:>12}: {e:.3f} px   ({e / errors['independent']:.3f} × independent)")
 assert errors["weighted"] < errors["independent"]
 
 # %% [markdown]
-# One scene is one draw; `experiments/multiplane_synthetic` averages 64+ scenes (SPEC §5:
-# joint ML / independent ≈ 0.79). The joint estimate also comes with its covariance:
-# `return_cov=True` (per plane, 9 × 9, scaled by σ̂ pooled over the planes unless σ is given).
+# One scene is one draw; `experiments/multiplane_synthetic` averages 80 scenes (SPEC §5:
+# joint ML / independent ≈ 0.79). The joint estimate also comes with its covariance
+# (`return_cov=True`, used above): per plane 9 × 9, scaled by σ̂ pooled over the planes unless
+# σ is given. The predicted spread shrinks most for the planes the others constrain best.
 
 # %%
-Hw, Cw = hh.joint_homographies(planes, method="weighted", return_cov=True)
-Hi, Ci = hh.joint_homographies(planes, method="independent", return_cov=True)
 print("√tr C per plane, weighted / independent:",
       np.round(np.sqrt(np.trace(np.asarray(Cw), axis1=1, axis2=2) / np.trace(np.asarray(Ci), axis1=1, axis2=2)), 3))
 
@@ -101,20 +101,21 @@ except (FileNotFoundError, OSError) as err:
     seq = None
     print(f"AdelaideRMF not found: {err}")
 if seq is not None:
-    # one rule for every plane (as in the README): trim at 3 σ̂ of the symmetric transfer error,
+    # one rule for every plane: iterative trimming at 5 σ̂ of the symmetric transfer error
+    # (hetero_h.estimate.trim_outliers; the planes are padded to one length: one compilation),
     # then fit on every other point and measure the error on the points left out
+    n_max = max(len(a) for a, _ in seq.planes)
+    pad = lambda a: np.concatenate([np.asarray(a), np.zeros((n_max - len(a), 2))])  # noqa: E731
     fit_pts, held = [], []
     for a, b in seq.planes:
-        a, b = np.asarray(a), np.asarray(b)
-        keep = np.ones(len(a), bool)
-        for _ in range(3):
-            f = hh.fit(a, b, mask=keep)
-            keep = np.asarray(hh.symmetric_transfer_error(f.H, a, b)) < 3 * float(f.noise_level.sigma)
+        valid = np.arange(n_max) < len(a)
+        keep, _ = hh.estimate.trim_outliers(pad(a), pad(b), valid=valid)
         idx = np.flatnonzero(keep)
-        fit_pts.append((a[idx[::2]], b[idx[::2]]))
-        held.append((a[idx[1::2]], b[idx[1::2]]))
+        fit_pts.append((pad(a)[idx[::2]], pad(b)[idx[::2]]))
+        held.append((pad(a)[idx[1::2]], pad(b)[idx[1::2]]))
     print(f"{seq.name}: {len(seq.planes)} labelled planes, points kept "
-          f"{[2 * len(p[0]) for p in fit_pts]} of {[len(p[0]) for p in seq.planes]}")
+          f"{[len(f[0]) + len(h[0]) for f, h in zip(fit_pts, held)]} "
+          f"of {[len(p[0]) for p in seq.planes]}")
     fig, ax = plt.subplots(figsize=(6, 4.5))
     if seq.images is not None:
         ax.imshow(seq.images[0])
