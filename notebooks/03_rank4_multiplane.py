@@ -63,14 +63,17 @@ print(f"every h_i in span(U): residual {res:.1e}")
 # - `"ml"` (joint maximum likelihood, the accuracy anchor) and `"wlra"`/`"translation"` are
 #   measured in `experiments/multiplane_synthetic`; they are left out here to keep the notebook
 #   under a minute. With m = 4 planes the plain SVD projection changes nothing (4 vectors
-#   always span a 4-dimensional space); here m = 6.
+#   always span a 4-dimensional space: the report's "no gain from the plain rank-4 projection
+#   with 4 planes"), which the numbers below show.
 #
 # Error measure: RMS symmetric transfer error on the noise-free points (pixels).
 
 # %%
+# four of the six planes, 40 points each: the real sequence below has four planes too and is
+# given as the same padded (4, 40) shape, so each route compiles once for the whole notebook
 xs, xps = scene.noisy(jax.random.key(6), sigma=1.0)
-planes = [(xs[i], xps[i]) for i in range(6)]
-truth = [scene.plane(i) for i in range(6)]
+planes = [(xs[i], xps[i]) for i in range(4)]
+truth = [scene.plane(i) for i in range(4)]
 Hi, Ci = hh.joint_homographies(planes, method="independent", return_cov=True)
 Hw, Cw = hh.joint_homographies(planes, method="weighted", return_cov=True)
 Hs_ = {"independent": Hi, "svd": hh.joint_homographies(planes, method="svd"), "weighted": Hw}
@@ -78,6 +81,7 @@ errors = {m: float(np.sqrt(hh.joint.transfer_mse(H_, truth))) for m, H_ in Hs_.i
 for m, e in errors.items():
     print(f"{m:>12}: {e:.3f} px   ({e / errors['independent']:.3f} × independent)")
 assert errors["weighted"] < errors["independent"]
+assert abs(errors["svd"] / errors["independent"] - 1) < 1e-6
 
 # %% [markdown]
 # One scene is one draw; `experiments/multiplane_synthetic` averages 80 scenes (SPEC §5:
@@ -102,20 +106,23 @@ except (FileNotFoundError, OSError) as err:
     print(f"AdelaideRMF not found: {err}")
 if seq is not None:
     # one rule for every plane: iterative trimming at 5 σ̂ of the symmetric transfer error
-    # (hetero_h.estimate.trim_outliers; the planes are padded to one length: one compilation),
-    # then fit on every other point and measure the error on the points left out
+    # (hetero_h.estimate.trim_outliers; planes padded to one length: one compilation); then fit
+    # on (up to 40 of) every other point, padded form (x, xp, mask), and test on the rest
     n_max = max(len(a) for a, _ in seq.planes)
-    pad = lambda a: np.concatenate([np.asarray(a), np.zeros((n_max - len(a), 2))])  # noqa: E731
-    fit_pts, held = [], []
+    pad = lambda a, n: np.concatenate([np.asarray(a)[:n], np.zeros((n - min(len(a), n), 2))])  # noqa: E731
+    X, XP, MASK, held = [], [], [], []
     for a, b in seq.planes:
-        valid = np.arange(n_max) < len(a)
-        keep, _ = hh.estimate.trim_outliers(pad(a), pad(b), valid=valid)
+        keep, _ = hh.estimate.trim_outliers(pad(a, n_max), pad(b, n_max), valid=np.arange(n_max) < len(a))
         idx = np.flatnonzero(keep)
-        fit_pts.append((pad(a)[idx[::2]], pad(b)[idx[::2]]))
-        held.append((pad(a)[idx[1::2]], pad(b)[idx[1::2]]))
-    print(f"{seq.name}: {len(seq.planes)} labelled planes, points kept "
-          f"{[len(f[0]) + len(h[0]) for f, h in zip(fit_pts, held)]} "
-          f"of {[len(p[0]) for p in seq.planes]}")
+        fit_idx = idx[::2][:40]
+        X.append(pad(pad(a, n_max)[fit_idx], 40))
+        XP.append(pad(pad(b, n_max)[fit_idx], 40))
+        MASK.append(np.arange(40) < len(fit_idx))
+        test_idx = np.setdiff1d(idx, fit_idx)
+        held.append((pad(a, n_max)[test_idx], pad(b, n_max)[test_idx]))
+    padded = (np.stack(X), np.stack(XP), np.stack(MASK))
+    print(f"{seq.name}: {len(seq.planes)} labelled planes, fit points {[int(m.sum()) for m in MASK]}, "
+          f"held-out points {[len(h[0]) for h in held]}")
     fig, ax = plt.subplots(figsize=(6, 4.5))
     if seq.images is not None:
         ax.imshow(seq.images[0])
@@ -125,5 +132,5 @@ if seq is not None:
     ax.set_title("labelled planes, view 1")
     plt.show()
     for name in ("independent", "weighted"):
-        H_ = hh.joint_homographies(fit_pts, method=name)
+        H_, _ = hh.joint_homographies(padded, method=name, return_cov=True)
         print(f"{name:>12}: held-out RMS symmetric transfer error {float(np.sqrt(hh.joint.transfer_mse(H_, held))):.3f} px")
