@@ -3,7 +3,7 @@
     hetero-h list                                   experiments and their one-line description
     hetero-h demo                                   simulate a scene, estimate, print the errors
     hetero-h experiment NAME [--quick] [--out DIR]  one experiment -> DIR/NAME/, DIR/NAME/report.md
-    hetero-h reproduce [--quick] [--out DIR] [--only NAME ...]
+    hetero-h reproduce [--quick] [--out DIR] [--only NAME ...] [--jobs N|auto]
                                                     every experiment -> DIR/report.md
     hetero-h bench [--quick] [...]                  benchmarks/run.py (the benchmark suite)
     hetero-h estimate MATCHES [--plane-column COL] [--method M] [--sigma S] [--out DIR]
@@ -74,6 +74,18 @@ def _add_scaleout(p) -> None:
                    help="jax.distributed with JAX's cluster detection (SLURM, Open MPI, ...)")
 
 
+def _jobs_arg(text: str):
+    if text == "auto":
+        return text
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--jobs must be a positive integer or 'auto', got {text!r}")
+    return n
+
+
 def _fmt(seconds: float) -> str:
     return f"{seconds:.1f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
 
@@ -84,18 +96,49 @@ def _print_report_rows(report: ex.ExperimentReport) -> None:
         print(f"    [{holds}] {row.claim}: {row.measured}")
 
 
-def _run_many(names, out: Path, quick: bool, *, title: str, report_dir: Path) -> int:
-    reports = []
+def _run_one(name: str, out: Path, quick: bool) -> ex.ExperimentReport:
+    """One experiment in a worker process of `reproduce --jobs N` (float64, the one-thread CPU
+    pool, no progress bars: the parent prints one line per finished experiment)."""
+    import os
+
+    os.environ["TQDM_DISABLE"] = "1"
+    _enable_x64()
+    return ex.run_experiment(name, out, quick=quick, catch=True)
+
+
+def _done_line(i: int, total: int, rep: ex.ExperimentReport) -> None:
+    status = "FAILED" if rep.error else "done"
+    print(f"[{i}/{total}] {rep.name}: {status} in {_fmt(rep.seconds or 0.0)}", flush=True)
+    if rep.error:
+        print(rep.error, file=sys.stderr)
+    _print_report_rows(rep)
+
+
+def _run_many(names, out: Path, quick: bool, *, title: str, report_dir: Path, jobs: int = 1) -> int:
+    """Run `names` (in this process, or in `jobs` spawned worker processes, one CPU each: the
+    experiments are independent and seeded, so the numbers do not depend on `jobs`) and write
+    the report (in the order of `names`)."""
+    reports = {}
     t0 = time.perf_counter()
-    for i, name in enumerate(names, 1):
-        print(f"[{i}/{len(names)}] {name}{' (quick)' if quick else ''} ...", flush=True)
-        rep = ex.run_experiment(name, out, quick=quick, catch=True)
-        reports.append(rep)
-        status = "FAILED" if rep.error else "done"
-        print(f"[{i}/{len(names)}] {name}: {status} in {_fmt(rep.seconds or 0.0)}", flush=True)
-        if rep.error:
-            print(rep.error, file=sys.stderr)
-        _print_report_rows(rep)
+    total = len(names)
+    if jobs > 1 and total > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        print(f"{total} experiments{' (quick)' if quick else ''} in {min(jobs, total)} worker "
+              "processes ...", flush=True)
+        with ProcessPoolExecutor(min(jobs, total), mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_run_one, name, out, quick) for name in names]
+            for i, fut in enumerate(as_completed(futures), 1):
+                rep = fut.result()
+                reports[names[futures.index(fut)]] = rep
+                _done_line(i, total, rep)
+    else:
+        for i, name in enumerate(names, 1):
+            print(f"[{i}/{total}] {name}{' (quick)' if quick else ''} ...", flush=True)
+            reports[name] = rep = ex.run_experiment(name, out, quick=quick, catch=True)
+            _done_line(i, total, rep)
+    reports = [reports[n] for n in names]
     path = ex.write_report(reports, report_dir, title=title, quick=quick)
     n_err = sum(r.error is not None for r in reports)
     print(f"report: {path} ({len(reports)} experiments, {n_err} failed, "
@@ -138,7 +181,24 @@ def cmd_reproduce(args) -> int:
         print(f"no experiments found in {ex.experiments_dir()}", file=sys.stderr)
         return 2
     return _run_many(names, args.out, args.quick, title="hetero_h: reproduction report",
-                     report_dir=args.out)
+                     report_dir=args.out, jobs=_jobs(args))
+
+
+def _jobs(args) -> int:
+    """`--jobs`: an integer, or `auto` = the CPUs this process may use (at most 4: each worker
+    holds its own JAX, about 1 GB), and 1 under any scale-out option (the experiments then
+    share the devices or processes)."""
+    import os
+
+    scaled = any(getattr(args, k, None) for k in ("devices", "coordinator", "num_processes", "distributed"))
+    if args.jobs != "auto":
+        if scaled and args.jobs > 1:
+            raise SystemExit("hetero-h reproduce: --jobs > 1 cannot be combined with the scale-out options")
+        return args.jobs
+    if scaled:
+        return 1
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cpus, 4))
 
 
 def cmd_demo(args) -> int:
@@ -222,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="DIR",
                    help=f"output folder (default: {DEFAULT_OUT}/)")
     r.add_argument("--only", nargs="+", metavar="NAME", help="run only these experiments")
+    r.add_argument("--jobs", type=_jobs_arg, default="auto", metavar="N|auto",
+                   help="experiments run at once, each in its own one-CPU process (default auto: "
+                   "the CPUs available, at most 4; 1 with the scale-out options)")
     _add_scaleout(r)
     r.set_defaults(func=cmd_reproduce)
 

@@ -69,7 +69,8 @@ def trim_outliers(x, xp, *, k: float = OUTLIER_K, sigma=None, max_rounds: int = 
 
     **Returns:** `(keep, info)`: `keep` (n,) NumPy bool (False on padding), `info` a dict with
     `rounds`, `sigma` (σ̂ of the final kept set, px), `sigma_raw` (σ̂ of all valid matches),
-    `errors` (n,) symmetric transfer errors of the final fit, `converged`.
+    `errors` (n,) symmetric transfer errors of the final fit, `H` (3, 3) that fit (the
+    normalised DLT of the kept matches), `converged`.
     """
     x, xp = jnp.asarray(x), jnp.asarray(xp)
     valid = np.ones(x.shape[0], bool) if valid is None else np.asarray(valid, bool)
@@ -89,7 +90,7 @@ def trim_outliers(x, xp, *, k: float = OUTLIER_K, sigma=None, max_rounds: int = 
         keep = new
     H, s, e = _FIT_MASKED(x, xp, jnp.asarray(keep))
     return keep, dict(rounds=rounds, sigma=float(s), sigma_raw=sig_raw, errors=np.asarray(e),
-                      converged=converged)
+                      H=np.asarray(H), converged=converged)
 
 
 # --------------------------------------------------------------------------------------------

@@ -151,41 +151,25 @@ def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
 # per-plane estimates (2-row normalised DLT), covariances and the noise level
 
 
-def _plane_estimate(x, xp, L):
-    """One plane: `(H, G, status, rss, q2)`: the normalised DLT (pixel representative), the
-    noise-weighted Jacobian `G = Ξ Π^{1/2}` (9, 4n), status, and eq. 40's `‖ς‖²`, `‖Q‖_F²`."""
-    H, info = normalized_dlt(x, xp, return_info=True)
+def _plane_estimate(x, xp, L, mask):
+    """One plane (padded, `mask` (n,) its points): `(H, G, status, rss, q2)`: the normalised
+    DLT of the kept points (pixel representative), the noise-weighted Jacobian `G = Ξ Π^{1/2}`
+    (9, 4n; zero columns at padding), status, and eq. 40's `‖ς‖²`, `‖Q‖_F²`."""
+    H, info = normalized_dlt(x, xp, mask=mask, return_info=True)
     # the weights and the noise level are held constant under differentiation (their data
     # dependence moves the fit only in proportion to the residuals, SPEC §3)
     xs, xps, Hs = jax.lax.stop_gradient((x, xp, H))
-    Xi = normalized_dlt_noise_jacobian(xs, xps)
+    Xi = normalized_dlt_noise_jacobian(xs, xps, mask=mask)
     n = x.shape[0]
+    Xi = jnp.where(jnp.repeat(mask, 4)[None, :], Xi, 0.0)
     G = jnp.einsum("kpa,pab->kpb", Xi.reshape(9, n, 4), L, precision=_HI).reshape(9, 4 * n)
-    nl = estimate_noise_level(xs, xps, Hs, noise_jacobian=Xi)
+    nl = estimate_noise_level(xs, xps, Hs, noise_jacobian=Xi, mask=mask)
     return H, G, info.status, nl.rss, nl.q_norm2
 
 
-_plane_estimates_all = jax.jit(jax.vmap(_plane_estimate))
-
-
-def _plane_estimates(x, xp, mask, L):
-    """All planes (m, …). Masked points: eager, each plane is fitted on its own points; under
-    `jit` the mask must be all True (no masked DLT in this version)."""
-    m, n = mask.shape
-    if val.is_concrete(mask):
-        mk = np.asarray(mask)
-        if mk.all():
-            return _plane_estimates_all(x, xp, L)
-        outs = []
-        for i in range(m):
-            idx = np.flatnonzero(mk[i])
-            H, G, st, rss, q2 = _plane_estimate(x[i, idx], xp[i, idx], L[i, idx])
-            Gf = jnp.zeros((9, n, 4), G.dtype).at[:, idx].set(G.reshape(9, -1, 4)).reshape(9, 4 * n)
-            outs.append((H, Gf, st, rss, q2))
-        return tuple(jnp.stack(z) for z in zip(*outs, strict=True))
-    H, G, st, rss, q2 = _plane_estimates_all(x, xp, L)
-    allin = jnp.all(mask)
-    return H, G, jnp.where(allin, st, val.Status.DEGENERATE).astype(jnp.int32), rss, q2
+_plane_estimates = jax.jit(jax.vmap(_plane_estimate))
+"""All planes (m, …) at once, eager or under `jit`/`vmap` (one compilation per padded shape):
+`_plane_estimate` per plane on its masked points."""
 
 
 def _masked_centroid_scale(x, mask):
@@ -219,7 +203,7 @@ def _whitening(G):
 
 def _prepare(x, xp, mask, L):
     """Per-plane estimates, the joint frame, the joint-frame estimates `h̃_i` and whitening `W_i`."""
-    H, G, st, rss, q2 = _plane_estimates(x, xp, mask, L)
+    H, G, st, rss, q2 = _plane_estimates(x, xp, L, mask)
     return dict(H=H, G=G, status=st, **_to_joint_frame(x, xp, mask, H, G, rss, q2))
 
 
@@ -603,7 +587,7 @@ def joint_homographies(
     **Arguments:**
     - `planes`: a sequence of `(x, xp)` pairs, each (n_i, 2) pixels (n_i may differ), or the
       padded form `(x, xp, mask)`: (m, n_max, 2), (m, n_max, 2), (m, n_max) bool (what `jit`/
-      `vmap` over scenes need; in this version the mask must then be all True under `jit`).
+      `vmap` over scenes need; any mask, also under `jit`).
     - `method`: `"independent"` (per-plane 2-row normalised DLT), `"svd"` (rank-4 projection by
       plain SVD, m ≥ 4), `"translation"` (t from the pair matrix by plain SVD, subspace,
       constrained DLT, m ≥ 3), `"wlra"` (the report's route: t from the weighted rank-3

@@ -104,3 +104,26 @@ def test_reproduce_with_env_override(tmp_path, monkeypatch, capsys):
     report = (out / "report.md").read_text()
     assert "RuntimeError: boom" in report and "| broken | experiment runs to completion" in report
     assert "| fake | a \\| b | 3.0 | yes |" in report
+
+
+def test_reproduce_jobs_gives_the_same_report(tmp_path, monkeypatch):
+    """`--jobs 2` (spawned worker processes) writes the report `--jobs 1` writes, rows in the
+    order of the experiments, times aside; a bad `--jobs` is refused by argparse."""
+    root = tmp_path / "exps"
+    for name, src in [("fake", FAKE), ("broken", BROKEN), ("zfake", FAKE.replace('"fake"', '"zfake"'))]:
+        (root / name).mkdir(parents=True)
+        (root / name / "run.py").write_text(src)
+    monkeypatch.setenv(ex.ENV_VAR, str(root))
+
+    def rows(out):
+        text = (out / "report.md").read_text()
+        return [ln for ln in text.splitlines() if ln.startswith("| ") and " s |" not in ln and "min |" not in ln]
+
+    assert cli.main(["reproduce", "--quick", "--jobs", "1", "--out", str(tmp_path / "one")]) == 1
+    assert cli.main(["reproduce", "--quick", "--jobs", "2", "--out", str(tmp_path / "two")]) == 1
+    one, two = rows(tmp_path / "one"), rows(tmp_path / "two")
+    assert one == two and any("zfake" in r for r in one) and any("RuntimeError: boom" in r for r in one)
+    assert [r.split("|")[1].strip() for r in one if "| 3.0 |" in r] == ["fake", "zfake"]
+    for bad in ("0", "-1", "two"):
+        with pytest.raises(SystemExit):
+            cli.main(["reproduce", "--jobs", bad, "--out", str(tmp_path / "bad")])

@@ -141,6 +141,16 @@ def test_forms_order_and_translation(noisy):
     H_list = joint.joint_homographies(pairs)
     H_pad = joint.joint_homographies((x, xp, jnp.asarray(mask)))
     np.testing.assert_allclose(H_list, H_pad, atol=1e-12)
+    # ... also under jit, whatever the padding holds (a masked point must count for nothing:
+    # a route that read it would move by far more than 1e-9), for the per-plane and joint fits
+    far = 5e3 + np.arange(2 * N * M, dtype=float).reshape(M, N, 2)
+    xg, xpg = np.where(mask[..., None], x, far), np.where(mask[..., None], xp, -far)
+    for method in ("independent", "weighted", "ml"):
+        f = jax.jit(lambda a, b, mk, method=method: joint.joint_homographies((a, b, mk), method=method, throw=False))
+        np.testing.assert_allclose(f(xg, xpg, mask), joint.joint_homographies(pairs, method=method), atol=1e-9)
+    H_ind = joint.joint_homographies(pairs, method="independent")
+    for i, (a, b) in enumerate(pairs):
+        np.testing.assert_allclose(H_ind[i], hh.normalized_dlt(a, b), atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------

@@ -80,10 +80,12 @@ class Config:
 
 FULL = Config(n_grid=(6, 8, 12, 20),
               single=("normalized_dlt", "gold_standard", "sampson", "hyper_renormalization"))
-QUICK = Config(sequences=("elderhallb", "neem"), folds=2, reps=1, n_grid=(12,),
-               single=("normalized_dlt", "gold_standard"), joint=("translation", "weighted"),
+# two sequences with 3 evaluated planes each: every joint program is compiled once, for one
+# (m, n) shape (compilation, not computation, is what a quick run costs)
+QUICK = Config(sequences=("neem", "napierb"), folds=2, reps=1, n_grid=(8,),
+               single=("normalized_dlt",), joint=("weighted",),
                calib_n_fits=(8,), calib_trials=40, calib_chunk=40,
-               figure_sequences=("elderhallb",), mode="quick")
+               figure_sequences=("neem",), mode="quick")
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,7 +120,7 @@ def clean_sequence(name: str, k: float) -> dict:
         keep, info = est.trim_outliers(_pad(xd, P), _pad(xpd, P), k=k, valid=valid)
         planes.append(dict(label=i + 1, n_raw=len(x), n_distinct=len(xd), x=xd, xp=xpd,
                            keep=keep[:len(xd)], n_clean=int(keep.sum()), rounds=info["rounds"],
-                           converged=info["converged"], sigma_raw=info["sigma_raw"],
+                           converged=info["converged"], sigma_raw=info["sigma_raw"], H=info["H"],
                            sigma_clean=info["sigma"]))
     return dict(name=name, planes=planes)
 
@@ -157,8 +159,7 @@ def noise_levels(seq: dict) -> dict:
     rows, A, y = [], [], []
     for p in seq["planes"]:
         x, xp = p["x"][p["keep"]], p["xp"][p["keep"]]
-        H = hh.normalized_dlt(jnp.asarray(x), jnp.asarray(xp))
-        _, _, r2, s = evaluate(H, np.full((9, 9), np.nan), 0.0, x, xp)
+        _, _, r2, s = evaluate(p["H"], np.full((9, 9), np.nan), 0.0, x, xp)  # H: the clean-up's fit
         n = len(x)
         corr = 2 * n / (2 * n - 8)  # fitted points: E‖r‖² shrinks by the fit's 8 dof
         A.append(np.c_[np.ones(n), s**2])
@@ -180,16 +181,14 @@ def noise_levels(seq: dict) -> dict:
     return dict(planes=rows, views=split)
 
 
-def plane_separation(planes) -> float:
-    """The smallest distance between two planes' homographies in the joint normalised frame
-    (representatives, sign aligned): near 0 for near-parallel planes or a tiny baseline."""
+def plane_separation(planes, Hs) -> float:
+    """The smallest distance between two planes' homographies `Hs` (pixels) in the joint
+    normalised frame of `planes` (representatives, sign aligned): near 0 for near-parallel
+    planes or a tiny baseline."""
     if len(planes) < 2:
         return float("nan")
     T, Tp = hh.joint.joint_normalization([(jnp.asarray(a), jnp.asarray(b)) for a, b in planes])
-    hs = []
-    for a, b in planes:
-        H = hh.normalized_dlt(jnp.asarray(a), jnp.asarray(b))
-        hs.append(np.asarray(hh.representative(Tp @ H @ jnp.linalg.inv(T))).ravel())
+    hs = [np.asarray(hh.representative(Tp @ jnp.asarray(H) @ jnp.linalg.inv(T))).ravel() for H in Hs]
     d = [min(np.linalg.norm(hs[i] - hs[j]), np.linalg.norm(hs[i] + hs[j]))
          for i in range(len(hs)) for j in range(i + 1, len(hs))]
     return float(min(d))
@@ -505,9 +504,10 @@ def run(cfg: Config, progress=True) -> dict:
     noise = {s["name"]: noise_levels(s) for s in cleaned}
     sep = {}
     for s in cleaned:
-        pl = [(p["x"][p["keep"]], p["xp"][p["keep"]]) for p in s["planes"] if p["n_clean"] >= MIN_POINTS]
-        if len(pl) >= 2:
-            sep[s["name"]] = plane_separation(pl)
+        ev = [p for p in s["planes"] if p["n_clean"] >= MIN_POINTS]
+        if len(ev) >= 2:
+            sep[s["name"]] = plane_separation([(p["x"][p["keep"]], p["xp"][p["keep"]]) for p in ev],
+                                              [p["H"] for p in ev])
     heldout = run_heldout(cleaned, cfg, progress)
     t0 = time.perf_counter()
     rerun = calibration_rerun(cleaned, cfg)
