@@ -84,7 +84,7 @@ from .geometry import homogeneous
 from .normalization import centroid_and_scale
 
 __all__ = ["RobustInfo", "PlanesInfo", "robust_homography", "detect_planes", "misclassification_error",
-           "INLIER_QUANTILE", "chi2_2_quantile"]
+           "match_planes", "INLIER_QUANTILE", "chi2_2_quantile"]
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -781,17 +781,10 @@ def detect_planes(
     return labels, Hs_out
 
 
-def misclassification_error(labels, truth) -> float:
-    """The usual multi-model fitting measure: the fraction of points whose label is wrong after
-    the best one-to-one matching of the detected planes to the true ones (Hungarian
-    algorithm), outliers counted as a class of their own (matched to the true outliers).
-    `labels` follows [`detect_planes`][] (−1 outlier, planes `0..m−1`), `truth` AdelaideRMF's
-    convention (0 outlier, planes `1..K`).
-
-    **Arguments:** `labels` (n,) int from [`detect_planes`][]; `truth` (n,) int, 0 = outlier.
-
-    **Returns:** a float in [0, 1].
-    """
+def _plane_overlap(labels, truth):
+    """`(lab, tru, overlap, pairs)`: the labels as int arrays, `overlap[i, j]` the number of
+    points detected in plane `i` and labelled plane `j + 1`, and `pairs = (rows, cols)` of the
+    best one-to-one matching (Hungarian algorithm, maximal total overlap)."""
     from scipy.optimize import linear_sum_assignment
 
     lab = np.asarray(labels).astype(int)
@@ -800,13 +793,43 @@ def misclassification_error(labels, truth) -> float:
         raise ValueError(f"labels and truth must be (n,) arrays of one length, got {lab.shape} and {tru.shape}")
     m = int(lab.max(initial=-1)) + 1
     K = int(tru.max(initial=0))
-    # overlap[i, j]: points detected in plane i and labelled plane j+1
-    overlap = np.zeros((max(m, 1), max(K, 1)))
+    overlap = np.zeros((m, K))
     for i in range(m):
         for j in range(K):
             overlap[i, j] = np.sum((lab == i) & (tru == j + 1))
-    correct = np.sum((lab == -1) & (tru == 0))
-    if m and K:
-        r, cidx = linear_sum_assignment(-overlap[:m, :K])
-        correct += overlap[r, cidx].sum()
+    pairs = linear_sum_assignment(-overlap) if m and K else (np.zeros(0, int), np.zeros(0, int))
+    return lab, tru, overlap, pairs
+
+
+def match_planes(labels, truth) -> np.ndarray:
+    """The best one-to-one matching of detected planes to labelled planes, the one behind
+    [`misclassification_error`][] (Hungarian algorithm on the point overlaps).
+
+    **Arguments:** `labels` (n,) int from [`detect_planes`][] (−1 outlier, planes `0..m−1`);
+    `truth` (n,) int, AdelaideRMF's convention (0 outlier, planes `1..K`).
+
+    **Returns:** (K,) int: entry `j` is the detected plane matched to labelled plane `j + 1`,
+    or −1 when it has none (fewer detected than labelled planes, or a pair of the matching
+    without a common point: such a pair adds nothing to the misclassification error either).
+    """
+    _, tru, overlap, (r, c) = _plane_overlap(labels, truth)
+    out = np.full(overlap.shape[1], -1)
+    common = overlap[r, c] > 0
+    out[c[common]] = r[common]
+    return out
+
+
+def misclassification_error(labels, truth) -> float:
+    """The usual multi-model fitting measure: the fraction of points whose label is wrong after
+    the best one-to-one matching of the detected planes to the true ones ([`match_planes`][],
+    Hungarian algorithm), outliers counted as a class of their own (matched to the true outliers).
+    `labels` follows [`detect_planes`][] (−1 outlier, planes `0..m−1`), `truth` AdelaideRMF's
+    convention (0 outlier, planes `1..K`).
+
+    **Arguments:** `labels` (n,) int from [`detect_planes`][]; `truth` (n,) int, 0 = outlier.
+
+    **Returns:** a float in [0, 1].
+    """
+    lab, tru, overlap, (r, c) = _plane_overlap(labels, truth)
+    correct = np.sum((lab == -1) & (tru == 0)) + overlap[r, c].sum()
     return float(1.0 - correct / len(lab))

@@ -209,6 +209,45 @@ def test_misclassification_error():
     assert robust.misclassification_error(merged, truth) == pytest.approx(0.2)
 
 
+def test_match_planes():
+    truth = np.array([0, 1, 1, 1, 2, 2, 2, 0, 3, 3])
+    perm = {0: -1, 1: 2, 2: 0, 3: 1}
+    labels = np.array([perm[t] for t in truth])
+    assert robust.match_planes(labels, truth).tolist() == [2, 0, 1]
+    # plane 3's points merged into detected plane 2: detected plane 1 is empty, so the
+    # matching's pair (1, 3) has no common point and plane 3 counts as unmatched
+    merged = np.where(truth == 3, 2, labels)
+    assert robust.match_planes(merged, truth).tolist() == [2, 0, -1]
+    # fewer detected than labelled planes; no detected plane at all
+    two = np.array([-1, 1, 1, 1, 0, 0, 0, -1, 0, -1])  # planes 2 and 3 merged, plane 2 larger
+    assert robust.match_planes(two, truth).tolist() == [1, 0, -1]
+    assert robust.match_planes(np.full(10, -1), truth).tolist() == [-1, -1, -1]
+    with pytest.raises(ValueError, match="labels and truth"):
+        robust.match_planes(labels[:5], truth)
+
+
+def test_match_planes_against_brute_force():
+    """The matching maximises the total overlap (every injective map enumerated), and the
+    misclassification error is 1 − (outliers right + that overlap) / n."""
+    import itertools
+
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        n, K, m = 40, int(rng.integers(1, 5)), int(rng.integers(1, 5))
+        truth = rng.integers(0, K + 1, n)
+        labels = rng.integers(-1, m, n)
+        got = robust.match_planes(labels, truth)
+        K_, m_ = int(truth.max()), int(labels.max()) + 1
+        def total(assign):
+            return sum(np.sum((labels == d) & (truth == j + 1)) for j, d in enumerate(assign) if d >= 0)
+        best = max(total(p[:K_]) for p in itertools.permutations(list(range(m_)) + [-1] * K_))
+        assert total(got) == best
+        assert len(set(got[got >= 0].tolist())) == np.sum(got >= 0)  # one-to-one
+        assert all(np.sum((labels == d) & (truth == j + 1)) > 0 for j, d in enumerate(got) if d >= 0)
+        right = np.sum((labels == -1) & (truth == 0)) + best
+        assert robust.misclassification_error(labels, truth) == pytest.approx(1 - right / n, abs=1e-15)
+
+
 def test_detect_planes_four_planes():
     """A synthetic 4-plane scene (35 points per plane, σ = 1 px) with 30 % outliers (60 of
     200): 4 planes found, each within 1 px RMS of its true plane, misclassification ≤ 5 %.
