@@ -650,10 +650,12 @@ def _plane_errors(x, xp, valid, Hs, error):
     return jax.vmap(one)(Hs)
 
 
-def _padded(planes, dtype):
-    """The padded form `(x, xp, mask)` of a list of planes, `n_max` rounded up to a power of two
-    (≥ 16) so that the joint fits of different scenes share their compiled programs."""
-    n_max = max(16, 1 << (max(len(p[0]) for p in planes) - 1).bit_length())
+def _padded(planes, dtype, n_max):
+    """The padded form `(x, xp, mask)` of a list of planes, each padded to `n_max` points: the
+    number of input points of [`detect_planes`][], so that the joint fit's shape is `(m, n)`
+    whatever the planes' sizes, and a caller who pads its inputs to a few sizes (with `mask`)
+    compiles one joint program per size and number of planes (a subset or re-split of the
+    same matches included)."""
     m = len(planes)
     X, XP = np.zeros((m, n_max, 2)), np.zeros((m, n_max, 2))
     M = np.zeros((m, n_max), bool)
@@ -761,7 +763,7 @@ def detect_planes(
         else:
             try:
                 kw = {} if sigma is None else {"sigma": float(st.sigma)}
-                Hj = joint_homographies(_padded(planes, x.dtype), method=route, throw=False, **kw)
+                Hj = joint_homographies(_padded(planes, x.dtype, n), method=route, throw=False, **kw)
                 if np.all(np.isfinite(np.asarray(Hj))):
                     Hs_out = np.asarray(Hj)
                 else:
@@ -770,7 +772,7 @@ def detect_planes(
             except (ValueError, RuntimeError) as err:
                 note = f"joint route {route!r} failed ({err}); independent normalised DLT used"
                 route = "independent"
-                Hs_out = np.asarray(joint_homographies(_padded(planes, x.dtype), method="independent", throw=False))
+                Hs_out = np.asarray(joint_homographies(_padded(planes, x.dtype, n), method="independent", throw=False))
         labels = assign(Hs_out, t2)
     labels = jnp.asarray(labels, jnp.int32)
     Hs_out = jnp.asarray(Hs_out, x.dtype).reshape(-1, 3, 3)

@@ -15,6 +15,16 @@ Command: `hetero-h experiment robust [--quick] [--out results]`
   labels hidden; misclassification error (best one-to-one matching of planes, outliers a
   class) against sequential `cv2.findHomography(USAC_MAGSAC)` (fit, remove the inliers,
   repeat while ≥ `min_inliers`), at two global thresholds.
+- AdelaideRMF held-out error: per sequence a deterministic 2-fold split of all matches
+  (`fold_split`: stratified by label, seeded by `SEED` and the sequence's index among all
+  sequences). On fold A: (a) `detect_planes` (labels hidden) and its joint homographies;
+  (b) `joint_homographies` of the labelled planes as the dataset gives them (raw labels, not
+  cleaned; `"weighted"` with ≥ 2 planes of ≥ 8 points, else the per-plane normalised DLT).
+  On fold B's labelled inliers (label ≥ 1): the symmetric transfer error of each point under
+  the H of its own plane for (b), and for (a) under the detected plane matched to its label
+  (`robust.match_planes` on fold A, the matching of the misclassification error); points of a
+  label without a matched plane are counted as unmatched. The ratio (a)/(b) is that of the
+  medians over the same (matched) points.
 """
 
 import time
@@ -23,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import hetero_h as hh
 from hetero_h import experiment as ex
 from hetero_h import robust
 from hetero_h import synthetic as syn
@@ -35,6 +46,8 @@ IMAGE = 640.0
 OURS = ("msac", "sigma_consensus", "msac_sigma_unknown")
 CV = ("RANSAC", "LMEDS", "USAC_MAGSAC")
 BUCKETS = (512, 1024, 2560)
+SLOTS = 8  # plane slots of the held-out evaluation (≥ detect_planes' max_planes and the labelled planes)
+MIN_LABELLED = 8  # points per labelled plane in fold A for the weighted joint fit
 
 
 def settings(quick: bool) -> dict:
@@ -145,11 +158,111 @@ def sequential_cv(cv2, x, xp, thr, min_inliers, max_planes=8):
     return labels
 
 
+def fold_split(truth, index):
+    """Fold A of the deterministic 2-fold split of one sequence (n,) bool: per label (outliers
+    included) a random half, rounded up, seeded by `SEED` and the sequence `index`."""
+    rng = np.random.default_rng([SEED, index])
+    a = np.zeros(len(truth), bool)
+    for lab in np.unique(truth):
+        idx = np.flatnonzero(truth == lab)
+        a[rng.permutation(idx)[: (len(idx) + 1) // 2]] = True
+    return a
+
+
+def padded_points(x, xp, size):
+    X, XP = np.zeros((size, 2)), np.zeros((size, 2))
+    X[: len(x)], XP[: len(x)] = x, xp
+    return jnp.asarray(X), jnp.asarray(XP), jnp.asarray(np.arange(size) < len(x))
+
+
+@jax.jit
+def _transfer_errors(Hs, x, xp):
+    """Symmetric transfer error (SLOTS, size) of every (padded) point under every plane slot."""
+    return jax.vmap(hh.symmetric_transfer_error, in_axes=(0, None, None))(Hs, x, xp)
+
+
+def _slot_errors(Hs, x, xp, size):
+    """Errors (SLOTS, n) of the n points under the planes `Hs` (m ≤ SLOTS); NaN rows for
+    planes that are not finite (a plane not fitted) and for the empty slots."""
+    Hs = np.asarray(Hs).reshape(-1, 3, 3)
+    ok = np.all(np.isfinite(Hs), axis=(1, 2))
+    S = np.tile(np.eye(3), (SLOTS, 1, 1))
+    S[: len(Hs)][ok] = Hs[ok]
+    X, XP, _ = padded_points(x, xp, size)
+    e = np.array(_transfer_errors(jnp.asarray(S), X, XP))[:, : len(x)]
+    e[np.r_[~ok, np.ones(SLOTS - len(Hs), bool)]] = np.nan
+    return e
+
+
+def labelled_homographies(x, xp, truth, size):
+    """(b): the joint homographies of the labelled planes (raw labels) of one fold, each plane
+    padded to `size` points as `detect_planes` pads them (the same compiled programs):
+    `(Hs (K, 3, 3) with NaN for a plane too small to fit, route, note)`."""
+    K = int(truth.max(initial=0))
+    sizes = np.array([np.sum(truth == j + 1) for j in range(K)])
+    if np.sum(sizes >= MIN_LABELLED) >= 2:  # smaller planes (none on AdelaideRMF) are not fitted
+        fitted, route = np.flatnonzero(sizes >= MIN_LABELLED), "weighted"
+    else:
+        fitted, route = np.flatnonzero(sizes >= 5), "independent"
+    Hs, note = np.full((K, 3, 3), np.nan), ""
+    if len(fitted) == 0:
+        return Hs, "none", "no labelled plane with 5 points"
+    planes = robust._padded([(x[truth == j + 1], xp[truth == j + 1]) for j in fitted], jnp.float64, size)
+    try:
+        H = np.asarray(hh.joint_homographies(planes, method=route, throw=False))
+        if not np.all(np.isfinite(H)):
+            raise RuntimeError("NaN (status not OK)")
+    except (ValueError, RuntimeError) as err:
+        note = f"{route} failed ({err}); independent normalised DLT used"
+        route = "independent"
+        H = np.asarray(hh.joint_homographies(planes, method=route, throw=False))
+    Hs[fitted] = H
+    return Hs, route, note
+
+
+def held_out(index, x, xp, truth, size):
+    """Held-out error of the detected (a) and labelled (b) planes' joint homographies (module
+    docstring) for one sequence."""
+    fold = fold_split(truth, index)
+    A, B = np.flatnonzero(fold), np.flatnonzero(~fold)
+    nA = len(A)
+    XA, XPA, MA = padded_points(x[A], xp[A], size)  # the bucket of the whole sequence: compiled programs shared
+    lab_a, H_det, info = robust.detect_planes(XA, XPA, key=jax.random.key(SEED + 1 + index), mask=MA,
+                                              return_info=True, min_inliers=max(10, int(np.ceil(0.05 * nA))))
+    lab_a = np.asarray(lab_a)[:nA]
+    match = robust.match_planes(lab_a, truth[A])  # labelled plane j+1 -> detected plane or -1
+    H_lab, route, note = labelled_homographies(x[A], xp[A], truth[A], size)
+    Bi = B[truth[B] >= 1]
+    j = truth[Bi] - 1
+    e_lab = _slot_errors(H_lab, x[Bi], xp[Bi], size)[j, np.arange(len(Bi))]
+    e_det = _slot_errors(np.asarray(H_det), x[Bi], xp[Bi], size)[np.maximum(match[j], 0), np.arange(len(Bi))]
+    matched = match[j] >= 0
+    e_det = np.where(matched, e_det, np.nan)
+
+    def med(e):
+        e = e[np.isfinite(e)]
+        return float(np.median(e)) if len(e) else None
+
+    det, lab_same = med(e_det), med(np.where(matched, e_lab, np.nan))
+    K = int(truth.max(initial=0))
+    return dict(
+        fold_a=A.tolist(), evaluated=int(len(Bi)), found=int(H_det.shape[0]), match=match.tolist(),
+        detected_median=det, labelled_median=med(e_lab), labelled_median_matched=lab_same,
+        ratio=None if det is None or not lab_same else det / lab_same,
+        unmatched=float(np.mean(~matched)) if len(Bi) else None,
+        misclassification_fold_a=robust.misclassification_error(lab_a, truth[A]),
+        labelled_route=route, labelled_note=note, detected_joint=info.joint,
+        labelled_plane_medians=[med(e_lab[j == k]) for k in range(K)],
+        detected_plane_medians=[med(e_det[j == k]) for k in range(K)],
+    )
+
+
 def run_adelaide(cfg, cv2, bar):
     from hetero_h import datasets
 
     try:
-        names = cfg["sequences"] or datasets.adelaidermf_names()
+        everything = datasets.adelaidermf_names()
+        names = cfg["sequences"] or everything
         seqs = [datasets.load_adelaidermf(n, images=False) for n in names]
     except FileNotFoundError as err:
         return dict(skipped=str(err))
@@ -159,12 +272,9 @@ def run_adelaide(cfg, cv2, bar):
         x, xp, truth = seq.all_points()
         n = len(x)
         size = next(b for b in BUCKETS if b >= n)
-        X, XP = np.zeros((size, 2)), np.zeros((size, 2))
-        X[:n], XP[:n] = x, xp
-        mask = np.arange(size) < n
+        X, XP, mask = padded_points(x, xp, size)
         t0 = time.perf_counter()
-        labels, Hs, info = robust.detect_planes(jnp.asarray(X), jnp.asarray(XP), key=jax.random.key(SEED),
-                                                mask=jnp.asarray(mask), return_info=True,
+        labels, Hs, info = robust.detect_planes(X, XP, key=jax.random.key(SEED), mask=mask, return_info=True,
                                                 min_inliers=max(10, int(np.ceil(0.05 * n))))
         sec = time.perf_counter() - t0
         lab = np.asarray(labels)[:n]
@@ -176,6 +286,9 @@ def run_adelaide(cfg, cv2, bar):
                 lab_cv = sequential_cv(cv2, x, xp, thr, max(10, int(np.ceil(0.05 * n))))
                 row[f"cv_{thr:g}"] = robust.misclassification_error(lab_cv, truth)
                 row[f"cv_{thr:g}_found"] = int(lab_cv.max() + 1)
+        t0 = time.perf_counter()
+        row["held_out"] = held_out(everything.index(seq.name), x, xp, truth, size)
+        row["held_out"]["seconds"] = time.perf_counter() - t0
         rows.append(row)
         bar.done()
     return dict(sequences=rows)
@@ -233,12 +346,39 @@ def claims(results, cfg):
             f"mean over {len(seqs)} sequences: detect_planes {ours:.3f}, sequential USAC_MAGSAC (best global "
             f"threshold {best:g} px) {cv:.3f}; lower on {wins}/{len(seqs)}", bool(ours < cv) if not cfg["quick"] else None))
         lines += ["", "| sequence | n | planes | found | ours | " + " | ".join(f"cv {t:g} px" for t in cfg["cv_thresholds"])
-                  + " | joint |", "|---|---|---|---|---|" + "---|" * (len(cfg["cv_thresholds"]) + 1)]
+                  + " | joint | held-out detected (px) | held-out labelled (px) | ratio | unmatched |",
+                  "|---|---|---|---|---|" + "---|" * (len(cfg["cv_thresholds"]) + 5)]
         for r in seqs:
             lines.append(f"| {r['name']} | {r['n']} | {r['planes']} | {r['found']} | {r['ours']:.3f} | "
                          + " | ".join(f"{r[f'cv_{t:g}']:.3f} ({r[f'cv_{t:g}_found']})" for t in cfg["cv_thresholds"])
-                         + f" | {r['joint']} |")
+                         + f" | {r['joint']} | " + held_out_cells(r["held_out"]) + " |")
+    if "skipped" not in ad:
+        rows.append(held_out_claim([r["held_out"] for r in ad["sequences"]]))
     return rows, "\n".join(lines)
+
+
+def _fmt(v, spec=".3f"):
+    return "–" if v is None else format(v, spec)
+
+
+def held_out_cells(h):
+    return " | ".join([_fmt(h["detected_median"], ".2f"), _fmt(h["labelled_median"], ".2f"), _fmt(h["ratio"]),
+                       _fmt(h["unmatched"], ".2f")])
+
+
+def held_out_claim(ho):
+    ratios = [h["ratio"] for h in ho if h["ratio"] is not None]
+    q1, q2, q3 = np.percentile(ratios, [25, 50, 75]) if ratios else (np.nan,) * 3
+    det = [h["detected_median"] for h in ho if h["detected_median"] is not None]
+    lab = [h["labelled_median"] for h in ho if h["labelled_median"] is not None]
+    um = [h["unmatched"] for h in ho if h["unmatched"] is not None]
+    return ClaimRow(
+        "AdelaideRMF: held-out symmetric transfer error of the joint homographies of the detected planes vs "
+        "those of the labelled planes (raw labels), 2-fold split (a measurement)",
+        f"median over {len(ratios)} sequences of the ratio detected / labelled {q2:.3f} (quartiles {q1:.3f}–{q3:.3f}); "
+        f"median held-out error detected {np.median(det) if det else np.nan:.2f} px, labelled "
+        f"{np.median(lab) if lab else np.nan:.2f} px; unmatched fraction median {np.median(um) if um else np.nan:.2f} "
+        f"(max {max(um) if um else np.nan:.2f})", None)
 
 
 def main(out_dir, quick: bool = False, cfg=None):
