@@ -37,6 +37,48 @@ def _data_present() -> bool:
         return False
 
 
+def _check_held_out(h):
+    """The held-out fields of one sequence: finite where points were matched, the split
+    re-derived, and (b) recomputed from the saved split with `joint_homographies` directly (the
+    list form: other padding than the experiment's) and `symmetric_transfer_error`."""
+    import numpy as np
+
+    import hetero_h as hh
+
+    mod = ex.load_experiment("robust")
+    x, xp, truth = datasets.load_adelaidermf("physics", images=False).all_points()
+    fold = np.zeros(len(x), bool)
+    fold[h["fold_a"]] = True
+    assert np.array_equal(fold, mod.fold_split(truth, datasets.adelaidermf_names().index("physics")))
+    for lab in np.unique(truth):  # stratified halves
+        assert np.sum(fold & (truth == lab)) == (np.sum(truth == lab) + 1) // 2
+    B = (~fold) & (truth >= 1)
+    assert h["evaluated"] == int(np.sum(B))
+    assert 0.0 <= h["unmatched"] <= 1.0 and len(h["match"]) == truth.max()
+    assert all(-1 <= d < h["found"] for d in h["match"])
+    assert h["unmatched"] < 1.0  # physics: its plane is found on fold A
+    for key in ("detected_median", "labelled_median", "labelled_median_matched", "ratio"):
+        assert h[key] is not None and math.isfinite(h[key]) and h[key] > 0, key
+    assert 0.5 < h["detected_median"] < 20 and 0.5 < h["labelled_median"] < 20  # px; σ̂ ≈ 2 px on physics
+    for j, (m_det, d) in enumerate(zip(h["detected_plane_medians"], h["match"], strict=True)):
+        assert (m_det is None) == (d < 0) and (m_det is None or math.isfinite(m_det)), j
+    # (b) recomputed
+    A = fold
+    K = int(truth.max())
+    planes = [(x[A & (truth == j + 1)], xp[A & (truth == j + 1)]) for j in range(K)]
+    Hs = hh.joint_homographies(planes, method=h["labelled_route"])
+    assert h["labelled_route"] == ("weighted" if K >= 2 else "independent")
+    for j in range(K):
+        sel = B & (truth == j + 1)
+        e = np.asarray(hh.symmetric_transfer_error(Hs[j], x[sel], xp[sel]))
+        assert math.isclose(h["labelled_plane_medians"][j], float(np.median(e)), rel_tol=1e-8), j
+    e_all = np.concatenate([np.asarray(hh.symmetric_transfer_error(Hs[j], x[B & (truth == j + 1)],
+                                                                   xp[B & (truth == j + 1)])) for j in range(K)])
+    assert math.isclose(h["labelled_median"], float(np.median(e_all)), rel_tol=1e-8)
+    if h["unmatched"] == 0.0:
+        assert h["labelled_median_matched"] == h["labelled_median"]
+
+
 def test_robust_experiment_smoke(tmp_path):
     summary = run_script(SCRIPT, tmp_path, timeout=1200)
     doc = load(summary["results"])
@@ -50,9 +92,11 @@ def test_robust_experiment_smoke(tmp_path):
     if _data_present():
         (seq,) = res["adelaide"]["sequences"]
         assert seq["name"] == "physics" and 0.0 <= seq["ours"] <= 1.0 and seq["found"] >= 1
+        _check_held_out(seq["held_out"])
     else:
         assert "skipped" in res["adelaide"]
     assert all(p.endswith(".png") for p in summary["figures"]) and summary["figures"]
+    assert any(p.endswith("robust_held_out.png") for p in summary["figures"]) == _data_present()
     # re-plot from the saved JSON
     mod = ex.load_experiment("robust")
     (tmp_path / "replot").mkdir()
