@@ -6,7 +6,7 @@ OpenCV's `findHomography(USAC_MAGSAC)` (and `RANSAC`), same inputs, same run.
 Pairs: one plane (`SceneConfig.single_plane(n=100)`), 100 matches of which a fraction are
 uniform outliers in both 640-px images, σ = 1 px on the inliers. hetero_h: MSAC with σ known
 (threshold χ²₂(0.999) σ²), default settings; per pair as a jitted call on one pair, batched as
-one `jax.vmap` over all pairs (compile timed apart). OpenCV: threshold 5.26 σ on its one-sided
+one `jax.vmap` over all pairs (compile time: first call minus the median). OpenCV: threshold 5.26 σ on its one-sided
 transfer error (the same χ²₂ quantile), `maxIters = 20000`, `confidence = 0.999`, a Python loop
 over the pairs. Medians of repeated runs; the load average is printed before and after.
 """
@@ -49,26 +49,15 @@ def one(x, xp, key):
     return robust.robust_homography(x, xp, key=key, sigma=SIGMA, return_info=True)
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--pairs", type=int, default=1000)
-    ap.add_argument("--ratios", default="0.3,0.5")
-    args = ap.parse_args(argv)
-    from hetero_h._jaxcompat import start_cpu_backend_single_threaded
-
-    start_cpu_backend_single_threaded()
-    count = 100 if args.quick else args.pairs
-    reps = 1 if args.quick else 3
-    print(f"load average before: {os.getloadavg()}; devices {jax.devices()}")
-    try:
-        import cv2
-    except ImportError:
-        cv2 = None
+def measure(count, ratios, reps, cv2=None):
+    """One dict per outlier ratio: hetero_h per pair (jitted, median over up to 50 pairs) and
+    batched (one `jit(vmap)` over `count` pairs, median of `reps`), compile times, hypotheses
+    drawn, and with `cv2` its `USAC_MAGSAC` and `RANSAC` pairs/s (a loop over the same pairs).
+    Used by `main` and by the suite (`benchmarks/run.py`, rows `robust`)."""
     single = jax.jit(one)
     batched = jax.jit(jax.vmap(one))
     rows = []
-    for ratio in (float(r) for r in args.ratios.split(",")):
+    for ratio in ratios:
         x, xp = pairs(count, ratio)
         X, XP = jnp.asarray(x), jnp.asarray(xp)
         keys = jax.random.split(jax.random.key(3), count)
@@ -90,7 +79,8 @@ def main(argv=None):
             tb.append(time.perf_counter() - t0)
         hyp = np.asarray(out[2].hypotheses)
         row = dict(ratio=ratio, pairs=count, ours_pair_ms=1e3 * statistics.median(per),
-                   ours_batched_pairs_s=count / statistics.median(tb), compile_single_s=c1, compile_batched_s=cb,
+                   ours_batched_pairs_s=count / statistics.median(tb), compile_single_s=max(c1 - statistics.median(per), 0.0),
+                   compile_batched_s=max(cb - statistics.median(tb), 0.0),
                    hypotheses_median=float(np.median(hyp)), hypotheses_max=int(hyp.max()))
         if cv2 is not None:
             thr = np.sqrt(2 * robust.chi2_2_quantile(robust.INLIER_QUANTILE)) * SIGMA
@@ -103,6 +93,26 @@ def main(argv=None):
                     ts.append(time.perf_counter() - t0)
                 row[f"{name}_pairs_s"] = count / statistics.median(ts)
         rows.append(row)
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--pairs", type=int, default=1000)
+    ap.add_argument("--ratios", default="0.3,0.5")
+    args = ap.parse_args(argv)
+    from hetero_h._jaxcompat import start_cpu_backend_single_threaded
+
+    start_cpu_backend_single_threaded()
+    count = 100 if args.quick else args.pairs
+    reps = 1 if args.quick else 3
+    print(f"load average before: {os.getloadavg()}; devices {jax.devices()}")
+    try:
+        import cv2
+    except ImportError:
+        cv2 = None
+    rows = measure(count, [float(r) for r in args.ratios.split(",")], reps, cv2)
     print(f"load average after: {os.getloadavg()}")
     print("\n| outliers | pairs × matches | ours per pair (ms) | ours batched (pairs/s) | USAC_MAGSAC (pairs/s) | "
           "RANSAC (pairs/s) | batched / USAC_MAGSAC | hypotheses median / max | compile single / batched (s) |")

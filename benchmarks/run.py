@@ -1,6 +1,6 @@
 """hetero_h benchmark suite: the project and its peers, one run, same inputs, medians, JSON.
 
-    python benchmarks/run.py [--quick] [--only dlt,jacobian,montecarlo,scaleout,limit] [--dtype float64|float32]
+    python benchmarks/run.py [--quick] [--only dlt,jacobian,montecarlo,scaleout,robust,limit] [--dtype float64|float32]
                              [--scale K] [--json PATH] [--no-child]
     hetero-h bench [same options]
 
@@ -257,6 +257,34 @@ def bench_scaleout(ctx):
     return rows
 
 
+# --------------------------------------------------------------------------- robust front end
+
+
+@bench("robust")
+def bench_robust(ctx):
+    """`robust_homography` (MSAC, σ known) on pairs of 100 matches at 30 % and 50 % outliers:
+    one `jit(vmap)` over all pairs and a jitted call per pair, against OpenCV's
+    `findHomography(USAC_MAGSAC)` and `RANSAC` on the same pairs (`bench_robust.py`)."""
+    import bench_robust as br
+
+    count = (100 if ctx.quick else 1000) * ctx.scale
+    cv2 = _cv2() if not ctx.one_core else None
+    rows = []
+    for r in br.measure(count, (0.3, 0.5), min(ctx.reps, 3), cv2):
+        case = f"outliers%={round(100 * r['ratio'])}"
+        group = f"robust msac ({br.N} matches)"
+        hyp = f"hypotheses median {r['hypotheses_median']:.0f}, max {r['hypotheses_max']}"
+        rows.append(Row(group, case, "hetero_h msac vmapped", 1.0 / r["ours_batched_pairs_s"], count,
+                        r["compile_batched_s"], ctx.threads, f"{count} pairs in one jit(vmap); {hyp}"))
+        rows.append(Row(group, case, "hetero_h msac per pair", 1e-3 * r["ours_pair_ms"], 1, r["compile_single_s"],
+                        ctx.threads, "jitted call on one pair, median over 50 pairs"))
+        for name in ("USAC_MAGSAC", "RANSAC"):
+            if f"{name}_pairs_s" in r:
+                rows.append(Row(group, case, f"cv2 {name}", 1.0 / r[f"{name}_pairs_s"], count, None, "opencv",
+                                "loop over the same pairs, threshold 5.26 σ, maxIters 20000, confidence 0.999"))
+    return rows
+
+
 # --------------------------------------------------------------------------- machine limit
 
 
@@ -301,6 +329,7 @@ RATIOS = {  # group: (baseline impl, [impls compared with it]) -> "baseline time
                                             "machine bound"]),
     "noise_jacobian (9, 4n)": ("analytic eq.16 (moments)", ["jacfwd(normalized_dlt)", "jacfwd(normalized_dlt, svd)",
                                                             "analytic exact (moments)", "analytic eq.16 (svd)"]),
+    "robust msac (100 matches)": ("hetero_h msac vmapped", ["cv2 USAC_MAGSAC", "cv2 RANSAC", "hetero_h msac per pair"]),
 }
 
 
@@ -360,10 +389,13 @@ def main(argv=None):
     print(f"# hetero_h benchmarks ({ctx.threads}): jax {head['jax']} on {head['devices']}, numpy {head['numpy']}, "
           f"cv2 {head['cv2']}; {a.dtype}; load average {head['load_before']} on {head['cpus']} CPUs", flush=True)
     child = None
-    if not a.one_core and not a.no_child and jax.default_backend() == "cpu" and hasattr(os, "sched_setaffinity"):
+    child_names = [n for n in names if n not in ("montecarlo", "scaleout", "robust")]  # measured in their own ways
+    use_child = (not a.one_core and not a.no_child and bool(child_names) and jax.default_backend() == "cpu"
+                 and hasattr(os, "sched_setaffinity"))
+    if use_child:
         cj = a.json.with_name(a.json.stem + ".one_core.json")
         cmd = [sys.executable, str(Path(__file__).resolve()), "--one-core", "--json", str(cj),
-               "--dtype", a.dtype, "--scale", str(a.scale), "--only", ",".join(n for n in names if n not in ("montecarlo", "scaleout"))]
+               "--dtype", a.dtype, "--scale", str(a.scale), "--only", ",".join(child_names)]
         cmd += ["--quick"] if a.quick else []
         cmd += ["--reps", str(a.reps)] if a.reps else []
     rows = []
@@ -371,7 +403,7 @@ def main(argv=None):
         t = time.perf_counter()
         rows += REGISTRY[name](ctx)
         print(f"  {name}: {time.perf_counter() - t:.1f} s, load {load()}", flush=True)
-    if not a.one_core and not a.no_child and jax.default_backend() == "cpu" and hasattr(os, "sched_setaffinity"):
+    if use_child:
         print("  one-core child ...", flush=True)  # after the main run: the two never overlap
         child = subprocess.run(cmd, capture_output=True, text=True)
         if child.returncode == 0:

@@ -238,8 +238,9 @@ def test_match_planes_against_brute_force():
         labels = rng.integers(-1, m, n)
         got = robust.match_planes(labels, truth)
         K_, m_ = int(truth.max()), int(labels.max()) + 1
-        def total(assign):
+        def total(assign, labels=labels, truth=truth):
             return sum(np.sum((labels == d) & (truth == j + 1)) for j, d in enumerate(assign) if d >= 0)
+
         best = max(total(p[:K_]) for p in itertools.permutations(list(range(m_)) + [-1] * K_))
         assert total(got) == best
         assert len(set(got[got >= 0].tolist())) == np.sum(got >= 0)  # one-to-one

@@ -24,7 +24,8 @@ Command: `hetero-h experiment robust [--quick] [--out results]`
   the H of its own plane for (b), and for (a) under the detected plane matched to its label
   (`robust.match_planes` on fold A, the matching of the misclassification error); points of a
   label without a matched plane are counted as unmatched. The ratio (a)/(b) is that of the
-  medians over the same (matched) points.
+  medians over the same (matched) points. Diagnostic: (b) with every labelled plane fitted
+  on its own (the per-plane normalised DLT).
 """
 
 import time
@@ -194,13 +195,14 @@ def _slot_errors(Hs, x, xp, size):
     return e
 
 
-def labelled_homographies(x, xp, truth, size):
+def labelled_homographies(x, xp, truth, size, joint=True):
     """(b): the joint homographies of the labelled planes (raw labels) of one fold, each plane
     padded to `size` points as `detect_planes` pads them (the same compiled programs):
-    `(Hs (K, 3, 3) with NaN for a plane too small to fit, route, note)`."""
+    `(Hs (K, 3, 3) with NaN for a plane too small to fit, route, note)`; `joint=False`: the
+    per-plane normalised DLT of every plane with 5 points."""
     K = int(truth.max(initial=0))
     sizes = np.array([np.sum(truth == j + 1) for j in range(K)])
-    if np.sum(sizes >= MIN_LABELLED) >= 2:  # smaller planes (none on AdelaideRMF) are not fitted
+    if joint and np.sum(sizes >= MIN_LABELLED) >= 2:  # smaller planes (none on AdelaideRMF) are not fitted
         fitted, route = np.flatnonzero(sizes >= MIN_LABELLED), "weighted"
     else:
         fitted, route = np.flatnonzero(sizes >= 5), "independent"
@@ -232,9 +234,12 @@ def held_out(index, x, xp, truth, size):
     lab_a = np.asarray(lab_a)[:nA]
     match = robust.match_planes(lab_a, truth[A])  # labelled plane j+1 -> detected plane or -1
     H_lab, route, note = labelled_homographies(x[A], xp[A], truth[A], size)
+    # diagnostic: the labelled planes fitted separately (the per-plane normalised DLT)
+    H_ind = H_lab if route == "independent" else labelled_homographies(x[A], xp[A], truth[A], size, joint=False)[0]
     Bi = B[truth[B] >= 1]
     j = truth[Bi] - 1
     e_lab = _slot_errors(H_lab, x[Bi], xp[Bi], size)[j, np.arange(len(Bi))]
+    e_ind = _slot_errors(H_ind, x[Bi], xp[Bi], size)[j, np.arange(len(Bi))]
     e_det = _slot_errors(np.asarray(H_det), x[Bi], xp[Bi], size)[np.maximum(match[j], 0), np.arange(len(Bi))]
     matched = match[j] >= 0
     e_det = np.where(matched, e_det, np.nan)
@@ -253,6 +258,7 @@ def held_out(index, x, xp, truth, size):
         misclassification_fold_a=robust.misclassification_error(lab_a, truth[A]),
         labelled_route=route, labelled_note=note, detected_joint=info.joint,
         labelled_plane_medians=[med(e_lab[j == k]) for k in range(K)],
+        labelled_independent_median=med(e_ind), labelled_independent_plane_medians=[med(e_ind[j == k]) for k in range(K)],
         detected_plane_medians=[med(e_det[j == k]) for k in range(K)],
     )
 
@@ -346,8 +352,8 @@ def claims(results, cfg):
             f"mean over {len(seqs)} sequences: detect_planes {ours:.3f}, sequential USAC_MAGSAC (best global "
             f"threshold {best:g} px) {cv:.3f}; lower on {wins}/{len(seqs)}", bool(ours < cv) if not cfg["quick"] else None))
         lines += ["", "| sequence | n | planes | found | ours | " + " | ".join(f"cv {t:g} px" for t in cfg["cv_thresholds"])
-                  + " | joint | held-out detected (px) | held-out labelled (px) | ratio | unmatched |",
-                  "|---|---|---|---|---|" + "---|" * (len(cfg["cv_thresholds"]) + 5)]
+                  + " | joint | held-out detected (px) | held-out labelled (px) | ratio | unmatched "
+                  "| labelled, per-plane DLT (px) |", "|---|---|---|---|---|" + "---|" * (len(cfg["cv_thresholds"]) + 6)]
         for r in seqs:
             lines.append(f"| {r['name']} | {r['n']} | {r['planes']} | {r['found']} | {r['ours']:.3f} | "
                          + " | ".join(f"{r[f'cv_{t:g}']:.3f} ({r[f'cv_{t:g}_found']})" for t in cfg["cv_thresholds"])
@@ -363,7 +369,7 @@ def _fmt(v, spec=".3f"):
 
 def held_out_cells(h):
     return " | ".join([_fmt(h["detected_median"], ".2f"), _fmt(h["labelled_median"], ".2f"), _fmt(h["ratio"]),
-                       _fmt(h["unmatched"], ".2f")])
+                       _fmt(h["unmatched"], ".2f"), _fmt(h["labelled_independent_median"], ".2f")])
 
 
 def held_out_claim(ho):
