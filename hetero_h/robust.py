@@ -84,7 +84,7 @@ from .geometry import homogeneous
 from .normalization import centroid_and_scale
 
 __all__ = ["RobustInfo", "PlanesInfo", "robust_homography", "detect_planes", "misclassification_error",
-           "INLIER_QUANTILE", "chi2_2_quantile"]
+           "match_planes", "INLIER_QUANTILE", "chi2_2_quantile"]
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -650,10 +650,12 @@ def _plane_errors(x, xp, valid, Hs, error):
     return jax.vmap(one)(Hs)
 
 
-def _padded(planes, dtype):
-    """The padded form `(x, xp, mask)` of a list of planes, `n_max` rounded up to a power of two
-    (≥ 16) so that the joint fits of different scenes share their compiled programs."""
-    n_max = max(16, 1 << (max(len(p[0]) for p in planes) - 1).bit_length())
+def _padded(planes, dtype, n_max):
+    """The padded form `(x, xp, mask)` of a list of planes, each padded to `n_max` points: the
+    number of input points of [`detect_planes`][], so that the joint fit's shape is `(m, n)`
+    whatever the planes' sizes, and a caller who pads its inputs to a few sizes (with `mask`)
+    compiles one joint program per size and number of planes (a subset or re-split of the
+    same matches included)."""
     m = len(planes)
     X, XP = np.zeros((m, n_max, 2)), np.zeros((m, n_max, 2))
     M = np.zeros((m, n_max), bool)
@@ -761,7 +763,7 @@ def detect_planes(
         else:
             try:
                 kw = {} if sigma is None else {"sigma": float(st.sigma)}
-                Hj = joint_homographies(_padded(planes, x.dtype), method=route, throw=False, **kw)
+                Hj = joint_homographies(_padded(planes, x.dtype, n), method=route, throw=False, **kw)
                 if np.all(np.isfinite(np.asarray(Hj))):
                     Hs_out = np.asarray(Hj)
                 else:
@@ -770,7 +772,7 @@ def detect_planes(
             except (ValueError, RuntimeError) as err:
                 note = f"joint route {route!r} failed ({err}); independent normalised DLT used"
                 route = "independent"
-                Hs_out = np.asarray(joint_homographies(_padded(planes, x.dtype), method="independent", throw=False))
+                Hs_out = np.asarray(joint_homographies(_padded(planes, x.dtype, n), method="independent", throw=False))
         labels = assign(Hs_out, t2)
     labels = jnp.asarray(labels, jnp.int32)
     Hs_out = jnp.asarray(Hs_out, x.dtype).reshape(-1, 3, 3)
@@ -781,17 +783,10 @@ def detect_planes(
     return labels, Hs_out
 
 
-def misclassification_error(labels, truth) -> float:
-    """The usual multi-model fitting measure: the fraction of points whose label is wrong after
-    the best one-to-one matching of the detected planes to the true ones (Hungarian
-    algorithm), outliers counted as a class of their own (matched to the true outliers).
-    `labels` follows [`detect_planes`][] (−1 outlier, planes `0..m−1`), `truth` AdelaideRMF's
-    convention (0 outlier, planes `1..K`).
-
-    **Arguments:** `labels` (n,) int from [`detect_planes`][]; `truth` (n,) int, 0 = outlier.
-
-    **Returns:** a float in [0, 1].
-    """
+def _plane_overlap(labels, truth):
+    """`(lab, tru, overlap, pairs)`: the labels as int arrays, `overlap[i, j]` the number of
+    points detected in plane `i` and labelled plane `j + 1`, and `pairs = (rows, cols)` of the
+    best one-to-one matching (Hungarian algorithm, maximal total overlap)."""
     from scipy.optimize import linear_sum_assignment
 
     lab = np.asarray(labels).astype(int)
@@ -800,13 +795,43 @@ def misclassification_error(labels, truth) -> float:
         raise ValueError(f"labels and truth must be (n,) arrays of one length, got {lab.shape} and {tru.shape}")
     m = int(lab.max(initial=-1)) + 1
     K = int(tru.max(initial=0))
-    # overlap[i, j]: points detected in plane i and labelled plane j+1
-    overlap = np.zeros((max(m, 1), max(K, 1)))
+    overlap = np.zeros((m, K))
     for i in range(m):
         for j in range(K):
             overlap[i, j] = np.sum((lab == i) & (tru == j + 1))
-    correct = np.sum((lab == -1) & (tru == 0))
-    if m and K:
-        r, cidx = linear_sum_assignment(-overlap[:m, :K])
-        correct += overlap[r, cidx].sum()
+    pairs = linear_sum_assignment(-overlap) if m and K else (np.zeros(0, int), np.zeros(0, int))
+    return lab, tru, overlap, pairs
+
+
+def match_planes(labels, truth) -> np.ndarray:
+    """The best one-to-one matching of detected planes to labelled planes, the one behind
+    [`misclassification_error`][] (Hungarian algorithm on the point overlaps).
+
+    **Arguments:** `labels` (n,) int from [`detect_planes`][] (−1 outlier, planes `0..m−1`);
+    `truth` (n,) int, AdelaideRMF's convention (0 outlier, planes `1..K`).
+
+    **Returns:** (K,) int: entry `j` is the detected plane matched to labelled plane `j + 1`,
+    or −1 when it has none (fewer detected than labelled planes, or a pair of the matching
+    without a common point: such a pair adds nothing to the misclassification error either).
+    """
+    _, tru, overlap, (r, c) = _plane_overlap(labels, truth)
+    out = np.full(overlap.shape[1], -1)
+    common = overlap[r, c] > 0
+    out[c[common]] = r[common]
+    return out
+
+
+def misclassification_error(labels, truth) -> float:
+    """The usual multi-model fitting measure: the fraction of points whose label is wrong after
+    the best one-to-one matching of the detected planes to the true ones ([`match_planes`][],
+    Hungarian algorithm), outliers counted as a class of their own (matched to the true outliers).
+    `labels` follows [`detect_planes`][] (−1 outlier, planes `0..m−1`), `truth` AdelaideRMF's
+    convention (0 outlier, planes `1..K`).
+
+    **Arguments:** `labels` (n,) int from [`detect_planes`][]; `truth` (n,) int, 0 = outlier.
+
+    **Returns:** a float in [0, 1].
+    """
+    lab, tru, overlap, (r, c) = _plane_overlap(labels, truth)
+    correct = np.sum((lab == -1) & (tru == 0)) + overlap[r, c].sum()
     return float(1.0 - correct / len(lab))
