@@ -139,7 +139,8 @@ def _run_many(names, out: Path, quick: bool, *, title: str, report_dir: Path, jo
             reports[name] = rep = ex.run_experiment(name, out, quick=quick, catch=True)
             _done_line(i, total, rep)
     reports = [reports[n] for n in names]
-    path = ex.write_report(reports, report_dir, title=title, quick=quick)
+    path = ex.write_report(reports, report_dir, title=title, quick=quick, wall=time.perf_counter() - t0,
+                           jobs=min(jobs, total))
     n_err = sum(r.error is not None for r in reports)
     print(f"report: {path} ({len(reports)} experiments, {n_err} failed, "
           f"{_fmt(time.perf_counter() - t0)})")

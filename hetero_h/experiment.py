@@ -425,8 +425,9 @@ def _fmt_seconds(s) -> str:
 
 
 def write_report(reports: list[ExperimentReport], out_dir, *, title: str = "hetero_h: reproduction report",
-                 quick: bool | None = None) -> Path:
-    """Write `out_dir/report.md` and return its path.
+                 quick: bool | None = None, wall: float | None = None, jobs: int = 1) -> Path:
+    """Write `out_dir/report.md` and return its path (`wall`: the run's wall time, when the
+    experiments ran side by side in `jobs` processes; the total is then that, not the sum).
 
     The report has the provenance (commit, date, version, quick or full), a table of the
     experiments with their run time, the table "claim of the report — measured here — holds?"
@@ -449,7 +450,11 @@ def write_report(reports: list[ExperimentReport], out_dir, *, title: str = "hete
     if quick is not None:
         lines.append(f"- mode: {'quick (reduced sizes)' if quick else 'full'}")
     total = sum(r.seconds or 0.0 for r in reports)
-    lines += [f"- total time: {_fmt_seconds(total)}", ""]
+    if wall is not None and jobs > 1:
+        lines += [f"- total time: {_fmt_seconds(wall)} wall, {jobs} experiments at a time "
+                  f"(the experiments' times below add up to {_fmt_seconds(total)})", ""]
+    else:
+        lines += [f"- total time: {_fmt_seconds(total)}", ""]
 
     lines += ["## Experiments", "", "| experiment | time | claims | hold | fail | status |",
               "|---|---|---|---|---|---|"]

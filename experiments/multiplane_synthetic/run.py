@@ -36,8 +36,10 @@ ANCHOR = 0.3765 / 0.4748
 
 def settings(quick: bool) -> dict:
     if quick:
-        return dict(protocol_scenes=3, m_values=[], m_scenes=0, sigmas=[0.5], sigma_scenes=1,
-                    points=50, methods=list(METHODS), quick=True)
+        # no timing in the quick run: the two extra whole-program compilations it needs cost more
+        # than the rest of the run (the time ratio is benchmarks/bench_joint.py's part 1)
+        return dict(protocol_scenes=3, m_values=[], m_scenes=0, sigmas=[0.5], sigma_scenes=2,
+                    points=50, methods=list(METHODS), quick=True, timing=False)
     return dict(protocol_scenes=64, m_values=[2, 3, 6, 10], m_scenes=12,
                 sigmas=[0.25, 0.5, 2.0, 4.0], sigma_scenes=12, points=50, methods=list(METHODS), quick=False)
 
@@ -135,7 +137,10 @@ def claims(results, cfg):
     rows.append(ClaimRow("SPEC §5: \"weighted\" (report covariances only) reaches the joint ML accuracy "
                          "(within 1%, ≥ 3 planes, σ = 1 px)", "weighted / ML RMS: " + "; ".join(worst),
                          ex.verdict(pairs, 0.01)))
-    if all("weighted_s" in c for c in A):
+    if not cfg.get("timing", True):
+        rows.append(ClaimRow("\"weighted\" at ≤ 1/10 of the time of ML (issue 9 goal, 4 planes × 50 points)",
+                             "not timed in the quick run (benchmarks/bench_joint.py times it)", None))
+    elif all("weighted_s" in c for c in A):
         tw = np.median([c["weighted_s"] for c in A])
         tm = np.median([c["ml_s"] for c in A])
         rows.append(ClaimRow("\"weighted\" at ≤ 1/10 of the time of ML (issue 9 goal, 4 planes × 50 points)",

@@ -25,7 +25,7 @@ def plot(results: dict, cfg: dict, out_dir) -> list[Path]:
     # Part A: T-terms vs σ
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     ca = results["cells_a"]
-    for preset in presets:
+    for preset in list(cfg.get("scenes_a", presets)):
         for sid in sorted({c["scene"] for c in ca if c["preset"] == preset}):
             c = select(ca, scene=sid, sort_by="sigma")
             s = np.array([x["sigma"] for x in c])

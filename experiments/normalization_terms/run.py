@@ -66,7 +66,9 @@ SIGMAS_A = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 4.0)
 
 def settings(quick: bool = False) -> dict:
     if quick:
-        return dict(scenes=["spread50", "near_collinear"], scenes_per_preset_a=1,
+        # Part A (the heavy program: both rows, both inner derivatives and jacfwd) on one scene
+        # only: each point count is one more compilation of it
+        return dict(scenes=["spread50", "near_collinear"], scenes_a=["near_collinear"], scenes_per_preset_a=1,
                     sigmas_a=[0.1, 1.0], trials_a=20, scenes_per_preset_b=2, sigmas_b=[1.0],
                     trials_b=300, chunk_size=300, quick=True)
     return dict(scenes=list(SCENES), scenes_per_preset_a=2, sigmas_a=list(SIGMAS_A), trials_a=100,
@@ -191,6 +193,11 @@ def _noise_free_tterms(x, xp):
     return jnp.stack(out)
 
 
+def part_a_presets(cfg) -> list[str]:
+    """The scene presets of Part A (all of `cfg["scenes"]` unless `cfg["scenes_a"]` says)."""
+    return list(cfg.get("scenes_a", cfg["scenes"]))
+
+
 def make_scenes(presets, per_preset, salt) -> list[dict]:
     base = jax.random.fold_in(jax.random.key(SEED), salt)
     return ex.single_plane_scenes(SCENES, presets, per_preset, base, stride=1000)
@@ -206,7 +213,7 @@ def _anisotropy(x):
 
 def run(out_dir: Path, cfg: dict, progress: bool = True) -> dict:
     ck_dir = ex.checkpoint_dir(out_dir, "quick" if cfg.get("quick") else "full")
-    scenes_a = make_scenes(cfg["scenes"], cfg["scenes_per_preset_a"], 0)
+    scenes_a = make_scenes(part_a_presets(cfg), cfg["scenes_per_preset_a"], 0)
     scenes_b = make_scenes(cfg["scenes"], cfg["scenes_per_preset_b"], 1)
     n_cells = len(scenes_a) * len(cfg["sigmas_a"]) + len(scenes_b) * len(cfg["sigmas_b"])
     bar = ex.Progress(n_cells, NAME, progress)
@@ -309,7 +316,7 @@ def claims(results: dict, cfg: dict) -> tuple[list[ClaimRow], str]:
         False))
 
     parts = []
-    for preset in cfg["scenes"]:
+    for preset in part_a_presets(cfg):
         v = [f"{np.median([x['tT_exact_median'] for x in select(ca, preset=preset, sigma=s)]):.2g}" for s in sa]
         parts.append(f"{preset}: " + ", ".join(v))
     grows = all(
@@ -380,7 +387,7 @@ def _tables(results, cfg) -> str:
            "said; eq. 16 with 2 rows: max over trials), and the relative change of C when Xi_T is "
            "dropped (exact, 2 rows).", "",
            *table_head("scene", "quantity", "σ = 0", *(f"σ = {s:g}" for s in sa))]
-    for preset in cfg["scenes"]:
+    for preset in part_a_presets(cfg):
         nf = [s for s in results["scenes_a"] if s["preset"] == preset]
         row1 = [f"{max(x['tT_noise_free_exact'] for x in nf):.1e}"]
         row2 = [f"{max(x['tT_noise_free_approx'] for x in nf):.1e}"]

@@ -37,7 +37,8 @@ ANCHORS = {0.1: 1.2, 0.3: 2.7, 1.0: 17.5}
 
 def settings(quick: bool) -> dict:
     if quick:
-        return dict(m_values=[3], sigmas=[0.3], scenes=2, points=50, quick=True)
+        # m = 4 only: the σ sweep runs at m = 4, so every route compiles for one shape
+        return dict(m_values=[4], sigmas=[0.3], scenes=2, points=50, quick=True)
     return dict(m_values=[3, 4, 6, 10], sigmas=[0.1, 0.3, 1.0, 3.0], scenes=12, points=50, quick=False)
 
 
