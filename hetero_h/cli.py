@@ -99,9 +99,6 @@ def _print_report_rows(report: ex.ExperimentReport) -> None:
 def _run_one(name: str, out: Path, quick: bool) -> ex.ExperimentReport:
     """One experiment in a worker process of `reproduce --jobs N` (float64, the one-thread CPU
     pool, no progress bars: the parent prints one line per finished experiment)."""
-    import os
-
-    os.environ["TQDM_DISABLE"] = "1"
     _enable_x64()
     return ex.run_experiment(name, out, quick=quick, catch=True)
 
@@ -123,16 +120,27 @@ def _run_many(names, out: Path, quick: bool, *, title: str, report_dir: Path, jo
     total = len(names)
     if jobs > 1 and total > 1:
         import multiprocessing
+        import os
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         print(f"{total} experiments{' (quick)' if quick else ''} in {min(jobs, total)} worker "
               "processes ...", flush=True)
-        with ProcessPoolExecutor(min(jobs, total), mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(_run_one, name, out, quick) for name in names]
-            for i, fut in enumerate(as_completed(futures), 1):
-                rep = fut.result()
-                reports[names[futures.index(fut)]] = rep
-                _done_line(i, total, rep)
+        # the workers inherit the environment at spawn: no progress bars from them (tqdm reads
+        # TQDM_DISABLE when it is imported)
+        saved = os.environ.get("TQDM_DISABLE")
+        os.environ["TQDM_DISABLE"] = "1"
+        try:
+            with ProcessPoolExecutor(min(jobs, total), mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = [pool.submit(_run_one, name, out, quick) for name in names]
+                for i, fut in enumerate(as_completed(futures), 1):
+                    rep = fut.result()
+                    reports[names[futures.index(fut)]] = rep
+                    _done_line(i, total, rep)
+        finally:
+            if saved is None:
+                os.environ.pop("TQDM_DISABLE", None)
+            else:
+                os.environ["TQDM_DISABLE"] = saved
     else:
         for i, name in enumerate(names, 1):
             print(f"[{i}/{total}] {name}{' (quick)' if quick else ''} ...", flush=True)
