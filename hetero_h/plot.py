@@ -36,7 +36,7 @@ def uncertainty_ellipses(ax, means, covs, *, k: float = 2.0, scale: float = 1.0,
         raise ValueError(
             f"means must be (q, 2) and covs (q, 2, 2), got {means.shape} and {covs.shape}"
         )
-    paths = [ellipse_path(m, c * scale**2, k) for m, c in zip(means, covs)]
+    paths = [ellipse_path(m, c * scale**2, k) for m, c in zip(means, covs, strict=True)]
     style = {"colors": "tab:red", "linewidths": 0.8, **style}
     coll = LineCollection(paths, **style)
     ax.add_collection(coll)

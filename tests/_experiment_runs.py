@@ -11,7 +11,6 @@ import os
 import subprocess
 import sys
 
-
 #: the hang guard of every experiment smoke run: far above a run's time on a quiet machine
 #: (≤ 2 min), so that a loaded machine (4 min measured at load 12) does not fail it
 HANG_GUARD_S = 1200

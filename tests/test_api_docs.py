@@ -4,8 +4,6 @@
 from _scripts import ROOT, load_script
 
 
-
-
 def test_api_reference_is_current():
     gen = load_script("gen_api")
     assert (ROOT / "docs" / "api.md").read_text() == gen.generate(), "docs/api.md is stale: run python scripts/gen_api.py"

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.io
+from _scenes import apply_h, intrinsics, rep, rotation
 from scipy import stats
 
-from _scenes import apply_h, intrinsics, rep, rotation
 from hetero_h import cli
 from hetero_h import estimate as est
 from hetero_h.io import read_matches

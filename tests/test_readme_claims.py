@@ -1,14 +1,10 @@
 """scripts/readme_claims.py pastes the claims table of a reproduce report into the README."""
 
-from pathlib import Path
 
 import pytest
-
-from hetero_h.experiment import ClaimRow, ExperimentReport, write_report
-
 from _scripts import ROOT, load_script
 
-
+from hetero_h.experiment import ClaimRow, ExperimentReport, write_report
 
 
 def test_paste_replaces_only_the_marked_block(tmp_path):

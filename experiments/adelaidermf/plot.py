@@ -82,7 +82,7 @@ def _curves(results, cfg, out_dir) -> Path:
         ax.xaxis.set_minor_formatter(NullFormatter())
     axes[0].legend(fontsize=7)
     cal = summ["calibration"]
-    for i, meth in enumerate(dict.fromkeys(c["method"] for c in cal)):
+    for meth in dict.fromkeys(c["method"] for c in cal):
         pts = [(xs[c["n"]], c["ratio"]) for c in cal if c["method"] == meth]
         x, y = map(np.array, zip(*pts, strict=True))
         axes[2].plot(x, y, marker="o", ms=3, lw=1, label=f"NEES {meth}")

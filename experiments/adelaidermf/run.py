@@ -292,11 +292,11 @@ def run_heldout(cleaned, cfg, progress=True) -> dict:
     t0 = time.perf_counter()
     for method in cfg.single:
         fn = _single_fit(method)
-        for n, items in batches.items():
+        for items in batches.values():
             X = jnp.asarray(np.stack([it[5] for it in items]))
             XP = jnp.asarray(np.stack([it[6] for it in items]))
             H, C, s2 = (np.asarray(a) for a in fn(X, XP))
-            for b, (si, j, f, r, regime, *_) in enumerate(items):
+            for b, (si, j, f, _r, regime, *_) in enumerate(items):
                 planes, splits = next((p, s) for i, _, p, s, _ in seqs if i == si)
                 if not np.all(np.isfinite(H[b])):
                     add(si, j, regime, method, None, None)

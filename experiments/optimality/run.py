@@ -28,10 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import hetero_h as hh
+from hetero_h import experiment as ex
 from hetero_h import kcr
 from hetero_h import montecarlo as mc
 from hetero_h import optimal as opt
-from hetero_h import experiment as ex
 from hetero_h import synthetic as syn
 from hetero_h.experiment import ClaimRow, ExperimentReport, finish, plot_module, start, timed
 
