@@ -40,6 +40,17 @@ from hetero_h import synthetic as syn  # noqa: E402
 
 
 def maxrss_mb():
+    """Peak resident set size of this process, MB: `VmHWM` of `/proc/self/status` (Linux), the
+    high-water mark of this process image. Not `getrusage(...).ru_maxrss`: Linux keeps that
+    across `execve`, so a child started by `subprocess` reports its parent's peak when larger
+    (the 1027 MB this benchmark printed for m = 200 before was the parent's, after Part 1)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
