@@ -161,8 +161,10 @@ def _plane_estimate(x, xp, L, mask):
     xs, xps, Hs = jax.lax.stop_gradient((x, xp, H))
     Xi = normalized_dlt_noise_jacobian(xs, xps, mask=mask)
     n = x.shape[0]
-    Xi = jnp.where(jnp.repeat(mask, 4)[None, :], Xi, 0.0)
-    G = jnp.einsum("kpa,pab->kpb", Xi.reshape(9, n, 4), L, precision=_HI).reshape(9, 4 * n)
+    cols = jnp.repeat(mask, 4)[None, :]
+    Xi = jnp.where(cols, Xi, 0.0)
+    # zero at padding whatever the padded noise factors hold (NaN included)
+    G = jnp.where(cols, jnp.einsum("kpa,pab->kpb", Xi.reshape(9, n, 4), L, precision=_HI).reshape(9, 4 * n), 0.0)
     nl = estimate_noise_level(xs, xps, Hs, noise_jacobian=Xi, mask=mask)
     return H, G, info.status, nl.rss, nl.q_norm2
 
