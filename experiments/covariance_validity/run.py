@@ -41,7 +41,7 @@ from hetero_h.experiment import ClaimRow, ExperimentReport, fmt_range, select, t
 
 NAME = "covariance_validity"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
-RUNTIME = {"quick": "about 20 s", "full": "3.5 min"}
+RUNTIME = {"quick": "40 s CPU", "full": "3.5 min"}
 SEED = 2005
 
 #: scene presets: name -> (description, SceneConfig factory)

@@ -54,7 +54,7 @@ from hetero_h.experiment import (
 
 NAME = "noise_free_substitution"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
-RUNTIME = {"quick": "about 17 s", "full": "3.3 min"}
+RUNTIME = {"quick": "35 s CPU", "full": "3.3 min"}
 SEED = 2605
 
 SCENES = syn.PRESETS

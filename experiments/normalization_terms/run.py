@@ -51,7 +51,7 @@ from hetero_h.experiment import (
 
 NAME = "normalization_terms"
 #: measured on this project's machine (2 shared CPU cores, jax 0.10.2, float64)
-RUNTIME = {"quick": "about 35 s", "full": "2.4 min"}
+RUNTIME = {"quick": "54 s CPU (one compiled Part A program)", "full": "2.4 min"}
 SEED = 3205
 
 SCENES = syn.PRESETS

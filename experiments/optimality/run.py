@@ -36,7 +36,7 @@ from hetero_h import synthetic as syn
 from hetero_h.experiment import ClaimRow, ExperimentReport, finish, plot_module, start, timed
 
 NAME = "optimality"
-RUNTIME = {"quick": "about 40 s CPU (3 min wall on the loaded machine)",
+RUNTIME = {"quick": "35 s CPU",
            "full": "24.5 min wall on one core (35 cells × 3000 trials, about 35 s a cell, machine shared)"}
 SEED = 2012
 
