@@ -52,6 +52,33 @@ def _median_time(f, repeats):
     return statistics.median(ts)
 
 
+def measure(B, n, reps, cv2, methods=("gold_standard", "fns")):
+    """Seconds per homography of each `optimal` method (`jit(vmap)` over a (B, n, 2) batch,
+    compile apart), of the batched `normalized_dlt` and of `cv2.findHomography(method=0)` in a
+    loop over min(B, 1000) of the same pairs (when `cv2` is given); with the first call's
+    time, the non-OK count and the LM steps. Returns a dict name -> dict."""
+    x, xp = make_batch(B, n, seed=1)
+    X, Xp = jnp.asarray(x), jnp.asarray(xp)
+    out = {}
+    for name in methods:
+        f = getattr(optimal, name)
+        g = jax.jit(jax.vmap(lambda a_, b_, f=f: f(a_, b_, return_info=True)))
+        t0 = time.perf_counter()
+        H, info = jax.block_until_ready(g(X, Xp))
+        first = time.perf_counter() - t0
+        t = _median_time(lambda g=g: jax.block_until_ready(g(X, Xp)), reps)
+        steps = np.asarray(info.steps)
+        out[name] = dict(seconds=t / B, items=B, first_s=first, H=np.asarray(H),
+                         non_ok=int((np.asarray(info.status) != 0).sum()),
+                         steps_median=float(np.median(steps)), steps_max=int(steps.max()))
+    g = jax.jit(jax.vmap(hetero_h.normalized_dlt))
+    out["normalized_dlt"] = dict(seconds=_median_time(lambda: jax.block_until_ready(g(X, Xp)), reps) / B, items=B)
+    if cv2 is not None:
+        Bc = min(B, 1000)
+        out["cv2"] = dict(seconds=_median_time(lambda: cv_loop(x[:Bc], xp[:Bc]), reps) / Bc, items=Bc)
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
@@ -62,8 +89,6 @@ def main(argv=None):
     a = p.parse_args(argv)
     B = a.batch or (256 if a.quick else 2048)
     reps = a.repeats or (2 if a.quick else 5)
-    x, xp = make_batch(B, a.n, seed=1)
-    X, Xp = jnp.asarray(x), jnp.asarray(xp)
     try:
         import cv2
 
@@ -72,36 +97,21 @@ def main(argv=None):
         cv2, cvv = None, "absent"
     print(f"jax {jax.__version__} on {jax.devices()[0]}, cv2 {cvv}; float64, batch {B}, n = {a.n}, "
           f"median of {reps}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
-    methods = {"gold_standard": optimal.gold_standard, "fns": optimal.fns}
-    if a.all:
-        methods.update(sampson_fit=optimal.sampson_fit, hyper_renormalization=optimal.hyper_renormalization)
-    res, Hs = {}, {}
-    for name, f in methods.items():
-        g = jax.jit(jax.vmap(lambda a_, b_, f=f: f(a_, b_, return_info=True)))
-        t0 = time.perf_counter()
-        H, info = jax.block_until_ready(g(X, Xp))
-        compile_s = time.perf_counter() - t0
-        t = _median_time(lambda g=g: jax.block_until_ready(g(X, Xp)), reps)
-        res[name] = t / B
-        Hs[name] = np.asarray(H)
-        st = np.asarray(info.status)
-        print(f"{name:24s} {1e6 * t / B:9.1f} µs/homography  (first call incl. compile {compile_s:.1f} s; "
-              f"non-OK {int((st != 0).sum())}/{B}; steps median {np.median(np.asarray(info.steps)):.0f}, "
-              f"max {int(np.max(np.asarray(info.steps)))})")
-    g = jax.jit(jax.vmap(hetero_h.normalized_dlt))
-    t = _median_time(lambda: jax.block_until_ready(g(X, Xp)), reps)
-    res["normalized_dlt"] = t / B
-    print(f"{'normalized_dlt':24s} {1e6 * t / B:9.1f} µs/homography")
-    if cv2 is not None:
-        Bc = min(B, 1000)
-        t = _median_time(lambda: cv_loop(x[:Bc], xp[:Bc]), reps)
-        res["cv2"] = t / Bc
-        print(f"{'cv2 (method=0)':24s} {1e6 * t / Bc:9.1f} µs/homography  (Python loop over {Bc})")
+    methods = ("gold_standard", "fns") + (("sampson_fit", "hyper_renormalization") if a.all else ())
+    r = measure(B, a.n, reps, cv2, methods)
+    for name in methods:
+        m = r[name]
+        print(f"{name:24s} {1e6 * m['seconds']:9.1f} µs/homography  (first call incl. compile {m['first_s']:.1f} s; "
+              f"non-OK {m['non_ok']}/{B}; steps median {m['steps_median']:.0f}, max {m['steps_max']})")
+    print(f"{'normalized_dlt':24s} {1e6 * r['normalized_dlt']['seconds']:9.1f} µs/homography")
+    if "cv2" in r:
+        print(f"{'cv2 (method=0)':24s} {1e6 * r['cv2']['seconds']:9.1f} µs/homography  (Python loop over "
+              f"{r['cv2']['items']})")
         for name in [*methods, "normalized_dlt"]:
-            print(f"  {name} / cv2 = {res[name] / res['cv2']:.2f}")
-    d = np.abs(Hs["fns"] - Hs["gold_standard"]).max(axis=(1, 2))
+            print(f"  {name} / cv2 = {r[name]['seconds'] / r['cv2']['seconds']:.2f}")
+    d = np.abs(r["fns"]["H"] - r["gold_standard"]["H"]).max(axis=(1, 2))
     print(f"FNS vs Gold Standard: max |ΔH| median {np.median(d):.1e} (the two estimates differ at second order)")
-    return res
+    return {k: v["seconds"] for k, v in r.items()}
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """hetero_h benchmark suite: the project and its peers, one run, same inputs, medians, JSON.
 
-    python benchmarks/run.py [--quick] [--only dlt,jacobian,montecarlo,scaleout,robust,limit] [--dtype float64|float32]
+    python benchmarks/run.py [--quick] [--only dlt,jacobian,montecarlo,scaleout,robust,optimal,joint,limit] [--dtype float64|float32]
                              [--scale K] [--json PATH] [--no-child]
     hetero-h bench [same options]
 
@@ -285,6 +285,58 @@ def bench_robust(ctx):
     return rows
 
 
+# --------------------------------------------------------------------------- optimal and joint estimators
+
+
+@bench("optimal")
+def bench_optimal(ctx):
+    """Gold Standard and FNS per homography (n = 50), one `jit(vmap)` over a batch, against
+    `cv2.findHomography(method=0)` on the same pairs and the batched normalised DLT
+    (`bench_optimal.py`). Their Levenberg–Marquardt steps solve with lineax (batched LAPACK
+    under `vmap`), so the row runs in the one-core child only (see Threads)."""
+    if not ctx.one_core and jax.default_backend() == "cpu":
+        return []
+    import bench_optimal as bo
+
+    B = (256 if ctx.quick else 2048) * ctx.scale
+    r = bo.measure(B, 50, min(ctx.reps, 5), _cv2())
+    rows = [Row("optimal n=50", "n=50", f"hetero_h {k}", v["seconds"], v["items"],
+                max(v["first_s"] - v["seconds"] * v["items"], 0.0), ctx.threads,
+                f"non-OK {v['non_ok']}/{B}, LM steps median {v['steps_median']:.0f}, max {v['steps_max']}")
+            for k, v in r.items() if k in ("gold_standard", "fns")]
+    rows.append(Row("optimal n=50", "n=50", "hetero_h normalized_dlt", r["normalized_dlt"]["seconds"], B, None,
+                    ctx.threads))
+    if "cv2" in r:
+        rows.append(Row("optimal n=50", "n=50", "cv2 method=0", r["cv2"]["seconds"], r["cv2"]["items"], None,
+                        ctx.threads, "Python loop over the same pairs"))
+    return rows
+
+
+@bench("joint")
+def bench_joint(ctx):
+    """`joint_homographies` "weighted" and "ml" on the SPEC §5 protocol (4 planes × 50 points,
+    σ = 1 px), jitted, calls interleaved over 5 scenes (`bench_joint.py` part 1; "ml" starts
+    from the "weighted" solution, so its time contains it). One-core child only: the
+    whitening SVDs are batched LAPACK under `vmap`."""
+    if not ctx.one_core and jax.default_backend() == "cpu":
+        return []
+    import bench_joint as bj
+
+    m, rounds = 4, 4 if ctx.quick else 20
+    data = [bj.scene(m, seed=10 * s)[1:] for s in range(5)]
+    rows = []
+    for method in ("weighted", "ml"):
+        f = bj.estimator(method, m)
+        ts, firsts = [], []
+        for x, xp in data:
+            med, first = timed(f, x, xp, reps=max(rounds // 4, 1), min_time=0.02)
+            ts.append(med)
+            firsts.append(first)
+        rows.append(Row("joint m=4 n=50", "m=4", f"hetero_h {method}", statistics.median(ts), 1, firsts[0],
+                        ctx.threads, "median over 5 scenes" + (" (starts from weighted)" if method == "ml" else "")))
+    return rows
+
+
 # --------------------------------------------------------------------------- machine limit
 
 
@@ -330,6 +382,8 @@ RATIOS = {  # group: (baseline impl, [impls compared with it]) -> "baseline time
     "noise_jacobian (9, 4n)": ("analytic eq.16 (moments)", ["jacfwd(normalized_dlt)", "jacfwd(normalized_dlt, svd)",
                                                             "analytic exact (moments)", "analytic eq.16 (svd)"]),
     "robust msac (100 matches)": ("hetero_h msac vmapped", ["cv2 USAC_MAGSAC", "cv2 RANSAC", "hetero_h msac per pair"]),
+    "optimal n=50": ("hetero_h gold_standard", ["cv2 method=0", "hetero_h fns", "hetero_h normalized_dlt"]),
+    "joint m=4 n=50": ("hetero_h ml", ["hetero_h weighted"]),  # issue 9's goal: ≤ 0.1
 }
 
 
