@@ -101,6 +101,13 @@ class JointInfo(eqx.Module):
       for `sigmas`/`point_cov` 1, as those are absolute already).
     - `starts`: number of starting points tried ("weighted", "ml": 1, or `n_starts` when the
       cost from the first was implausible as a χ² value; 1 for the other routes).
+    - `chi2_per_dof`: the cost in units of the noise level (`sigma²`) per degree of freedom,
+      `5m − 7` for "weighted" (8 per plane, less the 3m + 7 parameters), `2N − 3m − 7` for
+      "ml" (N matches in all); NaN for the routes without a cost. About 1 (within
+      `6·sqrt(2/dof)`) when the planes are consistent with one camera motion and the noise
+      level; far above 1 when the data reject the joint model (mislabelled or outlying matches,
+      a "plane" that is not planar, a `sigma` too small). The status does not change with it:
+      check it on data you do not trust.
     """
 
     status: Int[Array, ""]
@@ -109,6 +116,7 @@ class JointInfo(eqx.Module):
     cost: Float[Array, ""]
     sigma: Float[Array, ""]
     starts: Int[Array, ""]
+    chi2_per_dof: Float[Array, ""]
 
 
 # --------------------------------------------------------------------------------------------
@@ -671,7 +679,9 @@ def joint_homographies(
         cov = jnp.where(keep_cov, cov * sig2, jnp.nan)
         result.append(0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
     if return_info:
-        result.append(JointInfo(status, plane_status, steps, cost, jnp.sqrt(sig2), tried))
+        dof = 2 * jnp.sum(mask) - 3 * m - 7 if method == "ml" else 5 * m - 7
+        result.append(JointInfo(status, plane_status, steps, cost, jnp.sqrt(sig2), tried,
+                                cost / sig2 / jnp.maximum(dof, 1)))
     return result[0] if len(result) == 1 else tuple(result)
 
 

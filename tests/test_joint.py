@@ -340,3 +340,32 @@ def test_range_constrained_agrees_with_eta_to_first_order(scene):
     assert 2.5 < err[0] / err[1] < 6.5  # first order: ≈ 4
     assert diff[0] / diff[1] > 8.0, (diff, err)  # second order: ≈ 16 (first order would give ≈ 4)
     assert diff[1] < 0.1 * err[1]
+
+
+def test_chi2_per_dof_calibrated_and_flags_inconsistent_planes(scene):
+    """`info.chi2_per_dof` is a χ²/dof of the fit: over 40 noise draws (σ given) its mean is 1
+    within 4 standard errors of the mean (s.e. sqrt(2/dof)/sqrt(40): dof 8 for "weighted",
+    2N − 3m − 7 = 104 for "ml"); with one plane's second view rotated by 10° about its centroid
+    (no longer the same camera motion) it is far above 1, for both; NaN for the closed-form
+    routes."""
+    sigma, K = 0.7, 40
+    mask = jnp.ones((M, N), bool)
+    keys = jax.random.split(jax.random.key(5), K)
+    draws = [scene.noisy(k, sigma=sigma) for k in keys]
+    X, XP = jnp.stack([d[0] for d in draws]), jnp.stack([d[1] for d in draws])
+    c, s = np.cos(np.deg2rad(10.0)), np.sin(np.deg2rad(10.0))
+    R = np.array([[c, -s], [s, c]])
+    x0, xp0 = draws[0]
+    ctr = np.asarray(xp0[0]).mean(0)
+    xp_bad = np.asarray(xp0).copy()
+    xp_bad[0] = (xp_bad[0] - ctr) @ R.T + ctr
+    for method, dof in (("weighted", 5 * M - 7), ("ml", 2 * M * N - 3 * M - 7)):
+        f = jax.jit(jax.vmap(lambda a, b, method=method: joint.joint_homographies(
+            (a, b, mask), method=method, sigma=sigma, return_info=True, throw=False)[1].chi2_per_dof))
+        r = np.asarray(f(X, XP))
+        assert abs(r.mean() - 1.0) < 4 * np.sqrt(2 / dof) / np.sqrt(K), (method, r.mean())
+        bad = float(joint.joint_homographies((x0, jnp.asarray(xp_bad), mask), method=method, sigma=sigma,
+                                             return_info=True, throw=False)[1].chi2_per_dof)
+        assert bad > 1 + 6 * np.sqrt(2 / dof) and bad > 3 * r.max(), (method, bad, r.max())
+    _, info = joint.joint_homographies((x0, xp0, mask), method="svd" if M >= 4 else "translation", return_info=True)
+    assert np.isnan(float(info.chi2_per_dof))
