@@ -80,8 +80,7 @@ from jaxtyping import Array, Float, Int
 from . import _moments
 from . import _validation as val
 from .fit import Fit, fit
-from .geometry import homogeneous
-from .normalization import centroid_and_scale
+from .normalization import _transform, centroid_and_scale
 
 __all__ = ["RobustInfo", "PlanesInfo", "robust_homography", "detect_planes", "misclassification_error",
            "match_planes", "INLIER_QUANTILE", "chi2_2_quantile"]
@@ -146,50 +145,64 @@ class RobustInfo(eqx.Module):
 # geometry in the normalised frame
 
 
-def _adj(A):
-    c0, c1, c2 = A[:, 0], A[:, 1], A[:, 2]
-    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])
-
-
 def _basis_map(P):
-    """`M` with `M e_k ∝ P_k` (k = 1..3) and `M (1,1,1) ∝ P_4`, and the adjugate-based inverse
-    up to scale: `(M, M⁻¹ ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂) adj(A))`."""
-    A = P[:3].T
-    adjA = _adj(A)
-    lam = jnp.matmul(adjA, P[3], precision=_HI)
-    inv_diag = jnp.stack([lam[1] * lam[2], lam[0] * lam[2], lam[0] * lam[1]])
-    return A * lam[None, :], inv_diag[:, None] * adjA
+    """For four points `P` (4, 2) (homogeneous `(x, y, 1)`): `(M, M⁻¹ ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂)
+    adj(A))` as nested lists of scalars, `M e_k ∝ P_k` (k = 1..3) and `M (1,1,1) ∝ P_4`.
+    Scalar arithmetic throughout: under `vmap` each entry is one vector of the batch (tiny
+    batched matrix products and stacks cost several times the arithmetic on CPU)."""
+    xs, ys = [P[k, 0] for k in range(4)], [P[k, 1] for k in range(4)]
+    # rows of adj(A), A = [P1 P2 P3] as columns: cross products of the columns
+    def cross(i, j):
+        return (ys[i] - ys[j], xs[j] - xs[i], xs[i] * ys[j] - xs[j] * ys[i])
+
+    adjA = [cross(1, 2), cross(2, 0), cross(0, 1)]
+    lam = [r[0] * xs[3] + r[1] * ys[3] + r[2] for r in adjA]
+    M = [[xs[k] * lam[k] for k in range(3)], [ys[k] * lam[k] for k in range(3)], list(lam)]
+    d = (lam[1] * lam[2], lam[0] * lam[2], lam[0] * lam[1])
+    Minv = [[d[r] * adjA[r][cidx] for cidx in range(3)] for r in range(3)]
+    return M, Minv
 
 
 def four_point_homography(p: Float[Array, "4 2"], q: Float[Array, "4 2"]) -> Float[Array, "3 3"]:
     """The homography through four correspondences `q_k ~ H p_k`, closed-form (module
     docstring), unit Frobenius norm, sign arbitrary; not finite or singular for degenerate
     samples (three collinear points)."""
-    Mb, _ = _basis_map(homogeneous(q))
-    _, Ma_inv = _basis_map(homogeneous(p))
-    H = jnp.matmul(Mb, Ma_inv, precision=_HI)
-    return H / jnp.sqrt(jnp.sum(H * H))
+    Mb, _ = _basis_map(q)
+    _, Ma_inv = _basis_map(p)
+    H = [[sum(Mb[r][k] * Ma_inv[k][cidx] for k in range(3)) for cidx in range(3)] for r in range(3)]
+    nrm = jax.lax.rsqrt(sum(h * h for row in H for h in row))
+    return jnp.stack([jnp.stack([h * nrm for h in row]) for row in H])
+
+
+#: the four triangles of four points
+_TRIANGLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
 
 
 def _triangles(p):
-    """The four triangles of four points: `(cross (4,), sin (4,))`, the signed doubled areas and
-    the sine of each triangle's smallest angle (`|cross|` over the largest product of two sides)."""
-    tri = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
-    a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
-    u, v, w = b - a, c - a, c - b
-    cr = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
-    nu, nv, nw = (jnp.sqrt(jnp.sum(z * z, axis=1)) for z in (u, v, w))
-    longest = jnp.maximum(jnp.maximum(nu * nv, nu * nw), nv * nw)
-    return cr, jnp.abs(cr) / jnp.where(longest > 0, longest, 1.0)
+    """The four triangles of four points: `(cross, flat)`, lists of the signed doubled areas and
+    of whether the triangle's smallest angle has a sine below `_COLLINEAR_SIN` (`|cross|` over
+    the largest product of two sides, compared squared: no square root, no division)."""
+    cr, flat = [], []
+    for i, j, k in _TRIANGLES:
+        ux, uy = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1]
+        vx, vy = p[k, 0] - p[i, 0], p[k, 1] - p[i, 1]
+        wx, wy = p[k, 0] - p[j, 0], p[k, 1] - p[j, 1]
+        c = ux * vy - uy * vx
+        nu, nv, nw = ux * ux + uy * uy, vx * vx + vy * vy, wx * wx + wy * wy
+        longest = jnp.maximum(jnp.maximum(nu * nv, nu * nw), nv * nw)
+        cr.append(c)
+        flat.append(~(c * c >= _COLLINEAR_SIN**2 * longest) | (longest <= 0))
+    return cr, flat
 
 
 def _sample_ok(p, q):
     """Neither view has three collinear points, and the sample is orientation-consistent."""
-    c1, s1 = _triangles(p)
-    c2, s2 = _triangles(q)
-    flat = jnp.any(s1 < _COLLINEAR_SIN) | jnp.any(s2 < _COLLINEAR_SIN)
-    prod = jnp.sign(c1) * jnp.sign(c2)
-    return ~flat & jnp.all(prod == prod[0])
+    c1, f1 = _triangles(p)
+    c2, f2 = _triangles(q)
+    flat = f1[0] | f1[1] | f1[2] | f1[3] | f2[0] | f2[1] | f2[2] | f2[3]
+    pos = [(a > 0) == (b > 0) for a, b in zip(c1, c2)]  # sign(c1·c2) > 0 (zeros are flat anyway)
+    same = (pos[0] == pos[1]) & (pos[0] == pos[2]) & (pos[0] == pos[3])
+    return ~flat & same
 
 
 def _sq_errors(Hn, xn, xpn, scales, error):
@@ -267,16 +280,22 @@ def _refit(xn, xpn, inl):
 
 def _distinct_ranks(u, k):
     """Four distinct ranks in `[0, k)` from uniforms `u` (4,): the j-th is uniform over the
-    ranks not taken yet (incremented past the taken ones in ascending order)."""
+    ranks not taken yet (incremented past the taken ones in ascending order, the taken ones kept
+    sorted by compare-exchange: no sort call)."""
     r = [jnp.minimum(jnp.floor(u[j] * (k - j)), k - j - 1).astype(jnp.int32) for j in range(4)]
-    taken = []
-    out = []
-    for j in range(4):
+    out = [r[0]]
+    taken = [r[0]]  # ascending
+    for j in range(1, 4):
         i = r[j]
-        for t in (jnp.sort(jnp.stack(taken)) if taken else []):
+        for t in taken:
             i = i + (i >= t)
-        taken.append(i)
         out.append(i)
+        # insert i into the sorted list (compare-exchange from the top)
+        new = taken + [i]
+        for m in range(len(new) - 1, 0, -1):
+            lo, hi = jnp.minimum(new[m - 1], new[m]), jnp.maximum(new[m - 1], new[m])
+            new[m - 1], new[m] = lo, hi
+        taken = new
     return jnp.stack(out)
 
 
@@ -293,6 +312,7 @@ class _Config(eqx.Module):
     max_hypotheses: int = eqx.field(static=True)
     lo_rounds: int = eqx.field(static=True)
     fit_method: str = eqx.field(static=True)
+    with_fit: bool = eqx.field(static=True, default=True)
 
 
 class _Settings(eqx.Module):
@@ -320,6 +340,7 @@ def _search(xn, xpn, valid, scales, t2, st: _Settings, c, cfg: _Config):
     dtype = xn.dtype
     kv = jnp.sum(valid)
     order = jnp.argsort(~valid, stable=True)  # kept points first
+    xx = jnp.concatenate([xn, xpn], axis=1)  # one gather per sample
     kf = jnp.maximum(kv, 4).astype(dtype)
     log_fail = jnp.log1p(-st.confidence)
 
@@ -330,7 +351,8 @@ def _search(xn, xpn, valid, scales, t2, st: _Settings, c, cfg: _Config):
 
     def one(u):
         idx = order[_distinct_ranks(u, kf)]
-        p, q = xn[idx], xpn[idx]
+        pq = xx[idx]
+        p, q = pq[:, :2], pq[:, 2:]
         H = four_point_homography(p, q)
         ok = _sample_ok(p, q) & jnp.all(jnp.isfinite(H))
         d2 = _sq_errors(H, xn, xpn, scales, cfg.error)
@@ -345,15 +367,26 @@ def _search(xn, xpn, valid, scales, t2, st: _Settings, c, cfg: _Config):
         Hs, s, k, ok = jax.vmap(one)(u)
         s = jnp.where(live, s, jnp.inf)
         i = jnp.argmin(s)
-        better = s[i] < best_score
+        cand_s, cand_H, cand_k = s[i], Hs[i], k[i]
+        if cfg.lo_rounds:
+            # LO-RANSAC (Chum, Matas, Kittler 2003): the batch's best hypothesis refitted once on
+            # its inliers, kept if it scores better; the stopping bound then uses the refined
+            # inlier count (a 4-point fit's count is low by the noise of its four points, which
+            # at 50 % outliers more than doubled the hypotheses drawn)
+            inl = valid & (_sq_errors(cand_H, xn, xpn, scales, cfg.error) < t2)
+            Hr, ok_r = _refit(xn, xpn, inl)
+            sr, kr = _scores(_sq_errors(Hr, xn, xpn, scales, cfg.error), valid, t2, st.method, st.sigma_max, c)
+            use = ok_r & (sr < cand_s)
+            cand_s, cand_H, cand_k = jnp.where(use, sr, cand_s), jnp.where(use, Hr, cand_H), jnp.where(use, kr, cand_k)
+        better = cand_s < best_score
         i32 = jnp.int32
         return (
             bkey,
             (drawn + jnp.sum(live)).astype(i32),
             (rejected + jnp.sum(live & ~ok)).astype(i32),
-            jnp.where(better, s[i], best_score),
-            jnp.where(better, Hs[i], best_H),
-            jnp.where(better, k[i], best_k).astype(i32),
+            jnp.where(better, cand_s, best_score),
+            jnp.where(better, cand_H, best_H),
+            jnp.where(better, cand_k, best_k).astype(i32),
         )
 
     return draw, required
@@ -414,9 +447,15 @@ def _core(x, xp, key, valid, st: _Settings, cfg: _Config):
     k = jnp.sum(inl)
     sig_used = jnp.where(sigma_given, st.sigma, jnp.sqrt(jnp.where(estimate_sigma, s2, t2 / c)))
 
-    kw = {} if cfg.fit_method == "normalized_dlt" else {"max_steps": 50}
-    F = fit(x, xp, mask=inl, method=cfg.fit_method, **kw)
-    F = _with_sigma(F, jnp.where(sigma_given, st.sigma, 1.0), sigma_given)
+    if cfg.with_fit:
+        kw = {} if cfg.fit_method == "normalized_dlt" else {"max_steps": 50}
+        F = fit(x, xp, mask=inl, method=cfg.fit_method, **kw)
+        F = _with_sigma(F, jnp.where(sigma_given, st.sigma, 1.0), sigma_given)
+        H_fit, fit_status = F.H, F.info.status
+    else:  # (H, inliers) only: the same normalised DLT without its noise Jacobian, σ̂ and covariance
+        F = None
+        H_fit, fit_ok = _inlier_dlt(x, xp, inl)
+        fit_status = jnp.where(fit_ok, val.Status.OK, val.Status.DEGENERATE)
     status = jnp.where(
         ~finite,
         val.Status.NONFINITE_INPUT,
@@ -426,16 +465,25 @@ def _core(x, xp, key, valid, st: _Settings, cfg: _Config):
             jnp.where(
                 k < jnp.minimum(st.min_inliers, kv),
                 val.Status.NO_CONSENSUS,
-                jnp.where(F.info.status != val.Status.OK, F.info.status,
+                jnp.where(fit_status != val.Status.OK, fit_status,
                           jnp.where(drawn < need, val.Status.MAX_STEPS, val.Status.OK)),
             ),
         ),
     ).astype(jnp.int32)
     usable = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
-    H = jnp.where(usable, F.H, jnp.nan)
+    H = jnp.where(usable, H_fit, jnp.nan)
     inliers = inl & usable
     info = RobustInfo(status, drawn, rejected, need, k.astype(jnp.int32), sig_used, jnp.sqrt(t2), F)
     return H, inliers, info
+
+
+def _inlier_dlt(x, xp, inl):
+    """The normalised DLT of the inliers `inl` in their own frame (eq. 12), on the moments kernel
+    of [`fit`][hetero_h.fit]'s default method: `(H, ok)`, `H` the representative (pixels)."""
+    xn, xpn, ((c, l), (cp, lp)) = _frame(x, xp, inl)
+    Hn, ok = _refit(xn, xpn, inl)
+    H = _transform(cp, lp, inverse=True) @ Hn @ _transform(c, l, inverse=False)
+    return val.representative(H), ok
 
 
 def _with_sigma(F: Fit, sigma, given):
@@ -471,11 +519,20 @@ def _batched(cfg: _Config):
 
     @f.def_vmap
     def rule(axis_size, in_batched, x, xp, kd, valid, st):
-        args = (x, xp, kd, valid, st)
-        args = jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)), args,
-                            tuple(in_batched))
+        # Unbatched leaves (the settings, usually) stay unbatched: closed over, not broadcast, so
+        # that `lax.switch` on the method remains one real branch (a batched index would run
+        # every score branch, σ-consensus's eight levels included, for every hypothesis).
+        leaves, tree = jax.tree.flatten((x, xp, kd, valid, st))
+        flags = jax.tree.leaves(tuple(in_batched))
+        bat = [a for a, b in zip(leaves, flags) if b]
+
+        def plain_b(*b):
+            it = iter(b)
+            full = [next(it) if f_ else a for a, f_ in zip(leaves, flags)]
+            return plain(*jax.tree.unflatten(tree, full))
+
         if jax.default_backend() != "cpu" or axis_size <= CHUNK:
-            out = jax.vmap(plain)(*args)
+            out = jax.vmap(plain_b)(*bat)
         else:
             k = -(-axis_size // CHUNK)
             pad = k * CHUNK - axis_size
@@ -484,7 +541,7 @@ def _batched(cfg: _Config):
                 a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
                 return a.reshape((k, CHUNK) + a.shape[1:])
 
-            out = jax.lax.map(lambda c: jax.vmap(plain)(*c), jax.tree.map(chunks, args))
+            out = jax.lax.map(lambda c: jax.vmap(plain_b)(*c), [chunks(a) for a in bat])
             out = jax.tree.map(lambda a: a.reshape((k * CHUNK,) + a.shape[2:])[:axis_size], out)
         return out, jax.tree.map(lambda _: True, out)
 
@@ -505,7 +562,7 @@ def _key_arg(key):
 
 
 def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
-             error, sigma_max, min_inliers, dtype):
+             error, sigma_max, min_inliers, dtype, with_fit=True):
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if error not in ERRORS:
@@ -531,6 +588,7 @@ def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, loc
         max_hypotheses=max_hypotheses,
         lo_rounds=4 if local_optimization else 0,
         fit_method="gold_standard" if local_optimization == "gold_standard" else "normalized_dlt",
+        with_fit=bool(with_fit),
     )
     zero = jnp.zeros((), dtype)
     st = _Settings(
@@ -596,7 +654,7 @@ def robust_homography(
     key = _key_arg(key)
     valid = jnp.ones(x.shape[0], bool) if mask is None else mask
     cfg, settings = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
-                       local_optimization, error, sigma_max, min_inliers, x.dtype)
+                       local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
     H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
     if val.is_concrete(info.status) and not return_info:
         st = int(info.status)
@@ -722,7 +780,7 @@ def detect_planes(
     n = x.shape[0]
     valid = jnp.ones(n, bool) if mask is None else mask
     cfg, st = _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, True, error, sigma_max,
-                       min_inliers, x.dtype)
+                       min_inliers, x.dtype, with_fit=return_info)
     mi = int(st.min_inliers)
     # 1. sequential fits (the compiled program of robust_homography, shared)
     remaining = valid

@@ -180,9 +180,14 @@ def test_deterministic_translation_invariant_and_padding():
                                              mask=jnp.asarray(m), return_info=True)
     xz, xpz = x.copy(), xp.copy()
     xz[~m], xpz[~m] = 0.0, 0.0
-    H5, i5 = robust.robust_homography(jnp.asarray(xz), jnp.asarray(xpz), key=key, sigma=SIGMA, mask=jnp.asarray(m))
+    H5, i5, _ = robust.robust_homography(jnp.asarray(xz), jnp.asarray(xpz), key=key, sigma=SIGMA,
+                                         mask=jnp.asarray(m), return_info=True)
     assert np.all(np.isfinite(np.asarray(H4))) and not np.any(np.asarray(i4)[~m])
     assert np.array_equal(np.asarray(H4), np.asarray(H5)) and np.array_equal(np.asarray(i4), np.asarray(i5))
+    # without info the final normalised DLT runs without its Fit (no Ξ, σ̂, covariance): same H
+    H6, i6 = robust.robust_homography(jnp.asarray(xz), jnp.asarray(xpz), key=key, sigma=SIGMA, mask=jnp.asarray(m))
+    assert np.array_equal(np.asarray(i6), np.asarray(i5))
+    assert np.max(np.abs(np.asarray(H6) - np.asarray(H5))) < 1e-10 * np.max(np.abs(np.asarray(H5)))
     # vmap over padded pairs equals the unbatched call for each pair
     xs, xps, _ = contaminated(0.5)
     masks = np.broadcast_to(m, (B, N)).copy()
