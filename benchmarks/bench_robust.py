@@ -5,10 +5,13 @@ OpenCV's `findHomography(USAC_MAGSAC)` (and `RANSAC`), same inputs, same run.
 
 Pairs: one plane (`SceneConfig.single_plane(n=100)`), 100 matches of which a fraction are
 uniform outliers in both 640-px images, σ = 1 px on the inliers. hetero_h: MSAC with σ known
-(threshold χ²₂(0.999) σ²), default settings; per pair as a jitted call on one pair, batched as
-one `jax.vmap` over all pairs (compile time: first call minus the median). OpenCV: threshold 5.26 σ on its one-sided
+(threshold χ²₂(0.999) σ²), default settings, returning `(H, inliers)` as OpenCV does; per pair
+as a jitted call on one pair, batched as one `jax.vmap` over all pairs, and batched with
+`return_info=True` (the `Fit` of the inliers too: noise Jacobian, σ̂ of eq. 40, covariance;
+compile time: first call minus the median). OpenCV: threshold 5.26 σ on its one-sided
 transfer error (the same χ²₂ quantile), `maxIters = 20000`, `confidence = 0.999`, a Python loop
-over the pairs. Medians of repeated runs; the load average is printed before and after.
+over the pairs. Medians of repeated runs, interleaved (one of each implementation per round);
+the load average is printed before and after.
 """
 
 import argparse
@@ -46,52 +49,68 @@ def pairs(count, ratio, seed=0):
 
 
 def one(x, xp, key):
+    """`(H, inliers)`: what `cv2.findHomography` returns (no noise Jacobian, σ̂ or covariance)."""
+    return robust.robust_homography(x, xp, key=key, sigma=SIGMA)
+
+
+def one_info(x, xp, key):
+    """`(H, inliers, info)`: also the `Fit` of the final inliers (Ξ, σ̂ of eq. 40, covariance)."""
     return robust.robust_homography(x, xp, key=key, sigma=SIGMA, return_info=True)
+
+
+def _timed(f, *args):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(f(*args))
+    return time.perf_counter() - t0, out
 
 
 def measure(count, ratios, reps, cv2=None):
     """One dict per outlier ratio: hetero_h per pair (jitted, median over up to 50 pairs) and
-    batched (one `jit(vmap)` over `count` pairs, median of `reps`), compile times, hypotheses
-    drawn, and with `cv2` its `USAC_MAGSAC` and `RANSAC` pairs/s (a loop over the same pairs).
-    Used by `main` and by the suite (`benchmarks/run.py`, rows `robust`)."""
+    batched (one `jit(vmap)` over `count` pairs, median of `reps`; `(H, inliers)`, and with
+    `return_info` the `Fit` too), compile times, hypotheses drawn, and with `cv2` its
+    `USAC_MAGSAC` and `RANSAC` pairs/s (a loop over the same pairs). The repetitions of all
+    implementations are interleaved (one of each per round), so that on a shared machine their
+    ratios come from the same minutes. Used by `main` and by the suite (`benchmarks/run.py`,
+    rows `robust`)."""
     single = jax.jit(one)
     batched = jax.jit(jax.vmap(one))
+    batched_info = jax.jit(jax.vmap(one_info))
+    thr = np.sqrt(2 * robust.chi2_2_quantile(robust.INLIER_QUANTILE)) * SIGMA
     rows = []
     for ratio in ratios:
         x, xp = pairs(count, ratio)
         X, XP = jnp.asarray(x), jnp.asarray(xp)
         keys = jax.random.split(jax.random.key(3), count)
-        t0 = time.perf_counter()
-        jax.block_until_ready(single(X[0], XP[0], keys[0]))
-        c1 = time.perf_counter() - t0
-        per = []
-        for b in range(min(count, 50)):
-            t0 = time.perf_counter()
-            jax.block_until_ready(single(X[b], XP[b], keys[b]))
-            per.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(batched(X, XP, keys))
-        cb = time.perf_counter() - t0
-        tb = []
+        c1, _ = _timed(single, X[0], XP[0], keys[0])
+        per = [_timed(single, X[b], XP[b], keys[b])[0] for b in range(min(count, 50))]
+        cb, _ = _timed(batched, X, XP, keys)
+        cbi, out = _timed(batched_info, X, XP, keys)
+        times = {"batched": [], "batched_info": []}
+
+        def loop(name):
+            for b in range(count):
+                cv2.findHomography(x[b], xp[b], getattr(cv2, name), thr, maxIters=20000, confidence=0.999)
+
         for _ in range(reps):
-            t0 = time.perf_counter()
-            out = jax.block_until_ready(batched(X, XP, keys))
-            tb.append(time.perf_counter() - t0)
+            times["batched"].append(_timed(batched, X, XP, keys)[0])
+            if cv2 is not None:
+                for name in ("USAC_MAGSAC", "RANSAC"):
+                    t0 = time.perf_counter()
+                    loop(name)
+                    times.setdefault(name, []).append(time.perf_counter() - t0)
+            t, out = _timed(batched_info, X, XP, keys)
+            times["batched_info"].append(t)
+        med = {k: statistics.median(v) for k, v in times.items()}
         hyp = np.asarray(out[2].hypotheses)
         row = dict(ratio=ratio, pairs=count, ours_pair_ms=1e3 * statistics.median(per),
-                   ours_batched_pairs_s=count / statistics.median(tb), compile_single_s=max(c1 - statistics.median(per), 0.0),
-                   compile_batched_s=max(cb - statistics.median(tb), 0.0),
+                   ours_batched_pairs_s=count / med["batched"], ours_batched_info_pairs_s=count / med["batched_info"],
+                   compile_single_s=max(c1 - statistics.median(per), 0.0),
+                   compile_batched_s=max(cb - med["batched"], 0.0),
+                   compile_batched_info_s=max(cbi - med["batched_info"], 0.0),
                    hypotheses_median=float(np.median(hyp)), hypotheses_max=int(hyp.max()))
-        if cv2 is not None:
-            thr = np.sqrt(2 * robust.chi2_2_quantile(robust.INLIER_QUANTILE)) * SIGMA
-            for name in ("USAC_MAGSAC", "RANSAC"):
-                ts = []
-                for _ in range(reps):
-                    t0 = time.perf_counter()
-                    for b in range(count):
-                        cv2.findHomography(x[b], xp[b], getattr(cv2, name), thr, maxIters=20000, confidence=0.999)
-                    ts.append(time.perf_counter() - t0)
-                row[f"{name}_pairs_s"] = count / statistics.median(ts)
+        for name in ("USAC_MAGSAC", "RANSAC"):
+            if name in med:
+                row[f"{name}_pairs_s"] = count / med[name]
         rows.append(row)
     return rows
 
@@ -114,12 +133,14 @@ def main(argv=None):
         cv2 = None
     rows = measure(count, [float(r) for r in args.ratios.split(",")], reps, cv2)
     print(f"load average after: {os.getloadavg()}")
-    print("\n| outliers | pairs × matches | ours per pair (ms) | ours batched (pairs/s) | USAC_MAGSAC (pairs/s) | "
-          "RANSAC (pairs/s) | batched / USAC_MAGSAC | hypotheses median / max | compile single / batched (s) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("\n| outliers | pairs × matches | ours per pair (ms) | ours batched (pairs/s) | with info (pairs/s) | "
+          "USAC_MAGSAC (pairs/s) | RANSAC (pairs/s) | batched / USAC_MAGSAC | hypotheses median / max | "
+          "compile single / batched (s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         mag = r.get("USAC_MAGSAC_pairs_s", float("nan"))
         print(f"| {r['ratio']:.0%} | {r['pairs']} × {N} | {r['ours_pair_ms']:.2f} | {r['ours_batched_pairs_s']:.0f} | "
+              f"{r['ours_batched_info_pairs_s']:.0f} | "
               f"{mag:.0f} | {r.get('RANSAC_pairs_s', float('nan')):.0f} | {r['ours_batched_pairs_s'] / mag:.2f} | "
               f"{r['hypotheses_median']:.0f} / {r['hypotheses_max']} | {r['compile_single_s']:.0f} / "
               f"{r['compile_batched_s']:.0f} |")

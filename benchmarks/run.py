@@ -275,7 +275,10 @@ def bench_robust(ctx):
         group = f"robust msac ({br.N} matches)"
         hyp = f"hypotheses median {r['hypotheses_median']:.0f}, max {r['hypotheses_max']}"
         rows.append(Row(group, case, "hetero_h msac vmapped", 1.0 / r["ours_batched_pairs_s"], count,
-                        r["compile_batched_s"], ctx.threads, f"{count} pairs in one jit(vmap); {hyp}"))
+                        r["compile_batched_s"], ctx.threads, f"{count} pairs in one jit(vmap), (H, inliers); {hyp}"))
+        rows.append(Row(group, case, "hetero_h msac vmapped, with info", 1.0 / r["ours_batched_info_pairs_s"], count,
+                        r["compile_batched_info_s"], ctx.threads,
+                        f"{count} pairs in one jit(vmap), return_info=True: also the Fit (Ξ, σ̂, covariance)"))
         rows.append(Row(group, case, "hetero_h msac per pair", 1e-3 * r["ours_pair_ms"], 1, r["compile_single_s"],
                         ctx.threads, "jitted call on one pair, median over 50 pairs"))
         for name in ("USAC_MAGSAC", "RANSAC"):

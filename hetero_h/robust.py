@@ -420,12 +420,14 @@ def _core(x, xp, key, valid, st: _Settings, cfg: _Config):
     need = required(best_k)
     found = jnp.isfinite(best_score)
 
-    # local optimisation: DLT rounds on the inliers (one traced body)
-    def lo_round(_, carry):
-        Hn, t2, s2 = carry
+    # local optimisation: DLT rounds on the inliers (one traced body), stopped early at a fixed
+    # point: when the next round would refit the same inliers at the same threshold it would
+    # return the same H, so the result is that of all `lo_rounds` rounds
+    def lo_round(carry):
+        i, Hn, t2, s2, _ = carry
         d2 = _sq_errors(Hn, xn, xpn, scales, cfg.error)
-        inl = valid & (d2 < t2)
-        Hnew, ok = _refit(xn, xpn, inl)
+        inl0 = valid & (d2 < t2)
+        Hnew, ok = _refit(xn, xpn, inl0)
         Hn = jnp.where(ok, Hnew, Hn)
         d2 = _sq_errors(Hn, xn, xpn, scales, cfg.error)
         inl = valid & (d2 < t2)
@@ -435,13 +437,15 @@ def _core(x, xp, key, valid, st: _Settings, cfg: _Config):
         good = estimate_sigma & ok & (k >= 5) & (s2_new > 0) & jnp.isfinite(s2_new)
         # σ̂ ≤ σ_max: on points that are mostly outliers the fixed point runs away upwards
         # (a wider threshold takes more outliers in; measured on AdelaideRMF: σ̂ 26–103 px)
-        s2 = jnp.where(good, jnp.minimum(s2_new, st.sigma_max**2), s2)
-        t2 = jnp.where(good, c * s2, t2)
-        return Hn, t2, s2
+        s2n = jnp.where(good, jnp.minimum(s2_new, st.sigma_max**2), s2)
+        t2n = jnp.where(good, c * s2n, t2)
+        fixed = jnp.all(inl == inl0) & (t2n == t2)
+        return i + 1, Hn, t2n, s2n, fixed
 
     s2 = t2 / c
     if cfg.lo_rounds:
-        Hn, t2, s2 = jax.lax.fori_loop(0, cfg.lo_rounds, lo_round, (Hn, t2, s2))
+        _, Hn, t2, s2, _ = jax.lax.while_loop(lambda cr: (cr[0] < cfg.lo_rounds) & ~cr[4], lo_round,
+                                              (jnp.int32(0), Hn, t2, s2, jnp.asarray(False)))
     d2 = _sq_errors(Hn, xn, xpn, scales, cfg.error)
     inl = valid & (d2 < t2) & found
     k = jnp.sum(inl)
