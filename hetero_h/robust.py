@@ -53,13 +53,22 @@ final inliers (not truncation-corrected: its data are the inliers as chosen).
 
 **Stopping.** Batches of `batch` hypotheses (the first one of 16: with few outliers a handful
 suffice), until the standard bound `N = log(1 − confidence) / log(1 − w⁴)`, `w` the inlier
-ratio of the best hypothesis so far, is reached, inside a `jax.lax.while_loop` (jit/vmap-able);
-never more than `max_hypotheses` samples (then `Status.MAX_STEPS`, the estimate kept).
+ratio of the best model so far, is reached, inside a `jax.lax.while_loop` (jit/vmap-able);
+never more than `max_hypotheses` samples (then `Status.MAX_STEPS`, the estimate kept). With
+local optimisation the best hypothesis of each batch is refitted once on its inliers (the
+normalised DLT) and kept if it scores better (LO-RANSAC, Chum, Matas & Kittler 2003), so `w`
+is that of a refined model: a 4-point fit's inlier count is low by the noise of its four
+points, and the bound from it drew 176 hypotheses (median; max 528) at 50 % outliers where the
+refined count stops at 112 (max 240; 100 matches, σ = 1 px).
 
-**Local optimisation.** From the best hypothesis, `lo_rounds` (4) rounds of the normalised
-DLT on the current inliers, re-scoring and (σ unknown) re-estimating σ after each; then the
-[`fit`][hetero_h.fit] of the final inliers (normalised DLT, or the Gold Standard with
-`local_optimization="gold_standard"`), whose H is returned.
+**Local optimisation.** From the best model, up to `lo_rounds` (4) rounds of the normalised
+DLT on the current inliers, re-scoring and (σ unknown) re-estimating σ after each, stopped
+early at a fixed point (the next round would refit the same inliers at the same threshold:
+the result is that of all rounds); then the [`fit`][hetero_h.fit] of the final inliers
+(normalised DLT, or the Gold Standard with `local_optimization="gold_standard"`), whose H is
+returned. Without `return_info` (and with the normalised DLT) only that fit's H is computed (the same normalised DLT on the
+same moments kernel, to rounding), not its noise Jacobian, σ̂ of eq. 40 and covariance: these
+cost ~3× the whole search at 100 matches (the σ̂ of eq. 40 forms an O(n²) residual matrix).
 
 **Status** (`info.status`): `OK`; `MAX_STEPS` (the bound was not reached within
 `max_hypotheses`; H kept); `NO_CONSENSUS` (fewer than `min_inliers` inliers: e.g. all outliers;
@@ -97,6 +106,8 @@ _FIRST_BATCH = 16
 _SIGMA_LEVELS = 8
 #: default upper bound of σ (px) when σ is unknown
 SIGMA_MAX = 3.0
+#: default upper bound of σ (px) of [`detect_planes`][] when σ is unknown (its docstring says why)
+PLANES_SIGMA_MAX = 1.0
 METHODS = ("ransac", "msac", "sigma_consensus")
 ERRORS = ("sampson", "transfer")
 
@@ -592,7 +603,7 @@ def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, loc
         max_hypotheses=max_hypotheses,
         lo_rounds=4 if local_optimization else 0,
         fit_method="gold_standard" if local_optimization == "gold_standard" else "normalized_dlt",
-        with_fit=bool(with_fit),
+        with_fit=bool(with_fit) or local_optimization == "gold_standard",  # its H is the Fit's
     )
     zero = jnp.zeros((), dtype)
     st = _Settings(
@@ -766,7 +777,17 @@ def detect_planes(
        normalised DLT), then step 2 once more with the refined homographies.
 
     Eager only (the number of planes found is data-dependent). Arguments as for
-    [`robust_homography`][]; `min_inliers` default `max(10, ⌈0.05 n⌉)`.
+    [`robust_homography`][]; `min_inliers` default `max(10, ⌈0.05 n⌉)`; `sigma_max` (σ unknown)
+    default `PLANES_SIGMA_MAX` = 1 px, not 3: in a multi-plane scene the search threshold must
+    separate neighbouring planes. At 3 px (an 11-px Sampson threshold) the best MSAC hypothesis
+    was a compromise across planes, and the σ̂ iteration on its inliers ran up to the cap (with
+    more than ~29 % of the window's points from other planes the truncated-mean σ̂ grows each
+    round): on AdelaideRMF the first fit took 806 of bonhall's 1068 matches (6 planes) at
+    σ̂ = 2.0 px and 1375 of unihouse's 2084 at 3.0 px, and 2 planes of 6 and 5 were found (mean
+    misclassification over the 19 sequences 0.184); at 1 px 4 and 4 (mean 0.105; one setting
+    for all sequences, not tuned per sequence). A median-based σ̂ (robust to contamination)
+    was tried as well and was worse (0.214 vs 0.172 on the six hardest sequences): real
+    inlier residuals are heavier-tailed than Gaussian, so it under-estimates σ and splits planes.
 
     **Returns:** `(labels, Hs)`: `labels` (n,) int, −1 for outliers, `k` for plane `k` (planes
     ordered by detection); `Hs` (m, 3, 3) the representatives. With `return_info`, also a
@@ -783,6 +804,8 @@ def detect_planes(
         raise ValueError(f"joint must be 'weighted', 'ml' or 'independent', got {joint!r}")
     n = x.shape[0]
     valid = jnp.ones(n, bool) if mask is None else mask
+    if sigma_max is None and sigma is None:
+        sigma_max = PLANES_SIGMA_MAX
     cfg, st = _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, True, error, sigma_max,
                        min_inliers, x.dtype, with_fit=return_info)
     mi = int(st.min_inliers)
