@@ -321,3 +321,49 @@ def test_four_point_homography_exact():
     H = np.asarray(robust.four_point_homography(jnp.asarray(p), jnp.asarray(q)))
     assert np.allclose(rep(H), rep(exact_four_point(p, q)), atol=1e-9)
     assert np.allclose(rep(H), rep(s["H"][2]), atol=1e-8)
+
+
+def test_sampling_and_sample_tests_against_numpy_references():
+    """The sort-free rank sampler equals the reference rule (the j-th rank incremented past the
+    taken ones in ascending order), gives four distinct ranks in range; the division-free
+    sample test equals the angle rule computed with numpy (smallest-angle sine < 1e-3 in either
+    view → flat; orientation: the signs of the four triangle areas' products all equal)."""
+    rng = np.random.default_rng(5)
+    U = rng.uniform(size=(4000, 4))
+    k = 9
+    got = np.asarray(jax.jit(jax.vmap(lambda u: robust._distinct_ranks(u, float(k))))(jnp.asarray(U)))
+    for u, g in zip(U, got):
+        taken = []
+        for j in range(4):
+            i = min(int(np.floor(u[j] * (k - j))), k - j - 1)
+            for t in sorted(taken):
+                i += i >= t
+            taken.append(i)
+        assert list(g) == taken
+    assert np.all(np.sort(got, axis=1)[:, 1:] > np.sort(got, axis=1)[:, :-1]) and got.min() >= 0 and got.max() < k
+    # every rank equally likely (χ² over 4 × 4000 draws, 8 dof: 26.1 is the 0.999 quantile)
+    counts = np.bincount(got.ravel(), minlength=k)
+    assert np.sum((counts - counts.mean()) ** 2 / counts.mean()) < 26.1
+
+    def reference(p, q):
+        def tri(P):
+            out = []
+            for a, b, c in robust._TRIANGLES:
+                u, v, w = P[b] - P[a], P[c] - P[a], P[c] - P[b]
+                cr = u[0] * v[1] - u[1] * v[0]
+                n = [np.linalg.norm(z) for z in (u, v, w)]
+                longest = max(n[0] * n[1], n[0] * n[2], n[1] * n[2])
+                out.append((cr, abs(cr) / longest if longest > 0 else 0.0))
+            return out
+
+        t1, t2 = tri(p), tri(q)
+        flat = any(s < 1e-3 for _, s in t1 + t2)
+        prod = [np.sign(a[0]) * np.sign(b[0]) for a, b in zip(t1, t2)]
+        return (not flat) and all(x == prod[0] for x in prod)
+
+    P = rng.uniform(0, 10, size=(600, 2, 4, 2))
+    P[:100, 0, 2] = P[:100, 0, 0] + rng.uniform(0.1, 1.0, (100, 1)) * (P[:100, 0, 1] - P[:100, 0, 0])  # collinear
+    P[100:150, 1, 3] = P[100:150, 1, 1] + 1e-5  # a near-coincident pair in view 2
+    ok = np.asarray(jax.jit(jax.vmap(robust._sample_ok))(jnp.asarray(P[:, 0]), jnp.asarray(P[:, 1])))
+    ref = np.array([reference(a, b) for a, b in zip(P[:, 0], P[:, 1])])
+    assert np.array_equal(ok, ref) and 0 < ref.sum() < len(ref) and not ok[:150].any()
