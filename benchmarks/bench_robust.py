@@ -87,7 +87,7 @@ def measure(count, ratios, reps, cv2=None):
         cbi, out = _timed(batched_info, X, XP, keys)
         times = {"batched": [], "batched_info": []}
 
-        def loop(name):
+        def loop(name, x=x, xp=xp):
             for b in range(count):
                 cv2.findHomography(x[b], xp[b], getattr(cv2, name), thr, maxIters=20000, confidence=0.999)
 

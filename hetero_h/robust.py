@@ -211,7 +211,7 @@ def _sample_ok(p, q):
     c1, f1 = _triangles(p)
     c2, f2 = _triangles(q)
     flat = f1[0] | f1[1] | f1[2] | f1[3] | f2[0] | f2[1] | f2[2] | f2[3]
-    pos = [(a > 0) == (b > 0) for a, b in zip(c1, c2)]  # sign(c1·c2) > 0 (zeros are flat anyway)
+    pos = [(a > 0) == (b > 0) for a, b in zip(c1, c2, strict=True)]  # sign(c1·c2) > 0 (zeros are flat anyway)
     same = (pos[0] == pos[1]) & (pos[0] == pos[2]) & (pos[0] == pos[3])
     return ~flat & same
 
@@ -539,11 +539,11 @@ def _batched(cfg: _Config):
         # every score branch, σ-consensus's eight levels included, for every hypothesis).
         leaves, tree = jax.tree.flatten((x, xp, kd, valid, st))
         flags = jax.tree.leaves(tuple(in_batched))
-        bat = [a for a, b in zip(leaves, flags) if b]
+        bat = [a for a, b in zip(leaves, flags, strict=True) if b]
 
         def plain_b(*b):
             it = iter(b)
-            full = [next(it) if f_ else a for a, f_ in zip(leaves, flags)]
+            full = [next(it) if f_ else a for a, f_ in zip(leaves, flags, strict=True)]
             return plain(*jax.tree.unflatten(tree, full))
 
         if jax.default_backend() != "cpu" or axis_size <= CHUNK:

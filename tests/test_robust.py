@@ -332,7 +332,7 @@ def test_sampling_and_sample_tests_against_numpy_references():
     U = rng.uniform(size=(4000, 4))
     k = 9
     got = np.asarray(jax.jit(jax.vmap(lambda u: robust._distinct_ranks(u, float(k))))(jnp.asarray(U)))
-    for u, g in zip(U, got):
+    for u, g in zip(U, got, strict=True):
         taken = []
         for j in range(4):
             i = min(int(np.floor(u[j] * (k - j))), k - j - 1)
@@ -358,12 +358,12 @@ def test_sampling_and_sample_tests_against_numpy_references():
 
         t1, t2 = tri(p), tri(q)
         flat = any(s < 1e-3 for _, s in t1 + t2)
-        prod = [np.sign(a[0]) * np.sign(b[0]) for a, b in zip(t1, t2)]
+        prod = [np.sign(a[0]) * np.sign(b[0]) for a, b in zip(t1, t2, strict=True)]
         return (not flat) and all(x == prod[0] for x in prod)
 
     P = rng.uniform(0, 10, size=(600, 2, 4, 2))
     P[:100, 0, 2] = P[:100, 0, 0] + rng.uniform(0.1, 1.0, (100, 1)) * (P[:100, 0, 1] - P[:100, 0, 0])  # collinear
     P[100:150, 1, 3] = P[100:150, 1, 1] + 1e-5  # a near-coincident pair in view 2
     ok = np.asarray(jax.jit(jax.vmap(robust._sample_ok))(jnp.asarray(P[:, 0]), jnp.asarray(P[:, 1])))
-    ref = np.array([reference(a, b) for a, b in zip(P[:, 0], P[:, 1])])
+    ref = np.array([reference(a, b) for a, b in zip(P[:, 0], P[:, 1], strict=True)])
     assert np.array_equal(ok, ref) and 0 < ref.sum() < len(ref) and not ok[:150].any()
