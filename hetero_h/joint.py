@@ -34,14 +34,14 @@ Jacobian `J_i` of that map) and
 $$\\min_\\theta \\sum_i (\\tilde h_i - g_i(\\theta))^\\top \\tilde C_i^+ (\\tilde h_i - g_i(\\theta)),
   \\qquad g_i = \\mathrm{unit}(A + b w_i^\\top),$$
 
-is solved with whitened residuals (`W_i = S_i⁻¹ U_iᵀ` from the 8 non-zero singular pairs of
-`J_i Ξ_i Π_i^{1/2}`; `C̃_i` has rank 8 and `W_i h̃_i = 0`). Each model is taken in the tangent
+is solved with whitened residuals (`W_i` (9×9, rank 8) with `W_iᵀ W_i = C̃_i⁺`, from a
+Cholesky factorisation, `_whitening`; `C̃_i` has rank 8 and `W_i h̃_i = 0`). Each model is taken in the tangent
 plane of its estimate, `g_i = (μ_i A + b ω_iᵀ)` with `h̃_iᵀ g_i = 1` (the same as the unit
 `g_i` to first order; the cost changes by a relative O(σ²)), so the residual `W_i (h̃_i − g_i)`
 is linear in `(μ_i, ω_i)` under one linear constraint and the 4 unknowns of each
 plane are eliminated in closed form (variable projection with the exact derivative,
 [`_plane_fit`][]). The Levenberg–Marquardt problem of `optimistix` has only the 7 gauge-fixed
-unknowns of `(A, b)`: 8m residuals, 7 unknowns, started at the best direction `b` of a
+unknowns of `(A, b)`: 9m residuals (8m independent), 7 unknowns, started at the best direction `b` of a
 hemisphere grid; further starts only when the cost is implausible as a χ² value. The cost of
 everything (fit and per-plane covariance blocks) is linear in `m`; no pair matrix and no
 (9m, 9m) array is formed unless `return_cov="full"`.
@@ -73,9 +73,9 @@ from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from ._nullspace import _svd, null_vector_and_singular_values
-from .covariance import normalized_dlt_noise_jacobian
-from .dlt import _design_matrix, normalized_dlt, representative
-from .noise_level import estimate_noise_level
+from .covariance import _checked, _normalized_frame_jacobian
+from .dlt import _design_matrix, denormalize_with, representative
+from .noise_level import _noise_level_in_frame
 from .normalization import _transform
 
 __all__ = ["JointInfo", "constrained_dlt", "joint_homographies", "joint_normalization", "transfer_mse", "METHODS"]
@@ -162,19 +162,29 @@ def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
 def _plane_estimate(x, xp, L, mask):
     """One plane (padded, `mask` (n,) its points): `(H, G, status, rss, q2)`: the normalised
     DLT of the kept points (pixel representative), the noise-weighted Jacobian `G = Ξ Π^{1/2}`
-    (9, 4n; zero columns at padding), status, and eq. 40's `‖ς‖²`, `‖Q‖_F²`."""
-    H, info = normalized_dlt(x, xp, mask=mask, return_info=True)
+    (9, 4n; zero columns at padding), status, and eq. 40's `‖ς‖²`, `‖Q‖_F²`.
+
+    One analysis of the normalised DLT in its own frame gives all three (the estimate, eq. 16's
+    Jacobian, for which the T-terms vanish with two rows, and eq. 40's terms): what
+    `normalized_dlt`, `normalized_dlt_noise_jacobian` and `estimate_noise_level` compute one
+    by one (tested equal)."""
+    x, xp, _, mask = _checked(x, xp, 2, mask)
+    nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False)
+    (c, l), (cp, lp) = nj.frame
+    ok = nj.info.status == val.Status.OK
+    H = jnp.where(ok, representative(denormalize_with(nj.Ht, (c, l), (cp, lp))), jnp.nan)
     # the weights and the noise level are held constant under differentiation (their data
     # dependence moves the fit only in proportion to the residuals, SPEC §3)
-    xs, xps, Hs = jax.lax.stop_gradient((x, xp, H))
-    Xi = normalized_dlt_noise_jacobian(xs, xps, mask=mask)
+    nj = jax.lax.stop_gradient(nj)
     n = x.shape[0]
     cols = jnp.repeat(mask, 4)[None, :]
-    Xi = jnp.where(cols, Xi, 0.0)
+    Xi = jnp.where(cols & ok, nj.pixel(nj.direct), 0.0)
     # zero at padding whatever the padded noise factors hold (NaN included)
     G = jnp.where(cols, jnp.einsum("kpa,pab->kpb", Xi.reshape(9, n, 4), L, precision=_HI).reshape(9, 4 * n), 0.0)
-    nl = estimate_noise_level(xs, xps, Hs, noise_jacobian=Xi, mask=mask)
-    return H, G, info.status, nl.rss, nl.q_norm2
+    w = mask.astype(x.dtype)
+    nl = _noise_level_in_frame(x, xp, w, nj.frame, nj.Ht, nj.direct.reshape(9, -1), jnp.ones((), x.dtype),
+                               nj.info.status, nj.info.sv_ratio)
+    return H, G, nj.info.status, nl.rss, nl.q_norm2
 
 
 _plane_estimates = jax.jit(jax.vmap(_plane_estimate))
@@ -203,12 +213,19 @@ def _to_frame(H, Tl, Tr):
     return representative(jnp.matmul(Tl, jnp.matmul(H, Tr, precision=_HI), precision=_HI)).reshape(9)
 
 
-def _whitening(G):
-    """`(W (8, 9), V (9, 8))` with `Wᵀ W = (G Gᵀ)⁺` and `V Vᵀ = G Gᵀ` for a rank-8 `G Gᵀ`:
-    `S⁻¹ Uᵀ` and `U S` of the 8 largest singular pairs of `G` (9, k), from the thin SVD of `Gᵀ`
-    (no product `G Gᵀ` is formed)."""
-    _, s, V = _svd(G.T)
-    return V[:, :8].T / s[:8, None], V[:, :8] * s[:8]
+def _whitening(G, h):
+    """`(W (9, 9), V (9, 9))` with `Wᵀ W = C⁺` and `V Vᵀ = C` for `C = G Gᵀ` of rank 8 whose
+    null vector is `h` (9,) (the estimate: a representative's Jacobian `G` (9, k) is orthogonal
+    to it). With `P = I − ĥĥᵀ` (`ĥ = h/‖h‖`) and the Cholesky factor `L` of the regular
+    `C + s ĥĥᵀ` (`s = tr C / 8`): `W = L⁻¹ P`, `V = P L`. Both have rank 8 (`W h = 0`), so
+    `‖W d‖² = dᵀ C⁺ d` for every `d`. A 9×9 Cholesky factorisation per plane: cheaper than
+    the thin SVD of `Gᵀ` (k × 9) it replaces, and equal to it to ~1e-13 relative here (`C`
+    squares the condition number of `G`, 40–130 in the jointly normalised frame)."""
+    C = jnp.matmul(G, G.T, precision=_HI)
+    u = h / jnp.linalg.norm(h)
+    P = jnp.eye(9, dtype=G.dtype) - jnp.outer(u, u)
+    L = jnp.linalg.cholesky(C + (jnp.trace(C) / 8) * jnp.outer(u, u))
+    return jax.scipy.linalg.solve_triangular(L, P, lower=True), jnp.matmul(P, L, precision=_HI)
 
 
 def _prepare(x, xp, mask, L):
@@ -227,7 +244,7 @@ def _to_joint_frame(x, xp, mask, H, G, rss, q2):
     # The weights are held constant under differentiation: their data dependence moves the
     # estimate only in proportion to the residuals (zero at noise-free data, SPEC §3).
     Gt = jax.lax.stop_gradient(Gt)
-    W, V = jax.vmap(_whitening)(Gt)
+    W, V = jax.vmap(_whitening)(Gt, ht)
     sig2 = jnp.sum(rss) / jnp.sum(q2)
     return dict(ht=ht, W=W, V=V, Gt=Gt, sig2=sig2, T=T, Ti=Ti, Tp=Tp, Tpi=Tpi)
 
@@ -300,17 +317,22 @@ def _hemisphere(k, dtype):
     return jnp.asarray(np.stack([r * np.cos(phi), r * np.sin(phi), z], 1), dtype)
 
 
-def _rank1_fit(Q):
-    """Rank-1 fit of the columns of `Q` (k, m): `(residual, unit direction)` by power iteration."""
-    S = jnp.matmul(Q, Q.T, precision=_HI)
-    v = Q[:, jnp.argmax(jnp.sum(Q * Q, 0))]
+def _top_eigen(S):
+    """`(tr S − λ_max, unit eigenvector)` of a small PSD `S` by 8 power iterations from its
+    column of largest diagonal entry."""
+    v = S[:, jnp.argmax(jnp.diagonal(S))]
 
     def body(_, v):
         v = S @ v
         return v / jnp.linalg.norm(v)
 
-    v = jax.lax.fori_loop(0, 8, body, v / jnp.linalg.norm(v))
+    v = jax.lax.fori_loop(0, 8, body, v / jnp.linalg.norm(v), unroll=True)
     return jnp.trace(S) - v @ S @ v, v
+
+
+def _rank1_fit(Q):
+    """Rank-1 fit of the columns of `Q` (k, m): `(residual, unit direction)`."""
+    return _top_eigen(jnp.matmul(Q, Q.T, precision=_HI))
 
 
 def _start_from_b(b, ht):
@@ -324,13 +346,18 @@ def _start_from_b(b, ht):
 
 def _grid_starts(ht, k_grid: int, n_starts: int):
     """The `n_starts` best directions `b` of a hemisphere grid for the unweighted rank-1
-    residual of the projected homographies (local minima taken apart by at least 20°)."""
+    residual of the projected homographies (local minima taken apart by at least 20°).
+
+    For a direction `b` the projected homographies `N_bᵀ H̃_i` (2×3, as the columns of `Q`
+    (6, m)) give the residual `tr S − λ_max(S)` of `S = Q Qᵀ = (N_bᵀ ⊗ I₃) R (N_b ⊗ I₃)` with
+    `R = Σ_i h̃_i h̃_iᵀ` (9×9, formed once): the grid costs O(1) in `m` per direction."""
     B = _hemisphere(k_grid, ht.dtype)
+    R = jnp.einsum("mi,mj->ij", ht, ht, precision=_HI).reshape(3, 3, 3, 3)
 
     def res(b):
         Nb = _householder_basis(b)
-        Q = jnp.einsum("ja,mjk->mak", Nb, ht.reshape(-1, 3, 3)).reshape(-1, 6).T
-        return _rank1_fit(Q)[0]
+        S = jnp.einsum("aA,cB,akcl->AkBl", Nb, Nb, R, precision=_HI).reshape(6, 6)
+        return _top_eigen(S)[0]
 
     r = jax.vmap(res)(B)
     picks = []
@@ -350,11 +377,11 @@ def _plane_fit(A, b, ht, W):
     """One plane for fixed `(A, b)`, in closed form: `g = μ A + b ωᵀ` (4 unknowns `u = (μ, ω)`)
     minimising `‖W (h̃ − g)‖²` subject to `h̃ᵀ g = 1` (the model in the tangent plane of `h̃`).
     With `y = W h̃` (0 at the data, since `W h̃ = 0`, but not under differentiation: `W` is held
-    fixed), `Z = W [vec A, b ⊗ I₃]` (8, 4) and `c = [h̃ᵀ vec A, bᵀ H̃]` the constraint is
+    fixed), `Z = W [vec A, b ⊗ I₃]` (9, 4) and `c = [h̃ᵀ vec A, bᵀ H̃]` the constraint is
     `cᵀ u = 1`: `u = c/‖c‖² + N_c v` with `N_c` (4, 3) an orthonormal basis of `c⊥` and `v` the
     least-squares solution of `(Z N_c) v ≈ y − Z c/‖c‖²` (3×3 normal equations, closed form).
     This stays well conditioned at consistent data, where `Z` has a null vector (the exact
-    model) and `Zᵀ Z` is singular. Returns `(r (8,), u (4,))`, `r = y − Z u`."""
+    model) and `Zᵀ Z` is singular. Returns `(r (9,), u (4,))`, `r = y − Z u`."""
     WB = jnp.einsum("kjc,j->kc", W.reshape(-1, 3, 3), b, precision=_HI)  # W (b ⊗ I₃), row-major vec
     Z = jnp.concatenate([jnp.matmul(W, A.reshape(9), precision=_HI)[:, None], WB], axis=1)
     c = jnp.concatenate([jnp.dot(ht, A.reshape(9))[None], b @ ht.reshape(3, 3)])
@@ -373,7 +400,7 @@ def _plane_model(A, b, u):
 
 
 def _weighted_residuals(p, args):
-    """Reduced residuals (8m,): each plane's `(μ, ω)` eliminated in closed form (variable
+    """Reduced residuals (9m,; rank 8 per plane): each plane's `(μ, ω)` eliminated in closed form (variable
     projection, exact derivative)."""
     frame, ht, W = args
     A, b = frame.ab(p)
@@ -383,12 +410,41 @@ def _weighted_residuals(p, args):
 def _lm(fn, y0, args, max_steps, rtol, atol):
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     sol = optx.least_squares(fn, solver, y0, args=args, max_steps=max_steps, throw=False)
-    res = sol.result
-    status = jnp.where(
+    return sol.value, _status_of(sol.result), sol.stats["num_steps"]
+
+
+def _status_of(res):
+    return jnp.where(
         res == optx.RESULTS.successful, val.Status.OK,
         jnp.where(res == optx.RESULTS.nonlinear_max_steps_reached, val.Status.MAX_STEPS, val.Status.NONFINITE_RESULT),
     ).astype(jnp.int32)
-    return sol.value, status, sol.stats["num_steps"]
+
+
+#: Gauss–Newton steps tried before Levenberg–Marquardt takes over (`_gauss_newton_or_lm`).
+GN_STEPS = 20
+
+
+def _gauss_newton_or_lm(fn, y0, args, max_steps, rtol, atol):
+    """Gauss–Newton from `y0`, kept when it converged (optimistix's Cauchy test) to a finite
+    cost no larger than the start's; otherwise Levenberg–Marquardt from `y0`. From the good
+    starts of the weighted fit GN converges in 6–9 steps of about half the cost of an LM step
+    (no trust-region bookkeeping or rejected steps), measured on the SPEC §5 protocol; the LM
+    fallback keeps the damped solver's robustness for poor starts. Both are bounded
+    (`min(max_steps, GN_STEPS)`, then `max_steps`) and differentiable through the solution
+    (implicit adjoint). Under `vmap` the `cond` becomes a select and both run.
+    Returns `(y, status, steps)`, the status of the solver whose solution is returned."""
+    gn = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    sol = optx.least_squares(fn, gn, y0, args=args, max_steps=min(max_steps, GN_STEPS), throw=False)
+    cost = lambda y: jnp.sum(fn(y, args) ** 2)  # noqa: E731
+    c = cost(sol.value)
+    ok = (sol.result == optx.RESULTS.successful) & jnp.isfinite(c) & (c <= cost(y0))
+    k = jnp.asarray(sol.stats["num_steps"], jnp.int32)
+
+    def lm(_):
+        y, st, k_lm = _lm(fn, y0, args, max_steps, rtol, atol)
+        return y, st, k + jnp.asarray(k_lm, jnp.int32)
+
+    return jax.lax.cond(ok, lambda _: (sol.value, jnp.asarray(val.Status.OK, jnp.int32), k), lm, None)
 
 
 def _chi2_plausible(cost, dof):
@@ -408,7 +464,7 @@ def _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol):
     def one(b):
         A0, b0 = _start_from_b(b, ht)
         frame = _Frame.make(b0, A0)
-        p, st, k = _lm(_weighted_residuals, jnp.zeros(7, ht.dtype), (frame, ht, W), max_steps, rtol, atol)
+        p, st, k = _gauss_newton_or_lm(_weighted_residuals, jnp.zeros(7, ht.dtype), (frame, ht, W), max_steps, rtol, atol)
         r = _weighted_residuals(p, (frame, ht, W))
         cost = jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r**2), jnp.inf)
         A, b = frame.ab(p)
@@ -441,7 +497,7 @@ def _weighted_solution(frame, ht, W):
 
 
 def _plane_out(frame, p, h, Wi, Tpi, T):
-    """`(r_i, out_i)`: the reduced residual (8,) and the pixel-frame representative (9,) of
+    """`(r_i, out_i)`: the reduced residual (9,) and the pixel-frame representative (9,) of
     one plane as functions of the gauge parameters `p` and the joint-frame estimate `h̃_i`."""
     A, b = frame.ab(p)
     r, u = _plane_fit(A, b, h, Wi)
@@ -452,13 +508,13 @@ def _weighted_cov(frame, ht, W, V, Tpi, T):
     """First-order covariance factors of the weighted fit, in units of the weights
     (`Δh̃_i = V_i ζ_i`, `ζ_i` white, `V_i Vᵢᵀ = C̃_i`). With `J_i = ∂r_i/∂p`, `D_i = ∂r_i/∂h̃_i`,
     `E_i = ∂out_i/∂p`, `F_i = (∂out_i/∂h̃_i) V_i` and `S = Σ J_iᵀ J_i` (Gauss–Newton, exact
-    at zero residual): `Δp = −Σ_k P_k ζ_k` with `P_k = S⁻¹ J_kᵀ D_k V_k` (7, 8), and
+    at zero residual): `Δp = −Σ_k P_k ζ_k` with `P_k = S⁻¹ J_kᵀ D_k V_k` (7, 9), and
     `Δout_i = −E_i Δp … = Σ_k (δ_ik F_i − E_i P_k) ζ_k`, so
 
     `Cov_ij = E_i G E_jᵀ − E_i Z_j − Z_iᵀ E_jᵀ + δ_ij F_i F_iᵀ`, `G = Σ_k P_k P_kᵀ`, `Z_k = P_k F_kᵀ`.
 
     Everything is per plane (O(m)); the (9m, 9m) matrix only when asked for.
-    Returns `(E (m, 9, 7), G (7, 7), Z (m, 7, 9), F (m, 9, 8))`."""
+    Returns `(E (m, 9, 7), G (7, 7), Z (m, 7, 9), F (m, 9, 9))`."""
     p = jnp.zeros(7, ht.dtype)
 
     def blocks(h, Wi, Vi):
