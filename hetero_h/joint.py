@@ -40,7 +40,8 @@ plane of its estimate, `g_i = (μ_i A + b ω_iᵀ)` with `h̃_iᵀ g_i = 1` (the
 `g_i` to first order; the cost changes by a relative O(σ²)), so the residual `W_i (h̃_i − g_i)`
 is linear in `(μ_i, ω_i)` under one linear constraint and the 4 unknowns of each
 plane are eliminated in closed form (variable projection with the exact derivative,
-[`_plane_fit`][]). The Levenberg–Marquardt problem of `optimistix` has only the 7 gauge-fixed
+[`_plane_fit`][]). The least-squares problem (optimistix's Gauss–Newton, Levenberg–Marquardt
+when Gauss–Newton fails) has only the 7 gauge-fixed
 unknowns of `(A, b)`: 9m residuals (8m independent), 7 unknowns, started at the best direction `b` of a
 hemisphere grid; further starts only when the cost is implausible as a χ² value. The cost of
 everything (fit and per-plane covariance blocks) is linear in `m`; no pair matrix and no
@@ -94,7 +95,9 @@ class JointInfo(eqx.Module):
       DLT failed), `MAX_STEPS` (the solver hit `max_steps`; the last iterate is returned),
       `NONFINITE_RESULT`.
     - `plane_status` (m,): the status of each plane's own normalised DLT.
-    - `steps`: Levenberg–Marquardt steps taken (0 for the closed-form routes).
+    - `steps`: solver steps taken, over all starts ("weighted": Gauss–Newton steps plus, where
+      Gauss–Newton failed, Levenberg–Marquardt steps; "ml": also its own LM steps; 0 for the
+      closed-form routes).
     - `cost`: the final cost (whitened sum of squares; for "ml" in units of the noise given,
       for "weighted" the Mahalanobis cost of SPEC §5); NaN for the closed-form routes.
     - `sigma`: the noise level the covariances are scaled by (given, or pooled σ̂ of eq. 40;
@@ -432,19 +435,24 @@ def _gauss_newton_or_lm(fn, y0, args, max_steps, rtol, atol):
     fallback keeps the damped solver's robustness for poor starts. Both are bounded
     (`min(max_steps, GN_STEPS)`, then `max_steps`) and differentiable through the solution
     (implicit adjoint). Under `vmap` the `cond` becomes a select and both run.
-    Returns `(y, status, steps)`, the status of the solver whose solution is returned."""
+    Returns `(y, status, steps, cost)`: the status of the solver whose solution is returned,
+    the steps of both, and the cost `‖fn(y)‖²` (`inf` when not finite)."""
     gn = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     sol = optx.least_squares(fn, gn, y0, args=args, max_steps=min(max_steps, GN_STEPS), throw=False)
-    cost = lambda y: jnp.sum(fn(y, args) ** 2)  # noqa: E731
+
+    def cost(y):
+        r = fn(y, args)
+        return jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r**2), jnp.inf)
+
     c = cost(sol.value)
-    ok = (sol.result == optx.RESULTS.successful) & jnp.isfinite(c) & (c <= cost(y0))
+    ok = (sol.result == optx.RESULTS.successful) & (c <= cost(y0)) & jnp.isfinite(c)
     k = jnp.asarray(sol.stats["num_steps"], jnp.int32)
 
     def lm(_):
         y, st, k_lm = _lm(fn, y0, args, max_steps, rtol, atol)
-        return y, st, k + jnp.asarray(k_lm, jnp.int32)
+        return y, st, k + jnp.asarray(k_lm, jnp.int32), cost(y)
 
-    return jax.lax.cond(ok, lambda _: (sol.value, jnp.asarray(val.Status.OK, jnp.int32), k), lm, None)
+    return jax.lax.cond(ok, lambda _: (sol.value, jnp.asarray(val.Status.OK, jnp.int32), k, c), lm, None)
 
 
 def _chi2_plausible(cost, dof):
@@ -454,7 +462,7 @@ def _chi2_plausible(cost, dof):
 
 
 def _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol):
-    """LM from the starts in turn (a `scan`, so one compiled solver), each tried only while
+    """The least-squares fit from the starts in turn (a `scan`, so one compiled solver), each tried only while
     the best cost so far, in units of `sig2`, is implausible as a χ² value with
     8m − (3m + 7) degrees of freedom (a local minimum): usually the first start only. The
     solution of least cost. Returns `(frame, p, status, steps, cost, starts_tried)`."""
@@ -464,9 +472,8 @@ def _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol):
     def one(b):
         A0, b0 = _start_from_b(b, ht)
         frame = _Frame.make(b0, A0)
-        p, st, k = _gauss_newton_or_lm(_weighted_residuals, jnp.zeros(7, ht.dtype), (frame, ht, W), max_steps, rtol, atol)
-        r = _weighted_residuals(p, (frame, ht, W))
-        cost = jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r**2), jnp.inf)
+        p, st, k, cost = _gauss_newton_or_lm(_weighted_residuals, jnp.zeros(7, ht.dtype), (frame, ht, W),
+                                             max_steps, rtol, atol)
         A, b = frame.ab(p)
         return A, b, st, jnp.asarray(k, jnp.int32), cost
 
@@ -668,7 +675,8 @@ def joint_homographies(
       scaled by the pooled σ̂² of eq. 40 over the independent per-plane fits (2N − 8m degrees of
       freedom).
     - `return_info`: also return a [`JointInfo`][].
-    - `max_steps`, `rtol`, `atol`: Levenberg–Marquardt bounds and tolerances (optimistix's
+    - `max_steps`, `rtol`, `atol`: the solvers' step bound (per solver run; "weighted" tries
+      at most `GN_STEPS` Gauss–Newton steps first) and tolerances (optimistix's
       Cauchy test, entry by entry: every parameter change below `atol + rtol·|parameter|` and
       every whitened residual's change below `atol + rtol·|residual|`; parameters and
       residuals are O(1) in the normalised frame and the whitened units). Near a minimum the
@@ -721,7 +729,7 @@ def joint_homographies(
     if throw and val.is_concrete(status) and int(status) != val.Status.OK:
         raise RuntimeError(
             f"joint_homographies(method={method!r}): {val.Status(int(status)).name} after {int(steps)} "
-            f"Levenberg–Marquardt steps (max_steps={max_steps}, rtol={rtol}, atol={atol}); pass "
+            f"solver steps in all (max_steps={max_steps} per solver run, rtol={rtol}, atol={atol}); pass "
             "throw=False to get the last iterate and the status"
         )
     Hs = jnp.where(keep, Hs, jnp.nan)

@@ -369,3 +369,87 @@ def test_chi2_per_dof_calibrated_and_flags_inconsistent_planes(scene):
         assert bad > 1 + 6 * np.sqrt(2 / dof) and bad > 3 * r.max(), (method, bad, r.max())
     _, info = joint.joint_homographies((x0, xp0, mask), method="svd" if M >= 4 else "translation", return_info=True)
     assert np.isnan(float(info.chi2_per_dof))
+
+
+# --------------------------------------------------------------------------------------------
+# the pieces of the weighted fit, each against the route it replaces
+
+
+def test_plane_estimate_equals_the_public_functions(noisy):
+    """One normalised-frame analysis per plane = `normalized_dlt`, `normalized_dlt_noise_jacobian`
+    and `estimate_noise_level` called one by one (padding included)."""
+    x, xp = noisy
+    mask = jnp.ones((M, N), bool).at[2, 15:].set(False)
+    L = jnp.broadcast_to(jnp.diag(jnp.array([1.0, 2.0, 0.5, 1.5])), (M, N, 4, 4))
+    H, G, st, rss, q2 = joint._plane_estimates(x, xp, L, mask)
+    for i in range(M):
+        k = int(mask[i].sum())
+        a, b = x[i, :k], xp[i, :k]
+        np.testing.assert_allclose(H[i], hh.normalized_dlt(a, b), atol=1e-13)
+        Xi = hh.normalized_dlt_noise_jacobian(a, b)
+        Gi = np.einsum("kpa,pab->kpb", np.asarray(Xi).reshape(9, k, 4), np.asarray(L[i, :k])).reshape(9, -1)
+        np.testing.assert_allclose(G[i, :, :4 * k], Gi, atol=1e-12 * np.abs(Gi).max())
+        assert np.all(np.asarray(G[i, :, 4 * k:]) == 0.0)
+        nl = hh.estimate_noise_level(a, b)
+        np.testing.assert_allclose([rss[i], q2[i]], [nl.rss, nl.q_norm2], rtol=1e-11)
+        assert int(st[i]) == hh.Status.OK
+
+
+def test_whitening_is_a_pseudo_inverse_factor():
+    """`Wᵀ W = C⁺`, `V Vᵀ = C`, `W h = 0` for `C = G Gᵀ` of rank 8 with null vector `h`."""
+    rng = np.random.default_rng(4)
+    h = rng.normal(size=9)
+    h /= np.linalg.norm(h)
+    G = (np.eye(9) - np.outer(h, h)) @ rng.normal(size=(9, 40)) * 3e-3
+    W, V = (np.asarray(a) for a in joint._whitening(jnp.asarray(G), jnp.asarray(-2.0 * h)))
+    C = G @ G.T
+    np.testing.assert_allclose(W.T @ W, np.linalg.pinv(C, rcond=1e-10, hermitian=True), rtol=1e-9,
+                               atol=1e-9 * np.abs(np.linalg.pinv(C)).max())
+    np.testing.assert_allclose(V @ V.T, C, atol=1e-12 * np.abs(C).max())
+    assert np.abs(W @ h).max() < 1e-9 * np.abs(W).max()
+
+
+def test_grid_residual_equals_the_rank1_fit(noisy):
+    """The start grid's `tr S − λ_max(S)` from `R = Σ h̃ h̃ᵀ` equals the rank-1 residual of the
+    projected homographies `N_bᵀ H̃_i` formed plane by plane (and the best direction is found:
+    the grid's residual at its pick is the least over the grid). Real joint-frame estimates:
+    their projections are close to rank 1, where 8 power iterations converge."""
+    x, xp = noisy
+    mask = jnp.ones((M, N), bool)
+    ht = joint._prepare(x, xp, mask, jnp.broadcast_to(jnp.eye(4), (M, N, 4, 4)))["ht"]
+    B = np.asarray(joint._hemisphere(256, ht.dtype))
+    direct = []
+    for b in B[::17]:
+        Nb = np.asarray(joint._householder_basis(jnp.asarray(b)))
+        Q = np.einsum("ja,mjk->mak", Nb, np.asarray(ht).reshape(-1, 3, 3)).reshape(M, 6).T
+        s = np.linalg.svd(Q, compute_uv=False)
+        direct.append(np.sum(s[1:] ** 2))
+    R = jnp.einsum("mi,mj->ij", ht, ht).reshape(3, 3, 3, 3)
+
+    def res(b):
+        Nb = joint._householder_basis(b)
+        return joint._top_eigen(jnp.einsum("aA,cB,akcl->AkBl", Nb, Nb, R).reshape(6, 6))[0]
+
+    grid = np.asarray(jax.vmap(res)(jnp.asarray(B)))
+    np.testing.assert_allclose(grid[::17], direct, rtol=1e-6, atol=1e-12)
+    pick = np.asarray(joint._grid_starts(ht, 256, 1))[0]
+    assert grid[np.argmin(np.abs(B @ pick - 1.0))] == grid.min()
+
+
+def test_gauss_newton_falls_back_to_levenberg_marquardt():
+    """`log y = 1` from y = 10: the undamped Gauss–Newton step overshoots to y < 0 (NaN), so
+    Levenberg–Marquardt from the start is used; a benign problem keeps the Gauss–Newton result."""
+    f = lambda y, _: jnp.log(y) - 1.0  # noqa: E731
+    y, st, k, cost = joint._gauss_newton_or_lm(f, jnp.array([10.0]), None, 100, 1e-10, 1e-10)
+    assert int(st) == hh.Status.OK and abs(float(y[0]) - np.e) < 1e-9 and int(k) > 1 and float(cost) < 1e-20
+    g = lambda y, _: jnp.stack([y[0] - 2.0, 3.0 * (y[1] + 1.0)])  # noqa: E731
+    y, st, k, cost = joint._gauss_newton_or_lm(g, jnp.zeros(2), None, 100, 1e-10, 1e-10)
+    import lineax as lx
+    import optimistix as optx
+
+    gn = optx.least_squares(g, optx.GaussNewton(1e-10, 1e-10, linear_solver=lx.Normal(lx.Cholesky())),
+                            jnp.zeros(2), max_steps=100, throw=False)
+    assert int(st) == hh.Status.OK and int(k) == int(gn.stats["num_steps"])  # no LM steps added
+    np.testing.assert_allclose(y, [2.0, -1.0], atol=1e-12)
+    y, st, k, _ = joint._gauss_newton_or_lm(f, jnp.array([10.0]), None, 2, 1e-10, 1e-10)
+    assert int(st) == hh.Status.MAX_STEPS and int(k) == 2 + 2
