@@ -33,6 +33,7 @@ $$\\Delta v_9 = -\\sum_{i<9} v_i \\frac{v_i^\\top \\Delta N\\, v_9}{\\lambda_i -
 """
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -81,7 +82,8 @@ def normal_matrix(
     per-point weights (0/1 for a mask; None: all 1), `rows` 2 or 3 (eq. 10).
 
     **Returns:** `N` equal to `design_matrix(xn, xpn, rows).T @ diag(w) @ design_matrix(...)`;
-    the scatters are about the origin (the centroid for normalised points).
+    the scatters are about the origin (the centroid for normalised points). (The batched
+    estimator builds the same `N` in one pass over the points: [`normalized_moments`][].)
     """
     g = _monomials(xn)
     if w is not None:
@@ -107,6 +109,114 @@ def normal_matrix(
     return N, s1, s2
 
 
+@jax.custom_jvp
+def point_sums(terms, maxima=()):
+    """`(sums, maxima)`: `Σ_p t[p]` of each (n,) array of `terms` and `max_p m[p]` of each of
+    `maxima`, in ONE pass over the points (a variadic `lax.reduce`).
+
+    Under `vmap` XLA lowers separate `jnp.sum`s (or an einsum of the stacked terms) of a few
+    dozen (n,) arrays to one pass per term or to a batched small matrix product, 10–20× slower
+    than this one loop. A maximum is NaN when any of its terms is. The tangent of the sums is
+    the sum of the tangents (written with `jnp.sum`, so reverse mode works); the maxima have a
+    zero tangent (use them for status checks only)."""
+    terms, maxima = tuple(terms), tuple(maxima)
+    ops = terms + maxima
+    init = tuple(jnp.zeros((), t.dtype) for t in ops)
+    k = len(terms)
+
+    def combine(a, b):
+        return tuple(x + y if i < k else jnp.maximum(x, y) for i, (x, y) in enumerate(zip(a, b, strict=True)))
+
+    out = jax.lax.reduce(ops, init, combine, (0,))
+    return out[:k], out[k:]
+
+
+@point_sums.defjvp
+def _point_sums_jvp(primals, tangents):
+    terms, maxima = primals
+    dterms, _ = tangents
+    out = point_sums(terms, maxima)
+    d = jnp.sum(jnp.stack(dterms, axis=-1), axis=0)
+    return out, (tuple(d[i] for i in range(len(dterms))), tuple(jnp.zeros_like(m) for m in out[1]))
+
+
+class Moments(NamedTuple):
+    """What one pass over the points gives the two-row normalised DLT (SPEC §3): the frames of
+    eq. 12 (`c`, `l`, `cp`, `lp`), the normal matrix `N` (9, 9) of the normalised points, the
+    scatters about the centroid of the normalised points `(Σx², Σxy, Σy²)` of each view
+    (`sc1`, `sc2`), the count `k` of kept points, and `amax1`, `amax2`: the largest |coordinate|
+    of the kept points of each view (NaN when one is NaN)."""
+
+    c: Array
+    l: Array
+    cp: Array
+    lp: Array
+    N: Array
+    sc1: Array
+    sc2: Array
+    k: Array
+    amax1: Array
+    amax2: Array
+
+
+def normalized_moments(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], mask=None) -> Moments:
+    """The normalised DLT's normal matrix from the pixel points in two passes: the centroids
+    (and the largest |coordinate|), then the 24 moments of [`normal_matrix`][] (and the
+    scatters) of the centred points, rescaled by powers of the scales `l`, `l'` (each moment
+    is homogeneous in the coordinates of each view). Equal to
+    `normal_matrix(normalize_points(x, mask), normalize_points(xp, mask), mask)` to rounding.
+
+    **Arguments:** `x`, `xp` (n, 2) pixels; `mask` (n,) bool or None (masked rows may hold
+    anything, NaN included). **Returns:** a [`Moments`][]. Differentiable (the sums carry
+    their tangents; the maxima do not).
+    """
+    n = x.shape[0]
+    if mask is None:
+        k = jnp.asarray(n, x.dtype)
+        ext = [jnp.maximum(jnp.abs(x[:, 0]), jnp.abs(x[:, 1])), jnp.maximum(jnp.abs(xp[:, 0]), jnp.abs(xp[:, 1]))]
+        s, (amax1, amax2) = point_sums([x[:, 0], x[:, 1], xp[:, 0], xp[:, 1]], ext)
+    else:
+        w = mask.astype(x.dtype)
+        x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
+        ext = [jnp.maximum(jnp.abs(x[:, 0]), jnp.abs(x[:, 1])), jnp.maximum(jnp.abs(xp[:, 0]), jnp.abs(xp[:, 1]))]
+        s, (amax1, amax2) = point_sums([x[:, 0], x[:, 1], xp[:, 0], xp[:, 1], w], ext)
+        k = jax.lax.stop_gradient(s[4])
+    kk = jnp.where(k > 0, k, 1.0)
+    c = jnp.stack([s[0], s[1]]) / kk
+    cp = jnp.stack([s[2], s[3]]) / kk
+    d, dp = x - c, xp - cp
+    if mask is not None:
+        d, dp = jnp.where(mask[:, None], d, 0.0), jnp.where(mask[:, None], dp, 0.0)
+    a, b, u, v = d[:, 0], d[:, 1], dp[:, 0], dp[:, 1]
+    g = [a, b, a * a, a * b, b * b]  # the non-constant monomials of view 1
+    uu, uv, r = u * u, u * v, u * u + v * v
+    terms = g + [u * t for t in g] + [u] + [v * t for t in g] + [v] + [r * t for t in g] + [r, uu, uv]
+    m, _ = point_sums(terms)
+    l = jnp.sqrt((m[2] + m[4]) / (2 * kk))
+    lp = jnp.sqrt(m[22] / (2 * kk))
+    i1, i2 = 1 / l, 1 / lp
+    sc = (1.0, i1, i1, i1 * i1, i1 * i1, i1 * i1)  # scale of (1, a, b, a², ab, b²)
+
+    def block(ms, m0, f):  # Σ f S of the normalised points, from (Σ f·g, Σ f) and f's scale
+        e = [m0 * f] + [ms[j] * sc[j + 1] * f for j in range(5)]
+        return [[e[3], e[4], e[1]], [e[4], e[5], e[2]], [e[1], e[2], e[0]]]
+
+    S0, Su, Sv, Sr = block(m[0:5], k, 1.0), block(m[5:10], m[10], i2), block(m[11:16], m[16], i2), block(m[17:22], m[22], i2 * i2)
+    z = jnp.zeros_like(k)
+    N = [[z] * 9 for _ in range(9)]
+    for i in range(3):
+        for j in range(3):
+            N[i][j] = N[3 + i][3 + j] = S0[i][j]
+            N[i][6 + j] = N[6 + j][i] = -Su[i][j]
+            N[3 + i][6 + j] = N[6 + j][3 + i] = -Sv[i][j]
+            N[6 + i][6 + j] = Sr[i][j]
+    N = jnp.stack([jnp.stack(row) for row in N])
+    sc1 = jnp.stack([S0[0][0], S0[0][1], S0[1][1]])
+    sc2 = jnp.stack([m[23], m[24], m[22] - m[23]]) * (i2 * i2)
+    stop = jax.lax.stop_gradient
+    return Moments(c, l, cp, lp, N, stop(sc1), stop(sc2), k, amax1, amax2)
+
+
 def scatter_eigenvalues(s: Float[Array, " 3"]):
     """Eigenvalues `(λ+, λ−)` of the 2×2 scatter `[[a, b], [b, c]]`, `s = (a, b, c)`, closed-form
     (λ− as det/λ+, without cancellation in the subtraction)."""
@@ -120,9 +230,10 @@ def singularity_measure(H: Float[Array, "3 3"]) -> Float[Array, ""]:
     """`3√3 |det H| / ‖H‖_F³` ∈ [0, 1], closed-form: 1 for a multiple of an orthogonal matrix,
     `≤ 3√3 (σ2/σ1)(σ3/σ1)` and 0 for a singular H. (`|det|/(‖H‖‖adj H‖)`, closer to σ3/σ1,
     cannot resolve nearly rank-1 matrices: det and adj are then both rounding.)"""
-    c0, c1, c2 = H[:, 0], H[:, 1], H[:, 2]
-    det = jnp.dot(c0, jnp.cross(c1, c2), precision=_HI)
-    nrm = jnp.sqrt(jnp.sum(H * H))
+    h = _entries(H)
+    det = (h[0][0] * (h[1][1] * h[2][2] - h[1][2] * h[2][1]) - h[0][1] * (h[1][0] * h[2][2] - h[1][2] * h[2][0])
+           + h[0][2] * (h[1][0] * h[2][1] - h[1][1] * h[2][0]))
+    nrm = jnp.sqrt(sum(t * t for row in h for t in row))
     return 3.0 * np.sqrt(3.0) * jnp.abs(det) / jnp.where(nrm > 0, nrm, 1.0) ** 3
 
 
@@ -144,8 +255,9 @@ def _cholesky(a, floor):
         s = a[j][j]
         for m in range(j):
             s = s - L[j][m] * L[j][m]
-        d = jnp.sqrt(jnp.maximum(s, floor))
-        L[j][j], inv[j] = d, 1.0 / d
+        s = jnp.maximum(s, floor)
+        # sqrt(1/s), not 1/sqrt(s): XLA rewrites the latter to rsqrt, 4× slower on CPU
+        L[j][j], inv[j] = jnp.sqrt(s), jnp.sqrt(1.0 / s)
         for i in range(j + 1, k):
             t = a[i][j]
             for m in range(j):
@@ -156,6 +268,11 @@ def _cholesky(a, floor):
 
 def _solve(L, inv, b):
     """`(L Lᵀ)⁻¹ b` for a list `b` of k scalars (or arrays of a common shape)."""
+    return _back(L, inv, _forward(L, inv, b))
+
+
+def _forward(L, inv, b):
+    """`L⁻¹ b`."""
     k = len(b)
     y = [None] * k
     for i in range(k):
@@ -163,7 +280,7 @@ def _solve(L, inv, b):
         for m in range(i):
             t = t - L[i][m] * y[m]
         y[i] = t * inv[i]
-    return _back(L, inv, y)
+    return y
 
 
 def _back(L, inv, y):
@@ -178,57 +295,89 @@ def _back(L, inv, y):
     return x
 
 
-def _ritz(N, Z):
-    """2×2 Rayleigh–Ritz of `N` on the orthonormal columns of `Z` (9, 2):
-    `(v9, v8, θ9, θ8, ‖N v9 − θ9 v9‖)`."""
-    NZ = jnp.matmul(N, Z, precision=_HI)
-    g11, g12, g22 = jnp.dot(Z[:, 0], NZ[:, 0]), jnp.dot(Z[:, 0], NZ[:, 1]), jnp.dot(Z[:, 1], NZ[:, 1])
-    # rotation (c, s) diagonalising [[g11, g12], [g12, g22]] (the classical Jacobi angle)
-    tau = (g22 - g11) / (2.0 * jnp.where(g12 == 0, 1.0, g12))
-    t = jnp.where(g12 == 0, 0.0, jnp.sign(tau + (tau == 0)) / (jnp.abs(tau) + jnp.sqrt(1.0 + tau * tau)))
-    c = 1.0 / jnp.sqrt(1.0 + t * t)
-    s = t * c
-    l1, l2 = g11 - t * g12, g22 + t * g12  # eigenvalues for (c z1 − s z2), (s z1 + c z2)
-    R = jnp.stack([jnp.stack([c, s]), jnp.stack([-s, c])])
-    first = l1 <= l2
-    R = jnp.where(first, R, R[:, ::-1])
-    W, NW = jnp.matmul(Z, R, precision=_HI), jnp.matmul(NZ, R, precision=_HI)
-    th9, th8 = jnp.minimum(l1, l2), jnp.maximum(l1, l2)
-    res = jnp.linalg.norm(NW[:, 0] - th9 * W[:, 0])
-    return W[:, 0], W[:, 1], th9, th8, res
+def _dot(p, q):
+    return sum(a * b for a, b in zip(p, q, strict=True))
+
+
+def _matvec(N, p):
+    """`N p` for the entries `N` (lists) of the two-row structure (blocks (0, 1), (1, 0) zero)."""
+    blocks = (range(0, 3), range(6, 9)), (range(3, 9),), (range(0, 9),)
+    return [sum(N[i][j] * p[j] for r in blocks[i // 3] for j in r) for i in range(9)]
+
+
+def _scaled(p):
+    """`p / max|p_i|` (one division; inverse iteration only needs the direction)."""
+    m = jnp.abs(p[0])
+    for t in p[1:]:
+        m = jnp.maximum(m, jnp.abs(t))
+    r = 1.0 / jnp.where(m > 0, m, 1.0)
+    return [t * r for t in p]
+
+
+def _orthogonalised(p, q):
+    """The pair `(p, q)` rescaled, `q` made orthogonal to `p` (Gram–Schmidt, no square root)."""
+    p = _scaled(p)
+    c = _dot(p, q) / _dot(p, p)
+    return p, _scaled([b - c * a for a, b in zip(p, q, strict=True)])
+
+
+def _unit(p):
+    r = jnp.sqrt(1.0 / _dot(p, p))
+    return [t * r for t in p]
+
+
+def _ritz(N, p, q):
+    """2×2 Rayleigh–Ritz of `N` (entries) on span(p, q), closed-form:
+    `(v9, v8, θ9, θ8, ‖N v9 − θ9 v9‖²)` with `v9`, `v8` unit, θ9 ≤ θ8."""
+    p = _unit(p)
+    c = _dot(p, q)
+    q = _unit([b - c * a for a, b in zip(p, q, strict=True)])
+    Np, Nq = _matvec(N, p), _matvec(N, q)
+    g11, g12, g22 = _dot(p, Np), _dot(p, Nq), _dot(q, Nq)
+    h = 0.5 * (g11 - g22)
+    th8 = 0.5 * (g11 + g22) + jnp.sqrt(h * h + g12 * g12)
+    th9 = (g11 * g22 - g12 * g12) / jnp.where(th8 > 0, th8, 1.0)  # det/θ8: no cancellation
+    # eigenvector of θ9 in the basis (p, q): the better conditioned of two equivalent forms
+    a1, b1, a2, b2 = g22 - th9, -g12, g12, th9 - g11
+    first = jnp.abs(a1) + jnp.abs(b1) >= jnp.abs(a2) + jnp.abs(b2)
+    a, b = jnp.where(first, a1, a2), jnp.where(first, b1, b2)
+    a = jnp.where((a == 0) & (b == 0), 1.0, a)
+    r = jnp.sqrt(1.0 / (a * a + b * b))
+    a, b = a * r, b * r
+    v9 = [a * s + b * t for s, t in zip(p, q, strict=True)]
+    v8 = [a * t - b * s for s, t in zip(p, q, strict=True)]
+    res2 = sum((a * s + b * t - th9 * v) ** 2 for s, t, v in zip(Np, Nq, v9, strict=True))
+    return v9, v8, th9, th8, res2
 
 
 # --------------------------------------------------------------------------- the eigen-solver
 
 
-def _sub(a, rows, cols, shift=None):
-    return [[a[i][j] + (shift if (shift is not None and i == j) else 0.0) for j in cols] for i in rows]
-
-
 def _block_factor(a, shift):
-    """Cholesky of `N + shift·I` for the two-row structure `[[A, 0, B1], [0, A, B2], [B1ᵀ, B2ᵀ, D]]`
-    (3×3 blocks): the factor of `A`, `W = A⁻¹ [B1, B2]` and the factor of the Schur complement
-    `C = D − B1ᵀ W1 − B2ᵀ W2` (the block form of the same Cholesky factorisation). Each entry of
-    `W` is a (2, 3) array (`W1`, `W2` side by side), so the graph stays small."""
-    r0, r2 = range(3), range(6, 9)
-    LA = _cholesky(_sub(a, r0, r0, shift), shift)
-    B = [jnp.stack([jnp.stack([a[i][6 + j] for j in r0]), jnp.stack([a[3 + i][6 + j] for j in r0])]) for i in r0]
-    W = _solve(*LA, B)  # W[k] (2, 3): rows k of A⁻¹B1 and A⁻¹B2
-    D = _sub(a, r2, r2, shift)
-    BW = sum(B[k][:, :, None] * W[k][:, None, :] for k in r0)  # (2, 3, 3): B_kᵀ W_k summed
-    G = BW[0] + BW[1]
-    C = [[D[i][j] - G[i, j] for j in r0] for i in r0]
-    return _barrier((LA, B, W, _cholesky(C, shift)))
+    """Cholesky factor of `N + shift·I` for the two-row structure
+    `[[A, 0, B1], [0, A, B2], [B1ᵀ, B2ᵀ, D]]` (3×3 blocks, entries as lists):
+    `L = [[L_A, 0, 0], [0, L_A, 0], [M1ᵀ, M2ᵀ, L_C]]` with `M_i = L_A⁻¹ B_i` and `L_C` the
+    factor of the Schur complement `C = D − M1ᵀM1 − M2ᵀM2` — the 9×9 Cholesky factorisation
+    itself (backward stable: forming `A⁻¹ B_i` instead loses `cond(A)` when a view is nearly
+    collinear), at a quarter of its cost. Returns `(L_A, M1, M2, L_C)`, `M_i` by columns."""
+    r = range(3)
+    LA = _cholesky([[a[i][j] + (shift if i == j else 0.0) for j in r] for i in r], shift)
+    M1 = [_forward(*LA, [a[i][6 + j] for i in r]) for j in r]  # M1[j] = column j of L_A⁻¹ B1
+    M2 = [_forward(*LA, [a[3 + i][6 + j] for i in r]) for j in r]
+    C = [[a[6 + i][6 + j] + (shift if i == j else 0.0) - _dot(M1[i], M1[j]) - _dot(M2[i], M2[j]) for j in r]
+         for i in r]
+    return LA, M1, M2, _cholesky(C, shift)
 
 
 def _block_solve(F, b):
-    """`(N + shift·I)⁻¹ b` with the factors of [`_block_factor`][]; `b`: 9 arrays of one shape."""
-    LA, B, W, LC = F
-    y = _solve(*LA, [jnp.stack([b[i], b[3 + i]]) for i in range(3)])  # y[k] (2, …)
-    r3 = [b[6 + i] - sum(B[k][0, i] * y[k][0] + B[k][1, i] * y[k][1] for k in range(3)) for i in range(3)]
-    x3 = _solve(*LC, r3)
-    x12 = [y[i] - sum(_bcast(W[i][:, j], x3[j]) * x3[j] for j in range(3)) for i in range(3)]
-    return _barrier([x12[i][0] for i in range(3)] + [x12[i][1] for i in range(3)] + x3)
+    """`(N + shift·I)⁻¹ b` with the factor `F` of [`_block_factor`][]; `b` a list of 9."""
+    LA, M1, M2, LC = F
+    r = range(3)
+    y1, y2 = _forward(*LA, b[0:3]), _forward(*LA, b[3:6])
+    x3 = _solve(*LC, [b[6 + j] - _dot(M1[j], y1) - _dot(M2[j], y2) for j in r])
+    x1 = _back(*LA, [y1[i] - sum(M1[j][i] * x3[j] for j in r) for i in r])
+    x2 = _back(*LA, [y2[i] - sum(M2[j][i] * x3[j] for j in r) for i in r])
+    return x1 + x2 + x3
 
 
 def _barrier(tree):
@@ -237,25 +386,9 @@ def _barrier(tree):
     return jax.lax.optimization_barrier(tree)
 
 
-def _bcast(w, x):
-    """`w` (2,) shaped to multiply a stacked pair of arrays like `x`."""
-    return w.reshape((2,) + (1,) * jnp.ndim(x))
-
-
-def _start_vectors(F, dtype):
-    """Two start vectors (as one stacked pair per entry): the inverse applied to two sign
-    patterns (the small pivots of the factor point to the near-null directions, Wilkinson's
-    start for inverse iteration)."""
-    signs = jnp.asarray([1.0, -1.0], dtype)
-    return _block_solve(F, [jnp.ones(2, dtype) if k % 2 == 0 else signs for k in range(9)])
-
-
-def _orthonormal_columns(z):
-    """Gram–Schmidt on a stacked pair (9 arrays of shape (2,)): `Z` (9, 2)."""
-    Z = jnp.stack(z)
-    p = Z[:, 0] / jnp.linalg.norm(Z[:, 0])
-    q = Z[:, 1] - p * jnp.dot(p, Z[:, 1])
-    return jnp.stack([p, q / jnp.linalg.norm(q)], axis=1)
+#: inverse-iteration steps taken (unrolled) before the loop with its Ritz step and residual
+#: test; at typical noise (λ9/λ8 ≈ 1e-4) the start solve and 3 steps pass the test
+_FIXED_STEPS = 2
 
 
 @functools.partial(jax.jit, static_argnames="max_steps")
@@ -271,30 +404,38 @@ def smallest_eigenpairs(N: Float[Array, "9 9"], max_steps: int = MAX_STEPS):
     [`second_eigenvalue`][] for an accurate one), the steps taken and whether the residual
     test `‖N v9 − lam9 v9‖ ≤ 64 eps tr N` passed. Not differentiable (see
     [`smallest_eigenvector`][]).
+
+    Written out in scalar operations (under `vmap` every one is an elementwise operation on
+    the batch, nothing batched goes through LAPACK or a small matrix product): the start solve
+    on two sign patterns and `min(2, max_steps − 1)` steps of subspace iteration (rescaled by
+    the largest entry, orthogonalised without square roots), then steps each followed by a
+    Rayleigh–Ritz step and the residual test, until it passes or `steps = max_steps`.
     """
     dtype = N.dtype
     eps = jnp.finfo(dtype).eps
-    tr = jnp.trace(N)
-    scale = jnp.where(tr > 0, tr, 1.0)
     a = _entries(N)
-    F = _block_factor(a, _SHIFT * eps * scale)
-    Z = _orthonormal_columns(_start_vectors(F, dtype))
-    tol = _RESIDUAL * eps * scale
-
-    def step(p, q):
-        Z = _orthonormal_columns(_block_solve(F, list(jnp.stack([p, q], axis=1))))
-        return _ritz(N, Z)
+    tr = sum(a[i][i] for i in range(9))
+    scale = jnp.where(tr > 0, tr, 1.0)
+    F = _barrier(_block_factor(a, _SHIFT * eps * scale))
+    one = jnp.ones_like(tr)
+    p, q = _orthogonalised(_block_solve(F, [one] * 9), _block_solve(F, [one, -one] * 4 + [one]))
+    fixed = min(_FIXED_STEPS, max_steps - 1)
+    for _ in range(fixed):
+        p, q = _barrier((p, q))
+        p, q = _orthogonalised(_block_solve(F, p), _block_solve(F, q))
+    tol2 = (_RESIDUAL * eps * scale) ** 2
 
     def cond(state):
-        return (state[4] > tol) & (state[5] < max_steps)
+        return (state[4] > tol2) & (state[5] < max_steps)
 
     def body(state):
-        return (*step(state[0], state[1]), state[5] + 1)
+        p, q = _orthogonalised(_block_solve(F, state[0]), _block_solve(F, state[1]))
+        return (*_ritz(a, p, q), state[5] + 1)
 
-    inf = jnp.asarray(jnp.inf, dtype)
-    init = (Z[:, 0], Z[:, 1], inf, inf, inf, jnp.asarray(0, jnp.int32))
-    v9, v8, th9, th8, res, steps = jax.lax.while_loop(cond, body, init)
-    return v9, jnp.maximum(th9, 0.0), th8, steps, res <= tol
+    inf = jnp.full_like(tr, jnp.inf)
+    state = jax.lax.while_loop(cond, body, (p, q, inf, inf, inf, jnp.asarray(fixed, jnp.int32)))
+    v9, _, th9, th8, res2, steps = state
+    return jnp.stack(v9), jnp.maximum(th9, 0.0), th8, steps, res2 <= tol2
 
 
 #: instances per chunk when [`smallest_eigenpairs`][] is batched (see `_batched_eigenpairs`)
@@ -318,8 +459,11 @@ def _batched_eigenpairs(axis_size, in_batched, N):
         return out, (False,) * len(out)
     if jax.default_backend() != "cpu":  # accelerators want the whole batch at once
         return jax.vmap(smallest_eigenpairs)(N), (True,) * 5
+    pad = -axis_size % CHUNK if axis_size > CHUNK else 0
+    if pad:  # identity matrices (converged at once): one chunk program, no remainder program
+        N = jnp.concatenate([N, jnp.broadcast_to(jnp.eye(9, dtype=N.dtype), (pad, 9, 9))])
     out = jax.lax.map(smallest_eigenpairs, N, batch_size=min(CHUNK, axis_size))
-    return out, (True,) * len(out)
+    return jax.tree.map(lambda t: t[:axis_size], out), (True,) * len(out)
 
 
 @functools.partial(jax.jit, static_argnames="shift_all")

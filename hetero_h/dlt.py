@@ -134,32 +134,59 @@ def svd_info(status, s):
 
 def _solve_moments(x, xp, mask=None):
     """The two-row normalised DLT on the LAPACK-free kernel of `_moments` (SPEC §3): `H̃`
-    (3, 3) in normalised coordinates (sign and scale of the eigenvector) and info."""
-    xn, xpn = normalize_points(x, mask), normalize_points(xp, mask)
-    if mask is not None:
-        xn, xpn = jnp.where(mask[:, None], xn, 0.0), jnp.where(mask[:, None], xpn, 0.0)
-    w = None if mask is None else mask.astype(x.dtype)
-    N, sc1, sc2 = _moments.normal_matrix(xn, xpn, w)
-    v, aux = _moments.smallest_eigenvector(N)
-    return v.reshape(3, 3), moments_info(x, xp, xn, xpn, N, sc1, sc2, aux, v, mask)
+    (3, 3) in normalised coordinates (sign and scale of the eigenvector), info, and the frames
+    `((c, l), (c', l'))` of eq. 12. Two passes over the points (`_moments.normalized_moments`),
+    then only O(1) scalar work per instance."""
+    mo = _moments.normalized_moments(x, xp, mask)
+    v, aux = _moments.smallest_eigenvector(mo.N)
+    frames = ((mo.c, mo.l), (mo.cp, mo.lp))
+    return v.reshape(3, 3), moments_info_of(x, xp, mo, aux, v, mask), frames
+
+
+def moments_info_of(x, xp, mo, aux, v, mask=None):
+    """`DLTInfo` of a moments solve from the [`_moments.Moments`][] `mo` of the caller's points
+    `x`, `xp` and `(v, aux)` from `_moments.smallest_eigenvector`. `s8` (refined) and
+    `s9 = ‖Ã v9‖` are dropped by `jit` when the caller does not use them (sqrt(λ9) would carry
+    an absolute error sqrt(eps·tr N))."""
+    mo, aux, v = jax.lax.stop_gradient((mo, aux, v))
+    lam9, lam8, steps, converged = aux[0], aux[1], aux[2].astype(jnp.int32), aux[3] > 0
+    finite = jnp.isfinite(mo.amax1) & jnp.isfinite(mo.amax2)
+    status = _status_moments(x.shape[0], finite, mo, lam9, lam8, converged, v.reshape(3, 3))
+    s8 = jnp.sqrt(_moments.second_eigenvalue(mo.N, v))
+    x, xp = jax.lax.stop_gradient((x, xp))
+    xn, xpn = (x - mo.c) / mo.l, (xp - mo.cp) / mo.lp
+    r = algebraic_residual(v.reshape(3, 3), xn, xpn)
+    s9 = jnp.sqrt(jnp.sum(jnp.square(r if mask is None else jnp.where(mask[:, None], r, 0.0))))
+    return DLTInfo(status, s8, s9, steps)
 
 
 def moments_info(x, xp, xn, xpn, N, sc1, sc2, aux, v, mask=None):
     """`DLTInfo` of a moments solve: `x`, `xp` the caller's points, `xn`, `xpn` the normalised
     ones (0 where masked), `N`, `sc1`, `sc2` from `_moments.normal_matrix`, `(v, aux)` from
-    `_moments.smallest_eigenvector`. `s8` (refined) and `s9 = ‖Ã v9‖` are dropped by `jit`
-    when the caller does not use them (sqrt(λ9) would carry an absolute error sqrt(eps·tr N))."""
+    `_moments.smallest_eigenvector` (the route of the noise Jacobian, which forms `xn`, `xpn`
+    anyway; [`moments_info_of`][] is the estimator's)."""
     x, xp, xn, xpn, N, sc1, sc2, aux, v = jax.lax.stop_gradient((x, xp, xn, xpn, N, sc1, sc2, aux, v))
+    keep = jnp.ones(x.shape[0], bool) if mask is None else mask
+    c, l = centroid_and_scale(x, mask)
+    cp, lp = centroid_and_scale(xp, mask)
+
+    def amax(p):
+        return jnp.max(jnp.where(keep[:, None], jnp.abs(p), 0.0))
+
+    finite = jnp.all(jnp.isfinite(x) | ~keep[:, None]) & jnp.all(jnp.isfinite(xp) | ~keep[:, None])
+    mo = _moments.Moments(c, l, cp, lp, N, sc1, sc2, jnp.sum(keep).astype(x.dtype), amax(x), amax(xp))
     lam9, lam8, steps, converged = aux[0], aux[1], aux[2].astype(jnp.int32), aux[3] > 0
-    status = _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, v.reshape(3, 3), mask)
+    status = _status_moments(x.shape[0], finite, mo, lam9, lam8, converged, v.reshape(3, 3))
     s8 = jnp.sqrt(_moments.second_eigenvalue(N, v))
     r = algebraic_residual(v.reshape(3, 3), xn, xpn)
     s9 = jnp.linalg.norm(r if mask is None else r * mask[:, None])
     return DLTInfo(status, s8, s9, steps)
 
 
-def _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, Hn, mask=None):
-    """Status of the moments path, with no LAPACK call: as [`_status`][] but from closed forms.
+def _status_moments(n, finite, mo, lam9, lam8, converged, Hn):
+    """Status of the moments path, with no LAPACK call: as [`_status`][] but from closed forms
+    (`n` the number of rows of the points, `finite` whether the kept points are finite, `mo`
+    the [`_moments.Moments`][] of the points).
 
     DEGENERATE when either view is coincident or collinear (2×2 scatter eigenvalues of the
     normalised points, `λ−/λ+ ≤ tol`: the moments resolve no less), when the null direction is
@@ -167,25 +194,22 @@ def _status_moments(x, xp, N, sc1, sc2, lam9, lam8, converged, Hn, mask=None):
     accuracy (`3√3 |det H̃| / ‖H̃‖_F³ ≤ 16 eps·tr N/(λ8 − λ9)`: a closed-form measure ≤ σ3/σ1
     against the eigenvector's error), or fewer than 4 points are kept; MAX_STEPS
     when the eigen-solver did not converge."""
-    keep = jnp.ones(x.shape[0], bool) if mask is None else mask
-    finite = jnp.all(jnp.isfinite(x) | ~keep[:, None]) & jnp.all(jnp.isfinite(xp) | ~keep[:, None])
-    k = jnp.sum(keep)
-    eps = float(jnp.finfo(N.dtype).eps)
-    tol = 30.0 * np.sqrt(2 * x.shape[0]) * eps
-    tr = jnp.trace(N)
+    eps = float(jnp.finfo(mo.N.dtype).eps)
+    tol = 30.0 * np.sqrt(2 * n) * eps
+    tr = sum(mo.N[i, i] for i in range(9))
+    k = mo.k
 
-    def flat(pts, sc):
-        _, l = centroid_and_scale(pts, mask)
+    def flat(l, sc, amax):
         lp, lm = _moments.scatter_eigenvalues(sc)
-        scale = jnp.maximum(1.0, jnp.max(jnp.where(keep[:, None], jnp.abs(pts), 0.0)))
-        coincident = ~(l * jnp.sqrt(lp) > val.degeneracy_tol(pts.dtype) * scale * jnp.sqrt(k))
+        scale = jnp.maximum(1.0, amax)
+        coincident = ~(l * jnp.sqrt(lp) > val.degeneracy_tol(mo.N.dtype) * scale * jnp.sqrt(k))
         return coincident | ~(lm > tol * lp)
 
     gap = lam8 - lam9
     # singular to within the accuracy of the eigenvector, eps·tr N/(λ8 − λ9) (the squared
     # counterpart of the SVD route's (s8/s1)·σ3/σ1 test)
     singular = ~(_moments.singularity_measure(Hn) * gap > 16.0 * eps * tr)
-    degenerate = singular | ~(gap > tol * tr) | flat(x, sc1) | flat(xp, sc2) | (k < 4)
+    degenerate = singular | ~(gap > tol * tr) | flat(mo.l, mo.sc1, mo.amax1) | flat(mo.lp, mo.sc2, mo.amax2) | (k < 4)
     status = jnp.where(degenerate, val.Status.DEGENERATE, jnp.where(converged, val.Status.OK, val.Status.MAX_STEPS))
     return jnp.where(~finite, val.Status.NONFINITE_INPUT, status).astype(jnp.int32)
 
@@ -288,10 +312,12 @@ def normalized_dlt(
     mask = val.mask_arg(mask, x.shape[0])
     solver = val.solver_arg(solver)
     if solver == "moments" and rows == 2:
-        Ht, info = _solve_moments(x, xp, mask)
+        Ht, info, frames = _solve_moments(x, xp, mask)
+        H = denormalize_with(Ht, *frames)
     else:
         Ht, info = _solve(normalize_points(x, mask), normalize_points(xp, mask), rows, raw=(x, xp), mask=mask)
-    return _finish(representative(denormalize(Ht, x, xp, mask)), info, return_info, x, xp, mask, True)
+        H = denormalize(Ht, x, xp, mask)
+    return _finish(representative(H), info, return_info, x, xp, mask, True)
 
 
 def _to_normalized(H, x, xp, mask=None):
