@@ -8,9 +8,10 @@ estimator is `jax.jit(lambda x, xp: joint_homographies((x, xp, mask), method=...
 (so the covariance, not returned, is dropped by XLA), compiled by a first call that is timed
 apart, then timed with `block_until_ready`.
 
-Part 1, the protocol (4 planes × 50 points): "weighted" and "ml" called in turn on 5 scenes,
-many rounds (so machine load hits both alike); the minimum and the median per call, and their
-ratios. Note that "ml" is started from the "weighted" solution, so its time contains it.
+Part 1, the protocol (4 planes × 50 points): "weighted" and "ml" called in turn on `SCENES`
+scenes, many rounds (so machine load hits both alike); per scene the least-disturbed call, their
+mean over the scenes, the solver steps, and the ratio. Note that "ml" is started from the
+"weighted" solution, so its time contains it.
 Part 2, scale: "weighted" at m = 3, 10, 50, 200 planes, each m in its own subprocess: compile
 time, median time per call, and peak memory (the process's maximum resident set size after
 the calls, and its growth over compile + calls; JAX's start-up is excluded from the growth).
@@ -73,34 +74,58 @@ def scene(m, n=50, sigma=1.0, seed=0):
     return sc, x, xp
 
 
-def estimator(method, m, n=50):
+SCENES = 20
+"""Scenes of Part 1. "ml"'s own Levenberg–Marquardt takes 6–19 steps per scene at the default
+tolerances (steps on rounding noise near the minimum, see `joint_homographies`' `rtol`), and
+that count moves with rounding-level changes of its start, so a ratio over 5 scenes moved by
+±30% between versions that agree to 1e-11; 20 scenes average it out."""
+
+
+def estimator(method, m, n=50, steps=False):
+    """The jitted call timed (`steps=True`: also return `info.steps`, which costs nothing)."""
     mask = jnp.ones((m, n), bool)
-    return jax.jit(lambda x, xp: hh.joint_homographies((x, xp, mask), method=method, throw=False))
+
+    def f(x, xp):
+        Hs, info = hh.joint_homographies((x, xp, mask), method=method, throw=False, return_info=True)
+        return (Hs, info.steps) if steps else Hs
+
+    return jax.jit(f)
 
 
-def protocol(rounds):
-    """Part 1: interleaved calls of "weighted" and "ml", 4 planes × 50 points, 5 scenes."""
+def protocol(rounds, scenes=SCENES):
+    """Part 1: interleaved calls of "weighted" and "ml", 4 planes × 50 points, `scenes` scenes."""
     m = 4
-    data = [scene(m, seed=10 * s)[1:] for s in range(5)]
-    fs = {k: estimator(k, m) for k in ("weighted", "ml")}
+    data = [scene(m, seed=10 * s)[1:] for s in range(scenes)]
+    fs = {k: estimator(k, m, steps=True) for k in ("weighted", "ml")}
     comp = {}
     for k, f in fs.items():
         t0 = time.perf_counter()
         jax.block_until_ready(f(*data[0]))
         comp[k] = time.perf_counter() - t0
-    ts = {k: [] for k in fs}
+    steps = {k: [int(f(x, xp)[1]) for x, xp in data] for k, f in fs.items()}
+    ts = {k: [[] for _ in data] for k in fs}
     for _ in range(rounds):
-        for x, xp in data:
+        for i, (x, xp) in enumerate(data):
             for k, f in fs.items():
                 t0 = time.perf_counter()
                 jax.block_until_ready(f(x, xp))
-                ts[k].append(time.perf_counter() - t0)
-    print(f"\nPart 1: SPEC §5 protocol, 4 planes × 50 points, σ = 1 px, {rounds} rounds × 5 scenes\n")
-    print("| method | compile (s) | min (ms) | median (ms) |\n|---|---|---|---|")
+                ts[k][i].append(time.perf_counter() - t0)
+    per_scene = {k: [min(v) for v in ts[k]] for k in fs}  # the least-disturbed call of each scene
+    mean = {k: statistics.fmean(per_scene[k]) for k in fs}
+    print(f"\nPart 1: SPEC §5 protocol, 4 planes × 50 points, σ = 1 px, {rounds} rounds × {scenes} scenes\n")
+    print("| method | compile (s) | mean over scenes of the per-scene min (ms) | median call (ms) | solver steps, mean (range) |\n"
+          "|---|---|---|---|---|")
     for k in fs:
-        print(f"| {k} | {comp[k]:.1f} | {1e3 * min(ts[k]):.2f} | {1e3 * statistics.median(ts[k]):.2f} |")
-    print(f"\nweighted / ml time: {min(ts['weighted']) / min(ts['ml']):.3f} (min), "
-          f"{statistics.median(ts['weighted']) / statistics.median(ts['ml']):.3f} (median)")
+        allt = [t for v in ts[k] for t in v]
+        st = steps[k]
+        print(f"| {k} | {comp[k]:.1f} | {1e3 * mean[k]:.2f} | {1e3 * statistics.median(allt):.2f} | "
+              f"{statistics.fmean(st):.1f} ({min(st)}–{max(st)}) |")
+    own = [b - a for a, b in zip(steps["weighted"], steps["ml"], strict=True)]
+    print(f"\n\"ml\"'s own LM steps (after the weighted start): mean {statistics.fmean(own):.1f}, range {min(own)}–{max(own)}")
+    r = [a / b for a, b in zip(per_scene["weighted"], per_scene["ml"], strict=True)]
+    print(f"weighted / ml time: {mean['weighted'] / mean['ml']:.3f} (ratio of the means over scenes); per scene "
+          f"median {statistics.median(r):.3f}, range {min(r):.3f}–{max(r):.3f}")
+    return dict(mean_s=mean, steps=steps, ratio=mean["weighted"] / mean["ml"])
 
 
 def one_m(m, repeats):
@@ -147,7 +172,7 @@ def main():
     parts = set(args.part or [1, 2])
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float64")
     if 1 in parts:
-        protocol(4 if args.quick else 20)
+        protocol(4 if args.quick else 20, 5 if args.quick else SCENES)
     if 2 in parts:
         scale([3, 10] if args.quick else [3, 10, 50, 200], args.repeats)
 

@@ -315,15 +315,17 @@ def bench_optimal(ctx):
 @bench("joint")
 def bench_joint(ctx):
     """`joint_homographies` "weighted" and "ml" on the SPEC §5 protocol (4 planes × 50 points,
-    σ = 1 px), jitted, calls interleaved over 5 scenes (`bench_joint.py` part 1; "ml" starts
-    from the "weighted" solution, so its time contains it). One-core child only: the
-    whitening SVDs are batched LAPACK under `vmap`."""
+    σ = 1 px), jitted, on `bench_joint.SCENES` scenes (5 with `--quick`), the mean over the
+    scenes of each scene's median call (`bench_joint.py` part 1 interleaves the calls; "ml"
+    starts from the "weighted" solution, so its time contains it). One-core child only: the
+    per-plane whitening (9×9 Cholesky) is batched LAPACK under `vmap`."""
     if not ctx.one_core and jax.default_backend() == "cpu":
         return []
     import bench_joint as bj
 
     m, rounds = 4, 4 if ctx.quick else 20
-    data = [bj.scene(m, seed=10 * s)[1:] for s in range(5)]
+    k = 5 if ctx.quick else bj.SCENES
+    data = [bj.scene(m, seed=10 * s)[1:] for s in range(k)]
     rows = []
     for method in ("weighted", "ml"):
         f = bj.estimator(method, m)
@@ -332,8 +334,8 @@ def bench_joint(ctx):
             med, first = timed(f, x, xp, reps=max(rounds // 4, 1), min_time=0.02)
             ts.append(med)
             firsts.append(first)
-        rows.append(Row("joint m=4 n=50", "m=4", f"hetero_h {method}", statistics.median(ts), 1, firsts[0],
-                        ctx.threads, "median over 5 scenes" + (" (starts from weighted)" if method == "ml" else "")))
+        rows.append(Row("joint m=4 n=50", "m=4", f"hetero_h {method}", statistics.fmean(ts), 1, firsts[0],
+                        ctx.threads, f"mean over {k} scenes" + (" (starts from weighted)" if method == "ml" else "")))
     return rows
 
 
