@@ -120,7 +120,8 @@ def point_sums(terms, maxima=()):
     the sum of the tangents (written with `jnp.sum`, so reverse mode works); the maxima have a
     zero tangent (use them for status checks only)."""
     terms, maxima = tuple(terms), tuple(maxima)
-    ops = terms + maxima
+    dt = jnp.result_type(*terms, *maxima)  # one precision: XLA's variadic reduce rejects mixed ones
+    ops = tuple(jnp.asarray(o, dt) for o in terms + maxima)
     init = tuple(jnp.zeros((), t.dtype) for t in ops)
     k = len(terms)
 
