@@ -37,6 +37,17 @@ class Status(enum.IntEnum):
         return self.name
 
 
+def solver_status(result):
+    """The [`Status`][] of an optimistix solve's `result` (int32): `OK` when successful,
+    `MAX_STEPS` when the step bound was hit, `NONFINITE_RESULT` otherwise."""
+    import optimistix as optx
+
+    return jnp.where(
+        result == optx.RESULTS.successful, Status.OK,
+        jnp.where(result == optx.RESULTS.nonlinear_max_steps_reached, Status.MAX_STEPS, Status.NONFINITE_RESULT),
+    ).astype(jnp.int32)
+
+
 def repr_fields(name, **fields) -> str:
     """`Name(a=0.531, b=…)` for scalar fields (arrays under `vmap` print their shape)."""
     out = []

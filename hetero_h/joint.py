@@ -173,9 +173,8 @@ def _plane_estimate(x, xp, L, mask):
     by one (tested equal)."""
     x, xp, _, mask = _checked(x, xp, 2, mask)
     nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False)
-    (c, l), (cp, lp) = nj.frame
     ok = nj.info.status == val.Status.OK
-    H = jnp.where(ok, representative(denormalize_with(nj.Ht, (c, l), (cp, lp))), jnp.nan)
+    H = jnp.where(ok, representative(denormalize_with(nj.Ht, *nj.frame)), jnp.nan)
     # the weights and the noise level are held constant under differentiation (their data
     # dependence moves the fit only in proportion to the residuals, SPEC §3)
     nj = jax.lax.stop_gradient(nj)
@@ -413,14 +412,7 @@ def _weighted_residuals(p, args):
 def _lm(fn, y0, args, max_steps, rtol, atol):
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     sol = optx.least_squares(fn, solver, y0, args=args, max_steps=max_steps, throw=False)
-    return sol.value, _status_of(sol.result), sol.stats["num_steps"]
-
-
-def _status_of(res):
-    return jnp.where(
-        res == optx.RESULTS.successful, val.Status.OK,
-        jnp.where(res == optx.RESULTS.nonlinear_max_steps_reached, val.Status.MAX_STEPS, val.Status.NONFINITE_RESULT),
-    ).astype(jnp.int32)
+    return sol.value, val.solver_status(sol.result), sol.stats["num_steps"]
 
 
 #: Gauss–Newton steps tried before Levenberg–Marquardt takes over (`_gauss_newton_or_lm`).

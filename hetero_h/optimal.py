@@ -244,10 +244,7 @@ def _setup(x, xp, H0, w, Pi):
 
 
 def _solver_status(result, value_ok):
-    st = jnp.where(result == optx.RESULTS.successful, Status.OK,
-                   jnp.where(result == optx.RESULTS.nonlinear_max_steps_reached, Status.MAX_STEPS,
-                             Status.NONFINITE_RESULT))
-    return jnp.where(value_ok, st, Status.NONFINITE_RESULT).astype(jnp.int32)
+    return jnp.where(value_ok, val.solver_status(result), Status.NONFINITE_RESULT).astype(jnp.int32)
 
 
 def _finish(H, Xi, info, return_info, name):

@@ -145,12 +145,7 @@ def _as_operator(C, shape):
 
 
 def _result_status(res, finite_in, finite_out):
-    status = jnp.where(
-        res == optx.RESULTS.successful,
-        val.Status.OK,
-        jnp.where(res == optx.RESULTS.nonlinear_max_steps_reached, val.Status.MAX_STEPS, val.Status.NONFINITE_RESULT),
-    )
-    status = jnp.where(finite_out, status, val.Status.DEGENERATE)
+    status = jnp.where(finite_out, val.solver_status(res), val.Status.DEGENERATE)
     return jnp.where(finite_in, status, val.Status.NONFINITE_INPUT).astype(jnp.int32)
 
 
