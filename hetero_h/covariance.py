@@ -29,12 +29,14 @@ import warnings
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from . import _validation as val
 from ._nullspace import _svd
 from . import _moments
-from .dlt import DLTInfo, _design_matrix, _status, _to_normalized, degenerate_message, moments_info, svd_info
+from .dlt import (DLTInfo, _design_matrix, _status, _to_normalized, degenerate_message, moments_info,
+                  moments_info_of, svd_info)
 from .geometry import _adjugate, residual_jacobian
 from .normalization import _transform, centroid_and_scale
 
@@ -240,6 +242,114 @@ def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True,
     return NormalizedJacobian(((c, l), (cp, lp)), Ht, direct, t_terms, info)
 
 
+def _pixel_map(frame, Ht):
+    """`R` (9, 9) with `R vec(Δ) = ` [`NormalizedJacobian.pixel`][] of `Δ`: `vec(T₀'⁻¹ Δ T₀)`
+    (`= (T₀'⁻¹ ⊗ T₀ᵀ) vec Δ`, row-major `vec`) followed by eq. 25 at `H = T₀'⁻¹ H̃ T₀`."""
+    (c, l), (cp, lp) = frame
+    Tpi, T = _transform(cp, lp, inverse=True), _transform(c, l, inverse=False)
+    kron = (Tpi[:, None, :, None] * T.T[None, :, None, :]).reshape(9, 9)
+    h = jnp.matmul(jnp.matmul(Tpi, Ht, precision=_HI), T, precision=_HI).reshape(9)
+    nrm = jnp.linalg.norm(h)
+    hn = h / nrm
+    sign = jnp.where(jnp.linalg.det(h.reshape(3, 3)) < 0, -1.0, 1.0).astype(h.dtype)
+    return (sign / nrm) * (kron - hn[:, None] * jnp.matmul(hn, kron, precision=_HI)[None, :])
+
+
+def _onehot(i, k, dtype):
+    return jnp.asarray(np.eye(k)[i], dtype)
+
+
+def _frame_moments(x, xp, mask):
+    """The normalised DLT's frames, normal matrix and status moments (a `_moments.Moments`) for
+    ONE instance, in few XLA kernels: two variadic passes over the points (the centroids and
+    largest |coordinate|; then the scatters about the centroids, the two-pass form that does
+    not cancel at large offsets), the normalised design matrix `Ã` (2n, 9) as one elementwise
+    kernel and `N = ÃᵀÃ` as one product. (The batched estimator forms `N` from 24 point
+    moments instead, [`_moments.normalized_moments`][]; both equal `ÃᵀÃ` to rounding.)"""
+    dt = x.dtype
+    w = None if mask is None else mask.astype(dt)
+    ext = [jnp.maximum(jnp.abs(x[:, 0]), jnp.abs(x[:, 1])), jnp.maximum(jnp.abs(xp[:, 0]), jnp.abs(xp[:, 1]))]
+    terms = [x[:, 0], x[:, 1], xp[:, 0], xp[:, 1]] + ([] if w is None else [w])
+    s, (amax1, amax2) = _moments.point_sums(terms, ext)
+    k = jnp.asarray(x.shape[0], dt) if w is None else jax.lax.stop_gradient(s[4])
+    kk = jnp.where(k > 0, k, 1.0)
+    c, cp = jnp.stack([s[0], s[1]]) / kk, jnp.stack([s[2], s[3]]) / kk
+    d, dp = x - c, xp - cp
+    if w is not None:
+        d, dp = d * w[:, None], dp * w[:, None]
+    m, _ = _moments.point_sums([d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2,
+                                dp[:, 0] ** 2, dp[:, 0] * dp[:, 1], dp[:, 1] ** 2])
+    l, lp = jnp.sqrt((m[0] + m[2]) / (2 * kk)), jnp.sqrt((m[3] + m[5]) / (2 * kk))
+    a, b, u, v = d[:, 0] / l, d[:, 1] / l, dp[:, 0] / lp, dp[:, 1] / lp
+    one = jnp.ones_like(a) if w is None else w
+    xh = a[:, None] * _onehot(0, 3, dt) + b[:, None] * _onehot(1, 3, dt) + one[:, None] * _onehot(2, 3, dt)
+    # the two rows per point: [0, −x̃ᵀ, v x̃ᵀ] and [x̃ᵀ, 0, −u x̃ᵀ], as (row, block) coefficients
+    rb = (jnp.asarray([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0]], dt) + v[:, None, None] * jnp.asarray([[0.0, 0, 1], [0, 0, 0]], dt)
+          + u[:, None, None] * jnp.asarray([[0.0, 0, 0], [0, 0, -1]], dt))
+    A = (rb[:, :, :, None] * xh[:, None, None, :]).reshape(-1, 9)
+    N = jnp.matmul(A.T, A, precision=_HI)
+    sc1 = jnp.stack([m[0], m[1], m[2]]) / (l * l)
+    sc2 = jnp.stack([m[3], m[4], m[5]]) / (lp * lp)
+    stop = jax.lax.stop_gradient
+    return _moments.Moments(c, l, cp, lp, N, stop(sc1), stop(sc2), k, amax1, amax2)
+
+
+def _direct_terms(x, xp, frame, Ht, w):
+    """`B` (9, n, 4): `Ãᵀ Ē^j h̃` per point (the two-row DLT of the normalised points, `h̃ = vec
+    H̃`), times the `(1/l, 1/l, 1/l', 1/l')` by which pixel noise moves the normalised points (T
+    fixed): with `Ξ̃ = −X B` the direct part of eq. 32. Per point, with `(α, β, γ) = H̃ x̃` and
+    the residual `e = (v γ − β, α − u γ)`, `J = ∂e/∂(x̃₁, x̃₂, u, v)` is affine in the pixel
+    coordinates and `Ãᵀ J = [x̃ J₂; −x̃ J₁; x̃ (v J₁ − u J₂)]`: `J` (n, 8) is one small matrix
+    product (XLA materialises it), `B` one elementwise kernel (broadcasts, no stacking). `w`
+    (n,) zeroes masked points."""
+    dt = x.dtype
+    (c, l), (cp, lp) = frame
+    H = Ht
+    il, ilp = 1 / l, 1 / lp
+    z = jnp.zeros_like(l)
+    # J = [J1 (4), J2 (4)] = (a, b, u, v, 1) · G, with (a, b) = (x − c)/l, (u, v) = (x' − c')/l'
+    G = jnp.stack([
+        jnp.stack([z, z, z, H[2, 0] * ilp, z, z, z, z]),  # a
+        jnp.stack([z, z, z, H[2, 1] * ilp, z, z, z, z]),  # b
+        jnp.stack([z, z, z, z, -H[2, 0] * il, -H[2, 1] * il, z, z]),  # u
+        jnp.stack([H[2, 0] * il, H[2, 1] * il, z, z, z, z, z, z]),  # v
+        jnp.stack([-H[1, 0] * il, -H[1, 1] * il, z, H[2, 2] * ilp, H[0, 0] * il, H[0, 1] * il, -H[2, 2] * ilp, z]),  # 1
+    ])
+    G = G.at[:, 6].set(-G[:, 3])  # ∂e2/∂u = −γ = −∂e1/∂v
+    # in pixels: (a, b, u, v) = [x, x'] D − o, so J = [x, x'] (D G[:4]) + (G[4] − o G[:4])
+    D = jnp.stack([il, il, ilp, ilp])
+    o = jnp.concatenate([c * il, cp * ilp])
+    J = jnp.matmul(jnp.concatenate([x, xp], axis=1), D[:, None] * G[:4], precision=_HI) + (G[4] - o @ G[:4])
+    J1, J2 = J[:, :4], J[:, 4:]
+    a, b = (x[:, 0] - c[0]) * il, (x[:, 1] - c[1]) * il
+    u, v = (xp[:, 0] - cp[0]) * ilp, (xp[:, 1] - cp[1]) * ilp
+    one = jnp.ones_like(a) if w is None else w
+    if w is not None:
+        a, b = a * w, b * w
+    blk = [_onehot(i, 3, dt)[:, None, None] for i in range(3)]  # (3, 1, 1)
+    C = J2[None] * (blk[0] - u[None, :, None] * blk[2]) - J1[None] * (blk[1] - v[None, :, None] * blk[2])  # (3, n, 4)
+    xh = a[None, :] * _onehot(0, 3, dt)[:, None] + b[None, :] * _onehot(1, 3, dt)[:, None] + one[None, :] * _onehot(2, 3, dt)[:, None]
+    return (C[:, None, :, :] * xh[None, :, :, None]).reshape(9, -1, 4)
+
+
+def _eq16_jacobian(x, xp, mask):
+    """The default route of [`normalized_dlt_noise_jacobian`][] (eq. 16, two rows, moments): the
+    estimator's own moments and status ([`_moments.normalized_moments`][], `moments_info_of`),
+    `Ξ = W B` with `W = −R X` (9, 9) (`X` the inverse of `N` on `v9⊥`, `R` the pixel map) and
+    `B` of [`_direct_terms`][], so the (9, 4n) result is one matrix product after one
+    elementwise pass over the points (the T-terms vanish here, `_skip_t`). Returns `(Ξ, info)`
+    with `Ξ` NaN unless the status is OK."""
+    mo = _frame_moments(x, xp, mask)
+    v9, lam9, lam8, steps, ok, X = _moments.eigen_jacobian_kernel(mo.N)
+    aux = jnp.stack([lam9, lam8, steps.astype(x.dtype), ok.astype(x.dtype)])
+    info = moments_info_of(x, xp, mo, aux, v9, mask)
+    frame, Ht = ((mo.c, mo.l), (mo.cp, mo.lp)), v9.reshape(3, 3)
+    W = -jnp.matmul(_pixel_map(frame, Ht), X, precision=_HI)
+    W = jnp.where(info.status == val.Status.OK, W, jnp.nan)
+    B = _direct_terms(x, xp, frame, Ht, None if mask is None else mask.astype(x.dtype))
+    return jnp.matmul(W, B.reshape(9, -1), precision=_HI), info
+
+
 def _skip_t(rows, exact, return_parts):
     # With eq. 16 and two rows the T-terms vanish identically, at any data: T, T' move the
     # normalised points by an isotropic scaling and a translation, which maps the two-row
@@ -292,6 +402,11 @@ def normalized_dlt_noise_jacobian(
     """
     x, xp, rows, mask = _checked(x, xp, rows, mask)
     skip_t = _skip_t(rows, exact, return_parts)
+    if skip_t and val.solver_arg(solver) == "moments":
+        Xi, info = _eq16_jacobian(x, xp, mask)
+        if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE:
+            raise ValueError(degenerate_message(info, x, xp, mask, normalized=True))
+        return Xi
     nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, not skip_t, val.solver_arg(solver))
     if not return_parts:  # eq. 25 is linear: apply it once to the sum
         return _nan_unless_ok(nj.pixel(nj.total), nj.info, "normalized_dlt", x, xp, mask, True)
