@@ -8,6 +8,7 @@ single instance at n = 20, 100, 1000 and for a vmapped batch of 10⁴ instances.
 """
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -47,18 +48,23 @@ def main():
     analytic = jax.jit(hh.normalized_dlt_noise_jacobian)
     analytic_exact = jax.jit(lambda x, xp: hh.normalized_dlt_noise_jacobian(x, xp, exact=True))
     autodiff = jax.jit(lambda x, xp: hh.autodiff_noise_jacobian(hh.normalized_dlt, x, xp))
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float64")
-    print(f"{'case':>22} {'analytic (s)':>13} {'exact (s)':>11} {'jacfwd (s)':>11} {'ratio':>8} {'ratio exact':>12}")
+    # the fixed cost of a jitted call with these inputs and a (9, 4n) output (≥ 1000 flops)
+    floor = jax.jit(lambda x, xp: x[:9, :1] * jnp.concatenate([x, xp], 1).reshape(1, -1) + 1.0)
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, float64; load average {os.getloadavg()}")
+    print(f"{'case':>22} {'analytic (s)':>13} {'exact (s)':>11} {'jacfwd (s)':>11} {'ratio':>8} {'ratio exact':>12}"
+          f" {'floor (s)':>10}")
     sizes = [20, 100] if args.quick else [20, 100, 1000]
     for n in sizes:
         x, xp = data(rng, n)
         ta, te, td = timeit(analytic, x, xp), timeit(analytic_exact, x, xp), timeit(autodiff, x, xp)
-        print(f"{'n=' + str(n):>22} {ta:13.2e} {te:11.2e} {td:11.2e} {td / ta:8.1f} {td / te:12.1f}")
+        tf = timeit(floor, x, xp)
+        print(f"{'n=' + str(n):>22} {ta:13.2e} {te:11.2e} {td:11.2e} {td / ta:8.1f} {td / te:12.1f} {tf:10.2e}")
     batch = 1000 if args.quick else 10_000
     x, xp = data(rng, 20, batch)
     va, ve, vd = (jax.jit(jax.vmap(f)) for f in (analytic, analytic_exact, autodiff))
     ta, te, td = (timeit(f, x, xp, repeats=1, min_time=0.0) for f in (va, ve, vd))
     print(f"{'vmap ' + str(batch) + ' x n=20':>22} {ta:13.2e} {te:11.2e} {td:11.2e} {td / ta:8.1f} {td / te:12.1f}")
+    print(f"load average {os.getloadavg()}")
 
 
 if __name__ == "__main__":

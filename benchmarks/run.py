@@ -184,6 +184,9 @@ def bench_jacobian(ctx):
         "jacfwd(normalized_dlt)": lambda x, xp: hh.autodiff_noise_jacobian(hh.normalized_dlt, x, xp),
         "jacfwd(normalized_dlt, svd)": lambda x, xp: hh.autodiff_noise_jacobian(
             lambda a, b: hh.normalized_dlt(a, b, solver="svd"), x, xp),
+        # the fixed cost of any jitted call with these inputs and a (9, 4n) output of ≥ 1000
+        # flops (XLA's CPU client runs such calls on its worker thread, not inline)
+        "dispatch floor (trivial jit)": lambda x, xp: x[:9, :1] * jnp.concatenate([x, xp], 1).reshape(1, -1) + 1.0,
     }
     for n in (20, 100) if ctx.quick else (20, 100, 1000):
         x, xp = ctx.inputs(("jac", n), lambda n=n: jacobian_data(rng, n))
@@ -385,7 +388,8 @@ RATIOS = {  # group: (baseline impl, [impls compared with it]) -> "baseline time
     "normalized_dlt": ("hetero_h moments", ["cv2.findHomography(method=0)", "numpy batched svd", "hetero_h svd",
                                             "machine bound"]),
     "noise_jacobian (9, 4n)": ("analytic eq.16 (moments)", ["jacfwd(normalized_dlt)", "jacfwd(normalized_dlt, svd)",
-                                                            "analytic exact (moments)", "analytic eq.16 (svd)"]),
+                                                            "analytic exact (moments)", "analytic eq.16 (svd)",
+                                                            "dispatch floor (trivial jit)"]),
     "robust msac (100 matches)": ("hetero_h msac vmapped", ["cv2 USAC_MAGSAC", "cv2 RANSAC", "hetero_h msac per pair"]),
     "optimal n=50": ("hetero_h gold_standard", ["cv2 method=0", "hetero_h fns", "hetero_h normalized_dlt"]),
     "joint m=4 n=50": ("hetero_h ml", ["hetero_h weighted"]),  # issue 9's goal: ≤ 0.1
