@@ -327,6 +327,21 @@ def _unit(p):
     return [t * r for t in p]
 
 
+def _ritz2(g11, g12, g22):
+    """The 2×2 Rayleigh–Ritz problem `[[g11, g12], [g12, g22]]`, closed-form: `(θ9, θ8, a, b)`,
+    θ9 ≤ θ8 and `(a, b)` the unit eigenvector of θ9."""
+    h = 0.5 * (g11 - g22)
+    th8 = 0.5 * (g11 + g22) + jnp.sqrt(h * h + g12 * g12)
+    th9 = (g11 * g22 - g12 * g12) / jnp.where(th8 > 0, th8, 1.0)  # det/θ8: no cancellation
+    # eigenvector of θ9: the better conditioned of two equivalent forms
+    a1, b1, a2, b2 = g22 - th9, -g12, g12, th9 - g11
+    first = jnp.abs(a1) + jnp.abs(b1) >= jnp.abs(a2) + jnp.abs(b2)
+    a, b = jnp.where(first, a1, a2), jnp.where(first, b1, b2)
+    a = jnp.where((a == 0) & (b == 0), 1.0, a)
+    r = jnp.sqrt(1.0 / (a * a + b * b))
+    return th9, th8, a * r, b * r
+
+
 def _ritz(N, p, q):
     """2×2 Rayleigh–Ritz of `N` (entries) on span(p, q), closed-form:
     `(v9, v8, θ9, θ8, ‖N v9 − θ9 v9‖²)` with `v9`, `v8` unit, θ9 ≤ θ8."""
@@ -334,17 +349,7 @@ def _ritz(N, p, q):
     c = _dot(p, q)
     q = _unit([b - c * a for a, b in zip(p, q, strict=True)])
     Np, Nq = _matvec(N, p), _matvec(N, q)
-    g11, g12, g22 = _dot(p, Np), _dot(p, Nq), _dot(q, Nq)
-    h = 0.5 * (g11 - g22)
-    th8 = 0.5 * (g11 + g22) + jnp.sqrt(h * h + g12 * g12)
-    th9 = (g11 * g22 - g12 * g12) / jnp.where(th8 > 0, th8, 1.0)  # det/θ8: no cancellation
-    # eigenvector of θ9 in the basis (p, q): the better conditioned of two equivalent forms
-    a1, b1, a2, b2 = g22 - th9, -g12, g12, th9 - g11
-    first = jnp.abs(a1) + jnp.abs(b1) >= jnp.abs(a2) + jnp.abs(b2)
-    a, b = jnp.where(first, a1, a2), jnp.where(first, b1, b2)
-    a = jnp.where((a == 0) & (b == 0), 1.0, a)
-    r = jnp.sqrt(1.0 / (a * a + b * b))
-    a, b = a * r, b * r
+    th9, th8, a, b = _ritz2(_dot(p, Np), _dot(p, Nq), _dot(q, Nq))
     v9 = [a * s + b * t for s, t in zip(p, q, strict=True)]
     v8 = [a * t - b * s for s, t in zip(p, q, strict=True)]
     res2 = sum((a * s + b * t - th9 * v) ** 2 for s, t, v in zip(Np, Nq, v9, strict=True))
@@ -564,16 +569,7 @@ def _ritz_cols(N, P):
     q = P[:, 1] - jnp.sum(p * P[:, 1]) * p
     q = q * jnp.sqrt(1.0 / jnp.sum(q * q))
     NQ = jnp.matmul(N, jnp.stack([p, q], axis=1), precision=_HI)
-    g11, g12, g22 = jnp.sum(p * NQ[:, 0]), jnp.sum(p * NQ[:, 1]), jnp.sum(q * NQ[:, 1])
-    h = 0.5 * (g11 - g22)
-    th8 = 0.5 * (g11 + g22) + jnp.sqrt(h * h + g12 * g12)
-    th9 = (g11 * g22 - g12 * g12) / jnp.where(th8 > 0, th8, 1.0)
-    a1, b1, a2, b2 = g22 - th9, -g12, g12, th9 - g11
-    first = jnp.abs(a1) + jnp.abs(b1) >= jnp.abs(a2) + jnp.abs(b2)
-    a, b = jnp.where(first, a1, a2), jnp.where(first, b1, b2)
-    a = jnp.where((a == 0) & (b == 0), 1.0, a)
-    r = jnp.sqrt(1.0 / (a * a + b * b))
-    a, b = a * r, b * r
+    th9, th8, a, b = _ritz2(jnp.sum(p * NQ[:, 0]), jnp.sum(p * NQ[:, 1]), jnp.sum(q * NQ[:, 1]))
     V = jnp.stack([a * p + b * q, a * q - b * p], axis=1)
     res2 = jnp.sum((a * NQ[:, 0] + b * NQ[:, 1] - th9 * V[:, 0]) ** 2)
     return V, th9, th8, res2

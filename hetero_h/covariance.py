@@ -395,7 +395,11 @@ def normalized_dlt_noise_jacobian(
     normalised points). `Xi_T` vanishes at noise-free data (SPEC §3). `solver`: as for
     [`hetero_h.normalized_dlt`][]: `"moments"` (default, two rows) takes the inner Jacobian from
     the 9×9 normal matrix (no LAPACK; equal to the SVD route to ~1e-13), `"svd"` from the thin
-    SVD of the design matrix (also used for `rows=3`).
+    SVD of the design matrix (also used for `rows=3`). The default (eq. 16, two rows, moments,
+    no parts) takes a short route of few XLA kernels, [`_eq16_jacobian`][]; the moments route
+    is accurate to ~eps·(s1/s8)² of the normalised design matrix (the normal matrix squares its
+    condition number; the SVD route: ~eps·s1/s8), i.e. ~1e-14 at n ≥ 7 but up to ~1e-9 for
+    ill-conditioned minimal (4-point) sets.
 
     **Returns:** `Xi` (9, 4n), equal to `jax.jacfwd` of `normalized_dlt` when `exact=True`.
     Degenerate configurations raise when eager and give NaN under `jit`, as the estimator does.

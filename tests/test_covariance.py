@@ -54,7 +54,15 @@ ESTIMATORS = {
 @pytest.mark.parametrize("n", [4, 7, 30, 500])
 def test_exact_jacobian_equals_jacfwd_at_noisy_data(name, rows, n):
     """`exact=True` equals `jax.jacfwd` of the estimator (T recomputed from the perturbed
-    points) to 1e-8 relative, 13 random noisy scenes per size: 52 scenes per (estimator, rows)."""
+    points) to 1e-8 relative, 13 random noisy scenes per size: 52 scenes per (estimator, rows).
+
+    The two routes round differently, and each is accurate to its estimator's conditioning: the
+    SVD routes (`dlt`, `rows=3`) to ~eps·s1/s8 of the design matrix, the default moments route
+    of `normalized_dlt` to ~eps·(s1/s8)² (it works with the normal matrix `ÃᵀÃ`, whose
+    condition number on v9⊥ is (s1/s8)²: forming it already perturbs v9 and its derivative by
+    that much). Measured: ≤ 3e-14 for n ≥ 7 (s1/s8 ≈ 3–10 in normalised coordinates), up to
+    6e-10 for a 4-point scene with s1/s8 = 2.1e3 (the SVD route: 3e-15); so the moments route
+    is held to `1e-13 + 4 eps (s1/s8)²` per scene as well."""
     est, jac = ESTIMATORS[name]
     rng = np.random.default_rng(100 + n)
     data = [scene(rng, n) for _ in range(13)]
@@ -65,6 +73,10 @@ def test_exact_jacobian_equals_jacfwd_at_noisy_data(name, rows, n):
     A, B = np.asarray(ad(x, xp)), np.asarray(an(x, xp))
     errs = [rel(B[k], A[k]) for k in range(13)]
     assert max(errs) <= 1e-8, errs
+    if name == "normalized_dlt" and rows == 2:  # the moments route: the bound above, per scene
+        sv = jax.vmap(lambda a, b: est(a, b, solver="svd", return_info=True)[1].singular_values)(x, xp)
+        bound = 1e-13 + 4 * np.finfo(np.float64).eps * (np.asarray(sv[:, 0]) / np.asarray(sv[:, 7])) ** 2
+        assert np.all(np.asarray(errs) <= bound), (errs, bound)
 
 
 @pytest.mark.parametrize("name", ESTIMATORS)
