@@ -32,11 +32,19 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import _moments
 from . import _validation as val
 from ._nullspace import _svd
-from . import _moments
-from .dlt import (DLTInfo, _design_matrix, _status, _to_normalized, degenerate_message, moments_info,
-                  moments_info_of, svd_info)
+from .dlt import (
+    DLTInfo,
+    _design_matrix,
+    _status,
+    _to_normalized,
+    degenerate_message,
+    moments_info,
+    moments_info_of,
+    svd_info,
+)
 from .geometry import _adjugate, residual_jacobian
 from .normalization import _transform, centroid_and_scale
 
