@@ -83,6 +83,20 @@ __all__ = ["JointInfo", "constrained_dlt", "joint_homographies", "joint_normaliz
 
 _HI = jax.lax.Precision.HIGHEST
 
+
+# Small products written as broadcast-multiply-and-sum: XLA fuses them with their neighbours,
+# where a `dot` per tiny product is a kernel call of its own (on CPU each costs about a
+# microsecond, which dominated the weighted fit's residual; float64 sums, the same values to
+# rounding).
+def _mv(M, v):
+    """`M v` for `M` (..., k, l), `v` (..., l)."""
+    return jnp.sum(M * v[..., None, :], axis=-1)
+
+
+def _mm(M, N):
+    """`M N` for `M` (k, l), `N` (l, j)."""
+    return jnp.sum(M[:, :, None] * N[None, :, :], axis=1)
+
 #: The routes of [`joint_homographies`][] and the fewest planes each needs.
 METHODS = {"independent": 1, "svd": 4, "translation": 3, "wlra": 3, "weighted": 2, "ml": 2}
 _RANK4_ROUTES = ("svd", "translation", "wlra")
@@ -261,7 +275,7 @@ def _householder_basis(u):
     e1 = jnp.zeros_like(u).at[0].set(1.0)
     s = jnp.where(u[0] >= 0, 1.0, -1.0).astype(u.dtype)
     v = u + s * e1
-    Hh = jnp.eye(k, dtype=u.dtype) - 2.0 * jnp.outer(v, v) / jnp.dot(v, v)
+    Hh = jnp.eye(k, dtype=u.dtype) - 2.0 * jnp.outer(v, v) / jnp.sum(v * v)
     return Hh[:, 1:]
 
 
@@ -277,16 +291,16 @@ class _Frame(eqx.Module):
     def make(b, A):
         b0 = b / jnp.linalg.norm(b)
         Nb = _householder_basis(b0)
-        Y0 = jnp.matmul(Nb.T, A, precision=_HI).reshape(6)
+        Y0 = _mm(Nb.T, A).reshape(6)
         Y0 = Y0 / jnp.linalg.norm(Y0)
         return _Frame(b0, Nb, Y0, _householder_basis(Y0))
 
     def ab(self, p):
         """`(A (3, 3), b (3,))` for the 7 gauge parameters `p = (δ_b, δ_A)`."""
-        b = self.b0 + self.Nb @ p[:2]
+        b = self.b0 + _mv(self.Nb, p[:2])
         b = b / jnp.linalg.norm(b)
-        A = self.Nb @ (self.Y0 + self.NY @ p[2:7]).reshape(2, 3)
-        A = A - jnp.outer(b, b @ A)
+        A = _mm(self.Nb, (self.Y0 + _mv(self.NY, p[2:7])).reshape(2, 3))
+        A = A - jnp.outer(b, jnp.sum(b[:, None] * A, axis=0))
         return A, b
 
 
@@ -303,7 +317,7 @@ def _solve_small(S, v):
         det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
         return jnp.stack([S[1, 1] * v[0] - S[0, 1] * v[1], S[0, 0] * v[1] - S[1, 0] * v[0]]) / det
     adj = jnp.stack([jnp.cross(S[1], S[2]), jnp.cross(S[2], S[0]), jnp.cross(S[0], S[1])]).T
-    return adj @ v / jnp.dot(S[0], adj[:, 0])
+    return _mv(adj, v) / jnp.sum(S[0] * adj[:, 0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -384,16 +398,16 @@ def _plane_fit(A, b, ht, W):
     least-squares solution of `(Z N_c) v ≈ y − Z c/‖c‖²` (3×3 normal equations, closed form).
     This stays well conditioned at consistent data, where `Z` has a null vector (the exact
     model) and `Zᵀ Z` is singular. Returns `(r (9,), u (4,))`, `r = y − Z u`."""
-    WB = jnp.einsum("kjc,j->kc", W.reshape(-1, 3, 3), b, precision=_HI)  # W (b ⊗ I₃), row-major vec
-    Z = jnp.concatenate([jnp.matmul(W, A.reshape(9), precision=_HI)[:, None], WB], axis=1)
-    c = jnp.concatenate([jnp.dot(ht, A.reshape(9))[None], b @ ht.reshape(3, 3)])
-    c2 = jnp.dot(c, c)
+    WB = jnp.sum(W.reshape(-1, 3, 3) * b[None, :, None], axis=1)  # W (b ⊗ I₃), row-major vec
+    Z = jnp.concatenate([_mv(W, A.reshape(9))[:, None], WB], axis=1)
+    c = jnp.concatenate([jnp.sum(ht * A.reshape(9))[None], jnp.sum(b[:, None] * ht.reshape(3, 3), axis=0)])
+    c2 = jnp.sum(c * c)
     Nc = _householder_basis(c / jnp.sqrt(c2))
     u0 = c / c2
-    r0 = jnp.matmul(W, ht, precision=_HI) - jnp.matmul(Z, u0, precision=_HI)
-    B = jnp.matmul(Z, Nc, precision=_HI)
-    v = _solve_small(jnp.matmul(B.T, B, precision=_HI), jnp.matmul(B.T, r0, precision=_HI))
-    return r0 - jnp.matmul(B, v, precision=_HI), u0 + jnp.matmul(Nc, v, precision=_HI)
+    r0 = _mv(W, ht) - _mv(Z, u0)
+    B = _mm(Z, Nc)
+    v = _solve_small(_mm(B.T, B), jnp.sum(B * r0[:, None], axis=0))
+    return r0 - _mv(B, v), u0 + _mv(Nc, v)
 
 
 def _plane_model(A, b, u):
