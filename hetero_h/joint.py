@@ -196,7 +196,8 @@ def _plane_estimate(x, xp, L, mask):
     cols = jnp.repeat(mask, 4)[None, :]
     Xi = jnp.where(cols & ok, nj.pixel(nj.direct), 0.0)
     # zero at padding whatever the padded noise factors hold (NaN included)
-    G = jnp.where(cols, jnp.einsum("kpa,pab->kpb", Xi.reshape(9, n, 4), L, precision=_HI).reshape(9, 4 * n), 0.0)
+    X3 = Xi.reshape(9, n, 4)  # Ξ_p L_p per point as four multiply-adds (a dot per point is slow)
+    G = jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(9, 4 * n), 0.0)
     w = mask.astype(x.dtype)
     nl = _noise_level_in_frame(x, xp, w, nj.frame, nj.Ht, nj.direct.reshape(9, -1), jnp.ones((), x.dtype),
                                nj.info.status, nj.info.sv_ratio)
