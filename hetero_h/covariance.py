@@ -24,6 +24,7 @@ The analytic route, not autodiff (autodiff is the independent check in the tests
   corrections per view, so this is O(n) as well.
 """
 
+import functools
 import warnings
 
 import equinox as eqx
@@ -65,17 +66,41 @@ def _null_vector_jacobian(x, xp, rows: int, exact: bool, mask=None):
     return v9, Xi, s
 
 
-def _null_vector_jacobian_moments(x, xp, exact: bool, mask=None):
+def _eigh_pairs(N):
+    """`smallest_eigenpairs`' outputs `(v9, lam9, lam8, steps, converged)` from LAPACK's
+    symmetric eigensolver, and the pseudo-inverse solve from the same decomposition."""
+    w, V = jnp.linalg.eigh(N)
+
+    def pseudo_solve(v9, lam9, shift_all, B):  # as `_moments._pseudo_solve`
+        d = 1.0 / (w[1:] - (lam9 if shift_all else 0.0))
+        K = jnp.matmul(V[:, 1:] * d, V[:, 1:].T, precision=_HI)
+        return -jnp.matmul(K, B.reshape(9, -1), precision=_HI).reshape(B.shape)
+
+    one = (V[:, 0], jnp.maximum(w[0], 0.0), w[1], jnp.zeros((), jnp.int32), jnp.ones((), bool))
+    return one, pseudo_solve
+
+
+def _null_vector_jacobian_moments(x, xp, exact: bool, mask=None, eigen: str = "iteration"):
     """As [`_null_vector_jacobian`][] for two rows, from the 9×9 normal matrix `N = AᵀA` of the
     (normalised) points, with no SVD: `Xi = −(I − v9 v9ᵀ) K⁻¹ B`, where `B` (9, n, 4) holds
     `Aᵀ Ē^j v9` (`= s_i u_iᵀ Ē^j v9` in the basis of the v_i) and, for `exact`, the residual
     terms `(Ē^j)ᵀ A v9` (`= s9 u9ᵀ Ē^j v_i`), and `K⁻¹` restricted to v9⊥ is
     `Σ_{i<9} v_i v_iᵀ / λ_i` (eq. 16) or `/ (λ_i − λ9)` (exact): eq. 21 and SPEC §3 with
     `λ_i = s_i²`. O(n). Returns `(v9, Xi, moments)`, `moments` the arguments of
-    `dlt.moments_info` after the points."""
+    `dlt.moments_info` after the points.
+
+    `eigen`: `"iteration"` (the written-out inverse iteration and Cholesky solve of `_moments`:
+    no LAPACK, the fast path for large `vmap` batches) or `"lapack"` (`jnp.linalg.eigh` of `N`:
+    one LAPACK call per batch instead of ~700 small kernels, the faster choice for the few
+    instances per call of a joint fit; batched LAPACK, so the README's jax 0.10.2 note applies).
+    Both equal the SVD route to ~1e-13 in the normalised frame."""
     n = x.shape[0]
     N, sc1, sc2 = _moments.normal_matrix(x, xp, None if mask is None else mask.astype(x.dtype))
-    v9, lam9, lam8, steps, ok = _moments.smallest_eigenpairs(N)
+    if eigen == "lapack":
+        (v9, lam9, lam8, steps, ok), pseudo_solve = _eigh_pairs(N)
+    else:
+        v9, lam9, lam8, steps, ok = _moments.smallest_eigenpairs(N)
+        pseudo_solve = functools.partial(_moments._pseudo_solve, N)
     A = _design_matrix(x, xp, 2, mask).reshape(n, 2, 9)
     J9 = residual_jacobian(v9.reshape(3, 3), x, xp, 2)  # (n, 2, 4): Ē^j v9
     B = jnp.einsum("pri,prj->ipj", A, J9, precision=_HI)
@@ -85,7 +110,7 @@ def _null_vector_jacobian_moments(x, xp, exact: bool, mask=None):
         Jb = jax.vmap(lambda E: residual_jacobian(E, x, xp, 2))(basis)  # (9, n, 2, 4), linear in h
         B = B + jnp.einsum("pr,kprj->kpj", r9, Jb, precision=_HI)
     aux = jnp.stack([lam9, lam8, steps.astype(x.dtype), ok.astype(x.dtype)])
-    return v9, _moments._pseudo_solve(N, v9, lam9, exact, B), (N, sc1, sc2, aux, v9)
+    return v9, pseudo_solve(v9, lam9, exact, B), (N, sc1, sc2, aux, v9)
 
 
 def _to_representative(h, dh):
@@ -183,9 +208,11 @@ class NormalizedJacobian(eqx.Module):
         return _to_representative(h, g).reshape(9, -1)
 
 
-def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True, solver="moments"):
+def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True, solver="moments",
+                               eigen="iteration"):
     """The [`NormalizedJacobian`][] of the normalised DLT at `x`, `xp` (eq. 30–35); the inner
-    Jacobian from the 9×9 normal matrix (`solver="moments"`, two rows) or the SVD."""
+    Jacobian from the 9×9 normal matrix (`solver="moments"`, two rows; its eigenproblem by
+    `eigen`, see `_null_vector_jacobian_moments`) or the SVD."""
     n = x.shape[0]
     w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)
     k = jnp.sum(w)
@@ -194,7 +221,7 @@ def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True,
     xc, xpc = (x - c) * w[:, None], (xp - cp) * w[:, None]
     xn, xpn = xc / l, xpc / lp
     if solver == "moments" and rows == 2:
-        v9, Xu, mom = _null_vector_jacobian_moments(xn, xpn, exact, mask)
+        v9, Xu, mom = _null_vector_jacobian_moments(xn, xpn, exact, mask, eigen)
         Ht = v9.reshape(3, 3)
         info = moments_info(x, xp, xn, xpn, *mom, mask)
     else:

@@ -84,18 +84,23 @@ __all__ = ["JointInfo", "constrained_dlt", "joint_homographies", "joint_normaliz
 _HI = jax.lax.Precision.HIGHEST
 
 
-# Small products written as broadcast-multiply-and-sum: XLA fuses them with their neighbours,
-# where a `dot` per tiny product is a kernel call of its own (on CPU each costs about a
-# microsecond, which dominated the weighted fit's residual; float64 sums, the same values to
-# rounding).
-def _mv(M, v):
+# Small products written as broadcast-multiply-and-sum (`fused=True`): for a few planes XLA fuses
+# them with their neighbours, where a `dot` per tiny product is a kernel call of its own (on CPU
+# about a microsecond each, most of the weighted fit's residual). For many planes the fused sums
+# become slow reduction kernels (8× slower at m = 200 than batched `dot`s), so the plane count
+# decides (`_FUSED_MAX_PLANES`). Float64 either way; the same values to rounding.
+_FUSED_MAX_PLANES = 16
+
+
+def _mv(M, v, fused=True):
     """`M v` for `M` (..., k, l), `v` (..., l)."""
-    return jnp.sum(M * v[..., None, :], axis=-1)
+    return jnp.sum(M * v[..., None, :], axis=-1) if fused else jnp.matmul(M, v, precision=_HI)
 
 
-def _mm(M, N):
+def _mm(M, N, fused=True):
     """`M N` for `M` (k, l), `N` (l, j)."""
-    return jnp.sum(M[:, :, None] * N[None, :, :], axis=1)
+    return jnp.sum(M[:, :, None] * N[None, :, :], axis=1) if fused else jnp.matmul(M, N, precision=_HI)
+
 
 #: The routes of [`joint_homographies`][] and the fewest planes each needs.
 METHODS = {"independent": 1, "svd": 4, "translation": 3, "wlra": 3, "weighted": 2, "ml": 2}
@@ -186,7 +191,9 @@ def _plane_estimate(x, xp, L, mask):
     `normalized_dlt`, `normalized_dlt_noise_jacobian` and `estimate_noise_level` compute one
     by one (tested equal)."""
     x, xp, _, mask = _checked(x, xp, 2, mask)
-    nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False)
+    # a few planes per call: LAPACK's eigensolver beats the written-out iteration (built for large
+    # batches) by ~700 small kernels per call
+    nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False, eigen="lapack")
     ok = nj.info.status == val.Status.OK
     H = jnp.where(ok, representative(denormalize_with(nj.Ht, *nj.frame)), jnp.nan)
     # the weights and the noise level are held constant under differentiation (their data
@@ -390,7 +397,7 @@ def _grid_starts(ht, k_grid: int, n_starts: int):
 # the weighted (η-space) fit
 
 
-def _plane_fit(A, b, ht, W):
+def _plane_fit(A, b, ht, W, fused=True):
     """One plane for fixed `(A, b)`, in closed form: `g = μ A + b ωᵀ` (4 unknowns `u = (μ, ω)`)
     minimising `‖W (h̃ − g)‖²` subject to `h̃ᵀ g = 1` (the model in the tangent plane of `h̃`).
     With `y = W h̃` (0 at the data, since `W h̃ = 0`, but not under differentiation: `W` is held
@@ -398,17 +405,20 @@ def _plane_fit(A, b, ht, W):
     `cᵀ u = 1`: `u = c/‖c‖² + N_c v` with `N_c` (4, 3) an orthonormal basis of `c⊥` and `v` the
     least-squares solution of `(Z N_c) v ≈ y − Z c/‖c‖²` (3×3 normal equations, closed form).
     This stays well conditioned at consistent data, where `Z` has a null vector (the exact
-    model) and `Zᵀ Z` is singular. Returns `(r (9,), u (4,))`, `r = y − Z u`."""
-    WB = jnp.sum(W.reshape(-1, 3, 3) * b[None, :, None], axis=1)  # W (b ⊗ I₃), row-major vec
-    Z = jnp.concatenate([_mv(W, A.reshape(9))[:, None], WB], axis=1)
+    model) and `Zᵀ Z` is singular. Returns `(r (9,), u (4,))`, `r = y − Z u`. `fused`: how the
+    small products are formed (`_mv`)."""
+    mv = functools.partial(_mv, fused=fused)
+    mm = functools.partial(_mm, fused=fused)
+    WB = mv(jnp.swapaxes(W.reshape(-1, 3, 3), 1, 2), b)  # W (b ⊗ I₃), row-major vec
+    Z = jnp.concatenate([mv(W, A.reshape(9))[:, None], WB], axis=1)
     c = jnp.concatenate([jnp.sum(ht * A.reshape(9))[None], jnp.sum(b[:, None] * ht.reshape(3, 3), axis=0)])
     c2 = jnp.sum(c * c)
     Nc = _householder_basis(c / jnp.sqrt(c2))
     u0 = c / c2
-    r0 = _mv(W, ht) - _mv(Z, u0)
-    B = _mm(Z, Nc)
-    v = _solve_small(_mm(B.T, B), jnp.sum(B * r0[:, None], axis=0))
-    return r0 - _mv(B, v), u0 + _mv(Nc, v)
+    r0 = mv(W, ht) - mv(Z, u0)
+    B = mm(Z, Nc)
+    v = _solve_small(mm(B.T, B), mv(B.T, r0))
+    return r0 - mv(B, v), u0 + mv(Nc, v)
 
 
 def _plane_model(A, b, u):
@@ -421,7 +431,8 @@ def _weighted_residuals(p, args):
     projection, exact derivative)."""
     frame, ht, W = args
     A, b = frame.ab(p)
-    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi)[0])(ht, W).reshape(-1)
+    fused = ht.shape[0] <= _FUSED_MAX_PLANES
+    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused)[0])(ht, W).reshape(-1)
 
 
 def _lm(fn, y0, args, max_steps, rtol, atol):
@@ -507,14 +518,15 @@ def _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol):
 def _weighted_solution(frame, ht, W):
     """`(μ_i, ω_i)` (m, 4) at `p = 0`."""
     A, b = frame.ab(jnp.zeros(7, ht.dtype))
-    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi)[1])(ht, W)
+    fused = ht.shape[0] <= _FUSED_MAX_PLANES
+    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused)[1])(ht, W)
 
 
-def _plane_out(frame, p, h, Wi, Tpi, T):
+def _plane_out(frame, p, h, Wi, Tpi, T, fused=True):
     """`(r_i, out_i)`: the reduced residual (9,) and the pixel-frame representative (9,) of
     one plane as functions of the gauge parameters `p` and the joint-frame estimate `h̃_i`."""
     A, b = frame.ab(p)
-    r, u = _plane_fit(A, b, h, Wi)
+    r, u = _plane_fit(A, b, h, Wi, fused)
     return r, _to_frame(_plane_model(A, b, u), Tpi, T)
 
 
@@ -530,9 +542,10 @@ def _weighted_cov(frame, ht, W, V, Tpi, T):
     Everything is per plane (O(m)); the (9m, 9m) matrix only when asked for.
     Returns `(E (m, 9, 7), G (7, 7), Z (m, 7, 9), F (m, 9, 9))`."""
     p = jnp.zeros(7, ht.dtype)
+    fused = ht.shape[0] <= _FUSED_MAX_PLANES
 
     def blocks(h, Wi, Vi):
-        (Jp, Jh), (Ep, Eh) = jax.jacfwd(_plane_out, argnums=(1, 2))(frame, p, h, Wi, Tpi, T)
+        (Jp, Jh), (Ep, Eh) = jax.jacfwd(_plane_out, argnums=(1, 2))(frame, p, h, Wi, Tpi, T, fused)
         return Jp, jnp.matmul(Jh, Vi, precision=_HI), Ep, jnp.matmul(Eh, Vi, precision=_HI)
 
     J, DV, E, F = jax.vmap(blocks)(ht, W, V)
