@@ -83,6 +83,25 @@ __all__ = ["JointInfo", "constrained_dlt", "joint_homographies", "joint_normaliz
 
 _HI = jax.lax.Precision.HIGHEST
 
+
+# Small products written as broadcast-multiply-and-sum (`fused=True`): for a few planes XLA fuses
+# them with their neighbours, where a `dot` per tiny product is a kernel call of its own (on CPU
+# about a microsecond each, most of the weighted fit's residual). For many planes the fused sums
+# become slow reduction kernels (8× slower at m = 200 than batched `dot`s), so the plane count
+# decides (`_FUSED_MAX_PLANES`). Float64 either way; the same values to rounding.
+_FUSED_MAX_PLANES = 16
+
+
+def _mv(M, v, fused=True):
+    """`M v` for `M` (..., k, l), `v` (..., l)."""
+    return jnp.sum(M * v[..., None, :], axis=-1) if fused else jnp.matmul(M, v, precision=_HI)
+
+
+def _mm(M, N, fused=True):
+    """`M N` for `M` (k, l), `N` (l, j)."""
+    return jnp.sum(M[:, :, None] * N[None, :, :], axis=1) if fused else jnp.matmul(M, N, precision=_HI)
+
+
 #: The routes of [`joint_homographies`][] and the fewest planes each needs.
 METHODS = {"independent": 1, "svd": 4, "translation": 3, "wlra": 3, "weighted": 2, "ml": 2}
 _RANK4_ROUTES = ("svd", "translation", "wlra")
@@ -172,7 +191,9 @@ def _plane_estimate(x, xp, L, mask):
     `normalized_dlt`, `normalized_dlt_noise_jacobian` and `estimate_noise_level` compute one
     by one (tested equal)."""
     x, xp, _, mask = _checked(x, xp, 2, mask)
-    nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False)
+    # a few planes per call: LAPACK's eigensolver beats the written-out iteration (built for large
+    # batches) by ~700 small kernels per call
+    nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False, eigen="lapack")
     ok = nj.info.status == val.Status.OK
     H = jnp.where(ok, representative(denormalize_with(nj.Ht, *nj.frame)), jnp.nan)
     # the weights and the noise level are held constant under differentiation (their data
@@ -182,7 +203,8 @@ def _plane_estimate(x, xp, L, mask):
     cols = jnp.repeat(mask, 4)[None, :]
     Xi = jnp.where(cols & ok, nj.pixel(nj.direct), 0.0)
     # zero at padding whatever the padded noise factors hold (NaN included)
-    G = jnp.where(cols, jnp.einsum("kpa,pab->kpb", Xi.reshape(9, n, 4), L, precision=_HI).reshape(9, 4 * n), 0.0)
+    X3 = Xi.reshape(9, n, 4)  # Ξ_p L_p per point as four multiply-adds (a dot per point is slow)
+    G = jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(9, 4 * n), 0.0)
     w = mask.astype(x.dtype)
     nl = _noise_level_in_frame(x, xp, w, nj.frame, nj.Ht, nj.direct.reshape(9, -1), jnp.ones((), x.dtype),
                                nj.info.status, nj.info.sv_ratio)
@@ -261,7 +283,7 @@ def _householder_basis(u):
     e1 = jnp.zeros_like(u).at[0].set(1.0)
     s = jnp.where(u[0] >= 0, 1.0, -1.0).astype(u.dtype)
     v = u + s * e1
-    Hh = jnp.eye(k, dtype=u.dtype) - 2.0 * jnp.outer(v, v) / jnp.dot(v, v)
+    Hh = jnp.eye(k, dtype=u.dtype) - 2.0 * jnp.outer(v, v) / jnp.sum(v * v)
     return Hh[:, 1:]
 
 
@@ -277,16 +299,16 @@ class _Frame(eqx.Module):
     def make(b, A):
         b0 = b / jnp.linalg.norm(b)
         Nb = _householder_basis(b0)
-        Y0 = jnp.matmul(Nb.T, A, precision=_HI).reshape(6)
+        Y0 = _mm(Nb.T, A).reshape(6)
         Y0 = Y0 / jnp.linalg.norm(Y0)
         return _Frame(b0, Nb, Y0, _householder_basis(Y0))
 
     def ab(self, p):
         """`(A (3, 3), b (3,))` for the 7 gauge parameters `p = (δ_b, δ_A)`."""
-        b = self.b0 + self.Nb @ p[:2]
+        b = self.b0 + _mv(self.Nb, p[:2])
         b = b / jnp.linalg.norm(b)
-        A = self.Nb @ (self.Y0 + self.NY @ p[2:7]).reshape(2, 3)
-        A = A - jnp.outer(b, b @ A)
+        A = _mm(self.Nb, (self.Y0 + _mv(self.NY, p[2:7])).reshape(2, 3))
+        A = A - jnp.outer(b, jnp.sum(b[:, None] * A, axis=0))
         return A, b
 
 
@@ -303,7 +325,7 @@ def _solve_small(S, v):
         det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
         return jnp.stack([S[1, 1] * v[0] - S[0, 1] * v[1], S[0, 0] * v[1] - S[1, 0] * v[0]]) / det
     adj = jnp.stack([jnp.cross(S[1], S[2]), jnp.cross(S[2], S[0]), jnp.cross(S[0], S[1])]).T
-    return adj @ v / jnp.dot(S[0], adj[:, 0])
+    return _mv(adj, v) / jnp.sum(S[0] * adj[:, 0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -375,7 +397,7 @@ def _grid_starts(ht, k_grid: int, n_starts: int):
 # the weighted (η-space) fit
 
 
-def _plane_fit(A, b, ht, W):
+def _plane_fit(A, b, ht, W, fused=True):
     """One plane for fixed `(A, b)`, in closed form: `g = μ A + b ωᵀ` (4 unknowns `u = (μ, ω)`)
     minimising `‖W (h̃ − g)‖²` subject to `h̃ᵀ g = 1` (the model in the tangent plane of `h̃`).
     With `y = W h̃` (0 at the data, since `W h̃ = 0`, but not under differentiation: `W` is held
@@ -383,17 +405,20 @@ def _plane_fit(A, b, ht, W):
     `cᵀ u = 1`: `u = c/‖c‖² + N_c v` with `N_c` (4, 3) an orthonormal basis of `c⊥` and `v` the
     least-squares solution of `(Z N_c) v ≈ y − Z c/‖c‖²` (3×3 normal equations, closed form).
     This stays well conditioned at consistent data, where `Z` has a null vector (the exact
-    model) and `Zᵀ Z` is singular. Returns `(r (9,), u (4,))`, `r = y − Z u`."""
-    WB = jnp.einsum("kjc,j->kc", W.reshape(-1, 3, 3), b, precision=_HI)  # W (b ⊗ I₃), row-major vec
-    Z = jnp.concatenate([jnp.matmul(W, A.reshape(9), precision=_HI)[:, None], WB], axis=1)
-    c = jnp.concatenate([jnp.dot(ht, A.reshape(9))[None], b @ ht.reshape(3, 3)])
-    c2 = jnp.dot(c, c)
+    model) and `Zᵀ Z` is singular. Returns `(r (9,), u (4,))`, `r = y − Z u`. `fused`: how the
+    small products are formed (`_mv`)."""
+    mv = functools.partial(_mv, fused=fused)
+    mm = functools.partial(_mm, fused=fused)
+    WB = mv(jnp.swapaxes(W.reshape(-1, 3, 3), 1, 2), b)  # W (b ⊗ I₃), row-major vec
+    Z = jnp.concatenate([mv(W, A.reshape(9))[:, None], WB], axis=1)
+    c = jnp.concatenate([jnp.sum(ht * A.reshape(9))[None], jnp.sum(b[:, None] * ht.reshape(3, 3), axis=0)])
+    c2 = jnp.sum(c * c)
     Nc = _householder_basis(c / jnp.sqrt(c2))
     u0 = c / c2
-    r0 = jnp.matmul(W, ht, precision=_HI) - jnp.matmul(Z, u0, precision=_HI)
-    B = jnp.matmul(Z, Nc, precision=_HI)
-    v = _solve_small(jnp.matmul(B.T, B, precision=_HI), jnp.matmul(B.T, r0, precision=_HI))
-    return r0 - jnp.matmul(B, v, precision=_HI), u0 + jnp.matmul(Nc, v, precision=_HI)
+    r0 = mv(W, ht) - mv(Z, u0)
+    B = mm(Z, Nc)
+    v = _solve_small(mm(B.T, B), mv(B.T, r0))
+    return r0 - mv(B, v), u0 + mv(Nc, v)
 
 
 def _plane_model(A, b, u):
@@ -406,7 +431,8 @@ def _weighted_residuals(p, args):
     projection, exact derivative)."""
     frame, ht, W = args
     A, b = frame.ab(p)
-    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi)[0])(ht, W).reshape(-1)
+    fused = ht.shape[0] <= _FUSED_MAX_PLANES
+    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused)[0])(ht, W).reshape(-1)
 
 
 def _lm(fn, y0, args, max_steps, rtol, atol):
@@ -492,14 +518,15 @@ def _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol):
 def _weighted_solution(frame, ht, W):
     """`(μ_i, ω_i)` (m, 4) at `p = 0`."""
     A, b = frame.ab(jnp.zeros(7, ht.dtype))
-    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi)[1])(ht, W)
+    fused = ht.shape[0] <= _FUSED_MAX_PLANES
+    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused)[1])(ht, W)
 
 
-def _plane_out(frame, p, h, Wi, Tpi, T):
+def _plane_out(frame, p, h, Wi, Tpi, T, fused=True):
     """`(r_i, out_i)`: the reduced residual (9,) and the pixel-frame representative (9,) of
     one plane as functions of the gauge parameters `p` and the joint-frame estimate `h̃_i`."""
     A, b = frame.ab(p)
-    r, u = _plane_fit(A, b, h, Wi)
+    r, u = _plane_fit(A, b, h, Wi, fused)
     return r, _to_frame(_plane_model(A, b, u), Tpi, T)
 
 
@@ -515,9 +542,10 @@ def _weighted_cov(frame, ht, W, V, Tpi, T):
     Everything is per plane (O(m)); the (9m, 9m) matrix only when asked for.
     Returns `(E (m, 9, 7), G (7, 7), Z (m, 7, 9), F (m, 9, 9))`."""
     p = jnp.zeros(7, ht.dtype)
+    fused = ht.shape[0] <= _FUSED_MAX_PLANES
 
     def blocks(h, Wi, Vi):
-        (Jp, Jh), (Ep, Eh) = jax.jacfwd(_plane_out, argnums=(1, 2))(frame, p, h, Wi, Tpi, T)
+        (Jp, Jh), (Ep, Eh) = jax.jacfwd(_plane_out, argnums=(1, 2))(frame, p, h, Wi, Tpi, T, fused)
         return Jp, jnp.matmul(Jh, Vi, precision=_HI), Ep, jnp.matmul(Eh, Vi, precision=_HI)
 
     J, DV, E, F = jax.vmap(blocks)(ht, W, V)
