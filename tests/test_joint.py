@@ -251,14 +251,14 @@ def test_status_under_jit_and_bounds(noisy):
     Hs, info = f(x, xp)
     assert int(info.status) == hh.Status.OK and np.isfinite(np.asarray(Hs)).all()
     # a plane whose points are collinear (the per-plane eigh route of `_plane_estimate`): DEGENERATE
-    # for it and the joint fit, NaN homographies under jit; eager: the error names the plane
+    # for it and the joint fit, NaN homographies under jit; eager: the input check names the plane
     t = jnp.linspace(-1.0, 1.0, N)[:, None]
     line = jnp.concatenate([300.0 + 100.0 * t, 200.0 + 50.0 * t], axis=1)
     xd, xpd = x.at[2].set(line), xp.at[2].set(line * 1.1 + 5.0)
     Hs, info = f(xd, xpd)
     assert int(info.plane_status[2]) == hh.Status.DEGENERATE and int(info.status) == hh.Status.DEGENERATE
     assert [int(s) for s in info.plane_status[:2]] == [hh.Status.OK] * 2 and np.isnan(np.asarray(Hs)).all()
-    with pytest.raises(ValueError, match=r"planes\[2\]: degenerate"):
+    with pytest.raises(ValueError, match=r"planes\[2\] x: all points are collinear"):
         joint.joint_homographies(_padded(xd, xpd))
     # tolerances that cannot be met: MAX_STEPS, honestly, with the last iterate
     Hs, info = joint.joint_homographies(_padded(x, xp), rtol=0.0, atol=0.0, return_info=True, throw=False)
