@@ -102,6 +102,13 @@ INLIER_QUANTILE = 0.999
 _COLLINEAR_SIN = 1e-3
 #: size of the first batch of hypotheses
 _FIRST_BATCH = 16
+#: inverse-iteration steps of the search's LO refit (`_refit_from`)
+_LO_STEPS = 2
+#: points of the pre-test of a batch; batches above `_PRETEST_MIN_BATCH` hypotheses keep 1 in
+#: `_KEEP_DIVISOR` of them for the full score
+_PRETEST = 16
+_PRETEST_MIN_BATCH = 8
+_KEEP_DIVISOR = 4
 #: σ levels of the σ-consensus marginalisation
 _SIGMA_LEVELS = 8
 #: default upper bound of σ (px) when σ is unknown
@@ -345,38 +352,133 @@ def _frame(x, xp, valid):
     return xn, xpn, ((c, l), (cp, lp))
 
 
-def _search(xn, xpn, valid, scales, t2, st: _Settings, c, cfg: _Config):
-    """The hypothesis loop's pieces: `draw(state, size)` (one batch) and `required(count)` (the
-    RANSAC bound for the best inlier count)."""
+def _prepare(x, xp, valid, st: _Settings):
+    """What the search and the final fit of one pair need: the kept points (0 elsewhere), their
+    normalised frame, the search threshold `t2` (given, from σ, or from σ_max) and whether the
+    kept points are finite."""
+    dtype = x.dtype
+    c = jnp.asarray(chi2_2_quantile(INLIER_QUANTILE), dtype)
+    finite = jnp.all(jnp.isfinite(x) | ~valid[:, None]) & jnp.all(jnp.isfinite(xp) | ~valid[:, None])
+    x = jnp.where(valid[:, None], x, 0.0)
+    xp = jnp.where(valid[:, None], xp, 0.0)
+    xn, xpn, frame = _frame(x, xp, valid)
+    sigma_given, thr_given = st.sigma > 0, st.threshold > 0
+    t2 = jnp.where(thr_given, st.threshold**2, c * jnp.where(sigma_given, st.sigma, st.sigma_max) ** 2)
+    return dict(x=x, xp=xp, xn=xn, xpn=xpn, valid=valid, scales=(frame[0][1], frame[1][1]), frame=frame,
+                t2=t2, c=c, finite=finite, order=jnp.argsort(~valid, stable=True))  # order: kept points first
+
+
+def _refit_from(xn, xpn, inl, H0):
+    """The LO refit of the search: the two-row normalised DLT of the inliers `inl` (in their
+    own frame, eq. 12, from the moments of `_moments.normalized_moments`) by `_LO_STEPS` steps
+    of inverse iteration on its normal matrix started from the hypothesis `H0` (global frame),
+    returned in the global frame, unit norm: `(Hn, ok)`.
+
+    No Rayleigh–Ritz step, residual test or loop (the full solver's, [`_refit`][]): `H0` is
+    within the noise of its four points of the inliers' fit, and each step divides the other
+    eigen-directions by λ_i/λ9 (≳ 10³ at σ = 1 px), so two steps leave a direction error far
+    below the noise (measured: see `tests/test_robust.py`). Only the search uses it (to rank
+    the batch's best and count its inliers for the stopping bound); the local optimisation
+    and the returned H use the full solver."""
+    mo = _moments.normalized_moments(xn, xpn, inl)
+    (c0, c1), l, (d0, d1), lp = mo.c, mo.l, mo.cp, mo.lp
+    h = [[H0[r, k] for k in range(3)] for r in range(3)]
+    # H0 in the inliers' frame: T'ᵢ H0 Tᵢ⁻¹, Tᵢ p = (p − c)/l
+    m = [[h[r][0] * l, h[r][1] * l, h[r][2] + h[r][0] * c0 + h[r][1] * c1] for r in range(3)]
+    v = [(m[0][k] - d0 * m[2][k]) / lp for k in range(3)] + [(m[1][k] - d1 * m[2][k]) / lp for k in range(3)] + m[2]
+    a = _moments._entries(mo.N)
+    tr = sum(a[i][i] for i in range(9))
+    eps = jnp.finfo(xn.dtype).eps
+    F = _moments._barrier(_moments._block_factor(a, _moments._SHIFT * eps * jnp.where(tr > 0, tr, 1.0)))
+    for _ in range(_LO_STEPS):
+        v = _moments._scaled(_moments._block_solve(F, v))
+    # back to the global frame: T'ᵢ⁻¹ Hᵢ Tᵢ
+    g = [v[0:3], v[3:6], v[6:9]]
+    g = [[g[r][0] / l, g[r][1] / l, g[r][2] - (g[r][0] * c0 + g[r][1] * c1) / l] for r in range(3)]
+    g = [[lp * g[0][k] + d0 * g[2][k] for k in range(3)], [lp * g[1][k] + d1 * g[2][k] for k in range(3)], g[2]]
+    nrm = jax.lax.rsqrt(sum(t * t for row in g for t in row))
+    H = jnp.stack([jnp.stack([t * nrm for t in row]) for row in g])
+    return H, (mo.k >= 5) & jnp.all(jnp.isfinite(H))
+
+
+def _kept(size):
+    """Hypotheses of a batch of `size` scored on all points after the pre-test."""
+    return size if size <= _PRETEST_MIN_BATCH else max(1, size // _KEEP_DIVISOR)
+
+
+def _smallest(s, k):
+    """Indices (k,) of the `k` smallest entries of `s` (ties: the first), by `k` passes of
+    argmin (no sort: a batch is a few dozen entries)."""
+    out = []
+    for _ in range(k):
+        i = jnp.argmin(s)
+        out.append(i)
+        s = s.at[i].set(jnp.inf)
+    return jnp.stack(out)
+
+
+def _init_state(kd, dtype):
+    """The search state before the first batch: `(key data, drawn, rejected, best score,
+    best Hn, best inlier count)`."""
+    zero = jnp.zeros((), jnp.int32)
+    return (kd, zero, zero, jnp.asarray(jnp.inf, dtype), jnp.eye(3, dtype=dtype) / jnp.sqrt(3.0), zero)
+
+
+def _search_fns(ctx, st: _Settings, cfg: _Config):
+    """The hypothesis loop's pieces for one pair: `draw(state, size)` (one batch),
+    `more(state)` (whether to draw another: before the first batch, or while the RANSAC bound
+    of the best inlier count is not reached and fewer than `max_hypotheses` were drawn) and
+    `required(count)` (the bound)."""
+    xn, xpn, valid, scales, t2, c = ctx["xn"], ctx["xpn"], ctx["valid"], ctx["scales"], ctx["t2"], ctx["c"]
     dtype = xn.dtype
     kv = jnp.sum(valid)
-    order = jnp.argsort(~valid, stable=True)  # kept points first
+    order = ctx["order"]
     xx = jnp.concatenate([xn, xpn], axis=1)  # one gather per sample
     kf = jnp.maximum(kv, 4).astype(dtype)
     log_fail = jnp.log1p(-st.confidence)
 
     def required(count):
-        w = count.astype(dtype) / jnp.maximum(kv, 1).astype(dtype)
-        w4 = jnp.minimum(w**4, 1.0)
-        return jnp.where(w4 >= 1.0, 0.0, jnp.where(w4 > 0, log_fail / jnp.log1p(-w4), jnp.inf))
+        w = jnp.minimum(count.astype(dtype) / jnp.maximum(kv, 1).astype(dtype), 1.0)
+        w4 = w**4
+        p = w4
+        if _kept(cfg.batch) < cfg.batch:  # an all-inlier sample survives the pre-test (docstring)
+            q = 1.0 - w
+            p = w4 * (1.0 - q**_PRETEST - _PRETEST * w * q ** (_PRETEST - 1))
+        return jnp.where(w4 >= 1.0, 0.0, jnp.where(p > 0, log_fail / jnp.log1p(-p), jnp.inf))
 
-    def one(u):
+    def more(s):
+        return (s[1] == 0) | ((s[1] < required(s[5])) & (s[1] < cfg.max_hypotheses))
+
+    def hypothesis(u):
         idx = order[_distinct_ranks(u, kf)]
         pq = xx[idx]
         p, q = pq[:, :2], pq[:, 2:]
         H = four_point_homography(p, q)
-        ok = _sample_ok(p, q) & jnp.all(jnp.isfinite(H))
-        d2 = _sq_errors(H, xn, xpn, scales, cfg.error)
-        score, k = _scores(d2, valid, t2, st.method, st.sigma_max, c)
-        return H, jnp.where(ok, score, jnp.inf), jnp.where(ok, k, 0), ok
+        return H, _sample_ok(p, q) & jnp.all(jnp.isfinite(H))
+
+    def score(H, a, b, v):
+        return _scores(_sq_errors(H, a, b, scales, cfg.error), v, t2, st.method, st.sigma_max, c)
 
     def draw(state, size):
-        bkey, drawn, rejected, best_score, best_H, best_k = state
-        bkey, sub = jax.random.split(bkey)
+        kd, drawn, rejected, best_score, best_H, best_k = state
+        bkey, sub = jax.random.split(jax.random.wrap_key_data(kd))
         u = jax.random.uniform(sub, (size, 4), dtype)
         live = (drawn + jnp.arange(size) < cfg.max_hypotheses) & ((drawn > 0) | (jnp.arange(size) < _FIRST_BATCH))
-        Hs, s, k, ok = jax.vmap(one)(u)
-        s = jnp.where(live, s, jnp.inf)
+        Hs, ok = jax.vmap(hypothesis)(u)
+        n_live, n_rejected = jnp.sum(live), jnp.sum(live & ~ok)
+        keep = _kept(size)
+        if keep < size:
+            # pre-test: every hypothesis scored on the same `_PRETEST` random kept points, only
+            # the `keep` best of them scored on all points (module docstring, Stopping)
+            up = jax.random.uniform(jax.random.fold_in(sub, 1), (_PRETEST,), dtype)
+            pidx = order[jnp.minimum(jnp.floor(up * kf), kf - 1).astype(jnp.int32)]
+            ones = jnp.ones(_PRETEST, bool)
+            pre = jax.vmap(lambda H: score(H, xn[pidx], xpn[pidx], ones)[0])(Hs)
+            sel = _smallest(jnp.where(live & ok, pre, jnp.inf), keep)
+            Hs, ok, live = Hs[sel], ok[sel], live[sel]
+        s, k = jax.vmap(lambda H: score(H, xn, xpn, valid))(Hs)
+        s = jnp.where(live & ok, s, jnp.inf)
+        k = jnp.where(ok, k, 0)
         i = jnp.argmin(s)
         cand_s, cand_H, cand_k = s[i], Hs[i], k[i]
         if cfg.lo_rounds:
@@ -385,62 +487,55 @@ def _search(xn, xpn, valid, scales, t2, st: _Settings, c, cfg: _Config):
             # inlier count (a 4-point fit's count is low by the noise of its four points, which
             # at 50 % outliers more than doubled the hypotheses drawn)
             inl = valid & (_sq_errors(cand_H, xn, xpn, scales, cfg.error) < t2)
-            Hr, ok_r = _refit(xn, xpn, inl)
+            Hr, ok_r = _refit_from(xn, xpn, inl, cand_H)
             sr, kr = _scores(_sq_errors(Hr, xn, xpn, scales, cfg.error), valid, t2, st.method, st.sigma_max, c)
             use = ok_r & (sr < cand_s)
             cand_s, cand_H, cand_k = jnp.where(use, sr, cand_s), jnp.where(use, Hr, cand_H), jnp.where(use, kr, cand_k)
         better = cand_s < best_score
         i32 = jnp.int32
         return (
-            bkey,
-            (drawn + jnp.sum(live)).astype(i32),
-            (rejected + jnp.sum(live & ~ok)).astype(i32),
+            jax.random.key_data(bkey),
+            (drawn + n_live).astype(i32),
+            (rejected + n_rejected).astype(i32),
             jnp.where(better, cand_s, best_score),
             jnp.where(better, cand_H, best_H),
             jnp.where(better, cand_k, best_k).astype(i32),
         )
 
-    return draw, required
+    return draw, more, required
 
 
-def _core(x, xp, key, valid, st: _Settings, cfg: _Config):
+def _search(x, xp, kd, valid, st: _Settings, cfg: _Config):
+    """The hypothesis loop of one pair (one traced batch body, compile time: the first batch
+    uses only its first 16 draws): the final search state."""
+    draw, more, _ = _search_fns(_prepare(x, xp, valid, st), st, cfg)
+    return jax.lax.while_loop(more, lambda s: draw(s, cfg.batch), _init_state(kd, x.dtype))
+
+
+def _finish(x, xp, valid, st: _Settings, state, cfg: _Config):
+    """From the search state of one pair: the local optimisation, the final fit, the status."""
+    ctx = _prepare(x, xp, valid, st)
+    x, xp, xn, xpn, scales, t2, c = ctx["x"], ctx["xp"], ctx["xn"], ctx["xpn"], ctx["scales"], ctx["t2"], ctx["c"]
+    _, _, required = _search_fns(ctx, st, cfg)
     dtype = x.dtype
-    c = jnp.asarray(chi2_2_quantile(INLIER_QUANTILE), dtype)
     sigma_given, thr_given = st.sigma > 0, st.threshold > 0
     estimate_sigma = ~sigma_given & ~thr_given
-    finite = jnp.all(jnp.isfinite(x) | ~valid[:, None]) & jnp.all(jnp.isfinite(xp) | ~valid[:, None])
-    x = jnp.where(valid[:, None], x, 0.0)
-    xp = jnp.where(valid[:, None], xp, 0.0)
-    xn, xpn, frame = _frame(x, xp, valid)
-    scales = (frame[0][1], frame[1][1])
     kv = jnp.sum(valid)
-    # threshold of the search: given, from σ, or from σ_max
-    t2 = jnp.where(thr_given, st.threshold**2, c * jnp.where(sigma_given, st.sigma, st.sigma_max) ** 2)
-    draw, required = _search(xn, xpn, valid, scales, t2, st, c, cfg)
-
-    inf = jnp.asarray(jnp.inf, dtype)
-    zero = jnp.zeros((), jnp.int32)
-    state = (key, zero, zero, inf, jnp.eye(3, dtype=dtype) / jnp.sqrt(3.0), zero)
-
-    def cond(s):
-        return (s[1] == 0) | ((s[1] < required(s[5])) & (s[1] < cfg.max_hypotheses))
-
-    # one traced batch body (compile time): the first batch uses only its first 16 draws
-    state = jax.lax.while_loop(cond, lambda s: draw(s, cfg.batch), state)
     _, drawn, rejected, best_score, Hn, best_k = state
     need = required(best_k)
     found = jnp.isfinite(best_score)
 
-    # local optimisation: DLT rounds on the inliers (one traced body), stopped early at a fixed
-    # point: when the next round would refit the same inliers at the same threshold it would
-    # return the same H, so the result is that of all `lo_rounds` rounds
+    # local optimisation: DLT rounds on the inliers (one traced body; each refit by inverse
+    # iteration from the current model, `_refit_from`: the rounds only choose the inliers, the
+    # returned H is the full solve of `_inlier_dlt` or `fit`), stopped early at a fixed point:
+    # when the next round would refit the same inliers at the same threshold it would return
+    # the same H, so the result is that of all `lo_rounds` rounds
     def lo_round(carry):
-        i, Hn, t2, s2, _ = carry
-        d2 = _sq_errors(Hn, xn, xpn, scales, cfg.error)
+        i, Hn, d2, t2, s2, _ = carry
         inl0 = valid & (d2 < t2)
-        Hnew, ok = _refit(xn, xpn, inl0)
+        Hnew, ok = _refit_from(xn, xpn, inl0, Hn)
         Hn = jnp.where(ok, Hnew, Hn)
-        d2 = _sq_errors(Hn, xn, xpn, scales, cfg.error)
+        d2 = jnp.where(ok, _sq_errors(Hn, xn, xpn, scales, cfg.error), d2)
         inl = valid & (d2 < t2)
         k = jnp.sum(inl)
         rss = jnp.sum(jnp.where(inl, d2, 0.0))
@@ -451,13 +546,13 @@ def _core(x, xp, key, valid, st: _Settings, cfg: _Config):
         s2n = jnp.where(good, jnp.minimum(s2_new, st.sigma_max**2), s2)
         t2n = jnp.where(good, c * s2n, t2)
         fixed = jnp.all(inl == inl0) & (t2n == t2)
-        return i + 1, Hn, t2n, s2n, fixed
+        return i + 1, Hn, d2, t2n, s2n, fixed
 
     s2 = t2 / c
-    if cfg.lo_rounds:
-        _, Hn, t2, s2, _ = jax.lax.while_loop(lambda cr: (cr[0] < cfg.lo_rounds) & ~cr[4], lo_round,
-                                              (jnp.int32(0), Hn, t2, s2, jnp.asarray(False)))
     d2 = _sq_errors(Hn, xn, xpn, scales, cfg.error)
+    if cfg.lo_rounds:
+        _, Hn, d2, t2, s2, _ = jax.lax.while_loop(lambda cr: (cr[0] < cfg.lo_rounds) & ~cr[5], lo_round,
+                                                  (jnp.int32(0), Hn, d2, t2, s2, jnp.asarray(False)))
     inl = valid & (d2 < t2) & found
     k = jnp.sum(inl)
     sig_used = jnp.where(sigma_given, st.sigma, jnp.sqrt(jnp.where(estimate_sigma, s2, t2 / c)))
@@ -472,7 +567,7 @@ def _core(x, xp, key, valid, st: _Settings, cfg: _Config):
         H_fit, fit_ok = _inlier_dlt(x, xp, inl)
         fit_status = jnp.where(fit_ok, val.Status.OK, val.Status.DEGENERATE)
     status = jnp.where(
-        ~finite,
+        ~ctx["finite"],
         val.Status.NONFINITE_INPUT,
         jnp.where(
             (kv < 5) | ~found,
@@ -490,6 +585,10 @@ def _core(x, xp, key, valid, st: _Settings, cfg: _Config):
     inliers = inl & usable
     info = RobustInfo(status, drawn, rejected, need, k.astype(jnp.int32), sig_used, jnp.sqrt(t2), F)
     return H, inliers, info
+
+
+def _core(x, xp, kd, valid, st: _Settings, cfg: _Config):
+    return _finish(x, xp, valid, st, _search(x, xp, kd, valid, st, cfg), cfg)
 
 
 def _inlier_dlt(x, xp, inl):
@@ -513,20 +612,64 @@ def _with_sigma(F: Fit, sigma, given):
                        (pick(cov, F.cov), pick(jnp.stack([sigma, sigma]), F.sigma), pick(Pi, F.point_cov)))
 
 
-#: pairs per chunk when `robust_homography` is batched on CPU (see `_batched`)
-CHUNK = 8
+#: search lanes when `robust_homography` is batched on CPU (see `_batched`)
+LANES = 8
+#: pairs per chunk of the local optimisation and final fit when batched on CPU: `FINISH_CHUNK`
+#: without the `Fit`, `LANES` with it (its O(n²) residual matrices)
+FINISH_CHUNK = 64
+
+
+def _lanes(P, bat, search_step, init_all):
+    """The searches of `P` pairs on `LANES` lanes (a work queue): each iteration draws one batch
+    on every lane; a lane whose pair has finished writes that pair's state out and takes the
+    next pair. A finished pair stops costing (in a chunk of a `vmap`, every pair waits for the
+    slowest: at 50 % outliers the hypotheses drawn have median 112 and max 240), and the lanes
+    keep each batch's scores in cache. Returns the final states of all pairs (as `init_all`)."""
+    L = LANES
+    take = lambda tree, idx: jax.tree.map(lambda a: a[idx], tree)  # noqa: E731
+
+    def body(carry):
+        lane, nxt, ls, out = carry
+        ls, go = jax.vmap(search_step)(take(bat, jnp.minimum(lane, P - 1)), ls)
+        done = (lane < P) & ~go
+        w = jnp.where(done, lane, P)  # out of range: dropped
+        out = jax.tree.map(lambda o, v: o.at[w].set(v, mode="drop"), out, ls)
+        lane = jnp.where(done, nxt + jnp.cumsum(done) - 1, lane).astype(jnp.int32)
+        nxt = (nxt + jnp.sum(done)).astype(jnp.int32)
+        fresh = take(init_all, jnp.minimum(lane, P - 1))
+        ls = jax.tree.map(lambda f, v: jnp.where(done.reshape((L,) + (1,) * (v.ndim - 1)), f, v), fresh, ls)
+        return lane, nxt, ls, out
+
+    lane = jnp.arange(L, dtype=jnp.int32)
+    carry = (lane, jnp.int32(L), take(init_all, lane), init_all)
+    return jax.lax.while_loop(lambda c: jnp.any(c[0] < P), body, carry)[3]
+
+
+def _chunked_map(fn, args, size, chunk):
+    """`vmap(fn)(*args)` as `lax.map` over chunks of `chunk` (the last padded with copies)."""
+    k = -(-size // chunk)
+    pad = k * chunk - size
+
+    def chunks(a):
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+        return a.reshape((k, chunk) + a.shape[1:])
+
+    out = jax.lax.map(lambda c: jax.vmap(fn)(*c), jax.tree.map(chunks, args))
+    return jax.tree.map(lambda a: a.reshape((k * chunk,) + a.shape[2:])[:size], out)
 
 
 @functools.cache
 def _batched(cfg: _Config):
-    """`_core` for one static `cfg`, with a batching rule: under `vmap` on CPU the pairs run in
-    chunks of `CHUNK` (`lax.map` over chunks, `vmap` inside), so that each chunk's scores
-    ((chunk, batch, n) arrays) stay in cache and a pair that needs many hypotheses only
-    prolongs the loop of its own chunk (measured 1000 pairs × 100 matches: one vmap streamed
-    every intermediate through memory, ~10× slower per hypothesis than one pair alone)."""
+    """`_core` for one static `cfg`, with a batching rule: under `vmap` on CPU the searches run
+    on `LANES` lanes fed from a queue of the pairs ([`_lanes`][]; measured 1000 pairs × 100
+    matches: one vmap of everything streamed every intermediate through memory, ~10× slower
+    per hypothesis than one pair alone; chunks of 8 pairs waited for their slowest pair), then
+    the local optimisation and the final fit in chunks of `FINISH_CHUNK` pairs (`lax.map`
+    over chunks, `vmap` inside: the written-out eigen-solver costs ~6× more per instance at a
+    width of 8 than at 64)."""
 
     def plain(x, xp, kd, valid, st):
-        return _core(x, xp, jax.random.wrap_key_data(kd), valid, st, cfg)
+        return _core(x, xp, kd, valid, st, cfg)
 
     @custom_batching.custom_vmap
     def f(x, xp, kd, valid, st):
@@ -541,23 +684,27 @@ def _batched(cfg: _Config):
         flags = jax.tree.leaves(tuple(in_batched))
         bat = [a for a, b in zip(leaves, flags, strict=True) if b]
 
-        def plain_b(*b):
-            it = iter(b)
-            full = [next(it) if f_ else a for a, f_ in zip(leaves, flags, strict=True)]
-            return plain(*jax.tree.unflatten(tree, full))
+        def per_pair(fn):
+            def g(b, *extra):
+                it = iter(b)
+                full = [next(it) if f_ else a for a, f_ in zip(leaves, flags, strict=True)]
+                return fn(*jax.tree.unflatten(tree, full), *extra)
 
-        if jax.default_backend() != "cpu" or axis_size <= CHUNK:
-            out = jax.vmap(plain_b)(*bat)
+            return g
+
+        if jax.default_backend() != "cpu" or axis_size <= LANES:
+            out = jax.vmap(per_pair(plain))(bat)
         else:
-            k = -(-axis_size // CHUNK)
-            pad = k * CHUNK - axis_size
+            def step(x, xp, kd, valid, st, ctx, s):
+                draw, more, _ = _search_fns(ctx, st, cfg)
+                s = draw(s, cfg.batch)
+                return s, more(s)
 
-            def chunks(a):
-                a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
-                return a.reshape((k, CHUNK) + a.shape[1:])
-
-            out = jax.lax.map(lambda c: jax.vmap(plain_b)(*c), [chunks(a) for a in bat])
-            out = jax.tree.map(lambda a: a.reshape((k * CHUNK,) + a.shape[2:])[:axis_size], out)
+            init_all = jax.vmap(per_pair(lambda x, xp, kd, valid, st: _init_state(kd, x.dtype)))(bat)
+            ctx_all = jax.vmap(per_pair(lambda x, xp, kd, valid, st: _prepare(x, xp, valid, st)))(bat)
+            states = _lanes(axis_size, (bat, ctx_all), lambda b, s: per_pair(step)(*b, s), init_all)
+            fin = per_pair(lambda x, xp, kd, valid, st, s: _finish(x, xp, valid, st, s, cfg))
+            out = _chunked_map(fin, (bat, states), axis_size, LANES if cfg.with_fit else FINISH_CHUNK)
         return out, jax.tree.map(lambda _: True, out)
 
     return f
