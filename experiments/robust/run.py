@@ -28,7 +28,9 @@ Command: `hetero-h experiment robust [--quick] [--out results]`
   on its own (the per-plane normalised DLT).
 """
 
+import json
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -49,6 +51,7 @@ CV = ("RANSAC", "LMEDS", "USAC_MAGSAC")
 BUCKETS = (512, 1024, 2560)
 SLOTS = 8  # plane slots of the held-out evaluation (≥ detect_planes' max_planes and the labelled planes)
 MIN_LABELLED = 8  # points per labelled plane in fold A for the weighted joint fit
+_COMPILED = False  # whether this process has called the batched program (compile time)
 
 
 def settings(quick: bool) -> dict:
@@ -106,38 +109,64 @@ def cv_one(cv2, x, xp, method, thr):
     return H, (None if m is None else m.ravel().astype(bool)), time.perf_counter() - t0
 
 
-def run_grid(cfg, cv2, bar):
+def _cached(ck, name, compute):
+    """`compute()` (a JSON-able dict), or its saved copy `ck/name.json` from an earlier,
+    interrupted run of the same configuration (`ck` None: no checkpoints)."""
+    path = None if ck is None else Path(ck) / f"{name}.json"
+    if path is not None and path.exists():
+        return json.loads(path.read_text())
+    out = compute()
+    if path is not None:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(out))
+        tmp.replace(path)
+    return out
+
+
+def run_grid(cfg, cv2, bar, ck=None):
     s = scenes(cfg["scenes"])
-    cells, compile_s = [], None
+    cells = []
     for ratio in cfg["ratios"]:
         for sigma in cfg["sigmas"]:
             bar.cell(f"outliers {ratio:.0%} σ={sigma:g}")
-            x, xp, k = draw(s, ratio, sigma)
-            truth = np.arange(N) < k
-            cell = dict(ratio=ratio, sigma=sigma, inliers=k, scenes=cfg["scenes"])
-            for name in OURS:
-                method = "msac" if name.startswith("msac") else name
-                sig = None if name.endswith("unknown") else sigma
-                H, inl, st, sec = ours_batch(x, xp, sig, method)
-                if compile_s is None:  # the first call compiles
-                    compile_s = sec
-                    H, inl, st, sec = ours_batch(x, xp, sig, method)
-                err = [rms_error(H[b], s["x0"][b, :k], s["xp0"][b, :k]) for b in range(len(H))]
-                cell[name] = dict(errors=err, median=float(np.median(err)), pairs_per_s=len(H) / sec,
-                                  recall=float(np.sum(inl & truth) / max(np.sum(truth) * len(H), 1)),
-                                  precision=float(np.sum(inl & truth) / max(np.sum(inl), 1)),
-                                  failed=int(np.sum(~np.isin(st, (0, 3)))))
-            if cv2 is not None:
-                thr = np.sqrt(2 * robust.chi2_2_quantile(robust.INLIER_QUANTILE)) * sigma
-                for name in CV:
-                    out = [cv_one(cv2, x[b], xp[b], name, thr) for b in range(len(x))]
-                    err = [rms_error(o[0], s["x0"][b, :k], s["xp0"][b, :k]) for b, o in enumerate(out)]
-                    cell[name] = dict(errors=err, median=float(np.median(err)),
-                                      pairs_per_s=len(out) / sum(o[2] for o in out),
-                                      failed=int(sum(o[0] is None for o in out)))
-            cells.append(cell)
+            cells.append(_cached(ck, f"cell_{ratio:g}_{sigma:g}", lambda r=ratio, sg=sigma: grid_cell(cfg, cv2, s, r, sg)))
             bar.done()
+    compile_s = next((c["compile_seconds"] for c in cells if c.get("compile_seconds") is not None), None)
     return cells, compile_s
+
+
+def grid_cell(cfg, cv2, s, ratio, sigma):
+    """One cell of the synthetic grid (all methods on the same scenes); `compile_seconds`:
+    the batched program's first call minus its second in the first cell a process computes."""
+    global _COMPILED
+    compile_s = None
+    x, xp, k = draw(s, ratio, sigma)
+    truth = np.arange(N) < k
+    cell = dict(ratio=ratio, sigma=sigma, inliers=k, scenes=cfg["scenes"])
+    for name in OURS:
+        method = "msac" if name.startswith("msac") else name
+        sig = None if name.endswith("unknown") else sigma
+        H, inl, st, sec = ours_batch(x, xp, sig, method)
+        if not _COMPILED:  # the first call compiles
+            _COMPILED = True
+            first = sec
+            H, inl, st, sec = ours_batch(x, xp, sig, method)
+            compile_s = max(first - sec, 0.0)
+        err = [rms_error(H[b], s["x0"][b, :k], s["xp0"][b, :k]) for b in range(len(H))]
+        cell[name] = dict(errors=err, median=float(np.median(err)), pairs_per_s=len(H) / sec,
+                          recall=float(np.sum(inl & truth) / max(np.sum(truth) * len(H), 1)),
+                          precision=float(np.sum(inl & truth) / max(np.sum(inl), 1)),
+                          failed=int(np.sum(~np.isin(st, (0, 3)))))
+    if cv2 is not None:
+        thr = np.sqrt(2 * robust.chi2_2_quantile(robust.INLIER_QUANTILE)) * sigma
+        for name in CV:
+            out = [cv_one(cv2, x[b], xp[b], name, thr) for b in range(len(x))]
+            err = [rms_error(o[0], s["x0"][b, :k], s["xp0"][b, :k]) for b, o in enumerate(out)]
+            cell[name] = dict(errors=err, median=float(np.median(err)),
+                              pairs_per_s=len(out) / sum(o[2] for o in out),
+                              failed=int(sum(o[0] is None for o in out)))
+    cell["compile_seconds"] = compile_s
+    return cell
 
 
 # -------------------------------------------------------------------------------------------- AdelaideRMF
@@ -263,7 +292,7 @@ def held_out(index, x, xp, truth, size):
     )
 
 
-def run_adelaide(cfg, cv2, bar):
+def run_adelaide(cfg, cv2, bar, ck=None):
     from hetero_h import datasets
 
     try:
@@ -275,40 +304,47 @@ def run_adelaide(cfg, cv2, bar):
     rows = []
     for seq in seqs:
         bar.cell(seq.name)
-        x, xp, truth = seq.all_points()
-        n = len(x)
-        size = next(b for b in BUCKETS if b >= n)
-        X, XP, mask = padded_points(x, xp, size)
-        t0 = time.perf_counter()
-        labels, Hs, info = robust.detect_planes(X, XP, key=jax.random.key(SEED), mask=mask, return_info=True,
-                                                min_inliers=max(10, int(np.ceil(0.05 * n))))
-        sec = time.perf_counter() - t0
-        lab = np.asarray(labels)[:n]
-        row = dict(name=seq.name, n=n, planes=seq.n_planes, outliers=seq.n_outliers, found=int(Hs.shape[0]),
-                   ours=robust.misclassification_error(lab, truth), seconds=sec, joint=info.joint,
-                   joint_note=info.joint_note, sigmas=np.asarray(info.sigmas).tolist())
-        if cv2 is not None:
-            for thr in cfg["cv_thresholds"]:
-                lab_cv = sequential_cv(cv2, x, xp, thr, max(10, int(np.ceil(0.05 * n))))
-                row[f"cv_{thr:g}"] = robust.misclassification_error(lab_cv, truth)
-                row[f"cv_{thr:g}_found"] = int(lab_cv.max() + 1)
-        t0 = time.perf_counter()
-        row["held_out"] = held_out(everything.index(seq.name), x, xp, truth, size)
-        row["held_out"]["seconds"] = time.perf_counter() - t0
-        rows.append(row)
+        rows.append(_cached(ck, f"adelaide_{seq.name}", lambda seq=seq: adelaide_row(cfg, cv2, seq, everything)))
         bar.done()
     return dict(sequences=rows)
 
 
-def run(cfg):
+def adelaide_row(cfg, cv2, seq, everything):
+    """Misclassification and held-out error of one AdelaideRMF sequence."""
+    x, xp, truth = seq.all_points()
+    n = len(x)
+    size = next(b for b in BUCKETS if b >= n)
+    X, XP, mask = padded_points(x, xp, size)
+    t0 = time.perf_counter()
+    labels, Hs, info = robust.detect_planes(X, XP, key=jax.random.key(SEED), mask=mask, return_info=True,
+                                            min_inliers=max(10, int(np.ceil(0.05 * n))))
+    sec = time.perf_counter() - t0
+    lab = np.asarray(labels)[:n]
+    row = dict(name=seq.name, n=n, planes=seq.n_planes, outliers=seq.n_outliers, found=int(Hs.shape[0]),
+               ours=robust.misclassification_error(lab, truth), seconds=sec, joint=info.joint,
+               joint_note=info.joint_note, sigmas=np.asarray(info.sigmas).tolist())
+    if cv2 is not None:
+        for thr in cfg["cv_thresholds"]:
+            lab_cv = sequential_cv(cv2, x, xp, thr, max(10, int(np.ceil(0.05 * n))))
+            row[f"cv_{thr:g}"] = robust.misclassification_error(lab_cv, truth)
+            row[f"cv_{thr:g}_found"] = int(lab_cv.max() + 1)
+    t0 = time.perf_counter()
+    row["held_out"] = held_out(everything.index(seq.name), x, xp, truth, size)
+    row["held_out"]["seconds"] = time.perf_counter() - t0
+    return row
+
+
+def run(cfg, ck=None):
+    """The grid and the AdelaideRMF part; with `ck` (a folder) every grid cell and sequence is
+    saved there when done and read back by a later run (an interrupted run resumes)."""
     try:
         import cv2
     except ImportError:
         cv2 = None
     total = len(cfg["ratios"]) * len(cfg["sigmas"]) + (len(cfg["sequences"]) if cfg["sequences"] else 19)
     with ex.Progress(total, NAME, enabled=not cfg["quick"]) as bar:
-        cells, compile_s = run_grid(cfg, cv2, bar)
-        adelaide = run_adelaide(cfg, cv2, bar)
+        cells, compile_s = run_grid(cfg, cv2, bar, ck)
+        adelaide = run_adelaide(cfg, cv2, bar, ck)
     return dict(cells=cells, compile_seconds=compile_s, adelaide=adelaide, opencv=None if cv2 is None else cv2.__version__)
 
 
@@ -390,10 +426,12 @@ def held_out_claim(ho):
 def main(out_dir, quick: bool = False, cfg=None):
     out_dir = ex.start(out_dir)
     cfg = cfg or settings(quick)
-    results = ex.timed(run, cfg)
+    ck = None if cfg["quick"] else ex.checkpoint_dir(out_dir, "full")
+    results = ex.timed(run, cfg, ck)
     rows, text = claims(results, cfg)
-    text += (f"\n\nCompilation of the batched program (first call): {results['compile_seconds']:.1f} s; "
-             f"run time {results['seconds']:.0f} s.")
+    comp = results["compile_seconds"]
+    text += (f"\n\nCompilation of the batched program (first call): {'–' if comp is None else f'{comp:.1f}'} s; "
+             f"run time {results['seconds']:.0f} s (cells read from `checkpoints/full` not recomputed).")
     return ex.finish(NAME, out_dir, cfg, SEED, results, rows, text, plot=ex.plot_module(__file__).plot)
 
 
