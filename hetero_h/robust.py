@@ -52,23 +52,43 @@ first-order covariance of the result (eq. 24, [`Fit`][hetero_h.Fit]) needs anywa
 final inliers (not truncation-corrected: its data are the inliers as chosen).
 
 **Stopping.** Batches of `batch` hypotheses (the first one of 16: with few outliers a handful
-suffice), until the standard bound `N = log(1 − confidence) / log(1 − w⁴)`, `w` the inlier
+suffice), until the standard bound `N = log(1 − confidence) / log(1 − w⁴ α)`, `w` the inlier
 ratio of the best model so far, is reached, inside a `jax.lax.while_loop` (jit/vmap-able);
 never more than `max_hypotheses` samples (then `Status.MAX_STEPS`, the estimate kept). With
 local optimisation the best hypothesis of each batch is refitted once on its inliers (the
-normalised DLT) and kept if it scores better (LO-RANSAC, Chum, Matas & Kittler 2003), so `w`
-is that of a refined model: a 4-point fit's inlier count is low by the noise of its four
-points, and the bound from it drew 176 hypotheses (median; max 528) at 50 % outliers where the
-refined count stops at 112 (max 240; 100 matches, σ = 1 px).
+normalised DLT, two steps of inverse iteration from the hypothesis) and kept if it scores
+better (LO-RANSAC, Chum, Matas & Kittler 2003), so `w` is that of a refined model: a 4-point
+fit's inlier count is low by the noise of its four points, and the bound from it drew 176
+hypotheses (median; max 528) at 50 % outliers where the refined count stops at 112 (max 240;
+100 matches, σ = 1 px).
+
+**Pre-test** (batches of more than 8): every hypothesis of a batch is first scored on the same
+16 kept points drawn at random (with replacement), and only the best quarter (8 of 32) on all
+points (the T(d,d) idea of Matas & Chum 2002, as a top-k under `vmap`: a rejected hypothesis
+costs 16 point errors instead of n). An all-inlier sample is lost only if a quarter of the
+batch beats it on the pre-test; the bound counts it as found only when at least 2 of the 16
+points are its inliers, `α = P(Binomial(16, w) ≥ 2)` (0.9997 at w = 0.5, 0.86 at w = 0.2: at
+80 % outliers 16 % more hypotheses), so the confidence is not weakened (contaminated
+hypotheses with 2 inliers of the 16 are a few per cent of a batch). At 50 % outliers it cut
+the cost of a batch from 70 to 43 µs per pair (measured under load).
 
 **Local optimisation.** From the best model, up to `lo_rounds` (4) rounds of the normalised
-DLT on the current inliers, re-scoring and (σ unknown) re-estimating σ after each, stopped
-early at a fixed point (the next round would refit the same inliers at the same threshold:
-the result is that of all rounds); then the [`fit`][hetero_h.fit] of the final inliers
-(normalised DLT, or the Gold Standard with `local_optimization="gold_standard"`), whose H is
-returned. Without `return_info` (and with the normalised DLT) only that fit's H is computed (the same normalised DLT on the
-same moments kernel, to rounding), not its noise Jacobian, σ̂ of eq. 40 and covariance: these
-cost ~3× the whole search at 100 matches (the σ̂ of eq. 40 forms an O(n²) residual matrix).
+DLT on the current inliers (in the inliers' frame, eq. 12; two steps of inverse iteration from
+the current model, which leave a direction error ~1e-9, far below the noise), re-scoring and
+(σ unknown) re-estimating σ after each, stopped early at a fixed point (the next round would
+refit the same inliers at the same threshold: the result is that of all rounds); then the
+[`fit`][hetero_h.fit] of the final inliers (normalised DLT with the full eigen-solver, or the
+Gold Standard with `local_optimization="gold_standard"`), whose H is returned. Without
+`return_info` (and with the normalised DLT) only that fit's H is computed (the same
+normalised DLT on the same moments kernel, to rounding), not its noise Jacobian, σ̂ of eq. 40
+and covariance: these cost ~3× the whole search at 100 matches (the σ̂ of eq. 40 forms an
+O(n²) residual matrix).
+
+**Batched** (`vmap` on CPU): the searches run on 8 lanes fed from a queue of the pairs (a lane
+whose pair has stopped takes the next pair, so a finished pair stops costing; in chunks of a
+`vmap` every pair waited for the slowest of its chunk), then the local optimisation and the
+final fit in chunks of 64 pairs (the written-out eigen-solver costs several times more per
+instance at a width of 8). Each pair's result is that of the unbatched call (same draws).
 
 **Status** (`info.status`): `OK`; `MAX_STEPS` (the bound was not reached within
 `max_hypotheses`; H kept); `NO_CONSENSUS` (fewer than `min_inliers` inliers: e.g. all outliers;

@@ -103,3 +103,21 @@ def test_robust_experiment_smoke(tmp_path):
     paths = ex.plot_module(mod.__file__).plot(res, doc["config"], tmp_path / "replot")
     assert all(p.exists() for p in paths)
     json.dumps(res)  # JSON-clean
+
+
+def test_full_run_checkpoints_its_cells(tmp_path):
+    """A full run saves every grid cell / sequence when done and a rerun reads it back instead
+    of recomputing it (an interrupted run resumes); no folder, no checkpoint."""
+    mod = ex.load_experiment("robust")
+    calls = []
+
+    def cell():
+        calls.append(1)
+        return dict(median=1.5, errors=[0.5, math.inf])
+
+    first = mod._cached(tmp_path, "cell_0.5_1", cell)
+    again = mod._cached(tmp_path, "cell_0.5_1", cell)
+    assert first == again == cell() and len(calls) == 2  # the second call read the file
+    assert (tmp_path / "cell_0.5_1.json").exists() and not list(tmp_path.glob("*.tmp"))
+    mod._cached(None, "cell_0.5_1", cell)
+    assert len(calls) == 3

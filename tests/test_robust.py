@@ -367,3 +367,31 @@ def test_sampling_and_sample_tests_against_numpy_references():
     ok = np.asarray(jax.jit(jax.vmap(robust._sample_ok))(jnp.asarray(P[:, 0]), jnp.asarray(P[:, 1])))
     ref = np.array([reference(a, b) for a, b in zip(P[:, 0], P[:, 1], strict=True)])
     assert np.array_equal(ok, ref) and 0 < ref.sum() < len(ref) and not ok[:150].any()
+
+
+def test_warm_refit_and_pretest_pieces_against_independent_routes():
+    """The search's LO refit (`_refit_from`: two inverse-iteration steps from a 4-point
+    hypothesis, in the inliers' frame) equals `normalized_dlt` of the inliers (SVD route) to far
+    below the noise; `_smallest` equals a stable argsort; the pre-test factor of the bound is
+    the binomial tail `P(Binomial(16, w) ≥ 2)` (scipy)."""
+    from scipy.stats import binom
+
+    x, xp, truth = contaminated(0.5)
+    x, xp, truth = jnp.asarray(x[3]), jnp.asarray(xp[3]), jnp.asarray(truth[3])
+    xn, xpn, ((c, l), (cp, lp)) = robust._frame(x, xp, jnp.ones(N, bool))
+    H0 = robust.four_point_homography(xn[:4], xpn[:4])
+    Hn, ok = jax.jit(robust._refit_from)(xn, xpn, truth, H0)
+    Ti = jnp.array([[1 / l, 0, -c[0] / l], [0, 1 / l, -c[1] / l], [0, 0, 1.0]])
+    Tpi = jnp.array([[lp, 0, cp[0]], [0, lp, cp[1]], [0, 0, 1.0]])
+    H = np.asarray(Tpi @ Hn @ Ti)
+    ref = np.asarray(hh.normalized_dlt(x[truth], xp[truth], solver="svd"))
+    H = H / np.linalg.norm(H) * np.sign(np.sum(H * ref)) * np.linalg.norm(ref)
+    assert bool(ok) and np.max(np.abs(H - ref)) < 1e-7 * np.max(np.abs(ref))
+    s = jnp.asarray(np.random.default_rng(3).permutation(np.r_[np.arange(28.0), [np.inf] * 4, [3.0] * 4]))
+    assert np.array_equal(np.asarray(robust._smallest(s, 8)), np.argsort(np.asarray(s), stable=True)[:8])
+    cfg, st = robust._options(N, SIGMA, "msac", None, 0.999, 20_000, 32, True, "sampson", None, None, jnp.float64)
+    ctx = robust._prepare(x, xp, jnp.ones(N, bool), st)
+    _, _, required = robust._search_fns(ctx, st, cfg)
+    for w in (0.2, 0.5, 0.9):
+        p = w**4 * binom.sf(1, robust._PRETEST, w)
+        assert np.isclose(float(required(jnp.asarray(round(w * N)))), np.log(1e-3) / np.log1p(-p), rtol=1e-12)
