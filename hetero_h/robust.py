@@ -63,14 +63,16 @@ hypotheses (median; max 528) at 50 % outliers where the refined count stops at 1
 100 matches, σ = 1 px).
 
 **Pre-test** (batches of more than 8): every hypothesis of a batch is first scored on the same
-16 kept points drawn at random (with replacement), and only the best quarter (8 of 32) on all
-points (the T(d,d) idea of Matas & Chum 2002, as a top-k under `vmap`: a rejected hypothesis
-costs 16 point errors instead of n). An all-inlier sample is lost only if a quarter of the
-batch beats it on the pre-test; the bound counts it as found only when at least 2 of the 16
-points are its inliers, `α = P(Binomial(16, w) ≥ 2)` (0.9997 at w = 0.5, 0.86 at w = 0.2: at
-80 % outliers 16 % more hypotheses), so the confidence is not weakened (contaminated
-hypotheses with 2 inliers of the 16 are a few per cent of a batch). At 50 % outliers it cut
-the cost of a batch from 70 to 43 µs per pair (measured under load).
+16 kept points drawn at random (with replacement), and only the best 3 in 8 (12 of 32) on all
+points (the T(d,d) idea of Matas & Chum 2002, as a top-k under `vmap`: a discarded hypothesis
+costs 16 point errors instead of n). An all-inlier sample is lost when 12 others of its batch
+beat it on the pre-test (mostly samples of 3 inliers and 1 outlier); the bound counts it as
+found with probability `α = min(P(Binomial(16, w) ≥ 2), 0.995)` (0.995 at w = 0.5, 0.86 at
+w = 0.2: at 80 % outliers 16 % more hypotheses), so the confidence is not weakened: measured on
+8000 batches of 32 (100 matches, σ = 1 px), the batches whose all-inlier samples were all
+discarded were 0.04 % (3 of 6815 with one) at 50 % outliers and 0 of 310 at 80 %, against the
+0.5 % and 14 % that α allows (keeping 8 of 32 lost 0.66 % and 1.3 %). At 50 % outliers the
+pre-test cut the cost of a batch from 70 to 43 µs per pair (keeping 8; measured under load).
 
 **Local optimisation.** From the best model, up to `lo_rounds` (4) rounds of the normalised
 DLT on the current inliers (in the inliers' frame, eq. 12; two steps of inverse iteration from
@@ -124,11 +126,12 @@ _COLLINEAR_SIN = 1e-3
 _FIRST_BATCH = 16
 #: inverse-iteration steps of the search's LO refit (`_refit_from`)
 _LO_STEPS = 2
-#: points of the pre-test of a batch; batches above `_PRETEST_MIN_BATCH` hypotheses keep 1 in
-#: `_KEEP_DIVISOR` of them for the full score
+#: points of the pre-test of a batch; batches above `_PRETEST_MIN_BATCH` hypotheses keep
+#: 3 in 8 of them for the full score; `_PRETEST_ALPHA`: the largest survival probability of
+#: an all-inlier sample that the bound assumes (module docstring, Pre-test)
 _PRETEST = 16
 _PRETEST_MIN_BATCH = 8
-_KEEP_DIVISOR = 4
+_PRETEST_ALPHA = 0.995
 #: σ levels of the σ-consensus marginalisation
 _SIGMA_LEVELS = 8
 #: default upper bound of σ (px) when σ is unknown
@@ -423,7 +426,7 @@ def _refit_from(xn, xpn, inl, H0):
 
 def _kept(size):
     """Hypotheses of a batch of `size` scored on all points after the pre-test."""
-    return size if size <= _PRETEST_MIN_BATCH else max(1, size // _KEEP_DIVISOR)
+    return size if size <= _PRETEST_MIN_BATCH else max(1, (3 * size) // 8)
 
 
 def _smallest(s, k):
@@ -463,7 +466,7 @@ def _search_fns(ctx, st: _Settings, cfg: _Config):
         p = w4
         if _kept(cfg.batch) < cfg.batch:  # an all-inlier sample survives the pre-test (docstring)
             q = 1.0 - w
-            p = w4 * (1.0 - q**_PRETEST - _PRETEST * w * q ** (_PRETEST - 1))
+            p = w4 * jnp.minimum(1.0 - q**_PRETEST - _PRETEST * w * q ** (_PRETEST - 1), _PRETEST_ALPHA)
         return jnp.where(w4 >= 1.0, 0.0, jnp.where(p > 0, log_fail / jnp.log1p(-p), jnp.inf))
 
     def more(s):

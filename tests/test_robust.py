@@ -373,7 +373,7 @@ def test_warm_refit_and_pretest_pieces_against_independent_routes():
     """The search's LO refit (`_refit_from`: two inverse-iteration steps from a 4-point
     hypothesis, in the inliers' frame) equals `normalized_dlt` of the inliers (SVD route) to far
     below the noise; `_smallest` equals a stable argsort; the pre-test factor of the bound is
-    the binomial tail `P(Binomial(16, w) ≥ 2)` (scipy)."""
+    the binomial tail `P(Binomial(16, w) ≥ 2)` (scipy), capped at 0.995."""
     from scipy.stats import binom
 
     x, xp, truth = contaminated(0.5)
@@ -393,5 +393,5 @@ def test_warm_refit_and_pretest_pieces_against_independent_routes():
     ctx = robust._prepare(x, xp, jnp.ones(N, bool), st)
     _, _, required = robust._search_fns(ctx, st, cfg)
     for w in (0.2, 0.5, 0.9):
-        p = w**4 * binom.sf(1, robust._PRETEST, w)
+        p = w**4 * min(binom.sf(1, robust._PRETEST, w), robust._PRETEST_ALPHA)
         assert np.isclose(float(required(jnp.asarray(round(w * N)))), np.log(1e-3) / np.log1p(-p), rtol=1e-12)
