@@ -369,11 +369,11 @@ def claims(results, cfg):
             f"of {cfg['scenes']} scenes", bool(worst <= 1.05) if not cfg["quick"] else None))
         ours_pps = np.median([c["msac"]["pairs_per_s"] for c in cells if c["ratio"] <= 0.5] or [np.nan])
         cv_pps = np.median([c["USAC_MAGSAC"]["pairs_per_s"] for c in cells if c["ratio"] <= 0.5] or [np.nan])
-        rows.append(ClaimRow(
-            "issue 13 goal: batched throughput ≥ USAC_MAGSAC's pairs/s on this CPU (≤ 50% outliers)",
+        rows.append(ClaimRow(  # a measurement: the goal's configuration is benchmarks/bench_robust.py's
+            "batched throughput of a grid cell's pairs with return_info=True (the Fit too; not issue 13's "
+            "throughput goal, which benchmarks/bench_robust.py measures on 1000 pairs returning (H, inliers))",
             f"msac vmapped over {cfg['scenes']} pairs × {N} matches: {ours_pps:.0f} pairs/s; USAC_MAGSAC "
-            f"{cv_pps:.0f} pairs/s (ratio {ours_pps / cv_pps:.2f}; see benchmarks/bench_robust.py for 1000 pairs)",
-            bool(ours_pps >= cv_pps) if not cfg["quick"] else None))
+            f"{cv_pps:.0f} pairs/s (ratio {ours_pps / cv_pps:.2f})", None))
     ad = results["adelaide"]
     if "skipped" in ad:
         rows.append(ClaimRow("AdelaideRMF plane detection", f"skipped: {ad['skipped']}", None))
