@@ -51,12 +51,18 @@ def central_differences(f, x, xp, h):
 @pytest.mark.parametrize("name", ["dlt", "normalized_dlt"])
 @pytest.mark.parametrize("n", [4, 10, 1000])
 def test_noise_free_recovery_well_spread(name, rows, n):
-    """Points over the whole 640-px image, H near a similarity: both estimators ≤ 1e-10."""
+    """Points over the whole 640-px image, H near a similarity: the normalised DLT ≤ 1e-10; the
+    raw DLT in pixels ≤ max(1e-10, eps·s1/s8) (its conditioning: with three rows and four points
+    s1/s8 reaches ~1e6 here, and the LAPACK of one CI machine gave 2.3e-10)."""
     for seed in range(3):
         H, x, xp = scene(np.random.default_rng([seed, n]), n)
         E, info = ESTIMATORS[name](x, xp, rows=rows, return_info=True)
         assert int(info.status) == Status.OK
-        assert np.abs(np.asarray(E) - rep(H)).max() <= 1e-10
+        tol = 1e-10
+        if name == "dlt":
+            s = np.asarray(info.singular_values)
+            tol = max(tol, EPS * s[0] / s[7])
+        assert np.abs(np.asarray(E) - rep(H)).max() <= tol
 
 
 @pytest.mark.parametrize("rows", [2, 3])
@@ -86,8 +92,11 @@ def test_four_points_equal_exact_solution(name, rows):
         x = rng.uniform(0, 640, (4, 2))
         xp = rng.uniform(0, 640, (4, 2))
         expected = rep(exact_four_point(x, xp))
-        E = np.asarray(ESTIMATORS[name](x, xp, rows=rows))
-        assert rel(E, expected) <= 1e-9
+        E, info = ESTIMATORS[name](x, xp, rows=rows, return_info=True)
+        E = np.asarray(E)
+        # the raw DLT in pixels: also its conditioning bound eps·s1/s8 (1.09e-9 on one CI machine)
+        tol = max(1e-9, EPS * float(info.singular_values[0] / info.singular_values[7])) if name == "dlt" else 1e-9
+        assert rel(E, expected) <= tol
         np.testing.assert_allclose(apply_h(E, x), xp, atol=1e-7)
 
 

@@ -17,8 +17,11 @@ S = 250.0  # a fixed joint scaling of both views (roughly the normalisation of �
 
 
 def _angle(a, b):
-    a, b = np.asarray(a), np.asarray(b)
-    return np.degrees(np.arccos(min(1.0, abs(a @ b) / np.linalg.norm(a) / np.linalg.norm(b))))
+    """Angle between the lines of `a` and `b` (3,), degrees, from atan2(‖a × b‖, |a·b|): exact to
+    rounding at 0, where arccos of the normalised dot product is floored at arccos(1 − eps)
+    = 8.5e-7° (the tolerances below are under that floor; one ulp of the dot decided them)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), abs(a @ b)))
 
 
 @pytest.fixture(scope="module")
