@@ -329,60 +329,51 @@ def _frame_moments(x, xp, mask):
     return _moments.Moments(c, l, cp, lp, N, stop(sc1), stop(sc2), k, amax1, amax2)
 
 
-def _direct_terms(x, xp, frame, Ht, w):
-    """`B` (9, n, 4): `Ãᵀ Ē^j h̃` per point (the two-row DLT of the normalised points, `h̃ = vec
-    H̃`), times the `(1/l, 1/l, 1/l', 1/l')` by which pixel noise moves the normalised points (T
-    fixed): with `Ξ̃ = −X B` the direct part of eq. 32. Per point, with `(α, β, γ) = H̃ x̃` and
-    the residual `e = (v γ − β, α − u γ)`, `J = ∂e/∂(x̃₁, x̃₂, u, v)` is affine in the pixel
-    coordinates and `Ãᵀ J = [x̃ J₂; −x̃ J₁; x̃ (v J₁ − u J₂)]`: `J` (n, 8) is one small matrix
-    product (XLA materialises it), `B` one elementwise kernel (broadcasts, no stacking). `w`
-    (n,) zeroes masked points."""
+def _eq16_columns(x, xp, frame, Ht, W, w):
+    """`Ξ = W B` (9, 4n) of eq. 16 in one elementwise pass: `B` (9, n, 4) collects `Ãᵀ Ē^j h̃`
+    per point (the two-row DLT of the normalised points, `h̃ = vec H̃`) times the
+    `(1/l, 1/l, 1/l', 1/l')` by which pixel noise moves the normalised points (T fixed), and
+    `W = −R X` (9, 9). Per point, with `(α, β, γ) = H̃ x̃` and the residual
+    `e = (v γ − β, α − u γ)`, `J = ∂e/∂(x, y, x', y')` (n, 2, 4) is affine in the pixel
+    coordinates and `Ãᵀ J = [x̃ J₂; −x̃ J₁; x̃ (v J₁ − u J₂)]` (three blocks of three), so
+    `Ξ_i = (v P₂ − P₁) J₁ + (P₀ − u P₂) J₂` with `P_c = W_c x̃_i` (9,) and `W_c` the c-th
+    (9, 3) block of `W`: no (9, 9n) intermediate and no product kernel, which also keeps the
+    route cheap under `vmap`. `w` (n,) zeroes masked points."""
     dt = x.dtype
     (c, l), (cp, lp) = frame
     H = Ht
     il, ilp = 1 / l, 1 / lp
-    z = jnp.zeros_like(l)
-    # J = [J1 (4), J2 (4)] = (a, b, u, v, 1) · G, with (a, b) = (x − c)/l, (u, v) = (x' − c')/l'
-    G = jnp.stack([
-        jnp.stack([z, z, z, H[2, 0] * ilp, z, z, z, z]),  # a
-        jnp.stack([z, z, z, H[2, 1] * ilp, z, z, z, z]),  # b
-        jnp.stack([z, z, z, z, -H[2, 0] * il, -H[2, 1] * il, z, z]),  # u
-        jnp.stack([H[2, 0] * il, H[2, 1] * il, z, z, z, z, z, z]),  # v
-        jnp.stack([-H[1, 0] * il, -H[1, 1] * il, z, H[2, 2] * ilp, H[0, 0] * il, H[0, 1] * il, -H[2, 2] * ilp, z]),  # 1
-    ])
-    G = G.at[:, 6].set(-G[:, 3])  # ∂e2/∂u = −γ = −∂e1/∂v
-    # in pixels: (a, b, u, v) = [x, x'] D − o, so J = [x, x'] (D G[:4]) + (G[4] − o G[:4])
-    D = jnp.stack([il, il, ilp, ilp])
-    o = jnp.concatenate([c * il, cp * ilp])
-    J = jnp.matmul(jnp.concatenate([x, xp], axis=1), D[:, None] * G[:4], precision=_HI) + (G[4] - o @ G[:4])
-    J1, J2 = J[:, :4], J[:, 4:]
     a, b = (x[:, 0] - c[0]) * il, (x[:, 1] - c[1]) * il
     u, v = (xp[:, 0] - cp[0]) * ilp, (xp[:, 1] - cp[1]) * ilp
-    one = jnp.ones_like(a) if w is None else w
+    # (α, β, γ) = H̃ (a, b, 1); e1 = v γ − β, e2 = α − u γ; derivatives in pixels
+    g = H[2, 0] * a + H[2, 1] * b + H[2, 2]
+    z = jnp.zeros_like(a)
+    J1 = jnp.stack([(v * H[2, 0] - H[1, 0]) * il, (v * H[2, 1] - H[1, 1]) * il, z, g * ilp], axis=1)
+    J2 = jnp.stack([(H[0, 0] - u * H[2, 0]) * il, (H[0, 1] - u * H[2, 1]) * il, -g * ilp, z], axis=1)
+    one = jnp.ones_like(a)
     if w is not None:
-        a, b = a * w, b * w
-    blk = [_onehot(i, 3, dt)[:, None, None] for i in range(3)]  # (3, 1, 1)
-    C = J2[None] * (blk[0] - u[None, :, None] * blk[2]) - J1[None] * (blk[1] - v[None, :, None] * blk[2])  # (3, n, 4)
-    xh = a[None, :] * _onehot(0, 3, dt)[:, None] + b[None, :] * _onehot(1, 3, dt)[:, None] + one[None, :] * _onehot(2, 3, dt)[:, None]
-    return (C[:, None, :, :] * xh[None, :, :, None]).reshape(9, -1, 4)
+        a, b, one = a * w, b * w, w
+    Wb = W.reshape(9, 3, 3)  # (row, block c, component of x̃)
+    P = [Wb[:, k, 0, None] * a + Wb[:, k, 1, None] * b + Wb[:, k, 2, None] * one for k in range(3)]  # (9, n)
+    Q1, Q2 = v * P[2] - P[1], P[0] - u * P[2]
+    return (Q1[:, :, None] * J1[None] + Q2[:, :, None] * J2[None]).reshape(9, -1)
 
 
 def _eq16_jacobian(x, xp, mask):
     """The default route of [`normalized_dlt_noise_jacobian`][] (eq. 16, two rows, moments): the
     estimator's own moments and status ([`_moments.normalized_moments`][], `moments_info_of`),
-    `Ξ = W B` with `W = −R X` (9, 9) (`X` the inverse of `N` on `v9⊥`, `R` the pixel map) and
-    `B` of [`_direct_terms`][], so the (9, 4n) result is one matrix product after one
-    elementwise pass over the points (the T-terms vanish here, `_skip_t`). Returns `(Ξ, info)`
-    with `Ξ` NaN unless the status is OK."""
+    then `Ξ = W B` with `W = −R X` (9, 9) (`X` the inverse of `N` on `v9⊥`, `R` the pixel map)
+    in one elementwise pass over the points, [`_eq16_columns`][] (the T-terms vanish here,
+    `_skip_t`). Returns `(Ξ, info)` with `Ξ` NaN unless the status is OK."""
     mo = _frame_moments(x, xp, mask)
     v9, lam9, lam8, steps, ok, X = _moments.eigen_jacobian_kernel(mo.N)
     aux = jnp.stack([lam9, lam8, steps.astype(x.dtype), ok.astype(x.dtype)])
     info = moments_info_of(x, xp, mo, aux, v9, mask)
     frame, Ht = ((mo.c, mo.l), (mo.cp, mo.lp)), v9.reshape(3, 3)
     W = -jnp.matmul(_pixel_map(frame, Ht), X, precision=_HI)
-    W = jnp.where(info.status == val.Status.OK, W, jnp.nan)
-    B = _direct_terms(x, xp, frame, Ht, None if mask is None else mask.astype(x.dtype))
-    return jnp.matmul(W, B.reshape(9, -1), precision=_HI), info
+    # materialised: fused into the (9, 4n) pass, the status logic would run once per element
+    W = jax.lax.optimization_barrier(jnp.where(info.status == val.Status.OK, W, jnp.nan))
+    return _eq16_columns(x, xp, frame, Ht, W, None if mask is None else mask.astype(x.dtype)), info
 
 
 def _skip_t(rows, exact, return_parts):

@@ -233,12 +233,19 @@ def eq26_measure(rng, exact, sigma=0.05, n=50, trials=40):
     x, xp, _ = scene(rng, n)
     h0 = np.asarray(hh.normalized_dlt(x, xp)).reshape(9)
     _, U0 = np.linalg.eigh(np.asarray(cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp))))
+    noise = np.stack([sigma * rng.normal(size=(2,) + x.shape) for _ in range(trials)])  # (trials, 2, n, 2)
+
+    @jax.jit
+    @jax.vmap
+    def trial(e):  # one compiled program for all trials (eager dispatch took a minute)
+        xn, xpn = x + e[0], xp + e[1]
+        return hh.normalized_dlt(xn, xpn).reshape(9), cv.homography_covariance(
+            cv.normalized_dlt_noise_jacobian(xn, xpn, exact=exact))
+
+    h1s, C1s = map(np.asarray, trial(noise))
     out = []
-    for _ in range(trials):
-        xn, xpn = x + sigma * rng.normal(size=x.shape), xp + sigma * rng.normal(size=x.shape)
-        h1 = np.asarray(hh.normalized_dlt(xn, xpn)).reshape(9)
-        C1 = cv.homography_covariance(cv.normalized_dlt_noise_jacobian(xn, xpn, exact=exact))
-        _, U1 = np.linalg.eigh(np.asarray(C1))
+    for h1, C1 in zip(h1s, C1s, strict=True):
+        _, U1 = np.linalg.eigh(C1)
         U1 = U1 * np.sign(np.sum(U1 * U0, axis=0))
         d = h1 - h0
         # eigh is ascending; the report's u_1..u_8 are the 8 largest, u_9 the null direction
