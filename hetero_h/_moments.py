@@ -121,15 +121,20 @@ def point_sums(terms, maxima=()):
     zero tangent (use them for status checks only)."""
     terms, maxima = tuple(terms), tuple(maxima)
     dt = jnp.result_type(*terms, *maxima)  # one precision: XLA's variadic reduce rejects mixed ones
-    ops = tuple(jnp.asarray(o, dt) for o in terms + maxima)
+    out = _sums_and_maxima(tuple(jnp.asarray(o, dt) for o in terms + maxima), len(terms))
+    return out[:len(terms)], out[len(terms):]
+
+
+def _combine(k, a, b):
+    return tuple(x + y if i < k else jnp.maximum(x, y) for i, (x, y) in enumerate(zip(a, b, strict=True)))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _sums_and_maxima(ops, k):
+    # jitted with a module-level combine: an eager call reuses the compiled reduce (a closure
+    # made per call recompiled it every time, ~0.1 s)
     init = tuple(jnp.zeros((), t.dtype) for t in ops)
-    k = len(terms)
-
-    def combine(a, b):
-        return tuple(x + y if i < k else jnp.maximum(x, y) for i, (x, y) in enumerate(zip(a, b, strict=True)))
-
-    out = jax.lax.reduce(ops, init, combine, (0,))
-    return out[:k], out[k:]
+    return jax.lax.reduce(ops, init, functools.partial(_combine, k), (0,))
 
 
 @point_sums.defjvp
@@ -575,6 +580,7 @@ def _ritz_cols(N, P):
     return V, th9, th8, res2
 
 
+@functools.partial(jax.jit, static_argnames="max_steps")  # eager calls: compiled once, not per call
 def smallest_eigenpairs_single(N: Float[Array, "9 9"], max_steps: int = MAX_STEPS):
     """[`smallest_eigenpairs`][] for ONE instance, the same algorithm (shift, start vectors,
     steps, Ritz step, residual test) on (9, 2) and (3, m) arrays: a few dozen XLA kernels in
