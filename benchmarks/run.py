@@ -201,6 +201,16 @@ def bench_jacobian(ctx):
             assert Xi.shape == (9, 4 * n)
             ref = Xi if ref is None else ref
             rows.append(Row("noise_jacobian (9, 4n)", f"n={n}", name, t, 1, c, ctx.threads))
+    # batched: a user's vmap over instances (one jitted call of B instances; time per instance)
+    batched = {k: routes[k] for k in ("analytic eq.16 (moments)", "analytic exact (moments)", "jacfwd(normalized_dlt)")}
+    for n, B in ((20, 256), (100, 64)):
+        x, xp = ctx.inputs(("jac batch", n, B), lambda n=n, B=B: jacobian_data(rng, n, B))
+        x, xp = jnp.asarray(x, ctx.dtype), jnp.asarray(xp, ctx.dtype)
+        for name, f in batched.items():
+            g = jax.jit(jax.vmap(f))
+            t, c = timed(g, x, xp, reps=max(3, ctx.reps // 2))
+            rows.append(Row("noise_jacobian vmapped (B, 9, 4n)", f"n={n}", name, t / B, B, c, ctx.threads,
+                            f"B = {B} instances per call"))
     return rows
 
 
@@ -390,6 +400,7 @@ RATIOS = {  # group: (baseline impl, [impls compared with it]) -> "baseline time
     "noise_jacobian (9, 4n)": ("analytic eq.16 (moments)", ["jacfwd(normalized_dlt)", "jacfwd(normalized_dlt, svd)",
                                                             "analytic exact (moments)", "analytic eq.16 (svd)",
                                                             "dispatch floor (trivial jit)"]),
+    "noise_jacobian vmapped (B, 9, 4n)": ("analytic eq.16 (moments)", ["jacfwd(normalized_dlt)", "analytic exact (moments)"]),
     "robust msac (100 matches)": ("hetero_h msac vmapped", ["cv2 USAC_MAGSAC", "cv2 RANSAC", "hetero_h msac per pair"]),
     "optimal n=50": ("hetero_h gold_standard", ["cv2 method=0", "hetero_h fns", "hetero_h normalized_dlt"]),
     "joint m=4 n=50": ("hetero_h ml", ["hetero_h weighted"]),  # issue 9's goal: ≤ 0.1

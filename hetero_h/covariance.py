@@ -370,9 +370,11 @@ def _eq16_jacobian(x, xp, mask):
     aux = jnp.stack([lam9, lam8, steps.astype(x.dtype), ok.astype(x.dtype)])
     info = moments_info_of(x, xp, mo, aux, v9, mask)
     frame, Ht = ((mo.c, mo.l), (mo.cp, mo.lp)), v9.reshape(3, 3)
-    W = -jnp.matmul(_pixel_map(frame, Ht), X, precision=_HI)
-    # materialised: fused into the (9, 4n) pass, the status logic would run once per element
-    W = jax.lax.optimization_barrier(jnp.where(info.status == val.Status.OK, W, jnp.nan))
+    # the NaN policy on R, before the product: `W` is then the product's output, computed once;
+    # a select on `W` itself would be fused into the (9, 4n) pass with the whole status logic
+    # (XLA drops optimization barriers on CPU), which then ran once per element
+    R = jnp.where(info.status == val.Status.OK, _pixel_map(frame, Ht), jnp.nan)
+    W = -jnp.matmul(R, X, precision=_HI)
     return _eq16_columns(x, xp, frame, Ht, W, None if mask is None else mask.astype(x.dtype)), info
 
 
