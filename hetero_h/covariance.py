@@ -353,10 +353,16 @@ def _eq16_columns(x, xp, frame, Ht, W, w):
     one = jnp.ones_like(a)
     if w is not None:
         a, b, one = a * w, b * w, w
+    # Q1 = v P2 − P1, Q2 = P0 − u P2 are linear in the point features Φ = (x̃, u x̃, v x̃):
+    # one (18, 9)·(9, n) product (a kernel of its own, so the (9, 4n) pass below does 3 flops
+    # per element instead of recomputing P for each of the 4 columns of a point)
     Wb = W.reshape(9, 3, 3)  # (row, block c, component of x̃)
-    P = [Wb[:, k, 0, None] * a + Wb[:, k, 1, None] * b + Wb[:, k, 2, None] * one for k in range(3)]  # (9, n)
-    Q1, Q2 = v * P[2] - P[1], P[0] - u * P[2]
-    return (Q1[:, :, None] * J1[None] + Q2[:, :, None] * J2[None]).reshape(9, -1)
+    zero = jnp.zeros_like(Wb[:, 0])
+    Wq = jnp.concatenate([jnp.concatenate([-Wb[:, 1], zero, Wb[:, 2]], axis=1),
+                          jnp.concatenate([Wb[:, 0], -Wb[:, 2], zero], axis=1)])  # (18, 9)
+    Phi = jnp.stack([a, b, one, u * a, u * b, u * one, v * a, v * b, v * one])  # (9, n)
+    Q = jnp.matmul(Wq, Phi, precision=_HI)
+    return (Q[:9, :, None] * J1[None] + Q[9:, :, None] * J2[None]).reshape(9, -1)
 
 
 def _eq16_jacobian(x, xp, mask):
