@@ -103,19 +103,19 @@ def test_four_points_equal_exact_solution(name, rows):
 @pytest.mark.parametrize("name", ["dlt", "normalized_dlt"])
 def test_invariant_to_point_order(name):
     rng = np.random.default_rng(5)
-    for rows in (2, 3):
+    for rows in (2, 3):  # n = 10: the compiled estimators shared by this module (eager: ~1 s a call)
         H, x, xp = scene(rng, 10, sigma=1.0)
         p = rng.permutation(10)
-        E = np.asarray(ESTIMATORS[name](x, xp, rows=rows))
-        assert rel(ESTIMATORS[name](x[p], xp[p], rows=rows), E) <= 1e-10
+        E = np.asarray(jitted(name, rows)(x, xp))
+        assert rel(jitted(name, rows)(x[p], xp[p]), E) <= 1e-10
 
 
 def test_duplicated_points_give_same_estimate():
     """Stacking every match twice doubles AᵀA: the null vector is unchanged."""
     H, x, xp = scene(np.random.default_rng(6), 10, sigma=1.0)
-    for name in ESTIMATORS:
+    for name in ESTIMATORS:  # n = 20 eager: one call does not pay a compile (~7 s a program)
         f = jitted(name, 2)
-        assert rel(f(np.vstack([x, x]), np.vstack([xp, xp])), f(x, xp)) <= 1e-10
+        assert rel(ESTIMATORS[name](np.vstack([x, x]), np.vstack([xp, xp])), f(x, xp)) <= 1e-10
 
 
 def test_rows_2_and_3_differ_at_noisy_data():
@@ -133,7 +133,7 @@ def test_output_is_the_representative(name):
     rng = np.random.default_rng(9)
     for seed in range(20):
         H, x, xp = scene(rng, 10, sigma=2.0, kind=["image", "patch"][seed % 2], perspective=seed % 3 == 0)
-        E = np.asarray(ESTIMATORS[name](x, xp, rows=2 + seed % 2))
+        E = np.asarray(jitted(name, 2 + seed % 2)(x, xp))  # the module's compiled n = 10 programs
         assert abs(np.linalg.norm(E) - 1) <= 1e-14
         assert np.linalg.det(E) > 0
 
@@ -159,8 +159,9 @@ def test_normalized_dlt_similarity_covariant_at_noisy_data(rows):
     for seed in range(12):
         H, x, xp = scene(rng, 10, sigma=1.0, kind=["image", "patch"][seed % 2], perspective=seed % 3 == 0)
         S1, S2 = similarity(rng, reflect=seed % 4 == 0), similarity(rng, reflect=seed % 3 == 1)
-        E = np.asarray(hh.normalized_dlt(x, xp, rows=rows))
-        E2 = hh.normalized_dlt(apply_h(S1, x), apply_h(S2, xp), rows=rows)
+        f = jitted("normalized_dlt", rows)  # the module's compiled n = 10 programs (eager: ~1 s a call)
+        E = np.asarray(f(x, xp))
+        E2 = f(apply_h(S1, x), apply_h(S2, xp))
         assert rel(E2, rep(S2 @ E @ np.linalg.inv(S1))) <= 1e-10
 
 
@@ -175,11 +176,12 @@ def test_raw_dlt_covariant_only_under_rotations_about_origin(rows):
         a, b = rng.uniform(-np.pi, np.pi, 2)
         R1 = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
         R2 = np.array([[np.cos(b), -np.sin(b), 0], [np.sin(b), np.cos(b), 0], [0, 0, 1]])
-        E = np.asarray(hh.dlt(x, xp, rows=rows))
-        E2 = hh.dlt(apply_h(R1, x), apply_h(R2, xp), rows=rows)
+        f = jitted("dlt", rows)  # the module's compiled n = 10 programs
+        E = np.asarray(f(x, xp))
+        E2 = f(apply_h(R1, x), apply_h(R2, xp))
         assert rel(E2, rep(R2 @ E @ R1.T)) <= 1e-9
         S1, S2 = similarity(rng), similarity(rng)
-        E3 = hh.dlt(apply_h(S1, x), apply_h(S2, xp), rows=rows)
+        E3 = f(apply_h(S1, x), apply_h(S2, xp))
         worst_similarity = max(worst_similarity, rel(E3, rep(S2 @ E @ np.linalg.inv(S1))))
     assert worst_similarity > 1e-4  # the test above would notice a non-covariant estimator
 
