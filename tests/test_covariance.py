@@ -1,5 +1,7 @@
 """The analytic first-order covariance (eq. 14–35) against independent routes."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -49,12 +51,37 @@ ESTIMATORS = {
 }
 
 
+@functools.cache
+def autodiff(name, rows):
+    """`jax.jit` of `autodiff_noise_jacobian` per (estimator, rows), shared by the tests below so
+    that each shape compiles once per module (compiling `jacfwd` of the moments route is ~20 s)."""
+    est = ESTIMATORS[name][0]
+    return jax.jit(lambda a, b: cv.autodiff_noise_jacobian(functools.partial(est, rows=rows), a, b))
+
+
+@functools.cache
+def analytic(name, rows, exact):
+    """`jax.jit` of the analytic noise Jacobian per (estimator, rows, exact), shared as above."""
+    return jax.jit(functools.partial(ESTIMATORS[name][1], rows=rows, exact=exact))
+
+
+# (n, scenes): the minimal 4-point set (fewer rows than columns for two rows: the SVD is
+# padded), a moderate set, and a tall one: for rows = 3, 3n > 1024 rows takes the blocked
+# factorisation of `_nullspace._svd` (two blocks, as 500 points did); for rows = 2 no path
+# changes above 30 points, and 120 points already cost 10× the 30-point Jacobian (jacfwd is O(n²)).
+# 52 scenes per (estimator, rows). Compiles dominate, so few shapes with many scenes each
+# (n = 7 was dropped: n = 7 and n = 30 take exactly the same code path of every route).
+# The first 13 scenes of each size are those of the four-size version (same seeds).
+EXACT_SIZES = {2: ((4, 13), (30, 26), (120, 13)), 3: ((4, 13), (30, 26), (350, 13))}
+
+
 @pytest.mark.parametrize("name", ESTIMATORS)
 @pytest.mark.parametrize("rows", [2, 3])
-@pytest.mark.parametrize("n", [4, 7, 30, 500])
-def test_exact_jacobian_equals_jacfwd_at_noisy_data(name, rows, n):
+@pytest.mark.parametrize("size", [0, 1, 2])
+def test_exact_jacobian_equals_jacfwd_at_noisy_data(name, rows, size):
     """`exact=True` equals `jax.jacfwd` of the estimator (T recomputed from the perturbed
-    points) to 1e-8 relative, 13 random noisy scenes per size: 52 scenes per (estimator, rows).
+    points) to 1e-8 relative, at the sizes of `EXACT_SIZES`: 52 random noisy scenes per
+    (estimator, rows), one compiled program per shape, called per scene.
 
     The two routes round differently, and each is accurate to its estimator's conditioning: the
     SVD routes (`dlt`, `rows=3`) to ~eps·s1/s8 of the design matrix, the default moments route
@@ -63,18 +90,17 @@ def test_exact_jacobian_equals_jacfwd_at_noisy_data(name, rows, n):
     that much). Measured: ≤ 3e-14 for n ≥ 7 (s1/s8 ≈ 3–10 in normalised coordinates), up to
     6e-10 for a 4-point scene with s1/s8 = 2.1e3 (the SVD route: 3e-15); so the moments route
     is held to `1e-13 + 4 eps (s1/s8)²` per scene as well."""
-    est, jac = ESTIMATORS[name]
+    n, count = EXACT_SIZES[rows][size]
     rng = np.random.default_rng(100 + n)
-    data = [scene(rng, n) for _ in range(13)]
-    x = np.stack([d[0] for d in data]) + SIGMA_NOISY * rng.normal(size=(13, n, 2))
-    xp = np.stack([d[1] for d in data]) + SIGMA_NOISY * rng.normal(size=(13, n, 2))
-    ad = jax.jit(jax.vmap(lambda a, b: cv.autodiff_noise_jacobian(lambda u, w: est(u, w, rows=rows), a, b)))
-    an = jax.jit(jax.vmap(lambda a, b: jac(a, b, rows=rows, exact=True)))
-    A, B = np.asarray(ad(x, xp)), np.asarray(an(x, xp))
-    errs = [rel(B[k], A[k]) for k in range(13)]
+    data = [scene(rng, n) for _ in range(count)]
+    x = np.stack([d[0] for d in data]) + SIGMA_NOISY * rng.normal(size=(count, n, 2))
+    xp = np.stack([d[1] for d in data]) + SIGMA_NOISY * rng.normal(size=(count, n, 2))
+    ad, an = autodiff(name, rows), analytic(name, rows, True)
+    errs = [rel(an(x[k], xp[k]), ad(x[k], xp[k])) for k in range(count)]
     assert max(errs) <= 1e-8, errs
     if name == "normalized_dlt" and rows == 2:  # the moments route: the bound above, per scene
-        sv = jax.vmap(lambda a, b: est(a, b, solver="svd", return_info=True)[1].singular_values)(x, xp)
+        est = ESTIMATORS[name][0]
+        sv = jax.jit(jax.vmap(lambda a, b: est(a, b, solver="svd", return_info=True)[1].singular_values))(x, xp)
         bound = 1e-13 + 4 * np.finfo(np.float64).eps * (np.asarray(sv[:, 0]) / np.asarray(sv[:, 7])) ** 2
         assert np.all(np.asarray(errs) <= bound), (errs, bound)
 
@@ -82,15 +108,15 @@ def test_exact_jacobian_equals_jacfwd_at_noisy_data(name, rows, n):
 @pytest.mark.parametrize("name", ESTIMATORS)
 @pytest.mark.parametrize("rows", [2, 3])
 def test_eq16_equals_jacfwd_at_zero_residual(name, rows):
-    """`exact=False` (eq. 16) is the derivative at zero residual: noise-free data and 4 points."""
-    est, jac = ESTIMATORS[name]
+    """`exact=False` (eq. 16) is the derivative at zero residual: noise-free data and 4 points
+    (the analytic side eager; n = 4 and 30 reuse the compiled `jacfwd` of the test above)."""
+    jac = ESTIMATORS[name][1]
     rng = np.random.default_rng(7)
-    for n in (4, 25):
+    for n in (4, 30):
         x, xp, _ = scene(rng, n)
         if n == 4:  # four noisy points still have zero residual
             x, xp = x + rng.normal(size=x.shape), xp + rng.normal(size=x.shape)
-        ad = cv.autodiff_noise_jacobian(lambda u, w: est(u, w, rows=rows), x, xp)
-        assert rel(jac(x, xp, rows=rows), ad) <= 1e-8
+        assert rel(jac(x, xp, rows=rows), autodiff(name, rows)(x, xp)) <= 1e-8
 
 
 def dense_eq16(x, xp, rows):
@@ -118,7 +144,7 @@ def dense_eq16(x, xp, rows):
 @pytest.mark.parametrize("rows", [2, 3])
 def test_structured_eq16_equals_dense_evaluation(rows):
     rng = np.random.default_rng(11)
-    for n in (5, 12, 40):
+    for n in (5, 12, 30):  # (30 rather than 40: the eager shape of the other tests)
         x, xp, _ = scene(rng, n)
         x, xp = x + SIGMA_NOISY * rng.normal(size=x.shape), xp + SIGMA_NOISY * rng.normal(size=x.shape)
         assert rel(cv.dlt_noise_jacobian(x, xp, rows=rows), dense_eq16(x, xp, rows)) <= 1e-10
@@ -130,10 +156,9 @@ def test_eq16_differs_from_exact_at_noisy_data():
     rng = np.random.default_rng(3)
     x, xp, _ = scene(rng, 30, width=80.0, origin=(280.0, 200.0))
     x, xp = x + SIGMA_NOISY * rng.normal(size=x.shape), xp + SIGMA_NOISY * rng.normal(size=x.shape)
-    gap_raw = rel(cv.dlt_noise_jacobian(x, xp), cv.dlt_noise_jacobian(x, xp, exact=True))
-    gap_norm = rel(
-        cv.normalized_dlt_noise_jacobian(x, xp), cv.normalized_dlt_noise_jacobian(x, xp, exact=True)
-    )
+    # the exact Jacobians from the programs compiled at n = 30 above (eager: ~20 s)
+    gap_raw = rel(cv.dlt_noise_jacobian(x, xp), analytic("dlt", 2, True)(x, xp))
+    gap_norm = rel(cv.normalized_dlt_noise_jacobian(x, xp), analytic("normalized_dlt", 2, True)(x, xp))
     assert gap_raw > 0.01
     assert 1e-4 < gap_norm < gap_raw
 
@@ -141,7 +166,7 @@ def test_eq16_differs_from_exact_at_noisy_data():
 @pytest.mark.parametrize("jac", [cv.dlt_noise_jacobian, cv.normalized_dlt_noise_jacobian])
 def test_covariance_rank_8_with_null_vector_h(jac):
     rng = np.random.default_rng(5)
-    x, xp, _ = scene(rng, 40)
+    x, xp, _ = scene(rng, 30)
     x, xp = x + rng.normal(size=x.shape), xp + rng.normal(size=x.shape)
     est = hh.dlt if jac is cv.dlt_noise_jacobian else hh.normalized_dlt
     h = np.asarray(est(x, xp)).reshape(9)
@@ -159,7 +184,7 @@ def test_T_terms_vanish_at_noise_free_data_only():
     with the exact inner derivative it is O(residual) at noisy data. With the report's eq. 16
     inner derivative and two rows the T-terms cancel identically (see `covariance.py`)."""
     rng = np.random.default_rng(9)
-    x, xp, _ = scene(rng, 50)
+    x, xp, _ = scene(rng, 30)  # n = 30: the eager shapes of the tests around it
     _, _, t0 = cv.normalized_dlt_noise_jacobian(x, xp, exact=True, return_parts=True)
     Xi0 = cv.normalized_dlt_noise_jacobian(x, xp)
     assert ratio(t0, Xi0) <= 1e-13
@@ -206,7 +231,7 @@ def test_T_terms_equal_an_independent_chain_rule(rows, exact):
     u, up = (x - p0[:2]) / p0[2], (xp - p0[3:5]) / p0[5]
     Ht = np.asarray(hh.dlt(u, up, rows=rows))
     if exact:
-        Xu = cv.autodiff_noise_jacobian(lambda a, b: hh.dlt(a, b, rows=rows), u, up)
+        Xu = autodiff("dlt", rows)(u, up)  # n = 30: compiled for the tests above
     else:
         Xu = dense_eq16(u, up, rows)
 
@@ -262,6 +287,20 @@ def test_eq26_below_001_at_small_noise(exact):
     assert np.all(m[:8] < 0.01), m
 
 
+@jax.jit
+@functools.partial(jax.vmap, in_axes=(None, None, 0))
+def _perturbed_estimates(x, xp, e):
+    return hh.normalized_dlt(x + e[:, :2], xp + e[:, 2:]).reshape(9)
+
+
+def monte_carlo_estimates(x, xp, sigma, key, N, chunk=6000):
+    """`normalized_dlt` at `N` draws of i.i.d. N(0, σ²) noise on all coordinates (N, 9), in
+    chunks of one shape: one compiled program per n, shared by the Monte Carlo tests."""
+    keys = jax.random.split(key, N // chunk)
+    e = [sigma * jax.random.normal(k, (chunk,) + x.shape[:1] + (4,)) for k in keys]
+    return np.concatenate([np.asarray(_perturbed_estimates(x, xp, ek)) for ek in e])
+
+
 def test_monte_carlo_agreement_normalized_dlt():
     """First-order covariance of the normalised DLT vs 24000 Monte Carlo trials at σ = 0.5 px.
 
@@ -272,11 +311,9 @@ def test_monte_carlo_agreement_normalized_dlt():
     false-alarm probability < 0.3%), nothing tuned.
     """
     rng = np.random.default_rng(21)
-    n, sigma, N, chunk = 30, 0.5, 24000, 6000
+    n, sigma, N = 30, 0.5, 24000
     x, xp, _ = scene(rng, n)
-    est = jax.jit(jax.vmap(lambda e: hh.normalized_dlt(x + e[:, :2], xp + e[:, 2:]).reshape(9)))
-    keys = jax.random.split(jax.random.PRNGKey(0), N // chunk)
-    hs = np.concatenate([np.asarray(est(sigma * jax.random.normal(k, (chunk, n, 4)))) for k in keys])
+    hs = monte_carlo_estimates(x, xp, sigma, jax.random.PRNGKey(0), N)
     h0 = np.asarray(hh.normalized_dlt(x, xp)).reshape(9)
     hs = hs * np.sign(hs @ h0)[:, None]
     C = np.asarray(cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp), sigma=sigma))
@@ -290,9 +327,9 @@ def test_monte_carlo_agreement_normalized_dlt():
 
 def test_covariance_forms_agree():
     rng = np.random.default_rng(23)
-    x, xp, _ = scene(rng, 20)
+    n = 30  # the eager shape of the other tests (each new n recompiles every eager op)
+    x, xp, _ = scene(rng, n)
     Xi = cv.normalized_dlt_noise_jacobian(x, xp)
-    n = 20
     C1 = cv.homography_covariance(Xi, sigma=0.8)
     C2 = cv.homography_covariance(Xi, sigmas=(0.8, 0.8))
     C3 = cv.homography_covariance(Xi, point_cov=np.broadcast_to(0.64 * np.eye(4), (n, 4, 4)))
@@ -310,19 +347,20 @@ def test_radial_correction_matches_monte_carlo_along_h():
     """§5.1.2: the mean of the unit-norm estimate shrinks along h by E(c) = ½ tr C and its
     variance along h is var(c) = ½ ‖C‖_F² (eq. 27–29)."""
     rng = np.random.default_rng(29)
-    x, xp, _ = scene(rng, 20)
+    x, xp, _ = scene(rng, 30)  # n = 30, chunks of 6000: the program of the test above
     sigma = 0.5
     h0 = np.asarray(hh.normalized_dlt(x, xp)).reshape(9)
     C = cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp), sigma=sigma)
     rc = cv.radial_correction(C, h0)
-    est = jax.jit(jax.vmap(lambda e: hh.normalized_dlt(x + e[:, :2], xp + e[:, 2:]).reshape(9)))
-    hs = np.asarray(est(sigma * jax.random.normal(jax.random.PRNGKey(1), (40000, 20, 4))))
+    hs = monte_carlo_estimates(x, xp, sigma, jax.random.PRNGKey(1), 42000)
     hs = hs * np.sign(hs @ h0)[:, None]
     c = 1 - hs @ h0  # = ½‖h − h0‖² for unit vectors, eq. 29's c
     N = len(c)
-    # k = 4 Monte Carlo standard errors from the samples (≈ 0.7% for the mean, ≈ 1.9% for the
-    # variance). Measured gaps: −0.3% and −2.6% at σ = 0.5, −0.05% and −1.2% at σ = 0.25 with the
-    # same draws, i.e. within 1.4 s.e.: the second-order gap is below the Monte Carlo error.
+    # k = 4 Monte Carlo standard errors from the samples (≈ 0.7% for the mean, ≈ 2.0% for the
+    # variance, N = 42000). Measured gaps: −0.05% and −2.4% at σ = 0.5, +0.07% and −1.6% at
+    # σ = 0.25 with the same draws, i.e. within 1.3 s.e.: the second-order gap is below the
+    # Monte Carlo error. (n = 30, as the test above, so that both share one compiled program;
+    # it was n = 20 with 40000 draws: s.e. 0.7% and 1.9%, gaps within 1.4 s.e.)
     se_mean = c.std() / np.sqrt(N)
     assert abs((1 - float(rc.scale)) - c.mean()) < 4 * se_mean
     se_var = np.sqrt(np.mean((c - c.mean()) ** 4) - c.var() ** 2) / np.sqrt(N)
@@ -359,9 +397,9 @@ def test_covariance_bad_jacobian_shape():
 
 def test_jacobians_jit_and_vmap():
     rng = np.random.default_rng(31)
-    data = [scene(rng, 12) for _ in range(3)]
-    x = np.stack([d[0] for d in data]) + rng.normal(size=(3, 12, 2))
-    xp = np.stack([d[1] for d in data]) + rng.normal(size=(3, 12, 2))
+    data = [scene(rng, 30) for _ in range(3)]  # n = 30: the eager shape of the other tests
+    x = np.stack([d[0] for d in data]) + rng.normal(size=(3, 30, 2))
+    xp = np.stack([d[1] for d in data]) + rng.normal(size=(3, 30, 2))
     batched = jax.jit(jax.vmap(lambda a, b: cv.normalized_dlt_noise_jacobian(a, b, exact=True)))(x, xp)
     for k in range(3):
         np.testing.assert_allclose(batched[k], cv.normalized_dlt_noise_jacobian(x[k], xp[k], exact=True), rtol=1e-10, atol=1e-14)
@@ -383,7 +421,7 @@ def test_raw_dlt_covariance_warns_and_refuses_in_float32():
 def test_radial_correction_accepts_rounding_asymmetry():
     """A covariance computed as a product (G C Gᵀ) is symmetric only to rounding: accepted."""
     rng = np.random.default_rng(41)
-    x, xp, _ = scene(rng, 20)
+    x, xp, _ = scene(rng, 30)
     C = np.asarray(cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp), sigma=1.0))
     G = np.diag(np.logspace(0, 6, 9)) @ np.linalg.qr(rng.normal(size=(9, 9)))[0]
     h = np.asarray(hh.normalized_dlt(x, xp)).reshape(9)
@@ -409,7 +447,7 @@ def test_transfer_covariance_equals_jacfwd_propagation():
     from hetero_h.geometry import transfer
 
     rng = np.random.default_rng(43)
-    x, xp, _ = scene(rng, 25)
+    x, xp, _ = scene(rng, 30)
     x, xp = x + SIGMA_NOISY * rng.normal(size=x.shape), xp + SIGMA_NOISY * rng.normal(size=x.shape)
     H = np.asarray(hh.normalized_dlt(x, xp))  # the representative
     C = np.asarray(cv.homography_covariance(cv.normalized_dlt_noise_jacobian(x, xp), sigma=SIGMA_NOISY))
