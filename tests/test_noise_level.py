@@ -64,14 +64,16 @@ def _bias_and_se(r, Q0, e, w=(1.0, 1.0, 1.0, 1.0)):
     return d.mean(), d.std() / np.sqrt(len(d))
 
 
-@pytest.mark.parametrize("n", [50, 120])
-def test_sigma2_unbiased_to_4_standard_errors(n):
-    """`E[σ̂²] = σ²` to first order (eq. 40: `E‖ς‖² = σ² ‖Q‖_F²`), at σ = 0.3, 1, 3 px.
+def test_sigma2_unbiased_to_4_standard_errors():
+    """`E[σ̂²] = σ²` to first order (eq. 40: `E‖ς‖² = σ² ‖Q‖_F²`), at σ = 0.3, 1, 3 px, n = 50
+    (the scene and compiled σ̂ of `test_view_ratio_recovers_both_levels`; n = 120, also run
+    before, takes the same code path and cost one more compile of the vmapped estimator).
 
-    σ̂² rather than σ̂: `E[σ̂] = σ (1 − Var(σ̂²/σ²)/8 + …)` (Jensen, −0.05% at n = 120), which
+    σ̂² rather than σ̂: `E[σ̂] = σ (1 − Var(σ̂²/σ²)/8 + …)` (Jensen, ≈ −0.13% at n = 50: the −0.05% measured at n = 120 scaled by 1/(2n − 8)), which
     would hide a degrees-of-freedom error. k = 4 standard errors of the control-variate
-    estimate; a dof error 2n − 8 → 2n − 9 shifts σ̂² by 0.43% at n = 120, > 50 s.e."""
-    Q0, e, est = _monte_carlo_setup(n)
+    estimate (asserted < 1e-4); a dof error 2n − 8 → 2n − 9 shifts σ̂² by 1/(2n − 8) = 1.1% at
+    n = 50, > 100 s.e."""
+    Q0, e, est = _monte_carlo_setup(50)
     for sigma in (0.3, 1.0, 3.0):
         out = est(e, sigma, sigma, 1.0)
         bias, se = _bias_and_se((np.asarray(out.sigma2) / sigma) ** 2, Q0, e)
