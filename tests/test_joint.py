@@ -9,13 +9,15 @@ Sizes are chosen for compile time: every call uses one of two shapes (3 planes �
 or the 2-plane / parallel / duplicate variants), so each route compiles once or twice.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import hetero_h as hh
-from hetero_h import joint
+from hetero_h import joint, rank4
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
 
@@ -49,6 +51,10 @@ def noisy(scene):
 
 def _padded(x, xp):
     return (x, xp, jnp.ones(x.shape[:2], bool))
+
+
+_jit_weighted = jax.jit(lambda x, xp, mask: joint.joint_homographies((x, xp, mask), return_info=True, throw=False))
+"""The "weighted" route under an outer `jit`, mask as data (compiled once for the module)."""
 
 
 def _err(Hs, Hs_true):
@@ -141,13 +147,17 @@ def test_forms_order_and_translation(noisy):
     H_list = joint.joint_homographies(pairs)
     H_pad = joint.joint_homographies((x, xp, jnp.asarray(mask)))
     np.testing.assert_allclose(H_list, H_pad, atol=1e-12)
-    # ... also under jit, whatever the padding holds (a masked point must count for nothing:
-    # a route that read it would move by far more than 1e-9), for the per-plane and joint fits
+    # ... whatever the padding holds (a masked point must count for nothing: a route that read
+    # it would move by far more than 1e-9), for the per-plane and joint fits. Every route runs
+    # in its own jitted program that takes the mask as data, so the eager padded call checks the
+    # compiled code; "weighted" also under an outer jit (the program `_jit_weighted` shared with
+    # the status test: one compilation, not one per route)
     far = 5e3 + np.arange(2 * N * M, dtype=float).reshape(M, N, 2)
     xg, xpg = np.where(mask[..., None], x, far), np.where(mask[..., None], xp, -far)
     for method in ("independent", "weighted", "ml"):
-        f = jax.jit(lambda a, b, mk, method=method: joint.joint_homographies((a, b, mk), method=method, throw=False))
-        np.testing.assert_allclose(f(xg, xpg, mask), joint.joint_homographies(pairs, method=method), atol=1e-9)
+        np.testing.assert_allclose(joint.joint_homographies((xg, xpg, jnp.asarray(mask)), method=method, throw=False),
+                                   joint.joint_homographies(pairs, method=method), atol=1e-9)
+    np.testing.assert_allclose(_jit_weighted(xg, xpg, jnp.asarray(mask))[0], H_list, atol=1e-9)
     H_ind = joint.joint_homographies(pairs, method="independent")
     for i, (a, b) in enumerate(pairs):
         np.testing.assert_allclose(H_ind[i], hh.normalized_dlt(a, b), atol=1e-12)
@@ -176,29 +186,53 @@ def test_weighted_cov_equals_jacfwd(scene):
     np.testing.assert_allclose(Cb[1], C[9:18, 9:18], atol=1e-14)
 
 
-@pytest.mark.parametrize("method, trials", [("weighted", 400), ("ml", 200)])
-def test_cov_vs_monte_carlo(scene, method, trials):
-    """First-order covariance at the truth vs Monte Carlo at σ = 0.5 px: total trace within
-    k = 4 standard errors, and the estimate is unbiased to first order (mean within k = 4 s.e.
-    per plane-trace); the covariance is smaller than the independent one (consistency gains).
-    "ml" (a vmapped bundle adjustment per trial) with 200 trials: the trace's relative s.e. is
-    then about 4%, so k = 4 still separates a wrong covariance by ≥ 16%."""
-    sigma = 0.5
-    pad = _padded(scene.x, scene.xp)
-    _, C = joint.joint_homographies(pad, method=method, return_cov="full", sigma=sigma)
-    _, Ci = joint.joint_homographies(pad, method="independent", return_cov="full", sigma=sigma)
+MC_SIGMA = 0.5
+MC_TRIALS = {"weighted": 400, "ml": 200}
+
+
+@functools.cache
+def _mc(method):
+    """One Monte Carlo run per route at σ = 0.5 px about the noise-free scene (`mc.run`, i.i.d.
+    noise on all four coordinates), shared by the covariance and the χ² checks (one compiled
+    `vmap` per route): each trial's output is the 27 entries of the three homographies, then
+    `info.chi2_per_dof` (σ given)."""
+    sc = _scene(3)
     mask = jnp.ones((M, N), bool)
 
     def est(xf, xpf):
-        return joint.joint_homographies((xf.reshape(M, N, 2), xpf.reshape(M, N, 2), mask), method=method,
-                                        sigma=sigma, throw=False).reshape(-1)
+        Hs, info = joint.joint_homographies((xf.reshape(M, N, 2), xpf.reshape(M, N, 2), mask), method=method,
+                                            sigma=MC_SIGMA, return_info=True, throw=False)
+        return jnp.concatenate([Hs.reshape(-1), info.chi2_per_dof[None]])
 
-    res = mc.run(est, scene.x.reshape(-1, 2), scene.xp.reshape(-1, 2), mc.iid(sigma), trials=trials,
-                 key=jax.random.key(7), chunk_size=200, reference=scene.Hs.reshape(-1))
+    res = mc.run(est, sc.x.reshape(-1, 2), sc.xp.reshape(-1, 2), mc.iid(MC_SIGMA), trials=MC_TRIALS[method],
+                 key=jax.random.key(7), chunk_size=200, progress=False, store_samples=True)
     assert res.n_failed == 0
-    tr, tr_mc = float(np.trace(C)), res.trace
-    assert abs(tr_mc - tr) < 4 * res.se_trace(), (tr, tr_mc, res.se_trace())  # k = 4
-    assert abs(res.mse_trace - tr) < 4 * res.se_mse_trace()  # bias is second order; k = 4
+    return res.samples
+
+
+@pytest.mark.parametrize("method", ["weighted", "ml"])
+def test_cov_vs_monte_carlo(scene, method):
+    """First-order covariance at the truth vs Monte Carlo at σ = 0.5 px: total trace within
+    k = 4 standard errors, and the estimate is unbiased to first order (mean within k = 4 s.e.
+    per plane-trace); the covariance is smaller than the independent one (consistency gains).
+    Trials: 400 for "weighted", 200 for "ml" (a vmapped bundle adjustment per trial); the
+    trace's relative s.e. is then about 3% / 4%, so k = 4 still separates a wrong covariance by
+    ≥ 16%. The moments are those of `MCResult` (`trace`, `se_trace`, `mse_trace`,
+    `se_mse_trace`: `sqrt(Var(‖d‖²)/n)`), taken over the 27 homography entries of the stored
+    samples (the run also carries χ²/dof, `_mc`)."""
+    sigma = MC_SIGMA
+    pad = _padded(scene.x, scene.xp)
+    _, C = joint.joint_homographies(pad, method=method, return_cov="full", sigma=sigma)
+    _, Ci = joint.joint_homographies(pad, method="independent", return_cov="full", sigma=sigma)
+    Y = _mc(method)[:, :9 * M]
+    n = Y.shape[0]
+    d = Y - Y.mean(0)
+    q = np.sum(d**2, axis=1)  # ‖d‖² per trial
+    tr, tr_mc, se_tr = float(np.trace(C)), q.sum() / (n - 1), q.std() / np.sqrt(n)
+    e2 = np.sum((Y - np.asarray(scene.Hs).reshape(-1)) ** 2, axis=1)  # ‖y − r‖² per trial
+    mse, se_mse = e2.mean(), e2.std() / np.sqrt(n)
+    assert abs(tr_mc - tr) < 4 * se_tr, (tr, tr_mc, se_tr)  # k = 4
+    assert abs(mse - tr) < 4 * se_mse  # bias is second order; k = 4
     assert np.trace(C) < 0.95 * np.trace(Ci)
 
 
@@ -243,7 +277,7 @@ def test_errors(scene, noisy):
 def test_status_under_jit_and_bounds(noisy):
     x, xp = noisy
     mask = jnp.ones((M, N), bool)
-    f = jax.jit(lambda x, xp: joint.joint_homographies((x, xp, mask), return_info=True, throw=False))
+    f = lambda x, xp: _jit_weighted(x, xp, mask)  # noqa: E731
     Hs, info = f(x, xp.at[1, 4, 0].set(jnp.nan))
     assert np.isnan(np.asarray(Hs)).all()
     assert int(info.status) == hh.Status.NONFINITE_INPUT
@@ -278,8 +312,6 @@ def _range_constrained_t(Ht, Ct, t0, rank):
     `rank` eigenvalues; minimised over t (Nelder–Mead on the tangent plane of `t0`)."""
     from scipy.optimize import minimize
 
-    from hetero_h import rank4
-
     M_ = np.asarray(rank4.pair_matrix(Ht))
     Phi = np.asarray(rank4.pair_matrix_jacobian(Ht).as_matrix())
     C = np.zeros((Phi.shape[1],) * 2)
@@ -289,7 +321,7 @@ def _range_constrained_t(Ht, Ct, t0, rank):
 
     def cost(u):
         t = t0 + B @ u
-        Nk = np.asarray(rank4.translation_kernel(jnp.asarray(t / np.linalg.norm(t))))
+        Nk = np.asarray(_translation_kernel(jnp.asarray(t / np.linalg.norm(t))))
         r = (M_ @ Nk).ravel()
         A = np.einsum("pak,ab->pbk", Phi.reshape(M_.shape[0], 6, -1), Nk).reshape(-1, Phi.shape[1])
         w, V = np.linalg.eigh(A @ C @ A.T)
@@ -301,6 +333,10 @@ def _range_constrained_t(Ht, Ct, t0, rank):
                  options=dict(xatol=1e-14, fatol=1e-16, maxiter=4000, initial_simplex=simplex)).x
     t = t0 + B @ u
     return t / np.linalg.norm(t)
+
+
+_translation_kernel = jax.jit(rank4.translation_kernel)
+"""Compiled once: the Nelder–Mead loop above calls it thousands of times (eager: op by op)."""
 
 
 def _angle(a, b):
@@ -328,8 +364,6 @@ def test_range_constrained_agrees_with_eta_to_first_order(scene):
     difference shrinks only like σ (what an earlier version of this check measured). The
     pseudo-inverse must keep the 5m − 5 eigenvalues that exist on the consistent set.
     """
-    from hetero_h import rank4
-
     eps = jax.random.normal(jax.random.key(11), (2, M, N, 2))
     diff, err = [], []
     for sigma in (0.2, 0.05):
@@ -353,26 +387,22 @@ def test_range_constrained_agrees_with_eta_to_first_order(scene):
 
 
 def test_chi2_per_dof_calibrated_and_flags_inconsistent_planes(scene):
-    """`info.chi2_per_dof` is a χ²/dof of the fit: over 40 noise draws (σ given) its mean is 1
-    within 4 standard errors of the mean (s.e. sqrt(2/dof)/sqrt(40): dof 8 for "weighted",
-    2N − 3m − 7 = 104 for "ml"); with one plane's second view rotated by 10° about its centroid
-    (no longer the same camera motion) it is far above 1, for both; NaN for the closed-form
-    routes."""
-    sigma, K = 0.7, 40
+    """`info.chi2_per_dof` is a χ²/dof of the fit: over the K Monte Carlo draws of `_mc` (σ =
+    0.5 px given; K = 400 for "weighted", 200 for "ml") its mean is 1 within 4 standard errors
+    of the mean (s.e. sqrt(2/dof)/sqrt(K): dof 8 for "weighted", 2N − 3m − 7 = 104 for "ml");
+    with one plane's second view rotated by 10° about its centroid (no longer the same camera
+    motion) it is far above 1, for both; NaN for the closed-form routes."""
+    sigma = MC_SIGMA
     mask = jnp.ones((M, N), bool)
-    keys = jax.random.split(jax.random.key(5), K)
-    draws = [scene.noisy(k, sigma=sigma) for k in keys]
-    X, XP = jnp.stack([d[0] for d in draws]), jnp.stack([d[1] for d in draws])
     c, s = np.cos(np.deg2rad(10.0)), np.sin(np.deg2rad(10.0))
     R = np.array([[c, -s], [s, c]])
-    x0, xp0 = draws[0]
+    x0, xp0 = scene.noisy(jax.random.key(5), sigma=sigma)
     ctr = np.asarray(xp0[0]).mean(0)
     xp_bad = np.asarray(xp0).copy()
     xp_bad[0] = (xp_bad[0] - ctr) @ R.T + ctr
     for method, dof in (("weighted", 5 * M - 7), ("ml", 2 * M * N - 3 * M - 7)):
-        f = jax.jit(jax.vmap(lambda a, b, method=method: joint.joint_homographies(
-            (a, b, mask), method=method, sigma=sigma, return_info=True, throw=False)[1].chi2_per_dof))
-        r = np.asarray(f(X, XP))
+        r = _mc(method)[:, -1]
+        K = r.shape[0]
         assert abs(r.mean() - 1.0) < 4 * np.sqrt(2 / dof) / np.sqrt(K), (method, r.mean())
         bad = float(joint.joint_homographies((x0, jnp.asarray(xp_bad), mask), method=method, sigma=sigma,
                                              return_info=True, throw=False)[1].chi2_per_dof)
