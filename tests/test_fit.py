@@ -71,7 +71,7 @@ def test_transfer_covariance_against_jacfwd_both_directions(data):
     Ch = np.asarray(f.Xi) @ np.kron(np.eye(n), Pi[0]) @ np.asarray(f.Xi).T
     s1, s2 = np.asarray(f.sigma)
     for inverse in (False, True):
-        def tr(h, q):
+        def tr(h, q, inverse=inverse):
             Hm = h.reshape(3, 3)
             Hm = jnp.linalg.inv(Hm) if inverse else Hm
             y = jnp.concatenate([q, jnp.ones((1,))]) @ Hm.T
@@ -80,23 +80,27 @@ def test_transfer_covariance_against_jacfwd_both_directions(data):
         pts = np.asarray(f.transfer(xq)) if inverse else xq  # points of the input view
         got = np.asarray(f.transfer_covariance(pts, inverse=inverse))
         s = s2 if inverse else s1
-        for i, q in enumerate(pts):
-            Jh = np.asarray(jax.jacfwd(tr, argnums=0)(h, jnp.asarray(q)))
-            Jx = np.asarray(jax.jacfwd(tr, argnums=1)(h, jnp.asarray(q)))
+        # one compiled jacfwd for all the points (eager: re-traced per point)
+        JH, JX = (np.asarray(a) for a in jax.jit(jax.vmap(jax.jacfwd(tr, argnums=(0, 1)), (None, 0)))(h, jnp.asarray(pts)))
+        for i in range(len(pts)):
+            Jh, Jx = JH[i], JX[i]
             want = Jh @ Ch @ Jh.T + s**2 * Jx @ Jx.T
             np.testing.assert_allclose(got[i], want, rtol=1e-9)
 
 
 def test_fit_under_jit_and_vmap_with_masks():
+    """Three point sets of different lengths padded to 40 (NaN padding in one): the batched
+    `jit(vmap(fit))` equals the eager fit of each set. Lengths 30 and 40 are the ones of the
+    other tests of this module (each eager shape compiles once)."""
     rng = np.random.default_rng(10)
-    sets = [scene(rng, k, sigma=0.5) for k in (12, 20, 16)]
-    nmax = 20
+    sets = [scene(rng, k, sigma=0.5) for k in (30, 40, 30)]
+    nmax = 40
     X = np.zeros((3, nmax, 2))
     XP = np.zeros((3, nmax, 2))
     M = np.zeros((3, nmax), bool)
     for i, (_, a, b) in enumerate(sets):
         X[i, : len(a)], XP[i, : len(a)], M[i, : len(a)] = a, b, True
-    X[0, 15:] = np.nan  # padding may hold anything
+    X[0, 35:] = np.nan  # padding may hold anything
     batched = jax.jit(jax.vmap(lambda a, b, m: hh.fit(a, b, mask=m)))(X, XP, M)
     for i, (_, a, b) in enumerate(sets):
         one = hh.fit(a, b)
@@ -111,32 +115,33 @@ def test_fit_under_jit_and_vmap_with_masks():
 
 @pytest.mark.parametrize("fn", ["dlt", "normalized_dlt", "dlt_noise_jacobian", "normalized_dlt_noise_jacobian", "estimate_noise_level"])
 def test_mask_equals_kept_points(fn):
-    """The masked call equals the call on the kept points only; masked columns of Ξ are 0."""
-    _, x, xp = scene(np.random.default_rng(11), 25, sigma=1.0)
-    m = np.ones(25, bool)
-    m[[1, 4, 9, 16, 20]] = False
+    """The masked call equals the call on the kept points only; masked columns of Ξ are 0.
+    40 points, 10 masked: the kept call has the 30 points of the `data` tests (one eager shape)."""
+    _, x, xp = scene(np.random.default_rng(11), 40, sigma=1.0)
+    m = np.ones(40, bool)
+    m[[1, 4, 9, 16, 20, 23, 27, 31, 36, 39]] = False
     x_pad = x.copy()
     x_pad[~m] = 1e9  # a far-away padding value must not matter
     f = getattr(hh, fn)
     got, want = f(x_pad, xp, mask=m), f(x[m], xp[m])
     if fn == "estimate_noise_level":
         np.testing.assert_allclose(got.sigma, want.sigma, rtol=1e-12)
-        assert int(got.dof) == int(want.dof) == 2 * 20 - 8
+        assert int(got.dof) == int(want.dof) == 2 * 30 - 8
     elif fn.endswith("jacobian"):
-        G = np.asarray(got).reshape(9, 25, 4)
+        G = np.asarray(got).reshape(9, 40, 4)
         assert np.all(G[:, ~m] == 0)
         np.testing.assert_allclose(G[:, m].reshape(9, -1), want, rtol=1e-9, atol=1e-11 * np.abs(want).max())
     else:
         np.testing.assert_allclose(got, want, atol=1e-13)
 
 
-def test_mask_errors():
-    _, x, xp = scene(np.random.default_rng(12), 10)
+def test_mask_errors(data):
+    _, x, xp, _, _ = data  # 30 points: the module's eager shape
     with pytest.raises(TypeError, match="mask must be a bool array"):
-        hh.normalized_dlt(x, xp, mask=np.ones(10))
-    with pytest.raises(ValueError, match=r"mask must have shape \(10,\)"):
-        hh.normalized_dlt(x, xp, mask=np.ones(9, bool))
-    m = np.zeros(10, bool)
+        hh.normalized_dlt(x, xp, mask=np.ones(30))
+    with pytest.raises(ValueError, match=r"mask must have shape \(30,\)"):
+        hh.normalized_dlt(x, xp, mask=np.ones(29, bool))
+    m = np.zeros(30, bool)
     m[:3] = True
     with pytest.raises(ValueError, match="mask keeps 3 points; at least 4"):
         hh.normalized_dlt(x, xp, mask=m)
