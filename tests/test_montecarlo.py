@@ -86,8 +86,11 @@ def test_streaming_merge_is_exact_with_large_offsets():
 
 
 def test_chunk_size_does_not_change_results():
-    kw = dict(trials=150, key=jax.random.key(7), store_samples=True, reference=H_VEC, progress=False)
-    rs = [mc.run(est_ndlt, X, XP, mc.iid(SIGMA), chunk_size=c, **kw) for c in (7, 64, None)]
+    # est_cheap (nonlinear, fast to compile): one compilation per chunk shape is the point here,
+    # and the engine's chunking, padding and merging do not depend on the estimator
+    kw = dict(trials=150, key=jax.random.key(7), store_samples=True,
+              reference=np.asarray(est_cheap(X, XP)), progress=False)
+    rs = [mc.run(est_cheap, X, XP, mc.iid(SIGMA), chunk_size=c, **kw) for c in (7, 64, None)]
     for r in rs[1:]:
         # the noise is bit-identical; the estimator's own arithmetic may differ in the last bits
         # with the batch shape XLA compiles for
