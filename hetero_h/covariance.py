@@ -337,9 +337,10 @@ def _eq16_columns(x, xp, frame, Ht, W, w):
     `e = (v γ − β, α − u γ)`, `J = ∂e/∂(x, y, x', y')` (n, 2, 4) is affine in the pixel
     coordinates and `Ãᵀ J = [x̃ J₂; −x̃ J₁; x̃ (v J₁ − u J₂)]` (three blocks of three), so
     `Ξ_i = (v P₂ − P₁) J₁ + (P₀ − u P₂) J₂` with `P_c = W_c x̃_i` (9,) and `W_c` the c-th
-    (9, 3) block of `W`: no (9, 9n) intermediate and no product kernel, which also keeps the
-    route cheap under `vmap`. `w` (n,) zeroes masked points."""
-    dt = x.dtype
+    (9, 3) block of `W`. `(Q₁, Q₂)` are linear in the point features `Φ = (x̃, u x̃, v x̃)`, so
+    they are one (18, 9)·(9, n) product, and the (9, 4n) result one elementwise pass of 3 flops
+    per entry: no (9, 4n) `B` and no (9, 9)·(9, 4n) product, cheap under `vmap` too. `w` (n,)
+    zeroes masked points."""
     (c, l), (cp, lp) = frame
     H = Ht
     il, ilp = 1 / l, 1 / lp
