@@ -330,7 +330,7 @@ def _frame_moments(x, xp, mask):
 
 
 def _eq16_columns(x, xp, frame, Ht, W, w):
-    """`Ξ = W B` (9, 4n) of eq. 16 in one elementwise pass: `B` (9, n, 4) collects `Ãᵀ Ē^j h̃`
+    """`Ξ = W B` (9, 4n) of eq. 16 without forming `B`: `B` (9, n, 4) would collect `Ãᵀ Ē^j h̃`
     per point (the two-row DLT of the normalised points, `h̃ = vec H̃`) times the
     `(1/l, 1/l, 1/l', 1/l')` by which pixel noise moves the normalised points (T fixed), and
     `W = −R X` (9, 9). Per point, with `(α, β, γ) = H̃ x̃` and the residual
@@ -370,7 +370,7 @@ def _eq16_jacobian(x, xp, mask):
     """The default route of [`normalized_dlt_noise_jacobian`][] (eq. 16, two rows, moments): the
     estimator's own moments and status ([`_moments.normalized_moments`][], `moments_info_of`),
     then `Ξ = W B` with `W = −R X` (9, 9) (`X` the inverse of `N` on `v9⊥`, `R` the pixel map)
-    in one elementwise pass over the points, [`_eq16_columns`][] (the T-terms vanish here,
+    from one small product and one elementwise pass, [`_eq16_columns`][] (the T-terms vanish here,
     `_skip_t`). Returns `(Ξ, info)` with `Ξ` NaN unless the status is OK."""
     mo = _frame_moments(x, xp, mask)
     v9, lam9, lam8, steps, ok, X = _moments.eigen_jacobian_kernel(mo.N)
