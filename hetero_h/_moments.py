@@ -453,28 +453,71 @@ def smallest_eigenpairs(N: Float[Array, "9 9"], max_steps: int = MAX_STEPS):
 CHUNK = 256
 
 
-@functools.partial(custom_batching.custom_vmap)
+# --------------------------------------------------------------------------- one instance: LAPACK
+#
+# Every kernel below that a single-instance program inlines has a `custom_vmap` rule: one
+# instance (no batch axis on `N`) takes ONE unbatched LAPACK `eigh` (≈ 30 StableHLO ops in place
+# of the ≈ 2500 of the written-out solver, and exact eigenvalues); a batch takes the written-out
+# solver (elementwise over the batch, chunked on CPU), so nothing batched goes through LAPACK
+# (the jax 0.10.2 deadlock of `hetero_h._jaxcompat` needs a batched LAPACK kernel waiting on
+# the pool; an unbatched one runs inline). One module-level jitted program per kernel, so a
+# process compiles each once.
+
+
+@jax.jit
+def eigh_system(N: Float[Array, "9 9"]):
+    """`(w, V)`: all eigenpairs of the symmetric `N` (9, 9) by LAPACK (`w` ascending, `V` by
+    columns), and whether they are finite. Used for ONE instance only (see above)."""
+    w, V = jnp.linalg.eigh(N)
+    return w, V, jnp.all(jnp.isfinite(w)) & jnp.all(jnp.isfinite(V))
+
+
+def _eigh_pairs(N):
+    """[`smallest_eigenpairs`][]' outputs from [`eigh_system`][]: `steps = 0` (a direct solver,
+    as the SVD route), `converged` = the decomposition is finite."""
+    w, V, ok = eigh_system(N)
+    return V[:, 0], jnp.maximum(w[0], 0.0), w[1], jnp.zeros((), jnp.int32), ok
+
+
+def _pinv_complement(w, V, shift_all: bool):
+    """`Σ_{i<9} v_i v_iᵀ / (λ_i − [shift_all] λ9)` (9, 9) from the eigenpairs `(w, V)`."""
+    d = 1.0 / (w[1:] - (jnp.maximum(w[0], 0.0) if shift_all else 0.0))
+    return jnp.matmul(V[:, 1:] * d, V[:, 1:].T, precision=_HI)
+
+
+def _unbatched(f, N):
+    """`(f(N), all-False batch flags)`: a custom_vmap rule's answer for an unbatched `N`."""
+    out = f(N)
+    return out, jax.tree.map(lambda _: False, out)
+
+
+def _chunked(f, axis_size, N):
+    """`f` over a batch of `N` (B, 9, 9): chunks of [`CHUNK`][] on CPU (`lax.map`), the whole
+    batch at once on an accelerator."""
+    if jax.default_backend() != "cpu":  # accelerators want the whole batch at once
+        return jax.vmap(f)(N)
+    pad = -axis_size % CHUNK if axis_size > CHUNK else 0
+    if pad:  # identity matrices (converged at once): one chunk program, no remainder program
+        N = jnp.concatenate([N, jnp.broadcast_to(jnp.eye(9, dtype=N.dtype), (pad, 9, 9))])
+    out = jax.lax.map(f, N, batch_size=min(CHUNK, axis_size))
+    return jax.tree.map(lambda t: t[:axis_size], out)
+
+
+@custom_batching.custom_vmap
 def _eigenpairs(N):
-    return smallest_eigenpairs(N)
+    return _eigh_pairs(N)
 
 
 @_eigenpairs.def_vmap
 def _batched_eigenpairs(axis_size, in_batched, N):
-    """Under `vmap`, run the written-out solver on chunks of `CHUNK` instances (`lax.map`):
-    XLA then keeps each chunk's intermediates in cache (measured 5× faster than one vmap over
-    8192 instances, which streams every scalar intermediate through memory), and a slowly
-    converging instance only prolongs the loop of its own chunk."""
+    """Under `vmap`, the written-out solver ([`smallest_eigenpairs`][]) on chunks of `CHUNK`
+    instances on CPU (`lax.map`): XLA then keeps each chunk's intermediates in cache, and a
+    slowly converging instance only prolongs the loop of its own chunk."""
     (batched,) = in_batched
     if not batched:
-        out = smallest_eigenpairs(N)
-        return out, (False,) * len(out)
-    if jax.default_backend() != "cpu":  # accelerators want the whole batch at once
-        return jax.vmap(smallest_eigenpairs)(N), (True,) * 5
-    pad = -axis_size % CHUNK if axis_size > CHUNK else 0
-    if pad:  # identity matrices (converged at once): one chunk program, no remainder program
-        N = jnp.concatenate([N, jnp.broadcast_to(jnp.eye(9, dtype=N.dtype), (pad, 9, 9))])
-    out = jax.lax.map(smallest_eigenpairs, N, batch_size=min(CHUNK, axis_size))
-    return jax.tree.map(lambda t: t[:axis_size], out), (True,) * len(out)
+        return _unbatched(_eigh_pairs, N)
+    out = _chunked(smallest_eigenpairs, axis_size, N)
+    return out, (True,) * len(out)
 
 
 @functools.partial(jax.jit, static_argnames="shift_all")
@@ -624,37 +667,48 @@ def pseudo_inverse_eq16(F, shift, v9):
     return X + shift * jnp.matmul(X, X, precision=_HI)
 
 
-@custom_batching.custom_vmap
-def eigen_jacobian_kernel(N):
-    """`(v9, lam9, lam8, steps, converged, X)`: [`smallest_eigenpairs`][] of `N` and
-    `X = Σ_{i<9} v_i v_iᵀ / λ_i` (9, 9), what eq. 16 needs (`Δv9 = −X ΔN v9`).
-
-    One instance: [`smallest_eigenpairs_single`][] and [`pseudo_inverse_eq16`][] (few
-    kernels). Under `vmap`: the scalar solver (chunked on CPU, as `smallest_eigenvector`) and
-    `X` from [`_pseudo_solve`][] on the identity (elementwise over the batch)."""
-    v9, lam9, lam8, steps, ok, F, shift = smallest_eigenpairs_single(N)
-    return v9, lam9, lam8, steps, ok, pseudo_inverse_eq16(F, shift, v9)
+def _eigh_kernel(N, shift_all: bool):
+    w, V, ok = eigh_system(N)
+    X = _pinv_complement(w, V, shift_all)
+    return V[:, 0], jnp.maximum(w[0], 0.0), w[1], jnp.zeros((), jnp.int32), ok, X
 
 
-def _eigen_jacobian_scalar(N):
+def _scalar_kernel(N, shift_all: bool):
     v9, lam9, lam8, steps, ok = smallest_eigenpairs(N)
-    X = -_pseudo_solve(N, v9, lam9, False, jnp.eye(9, dtype=N.dtype))
-    return v9, lam9, lam8, steps, ok, X
+    return v9, lam9, lam8, steps, ok, -_pseudo_solve(N, v9, lam9, shift_all, jnp.eye(9, dtype=N.dtype))
 
 
-@eigen_jacobian_kernel.def_vmap
-def _eigen_jacobian_batched(axis_size, in_batched, N):
-    (batched,) = in_batched
-    if not batched:
-        out = eigen_jacobian_kernel(N)
-        return out, (False,) * len(out)
-    if jax.default_backend() != "cpu":
-        return jax.vmap(_eigen_jacobian_scalar)(N), (True,) * 6
-    pad = -axis_size % CHUNK if axis_size > CHUNK else 0
-    if pad:
-        N = jnp.concatenate([N, jnp.broadcast_to(jnp.eye(9, dtype=N.dtype), (pad, 9, 9))])
-    out = jax.lax.map(_eigen_jacobian_scalar, N, batch_size=min(CHUNK, axis_size))
-    return jax.tree.map(lambda t: t[:axis_size], out), (True,) * 6
+def _pinv_kernel(shift_all: bool):
+    """The kernel `N ↦ (v9, lam9, lam8, steps, converged, X)` with
+    `X = Σ_{i<9} v_i v_iᵀ / (λ_i − [shift_all] λ9)` (9, 9): one LAPACK `eigh` for one instance,
+    the written-out solver and [`_pseudo_solve`][] on the identity under `vmap` (9 right-hand
+    sides per instance, fewer than the 4n columns of a noise Jacobian or a forward-mode
+    Jacobian that then multiply `X`)."""
+
+    @custom_batching.custom_vmap
+    def kernel(N):
+        return _eigh_kernel(N, shift_all)
+
+    @kernel.def_vmap
+    def _batched(axis_size, in_batched, N):
+        (batched,) = in_batched
+        if not batched:
+            return _unbatched(functools.partial(_eigh_kernel, shift_all=shift_all), N)
+        return _chunked(functools.partial(_scalar_kernel, shift_all=shift_all), axis_size, N), (True,) * 6
+
+    return kernel
+
+
+#: `(v9, lam9, lam8, steps, converged, X)`, `X = Σ_{i<9} v_i v_iᵀ / λ_i`: what eq. 16 needs
+#: (`Δv9 = −X ΔN v9`); see [`_pinv_kernel`][]
+eigen_jacobian_kernel = _pinv_kernel(False)
+#: the same with `X = Σ_{i<9} v_i v_iᵀ / (λ_i − λ9)`: the exact derivative of `v9`
+exact_jacobian_kernel = _pinv_kernel(True)
+
+
+def pinv_kernel(N: Float[Array, "9 9"], exact: bool):
+    """[`eigen_jacobian_kernel`][] (`exact=False`, eq. 16) or [`exact_jacobian_kernel`][]."""
+    return exact_jacobian_kernel(N) if exact else eigen_jacobian_kernel(N)
 
 
 # --------------------------------------------------------------------------- differentiable map
@@ -675,15 +729,38 @@ def smallest_eigenvector(N: Float[Array, "9 9"], max_steps: int = MAX_STEPS):
 @smallest_eigenvector.defjvp
 def _smallest_eigenvector_jvp(max_steps, primals, tangents):
     (N,), (dN,) = primals, tangents
-    v9, aux = smallest_eigenvector.fun(N, max_steps)
-    g = jnp.matmul(dN, v9, precision=_HI)
-    dv = _pseudo_solve(N, v9, aux[0], True, g)
+    if max_steps == MAX_STEPS:
+        v9, lam9, lam8, steps, ok, X = exact_jacobian_kernel(N)
+        aux = jnp.stack([lam9, lam8, steps.astype(N.dtype), ok.astype(N.dtype)])
+        dv = -jnp.matmul(X, jnp.matmul(dN, v9, precision=_HI), precision=_HI)  # linear in dN
+    else:
+        v9, aux = smallest_eigenvector.fun(N, max_steps)
+        dv = _pseudo_solve(N, v9, aux[0], True, jnp.matmul(dN, v9, precision=_HI))
     return (v9, aux), (dv, jnp.zeros_like(aux))
 
 
+@custom_batching.custom_vmap
+def second_eigenvalue(N: Float[Array, "9 9"], v9: Float[Array, " 9"]):
+    """λ8, the second-smallest eigenvalue of `N` (9, 9), given its smallest eigenvector `v9`.
+
+    One instance: `w[1]` of one LAPACK `eigh` ([`eigh_system`][]; in a program that also
+    solved for `v9` XLA computes the decomposition once). Under `vmap`:
+    [`second_eigenvalue_iterative`][] (no LAPACK)."""
+    return eigh_system(N)[0][1]
+
+
+@second_eigenvalue.def_vmap
+def _second_eigenvalue_batched(axis_size, in_batched, N, v9):
+    if not in_batched[0]:
+        return eigh_system(N)[0][1], False
+    v9 = v9 if in_batched[1] else jnp.broadcast_to(v9, (axis_size, 9))
+    return jax.vmap(second_eigenvalue_iterative)(N, v9), True
+
+
 @functools.partial(jax.jit, static_argnames="squarings")
-def second_eigenvalue(N: Float[Array, "9 9"], v9: Float[Array, " 9"], squarings: int = 7):
-    """λ8, the second-smallest eigenvalue of `N`, given its smallest eigenvector `v9`.
+def second_eigenvalue_iterative(N: Float[Array, "9 9"], v9: Float[Array, " 9"], squarings: int = 7):
+    """λ8, the second-smallest eigenvalue of `N`, given its smallest eigenvector `v9`, with no
+    LAPACK call (the batched route of [`second_eigenvalue`][]).
 
     `P = (N + μ v9 v9ᵀ)⁻¹ − v9 v9ᵀ/μ` has the eigenvalues 1/λ_i (i < 9) and 0; `2^squarings`
     powers of it (by repeated squaring, rescaled) applied to its own largest column give a

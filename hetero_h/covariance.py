@@ -24,7 +24,6 @@ The analytic route, not autodiff (autodiff is the independent check in the tests
   corrections per view, so this is O(n) as well.
 """
 
-import functools
 import warnings
 
 import equinox as eqx
@@ -109,8 +108,10 @@ def _null_vector_jacobian_moments(x, xp, exact: bool, mask=None, eigen: str = "i
     if eigen == "lapack":
         (v9, lam9, lam8, steps, ok), pseudo_solve = _eigh_pairs(N)
     else:
-        v9, lam9, lam8, steps, ok = _moments.smallest_eigenpairs(N)
-        pseudo_solve = functools.partial(_moments._pseudo_solve, N)
+        v9, lam9, lam8, steps, ok, X = _moments.pinv_kernel(N, exact)
+
+        def pseudo_solve(v9, lam9, shift_all, B):
+            return -jnp.matmul(X, B.reshape(9, -1), precision=_HI).reshape(B.shape)
     A = _design_matrix(x, xp, 2, mask).reshape(n, 2, 9)
     J9 = residual_jacobian(v9.reshape(3, 3), x, xp, 2)  # (n, 2, 4): Ē^j v9
     B = jnp.einsum("pri,prj->ipj", A, J9, precision=_HI)
