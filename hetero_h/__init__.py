@@ -12,6 +12,7 @@ from . import scaleout as scaleout
 from . import synthetic as synthetic
 from ._jaxcompat import start_cpu_backend_single_threaded as start_cpu_backend_single_threaded
 from ._validation import Status as Status
+from .compile_cache import enable_compilation_cache as enable_compilation_cache
 from .covariance import RadialCorrection as RadialCorrection
 from .covariance import autodiff_noise_jacobian as autodiff_noise_jacobian
 from .covariance import dlt_noise_jacobian as dlt_noise_jacobian

@@ -42,8 +42,10 @@ def _enable_x64(args=None):
     import jax
 
     from . import scaleout
+    from .compile_cache import enable_compilation_cache
 
     jax.config.update("jax_enable_x64", True)
+    enable_compilation_cache()  # HETERO_H_CACHE moves it or turns it off
     return scaleout.start(getattr(args, "devices", None),
                           coordinator_address=getattr(args, "coordinator", None),
                           num_processes=getattr(args, "num_processes", None),

@@ -13,6 +13,7 @@ from jaxtyping import Array, Float, Int
 
 from . import _moments
 from . import _validation as val
+from ._eager import compiled_when_eager
 from ._nullspace import null_vector_and_singular_values
 from .geometry import algebraic_residual, homogeneous
 from .normalization import centroid_and_scale, normalize_points
@@ -259,6 +260,7 @@ def _finish(H, info, return_info, x=None, xp=None, mask=None, normalized=False):
     return (H, info) if return_info else H
 
 
+@compiled_when_eager(checks=lambda x, xp, mask=None, **_: val.point_pair(x, xp, mask=mask), unpad=lambda out, n: out)
 def dlt(
     x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, mask=None, return_info: bool = False
 ):
@@ -284,6 +286,7 @@ def dlt(
     return _finish(representative(Ht), info, return_info, x, xp, mask)
 
 
+@compiled_when_eager(checks=lambda x, xp, mask=None, **_: val.point_pair(x, xp, mask=mask), unpad=lambda out, n: out)
 def normalized_dlt(
     x: Float[Array, "n 2"],
     xp: Float[Array, "n 2"],

@@ -510,9 +510,11 @@ def script_main(main, name: str, doc: str | None = None, argv=None) -> Experimen
     import jax
 
     from ._jaxcompat import start_cpu_backend_single_threaded
+    from .compile_cache import enable_compilation_cache
 
     jax.config.update("jax_enable_x64", True)
     start_cpu_backend_single_threaded()
+    enable_compilation_cache()
     p = argparse.ArgumentParser(description=(doc or name).strip().splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (seconds)")
     p.add_argument("--out", type=Path, default=Path("results") / name, help="output folder")
@@ -568,9 +570,11 @@ def start(out_dir) -> Path:
     import jax
 
     from ._jaxcompat import start_cpu_backend_single_threaded
+    from .compile_cache import enable_compilation_cache
 
     jax.config.update("jax_enable_x64", True)
     start_cpu_backend_single_threaded()
+    enable_compilation_cache()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     return out_dir

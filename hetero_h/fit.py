@@ -16,9 +16,11 @@ and the optimal estimators of [`hetero_h.optimal`][] when it is installed
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from . import _validation as val
+from ._eager import compiled_when_eager
 from .covariance import (
     _checked,
     _inverse_transfer_jacobians,
@@ -163,6 +165,21 @@ def methods() -> dict:
     return table
 
 
+def _fit_checks(x, xp, *, sigma=None, sigmas=None, point_cov=None, mask=None, view_ratio=1.0, **options):
+    """The host checks of [`fit`][] (the value checks its body skips under tracing)."""
+    x, xp = val.point_pair(x, xp, min_points=5, mask=mask)
+    val.positive("view_ratio", view_ratio)
+    if sigma is not None or sigmas is not None or point_cov is not None:
+        point_noise_blocks(x.shape[0], x.dtype, sigma, sigmas, point_cov)
+
+
+def unpadded(f: "Fit", n: int) -> "Fit":
+    """The [`Fit`][] `f` of a padded call (masked-out rows after the first `n`) cut to `n` points."""
+    cut = jax.device_put((np.asarray(f.Xi)[:, : 4 * n], np.asarray(f.Xn)[:, : 4 * n], np.asarray(f.point_cov)[:n]))
+    return eqx.tree_at(lambda t: (t.Xi, t.Xn, t.point_cov), f, cut)
+
+
+@compiled_when_eager(checks=_fit_checks, unpad=unpadded, per_point=("point_cov",))
 def fit(
     x: Float[Array, "n 2"],
     xp: Float[Array, "n 2"],

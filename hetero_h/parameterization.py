@@ -44,7 +44,9 @@ def to_h33(H: Float[Array, "3 3"], C: Float[Array, "9 9"] | None = None):
             "representative and its covariance"
         )
     h9 = jnp.where(jnp.abs(h[8]) > _h33_tol(h.dtype), h[8], jnp.nan)
-    H33 = (h / h9).reshape(3, 3)
+    # H33[2, 2] = h9/h9 (exactly 1, NaN with h9): XLA may divide by a broadcast scalar as a
+    # multiplication by its reciprocal, one ulp off
+    H33 = (h / h9).at[8].set(h9 / h9).reshape(3, 3)
     if C is None:
         return H33
     C = val.covariance("C", C, (9, 9))

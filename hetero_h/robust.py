@@ -596,7 +596,7 @@ def _finish(x, xp, valid, st: _Settings, state, cfg: _Config):
             (kv < 5) | ~found,
             val.Status.DEGENERATE,
             jnp.where(
-                k < jnp.minimum(st.min_inliers, kv),
+                k < _min_inliers(st, kv),
                 val.Status.NO_CONSENSUS,
                 jnp.where(fit_status != val.Status.OK, fit_status,
                           jnp.where(drawn < need, val.Status.MAX_STEPS, val.Status.OK)),
@@ -763,9 +763,8 @@ def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, loc
     thr = None if threshold is None else val.positive("threshold", threshold).astype(dtype)
     smax = sigma_max if sigma_max is not None else (2.0 * sig if sig is not None else SIGMA_MAX)
     smax = val.positive("sigma_max", smax).astype(dtype)
-    if min_inliers is None:
-        min_inliers = max(10, math.ceil(0.05 * n))
-    if isinstance(min_inliers, bool) or not isinstance(min_inliers, (int, np.integer)) or min_inliers < 5:
+    if min_inliers is not None and (
+            isinstance(min_inliers, bool) or not isinstance(min_inliers, (int, np.integer)) or min_inliers < 5):
         raise ValueError(f"min_inliers must be an integer >= 5, got {min_inliers!r}")
     cfg = _Config(
         error=error,
@@ -782,9 +781,18 @@ def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, loc
         threshold=zero if thr is None else thr,
         sigma_max=smax,
         confidence=jnp.asarray(confidence, dtype),
-        min_inliers=jnp.asarray(int(min_inliers), jnp.int32),
+        min_inliers=jnp.asarray(-1 if min_inliers is None else int(min_inliers), jnp.int32),
     )
     return cfg, st
+
+
+def _min_inliers(st, kept, cap: bool = True):
+    """The consensus bound: `min_inliers` when given, else `max(10, ⌈0.05 k⌉)` of the `kept`
+    point count (traced: a padded call counts its real points); at most `kept` with `cap`."""
+    k = jnp.asarray(kept, jnp.int32)
+    default = jnp.maximum(10, (k * 5 + 99) // 100)  # ⌈0.05 k⌉ in integers
+    bound = jnp.where(st.min_inliers > 0, st.min_inliers, default)
+    return jnp.minimum(bound, k) if cap else bound
 
 
 def robust_homography(
@@ -846,7 +854,7 @@ def robust_homography(
         if st == val.Status.NO_CONSENSUS:
             raise ValueError(
                 f"x, xp: no consensus: the best model has {int(info.n_inliers)} inliers (< min_inliers = "
-                f"{min(int(settings.min_inliers), int(jnp.sum(valid)))}) after {int(info.hypotheses)} hypotheses; the matches may be "
+                f"{int(_min_inliers(settings, jnp.sum(valid)))}) after {int(info.hypotheses)} hypotheses; the matches may be "
                 "all outliers, or σ / threshold too small. Pass return_info=True to get the status instead"
             )
         if st == val.Status.DEGENERATE:
@@ -978,7 +986,7 @@ def detect_planes(
         sigma_max = PLANES_SIGMA_MAX
     cfg, st = _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, True, error, sigma_max,
                        min_inliers, x.dtype, with_fit=return_info)
-    mi = int(st.min_inliers)
+    mi = int(_min_inliers(st, jnp.sum(valid), cap=False))
     # 1. sequential fits (the compiled program of robust_homography, shared)
     remaining = valid
     found, infos = [], []

@@ -27,6 +27,7 @@ jax.config.update("jax_enable_x64", True)
 import hetero_h as hh
 
 hh.start_cpu_backend_single_threaded()  # jax 0.10.2 CPU: batched LAPACK (raw DLT, joint solvers) can deadlock on a multi-thread pool
+hh.enable_compilation_cache()  # compiled programs kept on disk for the next run (HETERO_H_CACHE moves it; off turns it off)
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np

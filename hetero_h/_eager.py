@@ -1,0 +1,156 @@
+"""Eager calls of the public entry points run as ONE compiled program.
+
+A function of this library called on concrete arrays would otherwise run op by op: hundreds of
+tiny XLA programs, each dispatched (and, on its first use, compiled) on its own. Decorated with
+[`compiled_when_eager`][], an eager call instead
+
+1. runs the function's host-side checks (`checks`: NumPy, cheap; the same validators its body
+   calls, which skip their value checks under tracing);
+2. calls one module-level `jax.jit` of the function, keyed by its static arguments (Python
+   scalars, strings, `None`, tuples of them), so a process compiles each program once per
+   shape and setting;
+   With `unpad=` (functions of point sets that take `mask=`), the point arrays are first padded
+   to a *bucket* size (64, 128, 256, …: [`bucket`][]) with masked-out rows, so a session over
+   arbitrary point counts compiles one program per bucket, not one per n; `unpad(out, n)` cuts
+   the per-point outputs back to the n given. Everything that counts points (degrees of
+   freedom, bounds) counts the kept ones, so the answer equals the unpadded call to rounding.
+3. returns that result when it is sound: every `status` leaf OK (or, with no status in the
+   output, every floating leaf finite). Otherwise (and when the compiled call raises) it
+   calls the function eagerly, the original route: errors, warnings and values are then
+   exactly those of an op-by-op call.
+
+Inside `jit`, `vmap` or autodiff (any argument a tracer) the function runs as written. The
+environment variable `HETERO_H_EAGER_JIT=0` turns the compiled route off (debugging).
+"""
+
+import collections
+import functools
+import os
+
+import jax
+import numpy as np
+
+from ._validation import Status
+
+_CACHE_SIZE = 64
+_SCALARS = (bool, int, float, complex, str, type(None))
+
+
+def _enabled() -> bool:
+    return os.environ.get("HETERO_H_EAGER_JIT", "1") != "0"
+
+
+def _is_static(v) -> bool:
+    """Python scalars, strings, None, and tuples of them: compile-time constants of the call."""
+    if isinstance(v, _SCALARS) and not isinstance(v, np.ndarray):
+        return True
+    return isinstance(v, tuple) and all(_is_static(t) for t in v)
+
+
+def _concrete(tree) -> bool:
+    return not any(isinstance(t, jax.core.Tracer) for t in jax.tree_util.tree_leaves(tree))
+
+
+def _is_status(path) -> bool:
+    last = path[-1] if path else None
+    return getattr(last, "name", None) == "status"
+
+
+def sound(out) -> bool:
+    """Whether a compiled result may be returned as is: all `status` leaves OK, or (no status
+    in `out`) all floating leaves finite."""
+    leaves = jax.tree_util.tree_flatten_with_path(out)[0]
+    statuses = [np.asarray(v) for p, v in leaves if _is_status(p)]
+    if statuses:
+        return all(bool(np.all(s == Status.OK)) for s in statuses)
+    for _, v in leaves:
+        a = np.asarray(v)
+        if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
+            return False
+    return True
+
+
+#: the smallest bucket; above it, powers of two (at most 2× the work of the unpadded call, and
+#: log2(n_max/64) + 1 programs for point counts up to n_max: 4 for 20–500)
+MIN_BUCKET = 64
+
+
+def bucket(n: int) -> int:
+    """The padded size of `n` points: `max(64, 2^⌈log2 n⌉)`."""
+    return max(MIN_BUCKET, 1 << max(0, int(n) - 1).bit_length())
+
+
+def _padded(args, kwargs, n, nb, per_point):
+    """`(args, kwargs)` with the two point arrays padded from `n` to `nb` rows (copies of the
+    first row, masked out), `mask` extended with False and the `per_point` keyword arrays
+    padded with their fill (e.g. identity noise blocks)."""
+    pad = nb - n
+
+    def rows(a, fill=None):
+        a = np.asarray(a)
+        extra = np.repeat(a[:1], pad, 0) if fill is None else np.broadcast_to(fill(a), (pad,) + a.shape[1:])
+        return np.concatenate([a, extra.astype(a.dtype)])
+
+    x, xp = rows(args[0]), rows(args[1])
+    mask = kwargs.get("mask")
+    mask = np.ones(n, bool) if mask is None else np.asarray(mask)
+    kwargs = dict(kwargs, mask=np.concatenate([mask, np.zeros(pad, bool)]))
+    for name, fill in per_point.items():
+        if kwargs.get(name) is not None:
+            kwargs[name] = rows(kwargs[name], fill)
+    return (x, xp) + tuple(args[2:]), kwargs
+
+
+def _eye_blocks(a):
+    return np.eye(a.shape[-1], dtype=a.dtype)
+
+
+def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
+    """Decorator: eager calls of the function run its host `checks(*args, **kwargs)` and then one
+    cached compiled program (module docstring); `accept(out)` decides whether the compiled
+    result stands (default [`sound`][]) or the call is repeated eagerly. `unpad(out, n)`:
+    pad the two leading point arrays to [`bucket`][] sizes and cut the result back;
+    `per_point`: names of (n, ...) keyword arrays padded alongside (identity blocks)."""
+    per_point = {name: _eye_blocks for name in (per_point or ())}
+
+    def deco(fn):
+        programs = collections.OrderedDict()
+
+        def program(statics):
+            jf = programs.get(statics)
+            if jf is None:
+                jf = jax.jit(functools.partial(fn, **dict(statics)))
+                programs[statics] = jf
+                if len(programs) > _CACHE_SIZE:
+                    programs.popitem(last=False)
+            else:
+                programs.move_to_end(statics)
+            return jf
+
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            if not (_enabled() and _concrete((args, kwargs))) or any(_is_static(a) for a in args):
+                return fn(*args, **kwargs)
+            if checks is not None:
+                checks(*args, **kwargs)
+            call_args, call_kwargs = args, kwargs
+            n = None
+            if unpad is not None and len(args) >= 2 and np.ndim(args[0]) == 2:
+                n = np.shape(args[0])[0]
+                if np.shape(args[1])[:1] == (n,):  # always a mask: one program per bucket
+                    call_args, call_kwargs = _padded(args, kwargs, n, bucket(n), per_point)
+            statics = tuple(sorted((k, v) for k, v in call_kwargs.items() if _is_static(v)))
+            dynamic = {k: v for k, v in call_kwargs.items() if not _is_static(v)}
+            try:
+                out = program(statics)(*call_args, **dynamic)
+                if call_args is not args:
+                    out = unpad(out, n)
+                ok = accept(out)
+            except Exception:  # noqa: BLE001 - the eager route raises the precise error
+                ok = False
+            return out if ok else fn(*args, **kwargs)
+
+        wrapper.__wrapped_eager__ = fn
+        return wrapper
+
+    return deco
