@@ -642,7 +642,11 @@ def constrained_dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], U: Float[Ar
 
     **Returns:** `H` (3, 3), the representative (SPEC §1) of `U β`. With `k = 9` it is the DLT.
     """
-    x, xp = val.point_pair(x, xp, min_points=1, general_position=False)
+    x, xp = val.point_pair(x, xp, min_points=1, general_position=False, mask=mask)
+    mask = val.mask_arg(mask, x.shape[0])
+    if mask is not None:  # masked rows are ignored: padding (NaN included) never reaches A
+        x = jnp.where(mask[:, None], x, jnp.zeros((), x.dtype))
+        xp = jnp.where(mask[:, None], xp, jnp.zeros((), xp.dtype))
     U = val.float_array("U", U)
     if U.ndim != 2 or U.shape[0] != 9 or not 1 <= U.shape[1] <= 9:
         raise ValueError(f"U must have shape (9, k) with 1 ≤ k ≤ 9, got {tuple(U.shape)}")
@@ -652,10 +656,7 @@ def constrained_dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], U: Float[Ar
         raise ValueError("U must have full column rank")
     A = _design_matrix(x, xp, val.rows_arg(rows))
     if mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape != (x.shape[0],):
-            raise ValueError(f"mask must have shape ({x.shape[0]},), got {tuple(mask.shape)}")
-        A = A * jnp.repeat(mask, A.shape[0] // x.shape[0])[:, None].astype(A.dtype)
+        A = jnp.where(jnp.repeat(mask, A.shape[0] // x.shape[0])[:, None], A, jnp.zeros((), A.dtype))
     beta, _ = null_vector_and_singular_values(jnp.matmul(A, Q, precision=_HI))
     return representative(jnp.matmul(Q, beta, precision=_HI).reshape(3, 3))
 

@@ -493,3 +493,19 @@ def test_gauss_newton_falls_back_to_levenberg_marquardt():
     np.testing.assert_allclose(y, [2.0, -1.0], atol=1e-12)
     y, st, k, _ = joint._gauss_newton_or_lm(f, jnp.array([10.0]), None, 2, 1e-10, 1e-10)
     assert int(st) == hh.Status.MAX_STEPS and int(k) == 2 + 2
+
+
+def test_constrained_dlt_mask_ignores_nan_padding(noisy):
+    """Issue 25 item 6: masked rows are ignored, NaN padding included (eagerly no error; under
+    `jit` finite and equal to the unpadded call)."""
+    x, xp = (np.asarray(a[0]) for a in noisy)
+    U = np.linalg.qr(np.random.default_rng(1).normal(size=(9, 6)))[0]
+    mask = np.arange(N) % 4 != 1
+    xn, xpn = x.copy(), xp.copy()
+    xn[~mask] = np.nan
+    xpn[~mask, 1] = np.inf
+    ref = np.asarray(hh.constrained_dlt(x[mask], xp[mask], U))
+    np.testing.assert_allclose(hh.constrained_dlt(xn, xpn, U, mask=mask), ref, rtol=0, atol=1e-12)
+    Hj = jax.jit(lambda a, b, m: hh.constrained_dlt(a, b, U, mask=m))(xn, xpn, mask)
+    assert np.all(np.isfinite(Hj))
+    np.testing.assert_allclose(Hj, ref, rtol=0, atol=1e-12)
