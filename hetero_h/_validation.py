@@ -174,6 +174,25 @@ def kept(x, mask):
     return x if mask is None else np.asarray(x)[np.asarray(mask)]
 
 
+def masked_blocks(C, mask):
+    """`C` (..., k, k) with the slots that `mask` (the leading dims of `C`) drops replaced by the
+    identity, so that masked blocks (NaN padding included) are ignored by every check and result.
+    Anything that does not fit (no mask, non-float, wrong shape) is returned as it is, for the
+    caller's own validation to report."""
+    if C is None or mask is None or isinstance(C, (str, bytes)):
+        return C
+    try:
+        dtype = _dtype_of(C)
+    except Exception:  # noqa: BLE001 - not array-like: the caller's check reports it
+        return C
+    if not jnp.issubdtype(dtype, jnp.floating):
+        return C
+    C, mask = jnp.asarray(C), jnp.asarray(mask)
+    if C.ndim != mask.ndim + 2 or C.shape[:mask.ndim] != mask.shape or C.shape[-1] != C.shape[-2]:
+        return C
+    return jnp.where(mask[..., None, None], C, jnp.eye(C.shape[-1], dtype=C.dtype))
+
+
 def _centred_singular_values(x):
     xn = np.asarray(x, dtype=np.float64)
     s = np.linalg.svd(xn - xn.mean(axis=0), compute_uv=False)

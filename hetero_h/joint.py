@@ -145,9 +145,10 @@ class JointInfo(eqx.Module):
 # input
 
 
-def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
+def _noise_factors(m, n, dtype, sigma, sigmas, point_cov, mask=None):
     """Per-point factors `L` (m, n, 4, 4) with `L Lᵀ = Π_p`, their inverses (for whitening the
-    ML residuals), and whether the level is absolute (given) rather than unit."""
+    ML residuals), and whether the level is absolute (given) rather than unit. Blocks at masked
+    slots (`mask` (m, n)) are ignored (replaced by the identity; NaN padding included)."""
     given = [a is not None for a in (sigma, sigmas, point_cov)]
     if sum(given) > 1:
         raise ValueError("give at most one of sigma, sigmas, point_cov")
@@ -156,7 +157,7 @@ def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
             point_cov = jnp.stack([jnp.concatenate(
                 [jnp.asarray(c, dtype), jnp.broadcast_to(jnp.eye(4, dtype=dtype), (n - np.shape(c)[0], 4, 4))])
                 for c in point_cov])
-        P = val.covariance("point_cov", point_cov, (m, n, 4, 4))
+        P = val.covariance("point_cov", val.masked_blocks(point_cov, mask), (m, n, 4, 4))
         from .synthetic import _sqrt_psd
 
         L = _sqrt_psd(P.astype(dtype))
@@ -725,7 +726,7 @@ def joint_homographies(
 
     x, xp, mask = as_padded(planes, min_points=4, min_planes=METHODS[method], route=method)
     m, n = mask.shape
-    L, Linv, absolute = _noise_factors(m, n, x.dtype, sigma, sigmas, point_cov)
+    L, Linv, absolute = _noise_factors(m, n, x.dtype, sigma, sigmas, point_cov, mask)
     prep = _prepare(x, xp, mask, L)
     plane_status = prep["status"]
     if val.is_concrete(plane_status):

@@ -236,8 +236,9 @@ def kcr_bound(
     x, xp = val.point_pair(x, xp, mask=mask)
     rows = val.rows_arg(rows)
     n = x.shape[0]
-    w = kept(val.mask_arg(mask, n), n, x.dtype)
-    Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, point_cov)
+    mask = val.mask_arg(mask, n)
+    w = kept(mask, n, x.dtype)
+    Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, val.masked_blocks(point_cov, mask))
     return _kcr(H, x, xp, w, Pi, rows)
 
 

@@ -222,8 +222,9 @@ def _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps):
     """Eager layer: shapes, dtypes and (when concrete) values; `(x, xp, H0, w, Pi, max_steps)`."""
     x, xp = val.point_pair(x, xp, mask=mask)
     n = x.shape[0]
-    w = K.kept(val.mask_arg(mask, n), n, x.dtype)
-    Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, point_cov)
+    mask = val.mask_arg(mask, n)
+    w = K.kept(mask, n, x.dtype)
+    Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, val.masked_blocks(point_cov, mask))
     H0 = None if H0 is None else val.homography("H0", H0)
     return x, xp, H0, w, Pi, val.max_steps_arg(max_steps)
 

@@ -509,3 +509,19 @@ def test_constrained_dlt_mask_ignores_nan_padding(noisy):
     Hj = jax.jit(lambda a, b, m: hh.constrained_dlt(a, b, U, mask=m))(xn, xpn, mask)
     assert np.all(np.isfinite(Hj))
     np.testing.assert_allclose(Hj, ref, rtol=0, atol=1e-12)
+
+
+def test_nan_point_cov_at_masked_slots_is_ignored(noisy):
+    """Issue 25 item 7: NaN in the padded `point_cov` at masked slots raises nothing eagerly
+    ("weighted", "ml"), and the answer equals the call with finite blocks there."""
+    x, xp = (np.asarray(a) for a in noisy)
+    rng = np.random.default_rng(7)
+    mask = np.arange(N)[None, :] < np.array([N, N - 3, N - 5])[:, None]
+    G = rng.normal(size=(M, N, 4, 4))
+    P = 0.5 * (G @ np.swapaxes(G, -1, -2) / 4 + 0.1 * np.eye(4))
+    bad = P.copy()
+    bad[~mask] = np.nan
+    for method in ("weighted", "ml"):
+        Hs = joint.joint_homographies((x, xp, jnp.asarray(mask)), method=method, point_cov=bad)
+        Hf = joint.joint_homographies((x, xp, jnp.asarray(mask)), method=method, point_cov=P)
+        np.testing.assert_allclose(Hs, Hf, rtol=0, atol=1e-12, err_msg=method)

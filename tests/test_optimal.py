@@ -236,3 +236,23 @@ def test_monte_carlo_reaches_kcr_homoscedastic_small_patch_heteroscedastic(scene
     for m in ("ndlt", "hyper_least_squares"):
         ratio, se = r[m]
         assert ratio > 1.08 + 3 * se, (m, ratio, se)
+
+
+def test_nan_point_cov_at_masked_slots_is_ignored(scene):
+    """Issue 25 item 7: masked means ignored, for every argument: NaN in `point_cov` at masked
+    slots raises nothing eagerly, and the answer equals the call with finite blocks there."""
+    rng = np.random.default_rng(25)
+    x, xp = np.asarray(scene["x"]), np.asarray(scene["xp"])
+    xn, xpn = x + rng.normal(size=x.shape), xp + rng.normal(size=x.shape)
+    mask = np.ones(N, bool)
+    mask[rng.choice(N, 9, replace=False)] = False
+    cov = np.asarray(scene["Pi"])
+    bad = cov.copy()
+    bad[~mask] = np.nan
+    for m in ("gold_standard", "sampson", "fns", "hyper_renormalization", "hyper_least_squares"):
+        H = PUBLIC[m](xn, xpn, point_cov=bad, mask=mask)
+        Hf = PUBLIC[m](xn, xpn, point_cov=cov, mask=mask)
+        np.testing.assert_allclose(H, Hf, rtol=0, atol=1e-12, err_msg=m)
+    V = kcr.kcr_bound(Hf, xn, xpn, point_cov=bad, mask=mask)
+    Vf = kcr.kcr_bound(Hf, xn, xpn, point_cov=cov, mask=mask)
+    np.testing.assert_allclose(V, Vf, rtol=0, atol=1e-12 * float(np.abs(np.asarray(Vf)).max()))
