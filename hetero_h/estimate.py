@@ -257,6 +257,13 @@ def _json_ready(v):
     return v
 
 
+def _umask() -> int:
+    """The process umask (read by setting and restoring it; there is no other portable way)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_result(result: dict, x, xp, out_dir, *, figure: bool = True) -> list[Path]:
     """Write `out_dir/result.json` (strict JSON: non-finite numbers as null) and
     `out_dir/matches.png` atomically: everything goes to
@@ -279,7 +286,9 @@ def write_result(result: dict, x, xp, out_dir, *, figure: bool = True) -> list[P
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             json.dump(_json_ready(result), f, indent=1, allow_nan=False)
         final.append(out_dir / "result.json")
+        mode = 0o666 & ~_umask()  # mkstemp makes 0600 files: give what a plain open() would
         for tmp, dst in zip(temps, final, strict=True):
+            os.chmod(tmp, mode)
             os.replace(tmp, dst)
         temps = []
     finally:

@@ -183,6 +183,24 @@ def test_write_result_is_atomic(tmp_path, monkeypatch):
     assert json.loads((old / "result.json").read_text()) == {"old": True}
 
 
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_write_result_modes_honour_the_umask(tmp_path, monkeypatch, umask):
+    """Issue 25 item 9: result.json and matches.png get the mode a plain `open` would give
+    (0o666 & ~umask), not mkstemp's 0600."""
+    import os
+    import stat
+
+    monkeypatch.setattr(est, "_figure", lambda result, x, xp, path: Path(path).write_bytes(b"png"))
+    old = os.umask(umask)
+    try:
+        paths = est.write_result({"a": 1}, np.zeros((5, 2)), np.zeros((5, 2)), tmp_path / "out")
+    finally:
+        os.umask(old)
+    assert sorted(p.name for p in paths) == ["matches.png", "result.json"]
+    for p in paths:
+        assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~umask, (p.name, oct(p.stat().st_mode))
+
+
 # --------------------------------------------------------------------------------------------
 # estimation
 
