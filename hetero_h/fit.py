@@ -194,8 +194,8 @@ def fit(
     table = methods()
     if not isinstance(method, str) or method not in table:
         raise ValueError(f"method must be one of {sorted(table)}, got {method!r}")
+    val.point_pair(x, xp, min_points=5, mask=mask)  # first: σ̂ needs 5 points, not the DLT's 4
     x, xp, rows, mask = _checked(x, xp, options.get("rows", 2), mask)
-    val.point_pair(x, xp, min_points=5, mask=mask)
     n = x.shape[0]
     if method in _BUILTIN:
         out = table[method](x, xp, mask=mask, **{**options, "rows": rows})

@@ -307,3 +307,16 @@ def test_noise_jacobians_refuse_degenerate_configurations():
             fn(x, xp)
     for fn in (hh.normalized_dlt_noise_jacobian, hh.dlt_noise_jacobian):
         assert np.all(np.isnan(jax.jit(fn)(x, xp)))
+
+
+def test_too_few_points_message_names_five(data):
+    """Issue 25 item 9: `fit` needs 5 points (σ̂ of eq. 40 needs 2n − 8 > 0); the message says
+    so for 1 and for 4 points, and for a mask keeping 4."""
+    _, x, xp, _, _ = data
+    for n in (1, 4):
+        with pytest.raises(ValueError, match=f"x has {n} points; at least 5 are needed"):
+            hh.fit(x[:n], xp[:n])
+    m = np.zeros(30, bool)
+    m[:4] = True
+    with pytest.raises(ValueError, match="mask keeps 4 points; at least 5 are needed"):
+        hh.fit(x, xp, mask=m)
