@@ -256,3 +256,27 @@ def test_nan_point_cov_at_masked_slots_is_ignored(scene):
     V = kcr.kcr_bound(Hf, xn, xpn, point_cov=bad, mask=mask)
     Vf = kcr.kcr_bound(Hf, xn, xpn, point_cov=cov, mask=mask)
     np.testing.assert_allclose(V, Vf, rtol=0, atol=1e-12 * float(np.abs(np.asarray(Vf)).max()))
+
+
+def test_info_dof_and_sigma_hat_by_value(scene):
+    """Issue 25 item 10: `OptimalInfo.dof` is 2N − 8 over the N kept points, and `sigma_hat`
+    is sqrt(RSS / (2N − 8)) with the RSS summed independently: the Sampson errors of
+    `hh.sampson_error` at the returned H (equal to rounding for the Sampson-cost methods; the
+    Gold Standard's geometric cost is within 1e-3 of it at σ = 1 px); relative to the `Π` given
+    (Π = 4 I: half of it)."""
+    rng = np.random.default_rng(26)
+    x, xp = np.asarray(scene["x"]), np.asarray(scene["xp"])
+    xn, xpn = x + rng.normal(size=x.shape), xp + rng.normal(size=x.shape)
+    mask = np.ones(N, bool)
+    mask[rng.choice(N, 9, replace=False)] = False
+    k = int(mask.sum())
+    eye = np.asarray(scene["I"])
+    for m in METHODS:
+        H, _, info = opt.FIT_METHODS[m](xn, xpn, point_cov=eye, mask=mask)
+        assert float(info.dof) == 2 * k - 8 == 74, m
+        rss = float(np.sum(np.asarray(hh.sampson_error(H, xn[mask], xpn[mask])) ** 2))
+        tol = 1e-3 if m == "gold_standard" else 1e-10
+        assert abs(float(info.sigma_hat) - np.sqrt(rss / (2 * k - 8))) < tol * np.sqrt(rss / (2 * k - 8)), m
+        _, _, info4 = opt.FIT_METHODS[m](xn, xpn, point_cov=4 * eye, mask=mask)
+        assert float(info4.dof) == 74, m
+        np.testing.assert_allclose(float(info4.sigma_hat), 0.5 * float(info.sigma_hat), rtol=1e-8, err_msg=m)

@@ -85,6 +85,24 @@ def test_recall_precision(ratio):
     assert np.all(np.asarray(info.hypotheses) <= 20_000)
 
 
+def test_inlier_threshold_is_the_chi2_0999_quantile():
+    """Issue 25 item 10: the inlier rule is d² < χ²₂(0.999) σ² (scipy's quantile, 3.717 σ px),
+    pinned by value: with σ known the reported threshold is that, and with σ unknown it is that
+    at σ̂ (where σ̂ is below its cap). A 0.99 quantile (3.035 σ) fails both."""
+    from scipy import stats
+
+    q = float(np.sqrt(stats.chi2.ppf(0.999, 2)))
+    assert robust.INLIER_QUANTILE == 0.999
+    np.testing.assert_allclose(robust.chi2_2_quantile(0.999), stats.chi2.ppf(0.999, 2), rtol=1e-13)
+    x, xp, _ = contaminated(0.5)
+    _, _, info = batched()(jnp.asarray(x), jnp.asarray(xp), KEYS, jnp.asarray(ALL))
+    np.testing.assert_allclose(np.asarray(info.threshold), q * SIGMA, rtol=1e-12)
+    _, _, info = batched()(jnp.asarray(x), jnp.asarray(xp), KEYS, jnp.asarray(ALL), known=False)
+    s = np.asarray(info.sigma)
+    assert np.all(s < 3.0)  # below the default cap σ_max = 3 px
+    np.testing.assert_allclose(np.asarray(info.threshold), q * s, rtol=1e-10)
+
+
 @pytest.mark.parametrize("method", ["ransac", "sigma_consensus"])
 def test_other_methods_and_unknown_sigma(method):
     """The other scores and σ unknown (σ̂ iterated on the inliers, truncation-corrected), 50 %
