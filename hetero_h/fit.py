@@ -13,10 +13,13 @@ and the optimal estimators of [`hetero_h.optimal`][] when it is installed
 (`"gold_standard"`, `"sampson"`, `"fns"`, `"hyper_renormalization"`, `"hyper_least_squares"`).
 """
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from .covariance import (
@@ -52,6 +55,9 @@ class Fit(eqx.Module):
     - `info`: the estimator's diagnostics (`status`, ...).
     - `point_cov` (n, 4, 4): the `Π` used; `frame`: `((c, l), (c', l'))` of eq. 12;
       `Hn`, `Xn`: the estimate and its noise Jacobian in that normalised frame (same scale).
+    - `n_duplicates`: how many kept matches repeat an earlier kept one exactly (`(x, x')` equal;
+      with `dedupe=True` the number dropped). They count twice in the fit and shrink `cov`;
+      `noise_level.dof` counts distinct matches only.
     """
 
     H: Float[Array, "3 3"]
@@ -64,6 +70,7 @@ class Fit(eqx.Module):
     frame: tuple
     Hn: Float[Array, "3 3"]
     Xn: Float[Array, "9 4n"]
+    n_duplicates: Int[Array, ""]
 
     def transfer(self, x: Float[Array, "q 2"], *, inverse: bool = False) -> Float[Array, "q 2"]:
         """`π(H x)` (view 1 → 2), or with `inverse=True` `π(H⁻¹ x)` (view 2 → 1)."""
@@ -130,6 +137,22 @@ def _adj(H):
     return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])
 
 
+def _duplicates(x, xp, mask):
+    """(n,) bool: the kept match repeats an earlier kept match exactly; and for each match the
+    index of the first copy. In-graph, one sort (O(n log n))."""
+    n = x.shape[0]
+    keep = jnp.ones(n, bool) if mask is None else mask
+    z = jnp.concatenate([x, xp], 1) + 0.0  # -0.0 -> +0.0
+    idx = jnp.arange(n)
+    order = jnp.lexsort((idx, z[:, 3], z[:, 2], z[:, 1], z[:, 0], ~keep))  # last key primary
+    zs, ks = z[order], keep[order]
+    same = jnp.concatenate([jnp.zeros(1, bool), jnp.all(zs[1:] == zs[:-1], axis=1) & ks[1:] & ks[:-1]])
+    # the first copy of each run of equal rows (index order within a run)
+    start = jax.lax.cummax(jnp.where(same, 0, idx), axis=0)
+    first = jnp.zeros(n, idx.dtype).at[order].set(order[start])
+    return jnp.zeros(n, bool).at[order].set(same), first
+
+
 def _normalized_dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
     """`(H, Xi, info, (frame, Hn, Xn))` of the normalised DLT, natively in its frame."""
     nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, with_t_terms=not _skip_t(rows, exact, False))
@@ -173,6 +196,7 @@ def fit(
     point_cov=None,
     mask=None,
     view_ratio=1.0,
+    dedupe: bool = False,
     **options,
 ) -> Fit:
     """Estimate `H` with its first-order covariance, noise level and status, in one call.
@@ -185,6 +209,11 @@ def fit(
       `point_cov` (n, 4, 4): the noise of the fit points. With none, σ̂ of eq. 40.
     - `mask`: optional (n,) bool of the points used (padded point sets under `vmap`).
     - `view_ratio`: λ = σ1/σ2 assumed for σ̂ (eq. 40) when no noise is given.
+    - `dedupe`: `True` drops exact duplicate matches (a repeat of an earlier `(x, x')`) before
+      fitting, by masking them out (eager calls only; under `jit` pass a `mask`). With `False`
+      they are kept, counted in `Fit.n_duplicates`, and an eager call warns: each copy counts
+      as an independent measurement and shrinks `cov` (by √2 in s.d. for a list given twice).
+      Fewer than 5 distinct matches: `DEGENERATE` (eagerly a `ValueError` naming the copies).
     - `options`: passed to the estimator (`rows`, `exact` for the DLTs; solver settings for the
       iterative ones); for the optimal estimators the noise arguments are passed on too.
 
@@ -197,6 +226,15 @@ def fit(
     val.point_pair(x, xp, min_points=5, mask=mask)  # first: σ̂ needs 5 points, not the DLT's 4
     x, xp, rows, mask = _checked(x, xp, options.get("rows", 2), mask)
     n = x.shape[0]
+    dup, first = _duplicates(x, xp, mask)
+    n_dup = jnp.sum(dup).astype(jnp.int32)
+    n_kept = n if mask is None else jnp.sum(mask)
+    n_distinct = n_kept - n_dup
+    if dedupe:
+        if not val.is_concrete(x, xp, dup):
+            raise ValueError("dedupe=True needs concrete inputs (an eager call); under jit, pass a "
+                             "mask that excludes the duplicates")
+        mask = (jnp.ones(n, bool) if mask is None else mask) & ~dup
     if method in _BUILTIN:
         out = table[method](x, xp, mask=mask, **{**options, "rows": rows})
     else:
@@ -207,6 +245,11 @@ def fit(
         Xi = (Xi.reshape(9, n, 4) * mask.astype(Xi.dtype)[None, :, None]).reshape(9, -1)
     if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE and hasattr(info, "singular_values"):
         raise ValueError(degenerate_message(info, x, xp, mask, normalized=method != "dlt"))
+    if val.is_concrete(dup):
+        _check_distinct(np.asarray(dup), np.asarray(first), int(n_distinct), int(n_kept), warn=not dedupe)
+    info = eqx.tree_at(lambda i: i.status, info,
+                       jnp.where((n_distinct < 5) & (info.status == val.Status.OK), val.Status.DEGENERATE,
+                                 info.status).astype(jnp.asarray(info.status).dtype))
     if extra is None:
         frame = (centroid_and_scale(x, mask), centroid_and_scale(xp, mask))
         Hn, Xn = to_frame(H, Xi, *frame)
@@ -215,6 +258,7 @@ def fit(
     w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)
     lam = val.positive("view_ratio", view_ratio).astype(x.dtype)
     nl = _noise_level_in_frame(x, xp, w, frame, Hn, Xn, lam, info.status, getattr(info, "sv_ratio", jnp.nan))
+    nl = eqx.tree_at(lambda v: v.dof, nl, (2 * n_distinct - 8).astype(jnp.asarray(nl.dof).dtype))
     if sigma is None and sigmas is None and point_cov is None:
         sig = jnp.stack([nl.sigma1, nl.sigma2])
         Pi = point_noise_blocks(n, x.dtype, sigmas=sig)
@@ -228,7 +272,22 @@ def fit(
     ok = info.status == val.Status.OK
     H = jnp.where(ok, H, jnp.nan)
     cov = homography_covariance(Xi, point_cov=Pi)
-    return Fit(H, Xi, cov, sig, nl, info, Pi, frame, Hn, Xn)
+    return Fit(H, Xi, cov, sig, nl, info, Pi, frame, Hn, Xn, n_dup)
+
+
+def _check_distinct(dup, first, n_distinct, n_kept, warn):
+    """Eager: fewer than 5 distinct matches raise (naming the copies); duplicates warn."""
+    if not dup.any():
+        return
+    pairs = ", ".join(f"index {i} (copy of {first[i]})" for i in np.flatnonzero(dup)[:10])
+    more = "" if dup.sum() <= 10 else f" and {int(dup.sum()) - 10} more"
+    if n_distinct < 5:
+        raise ValueError(f"x, xp hold {n_distinct} distinct matches ({n_kept} given; duplicated: {pairs}{more}); "
+                         f"at least 5 distinct are needed (σ̂ needs a residual); remove the copies or add matches")
+    if warn:
+        warnings.warn(f"{int(dup.sum())} of the {n_kept} matches are exact duplicates of others ({pairs}{more}); each "
+                      f"copy counts as an independent measurement and shrinks the covariance: pass "
+                      f"dedupe=True, or remove them", UserWarning, stacklevel=3)
 
 
 __all__ = ["Fit", "fit", "methods"]

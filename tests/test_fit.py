@@ -320,3 +320,54 @@ def test_too_few_points_message_names_five(data):
     m[:4] = True
     with pytest.raises(ValueError, match="mask keeps 4 points; at least 5 are needed"):
         hh.fit(x, xp, mask=m)
+
+
+def test_fewer_than_five_distinct_matches_is_degenerate(data):
+    """Issue 25 item 2: five matches of which two are the same are 4 distinct: no residual, so
+    no σ̂: eagerly a ValueError naming the duplicate, under jit DEGENERATE with NaN (not σ̂ =
+    5e-13 and status OK). The noise level's dof counts distinct matches."""
+    _, x, xp, _, _ = data
+    x5, xp5 = np.r_[x[:4], x[2:3]], np.r_[xp[:4], xp[2:3]]
+    with pytest.raises(ValueError, match=r"4 distinct matches.*index 4.*copy of 2"):
+        hh.fit(x5, xp5)
+    f = jax.jit(hh.fit)(x5, xp5)
+    assert int(f.info.status) == Status.DEGENERATE and int(f.noise_level.status) == Status.DEGENERATE
+    assert np.all(np.isnan(f.H)) and np.isnan(float(f.noise_level.sigma))
+    assert int(f.noise_level.dof) == 0 and int(f.n_duplicates) == 1
+    # a mask that hides the copy: 4 kept, the count message
+    m = np.ones(5, bool)
+    m[4] = False
+    fm = jax.jit(hh.fit)(x5, xp5, mask=m)
+    assert int(fm.info.status) == Status.DEGENERATE and int(fm.n_duplicates) == 0
+
+
+def test_duplicates_warn_dedupe_and_dof_counts_distinct(data):
+    """Issue 25 item 3: duplicated matches warn eagerly (naming how many), `dedupe=True` drops
+    them (the fit equals the one on the distinct matches, duplicates' columns of Ξ zero), the
+    info reports their number, and σ̂'s dof counts distinct matches; a masked-out copy is no
+    duplicate."""
+    _, x, xp, f0, _ = data
+    idx = np.r_[np.arange(30), [3, 7, 7, 21]]  # 4 duplicates (7 three times)
+    xd, xpd = x[idx], xp[idx]
+    with pytest.warns(UserWarning, match=r"4 of the 34 matches are exact duplicates"):
+        fd = hh.fit(xd, xpd)
+    assert int(fd.n_duplicates) == 4 and int(fd.noise_level.dof) == 2 * 30 - 8
+    assert int(f0.n_duplicates) == 0 and int(f0.noise_level.dof) == 52
+    fu = hh.fit(xd, xpd, dedupe=True)  # no warning (filterwarnings = error)
+    assert int(fu.n_duplicates) == 4 and int(fu.noise_level.dof) == 52
+    np.testing.assert_allclose(fu.H, f0.H, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(fu.cov, f0.cov, rtol=1e-9, atol=0)
+    np.testing.assert_allclose(float(fu.noise_level.sigma), float(f0.noise_level.sigma), rtol=1e-9)
+    assert np.all(np.asarray(fu.Xi).reshape(9, 34, 4)[:, 30:] == 0)
+    # the duplicates shrink the covariance (why they warn): without dedupe it is smaller
+    assert np.trace(np.asarray(fd.cov)) < np.trace(np.asarray(f0.cov))
+    # under jit: counted, no warning
+    fj = jax.jit(hh.fit)(xd, xpd)
+    assert int(fj.n_duplicates) == 4 and int(fj.noise_level.dof) == 52 and int(fj.info.status) == Status.OK
+    # masked-out copies are not duplicates
+    m = np.r_[np.ones(30, bool), np.zeros(4, bool)]
+    fm = hh.fit(xd, xpd, mask=m)
+    assert int(fm.n_duplicates) == 0
+    np.testing.assert_allclose(fm.H, f0.H, rtol=0, atol=1e-13)
+    with pytest.raises(ValueError, match="dedupe=True"):
+        jax.jit(lambda a, b: hh.fit(a, b, dedupe=True))(xd, xpd)
