@@ -145,9 +145,10 @@ class JointInfo(eqx.Module):
 # input
 
 
-def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
+def _noise_factors(m, n, dtype, sigma, sigmas, point_cov, mask=None):
     """Per-point factors `L` (m, n, 4, 4) with `L Lᵀ = Π_p`, their inverses (for whitening the
-    ML residuals), and whether the level is absolute (given) rather than unit."""
+    ML residuals), and whether the level is absolute (given) rather than unit. Blocks at masked
+    slots (`mask` (m, n)) are ignored (replaced by the identity; NaN padding included)."""
     given = [a is not None for a in (sigma, sigmas, point_cov)]
     if sum(given) > 1:
         raise ValueError("give at most one of sigma, sigmas, point_cov")
@@ -156,7 +157,7 @@ def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
             point_cov = jnp.stack([jnp.concatenate(
                 [jnp.asarray(c, dtype), jnp.broadcast_to(jnp.eye(4, dtype=dtype), (n - np.shape(c)[0], 4, 4))])
                 for c in point_cov])
-        P = val.covariance("point_cov", point_cov, (m, n, 4, 4))
+        P = val.covariance("point_cov", val.masked_blocks(point_cov, mask), (m, n, 4, 4))
         from .synthetic import _sqrt_psd
 
         L = _sqrt_psd(P.astype(dtype))
@@ -642,7 +643,11 @@ def constrained_dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], U: Float[Ar
 
     **Returns:** `H` (3, 3), the representative (SPEC §1) of `U β`. With `k = 9` it is the DLT.
     """
-    x, xp = val.point_pair(x, xp, min_points=1, general_position=False)
+    x, xp = val.point_pair(x, xp, min_points=1, general_position=False, mask=mask)
+    mask = val.mask_arg(mask, x.shape[0])
+    if mask is not None:  # masked rows are ignored: padding (NaN included) never reaches A
+        x = jnp.where(mask[:, None], x, jnp.zeros((), x.dtype))
+        xp = jnp.where(mask[:, None], xp, jnp.zeros((), xp.dtype))
     U = val.float_array("U", U)
     if U.ndim != 2 or U.shape[0] != 9 or not 1 <= U.shape[1] <= 9:
         raise ValueError(f"U must have shape (9, k) with 1 ≤ k ≤ 9, got {tuple(U.shape)}")
@@ -652,10 +657,7 @@ def constrained_dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], U: Float[Ar
         raise ValueError("U must have full column rank")
     A = _design_matrix(x, xp, val.rows_arg(rows))
     if mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape != (x.shape[0],):
-            raise ValueError(f"mask must have shape ({x.shape[0]},), got {tuple(mask.shape)}")
-        A = A * jnp.repeat(mask, A.shape[0] // x.shape[0])[:, None].astype(A.dtype)
+        A = jnp.where(jnp.repeat(mask, A.shape[0] // x.shape[0])[:, None], A, jnp.zeros((), A.dtype))
     beta, _ = null_vector_and_singular_values(jnp.matmul(A, Q, precision=_HI))
     return representative(jnp.matmul(Q, beta, precision=_HI).reshape(3, 3))
 
@@ -724,7 +726,7 @@ def joint_homographies(
 
     x, xp, mask = as_padded(planes, min_points=4, min_planes=METHODS[method], route=method)
     m, n = mask.shape
-    L, Linv, absolute = _noise_factors(m, n, x.dtype, sigma, sigmas, point_cov)
+    L, Linv, absolute = _noise_factors(m, n, x.dtype, sigma, sigmas, point_cov, mask)
     prep = _prepare(x, xp, mask, L)
     plane_status = prep["status"]
     if val.is_concrete(plane_status):
