@@ -101,16 +101,24 @@ def _padded(args, kwargs, n, nb, per_point):
     return (x, xp) + tuple(args[2:]), kwargs
 
 
+def cut_points(out, n: int, per: int = 4):
+    """`out` with the last axis of every array leaf cut to its first `per·n` entries (noise
+    Jacobians (9, 4n) of a padded call), on the host (one copy, no eager XLA op)."""
+    return jax.tree.map(lambda a: jax.device_put(np.asarray(a)[..., : per * n]), out)
+
+
 def _eye_blocks(a):
     return np.eye(a.shape[-1], dtype=a.dtype)
 
 
-def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
+def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, widen=None):
     """Decorator: eager calls of the function run its host `checks(*args, **kwargs)` and then one
     cached compiled program (module docstring); `accept(out)` decides whether the compiled
     result stands (default [`sound`][]) or the call is repeated eagerly. `unpad(out, n)`:
     pad the two leading point arrays to [`bucket`][] sizes and cut the result back;
-    `per_point`: names of (n, ...) keyword arrays padded alongside (identity blocks)."""
+    `per_point`: names of (n, ...) keyword arrays padded alongside (identity blocks).
+    `widen(kwargs) -> (kwargs', finish)`: call the program with `kwargs'` (e.g. always with
+    its diagnostics, so both settings share one program) and return `finish(out)`."""
     per_point = {name: _eye_blocks for name in (per_point or ())}
 
     def deco(fn):
@@ -134,11 +142,14 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
             if checks is not None:
                 checks(*args, **kwargs)
             call_args, call_kwargs = args, kwargs
+            finish = None
+            if widen is not None:
+                call_kwargs, finish = widen(kwargs)
             n = None
             if unpad is not None and len(args) >= 2 and np.ndim(args[0]) == 2:
                 n = np.shape(args[0])[0]
                 if np.shape(args[1])[:1] == (n,):  # always a mask: one program per bucket
-                    call_args, call_kwargs = _padded(args, kwargs, n, bucket(n), per_point)
+                    call_args, call_kwargs = _padded(args, call_kwargs, n, bucket(n), per_point)
             statics = tuple(sorted((k, v) for k, v in call_kwargs.items() if _is_static(v)))
             dynamic = {k: v for k, v in call_kwargs.items() if not _is_static(v)}
             try:
@@ -148,7 +159,9 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
                 ok = accept(out)
             except Exception:  # noqa: BLE001 - the eager route raises the precise error
                 ok = False
-            return out if ok else fn(*args, **kwargs)
+            if not ok:
+                return fn(*args, **kwargs)
+            return out if finish is None else finish(out)
 
         wrapper.__wrapped_eager__ = fn
         return wrapper

@@ -711,6 +711,54 @@ def pinv_kernel(N: Float[Array, "9 9"], exact: bool):
     return exact_jacobian_kernel(N) if exact else eigen_jacobian_kernel(N)
 
 
+def _iterate_eigh(N, v, steps: int):
+    w, V, _ = eigh_system(N)
+    tr = jnp.trace(N)
+    d = 1.0 / (w + _SHIFT * jnp.finfo(N.dtype).eps * jnp.where(tr > 0, tr, 1.0))
+    d = d.reshape((9,) + (1,) * (v.ndim - 1))  # v (9, …): columns iterated separately
+    for _ in range(steps):
+        v = jnp.matmul(V, d * jnp.matmul(V.T, v, precision=_HI), precision=_HI)
+        v = v / jnp.max(jnp.abs(v), axis=0)
+    return v
+
+
+def _iterate_scalar(N, v, steps: int):
+    a = _entries(N)
+    tr = sum(a[i][i] for i in range(9))
+    F = _barrier(_block_factor(a, _SHIFT * jnp.finfo(N.dtype).eps * jnp.where(tr > 0, tr, 1.0)))
+    p = [v[i] for i in range(9)]
+    for _ in range(steps):
+        p = _scaled(_block_solve(F, p))
+    return jnp.stack(p)
+
+
+@functools.cache
+def _iteration_kernel(steps: int):
+    @custom_batching.custom_vmap
+    def kernel(N, v):
+        return _iterate_eigh(N, v, steps)
+
+    @kernel.def_vmap
+    def _batched(axis_size, in_batched, N, v):
+        if not in_batched[0]:
+            v = jnp.moveaxis(v, 0, -1) if in_batched[1] else v
+            out = _iterate_eigh(N, v, steps)
+            return (jnp.moveaxis(out, -1, 0) if in_batched[1] else out), in_batched[1]
+        v = v if in_batched[1] else jnp.broadcast_to(v, (axis_size, 9))
+        return jax.vmap(functools.partial(_iterate_scalar, steps=steps))(N, v), True
+
+    return kernel
+
+
+def inverse_iteration(N: Float[Array, "9 9"], v: Float[Array, " 9"], steps: int) -> Float[Array, " 9"]:
+    """`steps` steps of inverse iteration `v ← (N + δI)⁻¹ v`, rescaled to `max|v_i| = 1` (δ the
+    solver's shift, 16 eps tr N), from `v`: the direction of the smallest eigenvector when `v`
+    is near it (a refit started from a good model). One instance: through one LAPACK `eigh`
+    (`(N + δI)⁻¹ = V diag(1/(λ + δ)) Vᵀ`); under `vmap`: the written-out block Cholesky
+    factorisation and substitutions, elementwise over the batch."""
+    return _iteration_kernel(int(steps))(N, v)
+
+
 # --------------------------------------------------------------------------- differentiable map
 
 

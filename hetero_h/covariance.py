@@ -34,6 +34,7 @@ from jaxtyping import Array, Float
 
 from . import _moments
 from . import _validation as val
+from ._eager import compiled_when_eager, cut_points
 from ._nullspace import _svd
 from .dlt import (
     DLTInfo,
@@ -134,6 +135,11 @@ def _to_representative(h, dh):
     return (sign / nrm * proj).reshape(dh.shape)
 
 
+def _host_checks(x, xp, *, mask=None, **_):
+    """The value checks of the noise Jacobians, on the host (`_eager`)."""
+    val.point_pair(x, xp, mask=mask)
+
+
 def _checked(x, xp, rows, mask):
     x, xp = val.point_pair(x, xp, mask=mask)
     mask = val.mask_arg(mask, x.shape[0])
@@ -152,6 +158,7 @@ def _nan_unless_ok(Xi, status, estimator, x, xp, mask, normalized):
     return jnp.where(status.status == val.Status.OK, Xi, jnp.nan)
 
 
+@compiled_when_eager(checks=_host_checks, unpad=cut_points)
 def dlt_noise_jacobian(
     x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, exact: bool = False, mask=None
 ) -> Float[Array, "9 4n"]:
@@ -408,6 +415,7 @@ def normalized_jacobian(
     return eqx.tree_at(lambda t: t.Ht, nj, jnp.where(ok, nj.Ht, jnp.nan))
 
 
+@compiled_when_eager(checks=_host_checks, unpad=cut_points)
 def normalized_dlt_noise_jacobian(
     x: Float[Array, "n 2"],
     xp: Float[Array, "n 2"],

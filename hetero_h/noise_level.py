@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
+from ._eager import compiled_when_eager
 from ._validation import Status
 from .covariance import _normalized_frame_jacobian, _transfer_jacobians
 from .dlt import normalized_dlt
@@ -98,6 +99,7 @@ def to_frame(H, Xi, frame1, frame2):
     return Hn, Xn
 
 
+@compiled_when_eager(checks=lambda x, xp, *a, mask=None, **_: val.point_pair(x, xp, min_points=5, mask=mask))
 def estimate_noise_level(
     x: Float[Array, "n 2"],
     xp: Float[Array, "n 2"],

@@ -110,7 +110,8 @@ from jaxtyping import Array, Float, Int
 
 from . import _moments
 from . import _validation as val
-from .fit import Fit, fit
+from ._eager import compiled_when_eager
+from .fit import Fit, fit, unpadded
 from .normalization import _transform, centroid_and_scale
 
 __all__ = ["RobustInfo", "PlanesInfo", "robust_homography", "detect_planes", "misclassification_error",
@@ -404,23 +405,15 @@ def _refit_from(xn, xpn, inl, H0):
     the batch's best and count its inliers for the stopping bound); the local optimisation
     and the returned H use the full solver."""
     mo = _moments.normalized_moments(xn, xpn, inl)
-    (c0, c1), l, (d0, d1), lp = mo.c, mo.l, mo.cp, mo.lp
-    h = [[H0[r, k] for k in range(3)] for r in range(3)]
-    # H0 in the inliers' frame: T'ᵢ H0 Tᵢ⁻¹, Tᵢ p = (p − c)/l
-    m = [[h[r][0] * l, h[r][1] * l, h[r][2] + h[r][0] * c0 + h[r][1] * c1] for r in range(3)]
-    v = [(m[0][k] - d0 * m[2][k]) / lp for k in range(3)] + [(m[1][k] - d1 * m[2][k]) / lp for k in range(3)] + m[2]
-    a = _moments._entries(mo.N)
-    tr = sum(a[i][i] for i in range(9))
-    eps = jnp.finfo(xn.dtype).eps
-    F = _moments._barrier(_moments._block_factor(a, _moments._SHIFT * eps * jnp.where(tr > 0, tr, 1.0)))
-    for _ in range(_LO_STEPS):
-        v = _moments._scaled(_moments._block_solve(F, v))
-    # back to the global frame: T'ᵢ⁻¹ Hᵢ Tᵢ
-    g = [v[0:3], v[3:6], v[6:9]]
-    g = [[g[r][0] / l, g[r][1] / l, g[r][2] - (g[r][0] * c0 + g[r][1] * c1) / l] for r in range(3)]
-    g = [[lp * g[0][k] + d0 * g[2][k] for k in range(3)], [lp * g[1][k] + d1 * g[2][k] for k in range(3)], g[2]]
-    nrm = jax.lax.rsqrt(sum(t * t for row in g for t in row))
-    H = jnp.stack([jnp.stack([t * nrm for t in row]) for row in g])
+    hi = jax.lax.Precision.HIGHEST
+    # H0 in the inliers' frame, T'ᵢ H0 Tᵢ⁻¹ (Tᵢ p = (p − c)/l), as the start vector
+    v = jnp.matmul(_transform(mo.cp, mo.lp, inverse=False),
+                   jnp.matmul(H0, _transform(mo.c, mo.l, inverse=True), precision=hi), precision=hi)
+    v = _moments.inverse_iteration(mo.N, v.reshape(9), _LO_STEPS)
+    # back to the global frame: T'ᵢ⁻¹ Hᵢ Tᵢ, unit norm
+    g = jnp.matmul(_transform(mo.cp, mo.lp, inverse=True),
+                   jnp.matmul(v.reshape(3, 3), _transform(mo.c, mo.l, inverse=False), precision=hi), precision=hi)
+    H = g * jax.lax.rsqrt(jnp.sum(g * g))
     return H, (mo.k >= 5) & jnp.all(jnp.isfinite(H))
 
 
@@ -795,6 +788,30 @@ def _min_inliers(st, kept, cap: bool = True):
     return jnp.minimum(bound, k) if cap else bound
 
 
+def _robust_checks(x, xp, *, key=None, mask=None, **_):
+    """The host checks of [`robust_homography`][] (`_eager`)."""
+    val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
+    _key_arg(key)
+
+
+def _robust_unpadded(out, n):
+    H, inl, *info = out
+    inl = jax.device_put(np.asarray(inl)[:n])
+    if info and info[0].fit is not None:
+        info = [eqx.tree_at(lambda i: i.fit, info[0], unpadded(info[0].fit, n))]
+    return (H, inl, *info)
+
+
+def _robust_widened(kwargs):
+    """One program for both `return_info` settings: the compiled call always has the info."""
+    return dict(kwargs, return_info=True), (lambda out: out if kwargs.get("return_info") else out[:2])
+
+
+def _robust_accepted(out):
+    return int(out[2].status) in (val.Status.OK, val.Status.MAX_STEPS)
+
+
+@compiled_when_eager(checks=_robust_checks, unpad=_robust_unpadded, widen=_robust_widened, accept=_robust_accepted)
 def robust_homography(
     x: Float[Array, "n 2"],
     xp: Float[Array, "n 2"],
