@@ -7,7 +7,6 @@ float64 is the caller's choice: this package never changes JAX's global configur
 
 from . import datasets as datasets
 from . import montecarlo as montecarlo
-from . import plot as plot
 from . import scaleout as scaleout
 from . import synthetic as synthetic
 from ._jaxcompat import start_cpu_backend_single_threaded as start_cpu_backend_single_threaded
@@ -57,6 +56,18 @@ from . import robust as robust
 from .robust import RobustInfo as RobustInfo
 from .robust import detect_planes as detect_planes
 from .robust import robust_homography as robust_homography
-from . import estimate as estimate
 from . import io as io
 from .io import read_matches as read_matches
+
+
+#: application modules, imported on first use (`hh.estimate`, `hh.plot`): the library's import
+#: does not load them (nor matplotlib)
+_LAZY = ("estimate", "plot")
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

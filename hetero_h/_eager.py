@@ -164,6 +164,7 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, w
             return out if finish is None else finish(out)
 
         wrapper.__wrapped_eager__ = fn
+        wrapper.programs = programs  # statics -> jitted function (tests, op counts)
         return wrapper
 
     return deco

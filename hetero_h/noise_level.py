@@ -99,7 +99,13 @@ def to_frame(H, Xi, frame1, frame2):
     return Hn, Xn
 
 
-@compiled_when_eager(checks=lambda x, xp, *a, mask=None, **_: val.point_pair(x, xp, min_points=5, mask=mask))
+def _host_checks(x, xp, *_, mask=None, view_ratio=1.0, **__):
+    """The value checks of [`estimate_noise_level`][] its body skips under tracing (`_eager`)."""
+    val.point_pair(x, xp, min_points=5, mask=mask)
+    val.positive("view_ratio", view_ratio)
+
+
+@compiled_when_eager(checks=_host_checks)
 def estimate_noise_level(
     x: Float[Array, "n 2"],
     xp: Float[Array, "n 2"],

@@ -788,10 +788,15 @@ def _min_inliers(st, kept, cap: bool = True):
     return jnp.minimum(bound, k) if cap else bound
 
 
-def _robust_checks(x, xp, *, key=None, mask=None, **_):
-    """The host checks of [`robust_homography`][] (`_eager`)."""
-    val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
+def _robust_checks(x, xp, *, key=None, sigma=None, method="msac", threshold=None, confidence=0.999,
+                   max_hypotheses=20_000, batch=32, local_optimization=True, mask=None, error="sampson",
+                   sigma_max=None, min_inliers=None, **_):
+    """The host checks of [`robust_homography`][] (`_eager`): the points, the key and the
+    options (value checks its body skips under tracing)."""
+    x, _ = val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
     _key_arg(key)
+    _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
+             error, sigma_max, min_inliers, x.dtype)
 
 
 def _robust_unpadded(out, n):

@@ -1,0 +1,130 @@
+"""Eager calls run one compiled program per shape bucket (`hetero_h._eager`): the answer equals
+the traced (unpadded) call, errors stay those of the eager route, and a session over many point
+counts compiles a handful of programs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from _scenes import scene
+
+import hetero_h as hh
+from hetero_h import _eager
+from hetero_h.compile_cache import cache_dir, enable_compilation_cache
+
+
+def _outlier_pair(n, frac=0.3, seed=0):
+    H0, x, xp = scene(np.random.default_rng(seed), n, sigma=1.0, perspective=True)
+    k = int(frac * n)
+    xp = np.array(xp)
+    xp[:k] = np.random.default_rng(seed + 1).uniform(0, 640, (k, 2))
+    return x, xp
+
+
+def test_buckets():
+    assert [_eager.bucket(n) for n in (1, 5, 63, 64, 65, 128, 129, 500, 1025)] == [64, 64, 64, 64, 128, 128, 256, 512, 2048]
+    # 12 counts from 20 to 500 fall in 4 buckets (the compile budget of issue 24)
+    assert len({_eager.bucket(n) for n in (20, 27, 35, 48, 64, 90, 120, 170, 230, 310, 400, 500)}) == 4
+
+
+def test_fit_eager_equals_traced_unpadded():
+    """The eager call pads n = 37 to 64 points (masked); jit(fit) runs unpadded: equal to 1e-12,
+    with the degrees of freedom of the 37 real points."""
+    _, x, xp = scene(np.random.default_rng(3), 37, sigma=1.0, perspective=True)
+    fe = hh.fit(x, xp)
+    ft = jax.jit(hh.fit)(jnp.asarray(x), jnp.asarray(xp))
+    assert fe.Xi.shape == ft.Xi.shape == (9, 4 * 37) and fe.point_cov.shape == (37, 4, 4)
+    scale = float(jnp.abs(ft.cov).max())
+    np.testing.assert_allclose(fe.H, ft.H, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fe.cov, ft.cov, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(fe.Xi, ft.Xi, rtol=0, atol=1e-12 * float(jnp.abs(ft.Xi).max()))
+    np.testing.assert_allclose(fe.noise_level.sigma, ft.noise_level.sigma, rtol=1e-12)
+    assert int(fe.noise_level.dof) == int(ft.noise_level.dof) == 2 * 37 - 8
+    # the transfer covariance (uses Xn and point_cov of the cut Fit)
+    q = np.array([[100.0, 200.0], [500.0, 50.0]])
+    np.testing.assert_allclose(fe.transfer_covariance(q), ft.transfer_covariance(q), rtol=1e-10)
+
+
+def test_fit_eager_with_mask_and_point_cov_equals_traced():
+    _, x, xp = scene(np.random.default_rng(4), 30, sigma=1.0, perspective=True)
+    mask = np.ones(30, bool)
+    mask[[3, 17]] = False
+    x = np.array(x)
+    x[3] = np.nan  # masked padding may hold anything
+    Pi = np.broadcast_to(np.diag([1.0, 1.0, 4.0, 4.0]), (30, 4, 4)).copy()
+    fe = hh.fit(x, xp, mask=mask, point_cov=Pi)
+    ft = jax.jit(lambda a, b, m, P: hh.fit(a, b, mask=m, point_cov=P))(x, xp, mask, Pi)
+    np.testing.assert_allclose(fe.cov, ft.cov, rtol=0, atol=1e-12 * float(jnp.abs(ft.cov).max()))
+    np.testing.assert_allclose(fe.Xi, ft.Xi, rtol=0, atol=1e-12 * float(jnp.abs(ft.Xi).max()))
+
+
+def test_eager_errors_are_the_eager_route_s():
+    """A non-OK compiled result is recomputed eagerly: the same ValueError as before."""
+    _, x, xp = scene(np.random.default_rng(5), 20, sigma=1.0)
+    bad = np.array(x)
+    bad[4] = np.nan
+    with pytest.raises(ValueError, match=r"x contains NaN or Inf \(1 entries, first at index \[4, 0\]\)"):
+        hh.fit(bad, xp)
+    col = np.c_[np.linspace(0, 100, 20), np.linspace(0, 50, 20)]
+    with pytest.raises(ValueError, match="collinear"):
+        hh.normalized_dlt(col, xp)
+    with pytest.raises(ValueError, match="view_ratio must be finite and > 0"):
+        hh.fit(x, xp, view_ratio=-1.0)
+    with pytest.raises(ValueError, match="sigma must be finite and > 0"):
+        hh.fit(x, xp, sigma=jnp.asarray(-1.0))
+
+
+def test_one_program_per_bucket():
+    """Point counts 20–60 share the bucket of 64: at most one more compiled fit (eager calls)."""
+    _, x, xp = scene(np.random.default_rng(1), 50, sigma=1.0)
+    hh.fit(x, xp)
+    program = hh.fit.programs[()]  # the default settings' jitted program
+    before = program._cache_size()
+    for n in (20, 33, 47, 60):
+        _, x, xp = scene(np.random.default_rng(n), n, sigma=1.0)
+        f = hh.fit(x, xp)
+        assert f.Xi.shape == (9, 4 * n) and int(f.noise_level.dof) == 2 * n - 8
+    assert program._cache_size() == before
+
+
+def test_robust_eager_equals_traced_unpadded():
+    """robust_homography eagerly (padded to 64, one program for both return_info settings)
+    equals the traced unpadded call: H to 1e-12, the same inliers."""
+    x, xp = _outlier_pair(45)
+    key = jax.random.key(2)
+    He, inl_e, info_e = hh.robust_homography(x, xp, key=key, return_info=True)
+    He2, inl_e2 = hh.robust_homography(x, xp, key=key)
+    Ht, inl_t, info_t = jax.jit(lambda a, b: hh.robust_homography(a, b, key=key, return_info=True))(x, xp)
+    assert int(info_e.status) == int(info_t.status) == hh.Status.OK
+    np.testing.assert_allclose(He, Ht, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(He2, Ht, rtol=0, atol=1e-12)
+    assert inl_e.shape == (45,) and np.array_equal(inl_e, inl_t) and np.array_equal(inl_e2, inl_t)
+    assert int(info_e.n_inliers) == int(info_t.n_inliers)
+    np.testing.assert_allclose(info_e.fit.cov, info_t.fit.cov, rtol=0, atol=1e-12 * float(jnp.abs(info_t.fit.cov).max()))
+
+
+def test_robust_default_min_inliers_counts_kept_points():
+    """Padding to 256 points (mask) no longer raises the consensus bound: 14 real matches with
+    12 inliers are accepted as unpadded (before: max(10, ⌈0.05·256⌉) = 13 > 12)."""
+    x, xp = _outlier_pair(14, frac=2 / 14, seed=7)
+    key = jax.random.key(0)
+    H0, inl0, info0 = hh.robust_homography(x, xp, key=key, return_info=True)  # bucket 64
+    pad = 256 - 14
+    xpad = np.r_[x, np.full((pad, 2), np.nan)]
+    xppad = np.r_[xp, np.full((pad, 2), np.nan)]
+    mask = np.r_[np.ones(14, bool), np.zeros(pad, bool)]
+    H1, inl1, info1 = hh.robust_homography(xpad, xppad, key=key, mask=mask, return_info=True)  # bucket 256
+    assert int(info0.status) == int(info1.status) == hh.Status.OK
+    assert int(info1.n_inliers) == int(info0.n_inliers) >= 12
+    assert np.array_equal(inl1[:14], inl0) and not inl1[14:].any()
+    np.testing.assert_allclose(H1, H0, rtol=0, atol=1e-12)
+
+
+def test_compilation_cache_folder(tmp_path, monkeypatch):
+    monkeypatch.setenv("HETERO_H_CACHE", "off")
+    assert cache_dir() is None and enable_compilation_cache() is None
+    monkeypatch.setenv("HETERO_H_CACHE", str(tmp_path / "c"))
+    assert cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("HETERO_H_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_dir() == tmp_path / "xdg" / "hetero_h" / "jax"
