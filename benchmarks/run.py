@@ -1,6 +1,6 @@
 """hetero_h benchmark suite: the project and its peers, one run, same inputs, medians, JSON.
 
-    python benchmarks/run.py [--quick] [--only dlt,jacobian,montecarlo,scaleout,robust,optimal,joint,limit] [--dtype float64|float32]
+    python benchmarks/run.py [--quick] [--only dlt,jacobian,montecarlo,scaleout,robust,optimal,joint,limit,latency] [--dtype float64|float32]
                              [--scale K] [--json PATH] [--no-child]
     hetero-h bench [same options]
 
@@ -391,6 +391,29 @@ def bench_limit(ctx):
     return rows
 
 
+@bench("latency")
+def bench_latency(ctx):
+    """`benchmarks/latency.py` (fresh processes, cold and warm compilation cache): import + first
+    `hh.fit`, the CLI, and warm eager calls against OpenCV."""
+    import latency
+
+    res = latency.measure(ctx.quick, log=lambda m: print(m, file=sys.stderr, flush=True))
+    rows = []
+    for mode, r in res["first_fit"].items():
+        rows.append(Row("latency", "import + first fit n=50", f"{mode}", r["total_s"], 1, None, ctx.threads))
+    for k in (k for k in res if k.startswith("estimate")):
+        for mode in ("cold", "warm"):
+            rows.append(Row("latency", f"hetero-h estimate --detect robust, {k[9:]}", mode, res[k][mode], 1, None, ctx.threads))
+    w = res["warm_eager"]
+    rows.append(Row("latency eager n=100", "fit", "hetero_h eager fit", w["fit_s"], 1, None, ctx.threads))
+    rows.append(Row("latency eager 100 matches", "robust", "hetero_h eager robust_homography", w["robust_s"], 1, None, ctx.threads))
+    if "cv2_dlt_s" in w:
+        rows.append(Row("latency eager n=100", "fit", "cv2.findHomography(method=0)", w["cv2_dlt_s"], 1, None, ctx.threads))
+        rows.append(Row("latency eager 100 matches", "robust", "cv2 USAC_MAGSAC", w["cv2_magsac_s"], 1, None, ctx.threads))
+    print(latency.table(res))
+    return rows
+
+
 # --------------------------------------------------------------------------- driver
 
 
@@ -404,6 +427,8 @@ RATIOS = {  # group: (baseline impl, [impls compared with it]) -> "baseline time
     "robust msac (100 matches)": ("hetero_h msac vmapped", ["cv2 USAC_MAGSAC", "cv2 RANSAC", "hetero_h msac per pair"]),
     "optimal n=50": ("hetero_h gold_standard", ["cv2 method=0", "hetero_h fns", "hetero_h normalized_dlt"]),
     "joint m=4 n=50": ("hetero_h ml", ["hetero_h weighted"]),  # issue 9's goal: ≤ 0.1
+    "latency eager n=100": ("hetero_h eager fit", ["cv2.findHomography(method=0)"]),  # goal: fit ≤ 3× cv2
+    "latency eager 100 matches": ("hetero_h eager robust_homography", ["cv2 USAC_MAGSAC"]),  # goal: ≤ 2×
 }
 
 
@@ -438,7 +463,8 @@ def load():
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    # `hetero-h bench` runs this script with HETERO_H_PROG set, so the usage names the command
+    p = argparse.ArgumentParser(prog=os.environ.get("HETERO_H_PROG", "run.py"), description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small batches, few repetitions")
     p.add_argument("--only", default=None, help=f"comma-separated subset of {','.join(REGISTRY)}")
     p.add_argument("--dtype", default="float64", choices=["float64", "float32"])
@@ -463,7 +489,7 @@ def main(argv=None):
     print(f"# hetero_h benchmarks ({ctx.threads}): jax {head['jax']} on {head['devices']}, numpy {head['numpy']}, "
           f"cv2 {head['cv2']}; {a.dtype}; load average {head['load_before']} on {head['cpus']} CPUs", flush=True)
     child = None
-    child_names = [n for n in names if n not in ("montecarlo", "scaleout", "robust")]  # measured in their own ways
+    child_names = [n for n in names if n not in ("montecarlo", "scaleout", "robust", "latency")]  # measured in their own ways
     use_child = (not a.one_core and not a.no_child and bool(child_names) and jax.default_backend() == "cpu"
                  and hasattr(os, "sched_setaffinity"))
     if use_child:

@@ -26,6 +26,7 @@ itself never does.
 """
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -234,7 +235,8 @@ def cmd_bench(bench_args) -> int:
     if not script.exists():
         print(f"{script} not found: the suite lives in the repository's benchmarks/ folder", file=sys.stderr)
         return 2
-    return subprocess.call([sys.executable, str(script), *bench_args])
+    env = dict(os.environ, HETERO_H_PROG="hetero-h bench")
+    return subprocess.call([sys.executable, str(script), *bench_args], env=env)
 
 
 def cmd_estimate(args) -> int:

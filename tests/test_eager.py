@@ -63,7 +63,7 @@ def test_eager_errors_are_the_eager_route_s():
     _, x, xp = scene(np.random.default_rng(5), 20, sigma=1.0)
     bad = np.array(x)
     bad[4] = np.nan
-    with pytest.raises(ValueError, match=r"x contains NaN or Inf \(1 entries, first at index \[4, 0\]\)"):
+    with pytest.raises(ValueError, match=r"x contains NaN or Inf \(2 entries, first at index \[4, 0\]\)"):
         hh.fit(bad, xp)
     col = np.c_[np.linspace(0, 100, 20), np.linspace(0, 50, 20)]
     with pytest.raises(ValueError, match="collinear"):
