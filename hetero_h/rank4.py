@@ -512,9 +512,57 @@ def translation_direction(
     - `Cs` (m, 9, 9) or None.
     - `return_info`: also return a [`TranslationInfo`][]; `max_steps`: solver bound (weighted).
 
+    **Frame (weighted route).** The weighted solution does not depend on the frame of the `Hs`
+    (M transforms linearly under `H_i ↦ T′ H_i T⁻¹`, and so does its exact covariance), but its
+    numerics do: in pixels the covariance of `vec(M N)` spans ~11 decades and the fit is
+    ill-conditioned. So the weighted route solves in a balanced frame `x/s`, `x′/s′` (powers of 2,
+    chosen from the `Cs` so that the blocks of `h_i` have comparable variances; `s = s′ = 1` when
+    the `Hs` are already balanced within a factor 8), with the `Hs` and `Cs` mapped into it
+    exactly, and maps t back (`t = diag(s′, s′, 1) t_frame`). `info.singular_values` and
+    `info.cost` are those of the balanced frame (the cost does not depend on the frame).
+
     **Returns:** `t` (3,). Eagerly, parallel planes (rank M = 2), duplicate planes, a zero
     baseline (M = 0) or fewer than 2 planes raise `ValueError`; under `jit`, NaN and the status.
     """
+    if Cs is not None:
+        Hs = val.homographies("Hs", Hs, min_planes=3, route="wlra")
+        Cs = val.covariance("Cs", Cs, (Hs.shape[0], 9, 9))
+        Hs, Cs, back = _balanced_frame(Hs, Cs)
+        t, info = _translation_direction(Hs, Cs, max_steps)
+        t = _sign_fixed(back * t)
+        return (t, info) if return_info else t
+    t, info = _translation_direction(Hs, Cs, max_steps)
+    return (t, info) if return_info else t
+
+
+# unknowns (log s, log s′, r) of the log mean variances (A, b, c, d blocks of h, row-major) in
+# the frame x/s, x′/s′: A·(s/s′)², b/s′², c·s², d, all equal to e^r (least squares)
+_BALANCE = np.linalg.pinv(np.array([[2.0, -2.0, -1.0], [0.0, -2.0, -1.0], [2.0, 0.0, -1.0], [0.0, 0.0, -1.0]]))
+_BLOCKS = ((0, 1, 3, 4), (2, 5), (6, 7), (8,))
+
+
+def _balanced_frame(Hs, Cs):
+    """`(Hs_f, Cs_f, back)`: the homographies and covariances of their representatives in the
+    frame `x/s`, `x′/s′` of [`translation_direction`][] (exact: `Cs_f = J C Jᵀ`, J the
+    Jacobian of `h ↦ rep(D h)`), and `back = (s′, s′, 1)`."""
+    d = jnp.sum(jnp.diagonal(jax.lax.stop_gradient(Cs), axis1=1, axis2=2), axis=0)
+    logv = jnp.log(jnp.stack([jnp.mean(d[np.array(b)]) for b in _BLOCKS]))
+    u = jnp.asarray(_BALANCE, d.dtype) @ (-logv)
+    e = jnp.round(u[:2] / np.log(2.0))
+    e = jnp.where(jnp.all(jnp.isfinite(e)) & (jnp.max(jnp.abs(e)) > 3), e, 0.0)
+    s, sp = jnp.exp2(e[0]), jnp.exp2(e[1])
+    one = jnp.ones((), d.dtype)
+    Ti, Tp = jnp.stack([s, s, one]), jnp.stack([1 / sp, 1 / sp, one])
+    k = (Tp[:, None] * Ti[None, :]).reshape(9)  # vec(T′ H T⁻¹) = k ⊙ vec(H), T, T′ diagonal
+    h = _representatives(Hs).reshape(-1, 9) * k
+    nrm = jnp.linalg.norm(h, axis=1, keepdims=True)
+    hn = h / nrm
+    J = (jnp.eye(9, dtype=d.dtype) - hn[:, :, None] * hn[:, None, :]) * (k / nrm)[:, None, :]
+    Cf = jnp.einsum("kab,kbc,kdc->kad", J, Cs, J, precision=_HI)
+    return hn.reshape(-1, 3, 3), 0.5 * (Cf + jnp.swapaxes(Cf, 1, 2)), jnp.stack([sp, sp, one])
+
+
+def _translation_direction(Hs, Cs, max_steps):
     route = "translation" if Cs is None else "wlra"
     Hs, h = _checked_pair_hs(Hs, route=route, min_planes=2 if Cs is None else 3)
     m = h.shape[0]
@@ -573,7 +621,7 @@ def translation_direction(
         status = jnp.where(status == val.Status.OK, res.status, status).astype(jnp.int32)
     good = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
     t = jnp.where(good, _sign_fixed(t), jnp.nan)
-    return (t, TranslationInfo(status, sM, cost, steps)) if return_info else t
+    return t, TranslationInfo(status, sM, cost, steps)
 
 
 class _TranslationChart(eqx.Module):

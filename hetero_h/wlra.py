@@ -237,11 +237,18 @@ def weighted_low_rank(
         else:
             fn, theta0 = kernel
             out = _grassmann(M, Cop, fn, jnp.asarray(theta0, M.dtype), max_steps, rtol, atol, backend)
-    _raise_if_degenerate(out, rank, a, b)
+    _raise_if_degenerate(out, rank, a, b, structured=kernel is not None)
     return out
 
 
-def _raise_if_degenerate(out, rank, a, b):
+def _raise_if_degenerate(out, rank, a, b, structured=False):
+    if val.is_concrete(out.status) and int(out.status) == val.Status.DEGENERATE and structured:
+        raise ValueError(
+            "C: the covariance of vec(M N) is singular (or too ill-conditioned to solve with) at the "
+            "kernels visited, with the structured kernel given: C is rank-deficient in the "
+            "directions that weight the kernel, or M and C are in badly scaled coordinates. Pass a "
+            "covariance of higher rank, in normalised coordinates"
+        )
     if val.is_concrete(out.status) and int(out.status) == val.Status.DEGENERATE:
         raise ValueError(
             f"C: the covariance of vec(M N) is singular for the kernels visited; a rank-{rank} X "

@@ -262,6 +262,37 @@ def test_translation_invariances_and_derivative(noisy_sets):
         np.testing.assert_allclose(J @ d.reshape(-1), fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
 
 
+def test_weighted_translation_in_pixel_frame_matches_joint_frame():
+    """Issue 25 item 4: the weighted route on pixel-frame inputs (the docstring allows them) solves
+    in a balanced frame. Same 6 SPEC §5 scenes, σ = 0.5 px, DLT and covariance computed from the
+    pixels directly. Before: DEGENERATE (NaN) on 5 of 6, status OK 38° off on one. After: OK on
+    all, and pixel-frame and joint-frame t agree far within their error: the frames differ only
+    at O(σ²) (the representative normalisation is nonlinear), measured angle between them
+    0.002°–0.45° against errors of 0.2°–3.0° (ratio ≤ 0.19; bound 0.5)."""
+    cfg = synthetic.SceneConfig.szpak(n_planes=4)
+    scenes = jax.vmap(lambda k: synthetic.random_scene(k, cfg))(jax.random.split(jax.random.PRNGKey(7), 6))
+    sigma = 0.5
+    x, xp = jax.vmap(lambda sc, k: sc.noisy(k, sigma=sigma))(scenes, jax.random.split(jax.random.PRNGKey(8), 6))
+    fit = jax.jit(jax.vmap(jax.vmap(lambda a, b, s: (
+        hh.normalized_dlt(a / s, b / s),
+        hh.homography_covariance(hh.normalized_dlt_noise_jacobian(a / s, b / s), sigma=sigma / s)),
+        in_axes=(0, 0, None)), in_axes=(0, 0, None)))
+    (H1, C1), (HS, CS) = fit(x, xp, 1.0), fit(x, xp, S)
+    e = np.einsum("sij,sj->si", np.asarray(scenes.Kp), np.asarray(scenes.t)) * [1 / S, 1 / S, 1]
+    f = jax.jit(lambda H, C: rank4.translation_direction(H, Cs=C, return_info=True))
+    for k in range(6):
+        tp, info = f(H1[k], C1[k])
+        assert int(info.status) == Status.OK, k
+        tj = rank4.translation_direction(HS[k], Cs=CS[k])
+        between = _angle(np.asarray(tp) * [1 / S, 1 / S, 1], tj)
+        assert between <= 0.5 * _angle(tj, e[k]), (k, between, _angle(tj, e[k]))
+    np.testing.assert_allclose(rank4.translation_direction(H1[0], Cs=C1[0]), f(H1[0], C1[0])[0], atol=1e-9)
+    # a covariance that cannot weight M: the message no longer recommends the kernel in use
+    with pytest.raises(ValueError, match="structured kernel given") as err:
+        rank4.translation_direction(HS[0], Cs=np.zeros((4, 9, 9)))
+    assert "or a structured kernel" not in str(err.value)
+
+
 # ------------------------------------------------------------------------------ subspaces
 
 
