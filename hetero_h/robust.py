@@ -94,12 +94,15 @@ instance at a width of 8). Each pair's result is that of the unbatched call (sam
 
 **Status** (`info.status`): `OK`; `MAX_STEPS` (the bound was not reached within
 `max_hypotheses`; H kept); `NO_CONSENSUS` (fewer than `min_inliers` inliers: e.g. all outliers;
-H is NaN and no point is an inlier); `DEGENERATE` (fewer than 5 kept points, or no
+H is NaN and no point is an inlier; also when σ̂ reached its cap `sigma_max`, or when the
+inliers of the final fit at the final threshold differ from the final inliers in more than
+half as many points: a model its own inliers do not support); `DEGENERATE` (fewer than 5 kept points, or no
 non-degenerate sample); `NONFINITE_INPUT`.
 """
 
 import functools
 import math
+import warnings
 
 import equinox as eqx
 import jax
@@ -589,6 +592,15 @@ def _finish(x, xp, valid, st: _Settings, state, cfg: _Config):
         F = None
         H_fit, fit_ok = _inlier_dlt(x, xp, inl)
         fit_status = jnp.where(fit_ok, val.Status.OK, val.Status.DEGENERATE)
+    # issue 25 item 1: not OK when σ̂ sits at its cap σ_max, or when the final fit does not keep
+    # its own inliers (the inliers of the final fit at the final threshold differ from them in
+    # more than half as many points as there are inliers: most of them beyond it, or not a
+    # self-consistent set); reported as NO_CONSENSUS (H NaN)
+    capped = estimate_sigma & (cfg.lo_rounds > 0) & ~(s2 < st.sigma_max**2)
+    (fc, fl), (fcp, flp) = ctx["frame"]
+    Hn_fit = _transform(fcp, flp, inverse=False) @ H_fit @ _transform(fc, fl, inverse=True)
+    inl_fit = valid & (_sq_errors(Hn_fit, xn, xpn, scales, cfg.error) < t2)
+    suspect = capped | (jnp.sum(inl ^ inl_fit) > 0.5 * k)
     status = jnp.where(
         ~ctx["finite"],
         val.Status.NONFINITE_INPUT,
@@ -599,7 +611,8 @@ def _finish(x, xp, valid, st: _Settings, state, cfg: _Config):
                 k < _min_inliers(st, kv),
                 val.Status.NO_CONSENSUS,
                 jnp.where(fit_status != val.Status.OK, fit_status,
-                          jnp.where(drawn < need, val.Status.MAX_STEPS, val.Status.OK)),
+                          jnp.where(suspect, val.Status.NO_CONSENSUS,
+                                    jnp.where(drawn < need, val.Status.MAX_STEPS, val.Status.OK))),
             ),
         ),
     ).astype(jnp.int32)
@@ -849,6 +862,18 @@ def robust_homography(
     cfg, settings = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
                        local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
     H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
+    if val.is_concrete(info.status):
+        st, k_min = int(info.status), int(_min_inliers(settings, jnp.sum(valid)))
+        if st == val.Status.NO_CONSENSUS and int(info.n_inliers) >= k_min:
+            why = (f"σ̂ = {float(info.sigma):.3g} px reached its cap sigma_max = {float(settings.sigma_max):.3g}"
+                   if sigma is None and threshold is None and float(info.sigma) >= float(settings.sigma_max) else
+                   "the final fit does not keep its own inliers (most beyond its threshold, or not a "
+                   "self-consistent set)")
+            msg = (f"x, xp: no consistent model: {why} ({int(info.n_inliers)} inliers); the estimate is not "
+                   "trustworthy (status NO_CONSENSUS, H NaN): too few inliers or too much noise for this scale change")
+            if not return_info:
+                raise ValueError(msg)
+            warnings.warn(msg, RuntimeWarning, stacklevel=2)
     if val.is_concrete(info.status) and not return_info:
         st = int(info.status)
         if st == val.Status.NO_CONSENSUS:

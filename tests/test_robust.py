@@ -413,3 +413,52 @@ def test_warm_refit_and_pretest_pieces_against_independent_routes():
     for w in (0.2, 0.5, 0.9):
         p = w**4 * min(binom.sf(1, robust._PRETEST, w), robust._PRETEST_ALPHA)
         assert np.isclose(float(required(jnp.asarray(round(w * N)))), np.log(1e-3) / np.log1p(-p), rtol=1e-12)
+
+
+def _zoomed_pair(seed, n=50, n_in=15, zoom=10.0, sigma=3.0):
+    """Issue 25 item 1: a pair with a 10× scale change (view 2 sees the 640-px image shrunk,
+    rotated, mild perspective), 15 inliers of 50 (30 %), σ on all four coordinates of the
+    inliers, outliers uniform in both images. Returns x, xp and the noise-free inliers."""
+    r = np.random.default_rng(seed)
+    a = r.uniform(-np.pi, np.pi)
+    c, s = np.cos(a), np.sin(a)
+    H = np.array([[c, -s, 0], [s, c, 0], [r.normal(scale=2e-4), r.normal(scale=2e-4), 1.0]]) @ np.diag([1 / zoom, 1 / zoom, 1])
+    H = np.array([[1, 0, 320], [0, 1, 320], [0, 0, 1.0]]) @ H @ np.array([[1, 0, -320], [0, 1, -320], [0, 0, 1.0]])
+    x = r.uniform(0, 640, (n, 2))
+    y = np.c_[x, np.ones(n)] @ H.T
+    xp = y[:, :2] / y[:, 2:]
+    xt, xpt = x[:n_in].copy(), xp[:n_in].copy()
+    x, xp = x + r.normal(scale=sigma, size=x.shape), xp + r.normal(scale=sigma, size=xp.shape)
+    out = np.arange(n) >= n_in
+    x[out], xp[out] = r.uniform(0, 640, (out.sum(), 2)), r.uniform(0, 640, (out.sum(), 2))
+    return x, xp, xt, xpt
+
+
+def test_zoomed_pairs_no_wrong_model_reported_ok():
+    """Issue 25 item 1 (defaults: MSAC, σ unknown, sigma_max = 3): on 20 zoomed pairs × 3 keys at
+    σ = 3 px, no result with status OK has σ̂ at its cap, and none is beyond 10 σ of the truth
+    (RMS Sampson distance of the noise-free inliers to the estimate). Before: 60 of 60 OK, 31 of
+    them with σ̂ = sigma_max; after: those 31 NO_CONSENSUS, the OK ones within 2.6 σ (measured).
+    Eagerly a flagged result warns (return_info) or raises."""
+    sigma = 3.0
+    f = jax.jit(lambda x, xp, k: hh.robust_homography(x, xp, key=k, return_info=True)[::2])
+    flagged = None
+    n_ok = 0
+    for seed in range(20):
+        x, xp, xt, xpt = _zoomed_pair(seed, sigma=sigma)
+        for kk in range(3):
+            key = jax.random.key(1000 * seed + kk)
+            H, info = f(jnp.asarray(x), jnp.asarray(xp), key)
+            if int(info.status) == hh.Status.OK:
+                n_ok += 1
+                assert float(info.sigma) < 3.0, (seed, kk)
+                e = np.sqrt(np.mean(np.asarray(hh.sampson_error(H, jnp.asarray(xt), jnp.asarray(xpt))) ** 2))
+                assert e < 10 * sigma, (seed, kk, e)
+            elif int(info.status) == hh.Status.NO_CONSENSUS and flagged is None:
+                flagged = (x, xp, key)
+    assert n_ok >= 20 and flagged is not None
+    x, xp, key = flagged
+    with pytest.warns(RuntimeWarning, match="cap sigma_max|does not keep its own inliers"):
+        hh.robust_homography(x, xp, key=key, return_info=True)
+    with pytest.raises(ValueError, match="no consistent model"):
+        hh.robust_homography(x, xp, key=key)
