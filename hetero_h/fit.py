@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _validation as val
+from ._linalg import adjugate
 from .covariance import (
     _checked,
     _inverse_transfer_jacobians,
@@ -70,7 +71,7 @@ class Fit(eqx.Module):
         x = val.points("x", x, min_points=1)
         frame_in, frame_out = self.frame[::-1] if inverse else self.frame
         (c, l), (cp, lp) = frame_in, frame_out
-        Hn = self.Hn if not inverse else _adj(self.Hn)
+        Hn = self.Hn if not inverse else adjugate(self.Hn)
         return cp + lp * _transfer(Hn, (x - c) / l)
 
     def transfer_covariance(
@@ -123,11 +124,6 @@ class Fit(eqx.Module):
         status = getattr(self.info, "status", 0)
         return val.repr_fields("Fit", sigma=self.sigma[..., 1], n=jnp.asarray(self.Xi.shape[-1] // 4),
                      status=status) + f"\n  H = {jnp.asarray(self.H).tolist()!r}"
-
-
-def _adj(H):
-    c0, c1, c2 = H[:, 0], H[:, 1], H[:, 2]
-    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])
 
 
 def _normalized_dlt_method(x, xp, *, mask, rows=2, exact=False, **_):

@@ -8,6 +8,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _validation as val
+from ._linalg import adjugate
+from ._linalg import adjugate as _adjugate  # noqa: F401 - `covariance` imports it from here (not yet moved)
 
 
 def homogeneous(x: Float[Array, "n 2"]) -> Float[Array, "n 3"]:
@@ -43,16 +45,10 @@ def symmetric_transfer_error(H: Float[Array, "3 3"], x: Float[Array, "n 2"], xp:
     """Symmetric transfer error per point (n,): `sqrt((d(Hx, x')² + d(H⁻¹x', x)²) / 2)`,
     the RMS over the two directions (the per-point, per-direction measure of SPEC §5)."""
     H, x, xp = _checked(H, x, xp)
-    Hinv = _adjugate(H)  # H⁻¹ up to scale; transfer is scale-invariant
+    Hinv = adjugate(H)  # H⁻¹ up to scale; transfer is scale-invariant
     d1 = jnp.sum((_transfer(H, x) - xp) ** 2, axis=1)
     d2 = jnp.sum((_transfer(Hinv, xp) - x) ** 2, axis=1)
     return jnp.sqrt(0.5 * (d1 + d2))
-
-
-def _adjugate(H):
-    """adj(H) = det(H)·H⁻¹ in closed form (no `inv`, see SPEC §3)."""
-    c0, c1, c2 = H[:, 0], H[:, 1], H[:, 2]
-    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])
 
 
 def algebraic_residual(H, x, xp, rows: int = 2):

@@ -73,6 +73,7 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
+from ._linalg import block_diag, householder_basis, mm, mv, solve_small, sqrt_psd
 from ._nullspace import _svd, null_vector_and_singular_values
 from .covariance import _checked, _normalized_frame_jacobian
 from .dlt import _design_matrix, denormalize_with, representative
@@ -90,16 +91,6 @@ _HI = jax.lax.Precision.HIGHEST
 # become slow reduction kernels (8× slower at m = 200 than batched `dot`s), so the plane count
 # decides (`_FUSED_MAX_PLANES`). Float64 either way; the same values to rounding.
 _FUSED_MAX_PLANES = 16
-
-
-def _mv(M, v, fused=True):
-    """`M v` for `M` (..., k, l), `v` (..., l)."""
-    return jnp.sum(M * v[..., None, :], axis=-1) if fused else jnp.matmul(M, v, precision=_HI)
-
-
-def _mm(M, N, fused=True):
-    """`M N` for `M` (k, l), `N` (l, j)."""
-    return jnp.sum(M[:, :, None] * N[None, :, :], axis=1) if fused else jnp.matmul(M, N, precision=_HI)
 
 
 #: The routes of [`joint_homographies`][] and the fewest planes each needs.
@@ -157,9 +148,7 @@ def _noise_factors(m, n, dtype, sigma, sigmas, point_cov):
                 [jnp.asarray(c, dtype), jnp.broadcast_to(jnp.eye(4, dtype=dtype), (n - np.shape(c)[0], 4, 4))])
                 for c in point_cov])
         P = val.covariance("point_cov", point_cov, (m, n, 4, 4))
-        from .synthetic import _sqrt_psd
-
-        L = _sqrt_psd(P.astype(dtype))
+        L = sqrt_psd(P.astype(dtype))
         if val.is_concrete(L):  # once per call, not inside a large vmap (SPEC §3)
             Li = jnp.asarray(np.linalg.pinv(np.asarray(L, np.float64)), dtype)
         else:
@@ -277,16 +266,6 @@ def _to_joint_frame(x, xp, mask, H, G, rss, q2):
 # gauge-fixed parameterisation of (A, b)
 
 
-def _householder_basis(u):
-    """Orthonormal basis (k, k−1) of `u⊥` for a unit `u` (k,), closed form (no LAPACK)."""
-    k = u.shape[0]
-    e1 = jnp.zeros_like(u).at[0].set(1.0)
-    s = jnp.where(u[0] >= 0, 1.0, -1.0).astype(u.dtype)
-    v = u + s * e1
-    Hh = jnp.eye(k, dtype=u.dtype) - 2.0 * jnp.outer(v, v) / jnp.sum(v * v)
-    return Hh[:, 1:]
-
-
 class _Frame(eqx.Module):
     """Reference `(b₀, A₀)` of the gauge-fixed parameters (module docstring)."""
 
@@ -298,34 +277,18 @@ class _Frame(eqx.Module):
     @staticmethod
     def make(b, A):
         b0 = b / jnp.linalg.norm(b)
-        Nb = _householder_basis(b0)
-        Y0 = _mm(Nb.T, A).reshape(6)
+        Nb = householder_basis(b0)
+        Y0 = mm(Nb.T, A).reshape(6)
         Y0 = Y0 / jnp.linalg.norm(Y0)
-        return _Frame(b0, Nb, Y0, _householder_basis(Y0))
+        return _Frame(b0, Nb, Y0, householder_basis(Y0))
 
     def ab(self, p):
         """`(A (3, 3), b (3,))` for the 7 gauge parameters `p = (δ_b, δ_A)`."""
-        b = self.b0 + _mv(self.Nb, p[:2])
+        b = self.b0 + mv(self.Nb, p[:2])
         b = b / jnp.linalg.norm(b)
-        A = _mm(self.Nb, (self.Y0 + _mv(self.NY, p[2:7])).reshape(2, 3))
+        A = mm(self.Nb, (self.Y0 + mv(self.NY, p[2:7])).reshape(2, 3))
         A = A - jnp.outer(b, jnp.sum(b[:, None] * A, axis=0))
         return A, b
-
-
-def _block_diag(B):
-    """(m, k, k) → the block-diagonal (m·k, m·k)."""
-    m, k = B.shape[0], B.shape[1]
-    return jnp.einsum("ij,iab->iajb", jnp.eye(m, dtype=B.dtype), B).reshape(m * k, m * k)
-
-
-def _solve_small(S, v):
-    """`S⁻¹ v` for a small symmetric positive definite `S` (2×2 or 3×3), closed form (no
-    batched LAPACK inside large `vmap`s)."""
-    if S.shape[0] == 2:
-        det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-        return jnp.stack([S[1, 1] * v[0] - S[0, 1] * v[1], S[0, 0] * v[1] - S[1, 0] * v[0]]) / det
-    adj = jnp.stack([jnp.cross(S[1], S[2]), jnp.cross(S[2], S[0]), jnp.cross(S[0], S[1])]).T
-    return _mv(adj, v) / jnp.sum(S[0] * adj[:, 0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -362,7 +325,7 @@ def _rank1_fit(Q):
 def _start_from_b(b, ht):
     """`(A, b)` for a direction `b`: `A = N_b Y` with `Y` the rank-1 fit of the `N_bᵀ H̃_i`
     (every `H̃_i ∝ A + b w_iᵀ` projects to a multiple of `N_bᵀ A`)."""
-    Nb = _householder_basis(b / jnp.linalg.norm(b))
+    Nb = householder_basis(b / jnp.linalg.norm(b))
     Q = jnp.einsum("ja,mjk->mak", Nb, ht.reshape(-1, 3, 3)).reshape(-1, 6).T
     _, y = _rank1_fit(Q)
     return Nb @ y.reshape(2, 3), b
@@ -379,7 +342,7 @@ def _grid_starts(ht, k_grid: int, n_starts: int):
     R = jnp.einsum("mi,mj->ij", ht, ht, precision=_HI).reshape(3, 3, 3, 3)
 
     def res(b):
-        Nb = _householder_basis(b)
+        Nb = householder_basis(b)
         S = jnp.einsum("aA,cB,akcl->AkBl", Nb, Nb, R, precision=_HI).reshape(6, 6)
         return _top_eigen(S)[0]
 
@@ -406,19 +369,19 @@ def _plane_fit(A, b, ht, W, fused=True):
     least-squares solution of `(Z N_c) v ≈ y − Z c/‖c‖²` (3×3 normal equations, closed form).
     This stays well conditioned at consistent data, where `Z` has a null vector (the exact
     model) and `Zᵀ Z` is singular. Returns `(r (9,), u (4,))`, `r = y − Z u`. `fused`: how the
-    small products are formed (`_mv`)."""
-    mv = functools.partial(_mv, fused=fused)
-    mm = functools.partial(_mm, fused=fused)
-    WB = mv(jnp.swapaxes(W.reshape(-1, 3, 3), 1, 2), b)  # W (b ⊗ I₃), row-major vec
-    Z = jnp.concatenate([mv(W, A.reshape(9))[:, None], WB], axis=1)
+    small products are formed (`_linalg.mv`)."""
+    mvf = functools.partial(mv, fused=fused)
+    mmf = functools.partial(mm, fused=fused)
+    WB = mvf(jnp.swapaxes(W.reshape(-1, 3, 3), 1, 2), b)  # W (b ⊗ I₃), row-major vec
+    Z = jnp.concatenate([mvf(W, A.reshape(9))[:, None], WB], axis=1)
     c = jnp.concatenate([jnp.sum(ht * A.reshape(9))[None], jnp.sum(b[:, None] * ht.reshape(3, 3), axis=0)])
     c2 = jnp.sum(c * c)
-    Nc = _householder_basis(c / jnp.sqrt(c2))
+    Nc = householder_basis(c / jnp.sqrt(c2))
     u0 = c / c2
-    r0 = mv(W, ht) - mv(Z, u0)
-    B = mm(Z, Nc)
-    v = _solve_small(mm(B.T, B), mv(B.T, r0))
-    return r0 - mv(B, v), u0 + mv(Nc, v)
+    r0 = mvf(W, ht) - mvf(Z, u0)
+    B = mmf(Z, Nc)
+    v = solve_small(mmf(B.T, B), mvf(B.T, r0))
+    return r0 - mvf(B, v), u0 + mvf(Nc, v)
 
 
 def _plane_model(A, b, u):
@@ -566,7 +529,7 @@ def _weighted_cov_assemble(E, G, Z, F, full: bool):
     m = E.shape[0]
     Ef = E.reshape(9 * m, 7)
     EZ = Ef @ jnp.swapaxes(Z, 0, 1).reshape(7, 9 * m)
-    return Ef @ G @ Ef.T - EZ - EZ.T + _block_diag(FF)
+    return Ef @ G @ Ef.T - EZ - EZ.T + block_diag(FF)
 
 
 # --------------------------------------------------------------------------------------------
@@ -599,7 +562,7 @@ def _ml_correct(H, x, xp, Li, lv, iters):
     def gn(H_, u):
         r = _ml_point_residual(H_, u, x, xp, Li, lv)
         J = _ml_point_jacobian(H_, u, Li, lv)
-        return u - _solve_small(J.T @ J, J.T @ r)
+        return u - solve_small(J.T @ J, J.T @ r)
 
     Hs = jax.lax.stop_gradient(H)
     u = jax.lax.fori_loop(0, iters, lambda _, u: gn(Hs, u), (x - c) / l)
@@ -900,7 +863,7 @@ def _run_independent(prep, full):
     G = prep["G"]
     cov = jnp.einsum("mik,mjk->mij", G, G, precision=_HI)
     dtype = G.dtype
-    return (prep["H"], _block_diag(cov) if full else cov, jnp.asarray(val.Status.OK, jnp.int32),
+    return (prep["H"], block_diag(cov) if full else cov, jnp.asarray(val.Status.OK, jnp.int32),
             jnp.zeros((), jnp.int32), jnp.full((), jnp.nan, dtype))
 
 

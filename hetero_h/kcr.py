@@ -17,8 +17,8 @@ the SPEC §1 representative in pixels by the Jacobian of `h̃ ↦ rep(T'⁻¹ H�
 the scales `1/l`, `1/l'`). The bound does not depend on that choice (it is the bound of the
 pixel-representative parameterisation).
 
-Small symmetric positive-definite systems (2×2, 4×4, 9×9) are solved with a written-out
-Cholesky factorisation ([`spd_solve`][]): no LAPACK call per instance inside `vmap` (SPEC §3).
+The small dense linear algebra (2×2 inverses, the tangent-space pseudo-inverse) is that of
+`hetero_h._linalg`.
 """
 
 import functools
@@ -28,6 +28,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from . import _validation as val
+from ._linalg import inv2, pinv_perp
 from .covariance import _noise_cov_blocks, _to_representative
 from .dlt import _design_matrix, representative
 from .geometry import residual_jacobian
@@ -36,73 +37,6 @@ from .normalization import _transform, centroid_and_scale
 _HI = jax.lax.Precision.HIGHEST
 
 __all__ = ["kcr_bound"]
-
-
-# --------------------------------------------------------------------------------------------
-# small dense linear algebra, written out (no LAPACK inside vmap)
-
-
-def cholesky(S: Float[Array, "... k k"]) -> Float[Array, "... k k"]:
-    """Lower Cholesky factor of a (stack of) small SPD matrices, written out column by column."""
-    k = S.shape[-1]
-    L = [[None] * k for _ in range(k)]
-    for j in range(k):
-        d = S[..., j, j] - sum((L[j][p] ** 2 for p in range(j)), jnp.zeros_like(S[..., 0, 0]))
-        L[j][j] = jnp.sqrt(d)
-        for i in range(j + 1, k):
-            s = S[..., i, j] - sum((L[i][p] * L[j][p] for p in range(j)), jnp.zeros_like(S[..., 0, 0]))
-            L[i][j] = s / L[j][j]
-    z = jnp.zeros_like(S[..., 0, 0])
-    return jnp.stack([jnp.stack([L[i][j] if j <= i else z for j in range(k)], -1) for i in range(k)], -2)
-
-
-def lower_solve(L, B):
-    """`L⁻¹ B` for lower-triangular `L` (..., k, k) and `B` (..., k, m), by forward substitution."""
-    k = L.shape[-1]
-    rows = []
-    for i in range(k):
-        r = B[..., i, :]
-        for p in range(i):
-            r = r - L[..., i, p, None] * rows[p]
-        rows.append(r / L[..., i, i, None])
-    return jnp.stack(rows, -2)
-
-
-def upper_solve_t(L, B):
-    """`L⁻ᵀ B` for lower-triangular `L` (..., k, k), by back substitution."""
-    k = L.shape[-1]
-    rows = [None] * k
-    for i in reversed(range(k)):
-        r = B[..., i, :]
-        for p in range(i + 1, k):
-            r = r - L[..., p, i, None] * rows[p]
-        rows[i] = r / L[..., i, i, None]
-    return jnp.stack(rows, -2)
-
-
-def spd_solve(S: Float[Array, "k k"], B: Float[Array, "k m"]) -> Float[Array, "k m"]:
-    """`S⁻¹ B` for a symmetric positive-definite `S` (Cholesky, then two triangular solves)."""
-    L = jnp.linalg.cholesky(S)
-    Y = jax.lax.linalg.triangular_solve(L, B, left_side=True, lower=True)
-    return jax.lax.linalg.triangular_solve(L, Y, left_side=True, lower=True, transpose_a=True)
-
-
-def inv2(C: Float[Array, "... 2 2"]) -> Float[Array, "... 2 2"]:
-    """Closed-form inverse of (a stack of) 2×2 matrices."""
-    a, b, c, d = C[..., 0, 0], C[..., 0, 1], C[..., 1, 0], C[..., 1, 1]
-    det = a * d - b * c
-    return jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-c, a], -1)], -2) / det[..., None, None]
-
-
-def pinv_perp(M: Float[Array, "9 9"], h: Float[Array, " 9"]) -> Float[Array, "9 9"]:
-    """Pseudo-inverse of `M` restricted to the complement of `h`: `Q (Q M Q + ĥĥᵀ)⁻¹ Q`,
-    `Q = I − ĥĥᵀ`. Equals the rank-8 pseudo-inverse `M⁺₈` when `M h = 0` (true `h`, noise-free
-    points); at an estimate it is the covariance of the 8 directions the estimate can move in."""
-    hn = h / jnp.linalg.norm(h)
-    Q = jnp.eye(9, dtype=M.dtype) - jnp.outer(hn, hn)
-    P = Q @ M @ Q
-    P = 0.5 * (P + P.T) + jnp.outer(hn, hn) * jnp.trace(M) / 9.0
-    return Q @ spd_solve(P, Q)
 
 
 # --------------------------------------------------------------------------------------------

@@ -55,6 +55,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import _validation as val
 from . import kcr as K
+from ._linalg import cholesky, inv2, lower_solve, spd_solve
 from ._nullspace import _svd, null_vector, null_vector_and_singular_values
 from ._validation import Status
 from .covariance import _noise_cov_blocks
@@ -131,7 +132,7 @@ def _schur_parts(Jh, Jx, gh, lam):
     if Jx is None:
         return U, None, None
     V = jnp.einsum("pqa,pqb->pab", Jx, Jx, precision=_HI) + lam * jnp.eye(2, dtype=Jh.dtype)
-    Vinv = K.inv2(V)
+    Vinv = inv2(V)
     Wm = jnp.einsum("pqi,pqa->pia", Jh, Jx, precision=_HI)
     S = U - jnp.einsum("pia,pab,pjb->ij", Wm, Vinv, Wm, precision=_HI)
     return 0.5 * (S + S.T), Vinv, Wm
@@ -170,11 +171,11 @@ class _SchurDampedNewtonDescent(optx.AbstractDescent):
         S, Vinv, Wm = _schur_parts(state.Jh, state.Jx, state.gh, lam)
         bh = jnp.einsum("pqi,pq->i", state.Jh, state.r, precision=_HI) + state.gh * state.g
         if state.Jx is None:
-            dh = K.spd_solve(S, bh[:, None])[:, 0]
+            dh = spd_solve(S, bh[:, None])[:, 0]
             return -dh, optx.RESULTS.successful
         bx = jnp.einsum("pqa,pq->pa", state.Jx, state.r, precision=_HI)
         rhs = bh - jnp.einsum("pia,pab,pb->i", Wm, Vinv, bx, precision=_HI)
-        dh = K.spd_solve(S, rhs[:, None])[:, 0]
+        dh = spd_solve(S, rhs[:, None])[:, 0]
         dx = jnp.einsum("pab,pb->pa", Vinv, bx - jnp.einsum("pia,i->pa", Wm, dh, precision=_HI), precision=_HI)
         return (-dh, -dx), optx.RESULTS.successful
 
@@ -272,8 +273,8 @@ def _info(status_in, result, steps, h, cost, w):
 
 def _chol_factor_inverse(Pi):
     """`L_α⁻¹` (n, 4, 4) with `L_α L_αᵀ = Σ_α`."""
-    L = K.cholesky(Pi)
-    return K.lower_solve(L, jnp.broadcast_to(jnp.eye(Pi.shape[-1], dtype=Pi.dtype), Pi.shape))
+    L = cholesky(Pi)
+    return lower_solve(L, jnp.broadcast_to(jnp.eye(Pi.shape[-1], dtype=Pi.dtype), Pi.shape))
 
 
 def _sampson_cost(h, p: _Problem):
@@ -323,7 +324,7 @@ def _gold_standard(x, xp, H0, w, Pi, max_steps, rtol, atol, with_xi=False):
     S, Vinv, Wm = _schur_parts(Jh, Jx, gh, 0.0)
     Jeff = Jh - jnp.einsum("pqa,pab,pib->pqi", Jx, Vinv, Wm, precision=_HI)  # (n, 4, 9)
     B = jnp.einsum("pqi,pqj->pij", Jeff, Linv, precision=_HI)  # (n, 9, 4)
-    Xt = -K.spd_solve(S, jnp.moveaxis(B, 0, 1).reshape(9, -1)).reshape(9, -1, 4)
+    Xt = -spd_solve(S, jnp.moveaxis(B, 0, 1).reshape(9, -1)).reshape(9, -1, 4)
     Xi = K.to_pixel_xi(fr, h, jnp.moveaxis(Xt, 1, 0))
     return H, Xi, info
 
@@ -373,7 +374,7 @@ def _sampson_residual(h, p: _Problem):
     e = jnp.einsum("pqi,i->pq", A, h, precision=_HI)
     C = jnp.einsum("pai,pij,pbj->pab", J, p.Pi, J, precision=_HI)
     C = jnp.where(p.w[:, None, None] > 0, C, jnp.eye(2, dtype=h.dtype))
-    r = K.lower_solve(K.cholesky(C), e[:, :, None])[:, :, 0] * p.w[:, None]
+    r = lower_solve(cholesky(C), e[:, :, None])[:, :, 0] * p.w[:, None]
     return r, (h @ h - 1.0)[None]
 
 

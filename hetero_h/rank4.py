@@ -15,6 +15,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import _validation as val
 from . import wlra
+from ._linalg import adjugate, orth_complement
 from ._nullspace import null_vector, null_vector_and_singular_values
 from .dlt import representative
 
@@ -398,15 +399,9 @@ def translation_kernel(t: Float[Array, " 3"]) -> Float[Array, "6 3"]:
     space of M for consistent homographies with translation direction `t`. Smooth in `t`
     (`l_k` are the projections of a fixed orthonormal pair onto `t^⊥`, valid away from it)."""
     t = t / jnp.linalg.norm(t)
-    B = _orth_complement(jax.lax.stop_gradient(t))
+    B = orth_complement(jax.lax.stop_gradient(t)[:, None])
     l1, l2 = (B[:, k] - t * jnp.dot(t, B[:, k]) for k in range(2))
     return jnp.stack([_L(l1), _L(l2), _L12(l1, l2)], axis=1)
-
-
-def _orth_complement(t):
-    """Orthonormal basis (3, 2) of `t^⊥` (t (3,))."""
-    U = jnp.linalg.svd(t[:, None], full_matrices=True)[0]
-    return U[:, 1:]
 
 
 def _projector_parts(A, k):
@@ -548,7 +543,7 @@ def translation_direction(
         t0 = jax.lax.stop_gradient(jnp.where(status == val.Status.OK, t, jnp.array([1.0, 0.0, 0.0], t.dtype)))
 
         def fit(start):
-            chart = _TranslationChart(start, _orth_complement(start))
+            chart = _TranslationChart(start, orth_complement(start[:, None]))
             res = wlra.weighted_low_rank(M, cov, 3, kernel=(chart, jnp.zeros(2, M.dtype)), max_steps=max_steps)
             return chart(res.theta, kernel=False), res
 
@@ -590,7 +585,7 @@ class _TranslationChart(eqx.Module):
 def _starts(t0):
     """Starts of the weighted fit: the plain t0 and 6 fixed directions spread over the
     hemisphere around it (the cost has local minima when t0 is far off, e.g. σ = 1 px, 4 planes)."""
-    B = _orth_complement(t0)
+    B = orth_complement(t0[:, None])
     out = [t0]
     for k in range(6):
         a = 2 * np.pi * k / 6
@@ -606,10 +601,8 @@ def _finite_cost(res):
 def _two_plane_translation(h):
     """`(t, gap)`: the two-plane route (see [`translation_direction`][]) for h (2, 9); `gap` is the
     relative distance of the distinct eigenvalue from the double one (0: not determined)."""
-    from .geometry import _adjugate  # noqa: PLC0415 - private helper of a sibling module
-
     H1, H2 = h[0].reshape(3, 3), h[1].reshape(3, 3)
-    G = jnp.matmul(H2, _adjugate(H1), precision=_HI)
+    G = jnp.matmul(H2, adjugate(H1), precision=_HI)
     G = G / jnp.linalg.norm(G)
     tr = jnp.trace(G)
     c2 = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0] + G[0, 0] * G[2, 2] - G[0, 2] * G[2, 0] + G[1, 1] * G[2, 2] - G[1, 2] * G[2, 1]

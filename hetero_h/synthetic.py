@@ -47,6 +47,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import _validation as val
+from ._linalg import block_diag, sqrt_psd
 from .dlt import representative
 from .geometry import homogeneous
 
@@ -574,19 +575,8 @@ def noise_covariance(n: int, *, sigma=None, sigmas=None, point_cov=None, dense: 
     else:
         C = p
     if dense:
-        eye = jnp.eye(n, dtype=C.dtype)
-        return jnp.einsum("ij,iab->iajb", eye, C).reshape(4 * n, 4 * n)
+        return block_diag(C)
     return C
-
-
-def _sqrt_psd(C):
-    """A factor `L` with `L Lᵀ = C` per point: the Cholesky factor, or, where that fails
-    (a singular PSD matrix), the symmetric square root from `eigh` with eigenvalues clipped at 0."""
-    L = jnp.linalg.cholesky(C)
-    w, V = jnp.linalg.eigh(C)
-    S = (V * jnp.sqrt(jnp.maximum(w, 0.0))[..., None, :]) @ jnp.swapaxes(V, -1, -2)
-    bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1), keepdims=True)
-    return jnp.where(bad, S, L)
 
 
 def add_noise(key, x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, sigma=None, sigmas=None, point_cov=None):
@@ -627,7 +617,7 @@ def _perturb(key, x, xp, p, kind):
         s1, s2 = (s.astype(dtype) for s in p)
         e = z * jnp.stack([s1, s1, s2, s2])
     else:
-        L = _sqrt_psd(p.astype(dtype))
+        L = sqrt_psd(p.astype(dtype))
         e = jnp.einsum("nij,nj->ni", L, z, precision=_HI)
     return x + e[:, :2], xp + e[:, 2:]
 

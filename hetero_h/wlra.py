@@ -43,6 +43,7 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
+from ._linalg import orth_complement
 
 __all__ = ["WLRAResult", "weighted_low_rank", "DenseCovariance"]
 
@@ -107,13 +108,7 @@ class _Chart(eqx.Module):
 
 
 def _chart(N0):
-    return _Chart(N0, jax.lax.stop_gradient(_orth_complement(N0)))
-
-
-def _orth_complement(N):
-    """Orthonormal basis of span(N)^⊥ (b, b − k), N (b, k)."""
-    U, _, _ = jnp.linalg.svd(N, full_matrices=True)
-    return U[:, N.shape[1]:]
+    return _Chart(N0, jax.lax.stop_gradient(orth_complement(N0)))
 
 
 def _orthonormal(N):

@@ -20,6 +20,7 @@ import hetero_h as hh
 from hetero_h import joint, rank4
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
+from hetero_h._linalg import householder_basis
 
 M, N = 3, 20
 ROUTES = ("independent", "weighted", "ml")
@@ -460,14 +461,14 @@ def test_grid_residual_equals_the_rank1_fit(noisy):
     B = np.asarray(joint._hemisphere(256, ht.dtype))
     direct = []
     for b in B[::17]:
-        Nb = np.asarray(joint._householder_basis(jnp.asarray(b)))
+        Nb = np.asarray(householder_basis(jnp.asarray(b)))
         Q = np.einsum("ja,mjk->mak", Nb, np.asarray(ht).reshape(-1, 3, 3)).reshape(M, 6).T
         s = np.linalg.svd(Q, compute_uv=False)
         direct.append(np.sum(s[1:] ** 2))
     R = jnp.einsum("mi,mj->ij", ht, ht).reshape(3, 3, 3, 3)
 
     def res(b):
-        Nb = joint._householder_basis(b)
+        Nb = householder_basis(b)
         return joint._top_eigen(jnp.einsum("aA,cB,akcl->AkBl", Nb, Nb, R).reshape(6, 6))[0]
 
     grid = np.asarray(jax.vmap(res)(jnp.asarray(B)))
