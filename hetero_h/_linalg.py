@@ -95,7 +95,8 @@ def adjugate(H: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
 
 
 def mv(M: Float[Array, "*batch k l"], v: Float[Array, "*batch l"], fused: bool = True) -> Float[Array, "*batch k"]:
-    """`M v`. With `fused=True` a broadcast multiply and a sum, which XLA fuses with the
+    """`M v` for `M` (..., k, l) and `v` (l,) (with `fused=True` also `v` (..., l), batched
+    like `M`). With `fused=True` a broadcast multiply and a sum, which XLA fuses with the
     neighbouring elementwise work of a small problem; with `fused=False` a `matmul` at the
     highest precision, which scales better when the batch of products is large. Both give the
     same values to rounding."""

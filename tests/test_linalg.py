@@ -1,0 +1,229 @@
+"""The small dense linear algebra of `hetero_h._linalg` against NumPy / SciPy (LAPACK), in
+float64 (conftest enables x64), on seeded random inputs; each helper once as called and once
+under `jax.vmap`, and the written-out helpers checked to trace without a LAPACK primitive.
+
+Tolerances are relative to the size of the result: 1e-12 for well-conditioned inputs (the
+random SPD matrices below have condition numbers below ~1e3), looser only where stated.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+from hetero_h import _linalg as la
+from hetero_h import montecarlo as mc
+
+RTOL = 1e-12
+
+
+def _spd(rng, k, *batch):
+    """Well-conditioned SPD matrices (*batch, k, k): `A Aᵀ + k I`."""
+    A = rng.standard_normal((*batch, k, k))
+    return A @ np.swapaxes(A, -1, -2) + k * np.eye(k)
+
+
+def _close(a, b, rtol=RTOL):
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.shape == b.shape, (a.shape, b.shape)
+    scale = max(np.abs(b).max(), 1.0)
+    assert np.abs(a - b).max() <= rtol * scale, np.abs(a - b).max() / scale
+
+
+def _lapack_free(f, *args):
+    """No LAPACK-backed primitive in the jaxpr of `vmap(f)` (montecarlo.LAPACK_PRIMITIVES)."""
+    jaxpr = jax.make_jaxpr(jax.vmap(f))(*args)
+    found = mc._primitives(jaxpr.jaxpr, set()) & mc.LAPACK_PRIMITIVES
+    assert not found, found
+
+
+# --------------------------------------------------------------------------------------------
+# written out
+
+
+@pytest.mark.parametrize("k", [2, 3, 4, 9])
+def test_cholesky_matches_lapack(k):
+    rng = np.random.default_rng([1, k])
+    S = _spd(rng, k, 5)
+    L = la.cholesky(jnp.asarray(S))
+    _close(L, np.linalg.cholesky(S))
+    _close(L[0], la.cholesky(jnp.asarray(S[0])))  # unbatched call: the same
+    _close(jax.vmap(la.cholesky)(jnp.asarray(S)), np.linalg.cholesky(S))
+    _lapack_free(la.cholesky, jnp.asarray(S))
+
+
+def test_cholesky_is_nan_where_not_positive_definite():
+    S = jnp.array([[1.0, 2.0], [2.0, 1.0]])  # eigenvalues 3, −1
+    assert np.isnan(np.asarray(la.cholesky(S))[1, 1])
+
+
+@pytest.mark.parametrize("k", [2, 4, 9])
+def test_triangular_solves_match_scipy(k):
+    rng = np.random.default_rng([2, k])
+    L = np.linalg.cholesky(_spd(rng, k, 6))
+    B = rng.standard_normal((6, k, 3))
+    ref_lo = np.stack([scipy.linalg.solve_triangular(L[i], B[i], lower=True) for i in range(6)])
+    ref_up = np.stack([scipy.linalg.solve_triangular(L[i], B[i], lower=True, trans="T") for i in range(6)])
+    # the strict upper triangle of L is not read
+    Lj = jnp.asarray(L + np.triu(rng.standard_normal((k, k)), 1))
+    _close(la.lower_solve(Lj, jnp.asarray(B)), ref_lo)
+    _close(la.upper_solve_t(Lj, jnp.asarray(B)), ref_up)
+    _close(jax.vmap(la.lower_solve)(Lj, jnp.asarray(B)), ref_lo)
+    _close(jax.vmap(la.upper_solve_t)(Lj, jnp.asarray(B)), ref_up)
+    _lapack_free(la.lower_solve, Lj, jnp.asarray(B))
+    _lapack_free(la.upper_solve_t, Lj, jnp.asarray(B))
+
+
+def test_cholesky_and_both_solves_solve_the_spd_system():
+    rng = np.random.default_rng(3)
+    S, B = _spd(rng, 4, 8), rng.standard_normal((8, 4, 2))
+    L = la.cholesky(jnp.asarray(S))
+    _close(la.upper_solve_t(L, la.lower_solve(L, jnp.asarray(B))), np.linalg.solve(S, B))
+
+
+def test_inv2_matches_numpy():
+    rng = np.random.default_rng(4)
+    C = rng.standard_normal((7, 2, 2)) + 2 * np.eye(2)
+    _close(la.inv2(jnp.asarray(C)), np.linalg.inv(C), rtol=1e-11)
+    _close(jax.vmap(la.inv2)(jnp.asarray(C)), np.linalg.inv(C), rtol=1e-11)
+    _lapack_free(la.inv2, jnp.asarray(C))
+
+
+def test_adjugate_is_det_times_inverse():
+    rng = np.random.default_rng(5)
+    H = rng.standard_normal((6, 3, 3))
+    ref = np.linalg.det(H)[:, None, None] * np.linalg.inv(H)
+    _close(la.adjugate(jnp.asarray(H[0])), ref[0], rtol=1e-11)
+    _close(jax.vmap(la.adjugate)(jnp.asarray(H)), ref, rtol=1e-11)
+    _lapack_free(la.adjugate, jnp.asarray(H))
+    # finite at a singular matrix (rank 2: the adjugate has rank 1 and H adj(H) = 0)
+    Hs = H[0].copy()
+    Hs[:, 2] = Hs[:, 0] + Hs[:, 1]
+    A = np.asarray(la.adjugate(jnp.asarray(Hs)))
+    assert np.all(np.isfinite(A)) and np.abs(Hs @ A).max() <= 1e-12 * np.abs(A).max()
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_small_products_match_numpy(fused):
+    rng = np.random.default_rng(6)
+    M, N, v = rng.standard_normal((4, 3)), rng.standard_normal((3, 5)), rng.standard_normal(3)
+    _close(la.mv(jnp.asarray(M), jnp.asarray(v), fused=fused), M @ v)
+    _close(la.mm(jnp.asarray(M), jnp.asarray(N), fused=fused), M @ N)
+    Ms, vs, Ns = rng.standard_normal((6, 4, 3)), rng.standard_normal((6, 3)), rng.standard_normal((6, 3, 5))
+    _close(la.mv(jnp.asarray(Ms), jnp.asarray(v), fused=fused), Ms @ v)  # a stack of M, one v
+    if fused:  # batched v too
+        _close(la.mv(jnp.asarray(Ms), jnp.asarray(vs)), np.einsum("bij,bj->bi", Ms, vs))
+    _close(jax.vmap(lambda a, b: la.mv(a, b, fused=fused))(jnp.asarray(Ms), jnp.asarray(vs)),
+           np.einsum("bij,bj->bi", Ms, vs))
+    _close(jax.vmap(lambda a, b: la.mm(a, b, fused=fused))(jnp.asarray(Ms), jnp.asarray(Ns)), Ms @ Ns)
+    if fused:
+        _lapack_free(la.mm, jnp.asarray(Ms), jnp.asarray(Ns))
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_solve_small_matches_numpy(k):
+    rng = np.random.default_rng([7, k])
+    S, v = _spd(rng, k, 9), rng.standard_normal((9, k))
+    ref = np.linalg.solve(S, v[..., None])[..., 0]
+    _close(la.solve_small(jnp.asarray(S[0]), jnp.asarray(v[0])), ref[0])
+    _close(jax.vmap(la.solve_small)(jnp.asarray(S), jnp.asarray(v)), ref)
+    _lapack_free(la.solve_small, jnp.asarray(S), jnp.asarray(v))
+
+
+@pytest.mark.parametrize("k", [3, 4, 6])
+def test_householder_basis_is_an_orthonormal_basis_of_the_complement(k):
+    rng = np.random.default_rng([8, k])
+    U = rng.standard_normal((10, k))
+    U[1, 0] = -abs(U[1, 0])  # both signs of u₀
+    U[2, 0] = abs(U[2, 0])
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    N = np.asarray(jax.vmap(la.householder_basis)(jnp.asarray(U)))
+    assert N.shape == (10, k, k - 1)
+    for u, Nb in zip(U, N):
+        _close(Nb.T @ Nb, np.eye(k - 1))
+        assert np.abs(u @ Nb).max() <= 1e-14
+        # the projector onto u⊥ is basis-independent: compare with scipy's null_space
+        Z = scipy.linalg.null_space(u[None, :])
+        _close(Nb @ Nb.T, Z @ Z.T)
+    _close(la.householder_basis(jnp.asarray(U[0])), N[0])
+    _lapack_free(la.householder_basis, jnp.asarray(U))
+
+
+def test_block_diag_matches_scipy():
+    rng = np.random.default_rng(9)
+    B = rng.standard_normal((5, 4, 4))
+    ref = scipy.linalg.block_diag(*B)
+    D = np.asarray(la.block_diag(jnp.asarray(B)))
+    assert np.array_equal(D, ref)  # exact: copies and zeros
+    Bs = rng.standard_normal((3, 2, 3, 3))
+    Ds = np.asarray(jax.vmap(la.block_diag)(jnp.asarray(Bs)))
+    assert np.array_equal(Ds, np.stack([scipy.linalg.block_diag(*b) for b in Bs]))
+
+
+# --------------------------------------------------------------------------------------------
+# LAPACK-backed
+
+
+def test_spd_solve_matches_numpy():
+    rng = np.random.default_rng(10)
+    S, B = _spd(rng, 9, 4), rng.standard_normal((4, 9, 3))
+    ref = np.linalg.solve(S, B)
+    _close(la.spd_solve(jnp.asarray(S[0]), jnp.asarray(B[0])), ref[0])
+    _close(jax.vmap(la.spd_solve)(jnp.asarray(S), jnp.asarray(B)), ref)
+
+
+def test_pinv_perp_is_the_rank8_pseudo_inverse_at_a_null_vector():
+    """`M h = 0` (M PSD of rank 8): equals `np.linalg.pinv`; otherwise it is the inverse of
+    `Q M Q` on `h⊥` (checked against pinv of `Q M Q`)."""
+    rng = np.random.default_rng(11)
+    hs, Ms, refs = [], [], []
+    for _ in range(3):
+        h = rng.standard_normal(9)
+        A = rng.standard_normal((20, 9))
+        A -= np.outer(A @ h, h) / (h @ h)  # rows orthogonal to h: M h = 0, rank 8
+        M = A.T @ A
+        hs.append(h), Ms.append(M), refs.append(np.linalg.pinv(M, rcond=1e-10, hermitian=True))
+    hs, Ms, refs = np.stack(hs), np.stack(Ms), np.stack(refs)
+    _close(la.pinv_perp(jnp.asarray(Ms[0]), jnp.asarray(hs[0])), refs[0], rtol=1e-10)
+    _close(jax.vmap(la.pinv_perp)(jnp.asarray(Ms), jnp.asarray(hs)), refs, rtol=1e-10)
+    # a regular M: the pseudo-inverse of its compression Q M Q to h⊥
+    M = _spd(rng, 9)
+    h = rng.standard_normal(9)
+    Q = np.eye(9) - np.outer(h, h) / (h @ h)
+    _close(la.pinv_perp(jnp.asarray(M), jnp.asarray(h)), np.linalg.pinv(Q @ M @ Q, rcond=1e-10, hermitian=True),
+           rtol=1e-10)
+    # independent of the scale and sign of h
+    _close(la.pinv_perp(jnp.asarray(M), jnp.asarray(-3.0 * h)), la.pinv_perp(jnp.asarray(M), jnp.asarray(h)))
+
+
+def test_sqrt_psd_is_cholesky_or_the_symmetric_root():
+    rng = np.random.default_rng(12)
+    C = _spd(rng, 4, 3)
+    A = rng.standard_normal((4, 3))
+    A[1] = 0.0
+    C[1] = A @ A.T  # singular PSD with an exactly zero pivot: Cholesky fails (NaN)
+    assert not np.all(np.isfinite(np.asarray(jnp.linalg.cholesky(jnp.asarray(C[1])))))
+    L = np.asarray(la.sqrt_psd(jnp.asarray(C)))
+    _close(L[[0, 2]], np.linalg.cholesky(C[[0, 2]]))
+    w, V = scipy.linalg.eigh(C[1])
+    _close(L[1], (V * np.sqrt(np.maximum(w, 0.0))) @ V.T, rtol=1e-7)  # the 0 eigenvalue rounds to ~eps, its root to ~√eps
+    _close(L[1], L[1].T)  # the symmetric root
+    for Li, Ci in zip(L, C):
+        _close(Li @ Li.T, Ci)
+    _close(jax.vmap(la.sqrt_psd)(jnp.asarray(C)), L)
+
+
+@pytest.mark.parametrize("shape", [(3, 1), (6, 2), (9, 4)])
+def test_orth_complement_is_an_orthonormal_basis_of_the_complement(shape):
+    rng = np.random.default_rng([13, *shape])
+    N = rng.standard_normal((5, *shape))
+    B = np.asarray(jax.vmap(la.orth_complement)(jnp.asarray(N)))
+    b, k = shape
+    assert B.shape == (5, b, b - k)
+    for Ni, Bi in zip(N, B):
+        _close(Bi.T @ Bi, np.eye(b - k))
+        assert np.abs(Ni.T @ Bi).max() <= 1e-12 * np.abs(Ni).max()
+        Z = scipy.linalg.null_space(Ni.T)
+        _close(Bi @ Bi.T, Z @ Z.T)
+    _close(la.orth_complement(jnp.asarray(N[0])), B[0])
