@@ -23,6 +23,7 @@ from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from ._eager import compiled_when_eager
+from ._linalg import adjugate
 from .covariance import (
     _checked,
     _inverse_transfer_jacobians,
@@ -78,7 +79,7 @@ class Fit(eqx.Module):
         x = val.points("x", x, min_points=1)
         frame_in, frame_out = self.frame[::-1] if inverse else self.frame
         (c, l), (cp, lp) = frame_in, frame_out
-        Hn = self.Hn if not inverse else _adj(self.Hn)
+        Hn = self.Hn if not inverse else adjugate(self.Hn)
         return cp + lp * _transfer(Hn, (x - c) / l)
 
     def transfer_covariance(
@@ -131,11 +132,6 @@ class Fit(eqx.Module):
         status = getattr(self.info, "status", 0)
         return val.repr_fields("Fit", sigma=self.sigma[..., 1], n=jnp.asarray(self.Xi.shape[-1] // 4),
                      status=status) + f"\n  H = {jnp.asarray(self.H).tolist()!r}"
-
-
-def _adj(H):
-    c0, c1, c2 = H[:, 0], H[:, 1], H[:, 2]
-    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])
 
 
 def _duplicates(x, xp, mask):
