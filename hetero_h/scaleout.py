@@ -172,6 +172,9 @@ def output_folder(out):
     others, so that only one process writes results and checkpoints."""
     import jax
 
+    if out is None:  # a command that writes nothing unless asked (`hetero-h estimate` without --out)
+        yield None
+        return
     if jax.process_count() == 1 or jax.process_index() == 0:
         yield Path(out)
         return
