@@ -99,10 +99,17 @@ def to_frame(H, Xi, frame1, frame2):
     return Hn, Xn
 
 
-def _host_checks(x, xp, *_, mask=None, view_ratio=1.0, **__):
+def _host_checks(x, xp, H=None, *, mask=None, view_ratio=1.0, rows=2, noise_jacobian=None, **_):
     """The value checks of [`estimate_noise_level`][] its body skips under tracing (`_eager`)."""
-    val.point_pair(x, xp, min_points=5, mask=mask)
+    x, xp = val.point_pair(x, xp, min_points=5, mask=mask)
     val.positive("view_ratio", view_ratio)
+    if H is not None:
+        H = val.homography_rep("H", H)
+    if noise_jacobian is not None:
+        Xi = val.float_array("noise_jacobian", noise_jacobian)
+        if Xi.shape == (9, 4 * x.shape[0]):  # (the shape error is raised by the body)
+            Href = H if H is not None else normalized_dlt(x, xp, rows=rows, mask=mask)
+            val.check_jacobian_of("noise_jacobian", Xi, Href)
 
 
 @compiled_when_eager(checks=_host_checks)

@@ -292,6 +292,16 @@ def test_estimate_unlabelled_robust(tmp_path, one_plane):
     assert _nees(p["H"], p["covariance"], H_true) < NEES_BOUND
 
 
+def test_estimate_without_out_prints_and_writes_nothing(tmp_path, one_plane, capsys, monkeypatch):
+    """`hetero-h estimate FILE` (no --out) prints the summary and writes no file (it crashed:
+    the output folder of None)."""
+    _, _, _, path = one_plane
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["estimate", str(path)]) == 0
+    assert "1 plane(s)" in capsys.readouterr().out
+    assert not list(tmp_path.iterdir())
+
+
 @pytest.mark.skipif(importlib.util.find_spec("hetero_h.robust") is not None,
                     reason="hetero_h.robust is present")
 def test_detect_without_robust_module_says_so(one_plane, capsys):
