@@ -38,20 +38,8 @@ from .normalization import normalization_transform as normalization_transform
 from .parameterization import from_h33 as from_h33
 from .parameterization import to_h33 as to_h33
 from .kcr import kcr_bound as kcr_bound
-from .optimal import OptimalInfo as OptimalInfo
-from .optimal import fns as fns
-from .optimal import gold_standard as gold_standard
-from .optimal import hyper_least_squares as hyper_least_squares
-from .optimal import hyper_renormalization as hyper_renormalization
-from .optimal import sampson_fit as sampson_fit
 
 __version__ = "0.1.0"
-from . import joint as joint
-from . import rank4 as rank4
-from . import wlra as wlra
-from .joint import JointInfo as JointInfo
-from .joint import constrained_dlt as constrained_dlt
-from .joint import joint_homographies as joint_homographies
 from . import robust as robust
 from .robust import RobustInfo as RobustInfo
 from .robust import detect_planes as detect_planes
@@ -60,14 +48,26 @@ from . import io as io
 from .io import read_matches as read_matches
 
 
-#: application modules, imported on first use (`hh.estimate`, `hh.plot`): the library's import
-#: does not load them (nor matplotlib)
-_LAZY = ("estimate", "plot")
+#: imported on first use: the application modules (`hh.estimate`, `hh.plot`: matplotlib) and
+#: the modules built on optimistix (the optimal, joint and rank-4 estimators), so that
+#: `import hetero_h` for a DLT or a `fit` does not load them
+_LAZY_MODULES = ("estimate", "plot", "optimal", "joint", "rank4", "wlra")
+_LAZY_NAMES = {
+    "OptimalInfo": "optimal", "fns": "optimal", "gold_standard": "optimal", "hyper_least_squares": "optimal",
+    "hyper_renormalization": "optimal", "sampson_fit": "optimal",
+    "JointInfo": "joint", "constrained_dlt": "joint", "joint_homographies": "joint",
+}
 
 
 def __getattr__(name):
-    if name in _LAZY:
-        import importlib
+    import importlib
 
+    if name in _LAZY_MODULES:
         return importlib.import_module(f".{name}", __name__)
+    if name in _LAZY_NAMES:
+        return getattr(importlib.import_module(f".{_LAZY_NAMES[name]}", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY_MODULES) | set(_LAZY_NAMES))

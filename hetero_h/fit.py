@@ -249,9 +249,9 @@ def fit(
     **Returns:** a [`Fit`][]. Eager calls raise on bad or degenerate input, as the estimator
     does; under `jit` the fields are NaN and `info.status` says why.
     """
-    table = methods()
+    table = _BUILTIN if isinstance(method, str) and method in _BUILTIN else methods()  # optimal: on demand
     if not isinstance(method, str) or method not in table:
-        raise ValueError(f"method must be one of {sorted(table)}, got {method!r}")
+        raise ValueError(f"method must be one of {sorted(methods())}, got {method!r}")
     val.point_pair(x, xp, min_points=5, mask=mask)  # first: σ̂ needs 5 points, not the DLT's 4
     x, xp, rows, mask = _checked(x, xp, options.get("rows", 2), mask)
     n = x.shape[0]

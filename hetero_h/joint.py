@@ -426,8 +426,8 @@ def _gauss_newton_or_lm(fn, y0, args, max_steps, rtol, atol):
         r = fn(y, args)
         return jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r**2), jnp.inf)
 
-    c = cost(sol.value)
-    ok = (sol.result == optx.RESULTS.successful) & (c <= cost(y0)) & jnp.isfinite(c)
+    c, c0 = jax.vmap(cost)(jnp.stack([sol.value, y0]))  # one trace of the residual for both
+    ok = (sol.result == optx.RESULTS.successful) & (c <= c0) & jnp.isfinite(c)
     k = jnp.asarray(sol.stats["num_steps"], jnp.int32)
 
     def lm(_):

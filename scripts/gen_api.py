@@ -76,6 +76,7 @@ def generate() -> str:
 
     # the names hetero_h/__init__.py binds itself (not submodules some other import loaded)
     exported = set(re.findall(r"^from \.\S* import \w+ as (\w+)$", (ROOT / "hetero_h" / "__init__.py").read_text(), re.M))
+    exported |= set(hh._LAZY_MODULES) | set(hh._LAZY_NAMES)  # imported on first use
     top, modules = [], []
     for name in sorted(n for n in exported if not n.startswith("_")):
         obj = getattr(hh, name)
