@@ -289,11 +289,31 @@ def test_float32():
 
 
 def test_pytree_output():
-    est = lambda x, xp: {"c": jnp.mean(x, 0), "m": jnp.mean(xp)}  # noqa: E731
-    r = mc.run(est, X, XP, mc.iid(SIGMA), trials=32, key=0, progress=False)
-    assert r.mean.shape == (3,)
+    """A dict-valued estimator gives the moments of its flat equivalent (same key, same draws),
+    in the leaf order that `unravel` undoes, and they match the closed form: under i.i.d. noise
+    σ the centroid of x is N(mean X, σ²/n I₂), the mean of all 2n coordinates of x' is
+    N(mean X', σ²/(2n)), and the two are independent. Bounds: K = 4 standard errors of the MC
+    estimate itself (`se_mean`, `se_cov`)."""
+    K = 4.0
+    n, trials = len(X), 512
+    est_tree = lambda x, xp: {"c": jnp.mean(x, 0), "m": jnp.mean(xp)}  # noqa: E731
+    est_flat = lambda x, xp: jnp.concatenate([jnp.mean(x, 0), jnp.mean(xp)[None]])  # noqa: E731
+    r = mc.run(est_tree, X, XP, mc.iid(SIGMA), trials=trials, key=0, progress=False)
+    f = mc.run(est_flat, X, XP, mc.iid(SIGMA), trials=trials, key=0, progress=False)
+    assert r.n == f.n == trials and r.mean.shape == (3,) and r.cov.shape == (3, 3)
+    np.testing.assert_allclose(r.mean, f.mean, rtol=0, atol=1e-12 * np.abs(f.mean).max())
+    np.testing.assert_allclose(r.cov, f.cov, rtol=1e-10, atol=1e-15)
     out = r.unravel(jnp.asarray(r.mean))
     assert out["c"].shape == (2,) and out["m"].shape == ()
+    se = r.unravel(jnp.asarray(r.se_mean()))
+    truth = {"c": X.mean(0), "m": XP.mean()}
+    for k in ("c", "m"):
+        assert np.all(np.abs(np.asarray(out[k]) - truth[k]) < K * np.asarray(se[k])), k
+    # the leaves differ in variance by a factor 2, so a swapped unravel order would fail here
+    var = np.array([SIGMA**2 / n, SIGMA**2 / n, SIGMA**2 / (2 * n)])
+    np.testing.assert_array_less(np.abs(r.cov - np.diag(var)), K * r.se_cov())
+    np.testing.assert_allclose(np.asarray(r.unravel(jnp.asarray(np.diag(r.cov)))["m"]), var[2],
+                               rtol=K * np.sqrt(2 / (trials - 1)))
 
 
 def test_point_and_noise_errors_are_explained():
