@@ -8,6 +8,7 @@ one-thread pool flag only acts before JAX's backend starts, which in pytest has 
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 
@@ -42,3 +43,30 @@ def finite(v) -> bool:
     if isinstance(v, float):
         return math.isfinite(v)
     return True
+
+
+def check_claims(rows, expected) -> dict:
+    """The claim rows of a quick run are, in order, those of `expected` ((claim prefix, holds)
+    pairs: holds True/False is the verdict the quick configuration must give, None an
+    illustration); returns {prefix: measured text}."""
+    got = [(c, h) for c, _, h in rows]
+    assert len(got) == len(expected), [c for c, _ in got]
+    out = {}
+    for (claim, holds), (prefix, want), (_, measured, _) in zip(got, expected, rows, strict=True):
+        assert claim.startswith(prefix), (claim, prefix)
+        assert holds is want, f"{claim!r}: holds {holds}, expected {want} — measured: {measured}"
+        out[prefix] = measured
+    return out
+
+
+#: a decimal number, as the claim texts write them (`0.074`, `8.8e-16`), as one regex group
+NUM = r"([-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?)"
+
+
+def number(text: str, pattern: str) -> float:
+    """The number at `{}` of regex `pattern` (its other parts literal regex) in `text`, a
+    claim's measured text."""
+    pattern = pattern.replace("{}", NUM)
+    m = re.search(pattern, text)
+    assert m, f"{pattern!r} not in {text!r}"
+    return float(m.group(1))

@@ -12,7 +12,7 @@ import os
 import textwrap
 
 import pytest
-from _experiment_runs import finite, load, run_script
+from _experiment_runs import check_claims, finite, load, number, run_script
 
 from hetero_h import experiment as ex
 
@@ -75,7 +75,6 @@ def test_outputs_exist_and_are_finite(runs, name):
     rep = runs[name]
     assert rep["type"] == "ExperimentReport" and rep["name"] == name
     assert rep["rows"] and all(isinstance(c, str) and c and m for c, m, _ in rep["rows"])
-    assert all(h in (True, False, None) for _, _, h in rep["rows"])
     assert "|" in rep["text"]  # the markdown table(s)
     for fig in rep["figures"] + rep["replot"]:
         assert fig.endswith(".png") and os.path.getsize(fig) > 1000
@@ -147,3 +146,74 @@ def test_normalization_terms_numbers_are_sane(runs):
             # the report's claim (§4.1): per-axis scaling is no more accurate than isotropic, i.e.
             # the paired RMS ratio is not below 1 by more than K of its s.e.
             assert ratio > 1.0 - K * c[f"{name}_vs_isotropic_norm_se"]
+
+
+# The verdicts the quick configurations above must give, row by row. A False is a measured
+# result of that configuration, not a failure: e.g. eq. 26 is 0.074 > 0.01 at σ = 1 px, and the
+# radial correction does not fit the raw DLT (variance ratio ≈ 8).
+CLAIMS = {
+    "covariance_validity": [
+        ("First-order covariance of the normalised DLT, 2 rows agrees with Monte Carlo at σ = 1 px", True),
+        ("First-order covariance of the normalised DLT, 3 rows agrees with Monte Carlo at σ = 1 px", True),
+        ("§5 assumes small noise: the first-order covariance is exact as σ → 0 — normalised DLT", True),
+        ("§5 assumes small noise: the first-order covariance is exact as σ → 0 — raw DLT (pixels)", True),
+        ("Range of validity of the first-order analysis (illustration", None),
+        ("Three rows per match (eq. 10) re-weight the equations and cost accuracy", True),
+    ],
+    "noise_free_substitution": [
+        ("Eq. 26 < 0.01 for i < 9", False),  # normalised DLT: σ = 1 px is beyond 0.01
+        ("Eq. 26 < 0.01 for i < 9", False),  # raw DLT
+        ("The 9th direction is 'quite another matter'", True),
+        ("Radial correction (eq. 27–29)", True),  # normalised DLT
+        ("Radial correction (eq. 27–29)", False),  # raw DLT: variance along h off by a factor > 1.2
+        ("The covariance from the noisy data can replace the one at the noise-free data", True),
+        ("The covariance from the noisy data can replace the one at the noise-free data", False),
+    ],
+    "normalization_terms": [
+        ("At noise-free data the data dependence of T, T' has no first-order effect", True),
+        ("§5.2: T and T' depend on the measurements", False),  # the report's claim, refuted
+        ("With the exact inner derivative the T-terms are zero at noise-free data and grow", True),
+        ("Effect of the T-terms on the covariance at noisy data", True),
+        ("Isotropic normalisation (eq. 12, §4.1) is the right choice", True),
+        ("Isotropic normalisation (eq. 12, §4.1) is the right choice", True),
+    ],
+}
+
+
+def _rows(runs, name):
+    rows = runs[name]["rows"]
+    check_claims(rows, CLAIMS[name])
+    return [m for _, m, _ in rows]
+
+
+def test_covariance_validity_claims(runs):
+    meas = _rows(runs, "covariance_validity")
+    cells = load(runs["covariance_validity"]["results_path"])["results"]["cells"]
+    for row, est in zip(meas[:2], ("ndlt2", "ndlt3"), strict=True):
+        (c,) = [c for c in cells if c["sigma"] == 1.0 and c["estimator"] == est and c["rep"] == "norm"]
+        # the row reports this cell's trace ratio, and it is 1 within K of its s.e.
+        assert number(row, r"tr\(C_pred\) {}") == pytest.approx(c["trace_ratio"], abs=5e-4)
+        assert abs(c["trace_ratio"] - 1.0) < K * c["trace_ratio_se"]
+    # three rows cost accuracy: the first-order trace grows (by ~15 % on spread20)
+    assert 1.0 < number(meas[5], r"3 rows / 2 rows: {}") < 1.5
+
+
+def test_noise_free_substitution_claims(runs):
+    meas = _rows(runs, "noise_free_substitution")
+    # eq. 26 for the normalised DLT: below 0.01 at σ = 0.05 px, above at σ = 1 px (∝ σ)
+    lo, hi = number(meas[0], r"spread20: {},"), number(meas[0], r"spread20: [\d.e-]+, {}")
+    assert lo < 0.01 < hi
+    # the radial correction predicts the along-h shrink of the normalised DLT to 10 %
+    assert abs(number(meas[3], r"normalised coordinates: shrink MC/E\(c\) {}") - 1) < 0.1
+    assert number(meas[5], r"‖C̃−C₀‖/‖C₀‖ {}") < 0.1 < number(meas[6], r"‖C̃−C₀‖/‖C₀‖ {}")
+
+
+def test_normalization_terms_claims(runs):
+    meas = _rows(runs, "normalization_terms")
+    assert number(meas[0], r"≤ {} over") < 1e-10
+    # 2 rows: the T-terms are O(σ²) (slope 2), 3 rows O(σ) (slope 1), over σ = 0.1 … 1 px
+    assert 1.7 < number(meas[2], r"2 rows {} \(i\.e") < 2.3
+    assert 0.7 < number(meas[2], r"3 rows {} \(median") < 1.3
+    assert number(meas[3], r"jacfwd‖ ≤ {} over") < 1e-10
+    for row in meas[4:]:  # per-axis / isotropic RMS ≥ 0.995 (the claim's own threshold)
+        assert number(row, r"σ=1: {}") >= 0.995
