@@ -48,14 +48,15 @@ def finite(v) -> bool:
 def check_claims(rows, expected) -> dict:
     """The claim rows of a quick run are, in order, those of `expected` ((claim prefix, holds)
     pairs: holds True/False is the verdict the quick configuration must give, None an
-    illustration); returns {prefix: measured text}."""
+    illustration, a tuple the verdicts allowed); returns the measured texts in row order."""
     got = [(c, h) for c, _, h in rows]
     assert len(got) == len(expected), [c for c, _ in got]
-    out = {}
+    out = []
     for (claim, holds), (prefix, want), (_, measured, _) in zip(got, expected, rows, strict=True):
         assert claim.startswith(prefix), (claim, prefix)
-        assert holds is want, f"{claim!r}: holds {holds}, expected {want} — measured: {measured}"
-        out[prefix] = measured
+        ok = holds in want if isinstance(want, tuple) else holds is want
+        assert ok, f"{claim!r}: holds {holds}, expected {want} — measured: {measured}"
+        out.append(measured)
     return out
 
 
