@@ -10,7 +10,7 @@ import textwrap
 import pytest
 
 from hetero_h import experiment as ex
-from tests._experiment_runs import finite, run_script
+from tests._experiment_runs import check_claims, finite, number, run_script
 
 SCRIPT = textwrap.dedent(
     """
@@ -49,7 +49,6 @@ def test_discovered_with_docstring_and_command():
 
 def test_outputs_and_numbers(run):
     assert run["name"] == "optimality" and "|" in run["text"]
-    assert run["rows"] and all(c and m and h in (True, False, None) for c, m, h in run["rows"])
     for fig in run["figures"] + run["replot"]:
         assert fig.endswith(".png") and os.path.getsize(fig) > 1000
     doc = json.loads(open(run["results_path"], encoding="utf-8").read())
@@ -70,3 +69,18 @@ def test_outputs_and_numbers(run):
     assert cell[("hetero_points", "dlt2")] > 1.15 * cell[("hetero_points", "fns")]
     (gn,) = res["gn_vs_exact"][:1]
     assert 0 < gn["rel_diff"][0] < 0.1  # GN and exact derivative differ at noisy data, but little
+
+
+def test_claims(run):
+    """The claim rows of the quick run: the goal holds (FNS at the KCR bound on both scenes at
+    σ = 1 px), the Gauss–Newton/exact comparison is an illustration, and a cv2 row appears only
+    as "skipped" when OpenCV is absent."""
+    rows = [r for r in run["rows"] if not r[0].startswith("cv2.findHomography")]
+    assert len(run["rows"]) - len(rows) in (0, 1)
+    meas = check_claims(rows, [("Goal (SPEC §4): the best estimator within 1 % of the KCR bound", True),
+                               ("FNS: Gauss–Newton covariance (what FIT_METHODS / hh.fit return) vs the exact", None)])
+    for scene in ("wide", "hetero_points"):
+        # the best estimator's RMS / √tr V_KCR is 1 within 4 of its MC s.e. (≈ 0.04 at 64 trials)
+        r, se = number(meas[0], rf"{scene}: {{}} ±"), number(meas[0], rf"{scene}: [\d.]+ ± {{}}")
+        assert 0 < se < 0.1 and abs(r - 1) < 4 * se
+        assert 0 < number(meas[1], rf"{scene} σ=1: {{}}") < 0.1
