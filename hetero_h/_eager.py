@@ -111,14 +111,12 @@ def _eye_blocks(a):
     return np.eye(a.shape[-1], dtype=a.dtype)
 
 
-def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, widen=None):
+def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
     """Decorator: eager calls of the function run its host `checks(*args, **kwargs)` and then one
     cached compiled program (module docstring); `accept(out)` decides whether the compiled
     result stands (default [`sound`][]) or the call is repeated eagerly. `unpad(out, n)`:
     pad the two leading point arrays to [`bucket`][] sizes and cut the result back;
-    `per_point`: names of (n, ...) keyword arrays padded alongside (identity blocks).
-    `widen(kwargs) -> (kwargs', finish)`: call the program with `kwargs'` (e.g. always with
-    its diagnostics, so both settings share one program) and return `finish(out)`."""
+    `per_point`: names of (n, ...) keyword arrays padded alongside (identity blocks)."""
     per_point = {name: _eye_blocks for name in (per_point or ())}
 
     def deco(fn):
@@ -142,9 +140,6 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, w
             if checks is not None:
                 checks(*args, **kwargs)
             call_args, call_kwargs = args, kwargs
-            finish = None
-            if widen is not None:
-                call_kwargs, finish = widen(kwargs)
             n = None
             if unpad is not None and len(args) >= 2 and np.ndim(args[0]) == 2:
                 n = np.shape(args[0])[0]
@@ -159,9 +154,7 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, w
                 ok = accept(out)
             except Exception:  # noqa: BLE001 - the eager route raises the precise error
                 ok = False
-            if not ok:
-                return fn(*args, **kwargs)
-            return out if finish is None else finish(out)
+            return out if ok else fn(*args, **kwargs)
 
         wrapper.__wrapped_eager__ = fn
         wrapper.programs = programs  # statics -> jitted function (tests, op counts)

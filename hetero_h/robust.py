@@ -820,16 +820,17 @@ def _robust_unpadded(out, n):
     return (H, inl, *info)
 
 
-def _robust_widened(kwargs):
-    """One program for both `return_info` settings: the compiled call always has the info."""
-    return dict(kwargs, return_info=True), (lambda out: out if kwargs.get("return_info") else out[:2])
-
-
 def _robust_accepted(out):
-    return int(out[2].status) in (val.Status.OK, val.Status.MAX_STEPS)
+    """A compiled result stands when it has a model (OK or MAX_STEPS: the eager route returns
+    those too); anything else is recomputed eagerly for its message. Without `return_info`
+    (no status in the output) the model must be finite. (The two settings are two programs:
+    the info's fit costs several times the search, see Local optimisation.)"""
+    if len(out) > 2:
+        return int(out[2].status) in (val.Status.OK, val.Status.MAX_STEPS)
+    return bool(np.all(np.isfinite(np.asarray(out[0]))))
 
 
-@compiled_when_eager(checks=_robust_checks, unpad=_robust_unpadded, widen=_robust_widened, accept=_robust_accepted)
+@compiled_when_eager(checks=_robust_checks, unpad=_robust_unpadded, accept=_robust_accepted)
 def robust_homography(
     x: Float[Array, "n 2"],
     xp: Float[Array, "n 2"],

@@ -88,8 +88,8 @@ def test_one_program_per_bucket():
 
 
 def test_robust_eager_equals_traced_unpadded():
-    """robust_homography eagerly (padded to 64, one program for both return_info settings)
-    equals the traced unpadded call: H to 1e-12, the same inliers."""
+    """robust_homography eagerly (padded to 64; with and without its info) equals the traced
+    unpadded call: H to 1e-12, the same inliers."""
     x, xp = _outlier_pair(45)
     key = jax.random.key(2)
     He, inl_e, info_e = hh.robust_homography(x, xp, key=key, return_info=True)
