@@ -11,45 +11,11 @@ res = mc.run(est, x, xp, mc.iid(1.0), trials=100_000, key=jax.random.key(0), ref
 res.mean, res.cov, res.mse, res.n, res.n_failed, res.se_trace()
 ```
 
-**How it runs.** Trial `t` (0-based) draws its noise with the key `jax.random.fold_in(key, t)`,
-so the noise of a run depends only on `key` and `t`, never on `chunk_size` (the estimates may
-differ in the last bits, as XLA compiles the estimator for the chunk's batch shape). Trials are
-evaluated in chunks inside a host loop: per chunk one jitted `vmap` draws the noise and one
-evaluates the estimator and the chunk's moments (the last chunk is padded and masked, so one
-compilation serves the whole run; the next chunk is dispatched before the current one is read
-back). Single huge vmapped batches hung on jax 0.10.2 (SPEC §3). Each chunk returns its count, mean and central sums; the host merges them
-into the running state in float64 with the pairwise update of Chan, Golub & LeVeque (1979),
-extended to the fourth-order sums used for standard errors (below). Memory does not grow with
-`trials` (unless `store_samples=True`). Nothing here is device-specific: the same code runs on
-CPU and GPU, in float32 or float64 (the dtype is the one of `x`, `xp` and the estimator).
-
-**Devices and processes.** With `devices=` (a sequence of JAX devices, or a 1-D
-`jax.sharding.Mesh`) a chunk holds `chunk_size` trials per device (`D · chunk_size`, fewer when
-`trials` is small; the rest of the last one masked) and its trial axis is split over the
-devices (`shard_map`, blocks in device order): every device draws its own trials' noise (still from `fold_in(key, t)` alone), runs
-the estimator and its block's moments; the blocks' moments, failed flags (and samples) are
-all-gathered, and the host merges them in device order with the same float64 update as above.
-Counts and failed indices are therefore the same for any number of devices, and the moments
-agree to rounding (≤ 1e-12 relative in float64; the estimates themselves may differ in the last
-bits, as XLA compiles for the block shape). The layout is not part of a checkpoint: a run
-started on one device may resume on two.
-
-Across processes (`jax.distributed.initialize(...)` first; on CPU with
-`jax.config.update("jax_cpu_collectives_implementation", "gloo")`), every process calls `run`
-with the same arguments and `devices=jax.devices()` (the global list; as many devices of each
-process). Process `p` of `P` computes chunks `p, p + P, ...` on its own devices, with no
-collective in between; after every 64 chunks per process (and at the end), or after every `P`
-chunks when a checkpoint is written, one all-gather brings every chunk's result to every
-process, which all merge them in trial order: every process returns the same `MCResult`. Process
-0 alone writes the checkpoint; on resume it sends the file to the others, so no shared file
-system is needed. `hetero_h.scaleout` sets all this up (`hetero-h ... --processes N`).
-
-*LAPACK.* On jax 0.10.2 CPU the batched LAPACK kernels (SVD, Cholesky, LU, QR, triangular
-solves...) can deadlock when several devices of one process share its thread pool
-(`hetero_h._jaxcompat`). `run` traces one batched trial ([`lapack_primitives`][], no
-compilation) and refuses (`ValueError`) a mesh holding two or more CPU devices of one process
-if the trial calls any of `LAPACK_PRIMITIVES`. One CPU device per process (`--processes N`)
-is the way to use every core for those estimators; GPUs are not restricted.
+**Contract.** Trial `t` draws its noise with the key `jax.random.fold_in(key, t)` alone (never
+dependent on `chunk_size` or the devices); trials run in chunks (one compiled program per run),
+so memory does not grow with `trials`; `devices=` splits each chunk over devices and
+processes with the same counts and moments to rounding. How it runs, the streaming moments and
+their standard errors are written down in `docs/design.md` ("Monte Carlo engine").
 
 **Outputs.** The estimator may return any PyTree of floating arrays; it is flattened with
 `jax.flatten_util.ravel_pytree` (row-major for arrays) into a vector of length `d`, and every
@@ -58,27 +24,6 @@ moment refers to that flat vector (`MCResult.unravel` maps a flat vector back).
 **Failures.** A trial whose flat output has any NaN or Inf is *failed*: it is counted in
 `n_failed`, its index is kept in `failed`, and it is excluded from every moment. A
 `RuntimeWarning` says how many failed. Nothing is dropped silently.
-
-**Streaming moments.** For a set of `n` finite outputs `y_k` with mean `μ` and deviations
-`d_k = y_k − μ`, the state is `n`, `μ` and the central sums
-
-$$M_2 = \\sum_k d_k d_k^\\top,\\quad S_3[i,j] = \\sum_k d_{k,i}^2 d_{k,j},\\quad
-  S_4[i,j] = \\sum_k d_{k,i}^2 d_{k,j}^2 .$$
-
-Two sets A, B merge with `δ = μ_B − μ_A`, `μ = μ_A + δ n_B / n`: each set's sums are moved to the
-common centre `μ` exactly (a shift `a = μ − μ_X`, e.g. `M_2 → M_2 + n_X a aᵀ`, which for `M_2`
-is Chan's `M_2,A + M_2,B + δδᵀ n_A n_B / n`) and added. Within a chunk the sums are taken about
-the chunk's own mean (two passes), so no large numbers cancel.
-
-**Standard errors** (large-`N`, delta method; `N = n`, `c = M_2/n`, `m_{22} = S_4/n`):
-
-- a covariance entry: `se(C_ij) ≈ sqrt((m22_ij − c_ij²) / N)`, since `C_ij` is a mean of
-  `d_i d_j` whose variance is `E[d_i² d_j²] − C_ij²`;
-- the trace `T = Σ_i var_i = E‖d‖²`: `se(T) ≈ sqrt(Var(‖d‖²) / N)` with
-  `Var(‖d‖²) = Σ_ij m22_ij − (Σ_i c_ii)²`;
-- the MSE trace `E‖y − r‖²` about a reference `r` (bias `b = μ − r`): `‖y − r‖² = ‖d‖² + 2bᵀd
-  + ‖b‖²`, so `Var = Var(‖d‖²) + 4 Σ_ij b_j S3_ij / n + 4 bᵀ c b`;
-- the mean: `se(μ_i) = sqrt(C_ii / N)`.
 
 **Sign alignment.** A homography vector `h` and `−h` are the same homography. With
 `align_sign=True` (needs `reference`) every sample is multiplied by `sign(⟨y, r⟩)` (+1 at 0)
@@ -755,7 +700,7 @@ def run(
     - `checkpoint`: `.npz` path to save to after each chunk and resume from.
     - `max_chunks`: stop after this many chunks in this call (the checkpoint keeps the state).
     - `devices`: a sequence of JAX devices or a 1-D `jax.sharding.Mesh`: each chunk's trial axis
-      is split over them (module docstring, "Devices and processes"). `None`: one device, or
+      is split over them (docs/design.md, "Devices and processes"). `None`: one device, or
       the layout of an enclosing [`use_devices`][] block. Refused (`ValueError`): an empty
       sequence, a mesh of another rank, mixed platforms, and several CPU devices in one process
       for an estimator that calls batched LAPACK ([`lapack_primitives`][]).

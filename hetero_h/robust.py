@@ -6,91 +6,10 @@ points and keeps the best; [`detect_planes`][] fits planes one after the other, 
 every point to its best plane and refines the planes jointly with
 [`joint_homographies`][hetero_h.joint_homographies].
 
-**Frame.** Everything is computed in the normalised frame of all (kept) points (eq. 12, one
-`T` per view), so the 4-point solves and scores are well conditioned in float32 too; errors
-are converted back to pixels exactly (the per-view scales enter the noise model below).
-
-**Hypotheses.** Four distinct kept points per hypothesis (`jax.random`, uniform without
-replacement). A sample is rejected (counted in `info.rejected`, never scored) when three of
-its points are collinear in either view (the sine of the angle at any vertex of any of the
-four triangles below 1e-3) or when it is orientation-inconsistent: for points of a plane in
-front of both cameras, `sign det[x_a x_b x_c] · sign det[x'_a x'_b x'_c]` is the same (the
-sign of `det H` divided by the product of the depths) for all four triangles (Chum, Werner,
-Matas 2004; OpenCV's USAC does the same). The 4-point homography is closed-form: with `A`
-the matrix of the first three points, `λ = adj(A) x₄` the coordinates of the fourth,
-`M_a = A diag(λ)` maps the projective basis to the points and
-`H ∝ M_b adj(M_a)` with `adj(A diag(λ)) ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂) adj(A)`: no division,
-no LAPACK call (the whole search runs inside `jit(vmap)`).
-
-**Errors and thresholds.** For i.i.d. noise σ on all four coordinates the squared Sampson
-error `d²` (SPEC §4; `error="sampson"`, default) is, to first order, σ² times a χ²₂ variable
-at the true H (the correspondence variety has codimension 2). The inlier threshold is
-therefore `d² < χ²₂(q) σ²` with `q = 0.999` (= 13.8 σ², i.e. 3.72 σ px): a true inlier is
-lost with probability 0.1 %, while a uniform outlier in a 640-px image falls that close to the
-model with probability ~1e-4 (at `q = 0.99`, 3.03 σ, recall would be capped at 99 %). `error="transfer"` scores the
-one-sided transfer residual `r = π(H x) − x'` whitened by its first-order covariance
-`σ² (I + D Dᵀ)`, `D = ∂π(H x)/∂x` (the local scale `s` of H gives `σ²(1 + s²)` per
-coordinate, 2σ² at `s = 1`), so that the same χ²₂ quantile applies: a plain
-`‖r‖² < χ²₂(0.99) σ²` would drop about 10 % of the inliers at `s = 1` (the `1 + s²` factor).
-
-**Scores** (lower is better): `"ransac"`, minus the number of inliers; `"msac"`, the truncated
-quadratic `Σ min(d², t²)`; `"sigma_consensus"` (MAGSAC-style), the MSAC loss (divided by its
-threshold) averaged over `σ` uniform on `(0, σ_max]` (8 levels): the inlier decision is
-marginalised over the noise level instead of fixed at one threshold; inliers for the
-stopping rule and the refit are the points within the threshold of `σ_max`.
-
-**σ unknown** (`sigma=None`, `threshold=None`). The search needs only an upper bound,
-`sigma_max` (default 3 px: the ransac/msac threshold is that of `σ_max`), and σ is then
-estimated by the local optimisation from the inliers it refits on:
-`σ̂² = Σ_inliers d² / (2k − 8) / τ(c)`, `c = t²/σ̂²` the truncation point, with the
-truncation factor `τ(c) = E[χ²₂ | χ²₂ < c] / 2 = 1 − (c/2) e^{−c/2} / (1 − e^{−c/2})`
-(0.953 at the 0.99 quantile, where uncorrected the estimate settles ≈ 2.4 % low in σ; 0.993
-at 0.999), and the threshold re-set to `χ²₂(q) σ̂²` (σ̂ capped at `σ_max`), for `lo_rounds` rounds (a fixed-point iteration that is
-consistent for Gaussian inliers). Why this and not σ-consensus alone: σ̂ is what the
-first-order covariance of the result (eq. 24, [`Fit`][hetero_h.Fit]) needs anyway, and the
-χ²₂ threshold at σ̂ is the same rule as for a known σ. The `Fit` reports σ̂ of eq. 40 on the
-final inliers (not truncation-corrected: its data are the inliers as chosen).
-
-**Stopping.** Batches of `batch` hypotheses (the first one of 16: with few outliers a handful
-suffice), until the standard bound `N = log(1 − confidence) / log(1 − w⁴ α)`, `w` the inlier
-ratio of the best model so far, is reached, inside a `jax.lax.while_loop` (jit/vmap-able);
-never more than `max_hypotheses` samples (then `Status.MAX_STEPS`, the estimate kept). With
-local optimisation the best hypothesis of each batch is refitted once on its inliers (the
-normalised DLT, two steps of inverse iteration from the hypothesis) and kept if it scores
-better (LO-RANSAC, Chum, Matas & Kittler 2003), so `w` is that of a refined model: a 4-point
-fit's inlier count is low by the noise of its four points, and the bound from it drew 176
-hypotheses (median; max 528) at 50 % outliers where the refined count stops at 112 (max 240;
-100 matches, σ = 1 px).
-
-**Pre-test** (batches of more than 8): every hypothesis of a batch is first scored on the same
-16 kept points drawn at random (with replacement), and only the best 3 in 8 (12 of 32) on all
-points (the T(d,d) idea of Matas & Chum 2002, as a top-k under `vmap`: a discarded hypothesis
-costs 16 point errors instead of n). An all-inlier sample is lost when 12 others of its batch
-beat it on the pre-test (mostly samples of 3 inliers and 1 outlier); the bound counts it as
-found with probability `α = min(P(Binomial(16, w) ≥ 2), 0.995)` (0.995 at w = 0.5, 0.86 at
-w = 0.2: at 80 % outliers 16 % more hypotheses), so the confidence is not weakened: measured on
-8000 batches of 32 (100 matches, σ = 1 px), the batches whose all-inlier samples were all
-discarded were 0.04 % (3 of 6815 with one) at 50 % outliers and 0 of 310 at 80 %, against the
-0.5 % and 14 % that α allows (keeping 8 of 32 lost 0.66 % and 1.3 %). At 50 % outliers the
-pre-test cut the cost of a batch from 70 to 43 µs per pair (keeping 8; measured under load).
-
-**Local optimisation.** From the best model, up to `lo_rounds` (4) rounds of the normalised
-DLT on the current inliers (in the inliers' frame, eq. 12; two steps of inverse iteration from
-the current model, which leave a direction error ~1e-9, far below the noise), re-scoring and
-(σ unknown) re-estimating σ after each, stopped early at a fixed point (the next round would
-refit the same inliers at the same threshold: the result is that of all rounds); then the
-[`fit`][hetero_h.fit] of the final inliers (normalised DLT with the full eigen-solver, or the
-Gold Standard with `local_optimization="gold_standard"`), whose H is returned. Without
-`return_info` (and with the normalised DLT) only that fit's H is computed (the same
-normalised DLT on the same moments kernel, to rounding), not its noise Jacobian, σ̂ of eq. 40
-and covariance: these cost ~3× the whole search at 100 matches (the σ̂ of eq. 40 forms an
-O(n²) residual matrix).
-
-**Batched** (`vmap` on CPU): the searches run on 8 lanes fed from a queue of the pairs (a lane
-whose pair has stopped takes the next pair, so a finished pair stops costing; in chunks of a
-`vmap` every pair waited for the slowest of its chunk), then the local optimisation and the
-final fit in chunks of 64 pairs (the written-out eigen-solver costs several times more per
-instance at a width of 8). Each pair's result is that of the unbatched call (same draws).
+The design of the search (the frame, the hypotheses and their rejection, the errors and
+thresholds, the scores, σ unknown, the stopping bound and its pre-test, the local optimisation,
+the batched lanes) is written down, with the measurements behind its choices, in
+`docs/design.md` ("Robust search").
 
 **Status** (`info.status`): `OK`; `MAX_STEPS` (the bound was not reached within
 `max_hypotheses`; H kept); `NO_CONSENSUS` (fewer than `min_inliers` inliers: e.g. all outliers;
@@ -132,7 +51,7 @@ _FIRST_BATCH = 16
 _LO_STEPS = 2
 #: points of the pre-test of a batch; batches above `_PRETEST_MIN_BATCH` hypotheses keep
 #: 3 in 8 of them for the full score; `_PRETEST_ALPHA`: the largest survival probability of
-#: an all-inlier sample that the bound assumes (module docstring, Pre-test)
+#: an all-inlier sample that the bound assumes (docs/design.md, Pre-test)
 _PRETEST = 16
 _PRETEST_MIN_BATCH = 8
 _PRETEST_ALPHA = 0.995
@@ -488,7 +407,7 @@ def _search_fns(ctx, st: _Settings, cfg: _Config):
         keep = _kept(size)
         if keep < size:
             # pre-test: every hypothesis scored on the same `_PRETEST` random kept points, only
-            # the `keep` best of them scored on all points (module docstring, Stopping)
+            # the `keep` best of them scored on all points (docs/design.md, Pre-test)
             up = jax.random.uniform(jax.random.fold_in(sub, 1), (_PRETEST,), dtype)
             pidx = order[jnp.minimum(jnp.floor(up * kf), kf - 1).astype(jnp.int32)]
             ones = jnp.ones(_PRETEST, bool)
@@ -849,14 +768,14 @@ def robust_homography(
     sigma_max=None,
     min_inliers: int | None = None,
 ):
-    """Robust homography from matches with outliers (module docstring).
+    """Robust homography from matches with outliers (module docstring; design: docs/design.md).
 
     **Arguments:**
     - `x`, `xp`: (n, 2) matches in pixels, n ≥ 5, `xp ~ H x` for the inliers.
     - `key`: a `jax.random` key; the result is a deterministic function of it.
     - `sigma`: the noise level σ (px, i.i.d. on all four coordinates) when known: the
       threshold is `χ²₂(0.999) σ²` on the squared error and the covariance uses σ. `None`: σ
-      is estimated (module docstring).
+      is estimated (docs/design.md, σ unknown).
     - `method`: `"msac"` (default), `"ransac"` or `"sigma_consensus"` (MAGSAC-style).
     - `threshold`: an explicit inlier threshold on the error (px), overriding σ's.
     - `confidence`: of the RANSAC stopping bound.
