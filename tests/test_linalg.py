@@ -140,7 +140,7 @@ def test_householder_basis_is_an_orthonormal_basis_of_the_complement(k):
     U /= np.linalg.norm(U, axis=1, keepdims=True)
     N = np.asarray(jax.vmap(la.householder_basis)(jnp.asarray(U)))
     assert N.shape == (10, k, k - 1)
-    for u, Nb in zip(U, N):
+    for u, Nb in zip(U, N, strict=True):
         _close(Nb.T @ Nb, np.eye(k - 1))
         assert np.abs(u @ Nb).max() <= 1e-14
         # the projector onto u⊥ is basis-independent: compare with scipy's null_space
@@ -209,7 +209,7 @@ def test_sqrt_psd_is_cholesky_or_the_symmetric_root():
     w, V = scipy.linalg.eigh(C[1])
     _close(L[1], (V * np.sqrt(np.maximum(w, 0.0))) @ V.T, rtol=1e-7)  # the 0 eigenvalue rounds to ~eps, its root to ~√eps
     _close(L[1], L[1].T)  # the symmetric root
-    for Li, Ci in zip(L, C):
+    for Li, Ci in zip(L, C, strict=True):
         _close(Li @ Li.T, Ci)
     _close(jax.vmap(la.sqrt_psd)(jnp.asarray(C)), L)
 
@@ -221,7 +221,7 @@ def test_orth_complement_is_an_orthonormal_basis_of_the_complement(shape):
     B = np.asarray(jax.vmap(la.orth_complement)(jnp.asarray(N)))
     b, k = shape
     assert B.shape == (5, b, b - k)
-    for Ni, Bi in zip(N, B):
+    for Ni, Bi in zip(N, B, strict=True):
         _close(Bi.T @ Bi, np.eye(b - k))
         assert np.abs(Ni.T @ Bi).max() <= 1e-12 * np.abs(Ni).max()
         Z = scipy.linalg.null_space(Ni.T)
