@@ -35,6 +35,7 @@ from jaxtyping import Array, Float
 from . import _moments
 from . import _validation as val
 from ._eager import compiled_when_eager, cut_points
+from ._linalg import adjugate
 from ._nullspace import _svd
 from .dlt import (
     DLTInfo,
@@ -46,7 +47,7 @@ from .dlt import (
     moments_info_of,
     svd_info,
 )
-from .geometry import _adjugate, residual_jacobian
+from .geometry import residual_jacobian
 from .normalization import _transform, centroid_and_scale
 
 _HI = jax.lax.Precision.HIGHEST
@@ -587,7 +588,7 @@ def _transfer_jacobians(H, x):
 def _inverse_transfer_jacobians(H, y):
     """`(G, D)` of the inverse transfer `π(H⁻¹ y)` w.r.t. `h` (n, 2, 9) and `y` (n, 2, 2):
     `Δ(H⁻¹) = −H⁻¹ ΔH H⁻¹`, i.e. `G = −G_inv (H⁻¹ ⊗ H⁻ᵀ)` on row-major `vec`."""
-    Hi = _adjugate(H) / jnp.linalg.det(H)
+    Hi = adjugate(H) / jnp.linalg.det(H)
     Gi, D = _transfer_jacobians(Hi, y)
     K = jnp.einsum("ac,db->abcd", Hi, Hi).reshape(9, 9)  # vec(Hi ΔH Hi) = K vec(ΔH)
     return -jnp.matmul(Gi, K, precision=_HI), D

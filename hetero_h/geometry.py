@@ -9,7 +9,6 @@ from jaxtyping import Array, Float
 
 from . import _validation as val
 from ._linalg import adjugate
-from ._linalg import adjugate as _adjugate  # noqa: F401 - `covariance` imports it from here (not yet moved)
 
 
 def homogeneous(x: Float[Array, "n 2"]) -> Float[Array, "n 3"]:
