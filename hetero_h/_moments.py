@@ -466,9 +466,22 @@ CHUNK = 256
 
 @jax.jit
 def eigh_system(N: Float[Array, "9 9"]):
-    """`(w, V)`: all eigenpairs of the symmetric `N` (9, 9) by LAPACK (`w` ascending, `V` by
-    columns), and whether they are finite. Used for ONE instance only (see above)."""
+    """`(w, V, finite)`: all eigenpairs of the symmetric PSD `N` (9, 9) by LAPACK (`w`
+    ascending, `V` by columns), and whether they are finite. Used for ONE instance only (see
+    above).
+
+    The first column is then refined by one step of inverse iteration, `v9 ← (N + δI)⁻¹ v9`
+    (δ = 16 eps tr N, an unbatched LAPACK Cholesky factorisation): `eigh` determines `v9` to
+    `eps·λ1/λ8` in absolute terms, while inverse iteration from it is accurate to rounding
+    relative to the smallest eigenvalues, as the written-out solver is (noise-free data with
+    four points, strong perspective: 1.8e-10 from `eigh` alone, 2e-11 refined)."""
     w, V = jnp.linalg.eigh(N)
+    tr = jnp.trace(N)
+    shift = _SHIFT * jnp.finfo(N.dtype).eps * jnp.where(tr > 0, tr, 1.0)
+    L = jnp.linalg.cholesky(N + shift * jnp.eye(9, dtype=N.dtype))
+    v = jax.scipy.linalg.cho_solve((L, True), V[:, 0])
+    v = v * jax.lax.rsqrt(jnp.sum(v * v))
+    V = V.at[:, 0].set(v)
     return w, V, jnp.all(jnp.isfinite(w)) & jnp.all(jnp.isfinite(V))
 
 
