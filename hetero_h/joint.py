@@ -108,19 +108,35 @@ class JointInfo(eqx.Module):
     - `steps`: solver steps taken, over all starts ("weighted": Gauss–Newton steps plus, where
       Gauss–Newton failed, Levenberg–Marquardt steps; "ml": also its own LM steps; 0 for the
       closed-form routes).
-    - `cost`: the final cost (whitened sum of squares; for "ml" in units of the noise given,
-      for "weighted" the Mahalanobis cost of SPEC §5); NaN for the closed-form routes.
+    - `cost`: the final cost in units of the noise factors (whitened sum of squares; for "ml"
+      the bundle-adjustment cost, for "weighted" the Mahalanobis cost of SPEC §5; for the
+      closed-form routes "independent", "svd", "translation", "wlra", which have no cost of
+      their own, the Sampson χ² of the returned homographies against the matches: over the
+      kept matches, `Σ_p e_pᵀ (J_p Π_p J_pᵀ)⁻¹ e_p` with `e_p` the 2-row algebraic residual of
+      eq. 10, `J_p` its Jacobian in the four coordinates (eq. 18, App. C) and `Π_p` the point
+      covariance given: `σ² I`, `diag(σ1², σ1², σ2², σ2²)`, `point_cov`, or `I` (pixels²) when
+      none is given).
     - `sigma`: the noise level the covariances are scaled by (given, or pooled σ̂ of eq. 40;
       for `sigmas`/`point_cov` 1, as those are absolute already).
     - `starts`: number of starting points tried ("weighted", "ml": 1, or `n_starts` when the
       cost from the first was implausible as a χ² value; 1 for the other routes).
-    - `chi2_per_dof`: the cost in units of the noise level (`sigma²`) per degree of freedom,
-      `5m − 7` for "weighted" (8 per plane, less the 3m + 7 parameters), `2N − 3m − 7` for
-      "ml" (N matches in all); NaN for the routes without a cost. About 1 (within
-      `6·sqrt(2/dof)`) when the planes are consistent with one camera motion and the noise
-      level; far above 1 when the data reject the joint model (mislabelled or outlying matches,
-      a "plane" that is not planar, a `sigma` too small). The status does not change with it:
-      check it on data you do not trust.
+    - `chi2_per_dof`: `cost / sigma² / dof`, the cost in units of the noise level per degree of
+      freedom (every route). About 1 (within `6·sqrt(2/dof)`) when the planes are consistent
+      with one camera motion and the noise level and the route is efficient; far above 1 when
+      the data reject the route's model (mislabelled or outlying matches, a "plane" that is not
+      planar, a `sigma` too small, or a rank-4 route whose subspace does not fit). With no
+      noise level given, `sigma` is the pooled σ̂ of eq. 40 of the independent per-plane fits
+      (the weighted route's convention), so for "independent" it is ≈ 1 by construction and
+      the other routes are measured against the independent fits' residuals. The unweighted
+      rank-4 routes ("svd" for m > 4, "translation") are not efficient: their value exceeds 1
+      on consistent data too (as the spread of their estimates exceeds that of "ml"). The
+      status does not change with it: check it on data you do not trust.
+    - `dof` (int): the degrees of freedom of `chi2_per_dof`, `5m − 7` for "weighted" (8 per
+      plane estimate, less the 3m + 7 parameters of the consistent model) and `2N − p` for the
+      other routes (N kept matches in all, 2 constraints each; p the route's free parameters:
+      `8m` "independent", `3m + 7` "ml", "translation", "wlra" (the consistent model,
+      `H_i ≃ A + b w_iᵀ`), `3m + 20` "svd" (any 4-dimensional subspace of ℝ⁹, 20, and 3 per
+      plane)). Not clipped; `chi2_per_dof` divides by `max(dof, 1)`.
     """
 
     status: Int[Array, ""]
@@ -130,6 +146,7 @@ class JointInfo(eqx.Module):
     sigma: Float[Array, ""]
     starts: Int[Array, ""]
     chi2_per_dof: Float[Array, ""]
+    dof: Int[Array, ""]
 
 
 # --------------------------------------------------------------------------------------------
@@ -728,10 +745,64 @@ def joint_homographies(
         cov = jnp.where(keep_cov, cov * sig2, jnp.nan)
         result.append(0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
     if return_info:
-        dof = 2 * jnp.sum(mask) - 3 * m - 7 if method == "ml" else 5 * m - 7
+        if method not in ("weighted", "ml"):  # the routes without a cost of their own
+            cost = _sampson_cost(Hs, x, xp, mask, L)
+        dof = _dof(method, m, jnp.sum(mask))
         result.append(JointInfo(status, plane_status, steps, cost, jnp.sqrt(sig2), tried,
-                                cost / sig2 / jnp.maximum(dof, 1)))
+                                cost / sig2 / jnp.maximum(dof, 1), dof))
     return result[0] if len(result) == 1 else tuple(result)
+
+
+def _dof(method, m, n_points):
+    """Degrees of freedom of `JointInfo.chi2_per_dof` for `m` planes and `n_points` kept matches
+    N in all (an int32 scalar).
+
+    "weighted": 8 independent numbers per plane estimate `h̃_i` (9 entries, one scale), less the
+    3m + 7 parameters of the consistent model: 5m − 7. Every other route is measured by the
+    Sampson χ² of its homographies against the matches (2 independent constraints per match),
+    so dof = 2N − p with p the dimension of the set of outputs the route can return (each `H_i`
+    up to scale):
+
+    - "independent": 8 per plane, p = 8m;
+    - "ml", "translation", "wlra": the consistent model `H_i ≃ A + b w_iᵀ` (module docstring):
+      12 + 3m numbers less the 5-dimensional gauge, p = 3m + 7. For "translation"/"wlra" the
+      output is `H_i = U β_i` with `U = [U_t, u_4]` (`rank4.subspace_from_translation`): `t` up
+      to scale (2), `u_4` a direction modulo `span U_t` (9 − 3 − 1 = 5), `β_i` (4) up to scale
+      (3 per plane): the same 3m + 7;
+    - "svd": `H_i = U β_i` with `U` any 4-dimensional subspace of ℝ⁹ (the Grassmannian
+      Gr(4, 9): 4·(9 − 4) = 20) and `β_i` up to scale (3 per plane): p = 3m + 20 (equivalently a
+      rank-4 9 × m matrix, 4(9 + m − 4) = 4m + 20 numbers, less the m column scales). At m = 4
+      this is 8m: four planes always span a rank-4 subspace, no constraint.
+    """
+    n_params = {"independent": 8 * m, "svd": 3 * m + 20, "translation": 3 * m + 7, "wlra": 3 * m + 7,
+                "ml": 3 * m + 7}
+    if method == "weighted":
+        return jnp.asarray(5 * m - 7, jnp.int32)
+    return (2 * n_points - n_params[method]).astype(jnp.int32)
+
+
+@jax.jit
+def _sampson_cost(Hs, x, xp, mask, L):
+    """Sampson χ² of homographies `Hs` (m, 3, 3) against padded matches (m, n, 2) in units of the
+    noise factors `L` (m, n, 4, 4), `L Lᵀ = Π_p`: `Σ_p e_pᵀ (J_p Π_p J_pᵀ)⁻¹ e_p` over the kept
+    points, `e_p` the 2-row algebraic residual (eq. 10) and `J_p` its Jacobian in the four
+    coordinates (`geometry.residual_jacobian`), i.e. the squared Sampson error whitened by the
+    point covariance (for `Π_p = I`: `geometry.sampson_error²`). Masked points are ignored
+    (NaN padding included); NaN where a homography is NaN."""
+    from .geometry import algebraic_residual, residual_jacobian
+
+    def plane(H, a, ap, Lp, mk):
+        a = jnp.where(mk[:, None], a, jnp.zeros((), a.dtype))
+        ap = jnp.where(mk[:, None], ap, jnp.zeros((), ap.dtype))
+        H = H / jnp.linalg.norm(H)
+        e = algebraic_residual(H, a, ap)  # (n, 2)
+        JL = jnp.matmul(residual_jacobian(H, a, ap), Lp, precision=_HI)  # (n, 2, 4)
+        S = jnp.matmul(JL, jnp.swapaxes(JL, 1, 2), precision=_HI)  # (n, 2, 2)
+        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+        q = (S[:, 1, 1] * e[:, 0] ** 2 - 2 * S[:, 0, 1] * e[:, 0] * e[:, 1] + S[:, 0, 0] * e[:, 1] ** 2) / det
+        return jnp.sum(jnp.where(mk, q, jnp.zeros((), q.dtype)))
+
+    return jnp.sum(jax.vmap(plane)(Hs, x, xp, L, mask))
 
 
 def _check_distinct(prep, method, sig2):
