@@ -392,7 +392,7 @@ def test_chi2_per_dof_calibrated_and_flags_inconsistent_planes(scene):
     0.5 px given; K = 400 for "weighted", 200 for "ml") its mean is 1 within 4 standard errors
     of the mean (s.e. sqrt(2/dof)/sqrt(K): dof 8 for "weighted", 2N − 3m − 7 = 104 for "ml");
     with one plane's second view rotated by 10° about its centroid (no longer the same camera
-    motion) it is far above 1, for both; NaN for the closed-form routes."""
+    motion) it is far above 1, for both; finite for the closed-form routes too."""
     sigma = MC_SIGMA
     mask = jnp.ones((M, N), bool)
     c, s = np.cos(np.deg2rad(10.0)), np.sin(np.deg2rad(10.0))
@@ -409,7 +409,95 @@ def test_chi2_per_dof_calibrated_and_flags_inconsistent_planes(scene):
                                              return_info=True, throw=False)[1].chi2_per_dof)
         assert bad > 1 + 6 * np.sqrt(2 / dof) and bad > 3 * r.max(), (method, bad, r.max())
     _, info = joint.joint_homographies((x0, xp0, mask), method="svd" if M >= 4 else "translation", return_info=True)
-    assert np.isnan(float(info.chi2_per_dof))
+    assert np.isfinite(float(info.chi2_per_dof))  # every route has one (`test_chi2_every_route_*`)
+
+
+CHI2_SIGMA, CHI2_K, M5 = 0.1, 30, 5
+
+
+@functools.cache
+def _chi2_draws(method, m):
+    """`JointInfo` of `method` (σ = 0.1 px given) on CHI2_K seeded draws about the noise-free
+    scene: `scene` (3 × 20) for m = 3, its 5-plane variant for m = 5 (for "svd", which needs
+    m ≥ 4 and is no constraint at m = 4). One `jit` per route and shape, called per draw (a
+    Python loop: the rank-4 routes are not vmapped here, issue 25 item 8)."""
+    sc = _scene(3) if m == M else _scene(3, n_planes=m)
+    mask = jnp.ones((m, N), bool)
+    rng = np.random.default_rng(2025)
+    X = np.asarray(sc.x)[None] + CHI2_SIGMA * rng.standard_normal((CHI2_K, m, N, 2))
+    XP = np.asarray(sc.xp)[None] + CHI2_SIGMA * rng.standard_normal((CHI2_K, m, N, 2))
+    f = jax.jit(lambda a, b: joint.joint_homographies((a, b, mask), method=method, sigma=CHI2_SIGMA,
+                                                      return_info=True, throw=False)[1])
+    infos = [f(a, b) for a, b in zip(X, XP, strict=True)]
+    return jax.tree.map(lambda *z: np.stack(z), *infos)
+
+
+@pytest.mark.parametrize(("method", "m", "n_params"), [
+    ("independent", M, 8 * M), ("independent", M5, 8 * M5), ("translation", M, 3 * M + 7),
+    ("wlra", M, 3 * M + 7), ("svd", M5, 3 * M5 + 20)])
+def test_chi2_every_route_on_consistent_scenes(method, m, n_params):
+    """The Sampson χ²/dof of the closed-form routes on consistent SPEC §5-protocol scenes (σ =
+    0.1 px given, K = 30 seeded draws, dof = 2N − p with the route's p, `joint._dof`):
+
+    - "independent" (efficient to first order): the mean is 1 within k = 4 standard errors
+      of the mean, `4·sqrt(2/(dof·K))` (measured 0.998 at m = 3, dof 96; 1.007 at m = 5,
+      dof 160);
+    - the rank-4 routes are biased: the unweighted "translation" (measured 3.5 at m = 3),
+      "wlra" (6.4; its 4th subspace direction is unweighted, SPEC §5) and "svd" at m = 5
+      (2.5) fit the matches worse than the noise level allows, so the mean is above 1 by more
+      than 4 standard errors of the draws (the measured bias direction; SPEC §5 says these
+      routes lose to independent DLT)."""
+    info = _chi2_draws(method, m)
+    assert np.all(info.dof == 2 * m * N - n_params)
+    r = info.chi2_per_dof[np.isfinite(info.chi2_per_dof)]
+    assert r.size >= CHI2_K - 3
+    dof = 2 * m * N - n_params
+    if method == "independent":
+        assert np.all(info.status == hh.Status.OK)
+        assert abs(r.mean() - 1.0) < 4 * np.sqrt(2 / (dof * CHI2_K)), r.mean()  # k = 4
+    else:
+        assert r.mean() > 1.0 + 4 * r.std() / np.sqrt(r.size), (method, r.mean())
+
+
+def test_chi2_sampson_statistic_values(scene):
+    """The Sampson χ² (`joint._sampson_cost`) itself: on the "ml" output it equals the bundle
+    adjustment's own cost to O(σ²) (σ = 0.1 px; measured relative difference below 1e-3, bound
+    1e-2), it is `Σ sampson_error²/σ²` for i.i.d. noise, and masked points (NaN padding) are
+    ignored. `dof` of "weighted"/"ml" is 5m − 7 and 2N − 3m − 7."""
+    mask = jnp.ones((M, N), bool)
+    x, xp = scene.noisy(jax.random.key(23), sigma=CHI2_SIGMA)
+    Hs, info = joint.joint_homographies((x, xp, mask), method="ml", sigma=CHI2_SIGMA, return_info=True)
+    L = jnp.broadcast_to(CHI2_SIGMA * jnp.eye(4), (M, N, 4, 4))
+    c = float(joint._sampson_cost(Hs, x, xp, mask, L))
+    assert abs(c / float(info.cost) - 1) < 1e-2, (c, float(info.cost))
+    assert int(info.dof) == 2 * M * N - 3 * M - 7
+    ref = sum(float(np.sum(np.asarray(hh.sampson_error(Hs[i], x[i], xp[i])) ** 2)) for i in range(M))
+    np.testing.assert_allclose(c, ref / CHI2_SIGMA**2, rtol=1e-9)
+    mk = mask.at[1, 12:].set(False)
+    xn = jnp.where(mk[..., None], x, jnp.nan)
+    keep = sum(float(np.sum(np.asarray(hh.sampson_error(Hs[i], x[i][mk[i]], xp[i][mk[i]])) ** 2))
+               for i in range(M))
+    np.testing.assert_allclose(float(joint._sampson_cost(Hs, xn, xp, mk, L)), keep / CHI2_SIGMA**2, rtol=1e-9)
+    _, iw = joint.joint_homographies((x, xp, mask), method="weighted", sigma=CHI2_SIGMA, return_info=True)
+    assert int(iw.dof) == 5 * M - 7
+
+
+def test_chi2_every_route_flags_an_inconsistent_plane(scene):
+    """Half of plane 0's view-2 points moved by a wrong homography (a 10° rotation about their
+    centroid; σ = 0.1 px given): no single homography fits that plane, nor one camera motion
+    the planes, so χ²/dof > 5 for every route ("svd" on the 5-plane variant)."""
+    c, s = np.cos(np.deg2rad(10.0)), np.sin(np.deg2rad(10.0))
+    R = np.array([[c, -s], [s, c]])
+    for method, sc in [(k, scene) for k in ("independent", "translation", "wlra", "weighted", "ml")] + [
+            ("svd", _scene(3, n_planes=M5))]:
+        m = sc.x.shape[0]
+        x, xp = sc.noisy(jax.random.key(29), sigma=CHI2_SIGMA)
+        xp = np.asarray(xp).copy()
+        ctr = xp[0, N // 2:].mean(0)
+        xp[0, N // 2:] = (xp[0, N // 2:] - ctr) @ R.T + ctr
+        _, info = joint.joint_homographies((x, jnp.asarray(xp), jnp.ones((m, N), bool)), method=method,
+                                           sigma=CHI2_SIGMA, return_info=True, throw=False)
+        assert float(info.chi2_per_dof) > 5, (method, float(info.chi2_per_dof))
 
 
 # --------------------------------------------------------------------------------------------
