@@ -127,9 +127,11 @@ class JointInfo(eqx.Module):
       planar, a `sigma` too small, or a rank-4 route whose subspace does not fit). With no
       noise level given, `sigma` is the pooled σ̂ of eq. 40 of the independent per-plane fits
       (the weighted route's convention), so for "independent" it is ≈ 1 by construction and
-      the other routes are measured against the independent fits' residuals. The unweighted
-      rank-4 routes ("svd" for m > 4, "translation") are not efficient: their value exceeds 1
-      on consistent data too (as the spread of their estimates exceeds that of "ml"). The
+      the other routes are measured against the independent fits' residuals. The rank-4
+      routes are not efficient, so their value exceeds 1 on consistent data too (SPEC §5
+      protocol, σ = 0.1 px given, mean of 30 draws: "translation" 3.4 and "wlra" 6.1 at
+      3 planes × 20 points, "svd" 2.4 at 5 planes, against 1.02 for "independent"): a large
+      value there says the route does not fit, not necessarily that the data are wrong. The
       status does not change with it: check it on data you do not trust.
     - `dof` (int): the degrees of freedom of `chi2_per_dof`, `5m − 7` for "weighted" (8 per
       plane estimate, less the 3m + 7 parameters of the consistent model) and `2N − p` for the

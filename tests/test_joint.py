@@ -440,11 +440,11 @@ def test_chi2_every_route_on_consistent_scenes(method, m, n_params):
     0.1 px given, K = 30 seeded draws, dof = 2N − p with the route's p, `joint._dof`):
 
     - "independent" (efficient to first order): the mean is 1 within k = 4 standard errors
-      of the mean, `4·sqrt(2/(dof·K))` (measured 0.998 at m = 3, dof 96; 1.007 at m = 5,
-      dof 160);
-    - the rank-4 routes are biased: the unweighted "translation" (measured 3.5 at m = 3),
-      "wlra" (6.4; its 4th subspace direction is unweighted, SPEC §5) and "svd" at m = 5
-      (2.5) fit the matches worse than the noise level allows, so the mean is above 1 by more
+      of the mean, `4·sqrt(2/(dof·K))` (measured 1.025 at m = 3, dof 96, bound 0.105;
+      1.018 at m = 5, dof 160, bound 0.082);
+    - the rank-4 routes are biased: the unweighted "translation" (measured 3.37 at m = 3),
+      "wlra" (6.05; its 4th subspace direction is unweighted, SPEC §5) and "svd" at m = 5
+      (2.40) fit the matches worse than the noise level allows, so the mean is above 1 by more
       than 4 standard errors of the draws (the measured bias direction; SPEC §5 says these
       routes lose to independent DLT)."""
     info = _chi2_draws(method, m)
@@ -461,15 +461,15 @@ def test_chi2_every_route_on_consistent_scenes(method, m, n_params):
 
 def test_chi2_sampson_statistic_values(scene):
     """The Sampson χ² (`joint._sampson_cost`) itself: on the "ml" output it equals the bundle
-    adjustment's own cost to O(σ²) (σ = 0.1 px; measured relative difference below 1e-3, bound
-    1e-2), it is `Σ sampson_error²/σ²` for i.i.d. noise, and masked points (NaN padding) are
+    adjustment's own cost to O(σ²) (σ = 0.1 px; measured relative difference 2.6e-6, bound
+    1e-3), it is `Σ sampson_error²/σ²` for i.i.d. noise, and masked points (NaN padding) are
     ignored. `dof` of "weighted"/"ml" is 5m − 7 and 2N − 3m − 7."""
     mask = jnp.ones((M, N), bool)
     x, xp = scene.noisy(jax.random.key(23), sigma=CHI2_SIGMA)
     Hs, info = joint.joint_homographies((x, xp, mask), method="ml", sigma=CHI2_SIGMA, return_info=True)
     L = jnp.broadcast_to(CHI2_SIGMA * jnp.eye(4), (M, N, 4, 4))
     c = float(joint._sampson_cost(Hs, x, xp, mask, L))
-    assert abs(c / float(info.cost) - 1) < 1e-2, (c, float(info.cost))
+    assert abs(c / float(info.cost) - 1) < 1e-3, (c, float(info.cost))
     assert int(info.dof) == 2 * M * N - 3 * M - 7
     ref = sum(float(np.sum(np.asarray(hh.sampson_error(Hs[i], x[i], xp[i])) ** 2)) for i in range(M))
     np.testing.assert_allclose(c, ref / CHI2_SIGMA**2, rtol=1e-9)
@@ -485,7 +485,8 @@ def test_chi2_sampson_statistic_values(scene):
 def test_chi2_every_route_flags_an_inconsistent_plane(scene):
     """Half of plane 0's view-2 points moved by a wrong homography (a 10° rotation about their
     centroid; σ = 0.1 px given): no single homography fits that plane, nor one camera motion
-    the planes, so χ²/dof > 5 for every route ("svd" on the 5-plane variant)."""
+    the planes, so χ²/dof > 5 for every route ("svd" on the 5-plane variant; measured: independent 513,
+    translation 888, wlra 1376, weighted 638, ml 521, svd 300)."""
     c, s = np.cos(np.deg2rad(10.0)), np.sin(np.deg2rad(10.0))
     R = np.array([[c, -s], [s, c]])
     for method, sc in [(k, scene) for k in ("independent", "translation", "wlra", "weighted", "ml")] + [
