@@ -463,7 +463,7 @@ def test_chi2_sampson_statistic_values(scene):
     """The Sampson χ² (`joint._sampson_cost`) itself: on the "ml" output it equals the bundle
     adjustment's own cost to O(σ²) (σ = 0.1 px; measured relative difference 2.6e-6, bound
     1e-3), it is `Σ sampson_error²/σ²` for i.i.d. noise, and masked points (NaN padding) are
-    ignored. `dof` of "weighted"/"ml" is 5m − 7 and 2N − 3m − 7."""
+    ignored (also under `vmap`). `dof` of "weighted"/"ml" is 5m − 7 and 2N − 3m − 7."""
     mask = jnp.ones((M, N), bool)
     x, xp = scene.noisy(jax.random.key(23), sigma=CHI2_SIGMA)
     Hs, info = joint.joint_homographies((x, xp, mask), method="ml", sigma=CHI2_SIGMA, return_info=True)
@@ -478,6 +478,9 @@ def test_chi2_sampson_statistic_values(scene):
     keep = sum(float(np.sum(np.asarray(hh.sampson_error(Hs[i], x[i][mk[i]], xp[i][mk[i]])) ** 2))
                for i in range(M))
     np.testing.assert_allclose(float(joint._sampson_cost(Hs, xn, xp, mk, L)), keep / CHI2_SIGMA**2, rtol=1e-9)
+    batch = jax.vmap(joint._sampson_cost, in_axes=(None, 0, None, 0, None))(
+        Hs, jnp.stack([x, xn]), xp, jnp.stack([mask, mk]), L)  # under vmap, the mask as data
+    np.testing.assert_allclose(np.asarray(batch), [c, keep / CHI2_SIGMA**2], rtol=1e-9)
     _, iw = joint.joint_homographies((x, xp, mask), method="weighted", sigma=CHI2_SIGMA, return_info=True)
     assert int(iw.dof) == 5 * M - 7
 
