@@ -65,18 +65,27 @@ def test_jit_vmap_batch_of_20000_completes():
     assert "normalized_dlt 20000 instances" in proc.stdout
 
 
+_LAPACK = {"lu", "lu_pivots_to_permutation", "triangular_solve", "cholesky", "eigh", "svd", "qr", "householder_product"}
+
+
 def test_estimators_have_no_matrix_inverse_in_their_graph():
-    """No LU / triangular solve (what `jnp.linalg.inv` lowers to) in the estimators or their
-    Jacobians."""
+    """No LU (what `jnp.linalg.inv` lowers to) in the estimators or their Jacobians; under
+    `vmap` the default normalised DLT, its Jacobians and its noise Jacobian call no LAPACK at
+    all (the batched kernels are what deadlocks); one instance takes one unbatched `eigh` and a
+    Cholesky refinement (`_moments.eigh_system`), never an inverse."""
     x = np.random.default_rng(1).uniform(0, 640, (10, 2))
     xp = x + 1.0
     svd_route = functools.partial(hh.normalized_dlt, solver="svd")
     for f, uses_svd in ((hh.dlt, True), (svd_route, True), (hh.normalized_dlt, False)):
         for g in (f, jax.jacfwd(f, argnums=(0, 1))):
             prims = _primitives(jax.make_jaxpr(g)(x, xp).jaxpr)
-            # the default normalised DLT is LAPACK-free (moments kernel, issue 11)
             assert ("svd" in prims) == uses_svd, prims
-            assert not prims & {"lu", "triangular_solve", "lu_pivots_to_permutation"}, prims
+            assert not prims & {"lu", "lu_pivots_to_permutation"}, prims
+    xb, xpb = np.stack([x, x + 3.0]), np.stack([xp, xp - 2.0])
+    for g in (hh.normalized_dlt, jax.jacfwd(hh.normalized_dlt, argnums=(0, 1)), hh.normalized_dlt_noise_jacobian,
+              lambda a, b: hh.fit(a, b).cov):
+        prims = _primitives(jax.make_jaxpr(jax.vmap(g))(xb, xpb).jaxpr)
+        assert not prims & _LAPACK, prims & _LAPACK
 
 
 def _primitives(jaxpr):
