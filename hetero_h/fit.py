@@ -135,19 +135,19 @@ class Fit(eqx.Module):
 
 
 def _duplicates(x, xp, mask):
-    """(n,) bool: the kept match repeats an earlier kept match exactly; and for each match the
-    index of the first copy. In-graph, one sort (O(n log n))."""
+    """(n,) bool: the kept match repeats an earlier kept match exactly. In-graph: one sort of a
+    scalar key (a fixed projection of `(x, x')`; copies have equal keys and, the sort being
+    stable, stay in index order), then a comparison of the full rows of neighbours, so keys that
+    collide without the rows being equal flag nothing. (Under `vmap` ~2.4× cheaper than a
+    lexicographic sort of the four coordinates.)"""
     n = x.shape[0]
     keep = jnp.ones(n, bool) if mask is None else mask
     z = jnp.concatenate([x, xp], 1) + 0.0  # -0.0 -> +0.0
-    idx = jnp.arange(n)
-    order = jnp.lexsort((idx, z[:, 3], z[:, 2], z[:, 1], z[:, 0], ~keep))  # last key primary
+    w = jnp.asarray([1.0, 0.7548776662466927, 0.5698402909980532, 0.4301597090019468], z.dtype)
+    order = jnp.argsort(jnp.where(keep, jnp.matmul(z, w, precision=_HI), jnp.inf))  # stable
     zs, ks = z[order], keep[order]
     same = jnp.concatenate([jnp.zeros(1, bool), jnp.all(zs[1:] == zs[:-1], axis=1) & ks[1:] & ks[:-1]])
-    # the first copy of each run of equal rows (index order within a run)
-    start = jax.lax.cummax(jnp.where(same, 0, idx), axis=0)
-    first = jnp.zeros(n, idx.dtype).at[order].set(order[start])
-    return jnp.zeros(n, bool).at[order].set(same), first
+    return jnp.zeros(n, bool).at[order].set(same)
 
 
 def _normalized_dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
@@ -184,7 +184,8 @@ def methods() -> dict:
 
 
 def _duplicates_host(x, xp, mask):
-    """[`_duplicates`][] on the host (NumPy): `(dup, first)`."""
+    """[`_duplicates`][] on the host (NumPy), with the index of each match's first copy:
+    `(dup, first)`."""
     z = np.concatenate([np.asarray(x), np.asarray(xp)], 1) + 0.0
     n = z.shape[0]
     kept = np.arange(n) if mask is None else np.flatnonzero(np.asarray(mask))
@@ -255,7 +256,7 @@ def fit(
     val.point_pair(x, xp, min_points=5, mask=mask)  # first: σ̂ needs 5 points, not the DLT's 4
     x, xp, rows, mask = _checked(x, xp, options.get("rows", 2), mask)
     n = x.shape[0]
-    dup, first = _duplicates(x, xp, mask)
+    dup, mask0 = _duplicates(x, xp, mask), mask
     n_dup = jnp.sum(dup).astype(jnp.int32)
     n_kept = n if mask is None else jnp.sum(mask)
     n_distinct = n_kept - n_dup
@@ -275,7 +276,7 @@ def fit(
     if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE and hasattr(info, "singular_values"):
         raise ValueError(degenerate_message(info, x, xp, mask, normalized=method != "dlt"))
     if val.is_concrete(dup):
-        _check_distinct(np.asarray(dup), np.asarray(first), int(n_distinct), int(n_kept), warn=not dedupe)
+        _check_distinct(*_duplicates_host(x, xp, mask0), int(n_distinct), int(n_kept), warn=not dedupe)
     info = eqx.tree_at(lambda i: i.status, info,
                        jnp.where((n_distinct < 5) & (info.status == val.Status.OK), val.Status.DEGENERATE,
                                  info.status).astype(jnp.asarray(info.status).dtype))
