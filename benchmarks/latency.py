@@ -181,7 +181,7 @@ def table(res: dict) -> str:
         new_rob = [r["robust_s"] for r in s["rows"]]
         lines.append(f"| {len(s['rows'])} point counts ({mode} cache): compiles of fit / robust_homography; "
                      f"slowest first call fit / robust, s | — | "
-                     f"{comp.get('fit', 0)} / {comp.get('robust_homography', 0)}; {max(new_fit):.2f} / {max(new_rob):.2f} | | "
+                     f"{comp.get('jit(fit)', 0)} / {comp.get('jit(robust_homography)', 0)}; {max(new_fit):.2f} / {max(new_rob):.2f} | | "
                      "≤ 4 compiles each; ≤ 2 s / ≤ 5 s per new bucket |")
     w = res["warm_eager"]
     if "cv2_dlt_s" in w:
