@@ -30,7 +30,7 @@ import os
 import jax
 import numpy as np
 
-from ._validation import Status
+from ._validation import Status, is_concrete
 
 _CACHE_SIZE = 64
 _SCALARS = (bool, int, float, complex, str, type(None))
@@ -45,10 +45,6 @@ def _is_static(v) -> bool:
     if isinstance(v, _SCALARS) and not isinstance(v, np.ndarray):
         return True
     return isinstance(v, tuple) and all(_is_static(t) for t in v)
-
-
-def _concrete(tree) -> bool:
-    return not any(isinstance(t, jax.core.Tracer) for t in jax.tree_util.tree_leaves(tree))
 
 
 def _is_status(path) -> bool:
@@ -135,7 +131,7 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
-            if not (_enabled() and _concrete((args, kwargs))) or any(_is_static(a) for a in args):
+            if not (_enabled() and is_concrete(args, kwargs)) or any(_is_static(a) for a in args):
                 return fn(*args, **kwargs)
             if checks is not None:
                 checks(*args, **kwargs)
