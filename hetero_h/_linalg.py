@@ -11,17 +11,24 @@ Two kinds of helper live here, and which one a caller takes is a design choice:
   their batch over the intra-op thread pool and can wait on each other forever (see
   `hetero_h._jaxcompat`), and a tiny factorisation per instance costs far more as a kernel call
   than as its arithmetic. Keep these in scalar form.
-- **LAPACK-backed** ([`spd_solve`][], [`pinv_perp`][], [`sqrt_psd`][], [`orth_complement`][]):
-  for one instance (a 9×9 system per fit, a factor per point set) where an unbatched LAPACK
-  call is safe and accurate, or where a robust fallback (eigh of a singular PSD matrix) is
-  needed.
+- **LAPACK for one instance, written out under `vmap`** ([`spd_solve`][], [`pinv_perp`][]):
+  one instance (a 9×9 system per fit) takes one unbatched LAPACK call, which is safe and
+  small to compile; a `vmap` batch takes the written-out form through a `custom_vmap` rule
+  ([`batched_by`][]). [`jacobi_svd`][] is the written-out thin SVD those rules (and the null
+  vector of `hetero_h._nullspace`) use; [`sqrt_psd`][] works on stacks and is written out.
+- **LAPACK only** ([`orth_complement`][]): single-instance helpers no estimator calls under
+  `vmap`.
 
 All helpers are pure functions of arrays of any float dtype; none changes its arithmetic with
 the dtype.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax import custom_batching
 from jaxtyping import Array, Float
 
 _HI = jax.lax.Precision.HIGHEST
@@ -139,13 +146,176 @@ def block_diag(B: Float[Array, "m k k"]) -> Float[Array, "m*k m*k"]:
     return jnp.einsum("ij,iab->iajb", jnp.eye(m, dtype=B.dtype), B).reshape(m * k, m * k)
 
 
+def _householder_r(A):
+    """The triangular factor `R` (k, k) of `A = Q R` (m, k), m > k, by k Householder
+    reflections (a `lax.fori_loop`; Q is not formed; below the diagonal `R` holds rounding)."""
+    m, k = A.shape
+    rows = jnp.arange(m)
+
+    def reflect(j, R):
+        x = jnp.where(rows >= j, jax.lax.dynamic_index_in_dim(R, j, axis=1, keepdims=False), 0.0)
+        nx = jnp.sqrt(jnp.sum(x * x))
+        alpha = jnp.where(jax.lax.dynamic_index_in_dim(x, j, keepdims=False) >= 0, -nx, nx)
+        v = x - jnp.where(rows == j, alpha, 0.0)
+        nv = jnp.sum(v * v)
+        v = v * jnp.where(nv > 0, jax.lax.rsqrt(jnp.where(nv > 0, nv, 1.0)), 0.0)
+        return R - 2.0 * v[:, None] * jnp.sum(v[:, None] * R, axis=0)[None, :]
+
+    return jax.lax.fori_loop(0, k, reflect, A)[:k]
+
+
+def _jacobi_round(carry):
+    """One round of k/2 disjoint rotations of the rows of `G` = (A V)ᵀ, slot `i` with slot
+    `k−1−i`, then the circle-method move of the slots (slot 0 fixed, the others one place on),
+    applied to `Vt` = Vᵀ too: k − 1 rounds pair every two rows once and bring every row back
+    to its slot (a sweep)."""
+    G, Vt, off, eps, tiny = carry
+    h = G.shape[0] // 2
+    gp, gq = G[:h], G[h:][::-1]
+    a, b, c = jnp.sum(gp * gp, 1), jnp.sum(gq * gq, 1), jnp.sum(gp * gq, 1)
+    norm = jnp.sqrt(a) * jnp.sqrt(b)
+    turn = jnp.abs(c) > eps * norm
+    zeta = (b - a) / (2.0 * jnp.where(turn, c, 1.0))
+    t = jnp.where(zeta >= 0, 1.0, -1.0) / (jnp.abs(zeta) + jnp.sqrt(1.0 + zeta * zeta))
+    t = jnp.where(turn, t, 0.0)
+    cs = jax.lax.rsqrt(1.0 + t * t)
+    sn = (cs * t)[:, None]
+    cs = cs[:, None]
+
+    def turned(X):
+        xp, xq = X[:h], X[h:][::-1]
+        Y = jnp.concatenate([cs * xp - sn * xq, (sn * xp + cs * xq)[::-1]])
+        return jnp.concatenate([Y[:1], Y[-1:], Y[1:-1]])
+
+    off = jnp.maximum(off, jnp.max(jnp.where(norm > tiny, jnp.abs(c) / jnp.where(norm > tiny, norm, 1.0), 0.0)))
+    return turned(G), turned(Vt), off, eps, tiny
+
+
+def jacobi_svd(A: Float[Array, "m k"], max_sweeps: int = 30):
+    """Thin SVD `(U, s, V)` of `A` (m, k) by one-sided (Hestenes) Jacobi, written out: `U` (m, k),
+    `s` (k,) descending, `V` (k, k), `A = U diag(s) Vᵀ`.
+
+    A tall `A` is first reduced to its triangular factor `R` by Householder reflections (`A`
+    and `R` have the same singular values and right vectors); then pairs of columns of `R V` are
+    rotated until they are orthogonal: a sweep is k − 1 rounds of k/2 disjoint pairs (the
+    circle method; one vectorised step per round, a `lax.fori_loop`), sweeps run in a
+    `lax.while_loop` until no pair is further than `k·eps` from orthogonal, at most
+    `max_sweeps`. The singular values are the column norms (one-sided Jacobi has high relative
+    accuracy, so the null vector of a design matrix is as good as by `jnp.linalg.svd`);
+    `U = A V / s` (zero columns for zero singular values). This is the batched form of the thin
+    SVD (module docstring): under `vmap` it is elementwise arithmetic and static slices, no
+    LAPACK kernel. Rows are padded to `k` when `m < k` (the padded rows of `U` are dropped).
+    """
+    m, k = A.shape
+    A0 = A
+    if m < k:
+        A = jnp.concatenate([A, jnp.zeros((k - m, k), A.dtype)], axis=0)
+    R = _householder_r(A) if A.shape[0] > k else A
+    ke = k + k % 2  # an even number of columns: a zero column joins when k is odd (never turned)
+    G = jnp.zeros((ke, k), A.dtype).at[:k].set(R.T) if ke > k else R.T
+    eps, tiny = jnp.finfo(A.dtype).eps, jnp.finfo(A.dtype).tiny
+
+    def sweep(carry):
+        G, Vt, _, n = carry
+        G, Vt, off, _, _ = jax.lax.fori_loop(0, ke - 1, lambda _, c: _jacobi_round(c),
+                                             (G, Vt, jnp.zeros((), A.dtype), eps, tiny))
+        return G, Vt, off, n + 1
+
+    def going(carry):
+        return (carry[2] > k * eps) & (carry[3] < max_sweeps)
+
+    init = (G, jnp.eye(ke, k, dtype=A.dtype), jnp.asarray(jnp.inf, A.dtype), jnp.zeros((), jnp.int32))
+    G, Vt, _, _ = jax.lax.while_loop(going, sweep, init)
+    G, Vt = G[:k], Vt[:k]
+    s = jnp.sqrt(jnp.sum(G * G, axis=1))
+    order = jnp.argsort(-s)
+    s, V = s[order], Vt[order].T
+    U = jnp.matmul(A0, V, precision=_HI) / jnp.where(s > 0, s, 1.0)
+    return U, s, V
+
+
+def batched_by(written_out):
+    """Decorator: the LAPACK-backed single-instance function `f` gets a `custom_vmap` rule that
+    computes a batch with `written_out` (same signature and outputs, no LAPACK call) instead.
+
+    One instance keeps its LAPACK call (small programs, exact factorisations); a `vmap` batch of
+    it, whose batched LAPACK kernel could deadlock on the jax 0.10.2 CPU pool (module
+    docstring), runs the written-out arithmetic elementwise over the batch. Arguments are
+    arrays; unbatched ones are broadcast. Forward-mode autodiff goes through both (JAX
+    differentiates the rule under `vmap`)."""
+
+    def deco(f):
+        kernel = custom_batching.custom_vmap(f)
+
+        @kernel.def_vmap
+        def _rule(axis_size, in_batched, *args):
+            if not any(jax.tree.leaves(in_batched)):
+                out = f(*args)
+                return out, jax.tree.map(lambda _: False, out)
+            args = [a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, b in zip(args, in_batched)]
+            out = jax.vmap(written_out)(*args)
+            return out, jax.tree.map(lambda _: True, out)
+
+        return functools.wraps(f)(kernel)
+
+    return deco
+
+
+def _singular_values_written_out(A):
+    return jacobi_svd(A)[1]
+
+
+@batched_by(_singular_values_written_out)
+def singular_values(A: Float[Array, "m k"]) -> Float[Array, " k"]:
+    """The singular values of `A` (m, k), descending, padded with zeros to k when
+    m < k: LAPACK for one instance, [`jacobi_svd`][] under `vmap`."""
+    s = jnp.linalg.svd(A, compute_uv=False)
+    return jnp.concatenate([s, jnp.zeros(A.shape[1] - s.shape[0], s.dtype)]) if s.shape[0] < A.shape[1] else s
+
+
+def _spd_solve_written_out(S, B):
+    """`S⁻¹ B` by a Cholesky factorisation and two substitutions, each a `lax.fori_loop` over
+    the k rows (k small ops per step, not k³/6 unrolled ones: this is inlined into batched
+    solver loops)."""
+    k = S.shape[0]
+    rows = jnp.arange(k)
+
+    def column(j, L):
+        c = jax.lax.dynamic_index_in_dim(S, j, axis=1, keepdims=False) - jnp.matmul(L, L[j], precision=_HI)
+        d = jnp.sqrt(jax.lax.dynamic_index_in_dim(c, j, keepdims=False))
+        return L.at[:, j].set(jnp.where(rows > j, c / d, jnp.where(rows == j, d, 0.0)))
+
+    L = jax.lax.fori_loop(0, k, column, jnp.zeros_like(S))
+
+    def forward(i, Y):
+        r = (B[i] - jnp.matmul(L[i], Y, precision=_HI)) / L[i, i]
+        return Y.at[i].set(r)
+
+    def back(t, X):
+        i = k - 1 - t
+        r = (Y[i] - jnp.matmul(L[:, i], X, precision=_HI)) / L[i, i]
+        return X.at[i].set(r)
+
+    Y = jax.lax.fori_loop(0, k, forward, jnp.zeros_like(B))
+    return jax.lax.fori_loop(0, k, back, jnp.zeros_like(B))
+
+
+def _sqrt_psd_written_out(C):
+    L = cholesky(C)
+    U, s, _ = jacobi_svd(C)  # C symmetric PSD: its SVD is its eigendecomposition
+    S = jnp.matmul(U * jnp.sqrt(s), U.T, precision=_HI)
+    return jnp.where(jnp.all(jnp.isfinite(L)), L, S)
+
+
 # --------------------------------------------------------------------------------------------
 # LAPACK-backed: one instance, or a fallback that needs a factorisation
 
 
+@batched_by(_spd_solve_written_out)
 def spd_solve(S: Float[Array, "k k"], B: Float[Array, "k m"]) -> Float[Array, "k m"]:
     """`S⁻¹ B` for a symmetric positive-definite `S`: a Cholesky factorisation, then two
-    triangular solves (LAPACK; NaN where `S` is not positive definite)."""
+    triangular solves (LAPACK for one instance, [`cholesky`][] and its substitutions under
+    `vmap`; NaN where `S` is not positive definite)."""
     L = jnp.linalg.cholesky(S)
     Y = jax.lax.linalg.triangular_solve(L, B, left_side=True, lower=True)
     return jax.lax.linalg.triangular_solve(L, Y, left_side=True, lower=True, transpose_a=True)
@@ -170,13 +340,12 @@ def pinv_perp(M: Float[Array, "9 9"], h: Float[Array, " 9"]) -> Float[Array, "9 
 def sqrt_psd(C: Float[Array, "*batch k k"]) -> Float[Array, "*batch k k"]:
     """A factor `L` with `L Lᵀ = C` per matrix of a stack of symmetric positive semi-definite
     matrices: the Cholesky factor, or, where that fails (a singular PSD matrix), the symmetric
-    square root from `eigh` with the eigenvalues clipped at 0. Both are computed (LAPACK) and one
-    is selected per matrix, so a batch may mix regular and singular matrices."""
-    L = jnp.linalg.cholesky(C)
-    w, V = jnp.linalg.eigh(C)
-    S = (V * jnp.sqrt(jnp.maximum(w, 0.0))[..., None, :]) @ jnp.swapaxes(V, -1, -2)
-    bad = ~jnp.all(jnp.isfinite(L), axis=(-2, -1), keepdims=True)
-    return jnp.where(bad, S, L)
+    square root `U diag(√s) Uᵀ` from its SVD (= its eigendecomposition). Both are written out
+    ([`cholesky`][], [`jacobi_svd`][]), so a stack, or a `vmap` of it, calls no batched LAPACK
+    kernel, and one is selected per matrix: a batch may mix regular and singular matrices."""
+    k = C.shape[-1]
+    flat = C.reshape((-1, k, k))
+    return jax.vmap(_sqrt_psd_written_out)(flat).reshape(C.shape)
 
 
 def orth_complement(N: Float[Array, "b k"]) -> Float[Array, "b b-k"]:

@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._linalg import batched_by, jacobi_svd
+
 _HI = jax.lax.Precision.HIGHEST
 
 
@@ -43,8 +45,12 @@ def _tall_factor(A):
     return Q.reshape(nb * _DIRECT_SVD_ROWS, k)[:m], R
 
 
+@batched_by(jacobi_svd)
 def _svd(A: Float[Array, "m k"]):
     """Thin SVD `(U, s, V)` of A, any m ≥ 1: U (m, k), s (k,), V (k, k).
+
+    Under `vmap` the written-out one-sided Jacobi SVD ([`hetero_h._linalg.jacobi_svd`][]):
+    no batched LAPACK kernel (they can deadlock on the jax 0.10.2 CPU pool).
 
     Rows are zero-padded up to k, which changes neither V nor the non-zero singular values
     (the padded rows of U are dropped). Up to `_DIRECT_SVD_ROWS` rows a direct thin SVD; above,

@@ -14,6 +14,7 @@ from jaxtyping import Array, Float, Int
 from . import _moments
 from . import _validation as val
 from ._eager import compiled_when_eager
+from ._linalg import singular_values
 from ._nullspace import null_vector_and_singular_values
 from .geometry import algebraic_residual, homogeneous
 from .normalization import centroid_and_scale, normalize_points
@@ -87,7 +88,7 @@ def _collinear(x, mask=None):
     k = jnp.maximum(jnp.sum(w), 1.0)
     xz = x * w[:, None]
     c = jnp.sum(xz, axis=0) / k
-    sp = jnp.linalg.svd((x - c) * w[:, None], compute_uv=False)
+    sp = singular_values((x - c) * w[:, None])
     tol = val.degeneracy_tol(x.dtype)
     scale = jnp.maximum(1.0, jnp.max(jnp.abs(xz)))
     return ~(sp[0] > tol * scale * jnp.sqrt(k)) | ~(sp[1] > tol * sp[0])
@@ -108,7 +109,7 @@ def _status(x, xp, s, Hn, mask=None):
         x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
     m = 2 * x.shape[0]
     tol = 30.0 * np.sqrt(m) * float(jnp.finfo(s.dtype).eps)
-    sh = jnp.linalg.svd(Hn, compute_uv=False)
+    sh = singular_values(Hn)
     degenerate = (
         ~(s[7] * sh[2] > tol * s[0] * sh[0]) | _collinear(x, mask) | _collinear(xp, mask) | (jnp.sum(keep) < 4)
     )

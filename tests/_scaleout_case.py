@@ -24,8 +24,9 @@ def est_ndlt(x, xp):
 
 
 def est_svd(x, xp):
-    """The SVD route: batched LAPACK."""
-    return hetero_h.normalized_dlt(x, xp, solver="svd").reshape(9)
+    """A DLT through `jnp.linalg.svd` itself: batched LAPACK under `vmap` (the library's own SVD
+    routes are written out there)."""
+    return jnp.linalg.svd(hetero_h.design_matrix(x, xp))[2][-1]
 
 
 def est_flaky(x, xp):

@@ -264,7 +264,11 @@ def test_jit_and_vmap_agree_with_eager(name):
         eager = np.stack([np.asarray(f(x, xp)) for x, xp in zip(X, XP, strict=True)])
         np.testing.assert_allclose(jitted(name, rows)(X[0], XP[0]), eager[0], rtol=0, atol=1e-13)
         Hv, info = jax.jit(jax.vmap(functools.partial(f, return_info=True)))(X, XP)
-        np.testing.assert_allclose(Hv, eager, rtol=0, atol=1e-13)
+        # under vmap the SVD is the written-out Jacobi one (no batched LAPACK), another
+        # backward-stable algorithm: the two null vectors agree to the perturbation bound
+        # eps·s1/s8 of the matrix solved, ~1e-14 normalised, up to ~1e-11 in pixels (dlt)
+        atol = 1e-13 if name == "normalized_dlt" else 1e-10
+        np.testing.assert_allclose(Hv, eager, rtol=0, atol=atol)
         assert info.status.shape == (6,) and (np.asarray(info.status) == Status.OK).all()
         assert info.s8.shape == (6,) and info.sv_ratio.shape == (6,)
     if name == "normalized_dlt":  # vmap of the Jacobian (one compile is enough)

@@ -227,3 +227,56 @@ def test_orth_complement_is_an_orthonormal_basis_of_the_complement(shape):
         Z = scipy.linalg.null_space(Ni.T)
         _close(Bi @ Bi.T, Z @ Z.T)
     _close(la.orth_complement(jnp.asarray(N[0])), B[0])
+
+
+# --------------------------------------------------------------------------------------------
+# the written-out thin SVD and the batched forms of the LAPACK-backed helpers
+
+
+@pytest.mark.parametrize("shape", [(60, 9), (9, 9), (8, 9), (3, 3), (200, 2), (1, 4)])
+def test_jacobi_svd_matches_lapack(shape):
+    """Singular values to 1e-14 of the largest (graded columns, condition ~1e6), `A = U S Vᵀ`,
+    V orthogonal, U orthonormal where s > 0; under `vmap` the same values."""
+    rng = np.random.default_rng([14, *shape])
+    m, k = shape
+    A = rng.standard_normal((3, m, k)) * np.logspace(0, -6, k)
+    U, s, V = (np.asarray(t) for t in jax.jit(la.jacobi_svd)(jnp.asarray(A[0])))
+    ref = np.linalg.svd(A[0], compute_uv=False)
+    r = min(m, k)
+    assert U.shape == (m, k) and s.shape == (k,) and V.shape == (k, k)
+    assert np.abs(s[:r] - ref).max() <= 1e-14 * ref[0]
+    assert np.all(s[r:] == 0.0) and np.all(np.diff(s) <= 0)
+    _close((U * s) @ V.T, A[0], rtol=1e-14)
+    _close(V.T @ V, np.eye(k), rtol=1e-14)
+    _close(U[:, :r].T @ U[:, :r], np.eye(r), rtol=1e-9)  # the smallest s ~1e-6 s1: ~eps/1e-6
+    Ub, sb, Vb = jax.vmap(la.jacobi_svd)(jnp.asarray(A))
+    _close(sb[0], s, rtol=1e-15)
+    for i in range(3):
+        _close(np.asarray(sb[i])[:r], np.linalg.svd(A[i], compute_uv=False), rtol=1e-14)
+
+
+def test_jacobi_svd_null_vector_of_a_rank_deficient_matrix():
+    """Rank 8 of 9 columns: the last singular value is rounding (≤ 1e-15 of s1) and its right
+    vector annihilates `A` to rounding, like LAPACK's."""
+    rng = np.random.default_rng(15)
+    A = rng.standard_normal((40, 8)) @ rng.standard_normal((8, 9))
+    _, s, V = (np.asarray(t) for t in la.jacobi_svd(jnp.asarray(A)))
+    ref = np.linalg.svd(A)[2][-1]
+    assert s[-1] <= 1e-15 * s[0]
+    assert np.abs(A @ V[:, -1]).max() <= 1e-14 * np.abs(A).max()
+    assert min(np.abs(V[:, -1] - ref).max(), np.abs(V[:, -1] + ref).max()) <= 1e-13
+
+
+def test_batched_helpers_are_lapack_free_and_match_one_instance():
+    """`spd_solve`, `pinv_perp`, `singular_values` and `sqrt_psd` under `vmap` trace without
+    LAPACK (their `custom_vmap` rules) and equal the single-instance LAPACK results."""
+    rng = np.random.default_rng(16)
+    S, B = jnp.asarray(_spd(rng, 9, 3)), jnp.asarray(rng.standard_normal((3, 9, 2)))
+    h = jnp.asarray(rng.standard_normal((3, 9)))
+    A = jnp.asarray(rng.standard_normal((3, 20, 9)))
+    for f, args in ((la.spd_solve, (S, B)), (la.pinv_perp, (S, h)), (la.singular_values, (A,)),
+                    (la.sqrt_psd, (S,))):
+        _lapack_free(f, *args)
+        got = np.asarray(jax.vmap(f)(*args))
+        one = np.stack([np.asarray(f(*(a[i] for a in args))) for i in range(3)])
+        _close(got, one, rtol=1e-12)

@@ -88,6 +88,51 @@ def test_estimators_have_no_matrix_inverse_in_their_graph():
         assert not prims & _LAPACK, prims & _LAPACK
 
 
+ESTIMATORS = {
+    "dlt": lambda a, b, p: hh.dlt(a, b),
+    "normalized_dlt(solver='svd')": lambda a, b, p: hh.normalized_dlt(a, b, solver="svd"),
+    "dlt_noise_jacobian": lambda a, b, p: hh.dlt_noise_jacobian(a, b),
+    "estimate_noise_level": lambda a, b, p: hh.estimate_noise_level(a, b).sigma,
+    "kcr_bound": lambda a, b, p: hh.kcr_bound(hh.normalized_dlt(a, b), a, b, point_cov=p),
+    "robust_homography": lambda a, b, p: hh.robust_homography(a, b, key=jax.random.key(0)),
+    **{f"fit(method={m!r})": (lambda m: lambda a, b, p: hh.fit(a, b, method=m, point_cov=p).cov)(m)
+       for m in ("dlt", "normalized_dlt", "gold_standard", "sampson", "fns", "hyper_renormalization",
+                 "hyper_least_squares")},
+    **{m: (lambda f: lambda a, b, p: f(a, b, point_cov=p))(getattr(hh, m))
+       for m in ("gold_standard", "sampson_fit", "fns", "hyper_renormalization", "hyper_least_squares")},
+}
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_vmapped_estimators_call_no_batched_lapack(name):
+    """Every public single-plane estimator under `vmap` (with per-point covariances where it
+    takes them) calls no batched LAPACK kernel, the pattern that deadlocks on jax 0.10.2's CPU
+    pool (`benchmarks/soak.py` runs them on the default pool): the small factorisations and
+    SVDs take their written-out forms (`hetero_h._linalg.batched_by`). An unbatched LAPACK call
+    inside the batch (a constant operand) is allowed."""
+    rng = np.random.default_rng(2)
+    x = rng.uniform(0, 640, (2, 12, 2))
+    xp = 1.01 * x + 3.0 + rng.normal(0.0, 0.5, x.shape)
+    P = np.broadcast_to(np.eye(4), (2, 12, 4, 4))
+    found = _batched_lapack(jax.make_jaxpr(jax.vmap(ESTIMATORS[name]))(x, xp, P).jaxpr)
+    assert not found, found
+
+
+def _batched_lapack(jaxpr):
+    """LAPACK primitives of `jaxpr` (nested ones included) whose operand has a batch axis (more
+    than the two matrix axes)."""
+    out = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in _LAPACK and eqn.invars[0].aval.ndim > 2:
+            out.add(eqn.primitive.name)
+        for v in eqn.params.values():
+            for item in v if isinstance(v, (list, tuple)) else [v]:
+                inner = getattr(item, "jaxpr", item)
+                if hasattr(inner, "eqns"):
+                    out |= _batched_lapack(inner)
+    return out
+
+
 def _primitives(jaxpr):
     """Names of all primitives in `jaxpr`, nested jaxprs (jit, custom_jvp, …) included."""
     out = set()
