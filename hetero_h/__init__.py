@@ -42,20 +42,22 @@ from .kcr import kcr_bound as kcr_bound
 __version__ = "0.1.0"
 from . import robust as robust
 from .robust import RobustInfo as RobustInfo
-from .robust import detect_planes as detect_planes
 from .robust import robust_homography as robust_homography
 from . import io as io
 from .io import read_matches as read_matches
 
 
-#: imported on first use: the application modules (`hh.estimate`, `hh.plot`: matplotlib) and
-#: the modules built on optimistix (the optimal, joint and rank-4 estimators), so that
-#: `import hetero_h` for a DLT or a `fit` does not load them
-_LAZY_MODULES = ("estimate", "plot", "optimal", "joint", "rank4", "wlra")
+#: imported on first use: the application modules (`hh.estimate`, `hh.plot`: matplotlib), the
+#: modules built on optimistix (the optimal, joint and rank-4 estimators, and the plane
+#: detection, which refines with the joint fit) and the accuracy measures (`hh.metrics`:
+#: scipy), so that `import hetero_h` for a DLT or a `fit` does not load them
+_LAZY_MODULES = ("estimate", "plot", "optimal", "joint", "rank4", "wlra", "planes", "metrics")
 _LAZY_NAMES = {
     "OptimalInfo": "optimal", "fns": "optimal", "gold_standard": "optimal", "hyper_least_squares": "optimal",
     "hyper_renormalization": "optimal", "sampson_fit": "optimal",
     "JointInfo": "joint", "constrained_dlt": "joint", "joint_homographies": "joint",
+    "detect_planes": "planes",
+    "match_planes": "metrics", "misclassification_error": "metrics", "transfer_mse": "metrics",
 }
 
 

@@ -77,6 +77,7 @@ from ._linalg import block_diag, householder_basis, mm, mv, solve_small, sqrt_ps
 from ._nullspace import _svd, null_vector_and_singular_values
 from .covariance import _checked, _normalized_frame_jacobian
 from .dlt import _design_matrix, denormalize_with, representative
+from .metrics import transfer_mse
 from .noise_level import _noise_level_in_frame
 from .normalization import _transform
 
@@ -978,24 +979,6 @@ def _run_ml(x, xp, mask, Linv, prep, frame, w, max_steps, rtol, atol, full):
     if not full:
         cov = jnp.einsum("iaib->iab", cov.reshape(m, 9, m, 9))
     return Hs, cov, status, steps, jnp.sum(r**2)
-
-
-def transfer_mse(Hs: Float[Array, "m 3 3"], planes) -> Float[Array, ""]:
-    """Mean squared symmetric transfer error over all matches of all planes, per point and
-    direction (the measure of SPEC §5: its square root is the RMS symmetric transfer error).
-
-    **Arguments:** `Hs` (m, 3, 3); `planes` as for [`joint_homographies`][] (usually the
-    noise-free matches). **Returns:** a scalar, px².
-    """
-    from .geometry import symmetric_transfer_error
-    from .rank4 import as_padded
-
-    x, xp, mask = as_padded(planes, min_points=1)
-    Hs = val.float_array("Hs", Hs)
-    if Hs.shape != (x.shape[0], 3, 3):
-        raise ValueError(f"Hs must have shape ({x.shape[0]}, 3, 3), got {tuple(Hs.shape)}")
-    e2 = jax.vmap(lambda H, a, b: symmetric_transfer_error(H, a, b) ** 2)(Hs, x, xp)
-    return jnp.sum(jnp.where(mask, e2, 0.0)) / jnp.sum(mask)
 
 
 def joint_normalization(planes) -> tuple[Float[Array, "3 3"], Float[Array, "3 3"]]:

@@ -52,7 +52,7 @@ import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -560,6 +560,18 @@ def _fingerprint(*, key, x, xp, ref, d, dtype, align, store_samples, noise, esti
     return h.hexdigest()
 
 
+class _Saved(NamedTuple):
+    """The running state of a run (saved after every chunk, resumed from a checkpoint):
+    trials `done`, the moments `mom`, the `failed` trial indices and the stored `samples`
+    (a list of (k, d) blocks; None without `store_samples`). `failed` and `samples` grow in
+    place as chunks are absorbed."""
+
+    done: int
+    mom: _Moments
+    failed: list
+    samples: list | None
+
+
 def _save(path: Path, fp: str, trials_done: int, mom: _Moments, failed, samples):
     tmp = path.with_name(path.name + ".tmp")
     arrays = dict(
@@ -579,8 +591,9 @@ def _save(path: Path, fp: str, trials_done: int, mom: _Moments, failed, samples)
     os.replace(tmp, path)
 
 
-def _load(path: Path, fp: str, src=None):
-    """The state saved at `path` (read from `src`, a file-like object, when given)."""
+def _load(path: Path, fp: str, src=None) -> _Saved:
+    """The state saved at `path` (read from `src`, a file-like object, when given); its
+    `samples` the saved (k, d) array, or None."""
     with np.load(path if src is None else src, allow_pickle=False) as z:
         if str(z["fingerprint"]) != fp:
             raise ValueError(
@@ -590,7 +603,7 @@ def _load(path: Path, fp: str, src=None):
             )
         mom = _Moments(int(z["n"]), z["mean"], z["M2"], z["S3"], z["S4"])
         samples = z["samples"] if "samples" in z else None
-        return int(z["trials_done"]), mom, list(z["failed"]), samples
+        return _Saved(int(z["trials_done"]), mom, list(z["failed"]), samples)
 
 
 def _load_everywhere(path: Path, fp: str):
@@ -659,6 +672,272 @@ def _point_set(x, xp, names):
     return val.point_pair(x, xp, min_points=1, general_position=False, names=names)
 
 
+class _Args(NamedTuple):
+    """The checked arguments of [`run`][]: `trials`, `chunk_size` (per device), `chunk` (trials
+    per step on one device), the PRNG `key` and the validated points."""
+
+    trials: int
+    chunk_size: int
+    chunk: int
+    key: Any
+    x: Any
+    xp: Any
+
+
+class _Layout(NamedTuple):
+    """Where a run computes: the `mesh` (None: one device) and whether it `spans` processes."""
+
+    mesh: Any
+    spans: bool
+
+
+class _Output(NamedTuple):
+    """The estimator's flat output: its size `d`, `dtype`, the map back to its structure
+    (`unravel`), and the reference as a float64 vector (`ref`, None without one) and in the
+    output's dtype (`ref_dev`, zeros without one)."""
+
+    d: int
+    dtype: Any
+    unravel: Callable
+    ref: np.ndarray | None
+    ref_dev: Any
+
+
+class _Checkpoint(NamedTuple):
+    """The checkpoint of a run: its `path` and configuration fingerprint `fp` (both None
+    without one), and whether this process is the `writer` (one process writes)."""
+
+    path: Path | None
+    fp: str | None
+    writer: bool
+
+
+class _Runner(NamedTuple):
+    """What a chunk's program needs, on one device or over a `mesh` (`sharded`; the inputs
+    then as NumPy and the key as `(data, implementation)`)."""
+
+    estimator: Any
+    noise: Any
+    key: Any
+    x: Any
+    xp: Any
+    ref: Any
+    align: bool
+    chunk: int
+    samples: bool
+    mesh: Any
+    sharded: bool
+    trials: int
+
+    def submit(self, s):
+        """Dispatch the chunk of trials starting at `s` (asynchronously)."""
+        n = min(self.chunk, self.trials - s)
+        if self.sharded:
+            return _chunk_sharded(self.estimator, self.noise, self.key, np.int32(s), np.int32(n), self.x, self.xp,
+                                  self.ref, np.asarray(self.align), self.chunk, self.samples, self.mesh)
+        return _chunk(self.estimator, self.noise, self.key, jnp.int32(s), jnp.int32(n), self.x, self.xp,
+                      self.ref, jnp.asarray(self.align), self.chunk, self.samples)
+
+
+def _positive_int(name, v) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise ValueError(f"{name} must be a positive integer, got {v!r}")
+
+
+def _check_args(estimator, x, xp, noise, trials, key, chunk_size, max_chunks) -> _Args:
+    """The argument checks of [`run`][] (in this order), the key made a PRNG key."""
+    _positive_int("trials", trials)
+    trials = int(trials)
+    if trials >= 2**31:
+        raise ValueError(f"trials must be < 2**31, got {trials}")
+    if chunk_size is None:
+        chunk_size = min(trials, DEFAULT_CHUNK)
+    _positive_int("chunk_size", chunk_size)
+    if max_chunks is not None and max_chunks < 1:
+        raise ValueError(f"max_chunks must be >= 1, got {max_chunks!r}")
+    if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
+        key = jax.random.key(int(key))
+    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    if not callable(estimator):
+        raise TypeError(f"estimator must be a function (x, xp) -> PyTree, got {type(estimator).__name__}")
+    _check_noise(noise)
+    x, xp = _point_sets(x, xp)
+    return _Args(trials, chunk_size, int(min(chunk_size, trials)), key, x, xp)
+
+
+def _layout(devices) -> _Layout:
+    """The mesh of `devices` (or of an enclosing [`use_devices`][]), and whether it spans
+    processes; refused when it holds no device of this process."""
+    if devices is None and _DEFAULT_DEVICES:
+        devices = _DEFAULT_DEVICES[-1]
+    mesh = None if devices is None else val.device_mesh(devices)
+    spans = mesh is not None and len({dev.process_index for dev in mesh.devices.flat}) > 1
+    if mesh is not None and jax.process_index() not in {dev.process_index for dev in mesh.devices.flat}:
+        raise ValueError(f"devices holds no device of this process ({jax.process_index()})")
+    return _Layout(mesh, spans)
+
+
+def _output(estimator, noise, a: _Args, reference, align_sign) -> _Output:
+    """The output structure (no compilation, no FLOPs) and the reference, checked."""
+    # (the functions themselves, not lambdas around them: JAX caches their traces across runs)
+    probe = jax.eval_shape(noise, jax.random.fold_in(a.key, 0), a.x, a.xp)
+    out_shape = jax.eval_shape(estimator, *probe)
+    leaves = jax.tree_util.tree_leaves(out_shape)
+    if not leaves or not all(jnp.issubdtype(leaf.dtype, jnp.floating) for leaf in leaves):
+        raise TypeError("estimator must return a non-empty PyTree of floating-point arrays")
+    zeros = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), out_shape)
+    flat0, unravel = ravel_pytree(zeros)
+    d, dtype = int(flat0.shape[0]), flat0.dtype
+    ref = None
+    if reference is not None:
+        ref = np.asarray(ravel_pytree(reference)[0], np.float64)
+        if ref.shape != (d,):
+            raise ValueError(f"reference must have the estimator's output size {d}, got {ref.shape[0]}")
+    if align_sign and ref is None:
+        raise ValueError("align_sign=True needs a reference (the sign is taken from ⟨y, reference⟩)")
+    return _Output(d, dtype, unravel, ref, jnp.asarray(ref if ref is not None else np.zeros(d), dtype))
+
+
+def _resume(checkpoint, a: _Args, o: _Output, layout: _Layout, *, align_sign, store_samples, noise,
+            estimator) -> tuple[_Checkpoint, _Saved]:
+    """The checkpoint of a run and the state to start from: a fresh one, or the checkpoint's
+    when it exists (refused when it holds more trials than asked for)."""
+    writer = not layout.spans or jax.process_index() == 0  # one process writes the checkpoint
+    fresh = _Saved(0, _Moments.empty(o.d), [], [] if store_samples else None)
+    if checkpoint is None:
+        return _Checkpoint(None, None, writer), fresh
+    path = Path(checkpoint)
+    fp = _fingerprint(key=a.key, x=a.x, xp=a.xp, ref=o.ref, d=o.d, dtype=o.dtype, align=align_sign,
+                      store_samples=store_samples, noise=noise, estimator=estimator)
+    saved = _load_everywhere(path, fp) if layout.spans else (_load(path, fp) if path.exists() else None)
+    ck = _Checkpoint(path, fp, writer)
+    if saved is None:
+        return ck, fresh
+    if saved.done > a.trials:
+        raise ValueError(
+            f"checkpoint {path} holds {saved.done} trials, more than trials={a.trials}; "
+            "ask for at least as many trials or use another path"
+        )
+    samples = None
+    if store_samples:
+        samples = [saved.samples] if saved.samples is not None and len(saved.samples) else []
+    return ck, saved._replace(samples=samples)
+
+
+def _runner(estimator, noise, a: _Args, o: _Output, layout: _Layout, align_sign, store_samples) -> _Runner:
+    """The chunk program's inputs: on one device, or the trial axis over the mesh (whole chunks
+    of D blocks, inputs as NumPy; refused for batched LAPACK on several CPU devices)."""
+    mesh, key, ref, chunk, x, xp = layout.mesh, a.key, o.ref_dev, a.chunk, a.x, a.xp
+    if mesh is not None:
+        _check_layout(mesh, estimator, x, xp, noise)
+        if layout.spans:  # each process steps through its own chunks on its own devices
+            mesh = _local_mesh(mesh)
+        # `chunk_size` trials per device and step (at most a fair share of `trials`): D devices
+        # take D·chunk_size trials between two synchronisations
+        chunk = min(int(a.chunk_size), -(-a.trials // mesh.size)) * mesh.size
+        estimator, noise, x, xp = _host_arrays((estimator, noise, x, xp))
+        key, ref = _unwrap_key(key), np.asarray(ref)
+    return _Runner(estimator, noise, key, x, xp, ref, bool(align_sign), chunk, bool(store_samples), mesh,
+                   mesh is not None, a.trials)
+
+
+def _absorb(state: _Saved, out, s, r: _Runner, d, bar) -> _Saved:
+    """Merge one chunk's result (on the host) into the running state."""
+    m = min(r.chunk, r.trials - s)
+    mom = state.mom
+    # one partial per device, merged in device (= trial) order
+    ns = np.reshape(out["n"], -1)
+    parts = [np.reshape(np.asarray(out[k], np.float64), (len(ns), *shape))
+             for k, shape in (("mean", (d,)), ("M2", (d, d)), ("S3", (d, d)), ("S4", (d, d)))]
+    for j, nj in enumerate(ns):
+        mom = mom.merge(_Moments(int(nj), *(a[j] for a in parts)))
+    bad = np.flatnonzero(np.asarray(out["bad"])[:m])
+    state.failed.extend((bad + s).tolist())
+    if r.samples:
+        state.samples.append(np.asarray(out["Y"][:m]))
+    if bar is not None:
+        bar.update(m)
+        if state.failed:
+            bar.set_postfix(failed=len(state.failed), refresh=False)
+    return state._replace(done=s + m, mom=mom)
+
+
+def _save_state(ck: _Checkpoint, state: _Saved, store_samples) -> None:
+    if ck.path is not None and ck.writer:
+        _save(ck.path, ck.fp, state.done, state.mom, state.failed,
+              np.concatenate(state.samples) if store_samples else None)
+
+
+def _results(r: _Runner, own):
+    """The fetched results of the chunks starting at `own`, the next one always in flight."""
+    pending = r.submit(own[0]) if own else None
+    for i in range(len(own)):
+        out = pending
+        # dispatch the next chunk before reading this one back (overlaps host and device)
+        pending = r.submit(own[i + 1]) if i + 1 < len(own) else None
+        yield _fetch(out, r.sharded)
+
+
+def _run_chunks(r: _Runner, starts, state: _Saved, ck: _Checkpoint, spans: bool, d, bar) -> _Saved:
+    """The chunk loop: every chunk of `starts` computed, absorbed and checkpointed."""
+    if not spans:
+        for s, out in zip(starts, _results(r, starts), strict=True):
+            state = _absorb(state, out, s, r, d, bar)
+            _save_state(ck, state, r.samples)
+        return state
+    # several processes: chunk j of a round is computed by process j mod P, with no
+    # collective until the round's end; then every process gathers every chunk's result
+    # and merges them in trial order. Rounds of 64 chunks per process (bounded memory
+    # for large outputs), or of one when a checkpoint is written after each.
+    P_, me = jax.process_count(), jax.process_index()
+    size = P_ * (1 if ck.path is not None else _ROUND_CHUNKS)
+    for i in range(0, len(starts), size):
+        rnd = starts[i:i + size]
+        own = list(_results(r, rnd[me::P_]))
+        shapes = lambda s0=rnd[0]: jax.eval_shape(lambda: r.submit(s0))  # noqa: E731
+        for out, s in zip(_gather_rounds(own, -(-len(rnd) // P_), P_, shapes), rnd, strict=False):
+            state = _absorb(state, out, s, r, d, bar)
+        _save_state(ck, state, r.samples)
+    return state
+
+
+def _result(state: _Saved, o: _Output, trials, store_samples, t0) -> MCResult:
+    """The [`MCResult`][] of the final state (and the warning of failed trials)."""
+    mom, d = state.mom, o.d
+    n = mom.n
+    n_failed = len(state.failed)
+    if n_failed:
+        warnings.warn(
+            f"Monte Carlo: {n_failed} of {state.done} trials gave a non-finite output and were "
+            f"excluded from the moments (indices in MCResult.failed)",
+            RuntimeWarning,
+            stacklevel=3,  # the caller of run
+        )
+    nan = np.full((d, d), np.nan)
+    cov = mom.M2 / (n - 1) if n >= 2 else nan
+    mse = None
+    if o.ref is not None:
+        b = mom.mean - o.ref
+        mse = (mom.M2 / n + np.outer(b, b)) if n >= 1 else nan
+    return MCResult(
+        mean=mom.mean if n >= 1 else np.full(d, np.nan),
+        cov=cov,
+        n=n,
+        n_failed=n_failed,
+        trials=state.done,
+        failed=np.asarray(sorted(state.failed), np.int64),
+        m3=mom.S3 / n if n >= 1 else nan,
+        m4=mom.S4 / n if n >= 1 else nan,
+        reference=o.ref,
+        mse=mse,
+        samples=np.concatenate(state.samples) if store_samples and state.samples else
+        (np.zeros((0, d), o.dtype) if store_samples else None),
+        complete=state.done >= trials,
+        seconds=time.perf_counter() - t0,
+        unravel=o.unravel,
+    )
+
+
 def run(
     estimator: Callable[[jax.Array, jax.Array], Any],
     x,
@@ -708,190 +987,24 @@ def run(
     **Returns:** an [`MCResult`][hetero_h.montecarlo.MCResult].
     """
     t0 = time.perf_counter()
-    if isinstance(trials, bool) or not isinstance(trials, (int, np.integer)) or trials < 1:
-        raise ValueError(f"trials must be a positive integer, got {trials!r}")
-    trials = int(trials)
-    if trials >= 2**31:
-        raise ValueError(f"trials must be < 2**31, got {trials}")
-    if chunk_size is None:
-        chunk_size = min(trials, DEFAULT_CHUNK)
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
-        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
-    chunk = int(min(chunk_size, trials))
-    if max_chunks is not None and max_chunks < 1:
-        raise ValueError(f"max_chunks must be >= 1, got {max_chunks!r}")
-    if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
-        key = jax.random.key(int(key))
-    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
-    if not callable(estimator):
-        raise TypeError(f"estimator must be a function (x, xp) -> PyTree, got {type(estimator).__name__}")
-    _check_noise(noise)
-    x, xp = _point_sets(x, xp)
-    if devices is None and _DEFAULT_DEVICES:
-        devices = _DEFAULT_DEVICES[-1]
-    mesh = None if devices is None else val.device_mesh(devices)
-    spans = mesh is not None and len({dev.process_index for dev in mesh.devices.flat}) > 1
-    if mesh is not None and jax.process_index() not in {dev.process_index for dev in mesh.devices.flat}:
-        raise ValueError(f"devices holds no device of this process ({jax.process_index()})")
-
-    # output structure (no compilation, no FLOPs)
-    # (the functions themselves, not lambdas around them: JAX caches their traces across runs)
-    probe = jax.eval_shape(noise, jax.random.fold_in(key, 0), x, xp)
-    out_shape = jax.eval_shape(estimator, *probe)
-    leaves = jax.tree_util.tree_leaves(out_shape)
-    if not leaves or not all(jnp.issubdtype(leaf.dtype, jnp.floating) for leaf in leaves):
-        raise TypeError("estimator must return a non-empty PyTree of floating-point arrays")
-    zeros = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), out_shape)
-    flat0, unravel = ravel_pytree(zeros)
-    d, dtype = int(flat0.shape[0]), flat0.dtype
-
-    ref_flat = None
-    if reference is not None:
-        ref_flat = np.asarray(ravel_pytree(reference)[0], np.float64)
-        if ref_flat.shape != (d,):
-            raise ValueError(
-                f"reference must have the estimator's output size {d}, got {ref_flat.shape[0]}"
-            )
-    if align_sign and ref_flat is None:
-        raise ValueError("align_sign=True needs a reference (the sign is taken from ⟨y, reference⟩)")
-    ref_dev = jnp.asarray(ref_flat if ref_flat is not None else np.zeros(d), dtype)
-
-    # state, possibly from a checkpoint
-    done, mom, failed, samples = 0, _Moments.empty(d), [], ([] if store_samples else None)
-    path = fp = None
-    if checkpoint is not None:
-        path = Path(checkpoint)
-        fp = _fingerprint(
-            key=key, x=x, xp=xp, ref=ref_flat, d=d, dtype=dtype, align=align_sign,
-            store_samples=store_samples, noise=noise, estimator=estimator,
-        )
-        state = _load_everywhere(path, fp) if spans else (_load(path, fp) if path.exists() else None)
-        if state is not None:
-            done, mom, failed, saved = state
-            if done > trials:
-                raise ValueError(
-                    f"checkpoint {path} holds {done} trials, more than trials={trials}; "
-                    "ask for at least as many trials or use another path"
-                )
-            if store_samples:
-                samples = [saved] if saved is not None and len(saved) else []
-
-    sharded = mesh is not None
-    if sharded:  # the trial axis over the mesh: whole chunks of D blocks, inputs as NumPy
-        _check_layout(mesh, estimator, x, xp, noise)
-        if spans:  # each process steps through its own chunks on its own devices
-            mesh = _local_mesh(mesh)
-        # `chunk_size` trials per device and step (at most a fair share of `trials`): D devices
-        # take D·chunk_size trials between two synchronisations
-        chunk = min(int(chunk_size), -(-trials // mesh.size)) * mesh.size
-        estimator, noise, x, xp = _host_arrays((estimator, noise, x, xp))
-        key_arg, ref_dev = _unwrap_key(key), np.asarray(ref_dev)
-    writer = not spans or jax.process_index() == 0  # one process writes the checkpoint
-
+    a = _check_args(estimator, x, xp, noise, trials, key, chunk_size, max_chunks)
+    layout = _layout(devices)
+    out = _output(estimator, noise, a, reference, align_sign)
+    ck, state = _resume(checkpoint, a, out, layout, align_sign=align_sign, store_samples=store_samples,
+                        noise=noise, estimator=estimator)
+    r = _runner(estimator, noise, a, out, layout, align_sign, store_samples)
     bar = None
-    if progress and writer:
+    if progress and ck.writer:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=trials, initial=done, desc=desc or "Monte Carlo", unit="trial",
-                   disable=done >= trials, dynamic_ncols=True)
-
-    starts = list(range(done, trials, chunk))
+        bar = tqdm(total=a.trials, initial=state.done, desc=desc or "Monte Carlo", unit="trial",
+                   disable=state.done >= a.trials, dynamic_ncols=True)
+    starts = list(range(state.done, a.trials, r.chunk))
     if max_chunks is not None:
         starts = starts[:max_chunks]
-
-    def submit(s):
-        if sharded:
-            return _chunk_sharded(estimator, noise, key_arg, np.int32(s), np.int32(min(chunk, trials - s)),
-                                  x, xp, ref_dev, np.asarray(bool(align_sign)), chunk,
-                                  bool(store_samples), mesh)
-        return _chunk(estimator, noise, key, jnp.int32(s), jnp.int32(min(chunk, trials - s)),
-                      x, xp, ref_dev, jnp.asarray(bool(align_sign)), chunk, bool(store_samples))
-
-    def absorb(out, s):
-        """Merge one chunk's result (on the host) into the running state."""
-        nonlocal mom, done
-        m = min(chunk, trials - s)
-        # one partial per device, merged in device (= trial) order
-        ns = np.reshape(out["n"], -1)
-        parts = [np.reshape(np.asarray(out[k], np.float64), (len(ns), *shape))
-                 for k, shape in (("mean", (d,)), ("M2", (d, d)), ("S3", (d, d)), ("S4", (d, d)))]
-        for j, nj in enumerate(ns):
-            mom = mom.merge(_Moments(int(nj), *(a[j] for a in parts)))
-        bad = np.flatnonzero(np.asarray(out["bad"])[:m])
-        failed.extend((bad + s).tolist())
-        if store_samples:
-            samples.append(np.asarray(out["Y"][:m]))
-        done = s + m
-        if bar is not None:
-            bar.update(m)
-            if failed:
-                bar.set_postfix(failed=len(failed), refresh=False)
-
-    def save():
-        if path is not None and writer:
-            _save(path, fp, done, mom, failed, np.concatenate(samples) if store_samples else None)
-
-    def results(own):
-        """The fetched results of the chunks starting at `own`, the next one always in flight."""
-        pending = submit(own[0]) if own else None
-        for i in range(len(own)):
-            out = pending
-            # dispatch the next chunk before reading this one back (overlaps host and device)
-            pending = submit(own[i + 1]) if i + 1 < len(own) else None
-            yield _fetch(out, sharded)
-
     try:
-        if not spans:
-            for s, out in zip(starts, results(starts), strict=True):
-                absorb(out, s)
-                save()
-        else:
-            # several processes: chunk j of a round is computed by process j mod P, with no
-            # collective until the round's end; then every process gathers every chunk's result
-            # and merges them in trial order. Rounds of 64 chunks per process (bounded memory
-            # for large outputs), or of one when a checkpoint is written after each.
-            P_, me = jax.process_count(), jax.process_index()
-            size = P_ * (1 if path is not None else _ROUND_CHUNKS)
-            for r in range(0, len(starts), size):
-                rnd = starts[r:r + size]
-                own = list(results(rnd[me::P_]))
-                shapes = lambda s0=rnd[0]: jax.eval_shape(lambda: submit(s0))  # noqa: E731
-                for out, s in zip(_gather_rounds(own, -(-len(rnd) // P_), P_, shapes), rnd, strict=False):
-                    absorb(out, s)
-                save()
+        state = _run_chunks(r, starts, state, ck, layout.spans, out.d, bar)
     finally:
         if bar is not None:
             bar.close()
-
-    n = mom.n
-    n_failed = len(failed)
-    if n_failed:
-        warnings.warn(
-            f"Monte Carlo: {n_failed} of {done} trials gave a non-finite output and were "
-            f"excluded from the moments (indices in MCResult.failed)",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-    nan = np.full((d, d), np.nan)
-    cov = mom.M2 / (n - 1) if n >= 2 else nan
-    mse = None
-    if ref_flat is not None:
-        b = mom.mean - ref_flat
-        mse = (mom.M2 / n + np.outer(b, b)) if n >= 1 else nan
-    return MCResult(
-        mean=mom.mean if n >= 1 else np.full(d, np.nan),
-        cov=cov,
-        n=n,
-        n_failed=n_failed,
-        trials=done,
-        failed=np.asarray(sorted(failed), np.int64),
-        m3=mom.S3 / n if n >= 1 else nan,
-        m4=mom.S4 / n if n >= 1 else nan,
-        reference=ref_flat,
-        mse=mse,
-        samples=np.concatenate(samples) if store_samples and samples else
-        (np.zeros((0, d), dtype) if store_samples else None),
-        complete=done >= trials,
-        seconds=time.perf_counter() - t0,
-        unravel=unravel,
-    )
+    return _result(state, out, a.trials, store_samples, t0)

@@ -1,10 +1,11 @@
-"""Robust front end: batched RANSAC / MSAC / σ-consensus with σ-consistent thresholds, and the
-detection of several planes in unlabelled matches.
+"""Robust front end: batched RANSAC / MSAC / σ-consensus with σ-consistent thresholds, for
+one pair of views.
 
 [`robust_homography`][] draws 4-point hypotheses in batches under `vmap`, scores each on all
-points and keeps the best; [`detect_planes`][] fits planes one after the other, re-assigns
-every point to its best plane and refines the planes jointly with
-[`joint_homographies`][hetero_h.joint_homographies].
+points and keeps the best, refines it on its inliers (local optimisation) and fits the final
+inliers. Several planes in unlabelled matches: [`detect_planes`][hetero_h.detect_planes]
+(`hetero_h.planes`), built on this search; the measures of a detection:
+`hetero_h.metrics`.
 
 The design of the search (the frame, the hypotheses and their rejection, the errors and
 thresholds, the scores, σ unknown, the stopping bound and its pre-test, the local optimisation,
@@ -20,8 +21,10 @@ non-degenerate sample); `NONFINITE_INPUT`.
 """
 
 import functools
+import importlib
 import math
 import warnings
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -30,37 +33,38 @@ import numpy as np
 from jax import custom_batching
 from jaxtyping import Array, Float, Int
 
-from . import _moments
 from . import _validation as val
 from ._eager import compiled_when_eager
+from ._robust_kernels import (
+    _distinct_ranks,
+    _frame,
+    _refit,
+    _refit_from,
+    _sample_ok,
+    _scores,
+    _sq_errors,
+    four_point_homography,
+)
+from ._robust_lanes import FINISH_CHUNK, LANES, _chunked_map, _lanes
 from .fit import Fit, fit, unpadded
-from .normalization import _transform, centroid_and_scale
+from .normalization import _transform
 
-__all__ = ["RobustInfo", "PlanesInfo", "robust_homography", "detect_planes", "misclassification_error",
-           "match_planes", "INLIER_QUANTILE", "chi2_2_quantile"]
+__all__ = ["RobustInfo", "robust_homography", "INLIER_QUANTILE", "chi2_2_quantile"]
 
 _HI = jax.lax.Precision.HIGHEST
 
 #: quantile of χ²₂ that sets the inlier threshold from σ
 INLIER_QUANTILE = 0.999
-#: sine of the smallest angle of a sample triangle below which the sample is rejected
-_COLLINEAR_SIN = 1e-3
 #: size of the first batch of hypotheses
 _FIRST_BATCH = 16
-#: inverse-iteration steps of the search's LO refit (`_refit_from`)
-_LO_STEPS = 2
 #: points of the pre-test of a batch; batches above `_PRETEST_MIN_BATCH` hypotheses keep
 #: 3 in 8 of them for the full score; `_PRETEST_ALPHA`: the largest survival probability of
 #: an all-inlier sample that the bound assumes (docs/design.md, Pre-test)
 _PRETEST = 16
 _PRETEST_MIN_BATCH = 8
 _PRETEST_ALPHA = 0.995
-#: σ levels of the σ-consensus marginalisation
-_SIGMA_LEVELS = 8
 #: default upper bound of σ (px) when σ is unknown
 SIGMA_MAX = 3.0
-#: default upper bound of σ (px) of [`detect_planes`][] when σ is unknown (its docstring says why)
-PLANES_SIGMA_MAX = 1.0
 METHODS = ("ransac", "msac", "sigma_consensus")
 ERRORS = ("sampson", "transfer")
 
@@ -106,164 +110,6 @@ class RobustInfo(eqx.Module):
 
 
 # --------------------------------------------------------------------------------------------
-# geometry in the normalised frame
-
-
-def _basis_map(P):
-    """For four points `P` (4, 2) (homogeneous `(x, y, 1)`): `(M, M⁻¹ ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂)
-    adj(A))` as nested lists of scalars, `M e_k ∝ P_k` (k = 1..3) and `M (1,1,1) ∝ P_4`.
-    Scalar arithmetic throughout: under `vmap` each entry is one vector of the batch (tiny
-    batched matrix products and stacks cost several times the arithmetic on CPU)."""
-    xs, ys = [P[k, 0] for k in range(4)], [P[k, 1] for k in range(4)]
-    # rows of adj(A), A = [P1 P2 P3] as columns: cross products of the columns
-    def cross(i, j):
-        return (ys[i] - ys[j], xs[j] - xs[i], xs[i] * ys[j] - xs[j] * ys[i])
-
-    adjA = [cross(1, 2), cross(2, 0), cross(0, 1)]
-    lam = [r[0] * xs[3] + r[1] * ys[3] + r[2] for r in adjA]
-    M = [[xs[k] * lam[k] for k in range(3)], [ys[k] * lam[k] for k in range(3)], list(lam)]
-    d = (lam[1] * lam[2], lam[0] * lam[2], lam[0] * lam[1])
-    Minv = [[d[r] * adjA[r][cidx] for cidx in range(3)] for r in range(3)]
-    return M, Minv
-
-
-def four_point_homography(p: Float[Array, "4 2"], q: Float[Array, "4 2"]) -> Float[Array, "3 3"]:
-    """The homography through four correspondences `q_k ~ H p_k`, closed-form (module
-    docstring), unit Frobenius norm, sign arbitrary; not finite or singular for degenerate
-    samples (three collinear points)."""
-    Mb, _ = _basis_map(q)
-    _, Ma_inv = _basis_map(p)
-    H = [[sum(Mb[r][k] * Ma_inv[k][cidx] for k in range(3)) for cidx in range(3)] for r in range(3)]
-    nrm = jax.lax.rsqrt(sum(h * h for row in H for h in row))
-    return jnp.stack([jnp.stack([h * nrm for h in row]) for row in H])
-
-
-#: the four triangles of four points
-_TRIANGLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
-
-
-def _triangles(p):
-    """The four triangles of four points: `(cross, flat)`, lists of the signed doubled areas and
-    of whether the triangle's smallest angle has a sine below `_COLLINEAR_SIN` (`|cross|` over
-    the largest product of two sides, compared squared: no square root, no division)."""
-    cr, flat = [], []
-    for i, j, k in _TRIANGLES:
-        ux, uy = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1]
-        vx, vy = p[k, 0] - p[i, 0], p[k, 1] - p[i, 1]
-        wx, wy = p[k, 0] - p[j, 0], p[k, 1] - p[j, 1]
-        c = ux * vy - uy * vx
-        nu, nv, nw = ux * ux + uy * uy, vx * vx + vy * vy, wx * wx + wy * wy
-        longest = jnp.maximum(jnp.maximum(nu * nv, nu * nw), nv * nw)
-        cr.append(c)
-        flat.append(~(c * c >= _COLLINEAR_SIN**2 * longest) | (longest <= 0))
-    return cr, flat
-
-
-def _sample_ok(p, q):
-    """Neither view has three collinear points, and the sample is orientation-consistent."""
-    c1, f1 = _triangles(p)
-    c2, f2 = _triangles(q)
-    flat = f1[0] | f1[1] | f1[2] | f1[3] | f2[0] | f2[1] | f2[2] | f2[3]
-    pos = [(a > 0) == (b > 0) for a, b in zip(c1, c2, strict=True)]  # sign(c1·c2) > 0 (zeros are flat anyway)
-    same = (pos[0] == pos[1]) & (pos[0] == pos[2]) & (pos[0] == pos[3])
-    return ~flat & same
-
-
-def _sq_errors(Hn, xn, xpn, scales, error):
-    """Squared errors in pixels² (n,) of `Hn` (normalised frame) for every point.
-
-    `scales = (l, l')` of the frame: pixel noise σ is σ/l, σ/l' there. Sampson: `eᵀ (J S Jᵀ)⁻¹ e`
-    with the two-row algebraic residual `e` of `x'_h × H x_h`, its Jacobian `J` in
-    `(x, y, x', y')` (as `geometry.sampson_error`) and `S = diag(1/l², 1/l², 1/l'², 1/l'²)`;
-    transfer: `rᵀ (I + D Dᵀ)⁻¹ r` in pixels. Written out in elementwise operations (tiny
-    batched matrix products are slow on CPU)."""
-    l, lp = scales
-    a, b, cc, d, e, f, g, h, i = (Hn[k // 3, k % 3] for k in range(9))
-    x, y, u, v = xn[:, 0], xn[:, 1], xpn[:, 0], xpn[:, 1]
-    p = a * x + b * y + cc
-    q = d * x + e * y + f
-    w = g * x + h * y + i
-    if error == "sampson":
-        s1, s2 = 1.0 / l**2, 1.0 / lp**2
-        e1, e2 = v * w - q, p - u * w
-        j11, j12 = v * g - d, v * h - e  # ∂e1/∂(x, y); ∂e1/∂(x', y') = (0, w)
-        j21, j22 = a - u * g, b - u * h  # ∂e2/∂(x, y); ∂e2/∂(x', y') = (−w, 0)
-        G11 = s1 * (j11 * j11 + j12 * j12) + s2 * w * w
-        G22 = s1 * (j21 * j21 + j22 * j22) + s2 * w * w
-        G12 = s1 * (j11 * j21 + j12 * j22)
-        r1, r2 = e1, e2
-    else:
-        pi1, pi2 = p / w, q / w
-        r1, r2 = lp * (pi1 - u), lp * (pi2 - v)
-        k = lp / (l * w)
-        D11, D12, D21, D22 = k * (a - pi1 * g), k * (b - pi1 * h), k * (d - pi2 * g), k * (e - pi2 * h)
-        G11 = 1.0 + D11 * D11 + D12 * D12
-        G22 = 1.0 + D21 * D21 + D22 * D22
-        G12 = D11 * D21 + D12 * D22
-    det = G11 * G22 - G12 * G12
-    d2 = (G22 * r1 * r1 - 2.0 * G12 * r1 * r2 + G11 * r2 * r2) / det
-    ok = jnp.isfinite(d2) & (det > 0)
-    return jnp.where(ok, jnp.maximum(d2, 0.0), jnp.inf)
-
-
-def _scores(d2, valid, t2, method, sigma_max, c):
-    """`(score, n_inliers)` of one hypothesis (lower score is better); `method` an index into
-    `METHODS` (a `lax.switch`: a real branch, the index is the same for every hypothesis)."""
-    inl = valid & (d2 < t2)
-    k = jnp.sum(inl)
-
-    def ransac(_):
-        return -k.astype(d2.dtype)
-
-    def msac(_):
-        return jnp.sum(jnp.where(valid, jnp.minimum(d2, t2), 0.0))
-
-    def sigma_consensus(_):
-        levels = sigma_max * jnp.arange(1, _SIGMA_LEVELS + 1, dtype=d2.dtype) / _SIGMA_LEVELS
-        ts = c * levels**2
-        loss = jnp.mean(jnp.minimum(d2[:, None] / ts[None, :], 1.0), axis=1)
-        return jnp.sum(jnp.where(valid, loss, 0.0))
-
-    return jax.lax.switch(method, (ransac, msac, sigma_consensus), None), k
-
-
-def _refit(xn, xpn, inl):
-    """The two-row DLT of the inliers in the (global) normalised frame, on the LAPACK-free
-    moments kernel (`_moments`, SPEC §3): `(Hn, ok)`. The frame of all points is kept (not
-    re-normalised to the inliers): the inliers of a plane span a good part of it."""
-    N, _, _ = _moments.normal_matrix(xn, xpn, inl.astype(xn.dtype))
-    v9, lam9, lam8, _, converged = _moments._eigenpairs(N)  # chunked under vmap (SPEC §3)
-    H = v9.reshape(3, 3)
-    ok = converged & (jnp.sum(inl) >= 5) & jnp.all(jnp.isfinite(H)) & (lam8 > lam9)
-    return H, ok
-
-
-# --------------------------------------------------------------------------------------------
-# sampling
-
-
-def _distinct_ranks(u, k):
-    """Four distinct ranks in `[0, k)` from uniforms `u` (4,): the j-th is uniform over the
-    ranks not taken yet (incremented past the taken ones in ascending order, the taken ones kept
-    sorted by compare-exchange: no sort call)."""
-    r = [jnp.minimum(jnp.floor(u[j] * (k - j)), k - j - 1).astype(jnp.int32) for j in range(4)]
-    out = [r[0]]
-    taken = [r[0]]  # ascending
-    for j in range(1, 4):
-        i = r[j]
-        for t in taken:
-            i = i + (i >= t)
-        out.append(i)
-        # insert i into the sorted list (compare-exchange from the top)
-        new = taken + [i]
-        for m in range(len(new) - 1, 0, -1):
-            lo, hi = jnp.minimum(new[m - 1], new[m]), jnp.maximum(new[m - 1], new[m])
-            new[m - 1], new[m] = lo, hi
-        taken = new
-    return jnp.stack(out)
-
-
-# --------------------------------------------------------------------------------------------
 # the jitted core
 
 
@@ -291,17 +137,28 @@ class _Settings(eqx.Module):
     min_inliers: Int[Array, ""]
 
 
-def _frame(x, xp, valid):
-    (c, l), (cp, lp) = centroid_and_scale(x, valid), centroid_and_scale(xp, valid)
-    xn = jnp.where(valid[:, None], (x - c) / l, 0.0)
-    xpn = jnp.where(valid[:, None], (xp - cp) / lp, 0.0)
-    return xn, xpn, ((c, l), (cp, lp))
+class _Context(NamedTuple):
+    """What the search and the final fit of one pair need (`_prepare`): the kept points `x`, `xp`
+    (0 elsewhere), `valid`, their normalised frame (`xn`, `xpn`; `frame` = `((c, l), (c', l'))`,
+    `scales` = `(l, l')`), the search threshold `t2` (given, from σ, or from σ_max), the χ²₂
+    quantile `c` (`t2 = c σ²`), whether the kept points are `finite`, and `order`: the indices
+    of the kept points first."""
+
+    x: Any
+    xp: Any
+    xn: Any
+    xpn: Any
+    valid: Any
+    scales: Any
+    frame: Any
+    t2: Any
+    c: Any
+    finite: Any
+    order: Any
 
 
-def _prepare(x, xp, valid, st: _Settings):
-    """What the search and the final fit of one pair need: the kept points (0 elsewhere), their
-    normalised frame, the search threshold `t2` (given, from σ, or from σ_max) and whether the
-    kept points are finite."""
+def _prepare(x, xp, valid, st: _Settings) -> _Context:
+    """The [`_Context`][] of one pair."""
     dtype = x.dtype
     c = jnp.asarray(chi2_2_quantile(INLIER_QUANTILE), dtype)
     finite = jnp.all(jnp.isfinite(x) | ~valid[:, None]) & jnp.all(jnp.isfinite(xp) | ~valid[:, None])
@@ -310,33 +167,8 @@ def _prepare(x, xp, valid, st: _Settings):
     xn, xpn, frame = _frame(x, xp, valid)
     sigma_given, thr_given = st.sigma > 0, st.threshold > 0
     t2 = jnp.where(thr_given, st.threshold**2, c * jnp.where(sigma_given, st.sigma, st.sigma_max) ** 2)
-    return dict(x=x, xp=xp, xn=xn, xpn=xpn, valid=valid, scales=(frame[0][1], frame[1][1]), frame=frame,
-                t2=t2, c=c, finite=finite, order=jnp.argsort(~valid, stable=True))  # order: kept points first
-
-
-def _refit_from(xn, xpn, inl, H0):
-    """The LO refit of the search: the two-row normalised DLT of the inliers `inl` (in their
-    own frame, eq. 12, from the moments of `_moments.normalized_moments`) by `_LO_STEPS` steps
-    of inverse iteration on its normal matrix started from the hypothesis `H0` (global frame),
-    returned in the global frame, unit norm: `(Hn, ok)`.
-
-    No Rayleigh–Ritz step, residual test or loop (the full solver's, [`_refit`][]): `H0` is
-    within the noise of its four points of the inliers' fit, and each step divides the other
-    eigen-directions by λ_i/λ9 (≳ 10³ at σ = 1 px), so two steps leave a direction error far
-    below the noise (measured: see `tests/test_robust.py`). Only the search uses it (to rank
-    the batch's best and count its inliers for the stopping bound); the local optimisation
-    and the returned H use the full solver."""
-    mo = _moments.normalized_moments(xn, xpn, inl)
-    hi = jax.lax.Precision.HIGHEST
-    # H0 in the inliers' frame, T'ᵢ H0 Tᵢ⁻¹ (Tᵢ p = (p − c)/l), as the start vector
-    v = jnp.matmul(_transform(mo.cp, mo.lp, inverse=False),
-                   jnp.matmul(H0, _transform(mo.c, mo.l, inverse=True), precision=hi), precision=hi)
-    v = _moments.inverse_iteration(mo.N, v.reshape(9), _LO_STEPS)
-    # back to the global frame: T'ᵢ⁻¹ Hᵢ Tᵢ, unit norm
-    g = jnp.matmul(_transform(mo.cp, mo.lp, inverse=True),
-                   jnp.matmul(v.reshape(3, 3), _transform(mo.c, mo.l, inverse=False), precision=hi), precision=hi)
-    H = g * jax.lax.rsqrt(jnp.sum(g * g))
-    return H, (mo.k >= 5) & jnp.all(jnp.isfinite(H))
+    return _Context(x=x, xp=xp, xn=xn, xpn=xpn, valid=valid, scales=(frame[0][1], frame[1][1]), frame=frame,
+                    t2=t2, c=c, finite=finite, order=jnp.argsort(~valid, stable=True))
 
 
 def _kept(size):
@@ -355,22 +187,33 @@ def _smallest(s, k):
     return jnp.stack(out)
 
 
-def _init_state(kd, dtype):
-    """The search state before the first batch: `(key data, drawn, rejected, best score,
-    best Hn, best inlier count)`."""
+class _SearchState(NamedTuple):
+    """The state of the hypothesis loop of one pair: the PRNG `key_data`, the samples `drawn`
+    and `rejected` so far, and the best hypothesis: its `best_score`, `best_H` (normalised
+    frame) and inlier count `best_k`."""
+
+    key_data: Any
+    drawn: Any
+    rejected: Any
+    best_score: Any
+    best_H: Any
+    best_k: Any
+
+
+def _init_state(kd, dtype) -> _SearchState:
+    """The search state before the first batch."""
     zero = jnp.zeros((), jnp.int32)
-    return (kd, zero, zero, jnp.asarray(jnp.inf, dtype), jnp.eye(3, dtype=dtype) / jnp.sqrt(3.0), zero)
+    return _SearchState(kd, zero, zero, jnp.asarray(jnp.inf, dtype), jnp.eye(3, dtype=dtype) / jnp.sqrt(3.0), zero)
 
 
-def _search_fns(ctx, st: _Settings, cfg: _Config):
+def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
     """The hypothesis loop's pieces for one pair: `draw(state, size)` (one batch),
     `more(state)` (whether to draw another: before the first batch, or while the RANSAC bound
     of the best inlier count is not reached and fewer than `max_hypotheses` were drawn) and
     `required(count)` (the bound)."""
-    xn, xpn, valid, scales, t2, c = ctx["xn"], ctx["xpn"], ctx["valid"], ctx["scales"], ctx["t2"], ctx["c"]
+    xn, xpn, valid, scales, t2, c, order = ctx.xn, ctx.xpn, ctx.valid, ctx.scales, ctx.t2, ctx.c, ctx.order
     dtype = xn.dtype
     kv = jnp.sum(valid)
-    order = ctx["order"]
     xx = jnp.concatenate([xn, xpn], axis=1)  # one gather per sample
     kf = jnp.maximum(kv, 4).astype(dtype)
     log_fail = jnp.log1p(-st.confidence)
@@ -384,8 +227,8 @@ def _search_fns(ctx, st: _Settings, cfg: _Config):
             p = w4 * jnp.minimum(1.0 - q**_PRETEST - _PRETEST * w * q ** (_PRETEST - 1), _PRETEST_ALPHA)
         return jnp.where(w4 >= 1.0, 0.0, jnp.where(p > 0, log_fail / jnp.log1p(-p), jnp.inf))
 
-    def more(s):
-        return (s[1] == 0) | ((s[1] < required(s[5])) & (s[1] < cfg.max_hypotheses))
+    def more(s: _SearchState):
+        return (s.drawn == 0) | ((s.drawn < required(s.best_k)) & (s.drawn < cfg.max_hypotheses))
 
     def hypothesis(u):
         idx = order[_distinct_ranks(u, kf)]
@@ -397,9 +240,9 @@ def _search_fns(ctx, st: _Settings, cfg: _Config):
     def score(H, a, b, v):
         return _scores(_sq_errors(H, a, b, scales, cfg.error), v, t2, st.method, st.sigma_max, c)
 
-    def draw(state, size):
-        kd, drawn, rejected, best_score, best_H, best_k = state
-        bkey, sub = jax.random.split(jax.random.wrap_key_data(kd))
+    def draw(state: _SearchState, size) -> _SearchState:
+        drawn = state.drawn
+        bkey, sub = jax.random.split(jax.random.wrap_key_data(state.key_data))
         u = jax.random.uniform(sub, (size, 4), dtype)
         live = (drawn + jnp.arange(size) < cfg.max_hypotheses) & ((drawn > 0) | (jnp.arange(size) < _FIRST_BATCH))
         Hs, ok = jax.vmap(hypothesis)(u)
@@ -429,15 +272,15 @@ def _search_fns(ctx, st: _Settings, cfg: _Config):
             sr, kr = _scores(_sq_errors(Hr, xn, xpn, scales, cfg.error), valid, t2, st.method, st.sigma_max, c)
             use = ok_r & (sr < cand_s)
             cand_s, cand_H, cand_k = jnp.where(use, sr, cand_s), jnp.where(use, Hr, cand_H), jnp.where(use, kr, cand_k)
-        better = cand_s < best_score
+        better = cand_s < state.best_score
         i32 = jnp.int32
-        return (
+        return _SearchState(
             jax.random.key_data(bkey),
             (drawn + n_live).astype(i32),
-            (rejected + n_rejected).astype(i32),
-            jnp.where(better, cand_s, best_score),
-            jnp.where(better, cand_H, best_H),
-            jnp.where(better, cand_k, best_k).astype(i32),
+            (state.rejected + n_rejected).astype(i32),
+            jnp.where(better, cand_s, state.best_score),
+            jnp.where(better, cand_H, state.best_H),
+            jnp.where(better, cand_k, state.best_k).astype(i32),
         )
 
     return draw, more, required
@@ -450,71 +293,98 @@ def _search(x, xp, kd, valid, st: _Settings, cfg: _Config):
     return jax.lax.while_loop(more, lambda s: draw(s, cfg.batch), _init_state(kd, x.dtype))
 
 
-def _finish(x, xp, valid, st: _Settings, state, cfg: _Config):
-    """From the search state of one pair: the local optimisation, the final fit, the status."""
-    ctx = _prepare(x, xp, valid, st)
-    x, xp, xn, xpn, scales, t2, c = ctx["x"], ctx["xp"], ctx["xn"], ctx["xpn"], ctx["scales"], ctx["t2"], ctx["c"]
-    _, _, required = _search_fns(ctx, st, cfg)
-    dtype = x.dtype
-    sigma_given, thr_given = st.sigma > 0, st.threshold > 0
-    estimate_sigma = ~sigma_given & ~thr_given
-    kv = jnp.sum(valid)
-    _, drawn, rejected, best_score, Hn, best_k = state
-    need = required(best_k)
-    found = jnp.isfinite(best_score)
+class _LOState(NamedTuple):
+    """The local optimisation's loop state: rounds done `i`, the model `Hn` (normalised frame),
+    its squared errors `d2`, the threshold `t2` and σ² `s2` (σ̂² when σ is estimated), and
+    whether the last round reached a `fixed` point."""
 
-    # local optimisation: DLT rounds on the inliers (one traced body; each refit by inverse
-    # iteration from the current model, `_refit_from`: the rounds only choose the inliers, the
-    # returned H is the full solve of `_inlier_dlt` or `fit`), stopped early at a fixed point:
-    # when the next round would refit the same inliers at the same threshold it would return
-    # the same H, so the result is that of all `lo_rounds` rounds
-    def lo_round(carry):
-        i, Hn, d2, t2, s2, _ = carry
-        inl0 = valid & (d2 < t2)
-        Hnew, ok = _refit_from(xn, xpn, inl0, Hn)
-        Hn = jnp.where(ok, Hnew, Hn)
-        d2 = jnp.where(ok, _sq_errors(Hn, xn, xpn, scales, cfg.error), d2)
-        inl = valid & (d2 < t2)
+    i: Any
+    Hn: Any
+    d2: Any
+    t2: Any
+    s2: Any
+    fixed: Any
+
+
+class _FinalFit(NamedTuple):
+    """The final fit of the inliers: the [`Fit`][hetero_h.Fit] (None without it), its `H`
+    (pixels) and `status`."""
+
+    fit: Any
+    H: Any
+    status: Any
+
+
+def _estimates_sigma(st: _Settings):
+    """Whether σ is estimated: neither σ nor a threshold given."""
+    return ~(st.sigma > 0) & ~(st.threshold > 0)
+
+
+def _local_optimization(ctx: _Context, st: _Settings, cfg: _Config, Hn) -> _LOState:
+    """Up to `lo_rounds` DLT rounds on the inliers from the search's best model `Hn` (σ
+    re-estimated after each when unknown): the final model, errors, threshold and σ².
+
+    One traced body; each refit by inverse iteration from the current model (`_refit_from`:
+    the rounds only choose the inliers, the returned H is the full solve of `_inlier_dlt` or
+    `fit`), stopped early at a fixed point: when the next round would refit the same inliers at
+    the same threshold it would return the same H, so the result is that of all rounds."""
+    xn, xpn, valid, scales, c = ctx.xn, ctx.xpn, ctx.valid, ctx.scales, ctx.c
+    estimate_sigma = _estimates_sigma(st)
+
+    def lo_round(s: _LOState) -> _LOState:
+        inl0 = valid & (s.d2 < s.t2)
+        Hnew, ok = _refit_from(xn, xpn, inl0, s.Hn)
+        Hn = jnp.where(ok, Hnew, s.Hn)
+        d2 = jnp.where(ok, _sq_errors(Hn, xn, xpn, scales, cfg.error), s.d2)
+        inl = valid & (d2 < s.t2)
         k = jnp.sum(inl)
         rss = jnp.sum(jnp.where(inl, d2, 0.0))
-        s2_new = rss / jnp.maximum(2 * k - 8, 1).astype(dtype) / _truncation_factor(t2 / s2)
+        s2_new = rss / jnp.maximum(2 * k - 8, 1).astype(xn.dtype) / _truncation_factor(s.t2 / s.s2)
         good = estimate_sigma & ok & (k >= 5) & (s2_new > 0) & jnp.isfinite(s2_new)
         # σ̂ ≤ σ_max: on points that are mostly outliers the fixed point runs away upwards
         # (a wider threshold takes more outliers in; measured on AdelaideRMF: σ̂ 26–103 px)
-        s2n = jnp.where(good, jnp.minimum(s2_new, st.sigma_max**2), s2)
-        t2n = jnp.where(good, c * s2n, t2)
-        fixed = jnp.all(inl == inl0) & (t2n == t2)
-        return i + 1, Hn, d2, t2n, s2n, fixed
+        s2n = jnp.where(good, jnp.minimum(s2_new, st.sigma_max**2), s.s2)
+        t2n = jnp.where(good, c * s2n, s.t2)
+        fixed = jnp.all(inl == inl0) & (t2n == s.t2)
+        return _LOState(s.i + 1, Hn, d2, t2n, s2n, fixed)
 
-    s2 = t2 / c
-    d2 = _sq_errors(Hn, xn, xpn, scales, cfg.error)
-    if cfg.lo_rounds:
-        _, Hn, d2, t2, s2, _ = jax.lax.while_loop(lambda cr: (cr[0] < cfg.lo_rounds) & ~cr[5], lo_round,
-                                                  (jnp.int32(0), Hn, d2, t2, s2, jnp.asarray(False)))
-    inl = valid & (d2 < t2) & found
-    k = jnp.sum(inl)
-    sig_used = jnp.where(sigma_given, st.sigma, jnp.sqrt(jnp.where(estimate_sigma, s2, t2 / c)))
+    start = _LOState(jnp.int32(0), Hn, _sq_errors(Hn, xn, xpn, scales, cfg.error), ctx.t2, ctx.t2 / c,
+                     jnp.asarray(False))
+    if not cfg.lo_rounds:
+        return start
+    return jax.lax.while_loop(lambda s: (s.i < cfg.lo_rounds) & ~s.fixed, lo_round, start)
 
+
+def _final_fit(ctx: _Context, st: _Settings, cfg: _Config, inl) -> _FinalFit:
+    """The [`fit`][hetero_h.fit] of the final inliers (with σ where given), or without
+    `with_fit` the same normalised DLT without its noise Jacobian, σ̂ and covariance."""
     if cfg.with_fit:
+        sigma_given = st.sigma > 0
         kw = {} if cfg.fit_method == "normalized_dlt" else {"max_steps": 50}
-        F = fit(x, xp, mask=inl, method=cfg.fit_method, **kw)
+        F = fit(ctx.x, ctx.xp, mask=inl, method=cfg.fit_method, **kw)
         F = _with_sigma(F, jnp.where(sigma_given, st.sigma, 1.0), sigma_given)
-        H_fit, fit_status = F.H, F.info.status
-    else:  # (H, inliers) only: the same normalised DLT without its noise Jacobian, σ̂ and covariance
-        F = None
-        H_fit, fit_ok = _inlier_dlt(x, xp, inl)
-        fit_status = jnp.where(fit_ok, val.Status.OK, val.Status.DEGENERATE)
-    # issue 25 item 1: not OK when σ̂ sits at its cap σ_max, or when the final fit does not keep
-    # its own inliers (the inliers of the final fit at the final threshold differ from them in
-    # more than half as many points as there are inliers: most of them beyond it, or not a
-    # self-consistent set); reported as NO_CONSENSUS (H NaN)
-    capped = estimate_sigma & (cfg.lo_rounds > 0) & ~(s2 < st.sigma_max**2)
-    (fc, fl), (fcp, flp) = ctx["frame"]
+        return _FinalFit(F, F.H, F.info.status)
+    H, ok = _inlier_dlt(ctx.x, ctx.xp, inl)
+    return _FinalFit(None, H, jnp.where(ok, val.Status.OK, val.Status.DEGENERATE))
+
+
+def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, inl):
+    """Issue 25 item 1: a model not to trust (reported as NO_CONSENSUS, H NaN): σ̂ sits at its
+    cap σ_max, or the final fit does not keep its own inliers (the inliers of `H_fit` at the
+    final threshold differ from `inl` in more than half as many points as there are inliers:
+    most of them beyond it, or not a self-consistent set)."""
+    capped = _estimates_sigma(st) & (cfg.lo_rounds > 0) & ~(lo.s2 < st.sigma_max**2)
+    (fc, fl), (fcp, flp) = ctx.frame
     Hn_fit = _transform(fcp, flp, inverse=False) @ H_fit @ _transform(fc, fl, inverse=True)
-    inl_fit = valid & (_sq_errors(Hn_fit, xn, xpn, scales, cfg.error) < t2)
-    suspect = capped | (jnp.sum(inl ^ inl_fit) > 0.5 * k)
-    status = jnp.where(
-        ~ctx["finite"],
+    inl_fit = ctx.valid & (_sq_errors(Hn_fit, ctx.xn, ctx.xpn, ctx.scales, cfg.error) < lo.t2)
+    return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl))
+
+
+def _status(ctx: _Context, st: _Settings, found, k, fit_status, suspect, drawn, need):
+    """The [`Status`][hetero_h.Status] of one pair (module docstring), in order of precedence."""
+    kv = jnp.sum(ctx.valid)
+    return jnp.where(
+        ~ctx.finite,
         val.Status.NONFINITE_INPUT,
         jnp.where(
             (kv < 5) | ~found,
@@ -528,11 +398,26 @@ def _finish(x, xp, valid, st: _Settings, state, cfg: _Config):
             ),
         ),
     ).astype(jnp.int32)
+
+
+def _finish(x, xp, valid, st: _Settings, state: _SearchState, cfg: _Config):
+    """From the search state of one pair: the local optimisation, the final fit, the status."""
+    ctx = _prepare(x, xp, valid, st)
+    _, _, required = _search_fns(ctx, st, cfg)
+    need = required(state.best_k)
+    found = jnp.isfinite(state.best_score)
+    lo = _local_optimization(ctx, st, cfg, state.best_H)
+    inl = valid & (lo.d2 < lo.t2) & found
+    k = jnp.sum(inl)
+    sig_used = jnp.where(st.sigma > 0, st.sigma, jnp.sqrt(jnp.where(_estimates_sigma(st), lo.s2, lo.t2 / ctx.c)))
+    final = _final_fit(ctx, st, cfg, inl)
+    suspect = _suspect(ctx, st, cfg, lo, final.H, inl)
+    status = _status(ctx, st, found, k, final.status, suspect, state.drawn, need)
     usable = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
-    H = jnp.where(usable, H_fit, jnp.nan)
-    inliers = inl & usable
-    info = RobustInfo(status, drawn, rejected, need, k.astype(jnp.int32), sig_used, jnp.sqrt(t2), F)
-    return H, inliers, info
+    H = jnp.where(usable, final.H, jnp.nan)
+    info = RobustInfo(status, state.drawn, state.rejected, need, k.astype(jnp.int32), sig_used, jnp.sqrt(lo.t2),
+                      final.fit)
+    return H, inl & usable, info
 
 
 def _core(x, xp, kd, valid, st: _Settings, cfg: _Config):
@@ -558,52 +443,6 @@ def _with_sigma(F: Fit, sigma, given):
     pick = lambda a, b: jnp.where(given, a, b)  # noqa: E731
     return eqx.tree_at(lambda f: (f.cov, f.sigma, f.point_cov), F,
                        (pick(cov, F.cov), pick(jnp.stack([sigma, sigma]), F.sigma), pick(Pi, F.point_cov)))
-
-
-#: search lanes when `robust_homography` is batched on CPU (see `_batched`)
-LANES = 8
-#: pairs per chunk of the local optimisation and final fit when batched on CPU: `FINISH_CHUNK`
-#: without the `Fit`, `LANES` with it (its O(n²) residual matrices)
-FINISH_CHUNK = 64
-
-
-def _lanes(P, bat, search_step, init_all):
-    """The searches of `P` pairs on `LANES` lanes (a work queue): each iteration draws one batch
-    on every lane; a lane whose pair has finished writes that pair's state out and takes the
-    next pair. A finished pair stops costing (in a chunk of a `vmap`, every pair waits for the
-    slowest: at 50 % outliers the hypotheses drawn have median 112 and max 240), and the lanes
-    keep each batch's scores in cache. Returns the final states of all pairs (as `init_all`)."""
-    L = LANES
-    take = lambda tree, idx: jax.tree.map(lambda a: a[idx], tree)  # noqa: E731
-
-    def body(carry):
-        lane, nxt, ls, out = carry
-        ls, go = jax.vmap(search_step)(take(bat, jnp.minimum(lane, P - 1)), ls)
-        done = (lane < P) & ~go
-        w = jnp.where(done, lane, P)  # out of range: dropped
-        out = jax.tree.map(lambda o, v: o.at[w].set(v, mode="drop"), out, ls)
-        lane = jnp.where(done, nxt + jnp.cumsum(done) - 1, lane).astype(jnp.int32)
-        nxt = (nxt + jnp.sum(done)).astype(jnp.int32)
-        fresh = take(init_all, jnp.minimum(lane, P - 1))
-        ls = jax.tree.map(lambda f, v: jnp.where(done.reshape((L,) + (1,) * (v.ndim - 1)), f, v), fresh, ls)
-        return lane, nxt, ls, out
-
-    lane = jnp.arange(L, dtype=jnp.int32)
-    carry = (lane, jnp.int32(L), take(init_all, lane), init_all)
-    return jax.lax.while_loop(lambda c: jnp.any(c[0] < P), body, carry)[3]
-
-
-def _chunked_map(fn, args, size, chunk):
-    """`vmap(fn)(*args)` as `lax.map` over chunks of `chunk` (the last padded with copies)."""
-    k = -(-size // chunk)
-    pad = k * chunk - size
-
-    def chunks(a):
-        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
-        return a.reshape((k, chunk) + a.shape[1:])
-
-    out = jax.lax.map(lambda c: jax.vmap(fn)(*c), jax.tree.map(chunks, args))
-    return jax.tree.map(lambda a: a.reshape((k * chunk,) + a.shape[2:])[:size], out)
 
 
 @functools.cache
@@ -669,6 +508,25 @@ def _key_arg(key):
     if isinstance(key, (int, np.integer)):
         raise TypeError("key must be a jax.random key, got an int; use jax.random.key(seed)")
     return key
+
+
+class _Inputs(NamedTuple):
+    """The validated inputs of one pair: the points `x`, `xp`, the `key` and the kept points
+    `valid` (all of them without a mask)."""
+
+    x: Any
+    xp: Any
+    key: Any
+    valid: Any
+
+
+def _inputs(x, xp, key, mask) -> _Inputs:
+    """The checks of the points, the mask and the key ([`robust_homography`][],
+    [`detect_planes`][hetero_h.detect_planes])."""
+    x, xp = val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
+    mask = val.mask_arg(mask, x.shape[0])
+    key = _key_arg(key)
+    return _Inputs(x, xp, key, jnp.ones(x.shape[0], bool) if mask is None else mask)
 
 
 def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
@@ -797,271 +655,50 @@ def robust_homography(
     non-finite kept points) and, without `return_info`, when there is no consensus; under
     `jit`/`vmap` read `info.status`.
     """
-    x, xp = val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
-    mask = val.mask_arg(mask, x.shape[0])
-    key = _key_arg(key)
-    valid = jnp.ones(x.shape[0], bool) if mask is None else mask
+    x, xp, key, valid = _inputs(x, xp, key, mask)
     cfg, settings = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
                        local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
     H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
     if val.is_concrete(info.status):
-        st, k_min = int(info.status), int(_min_inliers(settings, jnp.sum(valid)))
-        if st == val.Status.NO_CONSENSUS and int(info.n_inliers) >= k_min:
-            why = (f"σ̂ = {float(info.sigma):.3g} px reached its cap sigma_max = {float(settings.sigma_max):.3g}"
-                   if sigma is None and threshold is None and float(info.sigma) >= float(settings.sigma_max) else
-                   "the final fit does not keep its own inliers (most beyond its threshold, or not a "
-                   "self-consistent set)")
-            msg = (f"x, xp: no consistent model: {why} ({int(info.n_inliers)} inliers); the estimate is not "
-                   "trustworthy (status NO_CONSENSUS, H NaN): too few inliers or too much noise for this scale change")
-            if not return_info:
-                raise ValueError(msg)
-            warnings.warn(msg, RuntimeWarning, stacklevel=2)
-    if val.is_concrete(info.status) and not return_info:
-        st = int(info.status)
-        if st == val.Status.NO_CONSENSUS:
-            raise ValueError(
-                f"x, xp: no consensus: the best model has {int(info.n_inliers)} inliers (< min_inliers = "
-                f"{int(_min_inliers(settings, jnp.sum(valid)))}) after {int(info.hypotheses)} hypotheses; the matches may be "
-                "all outliers, or σ / threshold too small. Pass return_info=True to get the status instead"
-            )
-        if st == val.Status.DEGENERATE:
-            raise ValueError("x, xp: degenerate configuration: no sample of 4 points in general position "
-                             "(all points collinear or coincident?)")
+        _report(info, settings, valid, sigma is None and threshold is None, return_info)
     return (H, inliers, info) if return_info else (H, inliers)
 
 
-# --------------------------------------------------------------------------------------------
-# several planes
-
-
-class PlanesInfo(eqx.Module):
-    """Diagnostics of [`detect_planes`][] (eager; plain arrays).
-
-    - `sequential`: the [`RobustInfo`][] of each sequential fit, in order (the last one is the
-      fit that stopped the search, unless `max_planes` were found).
-    - `thresholds` (m,): the inlier threshold (px) of each detected plane; `sigmas` (m,) its σ.
-    - `joint`: the route used for the final refinement (`"weighted"`, `"ml"`,
-      `"independent"`, or `"none"` for fewer than one plane), and `joint_note`: why a
-      fallback was taken (empty when the requested route ran).
-    """
-
-    sequential: tuple
-    thresholds: Float[Array, " m"]
-    sigmas: Float[Array, " m"]
-    joint: str = eqx.field(static=True)
-    joint_note: str = eqx.field(static=True)
-
-
-@functools.partial(jax.jit, static_argnames="error")
-def _plane_errors(x, xp, valid, Hs, error):
-    """Squared errors (m, n) of every point to every plane, in pixels²."""
-    xn, xpn, ((c, l), (cp, lp)) = _frame(x, xp, valid)
-
-    def one(H):
-        # H (pixels) → the frame: T' H T⁻¹
-        T = jnp.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], x.dtype)
-        Ti = T.at[:2, :2].multiply(l).at[:2, 2].set(c)
-        Tp = T.at[:2, :2].multiply(1 / lp).at[:2, 2].set(-cp / lp)
-        Hn = Tp @ H @ Ti
-        return _sq_errors(Hn / jnp.linalg.norm(Hn), xn, xpn, (l, lp), error)
-
-    return jax.vmap(one)(Hs)
-
-
-def _padded(planes, dtype, n_max):
-    """The padded form `(x, xp, mask)` of a list of planes, each padded to `n_max` points: the
-    number of input points of [`detect_planes`][], so that the joint fit's shape is `(m, n)`
-    whatever the planes' sizes, and a caller who pads its inputs to a few sizes (with `mask`)
-    compiles one joint program per size and number of planes (a subset or re-split of the
-    same matches included)."""
-    m = len(planes)
-    X, XP = np.zeros((m, n_max, 2)), np.zeros((m, n_max, 2))
-    M = np.zeros((m, n_max), bool)
-    for i, (a, b) in enumerate(planes):
-        X[i, : len(a)], XP[i, : len(a)], M[i, : len(a)] = a, b, True
-    return jnp.asarray(X, dtype), jnp.asarray(XP, dtype), jnp.asarray(M)
-
-
-def _assign(d2, t2, valid):
-    """Best plane per point among those within their threshold; −1 otherwise."""
-    r = d2 / t2[:, None]
-    best = np.argmin(r, axis=0)
-    lab = np.where((np.min(r, axis=0) < 1.0) & valid, best, -1)
-    return lab
-
-
-def detect_planes(
-    x: Float[Array, "n 2"],
-    xp: Float[Array, "n 2"],
-    *,
-    key,
-    max_planes: int = 8,
-    min_inliers: int | None = None,
-    sigma=None,
-    method: str = "msac",
-    threshold=None,
-    confidence: float = 0.999,
-    max_hypotheses: int = 20_000,
-    batch: int = 32,
-    error: str = "sampson",
-    sigma_max=None,
-    joint: str = "weighted",
-    mask=None,
-    return_info: bool = False,
-):
-    """Planes in *unlabelled* matches of a multi-plane scene.
-
-    1. Sequential robust fitting ([`robust_homography`][] on the points not yet explained,
-       the same compiled program for every fit), stopped at the first fit without consensus
-       (`min_inliers`) or after `max_planes`.
-    2. Each point re-assigned to the plane of smallest error relative to that plane's
-       threshold (a point within no plane's threshold is an outlier, −1); planes left with
-       fewer than `min_inliers` points are dropped.
-    3. The planes refined jointly with [`joint_homographies`][hetero_h.joint_homographies]
-       (`joint`: `"weighted"` (default), `"ml"`, or `"independent"`; one plane: its
-       normalised DLT), then step 2 once more with the refined homographies.
-
-    Eager only (the number of planes found is data-dependent). Arguments as for
-    [`robust_homography`][]; `min_inliers` default `max(10, ⌈0.05 n⌉)`; `sigma_max` (σ unknown)
-    default `PLANES_SIGMA_MAX` = 1 px, not 3: in a multi-plane scene the search threshold must
-    separate neighbouring planes. At 3 px (an 11-px Sampson threshold) the best MSAC hypothesis
-    was a compromise across planes, and the σ̂ iteration on its inliers ran up to the cap (with
-    more than ~29 % of the window's points from other planes the truncated-mean σ̂ grows each
-    round): on AdelaideRMF the first fit took 806 of bonhall's 1068 matches (6 planes) at
-    σ̂ = 2.0 px and 1375 of unihouse's 2084 at 3.0 px, and 2 planes of 6 and 5 were found (mean
-    misclassification over the 19 sequences 0.184); at 1 px 4 and 4 (mean 0.105; one setting
-    for all sequences, not tuned per sequence). A median-based σ̂ (robust to contamination)
-    was tried as well and was worse (0.214 vs 0.172 on the six hardest sequences): real
-    inlier residuals are heavier-tailed than Gaussian, so it under-estimates σ and splits planes.
-
-    **Returns:** `(labels, Hs)`: `labels` (n,) int, −1 for outliers, `k` for plane `k` (planes
-    ordered by detection); `Hs` (m, 3, 3) the representatives. With `return_info`, also a
-    [`PlanesInfo`][].
-    """
-    from .joint import joint_homographies
-
-    x, xp = val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
-    mask = val.mask_arg(mask, x.shape[0])
-    key = _key_arg(key)
-    if isinstance(max_planes, bool) or not isinstance(max_planes, (int, np.integer)) or max_planes < 1:
-        raise ValueError(f"max_planes must be a positive integer, got {max_planes!r}")
-    if joint not in ("weighted", "ml", "independent"):
-        raise ValueError(f"joint must be 'weighted', 'ml' or 'independent', got {joint!r}")
-    n = x.shape[0]
-    valid = jnp.ones(n, bool) if mask is None else mask
-    if sigma_max is None and sigma is None:
-        sigma_max = PLANES_SIGMA_MAX
-    cfg, st = _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, True, error, sigma_max,
-                       min_inliers, x.dtype, with_fit=return_info)
-    mi = int(_min_inliers(st, jnp.sum(valid), cap=False))
-    # 1. sequential fits (the compiled program of robust_homography, shared)
-    remaining = valid
-    found, infos = [], []
-    for k in jax.random.split(key, int(max_planes)):
-        if int(jnp.sum(remaining)) < max(mi, 5):
-            break
-        H, inl, info = _robust(x, xp, k, remaining, st, cfg)
-        infos.append(info)
-        if int(info.status) not in (val.Status.OK, val.Status.MAX_STEPS) or int(info.n_inliers) < mi:
-            break
-        found.append((np.asarray(H), float(info.threshold), float(info.sigma)))
-        remaining = remaining & ~inl
-    Hs_seq = np.array([f[0] for f in found]).reshape(-1, 3, 3)
-    t2 = np.array([f[1] for f in found]) ** 2
-    sigmas = np.array([f[2] for f in found])
-    vnp = np.asarray(valid)
-    xn_np, xpn_np = np.asarray(x), np.asarray(xp)
-
-    def assign(H_stack, t2):
-        if len(H_stack) == 0:
-            return np.full(n, -1)
-        d2 = np.asarray(_plane_errors(x, xp, valid, jnp.asarray(H_stack, x.dtype), error))
-        return _assign(d2, t2, vnp)
-
-    labels = assign(Hs_seq, t2)
-    keep = [k for k in range(len(Hs_seq)) if np.sum(labels == k) >= mi]
-    Hs_seq, t2, sigmas = Hs_seq[keep], t2[keep], sigmas[keep]
-    labels = assign(Hs_seq, t2)
-    m = len(Hs_seq)
-    route, note = ("none", "") if m == 0 else (joint if m >= 2 else "independent", "")
-    Hs_out = Hs_seq
-    if m >= 1:
-        planes = [(xn_np[labels == k], xpn_np[labels == k]) for k in range(m)]
-        if any(len(p[0]) < 5 for p in planes):
-            note = "a plane has fewer than 5 points after re-assignment: sequential estimates kept"
-            route = "none"
-        else:
-            try:
-                kw = {} if sigma is None else {"sigma": float(st.sigma)}
-                Hj = joint_homographies(_padded(planes, x.dtype, n), method=route, throw=False, **kw)
-                if np.all(np.isfinite(np.asarray(Hj))):
-                    Hs_out = np.asarray(Hj)
-                else:
-                    note = f"joint route {route!r} gave NaN (status not OK): sequential estimates kept"
-                    route = "none"
-            except (ValueError, RuntimeError) as err:
-                note = f"joint route {route!r} failed ({err}); independent normalised DLT used"
-                route = "independent"
-                Hs_out = np.asarray(joint_homographies(_padded(planes, x.dtype, n), method="independent", throw=False))
-        labels = assign(Hs_out, t2)
-    labels = jnp.asarray(labels, jnp.int32)
-    Hs_out = jnp.asarray(Hs_out, x.dtype).reshape(-1, 3, 3)
+def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, return_info: bool):
+    """The eager messages of [`robust_homography`][] from a concrete `info`: a `ValueError`
+    for no consistent model (a `RuntimeWarning` with `return_info`) and, without `return_info`,
+    for no consensus and a degenerate configuration. `estimated`: σ was estimated (neither σ
+    nor a threshold given)."""
+    st, k_min = int(info.status), int(_min_inliers(settings, jnp.sum(valid)))
+    if st == val.Status.NO_CONSENSUS and int(info.n_inliers) >= k_min:
+        why = (f"σ̂ = {float(info.sigma):.3g} px reached its cap sigma_max = {float(settings.sigma_max):.3g}"
+               if estimated and float(info.sigma) >= float(settings.sigma_max) else
+               "the final fit does not keep its own inliers (most beyond its threshold, or not a "
+               "self-consistent set)")
+        msg = (f"x, xp: no consistent model: {why} ({int(info.n_inliers)} inliers); the estimate is not "
+               "trustworthy (status NO_CONSENSUS, H NaN): too few inliers or too much noise for this scale change")
+        if not return_info:
+            raise ValueError(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)  # the caller of robust_homography
     if return_info:
-        info = PlanesInfo(tuple(infos), jnp.sqrt(jnp.asarray(t2, x.dtype)), jnp.asarray(sigmas, x.dtype),
-                          route, note)
-        return labels, Hs_out, info
-    return labels, Hs_out
+        return
+    if st == val.Status.NO_CONSENSUS:
+        raise ValueError(
+            f"x, xp: no consensus: the best model has {int(info.n_inliers)} inliers (< min_inliers = "
+            f"{int(_min_inliers(settings, jnp.sum(valid)))}) after {int(info.hypotheses)} hypotheses; the matches may be "
+            "all outliers, or σ / threshold too small. Pass return_info=True to get the status instead"
+        )
+    if st == val.Status.DEGENERATE:
+        raise ValueError("x, xp: degenerate configuration: no sample of 4 points in general position "
+                         "(all points collinear or coincident?)")
 
 
-def _plane_overlap(labels, truth):
-    """`(lab, tru, overlap, pairs)`: the labels as int arrays, `overlap[i, j]` the number of
-    points detected in plane `i` and labelled plane `j + 1`, and `pairs = (rows, cols)` of the
-    best one-to-one matching (Hungarian algorithm, maximal total overlap)."""
-    from scipy.optimize import linear_sum_assignment
-
-    lab = np.asarray(labels).astype(int)
-    tru = np.asarray(truth).astype(int)
-    if lab.shape != tru.shape or lab.ndim != 1:
-        raise ValueError(f"labels and truth must be (n,) arrays of one length, got {lab.shape} and {tru.shape}")
-    m = int(lab.max(initial=-1)) + 1
-    K = int(tru.max(initial=0))
-    overlap = np.zeros((m, K))
-    for i in range(m):
-        for j in range(K):
-            overlap[i, j] = np.sum((lab == i) & (tru == j + 1))
-    pairs = linear_sum_assignment(-overlap) if m and K else (np.zeros(0, int), np.zeros(0, int))
-    return lab, tru, overlap, pairs
+#: names that moved to `hetero_h.planes` and `hetero_h.metrics`, still importable from here
+_MOVED = {"PlanesInfo": "planes", "detect_planes": "planes", "PLANES_SIGMA_MAX": "planes",
+          "match_planes": "metrics", "misclassification_error": "metrics"}
 
 
-def match_planes(labels, truth) -> np.ndarray:
-    """The best one-to-one matching of detected planes to labelled planes, the one behind
-    [`misclassification_error`][] (Hungarian algorithm on the point overlaps).
-
-    **Arguments:** `labels` (n,) int from [`detect_planes`][] (−1 outlier, planes `0..m−1`);
-    `truth` (n,) int, AdelaideRMF's convention (0 outlier, planes `1..K`).
-
-    **Returns:** (K,) int: entry `j` is the detected plane matched to labelled plane `j + 1`,
-    or −1 when it has none (fewer detected than labelled planes, or a pair of the matching
-    without a common point: such a pair adds nothing to the misclassification error either).
-    """
-    _, tru, overlap, (r, c) = _plane_overlap(labels, truth)
-    out = np.full(overlap.shape[1], -1)
-    common = overlap[r, c] > 0
-    out[c[common]] = r[common]
-    return out
-
-
-def misclassification_error(labels, truth) -> float:
-    """The usual multi-model fitting measure: the fraction of points whose label is wrong after
-    the best one-to-one matching of the detected planes to the true ones ([`match_planes`][],
-    Hungarian algorithm), outliers counted as a class of their own (matched to the true outliers).
-    `labels` follows [`detect_planes`][] (−1 outlier, planes `0..m−1`), `truth` AdelaideRMF's
-    convention (0 outlier, planes `1..K`).
-
-    **Arguments:** `labels` (n,) int from [`detect_planes`][]; `truth` (n,) int, 0 = outlier.
-
-    **Returns:** a float in [0, 1].
-    """
-    lab, tru, overlap, (r, c) = _plane_overlap(labels, truth)
-    correct = np.sum((lab == -1) & (tru == 0)) + overlap[r, c].sum()
-    return float(1.0 - correct / len(lab))
+def __getattr__(name):
+    if name in _MOVED:
+        return getattr(importlib.import_module(f".{_MOVED[name]}", __package__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

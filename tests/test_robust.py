@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import hetero_h as hh
-from hetero_h import robust
+from hetero_h import _robust_kernels, robust
 from hetero_h import synthetic as syn
 
 N = 200  # matches per pair, every test
@@ -366,7 +366,7 @@ def test_sampling_and_sample_tests_against_numpy_references():
     def reference(p, q):
         def tri(P):
             out = []
-            for a, b, c in robust._TRIANGLES:
+            for a, b, c in _robust_kernels._TRIANGLES:
                 u, v, w = P[b] - P[a], P[c] - P[a], P[c] - P[b]
                 cr = u[0] * v[1] - u[1] * v[0]
                 n = [np.linalg.norm(z) for z in (u, v, w)]

@@ -238,7 +238,7 @@ def labelled_homographies(x, xp, truth, size, joint=True):
     Hs, note = np.full((K, 3, 3), np.nan), ""
     if len(fitted) == 0:
         return Hs, "none", "no labelled plane with 5 points"
-    planes = robust._padded([(x[truth == j + 1], xp[truth == j + 1]) for j in fitted], jnp.float64, size)
+    planes = hh.planes._padded([(x[truth == j + 1], xp[truth == j + 1]) for j in fitted], jnp.float64, size)
     try:
         H = np.asarray(hh.joint_homographies(planes, method=route, throw=False))
         if not np.all(np.isfinite(H)):

@@ -1,0 +1,215 @@
+"""The per-hypothesis kernels of the robust search (private; used by `hetero_h.robust`): the
+normalised frame, the closed-form 4-point homography and the rejection of degenerate samples,
+the errors and scores of a hypothesis on every point, the inlier refits, and the sampling of
+four distinct points.
+
+Written out in scalar and elementwise operations: under `vmap` each entry is one vector of the
+batch (tiny batched matrix products, stacks and sorts cost several times the arithmetic on
+CPU), and nothing here calls LAPACK (the whole search runs inside `jit(vmap)`). Why each is
+built so: `docs/design.md` ("Robust search").
+"""
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _moments
+from .normalization import _transform, centroid_and_scale
+
+#: sine of the smallest angle of a sample triangle below which the sample is rejected
+_COLLINEAR_SIN = 1e-3
+#: inverse-iteration steps of the search's LO refit (`_refit_from`)
+_LO_STEPS = 2
+#: σ levels of the σ-consensus marginalisation
+_SIGMA_LEVELS = 8
+
+
+def _frame(x, xp, valid):
+    (c, l), (cp, lp) = centroid_and_scale(x, valid), centroid_and_scale(xp, valid)
+    xn = jnp.where(valid[:, None], (x - c) / l, 0.0)
+    xpn = jnp.where(valid[:, None], (xp - cp) / lp, 0.0)
+    return xn, xpn, ((c, l), (cp, lp))
+
+
+
+# --------------------------------------------------------------------------------------------
+# geometry in the normalised frame
+
+
+def _basis_map(P):
+    """For four points `P` (4, 2) (homogeneous `(x, y, 1)`): `(M, M⁻¹ ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂)
+    adj(A))` as nested lists of scalars, `M e_k ∝ P_k` (k = 1..3) and `M (1,1,1) ∝ P_4`.
+    Scalar arithmetic throughout: under `vmap` each entry is one vector of the batch (tiny
+    batched matrix products and stacks cost several times the arithmetic on CPU)."""
+    xs, ys = [P[k, 0] for k in range(4)], [P[k, 1] for k in range(4)]
+    # rows of adj(A), A = [P1 P2 P3] as columns: cross products of the columns
+    def cross(i, j):
+        return (ys[i] - ys[j], xs[j] - xs[i], xs[i] * ys[j] - xs[j] * ys[i])
+
+    adjA = [cross(1, 2), cross(2, 0), cross(0, 1)]
+    lam = [r[0] * xs[3] + r[1] * ys[3] + r[2] for r in adjA]
+    M = [[xs[k] * lam[k] for k in range(3)], [ys[k] * lam[k] for k in range(3)], list(lam)]
+    d = (lam[1] * lam[2], lam[0] * lam[2], lam[0] * lam[1])
+    Minv = [[d[r] * adjA[r][cidx] for cidx in range(3)] for r in range(3)]
+    return M, Minv
+
+
+def four_point_homography(p: Float[Array, "4 2"], q: Float[Array, "4 2"]) -> Float[Array, "3 3"]:
+    """The homography through four correspondences `q_k ~ H p_k`, closed-form (docs/design.md,
+    Hypotheses), unit Frobenius norm, sign arbitrary; not finite or singular for degenerate
+    samples (three collinear points)."""
+    Mb, _ = _basis_map(q)
+    _, Ma_inv = _basis_map(p)
+    H = [[sum(Mb[r][k] * Ma_inv[k][cidx] for k in range(3)) for cidx in range(3)] for r in range(3)]
+    nrm = jax.lax.rsqrt(sum(h * h for row in H for h in row))
+    return jnp.stack([jnp.stack([h * nrm for h in row]) for row in H])
+
+
+#: the four triangles of four points
+_TRIANGLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
+
+
+def _triangles(p):
+    """The four triangles of four points: `(cross, flat)`, lists of the signed doubled areas and
+    of whether the triangle's smallest angle has a sine below `_COLLINEAR_SIN` (`|cross|` over
+    the largest product of two sides, compared squared: no square root, no division)."""
+    cr, flat = [], []
+    for i, j, k in _TRIANGLES:
+        ux, uy = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1]
+        vx, vy = p[k, 0] - p[i, 0], p[k, 1] - p[i, 1]
+        wx, wy = p[k, 0] - p[j, 0], p[k, 1] - p[j, 1]
+        c = ux * vy - uy * vx
+        nu, nv, nw = ux * ux + uy * uy, vx * vx + vy * vy, wx * wx + wy * wy
+        longest = jnp.maximum(jnp.maximum(nu * nv, nu * nw), nv * nw)
+        cr.append(c)
+        flat.append(~(c * c >= _COLLINEAR_SIN**2 * longest) | (longest <= 0))
+    return cr, flat
+
+
+def _sample_ok(p, q):
+    """Neither view has three collinear points, and the sample is orientation-consistent."""
+    c1, f1 = _triangles(p)
+    c2, f2 = _triangles(q)
+    flat = f1[0] | f1[1] | f1[2] | f1[3] | f2[0] | f2[1] | f2[2] | f2[3]
+    pos = [(a > 0) == (b > 0) for a, b in zip(c1, c2, strict=True)]  # sign(c1·c2) > 0 (zeros are flat anyway)
+    same = (pos[0] == pos[1]) & (pos[0] == pos[2]) & (pos[0] == pos[3])
+    return ~flat & same
+
+
+def _sq_errors(Hn, xn, xpn, scales, error):
+    """Squared errors in pixels² (n,) of `Hn` (normalised frame) for every point.
+
+    `scales = (l, l')` of the frame: pixel noise σ is σ/l, σ/l' there. Sampson: `eᵀ (J S Jᵀ)⁻¹ e`
+    with the two-row algebraic residual `e` of `x'_h × H x_h`, its Jacobian `J` in
+    `(x, y, x', y')` (as `geometry.sampson_error`) and `S = diag(1/l², 1/l², 1/l'², 1/l'²)`;
+    transfer: `rᵀ (I + D Dᵀ)⁻¹ r` in pixels. Written out in elementwise operations (tiny
+    batched matrix products are slow on CPU)."""
+    l, lp = scales
+    a, b, cc, d, e, f, g, h, i = (Hn[k // 3, k % 3] for k in range(9))
+    x, y, u, v = xn[:, 0], xn[:, 1], xpn[:, 0], xpn[:, 1]
+    p = a * x + b * y + cc
+    q = d * x + e * y + f
+    w = g * x + h * y + i
+    if error == "sampson":
+        s1, s2 = 1.0 / l**2, 1.0 / lp**2
+        e1, e2 = v * w - q, p - u * w
+        j11, j12 = v * g - d, v * h - e  # ∂e1/∂(x, y); ∂e1/∂(x', y') = (0, w)
+        j21, j22 = a - u * g, b - u * h  # ∂e2/∂(x, y); ∂e2/∂(x', y') = (−w, 0)
+        G11 = s1 * (j11 * j11 + j12 * j12) + s2 * w * w
+        G22 = s1 * (j21 * j21 + j22 * j22) + s2 * w * w
+        G12 = s1 * (j11 * j21 + j12 * j22)
+        r1, r2 = e1, e2
+    else:
+        pi1, pi2 = p / w, q / w
+        r1, r2 = lp * (pi1 - u), lp * (pi2 - v)
+        k = lp / (l * w)
+        D11, D12, D21, D22 = k * (a - pi1 * g), k * (b - pi1 * h), k * (d - pi2 * g), k * (e - pi2 * h)
+        G11 = 1.0 + D11 * D11 + D12 * D12
+        G22 = 1.0 + D21 * D21 + D22 * D22
+        G12 = D11 * D21 + D12 * D22
+    det = G11 * G22 - G12 * G12
+    d2 = (G22 * r1 * r1 - 2.0 * G12 * r1 * r2 + G11 * r2 * r2) / det
+    ok = jnp.isfinite(d2) & (det > 0)
+    return jnp.where(ok, jnp.maximum(d2, 0.0), jnp.inf)
+
+
+def _scores(d2, valid, t2, method, sigma_max, c):
+    """`(score, n_inliers)` of one hypothesis (lower score is better); `method` an index into
+    `METHODS` (a `lax.switch`: a real branch, the index is the same for every hypothesis)."""
+    inl = valid & (d2 < t2)
+    k = jnp.sum(inl)
+
+    def ransac(_):
+        return -k.astype(d2.dtype)
+
+    def msac(_):
+        return jnp.sum(jnp.where(valid, jnp.minimum(d2, t2), 0.0))
+
+    def sigma_consensus(_):
+        levels = sigma_max * jnp.arange(1, _SIGMA_LEVELS + 1, dtype=d2.dtype) / _SIGMA_LEVELS
+        ts = c * levels**2
+        loss = jnp.mean(jnp.minimum(d2[:, None] / ts[None, :], 1.0), axis=1)
+        return jnp.sum(jnp.where(valid, loss, 0.0))
+
+    return jax.lax.switch(method, (ransac, msac, sigma_consensus), None), k
+
+
+def _refit(xn, xpn, inl):
+    """The two-row DLT of the inliers in the (global) normalised frame, on the LAPACK-free
+    moments kernel (`_moments`, SPEC §3): `(Hn, ok)`. The frame of all points is kept (not
+    re-normalised to the inliers): the inliers of a plane span a good part of it."""
+    N, _, _ = _moments.normal_matrix(xn, xpn, inl.astype(xn.dtype))
+    v9, lam9, lam8, _, converged = _moments._eigenpairs(N)  # chunked under vmap (SPEC §3)
+    H = v9.reshape(3, 3)
+    ok = converged & (jnp.sum(inl) >= 5) & jnp.all(jnp.isfinite(H)) & (lam8 > lam9)
+    return H, ok
+
+
+# --------------------------------------------------------------------------------------------
+# sampling
+
+
+def _distinct_ranks(u, k):
+    """Four distinct ranks in `[0, k)` from uniforms `u` (4,): the j-th is uniform over the
+    ranks not taken yet (incremented past the taken ones in ascending order, the taken ones kept
+    sorted by compare-exchange: no sort call)."""
+    r = [jnp.minimum(jnp.floor(u[j] * (k - j)), k - j - 1).astype(jnp.int32) for j in range(4)]
+    out = [r[0]]
+    taken = [r[0]]  # ascending
+    for j in range(1, 4):
+        i = r[j]
+        for t in taken:
+            i = i + (i >= t)
+        out.append(i)
+        # insert i into the sorted list (compare-exchange from the top)
+        new = taken + [i]
+        for m in range(len(new) - 1, 0, -1):
+            lo, hi = jnp.minimum(new[m - 1], new[m]), jnp.maximum(new[m - 1], new[m])
+            new[m - 1], new[m] = lo, hi
+        taken = new
+    return jnp.stack(out)
+
+
+def _refit_from(xn, xpn, inl, H0):
+    """The LO refit of the search: the two-row normalised DLT of the inliers `inl` (in their
+    own frame, eq. 12, from the moments of `_moments.normalized_moments`) by `_LO_STEPS` steps
+    of inverse iteration on its normal matrix started from the hypothesis `H0` (global frame),
+    returned in the global frame, unit norm: `(Hn, ok)`.
+
+    No Rayleigh–Ritz step, residual test or loop (the full solver's, [`_refit`][]): `H0` is
+    within the noise of its four points of the inliers' fit, and each step divides the other
+    eigen-directions by λ_i/λ9 (≳ 10³ at σ = 1 px), so two steps leave a direction error far
+    below the noise (measured: see `tests/test_robust.py`). Only the search uses it (to rank
+    the batch's best and count its inliers for the stopping bound); the local optimisation
+    and the returned H use the full solver."""
+    mo = _moments.normalized_moments(xn, xpn, inl)
+    hi = jax.lax.Precision.HIGHEST
+    # H0 in the inliers' frame, T'ᵢ H0 Tᵢ⁻¹ (Tᵢ p = (p − c)/l), as the start vector
+    v = jnp.matmul(_transform(mo.cp, mo.lp, inverse=False),
+                   jnp.matmul(H0, _transform(mo.c, mo.l, inverse=True), precision=hi), precision=hi)
+    v = _moments.inverse_iteration(mo.N, v.reshape(9), _LO_STEPS)
+    # back to the global frame: T'ᵢ⁻¹ Hᵢ Tᵢ, unit norm
+    g = jnp.matmul(_transform(mo.cp, mo.lp, inverse=True),
+                   jnp.matmul(v.reshape(3, 3), _transform(mo.c, mo.l, inverse=False), precision=hi), precision=hi)
+    H = g * jax.lax.rsqrt(jnp.sum(g * g))
+    return H, (mo.k >= 5) & jnp.all(jnp.isfinite(H))
