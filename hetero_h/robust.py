@@ -679,7 +679,7 @@ def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, retur
                "trustworthy (status NO_CONSENSUS, H NaN): too few inliers or too much noise for this scale change")
         if not return_info:
             raise ValueError(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=3)  # the caller of robust_homography
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)  # = stacklevel=2 in robust_homography
     if return_info:
         return
     if st == val.Status.NO_CONSENSUS:
