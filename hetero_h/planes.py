@@ -18,7 +18,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _validation as val
-from .robust import _Config, _frame, _inputs, _min_inliers, _options, _robust, _Settings, _sq_errors
+from ._robust_kernels import _frame, _sq_errors
+from ._robust_options import _Config, _inputs, _min_inliers, _options, _Settings
+from .robust import _robust
 
 __all__ = ["PlanesInfo", "detect_planes"]
 

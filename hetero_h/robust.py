@@ -46,6 +46,10 @@ from ._robust_kernels import (
     four_point_homography,
 )
 from ._robust_lanes import FINISH_CHUNK, LANES, _chunked_map, _lanes
+from ._robust_options import ERRORS as ERRORS
+from ._robust_options import METHODS as METHODS
+from ._robust_options import SIGMA_MAX as SIGMA_MAX
+from ._robust_options import _Config, _inputs, _key_arg, _min_inliers, _options, _Settings
 from .fit import Fit, fit, unpadded
 from .normalization import _transform
 
@@ -63,10 +67,6 @@ _FIRST_BATCH = 16
 _PRETEST = 16
 _PRETEST_MIN_BATCH = 8
 _PRETEST_ALPHA = 0.995
-#: default upper bound of σ (px) when σ is unknown
-SIGMA_MAX = 3.0
-METHODS = ("ransac", "msac", "sigma_consensus")
-ERRORS = ("sampson", "transfer")
 
 
 def chi2_2_quantile(p: float) -> float:
@@ -111,30 +111,6 @@ class RobustInfo(eqx.Module):
 
 # --------------------------------------------------------------------------------------------
 # the jitted core
-
-
-class _Config(eqx.Module):
-    """The static settings (one compilation each); the method, σ and thresholds are traced, so
-    that every method and noise setting shares one compiled program per shape."""
-
-    error: str = eqx.field(static=True)
-    batch: int = eqx.field(static=True)
-    max_hypotheses: int = eqx.field(static=True)
-    lo_rounds: int = eqx.field(static=True)
-    fit_method: str = eqx.field(static=True)
-    with_fit: bool = eqx.field(static=True, default=True)
-
-
-class _Settings(eqx.Module):
-    """The traced settings: `method` index into `METHODS`, `sigma` (0 when unknown),
-    `threshold` (0 when not given), `sigma_max`, `confidence`, `min_inliers`."""
-
-    method: Int[Array, ""]
-    sigma: Float[Array, ""]
-    threshold: Float[Array, ""]
-    sigma_max: Float[Array, ""]
-    confidence: Float[Array, ""]
-    min_inliers: Int[Array, ""]
 
 
 class _Context(NamedTuple):
@@ -500,82 +476,6 @@ def _batched(cfg: _Config):
 @functools.partial(jax.jit, static_argnames="cfg")
 def _robust(x, xp, key, valid, st, cfg):
     return _batched(cfg)(x, xp, jax.random.key_data(key), valid, st)
-
-
-def _key_arg(key):
-    if key is None:
-        raise TypeError("key must be a jax.random key (e.g. jax.random.key(0)), got None")
-    if isinstance(key, (int, np.integer)):
-        raise TypeError("key must be a jax.random key, got an int; use jax.random.key(seed)")
-    return key
-
-
-class _Inputs(NamedTuple):
-    """The validated inputs of one pair: the points `x`, `xp`, the `key` and the kept points
-    `valid` (all of them without a mask)."""
-
-    x: Any
-    xp: Any
-    key: Any
-    valid: Any
-
-
-def _inputs(x, xp, key, mask) -> _Inputs:
-    """The checks of the points, the mask and the key ([`robust_homography`][],
-    [`detect_planes`][hetero_h.detect_planes])."""
-    x, xp = val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
-    mask = val.mask_arg(mask, x.shape[0])
-    key = _key_arg(key)
-    return _Inputs(x, xp, key, jnp.ones(x.shape[0], bool) if mask is None else mask)
-
-
-def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
-             error, sigma_max, min_inliers, dtype, with_fit=True):
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if error not in ERRORS:
-        raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
-    if isinstance(confidence, bool) or not (isinstance(confidence, (float, int)) and 0 < confidence < 1):
-        raise ValueError(f"confidence must be a number in (0, 1), got {confidence!r}")
-    max_hypotheses = val.max_steps_arg(max_hypotheses)
-    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
-        raise ValueError(f"batch must be a positive integer, got {batch!r}")
-    if local_optimization not in (True, False, "gold_standard"):
-        raise ValueError(f"local_optimization must be True, False or 'gold_standard', got {local_optimization!r}")
-    sig = None if sigma is None else val.sigma_arg("sigma", sigma).astype(dtype)
-    thr = None if threshold is None else val.positive("threshold", threshold).astype(dtype)
-    smax = sigma_max if sigma_max is not None else (2.0 * sig if sig is not None else SIGMA_MAX)
-    smax = val.positive("sigma_max", smax).astype(dtype)
-    if min_inliers is not None and (
-            isinstance(min_inliers, bool) or not isinstance(min_inliers, (int, np.integer)) or min_inliers < 5):
-        raise ValueError(f"min_inliers must be an integer >= 5, got {min_inliers!r}")
-    cfg = _Config(
-        error=error,
-        batch=int(batch),
-        max_hypotheses=max_hypotheses,
-        lo_rounds=4 if local_optimization else 0,
-        fit_method="gold_standard" if local_optimization == "gold_standard" else "normalized_dlt",
-        with_fit=bool(with_fit) or local_optimization == "gold_standard",  # its H is the Fit's
-    )
-    zero = jnp.zeros((), dtype)
-    st = _Settings(
-        method=jnp.asarray(METHODS.index(method), jnp.int32),
-        sigma=zero if sig is None else sig,
-        threshold=zero if thr is None else thr,
-        sigma_max=smax,
-        confidence=jnp.asarray(confidence, dtype),
-        min_inliers=jnp.asarray(-1 if min_inliers is None else int(min_inliers), jnp.int32),
-    )
-    return cfg, st
-
-
-def _min_inliers(st, kept, cap: bool = True):
-    """The consensus bound: `min_inliers` when given, else `max(10, ⌈0.05 k⌉)` of the `kept`
-    point count (traced: a padded call counts its real points); at most `kept` with `cap`."""
-    k = jnp.asarray(kept, jnp.int32)
-    default = jnp.maximum(10, (k * 5 + 99) // 100)  # ⌈0.05 k⌉ in integers
-    bound = jnp.where(st.min_inliers > 0, st.min_inliers, default)
-    return jnp.minimum(bound, k) if cap else bound
 
 
 def _robust_checks(x, xp, *, key=None, sigma=None, method="msac", threshold=None, confidence=0.999,
