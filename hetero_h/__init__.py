@@ -10,7 +10,7 @@ from . import montecarlo as montecarlo
 from . import scaleout as scaleout
 from . import synthetic as synthetic
 from ._jaxcompat import start_cpu_backend_single_threaded as start_cpu_backend_single_threaded
-from ._validation import Status as Status
+from .status import Status as Status
 from .compile_cache import enable_compilation_cache as enable_compilation_cache
 from .covariance import RadialCorrection as RadialCorrection
 from .covariance import autodiff_noise_jacobian as autodiff_noise_jacobian
@@ -24,7 +24,6 @@ from .dlt import DLTInfo as DLTInfo
 from .dlt import design_matrix as design_matrix
 from .dlt import dlt as dlt
 from .dlt import normalized_dlt as normalized_dlt
-from .dlt import representative as representative
 from .fit import Fit as Fit
 from .fit import fit as fit
 from .geometry import sampson_error as sampson_error
@@ -35,6 +34,7 @@ from .noise_level import NoiseLevel as NoiseLevel
 from .noise_level import estimate_noise_level as estimate_noise_level
 from .normalization import normalization_inverse as normalization_inverse
 from .normalization import normalization_transform as normalization_transform
+from .normalization import representative as representative
 from .parameterization import from_h33 as from_h33
 from .parameterization import to_h33 as to_h33
 from .kcr import kcr_bound as kcr_bound

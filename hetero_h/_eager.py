@@ -30,7 +30,8 @@ import os
 import jax
 import numpy as np
 
-from ._validation import Status, is_concrete
+from ._validation import is_concrete
+from .status import Status
 
 _CACHE_SIZE = 64
 _SCALARS = (bool, int, float, complex, str, type(None))

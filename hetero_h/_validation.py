@@ -12,29 +12,15 @@
   `Status.MAX_STEPS`. Nothing returns a silent wrong number.
 """
 
-import enum
 import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .status import Status as Status  # the public home: hetero_h.status
+
 __all__ = ["Status"]
-
-
-class Status(enum.IntEnum):
-    """Per-instance status codes carried through `jit` (`info.status`)."""
-
-    OK = 0
-    NONFINITE_INPUT = 1
-    DEGENERATE = 2
-    MAX_STEPS = 3
-    NONFINITE_RESULT = 4
-    #: a robust estimator found no model supported by enough points (e.g. all outliers)
-    NO_CONSENSUS = 5
-
-    def __str__(self) -> str:
-        return self.name
 
 
 def solver_status(result):
@@ -282,16 +268,12 @@ def homography(name: str, H) -> jax.Array:
     return H
 
 
-def representative(H):
-    """The representative of SPEC §1 (`‖H‖_F = 1`, `det H > 0`) of a (3, 3) array."""
-    d = jnp.linalg.det(H)
-    return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype) * H / jnp.linalg.norm(H)
-
-
 def homography_rep(name: str, H) -> jax.Array:
     """Validate a homography given at any non-zero scale and sign (OpenCV's `H₃₃ = 1`, `−H`)
     and return its representative (SPEC §1), so that every function taking `H` gives the same
     answer for `H` and `λH`."""
+    from .normalization import representative
+
     H = homography(name, H)
     if is_concrete(H) and not np.any(np.asarray(H)):
         raise ValueError(f"{name} is the zero matrix, not a homography")
@@ -528,3 +510,13 @@ def device_mesh(devices, name: str = "devices"):
     if isinstance(devices, Mesh):
         return devices
     return Mesh(np.asarray(devs, dtype=object), ("trials",))
+
+
+def __getattr__(name):
+    # `representative` lives in hetero_h.normalization (which imports this module): re-exported
+    # on first use so that `val.representative` keeps working
+    if name == "representative":
+        from .normalization import representative
+
+        return representative
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

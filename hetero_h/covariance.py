@@ -48,7 +48,7 @@ from .dlt import (
     svd_info,
 )
 from .geometry import residual_jacobian
-from .normalization import _transform, centroid_and_scale
+from .normalization import Frame
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -197,7 +197,7 @@ def dlt_noise_jacobian(
 class NormalizedJacobian(eqx.Module):
     """The normalised DLT's first-order analysis in its own well-conditioned frame.
 
-    - `frame`: `((c, l), (c', l'))` of eq. 12 (§5.2.1) for the two views, at the data.
+    - `frame`: the [`Frame`][hetero_h.normalization.Frame] of eq. 12 (§5.2.1) at the data.
     - `Ht`: the solution in normalised coordinates `T' H T⁻¹` (3, 3), SVD scale and sign.
     - `direct`, `t_terms`: (9, n, 4) derivatives of `T₀' H T₀⁻¹` (the normalised-frame
       matrix, `T₀`, `T₀'` frozen at the data, same scale as `Ht`) with respect to the pixel
@@ -207,7 +207,7 @@ class NormalizedJacobian(eqx.Module):
     - `status`: the estimator's `DLTInfo`.
     """
 
-    frame: tuple
+    frame: Frame
     Ht: Float[Array, "3 3"]
     direct: Float[Array, "9 n 4"]
     t_terms: Float[Array, "9 n 4"] | None
@@ -219,11 +219,8 @@ class NormalizedJacobian(eqx.Module):
 
     def pixel(self, part):
         """`T₀'⁻¹ Δ T₀` of a normalised-frame stack (9, n, k), then eq. 25 (pixel representative)."""
-        (c, l), (cp, lp) = self.frame
-        Tpi, T = _transform(cp, lp, inverse=True), _transform(c, l, inverse=False)
-        M = part.reshape(3, 3, -1)
-        g = jnp.einsum("ab,bcz,cd->adz", Tpi, M, T, precision=_HI).reshape(part.shape)
-        h = (Tpi @ self.Ht @ T).reshape(9)
+        g = self.frame.xi_to_pixels(part)
+        h = self.frame.to_pixels(self.Ht).reshape(9)
         return _to_representative(h, g).reshape(9, -1)
 
 
@@ -235,8 +232,8 @@ def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True,
     n = x.shape[0]
     w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)
     k = jnp.sum(w)
-    c, l = centroid_and_scale(x, mask)
-    cp, lp = centroid_and_scale(xp, mask)
+    frame = Frame.of(x, xp, mask)
+    (c, l), (cp, lp) = frame
     xc, xpc = (x - c) * w[:, None], (xp - cp) * w[:, None]
     xn, xpn = xc / l, xpc / lp
     if solver == "moments" and rows == 2:
@@ -249,9 +246,9 @@ def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True,
         s = jax.lax.stop_gradient(s)
         info = svd_info(_status(x, xp, s, jax.lax.stop_gradient(Ht), mask), s)
     # Direct part: normalised points move by ε/l, ε'/l' (T fixed).
-    direct = Xu * jnp.stack([1 / l, 1 / l, 1 / lp, 1 / lp])
+    direct = Xu * frame.noise_scales()
     if not with_t_terms:
-        return NormalizedJacobian(((c, l), (cp, lp)), Ht, direct, None, info)
+        return NormalizedJacobian(frame, Ht, direct, None, info)
 
     # Through T, T': Δu_k = −Δc/l + x̲_k Δ(1/l) with Δc = Σε/n (eq. 33) and
     # Δ(1/l) = −Σ x̲ᵀε / (2 n l³) (eq. 31); same for view 2 (n = the kept points).
@@ -283,16 +280,14 @@ def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True,
         [left.reshape(n, 2, 9).transpose(2, 0, 1), right.reshape(n, 2, 9).transpose(2, 0, 1)],
         axis=2,
     )
-    return NormalizedJacobian(((c, l), (cp, lp)), Ht, direct, t_terms, info)
+    return NormalizedJacobian(frame, Ht, direct, t_terms, info)
 
 
 def _pixel_map(frame, Ht):
     """`R` (9, 9) with `R vec(Δ) = ` [`NormalizedJacobian.pixel`][] of `Δ`: `vec(T₀'⁻¹ Δ T₀)`
     (`= (T₀'⁻¹ ⊗ T₀ᵀ) vec Δ`, row-major `vec`) followed by eq. 25 at `H = T₀'⁻¹ H̃ T₀`."""
-    (c, l), (cp, lp) = frame
-    Tpi, T = _transform(cp, lp, inverse=True), _transform(c, l, inverse=False)
-    kron = (Tpi[:, None, :, None] * T.T[None, :, None, :]).reshape(9, 9)
-    h = jnp.matmul(jnp.matmul(Tpi, Ht, precision=_HI), T, precision=_HI).reshape(9)
+    kron = frame.pixel_map()
+    h = frame.to_pixels(Ht).reshape(9)
     nrm = jnp.linalg.norm(h)
     hn = h / nrm
     sign = jnp.where(jnp.linalg.det(h.reshape(3, 3)) < 0, -1.0, 1.0).astype(h.dtype)
@@ -385,7 +380,7 @@ def _eq16_jacobian(x, xp, mask):
     v9, lam9, lam8, steps, ok, X = _moments.eigen_jacobian_kernel(mo.N)
     aux = jnp.stack([lam9, lam8, steps.astype(x.dtype), ok.astype(x.dtype)])
     info = moments_info_of(x, xp, mo, aux, v9, mask)
-    frame, Ht = ((mo.c, mo.l), (mo.cp, mo.lp)), v9.reshape(3, 3)
+    frame, Ht = Frame(mo.c, mo.l, mo.cp, mo.lp), v9.reshape(3, 3)
     # the NaN policy on R, before the product: `W` is then the product's output, computed once;
     # a select on `W` itself would be fused into the (9, 4n) pass with the whole status logic
     # (XLA drops optimization barriers on CPU), which then ran once per element

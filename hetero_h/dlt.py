@@ -16,7 +16,7 @@ from . import _validation as val
 from ._eager import compiled_when_eager
 from ._nullspace import null_vector_and_singular_values
 from .geometry import algebraic_residual, homogeneous
-from .normalization import centroid_and_scale, normalize_points
+from .normalization import Frame, centroid_and_scale, normalize_points, representative
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -77,9 +77,6 @@ def _design_matrix(x, xp, rows, mask=None):
     return A.reshape(-1, 9)
 
 
-representative = val.representative
-
-
 def _collinear(x, mask=None):
     """Under `jit`: the (kept) points coincide or lie on one line (the eager test of
     `_validation`), from the singular values of the centred point matrix."""
@@ -135,13 +132,12 @@ def svd_info(status, s):
 
 def _solve_moments(x, xp, mask=None):
     """The two-row normalised DLT on the LAPACK-free kernel of `_moments` (SPEC §3): `H̃`
-    (3, 3) in normalised coordinates (sign and scale of the eigenvector), info, and the frames
-    `((c, l), (c', l'))` of eq. 12. Two passes over the points (`_moments.normalized_moments`),
+    (3, 3) in normalised coordinates (sign and scale of the eigenvector), info, and the
+    [`Frame`][hetero_h.normalization.Frame] of eq. 12. Two passes over the points (`_moments.normalized_moments`),
     then only O(1) scalar work per instance."""
     mo = _moments.normalized_moments(x, xp, mask)
     v, aux = _moments.smallest_eigenvector(mo.N)
-    frames = ((mo.c, mo.l), (mo.cp, mo.lp))
-    return v.reshape(3, 3), moments_info_of(x, xp, mo, aux, v, mask), frames
+    return v.reshape(3, 3), moments_info_of(x, xp, mo, aux, v, mask), Frame(mo.c, mo.l, mo.cp, mo.lp)
 
 
 def moments_info_of(x, xp, mo, aux, v, mask=None):
@@ -315,8 +311,8 @@ def normalized_dlt(
     mask = val.mask_arg(mask, x.shape[0])
     solver = val.solver_arg(solver)
     if solver == "moments" and rows == 2:
-        Ht, info, frames = _solve_moments(x, xp, mask)
-        H = denormalize_with(Ht, *frames)
+        Ht, info, frame = _solve_moments(x, xp, mask)
+        H = frame.to_pixels(Ht)
     else:
         Ht, info = _solve(normalize_points(x, mask), normalize_points(xp, mask), rows, raw=(x, xp), mask=mask)
         H = denormalize(Ht, x, xp, mask)
@@ -325,22 +321,15 @@ def normalized_dlt(
 
 def _to_normalized(H, x, xp, mask=None):
     """`T' H T⁻¹` (the inverse of `denormalize`), closed-form."""
-    c, l = centroid_and_scale(x, mask)
-    cp, lp = centroid_and_scale(xp, mask)
-    HTi = jnp.concatenate([H[:, :2] * l, (H[:, 2] + jnp.matmul(H[:, :2], c, precision=_HI))[:, None]], axis=1)
-    return jnp.concatenate([(HTi[:2] - cp[:, None] * HTi[2:3]) / lp, HTi[2:3]], axis=0)
+    return Frame.of(x, xp, mask).to_normalized(H)
 
 
 def denormalize(Ht: Float[Array, "3 3"], x, xp, mask=None) -> Float[Array, "3 3"]:
     """`T'⁻¹ H̃ T` (eq. 13) with `T`, `T'` of `x`, `xp`, written without matrix inverses."""
-    return denormalize_with(Ht, centroid_and_scale(x, mask), centroid_and_scale(xp, mask))
+    return Frame.of(x, xp, mask).to_pixels(Ht)
 
 
 def denormalize_with(Ht, frame1, frame2):
-    """`T'⁻¹ H̃ T` for the `(c, l)` of view 1 and `(c', l')` of view 2."""
-    (c, l), (cp, lp) = frame1, frame2
-    # H̃ T : scale the first two columns by 1/l and fold the translation into the third.
-    Htc = jnp.matmul(Ht[:, :2], c, precision=_HI)
-    HT = jnp.concatenate([Ht[:, :2] / l, (Ht[:, 2] - Htc / l)[:, None]], axis=1)
-    # T'⁻¹ (·) : rows 1-2 times l' plus c' times row 3.
-    return jnp.concatenate([lp * HT[:2] + cp[:, None] * HT[2:3], HT[2:3]], axis=0)
+    """`T'⁻¹ H̃ T` for the `(c, l)` of view 1 and `(c', l')` of view 2
+    ([`Frame.to_pixels`][hetero_h.normalization.Frame.to_pixels])."""
+    return Frame(*frame1, *frame2).to_pixels(Ht)

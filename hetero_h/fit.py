@@ -36,10 +36,10 @@ from .covariance import (
     point_noise_blocks,
     propagate,
 )
-from .dlt import _status, _to_normalized, degenerate_message, representative, svd_info
+from .dlt import _status, _to_normalized, degenerate_message, svd_info
 from .geometry import _transfer
-from .noise_level import NoiseLevel, _noise_level_in_frame, to_frame
-from .normalization import _transform, centroid_and_scale
+from .noise_level import NoiseLevel, _noise_level_in_frame
+from .normalization import Frame, representative
 from .parameterization import to_h33
 
 _HI = jax.lax.Precision.HIGHEST
@@ -55,7 +55,8 @@ class Fit(eqx.Module):
     - `sigma` (2,): the per-view noise levels (σ1, σ2) used for `cov` (NaN with `point_cov`).
     - `noise_level`: the [`NoiseLevel`][hetero_h.NoiseLevel] of eq. 40 (always computed).
     - `info`: the estimator's diagnostics (`status`, ...).
-    - `point_cov` (n, 4, 4): the `Π` used; `frame`: `((c, l), (c', l'))` of eq. 12;
+    - `point_cov` (n, 4, 4): the `Π` used; `frame`: the [`Frame`][hetero_h.normalization.Frame]
+      of eq. 12 of the fit points (unpacks as `(c, l), (c', l')`);
       `Hn`, `Xn`: the estimate and its noise Jacobian in that normalised frame (same scale).
     - `n_duplicates`: how many kept matches repeat an earlier kept one exactly (`(x, x')` equal;
       with `dedupe=True` the number dropped). They count twice in the fit and shrink `cov`;
@@ -69,7 +70,7 @@ class Fit(eqx.Module):
     noise_level: NoiseLevel
     info: eqx.Module
     point_cov: Float[Array, "n 4 4"]
-    frame: tuple
+    frame: Frame
     Hn: Float[Array, "3 3"]
     Xn: Float[Array, "9 4n"]
     n_duplicates: Int[Array, ""]
@@ -77,10 +78,9 @@ class Fit(eqx.Module):
     def transfer(self, x: Float[Array, "q 2"], *, inverse: bool = False) -> Float[Array, "q 2"]:
         """`π(H x)` (view 1 → 2), or with `inverse=True` `π(H⁻¹ x)` (view 2 → 1)."""
         x = val.points("x", x, min_points=1)
-        frame_in, frame_out = self.frame[::-1] if inverse else self.frame
-        (c, l), (cp, lp) = frame_in, frame_out
+        fr = self.frame.swapped() if inverse else self.frame
         Hn = self.Hn if not inverse else adjugate(self.Hn)
-        return cp + lp * _transfer(Hn, (x - c) / l)
+        return fr.cp + fr.lp * _transfer(Hn, (x - fr.c) / fr.l)
 
     def transfer_covariance(
         self, x: Float[Array, "q 2"], *, point_noise: bool = True, inverse: bool = False, point_cov=None
@@ -100,8 +100,8 @@ class Fit(eqx.Module):
         against an observed point, add that point's own covariance.
         """
         x = val.points("x", x, min_points=1)
-        frame_in, frame_out = self.frame[::-1] if inverse else self.frame
-        (c, l), (_, lp) = frame_in, frame_out  # a translation of the output view adds no variance
+        fr = self.frame.swapped() if inverse else self.frame
+        c, l, lp = fr.c, fr.l, fr.lp  # a translation of the output view adds no variance
         xn = (x - c) / l
         if inverse:
             G, D = _inverse_transfer_jacobians(self.Hn, xn)
@@ -154,9 +154,7 @@ def _normalized_dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
     """`(H, Xi, info, (frame, Hn, Xn))` of the normalised DLT, natively in its frame."""
     nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, with_t_terms=not _skip_t(rows, exact, False))
     Xi = nj.pixel(nj.total)
-    (c, l), (cp, lp) = nj.frame
-    Tpi, T = _transform(cp, lp, inverse=True), _transform(c, l, inverse=False)
-    H = representative(Tpi @ nj.Ht @ T)
+    H = representative(nj.frame.to_pixels(nj.Ht))
     return H, Xi, nj.info, (nj.frame, nj.Ht, nj.total.reshape(9, -1))
 
 
@@ -281,8 +279,8 @@ def fit(
                        jnp.where((n_distinct < 5) & (info.status == val.Status.OK), val.Status.DEGENERATE,
                                  info.status).astype(jnp.asarray(info.status).dtype))
     if extra is None:
-        frame = (centroid_and_scale(x, mask), centroid_and_scale(xp, mask))
-        Hn, Xn = to_frame(H, Xi, *frame)
+        frame = Frame.of(x, xp, mask)
+        Hn, Xn = frame.to_normalized(H), frame.xi_to_normalized(Xi)
     else:
         frame, Hn, Xn = extra
     w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)

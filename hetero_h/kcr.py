@@ -23,6 +23,7 @@ The small dense linear algebra (2×2 inverses, the tangent-space pseudo-inverse)
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
@@ -30,9 +31,9 @@ from jaxtyping import Array, Bool, Float
 from . import _validation as val
 from ._linalg import inv2, pinv_perp
 from .covariance import _noise_cov_blocks, _to_representative
-from .dlt import _design_matrix, representative
+from .dlt import _design_matrix
 from .geometry import residual_jacobian
-from .normalization import _transform, centroid_and_scale
+from .normalization import Frame, representative
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -54,41 +55,47 @@ def sanitize(x, w, c):
     return jnp.where(w[:, None] > 0, x, jax.lax.stop_gradient(c))
 
 
-class Frame:
-    """Hartley normalisation of a correspondence set with a mask: normalised points, noise
-    blocks and the maps between normalised and pixel parameterisations. Plain Python holder
-    (built inside the traced function)."""
+class NormalizedData(eqx.Module):
+    """A correspondence set with a mask in its Hartley [`Frame`][hetero_h.normalization.Frame]
+    (of the kept points): the normalised points, the noise blocks there, and the maps between the
+    normalised `h̃` and the pixel representative. Build it with [`NormalizedData.of`][].
 
-    def __init__(self, x, xp, w, Pi):
-        self.w = w
-        c, l = centroid_and_scale(x, w > 0)
-        cp, lp = centroid_and_scale(xp, w > 0)
-        self.c, self.l, self.cp, self.lp = c, l, cp, lp
-        self.x = (sanitize(x, w, c) - c) / l
-        self.xp = (sanitize(xp, w, cp) - cp) / lp
-        d = jnp.stack([1 / l, 1 / l, 1 / lp, 1 / lp])
-        self.d = d  # normalised noise = d * pixel noise, per coordinate
+    - `frame`: the `Frame`; `w` (n,): the point weights (0 = masked out);
+    - `x`, `xp` (n, 2): the normalised points (masked ones at the origin, their centroid);
+    - `Pi` (n, 4, 4): the noise blocks in the frame (`d Σ_α d`, unit blocks where masked)."""
+
+    frame: Frame
+    w: Array
+    x: Array
+    xp: Array
+    Pi: Array
+
+    @classmethod
+    def of(cls, x, xp, w, Pi) -> "NormalizedData":
+        fr = Frame.of(x, xp, w > 0)
+        xn, xpn = fr.normalize(sanitize(x, w, fr.c), sanitize(xp, w, fr.cp))
+        d = fr.noise_scales()
         eye = jnp.eye(4, dtype=x.dtype)
         Pit = Pi * d[:, None] * d[None, :]
-        self.Pi = jnp.where(w[:, None, None] > 0, Pit, eye)  # masked: harmless unit blocks
-        self.T = _transform(c, l, inverse=False)
-        self.Tpi = _transform(cp, lp, inverse=True)
-        self.Ti = _transform(c, l, inverse=True)
-        self.Tp = _transform(cp, lp, inverse=False)
+        return cls(fr, w, xn, xpn, jnp.where(w[:, None, None] > 0, Pit, eye))  # masked: unit blocks
+
+    @property
+    def d(self):
+        """`(1/l, 1/l, 1/l', 1/l')`: normalised noise = `d` times pixel noise, per coordinate."""
+        return self.frame.noise_scales()
 
     def to_pixels(self, ht):
         """`vec(T'⁻¹ H̃ T)` (9,), not yet the representative."""
-        return jnp.matmul(self.Tpi, jnp.matmul(ht.reshape(3, 3), self.T, precision=_HI), precision=_HI).reshape(9)
+        return self.frame.to_pixels(ht.reshape(3, 3)).reshape(9)
 
     def to_normalized(self, H):
         """`T' H T⁻¹` as a unit 9-vector (any scale/sign of `H` in, the sign of `rep` kept)."""
-        Ht = jnp.matmul(self.Tp, jnp.matmul(representative(H), self.Ti, precision=_HI), precision=_HI)
+        Ht = self.frame.to_normalized(representative(H))
         return (Ht / jnp.linalg.norm(Ht)).reshape(9)
 
     def tangent(self, ht):
         """`G` (9, 9): Jacobian of `h̃ ↦ rep(T'⁻¹ H̃ T)` at `h̃` (the map is linear, then eq. 25)."""
-        S = jnp.einsum("ab,cd->acbd", self.Tpi, self.T.T).reshape(9, 9)  # vec(T'⁻¹ E T) columns
-        return _to_representative(self.to_pixels(ht), S)
+        return _to_representative(self.to_pixels(ht), self.frame.pixel_map())
 
     def pixel_H(self, ht):
         return representative(self.to_pixels(ht).reshape(3, 3))
@@ -128,7 +135,7 @@ def first_order_xi(h, A, J, W, *, M=None):
     return -jnp.einsum("ki,pij->pkj", Mp, B, precision=_HI)
 
 
-def to_pixel_xi(frame: Frame, ht, Xi_t):
+def to_pixel_xi(frame: NormalizedData, ht, Xi_t):
     """Map a normalised-coordinate noise Jacobian (n, 9, 4) to the pixel representative
     (9, 4n): `G Ξ̃_α diag(d)`, masked columns zero."""
     G = frame.tangent(ht)
@@ -178,7 +185,7 @@ def kcr_bound(
 
 @functools.partial(jax.jit, static_argnames=("rows",))
 def _kcr(H, x, xp, w, Pi, rows):
-    fr = Frame(x, xp, w, Pi)
+    fr = NormalizedData.of(x, xp, w, Pi)
     ht = fr.to_normalized(H)
     A, J = blocks(ht, fr.x, fr.xp, rows)
     if rows == 2:

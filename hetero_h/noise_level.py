@@ -20,11 +20,11 @@ from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from ._eager import compiled_when_eager
-from ._validation import Status
+from .status import Status
 from .covariance import _normalized_frame_jacobian, _transfer_jacobians
 from .dlt import normalized_dlt
 from .geometry import _transfer as transfer
-from .normalization import _transform
+from .normalization import Frame
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -85,18 +85,6 @@ def residual_matrix_norm2(H, x, Xi, weights, scales=(1.0, 1.0)) -> Float[Array, 
         + 2.0 * jnp.sum(local * GX_own)
         + jnp.einsum("pak,kl,pal->", G, K, G, precision=_HI)
     )
-
-
-def to_frame(H, Xi, frame1, frame2):
-    """`(T₀' H T₀⁻¹, K Ξ)`: a pixel-frame `H` (3, 3) and noise Jacobian `Ξ` (9, 4n) in the
-    normalised frame of `(c, l)`, `(c', l')`; `K = T₀' ⊗ T₀⁻ᵀ` acts on row-major `vec`."""
-    (c, l), (cp, lp) = frame1, frame2
-    Ti = _transform(c, l, inverse=True)
-    Tp = _transform(cp, lp, inverse=False)
-    Hn = jnp.matmul(jnp.matmul(Tp, H, precision=_HI), Ti, precision=_HI)
-    M = Xi.reshape(3, 3, -1)
-    Xn = jnp.einsum("ab,bcz,cd->adz", Tp, M, Ti, precision=_HI).reshape(Xi.shape)
-    return Hn, Xn
 
 
 def _host_checks(x, xp, H=None, *, mask=None, view_ratio=1.0, rows=2, noise_jacobian=None, **_):
@@ -163,12 +151,12 @@ def estimate_noise_level(
             raise ValueError(f"noise_jacobian must have shape (9, {4 * n}), got {tuple(Xi.shape)}")
         Href = H if H is not None else normalized_dlt(x, xp, rows=rows, mask=mask)
         val.check_jacobian_of("noise_jacobian", Xi, Href)
-        Hn, Xn = to_frame(Href, Xi, *nj.frame)
+        Hn, Xn = nj.frame.to_normalized(Href), nj.frame.xi_to_normalized(Xi)
     return _noise_level_in_frame(x, xp, w, nj.frame, Hn, Xn, lam, nj.info.status, nj.info.sv_ratio, H=H)
 
 
-def _noise_level_in_frame(x, xp, w, frame, Hn, Xn, lam, status, sv_ratio, H=None) -> NoiseLevel:
-    """Eq. 40 with `Q` formed in the normalised frame `((c, l), (c', l'))`: `Hn`, `Xn` the estimate
+def _noise_level_in_frame(x, xp, w, frame: Frame, Hn, Xn, lam, status, sv_ratio, H=None) -> NoiseLevel:
+    """Eq. 40 with `Q` formed in the normalised [`Frame`][hetero_h.normalization.Frame] `frame`: `Hn`, `Xn` the estimate
     and its noise Jacobian there; `w` (n,) point weights (0 = masked out); residuals from the
     pixel-frame `H` when given, else from `Hn` in the frame (ς = l' ς̃)."""
     (c, l), (cp, lp) = frame

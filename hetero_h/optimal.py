@@ -57,7 +57,7 @@ from . import _validation as val
 from . import kcr as K
 from ._linalg import cholesky, inv2, lower_solve, spd_solve
 from ._nullspace import _svd, null_vector, null_vector_and_singular_values
-from ._validation import Status
+from .status import Status
 from .covariance import _noise_cov_blocks
 from .dlt import _design_matrix
 from .geometry import homogeneous
@@ -232,7 +232,7 @@ def _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps):
 
 def _setup(x, xp, H0, w, Pi):
     n = x.shape[0]
-    fr = K.Frame(x, xp, w, Pi)
+    fr = K.NormalizedData.of(x, xp, w, Pi)
     finite = jnp.all(jnp.isfinite(jnp.where(w[:, None] > 0, jnp.concatenate([x, xp], 1), 0.0)))
     finite &= jnp.all(jnp.isfinite(jnp.where(w[:, None, None] > 0, Pi, 0.0)))
     A = _design_matrix(fr.x, fr.xp, 2) * jnp.repeat(w, 2)[:, None]

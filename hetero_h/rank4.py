@@ -17,7 +17,7 @@ from . import _validation as val
 from . import wlra
 from ._linalg import adjugate, orth_complement
 from ._nullspace import null_vector, null_vector_and_singular_values
-from .dlt import representative
+from .normalization import representative
 
 _HI = jax.lax.Precision.HIGHEST
 

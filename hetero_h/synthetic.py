@@ -48,7 +48,7 @@ from jaxtyping import Array, Bool, Float
 
 from . import _validation as val
 from ._linalg import block_diag, sqrt_psd
-from .dlt import representative
+from .normalization import representative
 from .geometry import homogeneous
 
 __all__ = ["SceneConfig", "Scene", "random_scene", "add_noise", "noise_covariance", "PRESETS"]
