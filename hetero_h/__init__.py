@@ -6,6 +6,7 @@ float64 is the caller's choice: this package never changes JAX's global configur
 """
 
 from . import datasets as datasets
+from . import estimators as estimators
 from . import montecarlo as montecarlo
 from . import scaleout as scaleout
 from . import synthetic as synthetic

@@ -27,17 +27,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import estimators
+
 __all__ = ["OUTLIER_K", "estimate_matches", "run_file", "trim_outliers", "write_result", "METHODS"]
 
 OUTLIER_K = 5.0
 """`k` of the outlier rule `e > k·σ̂` (module docstring)."""
 
 #: `--method` choices: "auto" (joint "weighted" for ≥ 2 planes, else the normalised DLT), the
-#: joint routes of `joint_homographies`, and the single-plane estimators of `hetero_h.fit`.
-METHODS = ("auto", "independent", "svd", "translation", "wlra", "weighted", "ml",
-           "normalized_dlt", "dlt", "gold_standard", "sampson", "fns", "hyper_renormalization",
-           "hyper_least_squares")
-_JOINT = ("independent", "svd", "translation", "wlra", "weighted", "ml")
+#: joint routes of `joint_homographies` and the single-plane estimators of `hetero_h.fit`, both
+#: from the registry [`hetero_h.estimators`][].
+METHODS = ("auto",) + estimators.joint_routes() + estimators.names()
+_JOINT = estimators.joint_routes()
 
 
 # --------------------------------------------------------------------------------------------
@@ -143,8 +144,8 @@ def estimate_matches(x, xp, labels=None, *, method: str = "auto", sigma=None, k:
         raise ValueError("labels: no match has a plane label ≥ 0")
     if method == "auto":
         method = "weighted" if m >= 2 else "normalized_dlt"
-    if method in _JOINT and m < hh.joint.METHODS[method]:
-        raise ValueError(f"method {method!r} needs at least {hh.joint.METHODS[method]} planes, the "
+    if method in _JOINT and m < estimators.min_planes(method):
+        raise ValueError(f"method {method!r} needs at least {estimators.min_planes(method)} planes, the "
                          f"file has {m}; use --method normalized_dlt (or weighted for ≥ 2 planes)")
     fits = [hh.fit(x[r], xp[r], method="normalized_dlt") for r in rows]
     sig_hat = [float(f.noise_level.sigma) for f in fits]

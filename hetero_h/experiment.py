@@ -33,7 +33,7 @@ is its own (see `experiments/covariance_validity/run.py` for a complete example)
   [`single_plane_scenes`][] (noise-free scenes of `synthetic.PRESETS`), [`scene_cell`][] (the
   Monte Carlo of one scene at one i.i.d. σ, checkpointed, common random numbers over σ).
 - *coordinates*: [`normalized_representation`][] `rep(T′ H T⁻¹)` (9,), [`normalized_frame`][]
-  → [`Frame`][] (`T′`, `T⁻¹`, the truth in pixels and normalised, `G = ∂g/∂h` at the
+  → [`TruthFrame`][] (the scene's Hartley frame, the truth in pixels and normalised, `G = ∂g/∂h` at the
   noise-free data; a PyTree to hold as one field of an `eqx.Module` estimator),
   [`align_sign`][], [`estimator_of`][] / [`noise_jacobian_of`][] (`"dlt"`, `"normalized_dlt"`).
 - *standard errors*: [`mc_block`][] (an `MCResult` restricted to some outputs, so that its
@@ -112,8 +112,8 @@ __all__ = [
     "save_results",
     "write_report",
     # writing an experiment (see "Writing an experiment" above)
-    "Frame",
     "Progress",
+    "TruthFrame",
     "align_sign",
     "batch_se",
     "covariance_vs_mc",
@@ -714,61 +714,71 @@ def align_sign(y, ref):
     return jnp.where(y @ ref < 0, -y, y)
 
 
-class Frame(NamedTuple):
-    """The fixed coordinate change of an experiment scene (a PyTree, so it can be a field of an
-    `eqx.Module` estimator or pass through `jit`): `Tp = T′` (3, 3) and `Ti = T⁻¹` (3, 3) of
-    eq. 12 at the noise-free data, the truth `h0` (9,) in pixels and `g0` (9,) in normalised
-    coordinates, and `G = ∂g/∂h` (9, 9) at `h0`. Made by [`normalized_frame`][]."""
+class TruthFrame(NamedTuple):
+    """The fixed coordinate change of an experiment scene with its truth (a PyTree, so it can be
+    a field of an `eqx.Module` estimator or pass through `jit`): `frame`, the Hartley
+    [`Frame`][hetero_h.normalization.Frame] of eq. 12 at the noise-free data (`Tp = T′`,
+    `Ti = T⁻¹` its properties here too), the truth `h0` (9,) in pixels and `g0` (9,) in
+    normalised coordinates, and `G = ∂g/∂h` (9, 9) at `h0`. Made by [`normalized_frame`][]."""
 
-    Tp: Any
-    Ti: Any
+    frame: Any
     h0: Any
     g0: Any
     G: Any
+
+    @property
+    def Tp(self):
+        return self.frame.Tp
+
+    @property
+    def Ti(self):
+        return self.frame.Ti
 
     def normalized(self, H):
         """[`normalized_representation`][] of `H` in this frame, (9,)."""
         return normalized_representation(H, self.Tp, self.Ti)
 
     def jacobian(self, h):
-        """`∂g/∂h` (9, 9) at `h` (9,), `g` = [`normalized`][Frame.normalized] (`jax.jacfwd`)."""
+        """`∂g/∂h` (9, 9) at `h` (9,), `g` = [`normalized`][TruthFrame.normalized] (`jax.jacfwd`)."""
         import jax
 
         return jax.jacfwd(self.normalized)(h)
 
 
-def normalized_frame(x, xp, H0) -> Frame:
-    """The [`Frame`][] of a scene with noise-free data `x`, `xp` (n, 2) and truth `H0` (3, 3):
-    Hartley's `T′`, `T⁻¹` (eq. 12), `h0` = `H0` flat, `g0` = `rep(T′ H0 T⁻¹)` flat and
+def normalized_frame(x, xp, H0) -> TruthFrame:
+    """The [`TruthFrame`][] of a scene with noise-free data `x`, `xp` (n, 2) and truth `H0`
+    (3, 3): Hartley's frame (eq. 12), `h0` = `H0` flat, `g0` = `rep(T′ H0 T⁻¹)` flat and
     `G = ∂g/∂h` at `h0`. Jit-compatible."""
-    import hetero_h as hh
+    from .normalization import Frame
 
-    Tp, Ti = hh.normalization_transform(xp), hh.normalization_inverse(x)
+    fr = Frame.of(x, xp)
     h0 = H0.reshape(9)
-    g0 = normalized_representation(H0, Tp, Ti)
-    frame = Frame(Tp, Ti, h0, g0, None)
+    g0 = normalized_representation(H0, fr.Tp, fr.Ti)
+    frame = TruthFrame(fr, h0, g0, None)
     return frame._replace(G=frame.jacobian(h0))
 
 
 def estimator_of(kind: str):
-    """`hetero_h.dlt` or `hetero_h.normalized_dlt` by name (`"dlt"`, `"normalized_dlt"`)."""
-    import hetero_h as hh
+    """The public estimator of the registry name `kind` (`"dlt"` → `hetero_h.dlt`,
+    `"normalized_dlt"`, `"gold_standard"`, ...; [`hetero_h.estimators`][])."""
+    from . import estimators
 
-    table = {"dlt": hh.dlt, "normalized_dlt": hh.normalized_dlt}
-    if kind not in table:
-        raise ValueError(f"estimator kind must be one of {sorted(table)}, got {kind!r}")
-    return table[kind]
+    if kind not in estimators.SINGLE_PLANE:
+        raise ValueError(f"estimator kind must be one of {sorted(estimators.SINGLE_PLANE)}, got {kind!r}")
+    return estimators.get(kind).estimator()
 
 
 def noise_jacobian_of(kind: str):
-    """The noise Jacobian `Ξ` of the estimator `kind` (eq. 16–25 or eq. 30–35):
+    """The public noise Jacobian `Ξ` of the estimator `kind` (eq. 16–25 or eq. 30–35):
     `hetero_h.dlt_noise_jacobian` or `hetero_h.normalized_dlt_noise_jacobian`."""
     import hetero_h as hh
 
-    table = {"dlt": hh.dlt_noise_jacobian, "normalized_dlt": hh.normalized_dlt_noise_jacobian}
+    from . import estimators
+
+    table = {k: e.noise_jacobian for k, e in estimators.SINGLE_PLANE.items() if e.noise_jacobian}
     if kind not in table:
         raise ValueError(f"estimator kind must be one of {sorted(table)}, got {kind!r}")
-    return table[kind]
+    return getattr(hh, table[kind])
 
 
 # --------------------------------------------------------------------------------------------

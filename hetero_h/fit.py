@@ -8,8 +8,8 @@ order one: the transfer covariance of held-out points and σ̂ are formed there,
 invariant to translating both views (≤ 1e-6 relative at a 1e5-px offset in float64, ≤ 1e-2 at
 1e4 px in float32), which the pixel-frame `G C Gᵀ` is not.
 
-Methods (`method=`): single-plane estimators only — `"normalized_dlt"` (default), `"dlt"`,
-and the optimal estimators of [`hetero_h.optimal`][] when it is installed
+Methods (`method=`): the single-plane estimators of the registry [`hetero_h.estimators`][] —
+`"normalized_dlt"` (default), `"dlt"`, and the optimal estimators of [`hetero_h.optimal`][]
 (`"gold_standard"`, `"sampson"`, `"fns"`, `"hyper_renormalization"`, `"hyper_least_squares"`).
 """
 
@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
+from . import estimators
 from ._eager import compiled_when_eager
 from ._linalg import adjugate
 from .covariance import (
@@ -166,18 +167,20 @@ def _dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
     return representative(v9.reshape(3, 3)), _to_representative(v9, Xr).reshape(9, -1), info, None
 
 
-_BUILTIN = {"normalized_dlt": _normalized_dlt_method, "dlt": _dlt_method}
+#: the `hh.fit` entries of the estimators implemented here (the registry, `hetero_h.estimators`,
+#: lists every method)
+FIT_METHODS = {"normalized_dlt": _normalized_dlt_method, "dlt": _dlt_method}
 
 
 def methods() -> dict:
-    """The estimators `fit` knows: name → `fn(x, xp, *, mask, ...) -> (H, Xi, info[, frame])`."""
-    table = dict(_BUILTIN)
-    try:
-        from . import optimal
-    except ImportError:
-        return table
-    for name, fn in getattr(optimal, "FIT_METHODS", {}).items():
-        table.setdefault(name, fn)
+    """The estimators `fit` knows (the registry [`hetero_h.estimators`][], those whose module
+    imports): name → `fn(x, xp, *, mask, ...) -> (H, Xi, info[, frame])`."""
+    table = {}
+    for name, est in estimators.SINGLE_PLANE.items():
+        try:
+            table[name] = est.fit_method()
+        except ImportError:
+            continue
     return table
 
 
@@ -248,9 +251,7 @@ def fit(
     **Returns:** a [`Fit`][]. Eager calls raise on bad or degenerate input, as the estimator
     does; under `jit` the fields are NaN and `info.status` says why.
     """
-    table = _BUILTIN if isinstance(method, str) and method in _BUILTIN else methods()  # optimal: on demand
-    if not isinstance(method, str) or method not in table:
-        raise ValueError(f"method must be one of {sorted(methods())}, got {method!r}")
+    est = estimators.get(method)  # the registry; the module is imported on demand
     val.point_pair(x, xp, min_points=5, mask=mask)  # first: σ̂ needs 5 points, not the DLT's 4
     x, xp, rows, mask = _checked(x, xp, options.get("rows", 2), mask)
     n = x.shape[0]
@@ -263,10 +264,10 @@ def fit(
             raise ValueError("dedupe=True needs concrete inputs (an eager call); under jit, pass a "
                              "mask that excludes the duplicates")
         mask = (jnp.ones(n, bool) if mask is None else mask) & ~dup
-    if method in _BUILTIN:
-        out = table[method](x, xp, mask=mask, **{**options, "rows": rows})
+    if est.noise_model:
+        out = est.fit_method()(x, xp, mask=mask, sigma=sigma, sigmas=sigmas, point_cov=point_cov, **options)
     else:
-        out = table[method](x, xp, mask=mask, sigma=sigma, sigmas=sigmas, point_cov=point_cov, **options)
+        out = est.fit_method()(x, xp, mask=mask, **{**options, "rows": rows})
     H, Xi, info = out[:3]
     extra = out[3] if len(out) > 3 else None
     if mask is not None:  # masked-out columns exactly 0
@@ -318,4 +319,4 @@ def _check_distinct(dup, first, n_distinct, n_kept, warn, stacklevel=3):
                       f"dedupe=True, or remove them", UserWarning, stacklevel=stacklevel)
 
 
-__all__ = ["Fit", "fit", "methods"]
+__all__ = ["FIT_METHODS", "Fit", "fit", "methods"]

@@ -228,7 +228,8 @@ def test_align_sign():
 
 def test_normalized_frame_against_finite_differences():
     x, xp, H = _scene()
-    Tp, Ti, h0, g0, G = jax.jit(ex.normalized_frame)(x, xp, H)
+    f = jax.jit(ex.normalized_frame)(x, xp, H)
+    Tp, Ti, h0, g0, G = f.Tp, f.Ti, f.h0, f.g0, f.G
     np.testing.assert_allclose(Tp, hh.normalization_transform(xp), atol=1e-15)
     np.testing.assert_allclose(np.asarray(Ti) @ np.asarray(hh.normalization_transform(x)), np.eye(3),
                                atol=1e-12)
@@ -315,7 +316,7 @@ def test_plot_helpers_import_no_matplotlib():
 def test_frame_methods_match_the_functions():
     x, xp, H = _scene()
     f = ex.normalized_frame(x, xp, H)
-    assert isinstance(f, ex.Frame)
+    assert isinstance(f, ex.TruthFrame) and isinstance(f.frame, hh.normalization.Frame)
     H2 = H + 0.01 * jnp.arange(9.0).reshape(3, 3)
     np.testing.assert_array_equal(f.normalized(H2), ex.normalized_representation(H2, f.Tp, f.Ti))
     np.testing.assert_allclose(f.jacobian(f.h0), f.G, atol=1e-15)

@@ -262,7 +262,7 @@ def run_heldout(cleaned, cfg, progress=True) -> dict:
     with ex.Progress(total, NAME + " joint", progress) as bar:
         for si, name, planes, splits, ns in seqs:
             m = len(planes)
-            routes = [r for r in cfg.joint if m >= hh.joint.METHODS[r]]
+            routes = [r for r in cfg.joint if m >= hh.estimators.min_planes(r)]
             for regime, n in ns:
                 bar.cell(f"{name} n={n}")
                 for f in range(cfg.folds):

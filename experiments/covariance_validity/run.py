@@ -77,7 +77,7 @@ class AllEstimators(eqx.Module):
     pixels and in normalised coordinates, each (9,) sign-aligned with the truth; flat (72,).
     The per-scene arrays are leaves, so one compilation serves every scene with the same `n`."""
 
-    frame: ex.Frame
+    frame: ex.TruthFrame
 
     def __call__(self, x, xp):
         out = []
@@ -99,7 +99,7 @@ def _block(k: int, rep: str) -> np.ndarray:
 
 @jax.jit
 def prepare(x, xp, H0):
-    """Per scene, at the noise-free data: its `ex.Frame` (`T'`, `T⁻¹`, the truth in both
+    """Per scene, at the noise-free data: its `ex.TruthFrame` (`T'`, `T⁻¹`, the truth in both
     representations, `G = ∂g/∂h`) and `Xi Xiᵀ` (4, 9, 9) of every estimator (one compilation
     per `n`)."""
     XXt = []

@@ -30,7 +30,7 @@ from hetero_h.experiment import ClaimRow
 
 NAME = "multiplane_synthetic"
 SEED = 2014
-METHODS = ("independent", "svd", "translation", "wlra", "weighted", "ml")
+METHODS = hh.estimators.joint_routes()
 ANCHOR = 0.3765 / 0.4748
 
 
@@ -45,7 +45,7 @@ def settings(quick: bool) -> dict:
 
 
 def available(methods, m):
-    return [k for k in methods if m >= hh.joint.METHODS[k]]
+    return [k for k in methods if m >= hh.estimators.min_planes(k)]
 
 
 _TIMED = {}

@@ -88,7 +88,7 @@ class Estimates(eqx.Module):
     """Large Monte Carlo: per estimator the estimate in pixels (9), in normalised coordinates
     (9), `h̃ᵀh` and `g̃ᵀg` (1 each), sign-aligned with the truth; flat (2 · 20,)."""
 
-    frame: ex.Frame
+    frame: ex.TruthFrame
 
     def __call__(self, x, xp):
         f = self.frame
@@ -108,7 +108,7 @@ class Diagnostics(eqx.Module):
     i = 1..8 (8), the covariance at the noisy data for unit σ in normalised coordinates (81),
     and `½ tr C̃` (1, the radial shrink per σ² from the noisy data); flat (2 · 2 · 90,)."""
 
-    frame: ex.Frame
+    frame: ex.TruthFrame
     U0: jax.Array  # (2, 9, 9): directions u_i at the noise-free data, per estimator
 
     def __call__(self, x, xp):
@@ -145,7 +145,7 @@ def _diag_block(k, j):  # Diagnostics layout
 
 @jax.jit
 def prepare(x, xp, H0):
-    """At the noise-free data: the scene's `ex.Frame` (`T'`, `T⁻¹`, the truth raw and
+    """At the noise-free data: the scene's `ex.TruthFrame` (`T'`, `T⁻¹`, the truth raw and
     normalised, `G = ∂g/∂h`), and per estimator `Xi Xiᵀ` and the directions `u_i` (one
     compilation per `n`)."""
     XX, U0 = [], []

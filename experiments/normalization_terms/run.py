@@ -117,7 +117,7 @@ class VariantErrors(eqx.Module):
     normalised coordinates `‖g − g₀‖²` and the mean squared symmetric transfer error over the
     noise-free points (px²); flat (2 · len(VARIANTS),)."""
 
-    frame: ex.Frame
+    frame: ex.TruthFrame
     x0: jax.Array
     xp0: jax.Array
 
@@ -147,7 +147,7 @@ class TTerms(eqx.Module):
     normalised coordinates; and per rows `‖Xi_exact − jacfwd‖/‖jacfwd‖` (flat (14,), order of
     `A_KEYS`)."""
 
-    frame: ex.Frame
+    frame: ex.TruthFrame
 
     def __call__(self, x, xp):
         out = []
