@@ -19,6 +19,11 @@ tiny XLA programs, each dispatched (and, on its first use, compiled) on its own.
    calls the function eagerly, the original route: errors, warnings and values are then
    exactly those of an op-by-op call.
 
+With `throw=False` (a function that takes it: never raise for a value) the host checks are
+skipped and the compiled result is returned whatever its status (the value checks become
+statuses, as under `jit`), also with `HETERO_H_EAGER_JIT=0`; only a compiled call that raises
+(a structural error) is repeated eagerly.
+
 Inside `jit`, `vmap` or autodiff (any argument a tracer) the function runs as written. The
 environment variable `HETERO_H_EAGER_JIT=0` turns the compiled route off (debugging).
 """
@@ -132,9 +137,12 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
-            if not (_enabled() and is_concrete(args, kwargs)) or any(_is_static(a) for a in args):
+            lenient = kwargs.get("throw") is False  # never raise for a value: the compiled result stands
+            if not is_concrete(args, kwargs) or any(_is_static(a) for a in args):
                 return fn(*args, **kwargs)
-            if checks is not None:
+            if not (_enabled() or lenient):
+                return fn(*args, **kwargs)
+            if checks is not None and not lenient:
                 checks(*args, **kwargs)
             call_args, call_kwargs = args, kwargs
             n = None
@@ -148,7 +156,7 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
                 out = program(statics)(*call_args, **dynamic)
                 if call_args is not args:
                     out = unpad(out, n)
-                ok = accept(out)
+                ok = lenient or accept(out)
             except Exception:  # noqa: BLE001 - the eager route raises the precise error
                 ok = False
             return out if ok else fn(*args, **kwargs)

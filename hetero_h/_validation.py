@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .status import Status as Status  # the public home: hetero_h.status
+from .status import MEANING as MEANING  # the public home: hetero_h.status
+from .status import Status as Status
 
 __all__ = ["Status"]
 
@@ -32,6 +33,35 @@ def solver_status(result):
         result == optx.RESULTS.successful, Status.OK,
         jnp.where(result == optx.RESULTS.nonlinear_max_steps_reached, Status.MAX_STEPS, Status.NONFINITE_RESULT),
     ).astype(jnp.int32)
+
+
+def throw_arg(throw):
+    """`throw=` of the single-plane estimators: `None` (default), `True` or `False` (status.py)."""
+    if throw is not None and not isinstance(throw, bool):
+        raise TypeError(f"throw must be True, False or None, got {throw!r}")
+    return throw
+
+
+def solver_failure(status: int, throw, message: str, stacklevel: int = 3) -> None:
+    """Eager `MAX_STEPS` / `NONFINITE_RESULT` (`message` says what happened): `RuntimeError`
+    with `throw=True`, `RuntimeWarning` with the default `None`, nothing with `False`."""
+    if status not in (Status.MAX_STEPS, Status.NONFINITE_RESULT) or throw is False:
+        return
+    if throw:
+        raise RuntimeError(f"{message} (status {Status(status).name}; throw=False returns NaN and the status)")
+    warnings.warn(message, RuntimeWarning, stacklevel=stacklevel + 1)
+
+
+def error_if_not_ok(value, status, throw, name: str):
+    """`value`, through `equinox.error_if(status != OK)` when `throw=True` and `status` is traced
+    (under `jit`/`vmap`: the run raises, for any instance whose status is not OK)."""
+    if throw is not True or is_concrete(status):
+        return value
+    import equinox as eqx
+
+    return eqx.error_if(value, status != Status.OK,
+                        f"{name}: the status is not OK (NONFINITE_INPUT, DEGENERATE, MAX_STEPS or "
+                        "NONFINITE_RESULT: hetero_h.status.MEANING); throw=False returns NaN and the status")
 
 
 def repr_fields(name, **fields) -> str:

@@ -243,22 +243,29 @@ def degenerate_message(info, x, xp, mask, *, normalized: bool) -> str:
     )
 
 
-def _finish(H, info, return_info, x=None, xp=None, mask=None, normalized=False):
-    if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE:
-        raise ValueError(degenerate_message(info, x, xp, mask, normalized=normalized))
-    if val.is_concrete(info.status) and int(info.status) == val.Status.MAX_STEPS:
-        raise ValueError(
+def _finish(H, info, return_info, x=None, xp=None, mask=None, normalized=False, throw=None):
+    """NaN unless OK; the raising of `throw` (`hetero_h.status`): eagerly `ValueError` for
+    DEGENERATE, `RuntimeWarning` (`RuntimeError` with `throw=True`) for MAX_STEPS; traced with
+    `throw=True`, `equinox.error_if`."""
+    if val.is_concrete(info.status) and throw is not False:
+        st = int(info.status)
+        if st == val.Status.DEGENERATE:
+            raise ValueError(degenerate_message(info, x, xp, mask, normalized=normalized))
+        if st == val.Status.NONFINITE_INPUT and throw:
+            raise ValueError("x, xp: a kept point is NaN or Inf")
+        val.solver_failure(st, throw, (
             f"x, xp: the eigen-solver did not converge in {int(info.steps)} steps (s9/s8 = "
-            f"{float(info.sv_ratio):.3f}: the null direction is barely determined); "
-            "solver='svd' computes it anyway"
-        )
+            f"{float(info.sv_ratio):.3f}: the null direction is barely determined); the estimate is NaN; "
+            "solver='svd' computes it anyway"), stacklevel=4)
     H = jnp.where(info.status == val.Status.OK, H, jnp.nan)
+    H = val.error_if_not_ok(H, info.status, throw, "normalized_dlt" if normalized else "dlt")
     return (H, info) if return_info else H
 
 
 @compiled_when_eager(checks=lambda x, xp, mask=None, **_: val.point_pair(x, xp, mask=mask), unpad=lambda out, n: out)
 def dlt(
-    x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, mask=None, return_info: bool = False
+    x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, mask=None, return_info: bool = False,
+    throw: bool | None = None,
 ):
     """The DLT estimate of `H` (eq. 10–11) in the coordinates given.
 
@@ -268,8 +275,12 @@ def dlt(
     - `mask`: optional (n,) bool, the points to use (padded point sets under `vmap`); the
       result equals the call on the kept points only. Masked-out rows may hold any padding.
     - `return_info`: also return a [`DLTInfo`][] (status, singular values).
+    - `throw`: what a status other than OK does ([`hetero_h.status`][]): `None` (default) an eager
+      call raises a `ValueError` for bad or degenerate input and warns for MAX_STEPS, a traced
+      one returns NaN; `True` raises for every non-OK status, also under `jit`/`vmap`
+      (`equinox.error_if`); `False` never raises for a value (eagerly too: NaN and the status).
 
-    **Returns:** `H` (3, 3), `‖H‖_F = 1`, `det H > 0`; NaN under `jit` when the status is not OK.
+    **Returns:** `H` (3, 3), `‖H‖_F = 1`, `det H > 0`; NaN when the status is not OK.
     Differentiable (`jacfwd`, `jacrev`, `grad`) with the exact derivative, also at noise-free
     data and with exactly four points.
     """
@@ -278,8 +289,9 @@ def dlt(
     mask = val.mask_arg(mask, x.shape[0])
     if mask is not None:
         x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
+    throw = val.throw_arg(throw)
     Ht, info = _solve(x, xp, rows, mask=mask)
-    return _finish(representative(Ht), info, return_info, x, xp, mask)
+    return _finish(representative(Ht), info, return_info, x, xp, mask, throw=throw)
 
 
 @compiled_when_eager(checks=lambda x, xp, mask=None, **_: val.point_pair(x, xp, mask=mask), unpad=lambda out, n: out)
@@ -291,6 +303,7 @@ def normalized_dlt(
     mask=None,
     return_info: bool = False,
     solver: str = "moments",
+    throw: bool | None = None,
 ):
     """The normalised DLT (eq. 13): `H = T'⁻¹ H̃ T` with `H̃` the DLT of the normalised points.
 
@@ -305,18 +318,20 @@ def normalized_dlt(
       normalised design matrix (also used for `rows=3`). The exact derivative either way.
 
     `info` refers to the normalised design matrix; `info.singular_values` only with the SVD.
+    `throw` as for [`dlt`][].
     """
     x, xp = val.point_pair(x, xp, mask=mask)
     rows = val.rows_arg(rows)
     mask = val.mask_arg(mask, x.shape[0])
     solver = val.solver_arg(solver)
+    throw = val.throw_arg(throw)
     if solver == "moments" and rows == 2:
         Ht, info, frame = _solve_moments(x, xp, mask)
         H = frame.to_pixels(Ht)
     else:
         Ht, info = _solve(normalize_points(x, mask), normalize_points(xp, mask), rows, raw=(x, xp), mask=mask)
         H = denormalize(Ht, x, xp, mask)
-    return _finish(representative(H), info, return_info, x, xp, mask, True)
+    return _finish(representative(H), info, return_info, x, xp, mask, True, throw)
 
 
 def _to_normalized(H, x, xp, mask=None):

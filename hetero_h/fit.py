@@ -228,6 +228,7 @@ def fit(
     mask=None,
     view_ratio=1.0,
     dedupe: bool = False,
+    throw: bool | None = None,
     **options,
 ) -> Fit:
     """Estimate `H` with its first-order covariance, noise level and status, in one call.
@@ -245,13 +246,19 @@ def fit(
       they are kept, counted in `Fit.n_duplicates`, and an eager call warns: each copy counts
       as an independent measurement and shrinks `cov` (by √2 in s.d. for a list given twice).
       Fewer than 5 distinct matches: `DEGENERATE` (eagerly a `ValueError` naming the copies).
+    - `throw`: what a status other than OK does ([`hetero_h.status`][]): `None` (default) an
+      eager call raises on bad or degenerate input (and warns for MAX_STEPS), a traced one
+      returns NaN; `True` raises for every non-OK status, also under `jit`/`vmap`
+      (`equinox.error_if`); `False` never raises for a value (eagerly too): NaN fields and
+      `info.status`.
     - `options`: passed to the estimator (`rows`, `exact` for the DLTs; solver settings for the
       iterative ones); for the optimal estimators the noise arguments are passed on too.
 
     **Returns:** a [`Fit`][]. Eager calls raise on bad or degenerate input, as the estimator
-    does; under `jit` the fields are NaN and `info.status` says why.
+    does (`throw`); under `jit` the fields are NaN and `info.status` says why.
     """
     est = estimators.get(method)  # the registry; the module is imported on demand
+    throw = val.throw_arg(throw)
     val.point_pair(x, xp, min_points=5, mask=mask)  # first: σ̂ needs 5 points, not the DLT's 4
     x, xp, rows, mask = _checked(x, xp, options.get("rows", 2), mask)
     n = x.shape[0]
@@ -265,16 +272,19 @@ def fit(
                              "mask that excludes the duplicates")
         mask = (jnp.ones(n, bool) if mask is None else mask) & ~dup
     if est.noise_model:
-        out = est.fit_method()(x, xp, mask=mask, sigma=sigma, sigmas=sigmas, point_cov=point_cov, **options)
+        out = est.fit_method()(x, xp, mask=mask, sigma=sigma, sigmas=sigmas, point_cov=point_cov, throw=throw,
+                               **options)
     else:
         out = est.fit_method()(x, xp, mask=mask, **{**options, "rows": rows})
     H, Xi, info = out[:3]
     extra = out[3] if len(out) > 3 else None
     if mask is not None:  # masked-out columns exactly 0
         Xi = (Xi.reshape(9, n, 4) * mask.astype(Xi.dtype)[None, :, None]).reshape(9, -1)
-    if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE and hasattr(info, "singular_values"):
+    eager_raise = throw is not False
+    if (eager_raise and val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE
+            and hasattr(info, "singular_values")):
         raise ValueError(degenerate_message(info, x, xp, mask, normalized=method != "dlt"))
-    if val.is_concrete(dup):
+    if eager_raise and val.is_concrete(dup):
         _check_distinct(*_duplicates_host(x, xp, mask0), int(n_distinct), int(n_kept), warn=not dedupe)
     info = eqx.tree_at(lambda i: i.status, info,
                        jnp.where((n_distinct < 5) & (info.status == val.Status.OK), val.Status.DEGENERATE,
@@ -299,7 +309,11 @@ def fit(
             else jnp.sqrt(jnp.stack([Pi[0, 0, 0], Pi[0, 2, 2]]))
         )
     ok = info.status == val.Status.OK
-    H = jnp.where(ok, H, jnp.nan)
+    H = val.error_if_not_ok(jnp.where(ok, H, jnp.nan), info.status, throw, "fit")
+    if throw and val.is_concrete(info.status) and int(info.status) != val.Status.OK:
+        st = val.Status(int(info.status))
+        raise (RuntimeError if st in (val.Status.MAX_STEPS, val.Status.NONFINITE_RESULT) else ValueError)(
+            f"fit(method={method!r}): status {st.name} ({val.MEANING[st]}); throw=False returns NaN and the status")
     cov = homography_covariance(Xi, point_cov=Pi)
     return Fit(H, Xi, cov, sig, nl, info, Pi, frame, Hn, Xn, n_dup)
 

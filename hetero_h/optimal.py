@@ -40,7 +40,9 @@ the exact implicit derivative by O(residual) (measured in experiment `optimality
 **Status** (`return_info=True`, [`OptimalInfo`][]): `OK`, `NONFINITE_INPUT`, `DEGENERATE`
 (the initial DLT's null direction is not determined, e.g. fewer than 4 kept points or all
 collinear), `MAX_STEPS` (the bound `max_steps` was hit) or `NONFINITE_RESULT`; the estimate is
-NaN unless the status is `OK`. Solvers run with `throw=False`, so this also holds under `vmap`.
+NaN unless the status is `OK`. The optimistix solvers run with their `throw=False`, so this
+also holds under `vmap`; the estimators' own `throw=` says whether a non-OK status raises
+([`hetero_h.status`][]).
 """
 
 import functools
@@ -219,15 +221,25 @@ class _Problem(eqx.Module):
     h0: Array  # (9,) unit start in normalised coordinates
 
 
-def _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps):
-    """Eager layer: shapes, dtypes and (when concrete) values; `(x, xp, H0, w, Pi, max_steps)`."""
+def _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps, throw=None):
+    """Eager layer: shapes, dtypes and (when concrete) values; `(x, xp, H0, w, Pi, max_steps)`.
+    With `throw=False` the value checks are skipped (the layer runs traced, as under `jit`): bad
+    values become statuses."""
+    max_steps = val.max_steps_arg(max_steps)
+    if throw is False and val.is_concrete(x, xp, H0, mask, sigma, sigmas, point_cov):
+        arrays = jax.tree.map(jnp.asarray, (x, xp, H0, mask, sigma, sigmas, point_cov))
+        return jax.jit(_checked_inputs)(*arrays) + (max_steps,)
+    return _checked_inputs(x, xp, H0, mask, sigma, sigmas, point_cov) + (max_steps,)
+
+
+def _checked_inputs(x, xp, H0, mask, sigma, sigmas, point_cov):
     x, xp = val.point_pair(x, xp, mask=mask)
     n = x.shape[0]
     mask = val.mask_arg(mask, n)
     w = K.kept(mask, n, x.dtype)
     Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, val.masked_blocks(point_cov, mask))
     H0 = None if H0 is None else val.homography("H0", H0)
-    return x, xp, H0, w, Pi, val.max_steps_arg(max_steps)
+    return x, xp, H0, w, Pi
 
 
 def _setup(x, xp, H0, w, Pi):
@@ -249,19 +261,23 @@ def _solver_status(result, value_ok):
     return jnp.where(value_ok, val.solver_status(result), Status.NONFINITE_RESULT).astype(jnp.int32)
 
 
-def _finish(H, Xi, info, return_info, name):
-    """NaN unless OK; eager: ValueError for DEGENERATE, RuntimeWarning for MAX_STEPS.
+def _finish(H, Xi, info, return_info, name, throw=None):
+    """NaN unless OK; the raising of `throw` (`hetero_h.status`): eagerly `ValueError` for
+    DEGENERATE, `RuntimeWarning` (`RuntimeError` with `throw=True`) for MAX_STEPS and
+    NONFINITE_RESULT; traced with `throw=True`, `equinox.error_if`.
     `Xi` given: return `(H, Xi, info)` (the `FIT_METHODS` form)."""
-    if val.is_concrete(info.status):
+    if val.is_concrete(info.status) and throw is not False:
         st = int(info.status)
         if st == Status.DEGENERATE:
             raise ValueError("x, xp: degenerate configuration, the homography is not determined "
                              "(fewer than 4 kept points, or collinear points?)")
-        if st == Status.MAX_STEPS:
-            warnings.warn(f"{name}: max_steps reached ({int(info.steps)} steps) before convergence; "
-                          "the estimate is NaN (raise max_steps)", RuntimeWarning, stacklevel=3)
+        if st == Status.NONFINITE_INPUT and throw:
+            raise ValueError("x, xp: a kept point (or noise block) is NaN or Inf")
+        what = ("max_steps reached ({} steps) before convergence; the estimate is NaN (raise max_steps)"
+                if st == Status.MAX_STEPS else "an iterate became non-finite ({} steps); the estimate is NaN")
+        val.solver_failure(st, throw, f"{name}: " + what.format(int(info.steps)), stacklevel=4)
     ok = info.status == Status.OK
-    H = jnp.where(ok, H, jnp.nan)
+    H = val.error_if_not_ok(jnp.where(ok, H, jnp.nan), info.status, throw, name)
     if Xi is not None:
         return H, jnp.where(ok, Xi, jnp.nan), info
     return (H, info) if return_info else H
@@ -343,6 +359,7 @@ def gold_standard(
     rtol: float = 1e-10,
     atol: float = 1e-10,
     return_info: bool = False,
+    throw: bool | None = None,
 ):
     """Two-image maximum-likelihood ("Gold Standard") homography (Hartley–Zisserman Alg. 4.3).
 
@@ -358,12 +375,18 @@ def gold_standard(
     - `mask`: (n,) bool, the points to use.
     - `max_steps`, `rtol`, `atol`: the solver's bound and (Cauchy) tolerances.
     - `return_info`: also return an [`OptimalInfo`][].
+    - `throw`: what a status other than OK does ([`hetero_h.status`][]): `None` (default) an
+      eager call raises a `ValueError` for bad or degenerate input and warns (`RuntimeWarning`)
+      for MAX_STEPS / NONFINITE_RESULT, a traced one returns NaN; `True` raises for every non-OK
+      status, also under `jit`/`vmap` (`equinox.error_if`); `False` never raises for a value
+      (eagerly too: NaN and the status).
 
     **Returns:** `H` (3, 3), the SPEC §1 representative; NaN when the status is not OK.
     """
-    x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps)
+    throw = val.throw_arg(throw)
+    x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps, throw)
     H, _, info = _gold_standard(x, xp, H0, w, Pi, max_steps, rtol, atol)
-    return _finish(H, None, info, return_info, "gold_standard")
+    return _finish(H, None, info, return_info, "gold_standard", throw)
 
 
 # --------------------------------------------------------------------------------------------
@@ -432,24 +455,30 @@ _DOC_ARGS = """
     **Arguments:** `x`, `xp` (n, 2) pixels, n ≥ 4; `H0` (3, 3) start, any scale and sign
     (default the normalised DLT of the kept points); `sigma` / `sigmas` / `point_cov` the noise
     model; `mask` (n,) bool; `max_steps`, `rtol`, `atol` the iteration bound and tolerances;
-    `return_info` also return an [`OptimalInfo`][].
+    `return_info` also return an [`OptimalInfo`][]; `throw` what a status other than OK does
+    ([`hetero_h.status`][]: `None` eager raise or warn, `True` raise also under `jit`, `False`
+    never raise).
 
     **Returns:** `H` (3, 3), the SPEC §1 representative; NaN when the status is not OK.
     """
 
 
 def sampson_fit(x, xp, *, H0=None, sigma=None, sigmas=None, point_cov=None, mask=None,
-                max_steps: int = 100, rtol: float = 1e-10, atol: float = 1e-10, return_info: bool = False):
-    x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps)
+                max_steps: int = 100, rtol: float = 1e-10, atol: float = 1e-10, return_info: bool = False,
+                throw: bool | None = None):
+    throw = val.throw_arg(throw)
+    x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps, throw)
     H, _, info = _sampson(x, xp, H0, w, Pi, max_steps, rtol, atol)
-    return _finish(H, None, info, return_info, "sampson_fit")
+    return _finish(H, None, info, return_info, "sampson_fit", throw)
 
 
 def fns(x, xp, *, H0=None, sigma=None, sigmas=None, point_cov=None, mask=None,
-        max_steps: int = 200, rtol: float = 1e-12, atol: float = 1e-12, return_info: bool = False):
-    x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps)
+        max_steps: int = 200, rtol: float = 1e-12, atol: float = 1e-12, return_info: bool = False,
+        throw: bool | None = None):
+    throw = val.throw_arg(throw)
+    x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps, throw)
     H, _, info = _fns(x, xp, H0, w, Pi, max_steps, rtol, atol)
-    return _finish(H, None, info, return_info, "fns")
+    return _finish(H, None, info, return_info, "fns", throw)
 
 
 sampson_fit.__doc__ = ("Minimiser of the Sampson cost `Σ_α e_αᵀ (J_α Σ_α J_αᵀ)⁻¹ e_α` (SPEC §4) by "
@@ -551,18 +580,20 @@ def _hyper_renorm(x, xp, H0, w, Pi, max_steps, rtol, atol, with_xi=False):
 
 def hyper_renormalization(x, xp, *, H0=None, sigma=None, sigmas=None, point_cov=None, mask=None,
                           max_steps: int = 100, rtol: float = 1e-12, atol: float = 1e-12,
-                          return_info: bool = False):
-    x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps)
+                          return_info: bool = False, throw: bool | None = None):
+    throw = val.throw_arg(throw)
+    x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps, throw)
     H, _, info = _hyper_renorm(x, xp, H0, w, Pi, max_steps, rtol, atol)
-    return _finish(H, None, info, return_info, "hyper_renormalization")
+    return _finish(H, None, info, return_info, "hyper_renormalization", throw)
 
 
 def hyper_least_squares(x, xp, *, sigma=None, sigmas=None, point_cov=None, mask=None,
                         max_steps: int = 100, rtol: float = 1e-12, atol: float = 1e-12,
-                        return_info: bool = False):
-    x, xp, _, w, Pi, max_steps = _validated(x, xp, None, mask, sigma, sigmas, point_cov, max_steps)
+                        return_info: bool = False, throw: bool | None = None):
+    throw = val.throw_arg(throw)
+    x, xp, _, w, Pi, max_steps = _validated(x, xp, None, mask, sigma, sigmas, point_cov, max_steps, throw)
     H, _, info = _hyper_ls(x, xp, None, w, Pi, max_steps, rtol, atol)
-    return _finish(H, None, info, return_info, "hyper_least_squares")
+    return _finish(H, None, info, return_info, "hyper_least_squares", throw)
 
 
 hyper_renormalization.__doc__ = (
@@ -587,15 +618,16 @@ hyper_least_squares.__doc__ = (
 
 
 def _fit_entry(impl, defaults):
-    def fn(x, xp, *, mask=None, sigma=None, sigmas=None, point_cov=None, rows=2, **options):
+    def fn(x, xp, *, mask=None, sigma=None, sigmas=None, point_cov=None, rows=2, throw=None, **options):
         val.rows_arg(rows)  # hh.fit passes the DLT's row count; these estimators do not depend on it
         opts = dict(defaults, **options)
         H0, max_steps, rtol, atol = (opts.pop(k, None) for k in ("H0", "max_steps", "rtol", "atol"))
         if opts:
             raise TypeError(f"unknown options {sorted(opts)}")
-        x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps)
+        throw = val.throw_arg(throw)
+        x, xp, H0, w, Pi, max_steps = _validated(x, xp, H0, mask, sigma, sigmas, point_cov, max_steps, throw)
         H, Xi, info = impl(x, xp, H0, w, Pi, max_steps, float(rtol), float(atol), with_xi=True)
-        return _finish(H, Xi, info, True, impl.__name__.lstrip("_"))
+        return _finish(H, Xi, info, True, impl.__name__.lstrip("_"), throw)
 
     fn.__doc__ = (f"`(H, Xi, info)` of `{impl.__name__.lstrip('_')}`: `Xi` (9, 4n) its Gauss–Newton "
                   "noise Jacobian at the estimate in the representative's parameterisation (module "
