@@ -8,7 +8,9 @@ float64 is the caller's choice: this package never changes JAX's global configur
 from . import datasets as datasets
 from . import estimators as estimators
 from . import montecarlo as montecarlo
+from . import normalization as normalization
 from . import scaleout as scaleout
+from . import status as status
 from . import synthetic as synthetic
 from ._jaxcompat import start_cpu_backend_single_threaded as start_cpu_backend_single_threaded
 from .status import Status as Status

@@ -20,11 +20,11 @@ from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from ._eager import compiled_when_eager
-from .status import Status
 from .covariance import _normalized_frame_jacobian, _transfer_jacobians
 from .dlt import normalized_dlt
 from .geometry import _transfer as transfer
 from .normalization import Frame
+from .status import Status
 
 _HI = jax.lax.Precision.HIGHEST
 

@@ -46,7 +46,6 @@ also holds under `vmap`; the estimators' own `throw=` says whether a non-OK stat
 """
 
 import functools
-import warnings
 from collections.abc import Callable
 
 import equinox as eqx
@@ -59,10 +58,10 @@ from . import _validation as val
 from . import kcr as K
 from ._linalg import cholesky, inv2, lower_solve, spd_solve
 from ._nullspace import _svd, null_vector, null_vector_and_singular_values
-from .status import Status
 from .covariance import _noise_cov_blocks
 from .dlt import _design_matrix
 from .geometry import homogeneous
+from .status import Status
 
 _HI = jax.lax.Precision.HIGHEST
 

@@ -48,8 +48,8 @@ from jaxtyping import Array, Bool, Float
 
 from . import _validation as val
 from ._linalg import block_diag, sqrt_psd
-from .normalization import representative
 from .geometry import homogeneous
+from .normalization import representative
 
 __all__ = ["SceneConfig", "Scene", "random_scene", "add_noise", "noise_covariance", "PRESETS"]
 

@@ -88,3 +88,85 @@ def test_jaxpr_has_no_matrix_inverse():
     for f in (normalization_transform, normalization_inverse):
         jaxpr = str(jax.make_jaxpr(f)(x))
         assert " lu" not in jaxpr and "triangular_solve" not in jaxpr
+
+
+# --------------------------------------------------------------------------------------------
+# normalization.Frame: the one home of a Hartley frame
+
+def _frame_scene(seed=3, n=12, offset=0.0):
+    rng = np.random.default_rng(seed)
+    x = offset + rng.uniform(0, 640, (n, 2))
+    xp = offset + rng.uniform(0, 480, (n, 2)) * 1.3
+    return x, xp
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e4])
+def test_frame_inverses_are_exact(offset):
+    import jax.numpy as jnp
+
+    from hetero_h.normalization import Frame
+
+    x, xp = _frame_scene(offset=offset)
+    f = Frame.of(jnp.asarray(x), jnp.asarray(xp))
+    for A, B in ((f.T, f.Ti), (f.Tp, f.Tpi)):
+        np.testing.assert_allclose(np.asarray(A) @ np.asarray(B), np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(np.asarray(B) @ np.asarray(A), np.eye(3), atol=1e-12 * max(1.0, offset))
+    np.testing.assert_allclose(f.T, normalization_transform(x), atol=1e-15)
+    np.testing.assert_allclose(f.Tpi, normalization_inverse(xp), atol=1e-15 * max(1.0, offset))
+    (c, l), (cp, lp) = f  # unpacks as the two views
+    np.testing.assert_array_equal(np.asarray(c), np.asarray(f.c))
+    g = f.swapped()
+    assert float(g.l) == float(f.lp) and float(g.lp) == float(f.l)
+
+
+def test_frame_maps_H_and_Xi_both_ways():
+    import jax.numpy as jnp
+
+    from hetero_h.normalization import Frame
+
+    x, xp = _frame_scene()
+    f = Frame.of(jnp.asarray(x), jnp.asarray(xp))
+    H = jnp.asarray([[1.1, 0.1, 20.0], [-0.05, 0.9, -7.0], [1e-4, -2e-4, 1.0]])
+    Hn = f.to_normalized(H)
+    np.testing.assert_allclose(Hn, np.asarray(f.Tp) @ np.asarray(H) @ np.asarray(f.Ti), rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(f.to_pixels(Hn), H, rtol=1e-12, atol=1e-12)
+    Xi = jnp.asarray(np.random.default_rng(1).normal(size=(9, 20)))
+    np.testing.assert_allclose(f.xi_to_pixels(f.xi_to_normalized(Xi)), Xi, atol=1e-10)
+    np.testing.assert_allclose(f.xi_to_normalized(Xi), f.normalized_map() @ Xi, atol=1e-12)
+
+
+def test_frame_covariance_map_is_the_jacobian_of_the_H_map():
+    import jax
+    import jax.numpy as jnp
+
+    from hetero_h.normalization import Frame
+
+    x, xp = _frame_scene(offset=100.0)
+    f = Frame.of(jnp.asarray(x), jnp.asarray(xp))
+    Hn = jnp.asarray(np.random.default_rng(2).normal(size=(3, 3)))
+    K = jax.jacfwd(lambda h: f.to_pixels(h.reshape(3, 3)).reshape(9))(Hn.reshape(9))
+    np.testing.assert_allclose(f.pixel_map(), K, rtol=1e-13, atol=1e-13 * float(jnp.abs(K).max()))
+    Kn = jax.jacfwd(lambda h: f.to_normalized(h.reshape(3, 3)).reshape(9))(Hn.reshape(9))
+    np.testing.assert_allclose(f.normalized_map(), Kn, rtol=1e-13, atol=1e-13 * float(jnp.abs(Kn).max()))
+    A = np.random.default_rng(4).normal(size=(9, 9))
+    C = jnp.asarray(A @ A.T)
+    np.testing.assert_allclose(f.cov_to_pixels(C), K @ C @ K.T, rtol=1e-12, atol=1e-12 * float(jnp.abs(K @ C @ K.T).max()))
+    np.testing.assert_allclose(f.cov_to_normalized(f.cov_to_pixels(C)), C, rtol=1e-9, atol=1e-9)
+
+
+def test_frame_ignores_masked_points_and_batches():
+    import jax
+    import jax.numpy as jnp
+
+    from hetero_h.normalization import Frame
+
+    x, xp = _frame_scene(n=16)
+    mask = np.arange(16) < 11
+    xj, xpj = x.copy(), xp.copy()
+    xj[~mask], xpj[~mask] = np.nan, 1e9  # padding: anything
+    f = Frame.of(jnp.asarray(xj), jnp.asarray(xpj), jnp.asarray(mask))
+    g = Frame.of(jnp.asarray(x[mask]), jnp.asarray(xp[mask]))
+    for a, b in zip(jax.tree.leaves(f), jax.tree.leaves(g), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-12)
+    Tb = jax.vmap(lambda a, b: Frame.of(a, b).T)(jnp.stack([x, x + 5.0]), jnp.stack([xp, xp]))
+    np.testing.assert_allclose(Tb[1], normalization_transform(x + 5.0), atol=1e-15)
