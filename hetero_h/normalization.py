@@ -95,21 +95,11 @@ class Frame(eqx.Module):
         """The frame with the two views exchanged (for `H⁻¹`, view 2 → view 1)."""
         return Frame(self.cp, self.lp, self.c, self.l)
 
-    @property
-    def T(self):
-        return _transform(self.c, self.l, inverse=False)
-
-    @property
-    def Ti(self):
-        return _transform(self.c, self.l, inverse=True)
-
-    @property
-    def Tp(self):
-        return _transform(self.cp, self.lp, inverse=False)
-
-    @property
-    def Tpi(self):
-        return _transform(self.cp, self.lp, inverse=True)
+    #: `T`, `T⁻¹` of view 1 and `T'`, `T'⁻¹` of view 2 (3, 3), closed form
+    T = property(lambda self: _transform(self.c, self.l, inverse=False))
+    Ti = property(lambda self: _transform(self.c, self.l, inverse=True))
+    Tp = property(lambda self: _transform(self.cp, self.lp, inverse=False))
+    Tpi = property(lambda self: _transform(self.cp, self.lp, inverse=True))
 
     def noise_scales(self) -> Float[Array, " 4"]:
         """`(1/l, 1/l, 1/l', 1/l')`: normalised noise = this times pixel noise, per coordinate."""
