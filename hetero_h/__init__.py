@@ -56,9 +56,9 @@ from .io import read_matches as read_matches
 #: `import hetero_h` for a DLT or a `fit` does not load them
 _LAZY_MODULES = ("estimate", "plot", "optimal", "joint", "rank4", "wlra")
 _LAZY_NAMES = {
-    "OptimalInfo": "optimal", "fns": "optimal", "gold_standard": "optimal", "hyper_least_squares": "optimal",
-    "hyper_renormalization": "optimal", "sampson_fit": "optimal",
-    "JointInfo": "joint", "constrained_dlt": "joint", "joint_homographies": "joint",
+    "OptimalInfo": "optimal", "JointInfo": "joint", "constrained_dlt": "joint", "joint_homographies": "joint",
+    # the registered estimators of the lazy modules (hetero_h.estimators)
+    **{e.function: e.module for e in estimators.SINGLE_PLANE.values() if e.module in _LAZY_MODULES},
 }
 
 

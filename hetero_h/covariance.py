@@ -41,14 +41,13 @@ from .dlt import (
     DLTInfo,
     _design_matrix,
     _status,
-    _to_normalized,
     degenerate_message,
     moments_info,
     moments_info_of,
     svd_info,
 )
 from .geometry import residual_jacobian
-from .normalization import Frame
+from .normalization import Frame, representative_tangent
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -126,16 +125,6 @@ def _null_vector_jacobian_moments(x, xp, exact: bool, mask=None, eigen: str = "i
     return v9, pseudo_solve(v9, lam9, exact, B), (N, sc1, sc2, aux, v9)
 
 
-def _to_representative(h, dh):
-    """Eq. 25 and the sign fix: tangent map of `h ↦ sign(det)·h/‖h‖` applied to `dh` (9, …)."""
-    nrm = jnp.linalg.norm(h)
-    hn = h / nrm
-    sign = jnp.where(jnp.linalg.det(h.reshape(3, 3)) < 0, -1.0, 1.0).astype(h.dtype)
-    flat = dh.reshape(9, -1)
-    proj = flat - hn[:, None] * (hn @ flat)[None, :]
-    return (sign / nrm * proj).reshape(dh.shape)
-
-
 def _host_checks(x, xp, *, mask=None, **_):
     """The value checks of the noise Jacobians, on the host (`_eager`)."""
     val.point_pair(x, xp, mask=mask)
@@ -188,9 +177,9 @@ def dlt_noise_jacobian(
         )
     v9, Xi, s = _null_vector_jacobian(x, xp, rows, exact, mask)
     s = jax.lax.stop_gradient(s)
-    Hn = jax.lax.stop_gradient(_to_normalized(v9.reshape(3, 3), x, xp, mask))
+    Hn = jax.lax.stop_gradient(Frame.of(x, xp, mask).to_normalized(v9.reshape(3, 3)))
     info = svd_info(_status(x, xp, s, Hn, mask), s)
-    Xi = _to_representative(v9, Xi).reshape(9, -1)
+    Xi = representative_tangent(v9, Xi).reshape(9, -1)
     return _nan_unless_ok(Xi, info, "dlt", x, xp, mask, False)
 
 
@@ -221,7 +210,7 @@ class NormalizedJacobian(eqx.Module):
         """`T₀'⁻¹ Δ T₀` of a normalised-frame stack (9, n, k), then eq. 25 (pixel representative)."""
         g = self.frame.xi_to_pixels(part)
         h = self.frame.to_pixels(self.Ht).reshape(9)
-        return _to_representative(h, g).reshape(9, -1)
+        return representative_tangent(h, g).reshape(9, -1)
 
 
 def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True, solver="moments",

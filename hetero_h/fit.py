@@ -31,16 +31,15 @@ from .covariance import (
     _normalized_frame_jacobian,
     _null_vector_jacobian,
     _skip_t,
-    _to_representative,
     _transfer_jacobians,
     homography_covariance,
     point_noise_blocks,
     propagate,
 )
-from .dlt import _status, _to_normalized, degenerate_message, svd_info
+from .dlt import _status, degenerate_message, svd_info
 from .geometry import _transfer
 from .noise_level import NoiseLevel, _noise_level_in_frame
-from .normalization import Frame, representative
+from .normalization import Frame, representative, representative_tangent
 from .parameterization import to_h33
 
 _HI = jax.lax.Precision.HIGHEST
@@ -162,9 +161,9 @@ def _normalized_dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
 def _dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
     v9, Xr, s = _null_vector_jacobian(x, xp, rows, exact, mask)
     s = jax.lax.stop_gradient(s)
-    Hn = jax.lax.stop_gradient(_to_normalized(v9.reshape(3, 3), x, xp, mask))
+    Hn = jax.lax.stop_gradient(Frame.of(x, xp, mask).to_normalized(v9.reshape(3, 3)))
     info = svd_info(_status(x, xp, s, Hn, mask), s)
-    return representative(v9.reshape(3, 3)), _to_representative(v9, Xr).reshape(9, -1), info, None
+    return representative(v9.reshape(3, 3)), representative_tangent(v9, Xr).reshape(9, -1), info, None
 
 
 #: the `hh.fit` entries of the estimators implemented here (the registry, `hetero_h.estimators`,

@@ -30,10 +30,10 @@ from jaxtyping import Array, Bool, Float
 
 from . import _validation as val
 from ._linalg import inv2, pinv_perp
-from .covariance import _noise_cov_blocks, _to_representative
+from .covariance import _noise_cov_blocks
 from .dlt import _design_matrix
 from .geometry import residual_jacobian
-from .normalization import Frame, representative
+from .normalization import Frame, representative, representative_tangent
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -95,7 +95,7 @@ class NormalizedData(eqx.Module):
 
     def tangent(self, ht):
         """`G` (9, 9): Jacobian of `h̃ ↦ rep(T'⁻¹ H̃ T)` at `h̃` (the map is linear, then eq. 25)."""
-        return _to_representative(self.to_pixels(ht), self.frame.pixel_map())
+        return representative_tangent(self.to_pixels(ht), self.frame.pixel_map())
 
     def pixel_H(self, ht):
         return representative(self.to_pixels(ht).reshape(3, 3))

@@ -178,3 +178,14 @@ def representative(H: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     """The representative of SPEC §1 (`‖H‖_F = 1`, `det H > 0`) of a (3, 3) array."""
     d = jnp.linalg.det(H)
     return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype) * H / jnp.linalg.norm(H)
+
+
+def representative_tangent(h: Float[Array, " 9"], dh):
+    """The tangent map of [`representative`][] at `h` (9,) (eq. 25 and the sign fix of
+    `h ↦ sign(det)·h/‖h‖`) applied to `dh` (9, …)."""
+    nrm = jnp.linalg.norm(h)
+    hn = h / nrm
+    sign = jnp.where(jnp.linalg.det(h.reshape(3, 3)) < 0, -1.0, 1.0).astype(h.dtype)
+    flat = dh.reshape(9, -1)
+    proj = flat - hn[:, None] * (hn @ flat)[None, :]
+    return (sign / nrm * proj).reshape(dh.shape)
