@@ -1,6 +1,8 @@
 """The one registry of estimators (`hetero_h.estimators`): fit, estimate, the CLI and the
 experiments read it, and every registered method works through `hh.fit`."""
 
+import importlib
+
 import numpy as np
 import pytest
 from _scenes import scene
@@ -8,7 +10,8 @@ from _scenes import scene
 import hetero_h as hh
 from hetero_h import cli, estimators
 from hetero_h import experiment as ex
-from hetero_h import fit as fit_module
+
+fit_module = importlib.import_module("hetero_h.fit")  # (hh.fit is the function)
 
 
 @pytest.fixture(scope="module")

@@ -37,7 +37,7 @@ def _info_kw(name):
     return {} if name == "fit" else {"return_info": True}
 
 
-@pytest.mark.parametrize("name", FUNCS)
+@pytest.mark.parametrize("name", FUNCS + ["gold_standard", "fns", "hyper_renormalization", "hyper_least_squares"])
 def test_throw_false_returns_the_status_eagerly(data, name):
     x, xp, xc = data
     with warnings.catch_warnings():
