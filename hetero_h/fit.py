@@ -249,7 +249,7 @@ def fit(
       eager call raises on bad or degenerate input (and warns for MAX_STEPS), a traced one
       returns NaN; `True` raises for every non-OK status, also under `jit`/`vmap`
       (`equinox.error_if`); `False` never raises for a value (eagerly too): NaN fields and
-      `info.status`.
+      `info.status` (but `dedupe=True` runs op by op, where bad input still raises).
     - `options`: passed to the estimator (`rows`, `exact` for the DLTs; solver settings for the
       iterative ones); for the optimal estimators the noise arguments are passed on too.
 
