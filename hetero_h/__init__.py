@@ -6,11 +6,14 @@ float64 is the caller's choice: this package never changes JAX's global configur
 """
 
 from . import datasets as datasets
+from . import estimators as estimators
 from . import montecarlo as montecarlo
+from . import normalization as normalization
 from . import scaleout as scaleout
+from . import status as status
 from . import synthetic as synthetic
 from ._jaxcompat import start_cpu_backend_single_threaded as start_cpu_backend_single_threaded
-from ._validation import Status as Status
+from .status import Status as Status
 from .compile_cache import enable_compilation_cache as enable_compilation_cache
 from .covariance import RadialCorrection as RadialCorrection
 from .covariance import autodiff_noise_jacobian as autodiff_noise_jacobian
@@ -24,7 +27,6 @@ from .dlt import DLTInfo as DLTInfo
 from .dlt import design_matrix as design_matrix
 from .dlt import dlt as dlt
 from .dlt import normalized_dlt as normalized_dlt
-from .dlt import representative as representative
 from .fit import Fit as Fit
 from .fit import fit as fit
 from .geometry import sampson_error as sampson_error
@@ -35,6 +37,7 @@ from .noise_level import NoiseLevel as NoiseLevel
 from .noise_level import estimate_noise_level as estimate_noise_level
 from .normalization import normalization_inverse as normalization_inverse
 from .normalization import normalization_transform as normalization_transform
+from .normalization import representative as representative
 from .parameterization import from_h33 as from_h33
 from .parameterization import to_h33 as to_h33
 from .kcr import kcr_bound as kcr_bound
@@ -53,11 +56,11 @@ from .io import read_matches as read_matches
 #: scipy), so that `import hetero_h` for a DLT or a `fit` does not load them
 _LAZY_MODULES = ("estimate", "plot", "optimal", "joint", "rank4", "wlra", "planes", "metrics")
 _LAZY_NAMES = {
-    "OptimalInfo": "optimal", "fns": "optimal", "gold_standard": "optimal", "hyper_least_squares": "optimal",
-    "hyper_renormalization": "optimal", "sampson_fit": "optimal",
-    "JointInfo": "joint", "constrained_dlt": "joint", "joint_homographies": "joint",
+    "OptimalInfo": "optimal", "JointInfo": "joint", "constrained_dlt": "joint", "joint_homographies": "joint",
     "detect_planes": "planes",
     "match_planes": "metrics", "misclassification_error": "metrics", "transfer_mse": "metrics",
+    # the registered estimators of the lazy modules (hetero_h.estimators)
+    **{e.function: e.module for e in estimators.SINGLE_PLANE.values() if e.module in _LAZY_MODULES},
 }
 
 

@@ -12,29 +12,16 @@
   `Status.MAX_STEPS`. Nothing returns a silent wrong number.
 """
 
-import enum
 import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .status import MEANING as MEANING  # the public home: hetero_h.status
+from .status import Status as Status
+
 __all__ = ["Status"]
-
-
-class Status(enum.IntEnum):
-    """Per-instance status codes carried through `jit` (`info.status`)."""
-
-    OK = 0
-    NONFINITE_INPUT = 1
-    DEGENERATE = 2
-    MAX_STEPS = 3
-    NONFINITE_RESULT = 4
-    #: a robust estimator found no model supported by enough points (e.g. all outliers)
-    NO_CONSENSUS = 5
-
-    def __str__(self) -> str:
-        return self.name
 
 
 def solver_status(result):
@@ -46,6 +33,35 @@ def solver_status(result):
         result == optx.RESULTS.successful, Status.OK,
         jnp.where(result == optx.RESULTS.nonlinear_max_steps_reached, Status.MAX_STEPS, Status.NONFINITE_RESULT),
     ).astype(jnp.int32)
+
+
+def throw_arg(throw):
+    """`throw=` of the single-plane estimators: `None` (default), `True` or `False` (status.py)."""
+    if throw is not None and not isinstance(throw, bool):
+        raise TypeError(f"throw must be True, False or None, got {throw!r}")
+    return throw
+
+
+def solver_failure(status: int, throw, message: str, stacklevel: int = 3) -> None:
+    """Eager `MAX_STEPS` / `NONFINITE_RESULT` (`message` says what happened): `RuntimeError`
+    with `throw=True`, `RuntimeWarning` with the default `None`, nothing with `False`."""
+    if status not in (Status.MAX_STEPS, Status.NONFINITE_RESULT) or throw is False:
+        return
+    if throw:
+        raise RuntimeError(f"{message} (status {Status(status).name}; throw=False returns NaN and the status)")
+    warnings.warn(message, RuntimeWarning, stacklevel=stacklevel + 1)
+
+
+def error_if_not_ok(value, status, throw, name: str):
+    """`value`, through `equinox.error_if(status != OK)` when `throw=True` and `status` is traced
+    (under `jit`/`vmap`: the run raises, for any instance whose status is not OK)."""
+    if throw is not True or is_concrete(status):
+        return value
+    import equinox as eqx
+
+    return eqx.error_if(value, status != Status.OK,
+                        f"{name}: the status is not OK (NONFINITE_INPUT, DEGENERATE, MAX_STEPS or "
+                        "NONFINITE_RESULT: hetero_h.status.MEANING); throw=False returns NaN and the status")
 
 
 def repr_fields(name, **fields) -> str:
@@ -282,16 +298,12 @@ def homography(name: str, H) -> jax.Array:
     return H
 
 
-def representative(H):
-    """The representative of SPEC §1 (`‖H‖_F = 1`, `det H > 0`) of a (3, 3) array."""
-    d = jnp.linalg.det(H)
-    return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype) * H / jnp.linalg.norm(H)
-
-
 def homography_rep(name: str, H) -> jax.Array:
     """Validate a homography given at any non-zero scale and sign (OpenCV's `H₃₃ = 1`, `−H`)
     and return its representative (SPEC §1), so that every function taking `H` gives the same
     answer for `H` and `λH`."""
+    from .normalization import representative
+
     H = homography(name, H)
     if is_concrete(H) and not np.any(np.asarray(H)):
         raise ValueError(f"{name} is the zero matrix, not a homography")
@@ -528,3 +540,13 @@ def device_mesh(devices, name: str = "devices"):
     if isinstance(devices, Mesh):
         return devices
     return Mesh(np.asarray(devs, dtype=object), ("trials",))
+
+
+def __getattr__(name):
+    # `representative` lives in hetero_h.normalization (which imports this module): re-exported
+    # on first use so that `val.representative` keeps working
+    if name == "representative":
+        from .normalization import representative
+
+        return representative
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

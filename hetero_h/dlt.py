@@ -17,7 +17,7 @@ from ._eager import compiled_when_eager
 from ._linalg import singular_values
 from ._nullspace import null_vector_and_singular_values
 from .geometry import algebraic_residual, homogeneous
-from .normalization import centroid_and_scale, normalize_points
+from .normalization import Frame, centroid_and_scale, normalize_points, representative
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -78,9 +78,6 @@ def _design_matrix(x, xp, rows, mask=None):
     return A.reshape(-1, 9)
 
 
-representative = val.representative
-
-
 def _collinear(x, mask=None):
     """Under `jit`: the (kept) points coincide or lie on one line (the eager test of
     `_validation`), from the singular values of the centred point matrix."""
@@ -136,13 +133,12 @@ def svd_info(status, s):
 
 def _solve_moments(x, xp, mask=None):
     """The two-row normalised DLT on the LAPACK-free kernel of `_moments` (SPEC §3): `H̃`
-    (3, 3) in normalised coordinates (sign and scale of the eigenvector), info, and the frames
-    `((c, l), (c', l'))` of eq. 12. Two passes over the points (`_moments.normalized_moments`),
+    (3, 3) in normalised coordinates (sign and scale of the eigenvector), info, and the
+    [`Frame`][hetero_h.normalization.Frame] of eq. 12. Two passes over the points (`_moments.normalized_moments`),
     then only O(1) scalar work per instance."""
     mo = _moments.normalized_moments(x, xp, mask)
     v, aux = _moments.smallest_eigenvector(mo.N)
-    frames = ((mo.c, mo.l), (mo.cp, mo.lp))
-    return v.reshape(3, 3), moments_info_of(x, xp, mo, aux, v, mask), frames
+    return v.reshape(3, 3), moments_info_of(x, xp, mo, aux, v, mask), Frame(mo.c, mo.l, mo.cp, mo.lp)
 
 
 def moments_info_of(x, xp, mo, aux, v, mask=None):
@@ -248,22 +244,29 @@ def degenerate_message(info, x, xp, mask, *, normalized: bool) -> str:
     )
 
 
-def _finish(H, info, return_info, x=None, xp=None, mask=None, normalized=False):
-    if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE:
-        raise ValueError(degenerate_message(info, x, xp, mask, normalized=normalized))
-    if val.is_concrete(info.status) and int(info.status) == val.Status.MAX_STEPS:
-        raise ValueError(
+def _finish(H, info, return_info, x=None, xp=None, mask=None, normalized=False, throw=None):
+    """NaN unless OK; the raising of `throw` (`hetero_h.status`): eagerly `ValueError` for
+    DEGENERATE, `RuntimeWarning` (`RuntimeError` with `throw=True`) for MAX_STEPS; traced with
+    `throw=True`, `equinox.error_if`."""
+    if val.is_concrete(info.status) and throw is not False:
+        st = int(info.status)
+        if st == val.Status.DEGENERATE:
+            raise ValueError(degenerate_message(info, x, xp, mask, normalized=normalized))
+        if st == val.Status.NONFINITE_INPUT and throw:
+            raise ValueError("x, xp: a kept point is NaN or Inf")
+        val.solver_failure(st, throw, (
             f"x, xp: the eigen-solver did not converge in {int(info.steps)} steps (s9/s8 = "
-            f"{float(info.sv_ratio):.3f}: the null direction is barely determined); "
-            "solver='svd' computes it anyway"
-        )
+            f"{float(info.sv_ratio):.3f}: the null direction is barely determined); the estimate is NaN; "
+            "solver='svd' computes it anyway"), stacklevel=4)
     H = jnp.where(info.status == val.Status.OK, H, jnp.nan)
+    H = val.error_if_not_ok(H, info.status, throw, "normalized_dlt" if normalized else "dlt")
     return (H, info) if return_info else H
 
 
 @compiled_when_eager(checks=lambda x, xp, mask=None, **_: val.point_pair(x, xp, mask=mask), unpad=lambda out, n: out)
 def dlt(
-    x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, mask=None, return_info: bool = False
+    x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, mask=None, return_info: bool = False,
+    throw: bool | None = None,
 ):
     """The DLT estimate of `H` (eq. 10–11) in the coordinates given.
 
@@ -273,8 +276,12 @@ def dlt(
     - `mask`: optional (n,) bool, the points to use (padded point sets under `vmap`); the
       result equals the call on the kept points only. Masked-out rows may hold any padding.
     - `return_info`: also return a [`DLTInfo`][] (status, singular values).
+    - `throw`: what a status other than OK does ([`hetero_h.status`][]): `None` (default) an eager
+      call raises a `ValueError` for bad or degenerate input and warns for MAX_STEPS, a traced
+      one returns NaN; `True` raises for every non-OK status, also under `jit`/`vmap`
+      (`equinox.error_if`); `False` never raises for a value (eagerly too: NaN and the status).
 
-    **Returns:** `H` (3, 3), `‖H‖_F = 1`, `det H > 0`; NaN under `jit` when the status is not OK.
+    **Returns:** `H` (3, 3), `‖H‖_F = 1`, `det H > 0`; NaN when the status is not OK.
     Differentiable (`jacfwd`, `jacrev`, `grad`) with the exact derivative, also at noise-free
     data and with exactly four points.
     """
@@ -283,8 +290,9 @@ def dlt(
     mask = val.mask_arg(mask, x.shape[0])
     if mask is not None:
         x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
+    throw = val.throw_arg(throw)
     Ht, info = _solve(x, xp, rows, mask=mask)
-    return _finish(representative(Ht), info, return_info, x, xp, mask)
+    return _finish(representative(Ht), info, return_info, x, xp, mask, throw=throw)
 
 
 @compiled_when_eager(checks=lambda x, xp, mask=None, **_: val.point_pair(x, xp, mask=mask), unpad=lambda out, n: out)
@@ -296,6 +304,7 @@ def normalized_dlt(
     mask=None,
     return_info: bool = False,
     solver: str = "moments",
+    throw: bool | None = None,
 ):
     """The normalised DLT (eq. 13): `H = T'⁻¹ H̃ T` with `H̃` the DLT of the normalised points.
 
@@ -310,38 +319,33 @@ def normalized_dlt(
       normalised design matrix (also used for `rows=3`). The exact derivative either way.
 
     `info` refers to the normalised design matrix; `info.singular_values` only with the SVD.
+    `throw` as for [`dlt`][].
     """
     x, xp = val.point_pair(x, xp, mask=mask)
     rows = val.rows_arg(rows)
     mask = val.mask_arg(mask, x.shape[0])
     solver = val.solver_arg(solver)
+    throw = val.throw_arg(throw)
     if solver == "moments" and rows == 2:
-        Ht, info, frames = _solve_moments(x, xp, mask)
-        H = denormalize_with(Ht, *frames)
+        Ht, info, frame = _solve_moments(x, xp, mask)
+        H = frame.to_pixels(Ht)
     else:
         Ht, info = _solve(normalize_points(x, mask), normalize_points(xp, mask), rows, raw=(x, xp), mask=mask)
         H = denormalize(Ht, x, xp, mask)
-    return _finish(representative(H), info, return_info, x, xp, mask, True)
+    return _finish(representative(H), info, return_info, x, xp, mask, True, throw)
 
 
 def _to_normalized(H, x, xp, mask=None):
     """`T' H T⁻¹` (the inverse of `denormalize`), closed-form."""
-    c, l = centroid_and_scale(x, mask)
-    cp, lp = centroid_and_scale(xp, mask)
-    HTi = jnp.concatenate([H[:, :2] * l, (H[:, 2] + jnp.matmul(H[:, :2], c, precision=_HI))[:, None]], axis=1)
-    return jnp.concatenate([(HTi[:2] - cp[:, None] * HTi[2:3]) / lp, HTi[2:3]], axis=0)
+    return Frame.of(x, xp, mask).to_normalized(H)
 
 
 def denormalize(Ht: Float[Array, "3 3"], x, xp, mask=None) -> Float[Array, "3 3"]:
     """`T'⁻¹ H̃ T` (eq. 13) with `T`, `T'` of `x`, `xp`, written without matrix inverses."""
-    return denormalize_with(Ht, centroid_and_scale(x, mask), centroid_and_scale(xp, mask))
+    return Frame.of(x, xp, mask).to_pixels(Ht)
 
 
 def denormalize_with(Ht, frame1, frame2):
-    """`T'⁻¹ H̃ T` for the `(c, l)` of view 1 and `(c', l')` of view 2."""
-    (c, l), (cp, lp) = frame1, frame2
-    # H̃ T : scale the first two columns by 1/l and fold the translation into the third.
-    Htc = jnp.matmul(Ht[:, :2], c, precision=_HI)
-    HT = jnp.concatenate([Ht[:, :2] / l, (Ht[:, 2] - Htc / l)[:, None]], axis=1)
-    # T'⁻¹ (·) : rows 1-2 times l' plus c' times row 3.
-    return jnp.concatenate([lp * HT[:2] + cp[:, None] * HT[2:3], HT[2:3]], axis=0)
+    """`T'⁻¹ H̃ T` for the `(c, l)` of view 1 and `(c', l')` of view 2
+    ([`Frame.to_pixels`][hetero_h.normalization.Frame.to_pixels])."""
+    return Frame(*frame1, *frame2).to_pixels(Ht)

@@ -8,8 +8,8 @@ order one: the transfer covariance of held-out points and σ̂ are formed there,
 invariant to translating both views (≤ 1e-6 relative at a 1e5-px offset in float64, ≤ 1e-2 at
 1e4 px in float32), which the pixel-frame `G C Gᵀ` is not.
 
-Methods (`method=`): single-plane estimators only — `"normalized_dlt"` (default), `"dlt"`,
-and the optimal estimators of [`hetero_h.optimal`][] when it is installed
+Methods (`method=`): the single-plane estimators of the registry [`hetero_h.estimators`][] —
+`"normalized_dlt"` (default), `"dlt"`, and the optimal estimators of [`hetero_h.optimal`][]
 (`"gold_standard"`, `"sampson"`, `"fns"`, `"hyper_renormalization"`, `"hyper_least_squares"`).
 """
 
@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
+from . import estimators
 from ._eager import compiled_when_eager
 from ._linalg import adjugate
 from .covariance import (
@@ -30,16 +31,15 @@ from .covariance import (
     _normalized_frame_jacobian,
     _null_vector_jacobian,
     _skip_t,
-    _to_representative,
     _transfer_jacobians,
     homography_covariance,
     point_noise_blocks,
     propagate,
 )
-from .dlt import _status, _to_normalized, degenerate_message, representative, svd_info
+from .dlt import _status, degenerate_message, svd_info
 from .geometry import _transfer
-from .noise_level import NoiseLevel, _noise_level_in_frame, to_frame
-from .normalization import _transform, centroid_and_scale
+from .noise_level import NoiseLevel, _noise_level_in_frame
+from .normalization import Frame, representative, representative_tangent
 from .parameterization import to_h33
 
 _HI = jax.lax.Precision.HIGHEST
@@ -55,7 +55,8 @@ class Fit(eqx.Module):
     - `sigma` (2,): the per-view noise levels (σ1, σ2) used for `cov` (NaN with `point_cov`).
     - `noise_level`: the [`NoiseLevel`][hetero_h.NoiseLevel] of eq. 40 (always computed).
     - `info`: the estimator's diagnostics (`status`, ...).
-    - `point_cov` (n, 4, 4): the `Π` used; `frame`: `((c, l), (c', l'))` of eq. 12;
+    - `point_cov` (n, 4, 4): the `Π` used; `frame`: the [`Frame`][hetero_h.normalization.Frame]
+      of eq. 12 of the fit points (unpacks as `(c, l), (c', l')`);
       `Hn`, `Xn`: the estimate and its noise Jacobian in that normalised frame (same scale).
     - `n_duplicates`: how many kept matches repeat an earlier kept one exactly (`(x, x')` equal;
       with `dedupe=True` the number dropped). They count twice in the fit and shrink `cov`;
@@ -69,7 +70,7 @@ class Fit(eqx.Module):
     noise_level: NoiseLevel
     info: eqx.Module
     point_cov: Float[Array, "n 4 4"]
-    frame: tuple
+    frame: Frame
     Hn: Float[Array, "3 3"]
     Xn: Float[Array, "9 4n"]
     n_duplicates: Int[Array, ""]
@@ -77,10 +78,9 @@ class Fit(eqx.Module):
     def transfer(self, x: Float[Array, "q 2"], *, inverse: bool = False) -> Float[Array, "q 2"]:
         """`π(H x)` (view 1 → 2), or with `inverse=True` `π(H⁻¹ x)` (view 2 → 1)."""
         x = val.points("x", x, min_points=1)
-        frame_in, frame_out = self.frame[::-1] if inverse else self.frame
-        (c, l), (cp, lp) = frame_in, frame_out
+        fr = self.frame.swapped() if inverse else self.frame
         Hn = self.Hn if not inverse else adjugate(self.Hn)
-        return cp + lp * _transfer(Hn, (x - c) / l)
+        return fr.cp + fr.lp * _transfer(Hn, (x - fr.c) / fr.l)
 
     def transfer_covariance(
         self, x: Float[Array, "q 2"], *, point_noise: bool = True, inverse: bool = False, point_cov=None
@@ -100,8 +100,8 @@ class Fit(eqx.Module):
         against an observed point, add that point's own covariance.
         """
         x = val.points("x", x, min_points=1)
-        frame_in, frame_out = self.frame[::-1] if inverse else self.frame
-        (c, l), (_, lp) = frame_in, frame_out  # a translation of the output view adds no variance
+        fr = self.frame.swapped() if inverse else self.frame
+        c, l, lp = fr.c, fr.l, fr.lp  # a translation of the output view adds no variance
         xn = (x - c) / l
         if inverse:
             G, D = _inverse_transfer_jacobians(self.Hn, xn)
@@ -154,32 +154,32 @@ def _normalized_dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
     """`(H, Xi, info, (frame, Hn, Xn))` of the normalised DLT, natively in its frame."""
     nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, with_t_terms=not _skip_t(rows, exact, False))
     Xi = nj.pixel(nj.total)
-    (c, l), (cp, lp) = nj.frame
-    Tpi, T = _transform(cp, lp, inverse=True), _transform(c, l, inverse=False)
-    H = representative(Tpi @ nj.Ht @ T)
+    H = representative(nj.frame.to_pixels(nj.Ht))
     return H, Xi, nj.info, (nj.frame, nj.Ht, nj.total.reshape(9, -1))
 
 
 def _dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
     v9, Xr, s = _null_vector_jacobian(x, xp, rows, exact, mask)
     s = jax.lax.stop_gradient(s)
-    Hn = jax.lax.stop_gradient(_to_normalized(v9.reshape(3, 3), x, xp, mask))
+    Hn = jax.lax.stop_gradient(Frame.of(x, xp, mask).to_normalized(v9.reshape(3, 3)))
     info = svd_info(_status(x, xp, s, Hn, mask), s)
-    return representative(v9.reshape(3, 3)), _to_representative(v9, Xr).reshape(9, -1), info, None
+    return representative(v9.reshape(3, 3)), representative_tangent(v9, Xr).reshape(9, -1), info, None
 
 
-_BUILTIN = {"normalized_dlt": _normalized_dlt_method, "dlt": _dlt_method}
+#: the `hh.fit` entries of the estimators implemented here (the registry, `hetero_h.estimators`,
+#: lists every method)
+FIT_METHODS = {"normalized_dlt": _normalized_dlt_method, "dlt": _dlt_method}
 
 
 def methods() -> dict:
-    """The estimators `fit` knows: name → `fn(x, xp, *, mask, ...) -> (H, Xi, info[, frame])`."""
-    table = dict(_BUILTIN)
-    try:
-        from . import optimal
-    except ImportError:
-        return table
-    for name, fn in getattr(optimal, "FIT_METHODS", {}).items():
-        table.setdefault(name, fn)
+    """The estimators `fit` knows (the registry [`hetero_h.estimators`][], those whose module
+    imports): name → `fn(x, xp, *, mask, ...) -> (H, Xi, info[, frame])`."""
+    table = {}
+    for name, est in estimators.SINGLE_PLANE.items():
+        try:
+            table[name] = est.fit_method()
+        except ImportError:
+            continue
     return table
 
 
@@ -227,6 +227,7 @@ def fit(
     mask=None,
     view_ratio=1.0,
     dedupe: bool = False,
+    throw: bool | None = None,
     **options,
 ) -> Fit:
     """Estimate `H` with its first-order covariance, noise level and status, in one call.
@@ -244,15 +245,19 @@ def fit(
       they are kept, counted in `Fit.n_duplicates`, and an eager call warns: each copy counts
       as an independent measurement and shrinks `cov` (by √2 in s.d. for a list given twice).
       Fewer than 5 distinct matches: `DEGENERATE` (eagerly a `ValueError` naming the copies).
+    - `throw`: what a status other than OK does ([`hetero_h.status`][]): `None` (default) an
+      eager call raises on bad or degenerate input (and warns for MAX_STEPS), a traced one
+      returns NaN; `True` raises for every non-OK status, also under `jit`/`vmap`
+      (`equinox.error_if`); `False` never raises for a value (eagerly too): NaN fields and
+      `info.status` (but `dedupe=True` runs op by op, where bad input still raises).
     - `options`: passed to the estimator (`rows`, `exact` for the DLTs; solver settings for the
       iterative ones); for the optimal estimators the noise arguments are passed on too.
 
     **Returns:** a [`Fit`][]. Eager calls raise on bad or degenerate input, as the estimator
-    does; under `jit` the fields are NaN and `info.status` says why.
+    does (`throw`); under `jit` the fields are NaN and `info.status` says why.
     """
-    table = _BUILTIN if isinstance(method, str) and method in _BUILTIN else methods()  # optimal: on demand
-    if not isinstance(method, str) or method not in table:
-        raise ValueError(f"method must be one of {sorted(methods())}, got {method!r}")
+    est = estimators.get(method)  # the registry; the module is imported on demand
+    throw = val.throw_arg(throw)
     val.point_pair(x, xp, min_points=5, mask=mask)  # first: σ̂ needs 5 points, not the DLT's 4
     x, xp, rows, mask = _checked(x, xp, options.get("rows", 2), mask)
     n = x.shape[0]
@@ -265,24 +270,27 @@ def fit(
             raise ValueError("dedupe=True needs concrete inputs (an eager call); under jit, pass a "
                              "mask that excludes the duplicates")
         mask = (jnp.ones(n, bool) if mask is None else mask) & ~dup
-    if method in _BUILTIN:
-        out = table[method](x, xp, mask=mask, **{**options, "rows": rows})
+    if est.noise_model:
+        out = est.fit_method()(x, xp, mask=mask, sigma=sigma, sigmas=sigmas, point_cov=point_cov, throw=throw,
+                               **options)
     else:
-        out = table[method](x, xp, mask=mask, sigma=sigma, sigmas=sigmas, point_cov=point_cov, **options)
+        out = est.fit_method()(x, xp, mask=mask, **{**options, "rows": rows})
     H, Xi, info = out[:3]
     extra = out[3] if len(out) > 3 else None
     if mask is not None:  # masked-out columns exactly 0
         Xi = (Xi.reshape(9, n, 4) * mask.astype(Xi.dtype)[None, :, None]).reshape(9, -1)
-    if val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE and hasattr(info, "singular_values"):
+    eager_raise = throw is not False
+    if (eager_raise and val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE
+            and hasattr(info, "singular_values")):
         raise ValueError(degenerate_message(info, x, xp, mask, normalized=method != "dlt"))
-    if val.is_concrete(dup):
+    if eager_raise and val.is_concrete(dup):
         _check_distinct(*_duplicates_host(x, xp, mask0), int(n_distinct), int(n_kept), warn=not dedupe)
     info = eqx.tree_at(lambda i: i.status, info,
                        jnp.where((n_distinct < 5) & (info.status == val.Status.OK), val.Status.DEGENERATE,
                                  info.status).astype(jnp.asarray(info.status).dtype))
     if extra is None:
-        frame = (centroid_and_scale(x, mask), centroid_and_scale(xp, mask))
-        Hn, Xn = to_frame(H, Xi, *frame)
+        frame = Frame.of(x, xp, mask)
+        Hn, Xn = frame.to_normalized(H), frame.xi_to_normalized(Xi)
     else:
         frame, Hn, Xn = extra
     w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)
@@ -300,7 +308,11 @@ def fit(
             else jnp.sqrt(jnp.stack([Pi[0, 0, 0], Pi[0, 2, 2]]))
         )
     ok = info.status == val.Status.OK
-    H = jnp.where(ok, H, jnp.nan)
+    H = val.error_if_not_ok(jnp.where(ok, H, jnp.nan), info.status, throw, "fit")
+    if throw and val.is_concrete(info.status) and int(info.status) != val.Status.OK:
+        st = val.Status(int(info.status))
+        raise (RuntimeError if st in (val.Status.MAX_STEPS, val.Status.NONFINITE_RESULT) else ValueError)(
+            f"fit(method={method!r}): status {st.name} ({val.MEANING[st]}); throw=False returns NaN and the status")
     cov = homography_covariance(Xi, point_cov=Pi)
     return Fit(H, Xi, cov, sig, nl, info, Pi, frame, Hn, Xn, n_dup)
 
@@ -320,4 +332,4 @@ def _check_distinct(dup, first, n_distinct, n_kept, warn, stacklevel=3):
                       f"dedupe=True, or remove them", UserWarning, stacklevel=stacklevel)
 
 
-__all__ = ["Fit", "fit", "methods"]
+__all__ = ["FIT_METHODS", "Fit", "fit", "methods"]
