@@ -35,12 +35,12 @@ $$\\min_\\theta \\sum_i (\\tilde h_i - g_i(\\theta))^\\top \\tilde C_i^+ (\\tild
   \\qquad g_i = \\mathrm{unit}(A + b w_i^\\top),$$
 
 is solved with whitened residuals (`W_i` (9×9, rank 8) with `W_iᵀ W_i = C̃_i⁺`, from a
-Cholesky factorisation, `_whitening`; `C̃_i` has rank 8 and `W_i h̃_i = 0`). Each model is taken in the tangent
+Cholesky factorisation, `_joint_frame._whitening`; `C̃_i` has rank 8 and `W_i h̃_i = 0`). Each model is taken in the tangent
 plane of its estimate, `g_i = (μ_i A + b ω_iᵀ)` with `h̃_iᵀ g_i = 1` (the same as the unit
 `g_i` to first order; the cost changes by a relative O(σ²)), so the residual `W_i (h̃_i − g_i)`
 is linear in `(μ_i, ω_i)` under one linear constraint and the 4 unknowns of each
 plane are eliminated in closed form (variable projection with the exact derivative,
-[`_plane_fit`][]). The least-squares problem (optimistix's Gauss–Newton, Levenberg–Marquardt
+`_joint_weighted._plane_fit`). The least-squares problem (optimistix's Gauss–Newton, Levenberg–Marquardt
 when Gauss–Newton fails) has only the 7 gauge-fixed
 unknowns of `(A, b)`: 9m residuals (8m independent), 7 unknowns, started at the best direction `b` of a
 hemisphere grid; further starts only when the cost is implausible as a χ² value. The cost of
@@ -56,10 +56,14 @@ complement of the per-point blocks. Levenberg–Marquardt then runs on the 3m + 
 **Covariances** (`return_cov`). First order, in the representative's parameterisation of each
 pixel-frame `H_i`. For "ml" the Schur complement `(J_redᵀ J_red)⁻¹` of the whitened problem
 mapped through `∂vec(H_i)/∂θ`; for "weighted" the Gauss–Newton implicit derivative of the fit
-(the `w_i` block eliminated, see `_weighted_cov`), which equals `jax.jacfwd` through the
+(the `w_i` block eliminated, see `_joint_weighted._weighted_cov`), which equals `jax.jacfwd` through the
 solution at noise-free data. Absolute units: the noise level given (`sigma`, `sigmas`,
 `point_cov`) or, when none is given, `σ̂²` of eq. 40 pooled over the independent per-plane fits,
 `σ̂² = Σ_i ‖ς_i‖² / Σ_i ‖Q_i‖_F²` (2N − 8m degrees of freedom for N matches in all).
+
+**Code layout.** This module holds the public functions, their eager checks and the dispatch to the
+routes; the noise model, per-plane estimates, joint frame and gauge are in `_joint_frame`, the
+weighted fit in `_joint_weighted` and the ML fit in `_joint_ml` (private modules).
 """
 
 import functools
@@ -67,30 +71,19 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
-from ._linalg import block_diag, householder_basis, mm, mv, solve_small, sqrt_psd
+from ._joint_frame import _HI, _joint_frame, _noise_factors, _prepare, _Prepared, _to_frame
+from ._joint_ml import _run_ml
+from ._joint_weighted import GN_STEPS as GN_STEPS
+from ._joint_weighted import _FitResult, _run_weighted
+from ._linalg import block_diag
 from ._nullspace import _svd, null_vector_and_singular_values
-from .covariance import _checked, _normalized_frame_jacobian
-from .dlt import _design_matrix, denormalize_with, representative
-from .noise_level import _noise_level_in_frame
-from .normalization import _transform
+from .dlt import _design_matrix, representative
 
 __all__ = ["JointInfo", "constrained_dlt", "joint_homographies", "joint_normalization", "transfer_mse", "METHODS"]
-
-_HI = jax.lax.Precision.HIGHEST
-
-
-# Small products written as broadcast-multiply-and-sum (`fused=True`): for a few planes XLA fuses
-# them with their neighbours, where a `dot` per tiny product is a kernel call of its own (on CPU
-# about a microsecond each, most of the weighted fit's residual). For many planes the fused sums
-# become slow reduction kernels (8× slower at m = 200 than batched `dot`s), so the plane count
-# decides (`_FUSED_MAX_PLANES`). Float64 either way; the same values to rounding.
-_FUSED_MAX_PLANES = 16
 
 
 #: The routes of [`joint_homographies`][] and the fewest planes each needs.
@@ -149,461 +142,6 @@ class JointInfo(eqx.Module):
     starts: Int[Array, ""]
     chi2_per_dof: Float[Array, ""]
     dof: Int[Array, ""]
-
-
-# --------------------------------------------------------------------------------------------
-# input
-
-
-def _noise_factors(m, n, dtype, sigma, sigmas, point_cov, mask=None):
-    """Per-point factors `L` (m, n, 4, 4) with `L Lᵀ = Π_p`, their inverses (for whitening the
-    ML residuals), and whether the level is absolute (given) rather than unit. Blocks at masked
-    slots (`mask` (m, n)) are ignored (replaced by the identity; NaN padding included)."""
-    given = [a is not None for a in (sigma, sigmas, point_cov)]
-    if sum(given) > 1:
-        raise ValueError("give at most one of sigma, sigmas, point_cov")
-    if point_cov is not None:
-        if not (hasattr(point_cov, "shape") and np.ndim(point_cov) == 4):
-            point_cov = jnp.stack([jnp.concatenate(
-                [jnp.asarray(c, dtype), jnp.broadcast_to(jnp.eye(4, dtype=dtype), (n - np.shape(c)[0], 4, 4))])
-                for c in point_cov])
-        P = val.covariance("point_cov", val.masked_blocks(point_cov, mask), (m, n, 4, 4))
-        L = sqrt_psd(P.astype(dtype))
-        if val.is_concrete(L):  # once per call, not inside a large vmap (SPEC §3)
-            Li = jnp.asarray(np.linalg.pinv(np.asarray(L, np.float64)), dtype)
-        else:
-            Li = jnp.linalg.pinv(L)
-        return L, Li, True
-    if sigmas is not None:
-        s = val.positive("sigmas", jnp.asarray(sigmas, dtype), shape=(2,))
-        d = jnp.stack([s[0], s[0], s[1], s[1]])
-        absolute = True
-    else:
-        s = jnp.asarray(1.0, dtype) if sigma is None else val.positive("sigma", sigma).astype(dtype)
-        d = jnp.full((4,), s, dtype)
-        absolute = sigma is not None
-    eye = lambda v: jnp.broadcast_to(jnp.diag(v), (m, n, 4, 4))  # noqa: E731
-    return eye(d), eye(1.0 / d), absolute
-
-
-# --------------------------------------------------------------------------------------------
-# per-plane estimates (2-row normalised DLT), covariances and the noise level
-
-
-def _plane_estimate(x, xp, L, mask):
-    """One plane (padded, `mask` (n,) its points): `(H, G, status, rss, q2)`: the normalised
-    DLT of the kept points (pixel representative), the noise-weighted Jacobian `G = Ξ Π^{1/2}`
-    (9, 4n; zero columns at padding), status, and eq. 40's `‖ς‖²`, `‖Q‖_F²`.
-
-    One analysis of the normalised DLT in its own frame gives all three (the estimate, eq. 16's
-    Jacobian, for which the T-terms vanish with two rows, and eq. 40's terms): what
-    `normalized_dlt`, `normalized_dlt_noise_jacobian` and `estimate_noise_level` compute one
-    by one (tested equal)."""
-    x, xp, _, mask = _checked(x, xp, 2, mask)
-    # a few planes per call: LAPACK's eigensolver beats the written-out iteration (built for large
-    # batches) by ~700 small kernels per call
-    nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False, eigen="lapack")
-    ok = nj.info.status == val.Status.OK
-    H = jnp.where(ok, representative(denormalize_with(nj.Ht, *nj.frame)), jnp.nan)
-    # the weights and the noise level are held constant under differentiation (their data
-    # dependence moves the fit only in proportion to the residuals, SPEC §3)
-    nj = jax.lax.stop_gradient(nj)
-    n = x.shape[0]
-    cols = jnp.repeat(mask, 4)[None, :]
-    Xi = jnp.where(cols & ok, nj.pixel(nj.direct), 0.0)
-    # zero at padding whatever the padded noise factors hold (NaN included)
-    X3 = Xi.reshape(9, n, 4)  # Ξ_p L_p per point as four multiply-adds (a dot per point is slow)
-    G = jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(9, 4 * n), 0.0)
-    w = mask.astype(x.dtype)
-    nl = _noise_level_in_frame(x, xp, w, nj.frame, nj.Ht, nj.direct.reshape(9, -1), jnp.ones((), x.dtype),
-                               nj.info.status, nj.info.sv_ratio)
-    return H, G, nj.info.status, nl.rss, nl.q_norm2
-
-
-_plane_estimates = jax.jit(jax.vmap(_plane_estimate))
-"""All planes (m, …) at once, eager or under `jit`/`vmap` (one compilation per padded shape):
-`_plane_estimate` per plane on its masked points."""
-
-
-def _masked_centroid_scale(x, mask):
-    """Centroid and scale `l` of §5.2.1 over the points of all planes where `mask` is True."""
-    w = mask.astype(x.dtype)[..., None]
-    N = jnp.sum(w)
-    c = jnp.sum(w * x, axis=(0, 1)) / N
-    l = jnp.sqrt(jnp.sum(w * (x - c) ** 2) / (2 * N))
-    return c, l
-
-
-def _joint_frame(x, xp, mask):
-    """`(T, T⁻¹, T', T'⁻¹)` of the joint normalisation (§4.2), closed form."""
-    c, l = _masked_centroid_scale(x, mask)
-    cp, lp = _masked_centroid_scale(xp, mask)
-    return (_transform(c, l, False), _transform(c, l, True), _transform(cp, lp, False), _transform(cp, lp, True))
-
-
-def _to_frame(H, Tl, Tr):
-    """`rep(Tl H Tr)` as a vector (9,)."""
-    return representative(jnp.matmul(Tl, jnp.matmul(H, Tr, precision=_HI), precision=_HI)).reshape(9)
-
-
-def _whitening(G, h):
-    """`(W (9, 9), V (9, 9))` with `Wᵀ W = C⁺` and `V Vᵀ = C` for `C = G Gᵀ` of rank 8 whose
-    null vector is `h` (9,) (the estimate: a representative's Jacobian `G` (9, k) is orthogonal
-    to it). With `P = I − ĥĥᵀ` (`ĥ = h/‖h‖`) and the Cholesky factor `L` of the regular
-    `C + s ĥĥᵀ` (`s = tr C / 8`): `W = L⁻¹ P`, `V = P L`. Both have rank 8 (`W h = 0`), so
-    `‖W d‖² = dᵀ C⁺ d` for every `d`. A 9×9 Cholesky factorisation per plane: cheaper than
-    the thin SVD of `Gᵀ` (k × 9) it replaces, and equal to it to ~1e-13 relative here (`C`
-    squares the condition number of `G`, 40–130 in the jointly normalised frame)."""
-    C = jnp.matmul(G, G.T, precision=_HI)
-    u = h / jnp.linalg.norm(h)
-    P = jnp.eye(9, dtype=G.dtype) - jnp.outer(u, u)
-    L = jnp.linalg.cholesky(C + (jnp.trace(C) / 8) * jnp.outer(u, u))
-    return jax.scipy.linalg.solve_triangular(L, P, lower=True), jnp.matmul(P, L, precision=_HI)
-
-
-def _prepare(x, xp, mask, L):
-    """Per-plane estimates, the joint frame, the joint-frame estimates `h̃_i` and whitening `W_i`."""
-    H, G, st, rss, q2 = _plane_estimates(x, xp, L, mask)
-    return dict(H=H, G=G, status=st, **_to_joint_frame(x, xp, mask, H, G, rss, q2))
-
-
-@jax.jit
-def _to_joint_frame(x, xp, mask, H, G, rss, q2):
-    T, Ti, Tp, Tpi = _joint_frame(x, xp, mask)
-    to_joint = lambda h: _to_frame(h.reshape(3, 3), Tp, Ti)  # noqa: E731
-    ht = jax.vmap(to_joint)(H.reshape(-1, 9))
-    J = jax.vmap(jax.jacfwd(to_joint))(H.reshape(-1, 9))  # (m, 9, 9)
-    Gt = jnp.einsum("mij,mjk->mik", J, G, precision=_HI)
-    # The weights are held constant under differentiation: their data dependence moves the
-    # estimate only in proportion to the residuals (zero at noise-free data, SPEC §3).
-    Gt = jax.lax.stop_gradient(Gt)
-    W, V = jax.vmap(_whitening)(Gt, ht)
-    sig2 = jnp.sum(rss) / jnp.sum(q2)
-    return dict(ht=ht, W=W, V=V, Gt=Gt, sig2=sig2, T=T, Ti=Ti, Tp=Tp, Tpi=Tpi)
-
-
-# --------------------------------------------------------------------------------------------
-# gauge-fixed parameterisation of (A, b)
-
-
-class _Frame(eqx.Module):
-    """Reference `(b₀, A₀)` of the gauge-fixed parameters (module docstring)."""
-
-    b0: Array  # (3,)
-    Nb: Array  # (3, 2)
-    Y0: Array  # (6,) A₀ = N_b Y₀ (2×3), unit
-    NY: Array  # (6, 5)
-
-    @staticmethod
-    def make(b, A):
-        b0 = b / jnp.linalg.norm(b)
-        Nb = householder_basis(b0)
-        Y0 = mm(Nb.T, A).reshape(6)
-        Y0 = Y0 / jnp.linalg.norm(Y0)
-        return _Frame(b0, Nb, Y0, householder_basis(Y0))
-
-    def ab(self, p):
-        """`(A (3, 3), b (3,))` for the 7 gauge parameters `p = (δ_b, δ_A)`."""
-        b = self.b0 + mv(self.Nb, p[:2])
-        b = b / jnp.linalg.norm(b)
-        A = mm(self.Nb, (self.Y0 + mv(self.NY, p[2:7])).reshape(2, 3))
-        A = A - jnp.outer(b, jnp.sum(b[:, None] * A, axis=0))
-        return A, b
-
-
-# --------------------------------------------------------------------------------------------
-# starting points
-
-
-def _hemisphere(k, dtype):
-    """`k` near-uniform unit vectors with z ≥ 0 (Fibonacci lattice)."""
-    i = np.arange(k) + 0.5
-    z = 1 - i / k
-    r = np.sqrt(1 - z**2)
-    phi = np.pi * (3 - np.sqrt(5)) * i
-    return jnp.asarray(np.stack([r * np.cos(phi), r * np.sin(phi), z], 1), dtype)
-
-
-def _top_eigen(S):
-    """`(tr S − λ_max, unit eigenvector)` of a small PSD `S` by 8 power iterations from its
-    column of largest diagonal entry."""
-    v = S[:, jnp.argmax(jnp.diagonal(S))]
-
-    def body(_, v):
-        v = S @ v
-        return v / jnp.linalg.norm(v)
-
-    v = jax.lax.fori_loop(0, 8, body, v / jnp.linalg.norm(v), unroll=True)
-    return jnp.trace(S) - v @ S @ v, v
-
-
-def _rank1_fit(Q):
-    """Rank-1 fit of the columns of `Q` (k, m): `(residual, unit direction)`."""
-    return _top_eigen(jnp.matmul(Q, Q.T, precision=_HI))
-
-
-def _start_from_b(b, ht):
-    """`(A, b)` for a direction `b`: `A = N_b Y` with `Y` the rank-1 fit of the `N_bᵀ H̃_i`
-    (every `H̃_i ∝ A + b w_iᵀ` projects to a multiple of `N_bᵀ A`)."""
-    Nb = householder_basis(b / jnp.linalg.norm(b))
-    Q = jnp.einsum("ja,mjk->mak", Nb, ht.reshape(-1, 3, 3)).reshape(-1, 6).T
-    _, y = _rank1_fit(Q)
-    return Nb @ y.reshape(2, 3), b
-
-
-def _grid_starts(ht, k_grid: int, n_starts: int):
-    """The `n_starts` best directions `b` of a hemisphere grid for the unweighted rank-1
-    residual of the projected homographies (local minima taken apart by at least 20°).
-
-    For a direction `b` the projected homographies `N_bᵀ H̃_i` (2×3, as the columns of `Q`
-    (6, m)) give the residual `tr S − λ_max(S)` of `S = Q Qᵀ = (N_bᵀ ⊗ I₃) R (N_b ⊗ I₃)` with
-    `R = Σ_i h̃_i h̃_iᵀ` (9×9, formed once): the grid costs O(1) in `m` per direction."""
-    B = _hemisphere(k_grid, ht.dtype)
-    R = jnp.einsum("mi,mj->ij", ht, ht, precision=_HI).reshape(3, 3, 3, 3)
-
-    def res(b):
-        Nb = householder_basis(b)
-        S = jnp.einsum("aA,cB,akcl->AkBl", Nb, Nb, R, precision=_HI).reshape(6, 6)
-        return _top_eigen(S)[0]
-
-    r = jax.vmap(res)(B)
-    picks = []
-    cos_sep = np.cos(np.deg2rad(20.0))
-    for _ in range(n_starts):
-        i = jnp.argmin(r)
-        picks.append(B[i])
-        r = jnp.where(jnp.abs(B @ B[i]) > cos_sep, jnp.inf, r)
-    return jnp.stack(picks)
-
-
-# --------------------------------------------------------------------------------------------
-# the weighted (η-space) fit
-
-
-def _plane_fit(A, b, ht, W, fused=True):
-    """One plane for fixed `(A, b)`, in closed form: `g = μ A + b ωᵀ` (4 unknowns `u = (μ, ω)`)
-    minimising `‖W (h̃ − g)‖²` subject to `h̃ᵀ g = 1` (the model in the tangent plane of `h̃`).
-    With `y = W h̃` (0 at the data, since `W h̃ = 0`, but not under differentiation: `W` is held
-    fixed), `Z = W [vec A, b ⊗ I₃]` (9, 4) and `c = [h̃ᵀ vec A, bᵀ H̃]` the constraint is
-    `cᵀ u = 1`: `u = c/‖c‖² + N_c v` with `N_c` (4, 3) an orthonormal basis of `c⊥` and `v` the
-    least-squares solution of `(Z N_c) v ≈ y − Z c/‖c‖²` (3×3 normal equations, closed form).
-    This stays well conditioned at consistent data, where `Z` has a null vector (the exact
-    model) and `Zᵀ Z` is singular. Returns `(r (9,), u (4,))`, `r = y − Z u`. `fused`: how the
-    small products are formed (`_linalg.mv`)."""
-    mvf = functools.partial(mv, fused=fused)
-    mmf = functools.partial(mm, fused=fused)
-    WB = mvf(jnp.swapaxes(W.reshape(-1, 3, 3), 1, 2), b)  # W (b ⊗ I₃), row-major vec
-    Z = jnp.concatenate([mvf(W, A.reshape(9))[:, None], WB], axis=1)
-    c = jnp.concatenate([jnp.sum(ht * A.reshape(9))[None], jnp.sum(b[:, None] * ht.reshape(3, 3), axis=0)])
-    c2 = jnp.sum(c * c)
-    Nc = householder_basis(c / jnp.sqrt(c2))
-    u0 = c / c2
-    r0 = mvf(W, ht) - mvf(Z, u0)
-    B = mmf(Z, Nc)
-    v = solve_small(mmf(B.T, B), mvf(B.T, r0))
-    return r0 - mvf(B, v), u0 + mvf(Nc, v)
-
-
-def _plane_model(A, b, u):
-    """`μ A + b ωᵀ` (3, 3) for `u = (μ, ω)`."""
-    return u[0] * A + jnp.outer(b, u[1:])
-
-
-def _weighted_residuals(p, args):
-    """Reduced residuals (9m,; rank 8 per plane): each plane's `(μ, ω)` eliminated in closed form (variable
-    projection, exact derivative)."""
-    frame, ht, W = args
-    A, b = frame.ab(p)
-    fused = ht.shape[0] <= _FUSED_MAX_PLANES
-    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused)[0])(ht, W).reshape(-1)
-
-
-def _lm(fn, y0, args, max_steps, rtol, atol):
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
-    sol = optx.least_squares(fn, solver, y0, args=args, max_steps=max_steps, throw=False)
-    return sol.value, val.solver_status(sol.result), sol.stats["num_steps"]
-
-
-#: Gauss–Newton steps tried before Levenberg–Marquardt takes over (`_gauss_newton_or_lm`).
-GN_STEPS = 20
-
-
-def _gauss_newton_or_lm(fn, y0, args, max_steps, rtol, atol):
-    """Gauss–Newton from `y0`, kept when it converged (optimistix's Cauchy test) to a finite
-    cost no larger than the start's; otherwise Levenberg–Marquardt from `y0`. From the good
-    starts of the weighted fit GN converges in 6–9 steps of about half the cost of an LM step
-    (no trust-region bookkeeping or rejected steps), measured on the SPEC §5 protocol; the LM
-    fallback keeps the damped solver's robustness for poor starts. Both are bounded
-    (`min(max_steps, GN_STEPS)`, then `max_steps`) and differentiable through the solution
-    (implicit adjoint). Under `vmap` the `cond` becomes a select and both run.
-    Returns `(y, status, steps, cost)`: the status of the solver whose solution is returned,
-    the steps of both, and the cost `‖fn(y)‖²` (`inf` when not finite)."""
-    gn = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
-    sol = optx.least_squares(fn, gn, y0, args=args, max_steps=min(max_steps, GN_STEPS), throw=False)
-
-    def cost(y):
-        r = fn(y, args)
-        return jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r**2), jnp.inf)
-
-    c, c0 = jax.vmap(cost)(jnp.stack([sol.value, y0]))  # one trace of the residual for both
-    ok = (sol.result == optx.RESULTS.successful) & (c <= c0) & jnp.isfinite(c)
-    k = jnp.asarray(sol.stats["num_steps"], jnp.int32)
-
-    def lm(_):
-        y, st, k_lm = _lm(fn, y0, args, max_steps, rtol, atol)
-        return y, st, k + jnp.asarray(k_lm, jnp.int32), cost(y)
-
-    return jax.lax.cond(ok, lambda _: (sol.value, jnp.asarray(val.Status.OK, jnp.int32), k, c), lm, None)
-
-
-def _chi2_plausible(cost, dof):
-    """`cost ≤ dof + 6 √(2 dof)`: a χ²_dof value, not a local minimum (the rule of
-    `rank4.translation_direction`)."""
-    return cost <= dof + 6.0 * np.sqrt(2.0 * dof)
-
-
-def _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol):
-    """The least-squares fit from the starts in turn (a `scan`, so one compiled solver), each tried only while
-    the best cost so far, in units of `sig2`, is implausible as a χ² value with
-    8m − (3m + 7) degrees of freedom (a local minimum): usually the first start only. The
-    solution of least cost. Returns `(frame, p, status, steps, cost, starts_tried)`."""
-    m = ht.shape[0]
-    dof = 5 * m - 7
-
-    def one(b):
-        A0, b0 = _start_from_b(b, ht)
-        frame = _Frame.make(b0, A0)
-        p, st, k, cost = _gauss_newton_or_lm(_weighted_residuals, jnp.zeros(7, ht.dtype), (frame, ht, W),
-                                             max_steps, rtol, atol)
-        A, b = frame.ab(p)
-        return A, b, st, jnp.asarray(k, jnp.int32), cost
-
-    def body(carry, b):
-        best, tried = carry
-        done = (tried > 0) & (_chi2_plausible(best[4] / sig2, dof) | (dof <= 0))
-
-        def run(_):
-            cand = one(b)
-            better = cand[4] < best[4]
-            pick = jax.tree.map(lambda c, o: jnp.where(better, c, o), cand[:3], best[:3])
-            return (*pick, best[3] + cand[3], jnp.minimum(cand[4], best[4])), tried + 1
-
-        return jax.lax.cond(done, lambda _: carry, run, None), None
-
-    d = ht.dtype
-    init = ((jnp.zeros((3, 3), d), starts[0], jnp.asarray(val.Status.NONFINITE_RESULT, jnp.int32),
-             jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf, d)), jnp.zeros((), jnp.int32))
-    ((A, b, st, k, cost), tried), _ = jax.lax.scan(body, init, starts)
-    frame = _Frame.make(b, A)  # re-centred at the solution: p = 0 there
-    return frame, jnp.zeros(7, d), st, k, cost, tried
-
-
-def _weighted_solution(frame, ht, W):
-    """`(μ_i, ω_i)` (m, 4) at `p = 0`."""
-    A, b = frame.ab(jnp.zeros(7, ht.dtype))
-    fused = ht.shape[0] <= _FUSED_MAX_PLANES
-    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused)[1])(ht, W)
-
-
-def _plane_out(frame, p, h, Wi, Tpi, T, fused=True):
-    """`(r_i, out_i)`: the reduced residual (9,) and the pixel-frame representative (9,) of
-    one plane as functions of the gauge parameters `p` and the joint-frame estimate `h̃_i`."""
-    A, b = frame.ab(p)
-    r, u = _plane_fit(A, b, h, Wi, fused)
-    return r, _to_frame(_plane_model(A, b, u), Tpi, T)
-
-
-def _weighted_cov(frame, ht, W, V, Tpi, T):
-    """First-order covariance factors of the weighted fit, in units of the weights
-    (`Δh̃_i = V_i ζ_i`, `ζ_i` white, `V_i Vᵢᵀ = C̃_i`). With `J_i = ∂r_i/∂p`, `D_i = ∂r_i/∂h̃_i`,
-    `E_i = ∂out_i/∂p`, `F_i = (∂out_i/∂h̃_i) V_i` and `S = Σ J_iᵀ J_i` (Gauss–Newton, exact
-    at zero residual): `Δp = −Σ_k P_k ζ_k` with `P_k = S⁻¹ J_kᵀ D_k V_k` (7, 9), and
-    `Δout_i = −E_i Δp … = Σ_k (δ_ik F_i − E_i P_k) ζ_k`, so
-
-    `Cov_ij = E_i G E_jᵀ − E_i Z_j − Z_iᵀ E_jᵀ + δ_ij F_i F_iᵀ`, `G = Σ_k P_k P_kᵀ`, `Z_k = P_k F_kᵀ`.
-
-    Everything is per plane (O(m)); the (9m, 9m) matrix only when asked for.
-    Returns `(E (m, 9, 7), G (7, 7), Z (m, 7, 9), F (m, 9, 9))`."""
-    p = jnp.zeros(7, ht.dtype)
-    fused = ht.shape[0] <= _FUSED_MAX_PLANES
-
-    def blocks(h, Wi, Vi):
-        (Jp, Jh), (Ep, Eh) = jax.jacfwd(_plane_out, argnums=(1, 2))(frame, p, h, Wi, Tpi, T, fused)
-        return Jp, jnp.matmul(Jh, Vi, precision=_HI), Ep, jnp.matmul(Eh, Vi, precision=_HI)
-
-    J, DV, E, F = jax.vmap(blocks)(ht, W, V)
-    S = jnp.einsum("mra,mrb->ab", J, J, precision=_HI)
-    Si = jnp.linalg.inv(S)  # 7×7, once per fit (not inside a vmap)
-    P = jnp.einsum("ab,mrb,mrk->mak", Si, J, DV, precision=_HI)
-    G = jnp.einsum("mak,mbk->ab", P, P, precision=_HI)
-    Z = jnp.einsum("mak,mik->mai", P, F, precision=_HI)
-    return E, G, Z, F
-
-
-def _weighted_cov_assemble(E, G, Z, F, full: bool):
-    """The covariance of [`_weighted_cov`][]: per-plane blocks (m, 9, 9), or (9m, 9m)."""
-    FF = jnp.einsum("mik,mjk->mij", F, F, precision=_HI)
-    if not full:
-        EZ = jnp.einsum("mia,maj->mij", E, Z, precision=_HI)
-        return jnp.einsum("mia,ab,mjb->mij", E, G, E, precision=_HI) - EZ - jnp.swapaxes(EZ, 1, 2) + FF
-    m = E.shape[0]
-    Ef = E.reshape(9 * m, 7)
-    EZ = Ef @ jnp.swapaxes(Z, 0, 1).reshape(7, 9 * m)
-    return Ef @ G @ Ef.T - EZ - EZ.T + block_diag(FF)
-
-
-# --------------------------------------------------------------------------------------------
-# maximum likelihood (consistent bundle adjustment)
-
-
-def _ml_point_residual(H, u, x, xp, Li, lv):
-    """Whitened pixel residual (4,) of one match for the corrected normalised point `u` (2,)."""
-    (c, l), (cp, lp) = lv
-    y = H @ jnp.append(u, 1.0)
-    r = jnp.concatenate([x - (c + l * u), xp - (cp + lp * y[:2] / y[2])])
-    return Li @ r
-
-
-def _ml_point_jacobian(H, u, Li, lv):
-    """`∂r/∂u` (4, 2) of [`_ml_point_residual`][], closed form."""
-    (c, l), (cp, lp) = lv
-    y = H @ jnp.append(u, 1.0)
-    Dpi = jnp.stack([jnp.stack([1 / y[2], 0.0 * y[2], -y[0] / y[2] ** 2]),
-                     jnp.stack([0.0 * y[2], 1 / y[2], -y[1] / y[2] ** 2])])
-    J = jnp.concatenate([-l * jnp.eye(2, dtype=u.dtype), -lp * (Dpi @ H[:, :2])], axis=0)
-    return Li @ J
-
-
-def _ml_correct(H, x, xp, Li, lv, iters):
-    """Corrected point of one match: Gauss–Newton on 2 unknowns (closed-form 2×2 solves),
-    `iters` steps not differentiated, then one differentiable step."""
-    (c, l), _ = lv
-
-    def gn(H_, u):
-        r = _ml_point_residual(H_, u, x, xp, Li, lv)
-        J = _ml_point_jacobian(H_, u, Li, lv)
-        return u - solve_small(J.T @ J, J.T @ r)
-
-    Hs = jax.lax.stop_gradient(H)
-    u = jax.lax.fori_loop(0, iters, lambda _, u: gn(Hs, u), (x - c) / l)
-    return gn(H, jax.lax.stop_gradient(u))
-
-
-def _ml_residuals(q, args):
-    frame, x, xp, mask, Li, lv, iters = args
-    m = x.shape[0]
-    A, b = frame.ab(q[:7])
-    Hs = A[None] + b[None, :, None] * q[7:].reshape(m, 1, 3)
-
-    def plane(H, xi, xpi, Lii):
-        def point(a, ap, La):
-            u = _ml_correct(H, a, ap, La, lv, iters)
-            return _ml_point_residual(H, u, a, ap, La, lv)
-
-        return jax.vmap(point)(xi, xpi, Lii)
-
-    r = jax.vmap(plane)(Hs, x, xp, Li)
-    return jnp.where(mask[..., None], r, 0.0).reshape(-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -700,59 +238,98 @@ def joint_homographies(
     when asked for (`Hs, cov`, `Hs, info` or `Hs, cov, info`).
     Under `jit`: NaN and a status instead of errors.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
-    if return_cov not in (False, True, "full"):
-        raise ValueError(f"return_cov must be False, True or 'full', got {return_cov!r}")
+    _check_options(method, return_cov)
     from .rank4 import as_padded
 
     x, xp, mask = as_padded(planes, min_points=4, min_planes=METHODS[method], route=method)
     m, n = mask.shape
-    L, Linv, absolute = _noise_factors(m, n, x.dtype, sigma, sigmas, point_cov, mask)
-    prep = _prepare(x, xp, mask, L)
-    plane_status = prep["status"]
+    noise = _noise_factors(m, n, x.dtype, sigma, sigmas, point_cov, mask)
+    prep = _prepare(x, xp, mask, noise.L)
+    _check_planes(prep.status, method)
+    sig2 = jnp.ones((), x.dtype) if noise.absolute else prep.sig2
+    if method != "independent":
+        _check_distinct(prep, method, sig2)
+    fit = _run(method, x, xp, mask, noise.Linv, prep, sig2, max_steps, rtol, atol, n_starts, return_cov == "full")
+    status = _status(method, prep.status, fit.Hs, fit.status)
+    if throw:
+        _raise_if_failed(method, status, fit.steps, max_steps, rtol, atol)
+    keep = _keep(method, prep.status, status)
+    Hs = jnp.where(keep, fit.Hs, jnp.nan)
+    result = [Hs]
+    if return_cov:
+        result.append(_scaled_cov(method, fit.cov, keep, prep.status, sig2, return_cov == "full"))
+    if return_info:
+        result.append(_info(method, Hs, x, xp, mask, noise.L, prep.status, fit, status, sig2))
+    return result[0] if len(result) == 1 else tuple(result)
+
+
+# --------------------------------------------------------------------------------------------
+# the steps of joint_homographies
+
+
+def _check_options(method, return_cov):
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
+    if return_cov not in (False, True, "full"):
+        raise ValueError(f"return_cov must be False, True or 'full', got {return_cov!r}")
+
+
+def _check_planes(plane_status, method):
+    """Eager: a plane whose own DLT failed is an input error."""
     if val.is_concrete(plane_status):
         bad = np.flatnonzero(np.asarray(plane_status) != val.Status.OK)
         if bad.size:
             raise ValueError(f"planes[{int(bad[0])}]: degenerate configuration (its own DLT failed; "
                              f"collinear or coincident points?); method={method!r}")
-    sig2 = jnp.ones((), x.dtype) if absolute else prep["sig2"]
-    if method != "independent":
-        _check_distinct(prep, method, sig2)
-    out = _run(method, x, xp, mask, Linv, prep, sig2, max_steps, rtol, atol, n_starts, return_cov == "full")
-    Hs, cov, status, steps, cost, tried = out
-    bad = plane_status != val.Status.OK
+
+
+def _status(method, plane_status, Hs, status):
+    """The status of the call from the planes' and the fit's (int32): for "independent" the
+    worst plane's; otherwise the first failed plane's, else the fit's, else `NONFINITE_RESULT`
+    where `Hs` is not finite."""
     if method == "independent":  # planes are separate: only the failed ones are NaN
-        status = jnp.max(plane_status).astype(jnp.int32)
-        keep = ~bad[:, None, None]
-    else:
-        status = jnp.where(jnp.any(bad), plane_status[jnp.argmax(bad)], status).astype(jnp.int32)
-        status = jnp.where(jnp.all(jnp.isfinite(Hs)) | (status != val.Status.OK), status,
-                           val.Status.NONFINITE_RESULT).astype(jnp.int32)
-        keep = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
-    if throw and val.is_concrete(status) and int(status) != val.Status.OK:
+        return jnp.max(plane_status).astype(jnp.int32)
+    bad = plane_status != val.Status.OK
+    status = jnp.where(jnp.any(bad), plane_status[jnp.argmax(bad)], status).astype(jnp.int32)
+    return jnp.where(jnp.all(jnp.isfinite(Hs)) | (status != val.Status.OK), status,
+                     val.Status.NONFINITE_RESULT).astype(jnp.int32)
+
+
+def _keep(method, plane_status, status):
+    """Where the homographies are returned (elsewhere NaN): for "independent" the planes whose
+    DLT succeeded, (m, 1, 1); otherwise all or none, for `OK` or `MAX_STEPS`."""
+    if method == "independent":
+        return ~(plane_status != val.Status.OK)[:, None, None]
+    return (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
+
+
+def _raise_if_failed(method, status, steps, max_steps, rtol, atol):
+    if val.is_concrete(status) and int(status) != val.Status.OK:
         raise RuntimeError(
             f"joint_homographies(method={method!r}): {val.Status(int(status)).name} after {int(steps)} "
             f"solver steps in all (max_steps={max_steps} per solver run, rtol={rtol}, atol={atol}); pass "
             "throw=False to get the last iterate and the status"
         )
-    Hs = jnp.where(keep, Hs, jnp.nan)
-    result = [Hs]
-    if return_cov:
-        if method == "independent" and return_cov == "full":
-            ok9 = jnp.repeat(~bad, 9)
-            keep_cov = ok9[:, None] & ok9[None, :]
-        else:
-            keep_cov = keep
-        cov = jnp.where(keep_cov, cov * sig2, jnp.nan)
-        result.append(0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
-    if return_info:
-        if method not in ("weighted", "ml"):  # the routes without a cost of their own
-            cost = _sampson_cost(Hs, x, xp, mask, L)
-        dof = _dof(method, m, jnp.sum(mask))
-        result.append(JointInfo(status, plane_status, steps, cost, jnp.sqrt(sig2), tried,
-                                cost / sig2 / jnp.maximum(dof, 1), dof))
-    return result[0] if len(result) == 1 else tuple(result)
+
+
+def _scaled_cov(method, cov, keep, plane_status, sig2, full):
+    """The covariance in absolute units (`sig2`), symmetrised, NaN where not kept (for
+    "independent" and `full`: the rows and columns of the failed planes)."""
+    if method == "independent" and full:
+        ok9 = jnp.repeat(~(plane_status != val.Status.OK), 9)
+        keep = ok9[:, None] & ok9[None, :]
+    cov = jnp.where(keep, cov * sig2, jnp.nan)
+    return 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
+
+
+def _info(method, Hs, x, xp, mask, L, plane_status, fit, status, sig2):
+    """The `JointInfo` of a call (the Sampson χ² as the cost of the closed-form routes)."""
+    cost = fit.cost
+    if method not in ("weighted", "ml"):  # the routes without a cost of their own
+        cost = _sampson_cost(Hs, x, xp, mask, L)
+    dof = _dof(method, x.shape[0], jnp.sum(mask))
+    return JointInfo(status, plane_status, fit.steps, cost, jnp.sqrt(sig2), fit.starts,
+                     cost / sig2 / jnp.maximum(dof, 1), dof)
 
 
 def _dof(method, m, n_points):
@@ -807,7 +384,7 @@ def _sampson_cost(Hs, x, xp, mask, L):
     return jnp.sum(jax.vmap(plane)(Hs, x, xp, L, mask))
 
 
-def _check_distinct(prep, method, sig2):
+def _check_distinct(prep: _Prepared, method, sig2):
     """Eager checks on the per-plane estimates `h̃_i` (joint frame) with their covariances
     `C̃_i` scaled by `sig2`:
 
@@ -822,7 +399,7 @@ def _check_distinct(prep, method, sig2):
     zero-baseline test unless they are all "same"; duplicates are found among neighbours in the
     order of a fixed projection), so it stays cheap at m = 200.
     """
-    ht, Gt = prep["ht"], prep["Gt"]
+    ht, Gt = prep.ht, prep.Gt
     if not (val.is_concrete(ht) and val.is_concrete(sig2)):
         return
     h, Gn, s2 = np.asarray(ht, np.float64), np.asarray(Gt, np.float64), float(sig2)
@@ -868,25 +445,27 @@ def _check_distinct(prep, method, sig2):
         )
 
 
-def _run(method, x, xp, mask, Linv, prep, sig2, max_steps, rtol, atol, n_starts, full):
+# --------------------------------------------------------------------------------------------
+# dispatch
+
+
+def _run(method, x, xp, mask, Linv, prep: _Prepared, sig2, max_steps, rtol, atol, n_starts, full) -> _FitResult:
     """The fit of `method` and its first-order covariance in units of the noise factors: the
     per-plane blocks (m, 9, 9), or the whole (9m, 9m) when `full` (cheap next to the fit, so
     always computed: one compilation per method and shape; under `jit` it is dropped when
-    unused). Returns `(Hs, cov, status, steps, cost, starts)`."""
-    one = jnp.ones((), jnp.int32)
+    unused). "ml" starts from the weighted fit; its steps count both."""
     if method == "independent":
-        return (*_run_independent(prep, full), one)
+        return _run_independent(prep, full)
     if method in _RANK4_ROUTES:
-        return (*_run_rank4(method, x, xp, mask, prep, max_steps, full), one)
-    out = _run_weighted(prep, sig2, max_steps, rtol, atol, n_starts, full)
+        return _run_rank4(method, x, xp, mask, prep, max_steps, full)
+    wr = _run_weighted(prep, sig2, max_steps, rtol, atol, n_starts, full)
     if method == "weighted":
-        return out[:6]
-    frame, w, steps = out[6], out[7], out[3]
-    Hs, cov, status, steps_ml, cost = _run_ml(x, xp, mask, Linv, prep, frame, w, max_steps, rtol, atol, full)
-    return Hs, cov, status, steps + steps_ml, cost, out[5]
+        return wr.fit
+    ml = _run_ml(x, xp, mask, Linv, prep, wr.gauge, wr.w, max_steps, rtol, atol, full)
+    return ml._replace(steps=wr.fit.steps + ml.steps, starts=wr.fit.starts)
 
 
-def _run_rank4(method, x, xp, mask, prep, max_steps, full):
+def _run_rank4(method, x, xp, mask, prep: _Prepared, max_steps, full) -> _FitResult:
     """The routes through [`hetero_h.rank4`][] in the joint frame (§3–4.2):
 
     - "svd": the per-plane estimates projected onto the rank-4 subspace of their plain SVD;
@@ -900,7 +479,7 @@ def _run_rank4(method, x, xp, mask, prep, max_steps, full):
     (NaN; use "weighted" or "ml")."""
     from . import rank4
 
-    ht, Gt, T, Tpi = prep["ht"], prep["Gt"], prep["T"], prep["Tpi"]
+    ht, Gt, T, Tpi = prep.ht, prep.Gt, prep.T, prep.Tpi
     Hs = ht.reshape(-1, 3, 3)
     m = Hs.shape[0]
     if method == "svd":
@@ -913,10 +492,11 @@ def _run_rank4(method, x, xp, mask, prep, max_steps, full):
         U, uinfo = rank4.subspace_from_translation(Hs, t, return_info=True)
         status = jnp.where(tinfo.status != val.Status.OK, tinfo.status, uinfo.status).astype(jnp.int32)
         steps = jnp.asarray(tinfo.steps, jnp.int32)
-        Hn = _constrained_all(x, xp, mask, U, T, prep["Tp"])
+        Hn = _constrained_all(x, xp, mask, U, T, prep.Tp)
     Hs_pix = _pixel_all(Hn, Tpi, T)
     nan = jnp.full((9 * m, 9 * m) if full else (m, 9, 9), jnp.nan, x.dtype)
-    return Hs_pix, nan, status.astype(jnp.int32), steps, jnp.full((), jnp.nan, x.dtype)
+    return _FitResult(Hs_pix, nan, status.astype(jnp.int32), steps, jnp.full((), jnp.nan, x.dtype),
+                      jnp.ones((), jnp.int32))
 
 
 @jax.jit
@@ -934,50 +514,13 @@ def _pixel_all(Hn, Tpi, T):
 
 
 @functools.partial(jax.jit, static_argnames=("full",))
-def _run_independent(prep, full):
-    G = prep["G"]
+def _run_independent(prep: _Prepared, full) -> _FitResult:
+    """The per-plane estimates and their covariances (block diagonal for `full`)."""
+    G = prep.G
     cov = jnp.einsum("mik,mjk->mij", G, G, precision=_HI)
     dtype = G.dtype
-    return (prep["H"], block_diag(cov) if full else cov, jnp.asarray(val.Status.OK, jnp.int32),
-            jnp.zeros((), jnp.int32), jnp.full((), jnp.nan, dtype))
-
-
-@functools.partial(jax.jit, static_argnames=("max_steps", "n_starts", "full"))
-def _run_weighted(prep, sig2, max_steps, rtol, atol, n_starts, full):
-    ht, W, T, Tpi = prep["ht"], prep["W"], prep["T"], prep["Tpi"]
-    m = ht.shape[0]
-    starts = jax.lax.stop_gradient(_grid_starts(ht, 256, n_starts))
-    frame, p, status, steps, cost, tried = _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol)
-    u = _weighted_solution(frame, ht, W)
-    A, b = frame.ab(p)
-    Hs = jax.vmap(lambda ui: _to_frame(_plane_model(A, b, ui), Tpi, T))(u).reshape(m, 3, 3)
-    cov = _weighted_cov_assemble(*_weighted_cov(frame, ht, W, prep["V"], Tpi, T), full)
-    return Hs, cov, status, steps, cost, tried, frame, u[:, 1:] / u[:, :1]
-
-
-@functools.partial(jax.jit, static_argnames=("max_steps", "full"))
-def _run_ml(x, xp, mask, Linv, prep, frame, w, max_steps, rtol, atol, full):
-    """Joint ML started from the weighted solution `(frame, w)` (its `p = 0`)."""
-    m = x.shape[0]
-    T, Tpi = prep["T"], prep["Tpi"]
-    c, l = _masked_centroid_scale(x, mask)
-    cp, lp = _masked_centroid_scale(xp, mask)
-    args = (frame, x, xp, mask, Linv, ((c, l), (cp, lp)), 4)
-    q0 = jnp.concatenate([jnp.zeros(7, x.dtype), w.reshape(-1)])
-    q, status, steps = _lm(_ml_residuals, q0, args, max_steps, rtol, atol)
-    r = _ml_residuals(q, args)
-
-    def out(q):
-        A, b = frame.ab(q[:7])
-        return jax.vmap(lambda wi: _to_frame(A + jnp.outer(b, wi), Tpi, T))(q[7:].reshape(m, 3))
-
-    Hs = out(q).reshape(m, 3, 3)
-    J = jax.jacfwd(_ml_residuals)(q, args)  # the reduced (Schur-complement) Jacobian
-    O = jax.jacfwd(out)(q).reshape(9 * m, -1)
-    cov = O @ jnp.linalg.solve(J.T @ J, O.T)  # m ≲ 10: the (9m, 9m) matrix is small
-    if not full:
-        cov = jnp.einsum("iaib->iab", cov.reshape(m, 9, m, 9))
-    return Hs, cov, status, steps, jnp.sum(r**2)
+    return _FitResult(prep.H, block_diag(cov) if full else cov, jnp.asarray(val.Status.OK, jnp.int32),
+                      jnp.zeros((), jnp.int32), jnp.full((), jnp.nan, dtype), jnp.ones((), jnp.int32))
 
 
 def transfer_mse(Hs: Float[Array, "m 3 3"], planes) -> Float[Array, ""]:
@@ -1005,5 +548,5 @@ def joint_normalization(planes) -> tuple[Float[Array, "3 3"], Float[Array, "3 3"
     from .rank4 import as_padded
 
     x, xp, mask = as_padded(planes, min_points=1)
-    T, _, Tp, _ = _joint_frame(x, xp, mask)
-    return T, Tp
+    fr = _joint_frame(x, xp, mask)
+    return fr.T, fr.Tp

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import hetero_h as hh
-from hetero_h import joint, rank4
+from hetero_h import _joint_frame, _joint_weighted, joint, rank4
 from hetero_h import montecarlo as mc
 from hetero_h import synthetic as syn
 from hetero_h._linalg import householder_basis
@@ -514,7 +514,7 @@ def test_plane_estimate_equals_the_public_functions(noisy):
     x, xp = noisy
     mask = jnp.ones((M, N), bool).at[2, 15:].set(False)
     L = jnp.broadcast_to(jnp.diag(jnp.array([1.0, 2.0, 0.5, 1.5])), (M, N, 4, 4))
-    H, G, st, rss, q2 = joint._plane_estimates(x, xp, L, mask)
+    H, G, st, rss, q2 = _joint_frame._plane_estimates(x, xp, L, mask)
     for i in range(M):
         k = int(mask[i].sum())
         a, b = x[i, :k], xp[i, :k]
@@ -534,7 +534,7 @@ def test_whitening_is_a_pseudo_inverse_factor():
     h = rng.normal(size=9)
     h /= np.linalg.norm(h)
     G = (np.eye(9) - np.outer(h, h)) @ rng.normal(size=(9, 40)) * 3e-3
-    W, V = (np.asarray(a) for a in joint._whitening(jnp.asarray(G), jnp.asarray(-2.0 * h)))
+    W, V = (np.asarray(a) for a in _joint_frame._whitening(jnp.asarray(G), jnp.asarray(-2.0 * h)))
     C = G @ G.T
     np.testing.assert_allclose(W.T @ W, np.linalg.pinv(C, rcond=1e-10, hermitian=True), rtol=1e-9,
                                atol=1e-9 * np.abs(np.linalg.pinv(C)).max())
@@ -549,8 +549,8 @@ def test_grid_residual_equals_the_rank1_fit(noisy):
     their projections are close to rank 1, where 8 power iterations converge."""
     x, xp = noisy
     mask = jnp.ones((M, N), bool)
-    ht = joint._prepare(x, xp, mask, jnp.broadcast_to(jnp.eye(4), (M, N, 4, 4)))["ht"]
-    B = np.asarray(joint._hemisphere(256, ht.dtype))
+    ht = _joint_frame._prepare(x, xp, mask, jnp.broadcast_to(jnp.eye(4), (M, N, 4, 4))).ht
+    B = np.asarray(_joint_weighted._hemisphere(256, ht.dtype))
     direct = []
     for b in B[::17]:
         Nb = np.asarray(householder_basis(jnp.asarray(b)))
@@ -561,11 +561,11 @@ def test_grid_residual_equals_the_rank1_fit(noisy):
 
     def res(b):
         Nb = householder_basis(b)
-        return joint._top_eigen(jnp.einsum("aA,cB,akcl->AkBl", Nb, Nb, R).reshape(6, 6))[0]
+        return _joint_weighted._top_eigen(jnp.einsum("aA,cB,akcl->AkBl", Nb, Nb, R).reshape(6, 6))[0]
 
     grid = np.asarray(jax.vmap(res)(jnp.asarray(B)))
     np.testing.assert_allclose(grid[::17], direct, rtol=1e-6, atol=1e-12)
-    pick = np.asarray(joint._grid_starts(ht, 256, 1))[0]
+    pick = np.asarray(_joint_weighted._grid_starts(ht, 256, 1))[0]
     assert grid[np.argmin(np.abs(B @ pick - 1.0))] == grid.min()
 
 
@@ -573,10 +573,10 @@ def test_gauss_newton_falls_back_to_levenberg_marquardt():
     """`log y = 1` from y = 10: the undamped Gauss–Newton step overshoots to y < 0 (NaN), so
     Levenberg–Marquardt from the start is used; a benign problem keeps the Gauss–Newton result."""
     f = lambda y, _: jnp.log(y) - 1.0  # noqa: E731
-    y, st, k, cost = joint._gauss_newton_or_lm(f, jnp.array([10.0]), None, 100, 1e-10, 1e-10)
+    y, st, k, cost = _joint_weighted._gauss_newton_or_lm(f, jnp.array([10.0]), None, 100, 1e-10, 1e-10)
     assert int(st) == hh.Status.OK and abs(float(y[0]) - np.e) < 1e-9 and int(k) > 1 and float(cost) < 1e-20
     g = lambda y, _: jnp.stack([y[0] - 2.0, 3.0 * (y[1] + 1.0)])  # noqa: E731
-    y, st, k, cost = joint._gauss_newton_or_lm(g, jnp.zeros(2), None, 100, 1e-10, 1e-10)
+    y, st, k, cost = _joint_weighted._gauss_newton_or_lm(g, jnp.zeros(2), None, 100, 1e-10, 1e-10)
     import lineax as lx
     import optimistix as optx
 
@@ -584,7 +584,7 @@ def test_gauss_newton_falls_back_to_levenberg_marquardt():
                             jnp.zeros(2), max_steps=100, throw=False)
     assert int(st) == hh.Status.OK and int(k) == int(gn.stats["num_steps"])  # no LM steps added
     np.testing.assert_allclose(y, [2.0, -1.0], atol=1e-12)
-    y, st, k, _ = joint._gauss_newton_or_lm(f, jnp.array([10.0]), None, 2, 1e-10, 1e-10)
+    y, st, k, _ = _joint_weighted._gauss_newton_or_lm(f, jnp.array([10.0]), None, 2, 1e-10, 1e-10)
     assert int(st) == hh.Status.MAX_STEPS and int(k) == 2 + 2
 
 

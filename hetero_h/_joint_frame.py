@@ -1,0 +1,246 @@
+"""The input side of the joint fits ([`hetero_h.joint`][]): the noise model, the per-plane
+estimates, the joint normalisation frame (§4.2) and the gauge reference of `(A, b)`.
+
+Private to the joint family (`joint`, `_joint_weighted`, `_joint_ml`).
+"""
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from . import _validation as val
+from ._linalg import householder_basis, mm, mv, sqrt_psd
+from .covariance import _checked, _normalized_frame_jacobian
+from .dlt import denormalize_with, representative
+from .noise_level import _noise_level_in_frame
+from .normalization import _transform
+
+_HI = jax.lax.Precision.HIGHEST
+
+
+# --------------------------------------------------------------------------------------------
+# input
+
+
+class _Noise(NamedTuple):
+    """The noise model of a call (`_noise_factors`)."""
+
+    L: Array  # (m, n, 4, 4), L Lᵀ = Π_p
+    Linv: Array  # (m, n, 4, 4), for whitening the ML residuals
+    absolute: bool  # whether the level was given (else unit, σ̂² pooled later)
+
+
+def _noise_factors(m, n, dtype, sigma, sigmas, point_cov, mask=None) -> _Noise:
+    """Per-point factors `L` (m, n, 4, 4) with `L Lᵀ = Π_p`, their inverses (for whitening the
+    ML residuals), and whether the level is absolute (given) rather than unit. Blocks at masked
+    slots (`mask` (m, n)) are ignored (replaced by the identity; NaN padding included)."""
+    given = [a is not None for a in (sigma, sigmas, point_cov)]
+    if sum(given) > 1:
+        raise ValueError("give at most one of sigma, sigmas, point_cov")
+    if point_cov is not None:
+        if not (hasattr(point_cov, "shape") and np.ndim(point_cov) == 4):
+            point_cov = jnp.stack([jnp.concatenate(
+                [jnp.asarray(c, dtype), jnp.broadcast_to(jnp.eye(4, dtype=dtype), (n - np.shape(c)[0], 4, 4))])
+                for c in point_cov])
+        P = val.covariance("point_cov", val.masked_blocks(point_cov, mask), (m, n, 4, 4))
+        L = sqrt_psd(P.astype(dtype))
+        if val.is_concrete(L):  # once per call, not inside a large vmap (SPEC §3)
+            Li = jnp.asarray(np.linalg.pinv(np.asarray(L, np.float64)), dtype)
+        else:
+            Li = jnp.linalg.pinv(L)
+        return _Noise(L, Li, True)
+    if sigmas is not None:
+        s = val.positive("sigmas", jnp.asarray(sigmas, dtype), shape=(2,))
+        d = jnp.stack([s[0], s[0], s[1], s[1]])
+        absolute = True
+    else:
+        s = jnp.asarray(1.0, dtype) if sigma is None else val.positive("sigma", sigma).astype(dtype)
+        d = jnp.full((4,), s, dtype)
+        absolute = sigma is not None
+    eye = lambda v: jnp.broadcast_to(jnp.diag(v), (m, n, 4, 4))  # noqa: E731
+    return _Noise(eye(d), eye(1.0 / d), absolute)
+
+
+# --------------------------------------------------------------------------------------------
+# per-plane estimates (2-row normalised DLT), covariances and the noise level
+
+
+class _PlaneEstimate(NamedTuple):
+    """One plane's normalised DLT (`_plane_estimate`; (m, …) for `_plane_estimates`)."""
+
+    H: Array  # (3, 3) pixel representative (NaN when the DLT failed)
+    G: Array  # (9, 4n) noise-weighted Jacobian Ξ Π^{1/2}
+    status: Array  # ()
+    rss: Array  # () eq. 40's ‖ς‖²
+    q2: Array  # () eq. 40's ‖Q‖_F²
+
+
+def _plane_estimate(x, xp, L, mask) -> _PlaneEstimate:
+    """One plane (padded, `mask` (n,) its points), a `_PlaneEstimate`: the normalised
+    DLT of the kept points (pixel representative), the noise-weighted Jacobian `G = Ξ Π^{1/2}`
+    (9, 4n; zero columns at padding), status, and eq. 40's `‖ς‖²`, `‖Q‖_F²`.
+
+    One analysis of the normalised DLT in its own frame gives all three (the estimate, eq. 16's
+    Jacobian, for which the T-terms vanish with two rows, and eq. 40's terms): what
+    `normalized_dlt`, `normalized_dlt_noise_jacobian` and `estimate_noise_level` compute one
+    by one (tested equal)."""
+    x, xp, _, mask = _checked(x, xp, 2, mask)
+    # a few planes per call: LAPACK's eigensolver beats the written-out iteration (built for large
+    # batches) by ~700 small kernels per call
+    nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False, eigen="lapack")
+    ok = nj.info.status == val.Status.OK
+    H = jnp.where(ok, representative(denormalize_with(nj.Ht, *nj.frame)), jnp.nan)
+    # the weights and the noise level are held constant under differentiation (their data
+    # dependence moves the fit only in proportion to the residuals, SPEC §3)
+    nj = jax.lax.stop_gradient(nj)
+    n = x.shape[0]
+    cols = jnp.repeat(mask, 4)[None, :]
+    Xi = jnp.where(cols & ok, nj.pixel(nj.direct), 0.0)
+    # zero at padding whatever the padded noise factors hold (NaN included)
+    X3 = Xi.reshape(9, n, 4)  # Ξ_p L_p per point as four multiply-adds (a dot per point is slow)
+    G = jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(9, 4 * n), 0.0)
+    w = mask.astype(x.dtype)
+    nl = _noise_level_in_frame(x, xp, w, nj.frame, nj.Ht, nj.direct.reshape(9, -1), jnp.ones((), x.dtype),
+                               nj.info.status, nj.info.sv_ratio)
+    return _PlaneEstimate(H, G, nj.info.status, nl.rss, nl.q_norm2)
+
+
+_plane_estimates = jax.jit(jax.vmap(_plane_estimate))
+"""All planes (m, …) at once, eager or under `jit`/`vmap` (one compilation per padded shape):
+`_plane_estimate` per plane on its masked points."""
+
+
+def _masked_centroid_scale(x, mask):
+    """Centroid and scale `l` of §5.2.1 over the points of all planes where `mask` is True."""
+    w = mask.astype(x.dtype)[..., None]
+    N = jnp.sum(w)
+    c = jnp.sum(w * x, axis=(0, 1)) / N
+    l = jnp.sqrt(jnp.sum(w * (x - c) ** 2) / (2 * N))
+    return c, l
+
+
+class _JointNorm(NamedTuple):
+    """The joint normalisation (§4.2): `T`, `T⁻¹` (view 1) and `T'`, `T'⁻¹` (view 2)."""
+
+    T: Array
+    Ti: Array
+    Tp: Array
+    Tpi: Array
+
+
+def _joint_frame(x, xp, mask) -> _JointNorm:
+    """The joint normalisation (§4.2) of padded matches, closed form."""
+    c, l = _masked_centroid_scale(x, mask)
+    cp, lp = _masked_centroid_scale(xp, mask)
+    return _JointNorm(_transform(c, l, False), _transform(c, l, True), _transform(cp, lp, False),
+                      _transform(cp, lp, True))
+
+
+def _to_frame(H, Tl, Tr):
+    """`rep(Tl H Tr)` as a vector (9,)."""
+    return representative(jnp.matmul(Tl, jnp.matmul(H, Tr, precision=_HI), precision=_HI)).reshape(9)
+
+
+def _whitening(G, h):
+    """`(W (9, 9), V (9, 9))` with `Wᵀ W = C⁺` and `V Vᵀ = C` for `C = G Gᵀ` of rank 8 whose
+    null vector is `h` (9,) (the estimate: a representative's Jacobian `G` (9, k) is orthogonal
+    to it). With `P = I − ĥĥᵀ` (`ĥ = h/‖h‖`) and the Cholesky factor `L` of the regular
+    `C + s ĥĥᵀ` (`s = tr C / 8`): `W = L⁻¹ P`, `V = P L`. Both have rank 8 (`W h = 0`), so
+    `‖W d‖² = dᵀ C⁺ d` for every `d`. A 9×9 Cholesky factorisation per plane: cheaper than
+    the thin SVD of `Gᵀ` (k × 9) it replaces, and equal to it to ~1e-13 relative here (`C`
+    squares the condition number of `G`, 40–130 in the jointly normalised frame)."""
+    C = jnp.matmul(G, G.T, precision=_HI)
+    u = h / jnp.linalg.norm(h)
+    P = jnp.eye(9, dtype=G.dtype) - jnp.outer(u, u)
+    L = jnp.linalg.cholesky(C + (jnp.trace(C) / 8) * jnp.outer(u, u))
+    return jax.scipy.linalg.solve_triangular(L, P, lower=True), jnp.matmul(P, L, precision=_HI)
+
+
+class _Prepared(NamedTuple):
+    """What every route starts from (`_prepare`): the per-plane estimates in the pixel frame,
+    the same in the joint frame with their whitening, the pooled noise level and the frame."""
+
+    H: Array  # (m, 3, 3) per-plane pixel representatives
+    G: Array  # (m, 9, 4n) their noise-weighted Jacobians
+    status: Array  # (m,) per-plane DLT status
+    ht: Array  # (m, 9) joint-frame estimates h̃_i
+    W: Array  # (m, 9, 9) whitening, Wᵀ W = C̃⁺
+    V: Array  # (m, 9, 9) V Vᵀ = C̃
+    Gt: Array  # (m, 9, 4n) joint-frame Jacobians, C̃ = Gt Gtᵀ
+    sig2: Array  # () pooled σ̂² of eq. 40
+    T: Array
+    Ti: Array
+    Tp: Array
+    Tpi: Array
+
+
+def _prepare(x, xp, mask, L) -> _Prepared:
+    """Per-plane estimates, the joint frame, the joint-frame estimates `h̃_i` and whitening `W_i`."""
+    est = _plane_estimates(x, xp, L, mask)
+    return _Prepared(est.H, est.G, est.status, **_to_joint_frame(x, xp, mask, est)._asdict())
+
+
+class _InJointFrame(NamedTuple):
+    """The joint-frame part of `_Prepared`."""
+
+    ht: Array
+    W: Array
+    V: Array
+    Gt: Array
+    sig2: Array
+    T: Array
+    Ti: Array
+    Tp: Array
+    Tpi: Array
+
+
+@jax.jit
+def _to_joint_frame(x, xp, mask, est: _PlaneEstimate) -> _InJointFrame:
+    H, G = est.H, est.G
+    fr = _joint_frame(x, xp, mask)
+    to_joint = lambda h: _to_frame(h.reshape(3, 3), fr.Tp, fr.Ti)  # noqa: E731
+    ht = jax.vmap(to_joint)(H.reshape(-1, 9))
+    J = jax.vmap(jax.jacfwd(to_joint))(H.reshape(-1, 9))  # (m, 9, 9)
+    Gt = jnp.einsum("mij,mjk->mik", J, G, precision=_HI)
+    # The weights are held constant under differentiation: their data dependence moves the
+    # estimate only in proportion to the residuals (zero at noise-free data, SPEC §3).
+    Gt = jax.lax.stop_gradient(Gt)
+    W, V = jax.vmap(_whitening)(Gt, ht)
+    sig2 = jnp.sum(est.rss) / jnp.sum(est.q2)
+    return _InJointFrame(ht, W, V, Gt, sig2, *fr)
+
+
+# --------------------------------------------------------------------------------------------
+# gauge-fixed parameterisation of (A, b)
+
+
+class _Gauge(eqx.Module):
+    """Reference `(b₀, A₀)` of the gauge-fixed parameters of `(A, b)` (the module docstring of
+    [`hetero_h.joint`][]): `ab(p)` maps the 7 gauge parameters to `(A, b)`."""
+
+    b0: Array  # (3,)
+    Nb: Array  # (3, 2)
+    Y0: Array  # (6,) A₀ = N_b Y₀ (2×3), unit
+    NY: Array  # (6, 5)
+
+    @staticmethod
+    def make(b, A):
+        b0 = b / jnp.linalg.norm(b)
+        Nb = householder_basis(b0)
+        Y0 = mm(Nb.T, A).reshape(6)
+        Y0 = Y0 / jnp.linalg.norm(Y0)
+        return _Gauge(b0, Nb, Y0, householder_basis(Y0))
+
+    def ab(self, p):
+        """`(A (3, 3), b (3,))` for the 7 gauge parameters `p = (δ_b, δ_A)`."""
+        b = self.b0 + mv(self.Nb, p[:2])
+        b = b / jnp.linalg.norm(b)
+        A = mm(self.Nb, (self.Y0 + mv(self.NY, p[2:7])).reshape(2, 3))
+        A = A - jnp.outer(b, jnp.sum(b[:, None] * A, axis=0))
+        return A, b
+
+

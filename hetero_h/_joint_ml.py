@@ -1,0 +1,121 @@
+"""Joint maximum likelihood ([`hetero_h.joint`][], "ml"): consistent bundle adjustment with the
+corrected points eliminated per match (the Schur complement of the per-point blocks), started
+from the weighted fit.
+
+Private to the joint family (`joint`, `_joint_frame`, `_joint_weighted`).
+"""
+
+import functools
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from ._joint_frame import _Gauge, _masked_centroid_scale, _Prepared, _to_frame
+from ._joint_weighted import _FitResult, _lm
+from ._linalg import solve_small
+
+
+class _Centring(NamedTuple):
+    """Centroids and scales of the joint normalisation: view 1 `(c, l)`, view 2 `(cp, lp)`
+    (normalised `u` ↔ pixels `c + l u`)."""
+
+    c: Array
+    l: Array  # noqa: E741
+    cp: Array
+    lp: Array
+
+
+class _MLData(eqx.Module):
+    """The fixed arguments of `_ml_residuals`: the gauge reference, the padded matches, the
+    inverse noise factors, the centring and the number of undifferentiated Gauss–Newton steps
+    per corrected point."""
+
+    gauge: _Gauge
+    x: Array
+    xp: Array
+    mask: Array
+    Li: Array
+    lv: _Centring
+    iters: int = eqx.field(static=True)
+
+
+def _ml_point_residual(H, u, x, xp, Li, lv):
+    """Whitened pixel residual (4,) of one match for the corrected normalised point `u` (2,)."""
+    c, l, cp, lp = lv.c, lv.l, lv.cp, lv.lp
+    y = H @ jnp.append(u, 1.0)
+    r = jnp.concatenate([x - (c + l * u), xp - (cp + lp * y[:2] / y[2])])
+    return Li @ r
+
+
+def _ml_point_jacobian(H, u, Li, lv):
+    """`∂r/∂u` (4, 2) of [`_ml_point_residual`][], closed form."""
+    l, lp = lv.l, lv.lp
+    y = H @ jnp.append(u, 1.0)
+    Dpi = jnp.stack([jnp.stack([1 / y[2], 0.0 * y[2], -y[0] / y[2] ** 2]),
+                     jnp.stack([0.0 * y[2], 1 / y[2], -y[1] / y[2] ** 2])])
+    J = jnp.concatenate([-l * jnp.eye(2, dtype=u.dtype), -lp * (Dpi @ H[:, :2])], axis=0)
+    return Li @ J
+
+
+def _ml_correct(H, x, xp, Li, lv, iters):
+    """Corrected point of one match: Gauss–Newton on 2 unknowns (closed-form 2×2 solves),
+    `iters` steps not differentiated, then one differentiable step."""
+    c, l = lv.c, lv.l
+
+    def gn(H_, u):
+        r = _ml_point_residual(H_, u, x, xp, Li, lv)
+        J = _ml_point_jacobian(H_, u, Li, lv)
+        return u - solve_small(J.T @ J, J.T @ r)
+
+    Hs = jax.lax.stop_gradient(H)
+    u = jax.lax.fori_loop(0, iters, lambda _, u: gn(Hs, u), (x - c) / l)
+    return gn(H, jax.lax.stop_gradient(u))
+
+
+def _ml_residuals(q, d: _MLData):
+    """Whitened residuals (4 per match, 0 at padding) of the parameters `q = (p (7), w (3m))`,
+    every corrected point eliminated."""
+    x, xp, lv, iters = d.x, d.xp, d.lv, d.iters
+    m = x.shape[0]
+    A, b = d.gauge.ab(q[:7])
+    Hs = A[None] + b[None, :, None] * q[7:].reshape(m, 1, 3)
+
+    def plane(H, xi, xpi, Lii):
+        def point(a, ap, La):
+            u = _ml_correct(H, a, ap, La, lv, iters)
+            return _ml_point_residual(H, u, a, ap, La, lv)
+
+        return jax.vmap(point)(xi, xpi, Lii)
+
+    r = jax.vmap(plane)(Hs, x, xp, d.Li)
+    return jnp.where(d.mask[..., None], r, 0.0).reshape(-1)
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps", "full"))
+def _run_ml(x, xp, mask, Linv, prep: _Prepared, gauge: _Gauge, w, max_steps, rtol, atol, full) -> _FitResult:
+    """Joint ML started from the weighted solution `(gauge, w)` (its `p = 0`); `starts` is 1."""
+    m = x.shape[0]
+    T, Tpi = prep.T, prep.Tpi
+    c, l = _masked_centroid_scale(x, mask)
+    cp, lp = _masked_centroid_scale(xp, mask)
+    args = _MLData(gauge, x, xp, mask, Linv, _Centring(c, l, cp, lp), 4)
+    q0 = jnp.concatenate([jnp.zeros(7, x.dtype), w.reshape(-1)])
+    q, status, steps, _ = _lm(_ml_residuals, q0, args, max_steps, rtol, atol)
+    r = _ml_residuals(q, args)
+
+    def out(q):
+        A, b = gauge.ab(q[:7])
+        return jax.vmap(lambda wi: _to_frame(A + jnp.outer(b, wi), Tpi, T))(q[7:].reshape(m, 3))
+
+    Hs = out(q).reshape(m, 3, 3)
+    J = jax.jacfwd(_ml_residuals)(q, args)  # the reduced (Schur-complement) Jacobian
+    O = jax.jacfwd(out)(q).reshape(9 * m, -1)
+    cov = O @ jnp.linalg.solve(J.T @ J, O.T)  # m ≲ 10: the (9m, 9m) matrix is small
+    if not full:
+        cov = jnp.einsum("iaib->iab", cov.reshape(m, 9, m, 9))
+    return _FitResult(Hs, cov, status, steps, jnp.sum(r**2), jnp.ones((), jnp.int32))
+
+

@@ -1,0 +1,357 @@
+"""The weighted (η-space) joint fit of SPEC §5 ([`hetero_h.joint`][], "weighted"): starting
+points, the variable-projection residual, Gauss–Newton / Levenberg–Marquardt, and the
+first-order covariance of the fit.
+
+Private to the joint family (`joint`, `_joint_frame`, `_joint_ml`).
+"""
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array
+
+from . import _validation as val
+from ._joint_frame import _HI, _Gauge, _Prepared, _to_frame
+from ._linalg import block_diag, householder_basis, mm, mv, solve_small
+
+# Small products written as broadcast-multiply-and-sum (`fused=True`): for a few planes XLA fuses
+# them with their neighbours, where a `dot` per tiny product is a kernel call of its own (on CPU
+# about a microsecond each, most of the weighted fit's residual). For many planes the fused sums
+# become slow reduction kernels (8× slower at m = 200 than batched `dot`s), so the plane count
+# decides (`_FUSED_MAX_PLANES`). Float64 either way; the same values to rounding.
+_FUSED_MAX_PLANES = 16
+
+
+class _FitResult(NamedTuple):
+    """A route's fit (`joint._run`): pixel-frame homographies and their first-order covariance
+    in units of the noise factors, with the solver's diagnostics."""
+
+    Hs: Array  # (m, 3, 3)
+    cov: Array  # (m, 9, 9), or (9m, 9m) for return_cov="full"
+    status: Array  # () int32
+    steps: Array  # () int32
+    cost: Array  # ()
+    starts: Array  # () int32
+
+
+class _Solve(NamedTuple):
+    """A least-squares solve: the solution, its status, the steps taken and (where computed)
+    the cost `‖fn(y)‖²`."""
+
+    value: Array
+    status: Array
+    steps: Array
+    cost: Array | None = None
+
+
+# --------------------------------------------------------------------------------------------
+# starting points
+
+
+def _hemisphere(k, dtype):
+    """`k` near-uniform unit vectors with z ≥ 0 (Fibonacci lattice)."""
+    i = np.arange(k) + 0.5
+    z = 1 - i / k
+    r = np.sqrt(1 - z**2)
+    phi = np.pi * (3 - np.sqrt(5)) * i
+    return jnp.asarray(np.stack([r * np.cos(phi), r * np.sin(phi), z], 1), dtype)
+
+
+def _top_eigen(S):
+    """`(tr S − λ_max, unit eigenvector)` of a small PSD `S` by 8 power iterations from its
+    column of largest diagonal entry."""
+    v = S[:, jnp.argmax(jnp.diagonal(S))]
+
+    def body(_, v):
+        v = S @ v
+        return v / jnp.linalg.norm(v)
+
+    v = jax.lax.fori_loop(0, 8, body, v / jnp.linalg.norm(v), unroll=True)
+    return jnp.trace(S) - v @ S @ v, v
+
+
+def _rank1_fit(Q):
+    """Rank-1 fit of the columns of `Q` (k, m): `(residual, unit direction)`."""
+    return _top_eigen(jnp.matmul(Q, Q.T, precision=_HI))
+
+
+def _start_from_b(b, ht):
+    """`(A, b)` for a direction `b`: `A = N_b Y` with `Y` the rank-1 fit of the `N_bᵀ H̃_i`
+    (every `H̃_i ∝ A + b w_iᵀ` projects to a multiple of `N_bᵀ A`)."""
+    Nb = householder_basis(b / jnp.linalg.norm(b))
+    Q = jnp.einsum("ja,mjk->mak", Nb, ht.reshape(-1, 3, 3)).reshape(-1, 6).T
+    _, y = _rank1_fit(Q)
+    return Nb @ y.reshape(2, 3), b
+
+
+def _grid_starts(ht, k_grid: int, n_starts: int):
+    """The `n_starts` best directions `b` of a hemisphere grid for the unweighted rank-1
+    residual of the projected homographies (local minima taken apart by at least 20°).
+
+    For a direction `b` the projected homographies `N_bᵀ H̃_i` (2×3, as the columns of `Q`
+    (6, m)) give the residual `tr S − λ_max(S)` of `S = Q Qᵀ = (N_bᵀ ⊗ I₃) R (N_b ⊗ I₃)` with
+    `R = Σ_i h̃_i h̃_iᵀ` (9×9, formed once): the grid costs O(1) in `m` per direction."""
+    B = _hemisphere(k_grid, ht.dtype)
+    R = jnp.einsum("mi,mj->ij", ht, ht, precision=_HI).reshape(3, 3, 3, 3)
+
+    def res(b):
+        Nb = householder_basis(b)
+        S = jnp.einsum("aA,cB,akcl->AkBl", Nb, Nb, R, precision=_HI).reshape(6, 6)
+        return _top_eigen(S)[0]
+
+    r = jax.vmap(res)(B)
+    picks = []
+    cos_sep = np.cos(np.deg2rad(20.0))
+    for _ in range(n_starts):
+        i = jnp.argmin(r)
+        picks.append(B[i])
+        r = jnp.where(jnp.abs(B @ B[i]) > cos_sep, jnp.inf, r)
+    return jnp.stack(picks)
+
+
+# --------------------------------------------------------------------------------------------
+# the weighted (η-space) fit
+
+
+class _PlaneFit(NamedTuple):
+    """`_plane_fit`: the reduced residual and the eliminated unknowns."""
+
+    r: Array  # (9,)
+    u: Array  # (4,) (μ, ω)
+
+
+def _plane_fit(A, b, ht, W, fused=True) -> _PlaneFit:
+    """One plane for fixed `(A, b)`, in closed form: `g = μ A + b ωᵀ` (4 unknowns `u = (μ, ω)`)
+    minimising `‖W (h̃ − g)‖²` subject to `h̃ᵀ g = 1` (the model in the tangent plane of `h̃`).
+    With `y = W h̃` (0 at the data, since `W h̃ = 0`, but not under differentiation: `W` is held
+    fixed), `Z = W [vec A, b ⊗ I₃]` (9, 4) and `c = [h̃ᵀ vec A, bᵀ H̃]` the constraint is
+    `cᵀ u = 1`: `u = c/‖c‖² + N_c v` with `N_c` (4, 3) an orthonormal basis of `c⊥` and `v` the
+    least-squares solution of `(Z N_c) v ≈ y − Z c/‖c‖²` (3×3 normal equations, closed form).
+    This stays well conditioned at consistent data, where `Z` has a null vector (the exact
+    model) and `Zᵀ Z` is singular. Returns `r = y − Z u` and `u`. `fused`: how the
+    small products are formed (`_linalg.mv`)."""
+    mvf = functools.partial(mv, fused=fused)
+    mmf = functools.partial(mm, fused=fused)
+    WB = mvf(jnp.swapaxes(W.reshape(-1, 3, 3), 1, 2), b)  # W (b ⊗ I₃), row-major vec
+    Z = jnp.concatenate([mvf(W, A.reshape(9))[:, None], WB], axis=1)
+    c = jnp.concatenate([jnp.sum(ht * A.reshape(9))[None], jnp.sum(b[:, None] * ht.reshape(3, 3), axis=0)])
+    c2 = jnp.sum(c * c)
+    Nc = householder_basis(c / jnp.sqrt(c2))
+    u0 = c / c2
+    r0 = mvf(W, ht) - mvf(Z, u0)
+    B = mmf(Z, Nc)
+    v = solve_small(mmf(B.T, B), mvf(B.T, r0))
+    return _PlaneFit(r0 - mvf(B, v), u0 + mvf(Nc, v))
+
+
+def _plane_model(A, b, u):
+    """`μ A + b ωᵀ` (3, 3) for `u = (μ, ω)`."""
+    return u[0] * A + jnp.outer(b, u[1:])
+
+
+def _weighted_residuals(p, args):
+    """Reduced residuals (9m,; rank 8 per plane): each plane's `(μ, ω)` eliminated in closed form (variable
+    projection, exact derivative)."""
+    gauge, ht, W = args
+    A, b = gauge.ab(p)
+    fused = ht.shape[0] <= _FUSED_MAX_PLANES
+    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused).r)(ht, W).reshape(-1)
+
+
+def _lm(fn, y0, args, max_steps, rtol, atol) -> _Solve:
+    """Levenberg–Marquardt on `fn(y, args)` from `y0` (no cost computed)."""
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    sol = optx.least_squares(fn, solver, y0, args=args, max_steps=max_steps, throw=False)
+    return _Solve(sol.value, val.solver_status(sol.result), sol.stats["num_steps"])
+
+
+#: Gauss–Newton steps tried before Levenberg–Marquardt takes over (`_gauss_newton_or_lm`).
+GN_STEPS = 20
+
+
+def _gauss_newton_or_lm(fn, y0, args, max_steps, rtol, atol) -> _Solve:
+    """Gauss–Newton from `y0`, kept when it converged (optimistix's Cauchy test) to a finite
+    cost no larger than the start's; otherwise Levenberg–Marquardt from `y0`. From the good
+    starts of the weighted fit GN converges in 6–9 steps of about half the cost of an LM step
+    (no trust-region bookkeeping or rejected steps), measured on the SPEC §5 protocol; the LM
+    fallback keeps the damped solver's robustness for poor starts. Both are bounded
+    (`min(max_steps, GN_STEPS)`, then `max_steps`) and differentiable through the solution
+    (implicit adjoint). Under `vmap` the `cond` becomes a select and both run.
+    Returns the solution, the status of the solver whose solution is returned, the steps of
+    both, and the cost `‖fn(y)‖²` (`inf` when not finite)."""
+    gn = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    sol = optx.least_squares(fn, gn, y0, args=args, max_steps=min(max_steps, GN_STEPS), throw=False)
+
+    def cost(y):
+        r = fn(y, args)
+        return jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r**2), jnp.inf)
+
+    c, c0 = jax.vmap(cost)(jnp.stack([sol.value, y0]))  # one trace of the residual for both
+    ok = (sol.result == optx.RESULTS.successful) & (c <= c0) & jnp.isfinite(c)
+    k = jnp.asarray(sol.stats["num_steps"], jnp.int32)
+
+    def lm(_):
+        s = _lm(fn, y0, args, max_steps, rtol, atol)
+        return _Solve(s.value, s.status, k + jnp.asarray(s.steps, jnp.int32), cost(s.value))
+
+    return jax.lax.cond(ok, lambda _: _Solve(sol.value, jnp.asarray(val.Status.OK, jnp.int32), k, c), lm, None)
+
+
+def _chi2_plausible(cost, dof):
+    """`cost ≤ dof + 6 √(2 dof)`: a χ²_dof value, not a local minimum (the rule of
+    `rank4.translation_direction`)."""
+    return cost <= dof + 6.0 * np.sqrt(2.0 * dof)
+
+
+class _Best(NamedTuple):
+    """The best fit so far over the starts of `_fit_weighted` (`steps`: of all starts)."""
+
+    A: Array
+    b: Array
+    status: Array
+    steps: Array
+    cost: Array
+
+
+class _WeightedFit(NamedTuple):
+    """`_fit_weighted`: the solution as a gauge reference (its parameters `p = 0`)."""
+
+    gauge: _Gauge
+    status: Array
+    steps: Array
+    cost: Array
+    starts: Array  # starts tried
+
+
+def _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol) -> _WeightedFit:
+    """The least-squares fit from the starts in turn (a `scan`, so one compiled solver), each tried only while
+    the best cost so far, in units of `sig2`, is implausible as a χ² value with
+    8m − (3m + 7) degrees of freedom (a local minimum): usually the first start only. The
+    solution of least cost, re-centred so that its gauge parameters are 0."""
+    m = ht.shape[0]
+    dof = 5 * m - 7
+
+    def one(b):
+        A0, b0 = _start_from_b(b, ht)
+        gauge = _Gauge.make(b0, A0)
+        s = _gauss_newton_or_lm(_weighted_residuals, jnp.zeros(7, ht.dtype), (gauge, ht, W), max_steps, rtol, atol)
+        A, b = gauge.ab(s.value)
+        return _Best(A, b, s.status, jnp.asarray(s.steps, jnp.int32), s.cost)
+
+    def body(carry, b):
+        best, tried = carry
+        done = (tried > 0) & (_chi2_plausible(best.cost / sig2, dof) | (dof <= 0))
+
+        def run(_):
+            cand = one(b)
+            better = cand.cost < best.cost
+            pick = jax.tree.map(lambda c, o: jnp.where(better, c, o), (cand.A, cand.b, cand.status),
+                                (best.A, best.b, best.status))
+            return _Best(*pick, best.steps + cand.steps, jnp.minimum(cand.cost, best.cost)), tried + 1
+
+        return jax.lax.cond(done, lambda _: carry, run, None), None
+
+    d = ht.dtype
+    init = (_Best(jnp.zeros((3, 3), d), starts[0], jnp.asarray(val.Status.NONFINITE_RESULT, jnp.int32),
+                  jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf, d)), jnp.zeros((), jnp.int32))
+    (best, tried), _ = jax.lax.scan(body, init, starts)
+    gauge = _Gauge.make(best.b, best.A)  # re-centred at the solution: p = 0 there
+    return _WeightedFit(gauge, best.status, best.steps, best.cost, tried)
+
+
+def _weighted_solution(gauge, ht, W):
+    """`(μ_i, ω_i)` (m, 4) at `p = 0`."""
+    A, b = gauge.ab(jnp.zeros(7, ht.dtype))
+    fused = ht.shape[0] <= _FUSED_MAX_PLANES
+    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused).u)(ht, W)
+
+
+def _plane_out(gauge, p, h, Wi, Tpi, T, fused=True):
+    """`(r_i, out_i)`: the reduced residual (9,) and the pixel-frame representative (9,) of
+    one plane as functions of the gauge parameters `p` and the joint-frame estimate `h̃_i`."""
+    A, b = gauge.ab(p)
+    r, u = _plane_fit(A, b, h, Wi, fused)
+    return r, _to_frame(_plane_model(A, b, u), Tpi, T)
+
+
+class _CovFactors(NamedTuple):
+    """The per-plane factors of the weighted fit's covariance (`_weighted_cov`)."""
+
+    E: Array  # (m, 9, 7)
+    G: Array  # (7, 7)
+    Z: Array  # (m, 7, 9)
+    F: Array  # (m, 9, 9)
+
+
+def _weighted_cov(gauge, ht, W, V, Tpi, T) -> _CovFactors:
+    """First-order covariance factors of the weighted fit, in units of the weights
+    (`Δh̃_i = V_i ζ_i`, `ζ_i` white, `V_i Vᵢᵀ = C̃_i`). With `J_i = ∂r_i/∂p`, `D_i = ∂r_i/∂h̃_i`,
+    `E_i = ∂out_i/∂p`, `F_i = (∂out_i/∂h̃_i) V_i` and `S = Σ J_iᵀ J_i` (Gauss–Newton, exact
+    at zero residual): `Δp = −Σ_k P_k ζ_k` with `P_k = S⁻¹ J_kᵀ D_k V_k` (7, 9), and
+    `Δout_i = −E_i Δp … = Σ_k (δ_ik F_i − E_i P_k) ζ_k`, so
+
+    `Cov_ij = E_i G E_jᵀ − E_i Z_j − Z_iᵀ E_jᵀ + δ_ij F_i F_iᵀ`, `G = Σ_k P_k P_kᵀ`, `Z_k = P_k F_kᵀ`.
+
+    Everything is per plane (O(m)); the (9m, 9m) matrix only when asked for.
+    """
+    p = jnp.zeros(7, ht.dtype)
+    fused = ht.shape[0] <= _FUSED_MAX_PLANES
+
+    def blocks(h, Wi, Vi):
+        (Jp, Jh), (Ep, Eh) = jax.jacfwd(_plane_out, argnums=(1, 2))(gauge, p, h, Wi, Tpi, T, fused)
+        return Jp, jnp.matmul(Jh, Vi, precision=_HI), Ep, jnp.matmul(Eh, Vi, precision=_HI)
+
+    J, DV, E, F = jax.vmap(blocks)(ht, W, V)
+    S = jnp.einsum("mra,mrb->ab", J, J, precision=_HI)
+    Si = jnp.linalg.inv(S)  # 7×7, once per fit (not inside a vmap)
+    P = jnp.einsum("ab,mrb,mrk->mak", Si, J, DV, precision=_HI)
+    G = jnp.einsum("mak,mbk->ab", P, P, precision=_HI)
+    Z = jnp.einsum("mak,mik->mai", P, F, precision=_HI)
+    return _CovFactors(E, G, Z, F)
+
+
+def _weighted_cov_assemble(f: _CovFactors, full: bool):
+    """The covariance of [`_weighted_cov`][]: per-plane blocks (m, 9, 9), or (9m, 9m)."""
+    E, G, Z, F = f.E, f.G, f.Z, f.F
+    FF = jnp.einsum("mik,mjk->mij", F, F, precision=_HI)
+    if not full:
+        EZ = jnp.einsum("mia,maj->mij", E, Z, precision=_HI)
+        return jnp.einsum("mia,ab,mjb->mij", E, G, E, precision=_HI) - EZ - jnp.swapaxes(EZ, 1, 2) + FF
+    m = E.shape[0]
+    Ef = E.reshape(9 * m, 7)
+    EZ = Ef @ jnp.swapaxes(Z, 0, 1).reshape(7, 9 * m)
+    return Ef @ G @ Ef.T - EZ - EZ.T + block_diag(FF)
+
+
+
+
+class _WeightedRun(NamedTuple):
+    """`_run_weighted`: the fit, and the solution's gauge reference and `w_i` (m, 3) (the start
+    of "ml")."""
+
+    fit: _FitResult
+    gauge: _Gauge
+    w: Array
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps", "n_starts", "full"))
+def _run_weighted(prep: _Prepared, sig2, max_steps, rtol, atol, n_starts, full) -> _WeightedRun:
+    """The weighted fit of `prep` from the best `n_starts` grid directions, its pixel-frame
+    homographies and covariance (units of the noise factors)."""
+    ht, W, T, Tpi = prep.ht, prep.W, prep.T, prep.Tpi
+    m = ht.shape[0]
+    starts = jax.lax.stop_gradient(_grid_starts(ht, 256, n_starts))
+    fw = _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol)
+    u = _weighted_solution(fw.gauge, ht, W)
+    A, b = fw.gauge.ab(jnp.zeros(7, ht.dtype))
+    Hs = jax.vmap(lambda ui: _to_frame(_plane_model(A, b, ui), Tpi, T))(u).reshape(m, 3, 3)
+    cov = _weighted_cov_assemble(_weighted_cov(fw.gauge, ht, W, prep.V, Tpi, T), full)
+    fit = _FitResult(Hs, cov, fw.status, fw.steps, fw.cost, fw.starts)
+    return _WeightedRun(fit, fw.gauge, u[:, 1:] / u[:, :1])
+
+
