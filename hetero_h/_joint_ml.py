@@ -75,9 +75,11 @@ def _ml_correct(H, x, xp, Li, lv, iters):
     return gn(H, jax.lax.stop_gradient(u))
 
 
+@jax.jit
 def _ml_residuals(q, d: _MLData):
     """Whitened residuals (4 per match, 0 at padding) of the parameters `q = (p (7), w (3m))`,
-    every corrected point eliminated."""
+    every corrected point eliminated. A `jit` function, so that its uses (the solver's steps,
+    the Jacobian at the solution) share functions of the lowered program (issue 24)."""
     x, xp, lv, iters = d.x, d.xp, d.lv, d.iters
     m = x.shape[0]
     A, b = d.gauge.ab(q[:7])
@@ -104,15 +106,20 @@ def _run_ml(x, xp, mask, Linv, prep: _Prepared, gauge: _Gauge, w, max_steps, rto
     args = _MLData(gauge, x, xp, mask, Linv, _Centring(c, l, cp, lp), 4)
     q0 = jnp.concatenate([jnp.zeros(7, x.dtype), w.reshape(-1)])
     q, status, steps, _ = _lm(_ml_residuals, q0, args, max_steps, rtol, atol)
-    r = _ml_residuals(q, args)
 
     def out(q):
         A, b = gauge.ab(q[:7])
-        return jax.vmap(lambda wi: _to_frame(A + jnp.outer(b, wi), Tpi, T))(q[7:].reshape(m, 3))
+        Hs = jax.vmap(lambda wi: _to_frame(A + jnp.outer(b, wi), Tpi, T))(q[7:].reshape(m, 3))
+        return Hs, Hs
 
-    Hs = out(q).reshape(m, 3, 3)
-    J = jax.jacfwd(_ml_residuals)(q, args)  # the reduced (Schur-complement) Jacobian
-    O = jax.jacfwd(out)(q).reshape(9 * m, -1)
+    def residuals(q):
+        r = _ml_residuals(q, args)
+        return r, r
+
+    # each function and its Jacobian from one trace (`jacfwd` evaluates the function as well)
+    J, r = jax.jacfwd(residuals, has_aux=True)(q)  # the reduced (Schur-complement) Jacobian
+    O, Hs = jax.jacfwd(out, has_aux=True)(q)
+    Hs, O = Hs.reshape(m, 3, 3), O.reshape(9 * m, -1)
     cov = O @ jnp.linalg.solve(J.T @ J, O.T)  # m ≲ 10: the (9m, 9m) matrix is small
     if not full:
         cov = jnp.einsum("iaib->iab", cov.reshape(m, 9, m, 9))

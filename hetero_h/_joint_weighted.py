@@ -154,9 +154,11 @@ def _plane_model(A, b, u):
     return u[0] * A + jnp.outer(b, u[1:])
 
 
+@jax.jit
 def _weighted_residuals(p, args):
     """Reduced residuals (9m,; rank 8 per plane): each plane's `(μ, ω)` eliminated in closed form (variable
-    projection, exact derivative)."""
+    projection, exact derivative). A `jit` function, so that its uses (both solvers' steps, the
+    costs of `_gauss_newton_or_lm`) share one function of the lowered program (issue 24)."""
     gauge, ht, W = args
     A, b = gauge.ab(p)
     fused = ht.shape[0] <= _FUSED_MAX_PLANES
@@ -191,7 +193,8 @@ def _gauss_newton_or_lm(fn, y0, args, max_steps, rtol, atol) -> _Solve:
         r = fn(y, args)
         return jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r**2), jnp.inf)
 
-    c, c0 = jax.vmap(cost)(jnp.stack([sol.value, y0]))  # one trace of the residual for both
+    # `fn` is a `jit` function here (`_weighted_residuals`): every call is one function of the program
+    c, c0 = cost(sol.value), cost(y0)
     ok = (sol.result == optx.RESULTS.successful) & (c <= c0) & jnp.isfinite(c)
     k = jnp.asarray(sol.stats["num_steps"], jnp.int32)
 
