@@ -13,7 +13,7 @@ import numpy as np
 from jaxtyping import Array
 
 from . import _validation as val
-from ._linalg import householder_basis, mm, mv, sqrt_psd
+from ._linalg import cholesky_factor, householder_basis, mm, mv, pinv_stack, solve_lower, sqrt_psd
 from .covariance import _checked, _normalized_frame_jacobian
 from .dlt import denormalize_with, representative
 from .noise_level import _noise_level_in_frame
@@ -51,7 +51,7 @@ def _noise_factors(m, n, dtype, sigma, sigmas, point_cov, mask=None) -> _Noise:
         if val.is_concrete(L):  # once per call, not inside a large vmap (SPEC §3)
             Li = jnp.asarray(np.linalg.pinv(np.asarray(L, np.float64)), dtype)
         else:
-            Li = jnp.linalg.pinv(L)
+            Li = pinv_stack(L)
         return _Noise(L, Li, True)
     if sigmas is not None:
         s = val.positive("sigmas", jnp.asarray(sigmas, dtype), shape=(2,))
@@ -89,9 +89,7 @@ def _plane_estimate(x, xp, L, mask) -> _PlaneEstimate:
     `normalized_dlt`, `normalized_dlt_noise_jacobian` and `estimate_noise_level` compute one
     by one (tested equal)."""
     x, xp, _, mask = _checked(x, xp, 2, mask)
-    # a few planes per call: LAPACK's eigensolver beats the written-out iteration (built for large
-    # batches) by ~700 small kernels per call
-    nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False, eigen="lapack")
+    nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False)
     ok = nj.info.status == val.Status.OK
     H = jnp.where(ok, representative(denormalize_with(nj.Ht, *nj.frame)), jnp.nan)
     # the weights and the noise level are held constant under differentiation (their data
@@ -109,9 +107,14 @@ def _plane_estimate(x, xp, L, mask) -> _PlaneEstimate:
     return _PlaneEstimate(H, G, nj.info.status, nl.rss, nl.q_norm2)
 
 
-_plane_estimates = jax.jit(jax.vmap(_plane_estimate))
-"""All planes (m, …) at once, eager or under `jit`/`vmap` (one compilation per padded shape):
-`_plane_estimate` per plane on its masked points."""
+@jax.jit
+def _plane_estimates(x, xp, L, mask) -> _PlaneEstimate:
+    """All planes (m, …), eager or under `jit`/`vmap` (one compilation per padded shape):
+    `_plane_estimate` per plane on its masked points, in a `lax.map` loop over the planes, so
+    each plane is one instance (one unbatched LAPACK `eigh`, faster than the written-out
+    solver for a few planes) and a user's `vmap` over scenes batches the loop body, where the
+    solvers take their written-out forms (no batched LAPACK: README, jax 0.10.2)."""
+    return jax.lax.map(lambda a: _plane_estimate(*a), (x, xp, L, mask))
 
 
 def _masked_centroid_scale(x, mask):
@@ -156,8 +159,8 @@ def _whitening(G, h):
     C = jnp.matmul(G, G.T, precision=_HI)
     u = h / jnp.linalg.norm(h)
     P = jnp.eye(9, dtype=G.dtype) - jnp.outer(u, u)
-    L = jnp.linalg.cholesky(C + (jnp.trace(C) / 8) * jnp.outer(u, u))
-    return jax.scipy.linalg.solve_triangular(L, P, lower=True), jnp.matmul(P, L, precision=_HI)
+    L = cholesky_factor(C + (jnp.trace(C) / 8) * jnp.outer(u, u))
+    return solve_lower(L, P), jnp.matmul(P, L, precision=_HI)
 
 
 class _Prepared(NamedTuple):

@@ -15,7 +15,7 @@ from jaxtyping import Array
 
 from ._joint_frame import _Gauge, _masked_centroid_scale, _Prepared, _to_frame
 from ._joint_weighted import _FitResult, _lm
-from ._linalg import solve_small
+from ._linalg import solve_small, spd_solve
 
 
 class _Centring(NamedTuple):
@@ -120,7 +120,7 @@ def _run_ml(x, xp, mask, Linv, prep: _Prepared, gauge: _Gauge, w, max_steps, rto
     J, r = jax.jacfwd(residuals, has_aux=True)(q)  # the reduced (Schur-complement) Jacobian
     O, Hs = jax.jacfwd(out, has_aux=True)(q)
     Hs, O = Hs.reshape(m, 3, 3), O.reshape(9 * m, -1)
-    cov = O @ jnp.linalg.solve(J.T @ J, O.T)  # m ≲ 10: the (9m, 9m) matrix is small
+    cov = O @ spd_solve(J.T @ J, O.T)  # m ≲ 10: the (9m, 9m) matrix is small
     if not full:
         cov = jnp.einsum("iaib->iab", cov.reshape(m, 9, m, 9))
     return _FitResult(Hs, cov, status, steps, jnp.sum(r**2), jnp.ones((), jnp.int32))

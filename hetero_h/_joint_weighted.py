@@ -9,6 +9,7 @@ import functools
 from typing import NamedTuple
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
@@ -17,7 +18,7 @@ from jaxtyping import Array
 
 from . import _validation as val
 from ._joint_frame import _HI, _Gauge, _Prepared, _to_frame
-from ._linalg import block_diag, householder_basis, mm, mv, solve_small
+from ._linalg import block_diag, householder_basis, mm, mv, solve_small, spd_solve
 
 # Small products written as broadcast-multiply-and-sum (`fused=True`): for a few planes XLA fuses
 # them with their neighbours, where a `dot` per tiny product is a kernel call of its own (on CPU
@@ -165,9 +166,39 @@ def _weighted_residuals(p, args):
     return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused).r)(ht, W).reshape(-1)
 
 
+class SPDSolve(lx.AbstractLinearSolver):
+    """A lineax solver for the small symmetric positive-definite systems of the joint fits
+    (their normal equations, through `lx.Normal`): [`hetero_h._linalg.spd_solve`][], one
+    LAPACK Cholesky factorisation for one fit and the written-out one under a user's `vmap`
+    over scenes (`lx.Cholesky` would be a batched LAPACK kernel there, the jax 0.10.2 CPU
+    deadlock of the README). NaN where the matrix is not positive definite."""
+
+    def init(self, operator, options):
+        del options
+        return operator.as_matrix()
+
+    def compute(self, state, vector, options):
+        del options
+        flat, unflatten = jax.flatten_util.ravel_pytree(vector)
+        return unflatten(spd_solve(state, flat[:, None])[:, 0]), lx.RESULTS.successful, {}
+
+    def transpose(self, state, options):
+        return state, options  # symmetric
+
+    def conj(self, state, options):
+        return state, options  # real
+
+    def assume_full_rank(self):
+        return True
+
+
+def _normal_spd():
+    return lx.Normal(SPDSolve())
+
+
 def _lm(fn, y0, args, max_steps, rtol, atol) -> _Solve:
     """Levenberg–Marquardt on `fn(y, args)` from `y0` (no cost computed)."""
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=_normal_spd())
     sol = optx.least_squares(fn, solver, y0, args=args, max_steps=max_steps, throw=False)
     return _Solve(sol.value, val.solver_status(sol.result), sol.stats["num_steps"])
 
@@ -186,7 +217,7 @@ def _gauss_newton_or_lm(fn, y0, args, max_steps, rtol, atol) -> _Solve:
     (implicit adjoint). Under `vmap` the `cond` becomes a select and both run.
     Returns the solution, the status of the solver whose solution is returned, the steps of
     both, and the cost `‖fn(y)‖²` (`inf` when not finite)."""
-    gn = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    gn = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=_normal_spd())
     sol = optx.least_squares(fn, gn, y0, args=args, max_steps=min(max_steps, GN_STEPS), throw=False)
 
     def cost(y):
@@ -311,7 +342,7 @@ def _weighted_cov(gauge, ht, W, V, Tpi, T) -> _CovFactors:
 
     J, DV, E, F = jax.vmap(blocks)(ht, W, V)
     S = jnp.einsum("mra,mrb->ab", J, J, precision=_HI)
-    Si = jnp.linalg.inv(S)  # 7×7, once per fit (not inside a vmap)
+    Si = spd_solve(S, jnp.eye(7, dtype=S.dtype))  # 7×7 Gauss–Newton matrix, once per fit
     P = jnp.einsum("ab,mrb,mrk->mak", Si, J, DV, precision=_HI)
     G = jnp.einsum("mak,mbk->ab", P, P, precision=_HI)
     Z = jnp.einsum("mak,mik->mai", P, F, precision=_HI)

@@ -273,10 +273,10 @@ def singular_values(A: Float[Array, "m k"]) -> Float[Array, " k"]:
     return jnp.concatenate([s, jnp.zeros(A.shape[1] - s.shape[0], s.dtype)]) if s.shape[0] < A.shape[1] else s
 
 
-def _spd_solve_written_out(S, B):
-    """`S⁻¹ B` by a Cholesky factorisation and two substitutions, each a `lax.fori_loop` over
-    the k rows (k small ops per step, not k³/6 unrolled ones: this is inlined into batched
-    solver loops)."""
+def _cholesky_loop(S):
+    """Lower Cholesky factor of `S` (k, k), a `lax.fori_loop` over its columns (k small ops a
+    step, not the k³/6 unrolled ones of [`cholesky`][]: this is inlined into batched solver
+    loops)."""
     k = S.shape[0]
     rows = jnp.arange(k)
 
@@ -285,19 +285,62 @@ def _spd_solve_written_out(S, B):
         d = jnp.sqrt(jax.lax.dynamic_index_in_dim(c, j, keepdims=False))
         return L.at[:, j].set(jnp.where(rows > j, c / d, jnp.where(rows == j, d, 0.0)))
 
-    L = jax.lax.fori_loop(0, k, column, jnp.zeros_like(S))
+    return jax.lax.fori_loop(0, k, column, jnp.zeros_like(S))
 
-    def forward(i, Y):
-        r = (B[i] - jnp.matmul(L[i], Y, precision=_HI)) / L[i, i]
-        return Y.at[i].set(r)
 
-    def back(t, X):
+def _forward_loop(L, B):
+    """`L⁻¹ B` by forward substitution, a `lax.fori_loop` over the rows."""
+
+    def row(i, Y):
+        return Y.at[i].set((B[i] - jnp.matmul(L[i], Y, precision=_HI)) / L[i, i])
+
+    return jax.lax.fori_loop(0, L.shape[0], row, jnp.zeros_like(B))
+
+
+def _back_loop(L, Y):
+    """`L⁻ᵀ Y` by back substitution, a `lax.fori_loop` over the rows."""
+    k = L.shape[0]
+
+    def row(t, X):
         i = k - 1 - t
-        r = (Y[i] - jnp.matmul(L[:, i], X, precision=_HI)) / L[i, i]
-        return X.at[i].set(r)
+        return X.at[i].set((Y[i] - jnp.matmul(L[:, i], X, precision=_HI)) / L[i, i])
 
-    Y = jax.lax.fori_loop(0, k, forward, jnp.zeros_like(B))
-    return jax.lax.fori_loop(0, k, back, jnp.zeros_like(B))
+    return jax.lax.fori_loop(0, k, row, jnp.zeros_like(Y))
+
+
+def _spd_solve_written_out(S, B):
+    L = _cholesky_loop(S)
+    return _back_loop(L, _forward_loop(L, B))
+
+
+@batched_by(_cholesky_loop)
+def cholesky_factor(S: Float[Array, "k k"]) -> Float[Array, "k k"]:
+    """Lower Cholesky factor of one SPD `S` (k, k) of any size: LAPACK for one instance, a
+    column loop under `vmap` (NaN where `S` is not positive definite). [`cholesky`][] is the
+    unrolled form for small stacks."""
+    return jnp.linalg.cholesky(S)
+
+
+@batched_by(_forward_loop)
+def solve_lower(L: Float[Array, "k k"], B: Float[Array, "k m"]) -> Float[Array, "k m"]:
+    """`L⁻¹ B` for one lower-triangular `L` (k, k): LAPACK for one instance, a row loop under
+    `vmap`. [`lower_solve`][] is the unrolled form for small stacks."""
+    return jax.lax.linalg.triangular_solve(L, B, left_side=True, lower=True)
+
+
+def _pinv_written_out(A, rtol):
+    U, s, V = jacobi_svd(A)
+    cut = rtol * s[0]
+    return jnp.matmul(V * jnp.where(s > cut, 1.0 / jnp.where(s > cut, s, 1.0), 0.0), U.T, precision=_HI)
+
+
+def pinv_stack(A: Float[Array, "*batch k k"]) -> Float[Array, "*batch k k"]:
+    """Moore–Penrose pseudo-inverses of a stack of small square matrices, from their SVDs
+    ([`jacobi_svd`][], written out: no batched LAPACK kernel), singular values below
+    `10·k·eps·s_max` dropped (`jnp.linalg.pinv`'s default)."""
+    k = A.shape[-1]
+    rtol = 10.0 * k * jnp.finfo(A.dtype).eps
+    return jax.vmap(lambda a: _pinv_written_out(a, rtol))(A.reshape((-1, k, k))).reshape(A.shape)
 
 
 def _sqrt_psd_written_out(C):

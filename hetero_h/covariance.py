@@ -76,21 +76,7 @@ def _null_vector_jacobian(x, xp, rows: int, exact: bool, mask=None):
     return v9, Xi, s
 
 
-def _eigh_pairs(N):
-    """`smallest_eigenpairs`' outputs `(v9, lam9, lam8, steps, converged)` from LAPACK's
-    symmetric eigensolver, and the pseudo-inverse solve from the same decomposition."""
-    w, V = jnp.linalg.eigh(N)
-
-    def pseudo_solve(v9, lam9, shift_all, B):  # as `_moments._pseudo_solve`
-        d = 1.0 / (w[1:] - (lam9 if shift_all else 0.0))
-        K = jnp.matmul(V[:, 1:] * d, V[:, 1:].T, precision=_HI)
-        return -jnp.matmul(K, B.reshape(9, -1), precision=_HI).reshape(B.shape)
-
-    one = (V[:, 0], jnp.maximum(w[0], 0.0), w[1], jnp.zeros((), jnp.int32), jnp.ones((), bool))
-    return one, pseudo_solve
-
-
-def _null_vector_jacobian_moments(x, xp, exact: bool, mask=None, eigen: str = "iteration"):
+def _null_vector_jacobian_moments(x, xp, exact: bool, mask=None):
     """As [`_null_vector_jacobian`][] for two rows, from the 9×9 normal matrix `N = AᵀA` of the
     (normalised) points, with no SVD: `Xi = −(I − v9 v9ᵀ) K⁻¹ B`, where `B` (9, n, 4) holds
     `Aᵀ Ē^j v9` (`= s_i u_iᵀ Ē^j v9` in the basis of the v_i) and, for `exact`, the residual
@@ -99,20 +85,12 @@ def _null_vector_jacobian_moments(x, xp, exact: bool, mask=None, eigen: str = "i
     `λ_i = s_i²`. O(n). Returns `(v9, Xi, moments)`, `moments` the arguments of
     `dlt.moments_info` after the points.
 
-    `eigen`: `"iteration"` (the written-out inverse iteration and Cholesky solve of `_moments`:
-    no LAPACK, the fast path for large `vmap` batches) or `"lapack"` (`jnp.linalg.eigh` of `N`:
-    one LAPACK call per batch instead of ~700 small kernels, the faster choice for the few
-    instances per call of a joint fit; batched LAPACK, so the README's jax 0.10.2 note applies).
-    Both equal the SVD route to ~1e-13 in the normalised frame."""
+    The eigenproblem is [`hetero_h._moments.pinv_kernel`][]: one unbatched LAPACK `eigh` for
+    one instance, the written-out solver under `vmap`. It equals the SVD route to ~1e-13 in the
+    normalised frame."""
     n = x.shape[0]
     N, sc1, sc2 = _moments.normal_matrix(x, xp, None if mask is None else mask.astype(x.dtype))
-    if eigen == "lapack":
-        (v9, lam9, lam8, steps, ok), pseudo_solve = _eigh_pairs(N)
-    else:
-        v9, lam9, lam8, steps, ok, X = _moments.pinv_kernel(N, exact)
-
-        def pseudo_solve(v9, lam9, shift_all, B):
-            return -jnp.matmul(X, B.reshape(9, -1), precision=_HI).reshape(B.shape)
+    v9, lam9, lam8, steps, ok, X = _moments.pinv_kernel(N, exact)
     A = _design_matrix(x, xp, 2, mask).reshape(n, 2, 9)
     J9 = residual_jacobian(v9.reshape(3, 3), x, xp, 2)  # (n, 2, 4): Ē^j v9
     B = jnp.einsum("pri,prj->ipj", A, J9, precision=_HI)
@@ -122,7 +100,7 @@ def _null_vector_jacobian_moments(x, xp, exact: bool, mask=None, eigen: str = "i
         Jb = jax.vmap(lambda E: residual_jacobian(E, x, xp, 2))(basis)  # (9, n, 2, 4), linear in h
         B = B + jnp.einsum("pr,kprj->kpj", r9, Jb, precision=_HI)
     aux = jnp.stack([lam9, lam8, steps.astype(x.dtype), ok.astype(x.dtype)])
-    return v9, pseudo_solve(v9, lam9, exact, B), (N, sc1, sc2, aux, v9)
+    return v9, -jnp.matmul(X, B.reshape(9, -1), precision=_HI).reshape(B.shape), (N, sc1, sc2, aux, v9)
 
 
 def _host_checks(x, xp, *, mask=None, **_):
@@ -213,11 +191,9 @@ class NormalizedJacobian(eqx.Module):
         return representative_tangent(h, g).reshape(9, -1)
 
 
-def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True, solver="moments",
-                               eigen="iteration"):
+def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True, solver="moments"):
     """The [`NormalizedJacobian`][] of the normalised DLT at `x`, `xp` (eq. 30–35); the inner
-    Jacobian from the 9×9 normal matrix (`solver="moments"`, two rows; its eigenproblem by
-    `eigen`, see `_null_vector_jacobian_moments`) or the SVD."""
+    Jacobian from the 9×9 normal matrix (`solver="moments"`, two rows, see `_null_vector_jacobian_moments`) or the SVD."""
     n = x.shape[0]
     w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)
     k = jnp.sum(w)
@@ -226,7 +202,7 @@ def _normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True,
     xc, xpc = (x - c) * w[:, None], (xp - cp) * w[:, None]
     xn, xpn = xc / l, xpc / lp
     if solver == "moments" and rows == 2:
-        v9, Xu, mom = _null_vector_jacobian_moments(xn, xpn, exact, mask, eigen)
+        v9, Xu, mom = _null_vector_jacobian_moments(xn, xpn, exact, mask)
         Ht = v9.reshape(3, 3)
         info = moments_info(x, xp, xn, xpn, *mom, mask)
     else:

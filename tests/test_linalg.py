@@ -280,3 +280,27 @@ def test_batched_helpers_are_lapack_free_and_match_one_instance():
         got = np.asarray(jax.vmap(f)(*args))
         one = np.stack([np.asarray(f(*(a[i] for a in args))) for i in range(3)])
         _close(got, one, rtol=1e-12)
+
+
+def test_loop_cholesky_solve_and_pinv_stack_match_lapack():
+    """`cholesky_factor` and `solve_lower` (LAPACK for one instance, a row/column loop under
+    `vmap`) and `pinv_stack` (Jacobi SVD) against NumPy, batched and not; a singular block's
+    pseudo-inverse satisfies the Penrose conditions."""
+    rng = np.random.default_rng(17)
+    S = jnp.asarray(_spd(rng, 9, 3))
+    L = np.linalg.cholesky(np.asarray(S))
+    _close(la.cholesky_factor(S[0]), L[0])
+    _close(jax.vmap(la.cholesky_factor)(S), L)
+    B = jnp.asarray(rng.standard_normal((3, 9, 4)))
+    ref = np.linalg.solve(L, np.asarray(B))
+    _close(jax.vmap(la.solve_lower)(jnp.asarray(L), B), ref)
+    _close(la.solve_lower(jnp.asarray(L[1]), B[1]), ref[1])
+    _lapack_free(la.cholesky_factor, S)
+    _lapack_free(la.solve_lower, jnp.asarray(L), B)
+    A = rng.standard_normal((2, 5, 4, 4))
+    A[1, 2, :, 3] = A[1, 2, :, 0]  # a rank-3 block
+    P = np.asarray(la.pinv_stack(jnp.asarray(A)))
+    _close(P, np.linalg.pinv(A), rtol=1e-10)
+    a, p = A[1, 2], P[1, 2]
+    _close(a @ p @ a, a, rtol=1e-12)
+    _close(p @ a @ p, p, rtol=1e-12)

@@ -144,3 +144,23 @@ def _primitives(jaxpr):
                 if hasattr(inner, "eqns"):
                     out |= _primitives(inner)
     return out
+
+
+@pytest.mark.parametrize("method", ["independent", "weighted", "ml"])
+def test_vmapped_joint_fits_call_no_batched_lapack(method):
+    """`vmap` over scenes of the joint fits (per-point covariances): the per-plane DLTs run in a
+    `lax.map` (one instance each), the Gauss–Newton / Levenberg–Marquardt normal equations and
+    the covariances use `_linalg.spd_solve`, the noise factors `sqrt_psd` / `pinv_stack`: no
+    batched LAPACK kernel anywhere."""
+    cfg = hh.synthetic.SceneConfig(n_planes=3, points_per_plane=12)
+    scenes = [hh.synthetic.random_scene(jax.random.key(i), cfg) for i in range(2)]
+    x = np.stack([np.asarray(s.x) for s in scenes])
+    xp = np.stack([np.asarray(s.xp) for s in scenes]) + 0.3
+    mask = np.ones(x.shape[:3], bool)
+    P = np.broadcast_to(np.eye(4), x.shape[:3] + (4, 4))
+
+    def f(a, b, c, p):
+        return hh.joint_homographies((a, b, c), method=method, point_cov=p, throw=False)
+
+    found = _batched_lapack(jax.make_jaxpr(jax.vmap(f))(x, xp, mask, P).jaxpr)
+    assert not found, found
