@@ -27,7 +27,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import custom_batching
 from jaxtyping import Array, Float
 
@@ -252,7 +251,7 @@ def batched_by(written_out):
             if not any(jax.tree.leaves(in_batched)):
                 out = f(*args)
                 return out, jax.tree.map(lambda _: False, out)
-            args = [a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, b in zip(args, in_batched)]
+            args = [a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, b in zip(args, in_batched, strict=True)]
             out = jax.vmap(written_out)(*args)
             return out, jax.tree.map(lambda _: True, out)
 

@@ -95,7 +95,7 @@ ESTIMATORS = {
     "estimate_noise_level": lambda a, b, p: hh.estimate_noise_level(a, b).sigma,
     "kcr_bound": lambda a, b, p: hh.kcr_bound(hh.normalized_dlt(a, b), a, b, point_cov=p),
     "robust_homography": lambda a, b, p: hh.robust_homography(a, b, key=jax.random.key(0)),
-    **{f"fit(method={m!r})": (lambda m: lambda a, b, p: hh.fit(a, b, method=m, point_cov=p).cov)(m)
+    **{f"fit(method={m!r})": (lambda meth: lambda a, b, p: hh.fit(a, b, method=meth, point_cov=p).cov)(m)
        for m in ("dlt", "normalized_dlt", "gold_standard", "sampson", "fns", "hyper_renormalization",
                  "hyper_least_squares")},
     **{m: (lambda f: lambda a, b, p: f(a, b, point_cov=p))(getattr(hh, m))
