@@ -1,6 +1,6 @@
 """Soak test for the jax 0.10.2 CPU deadlock: fresh processes on XLA's DEFAULT thread pool (no
 `start_cpu_backend_single_threaded`), each running a `jit(vmap(...))` of every public
-single-plane estimator with per-point covariances, under a watchdog.
+single-plane estimator and of the joint fits with per-point covariances, under a watchdog.
 
     python benchmarks/soak.py [--runs 200] [--batch 250] [--timeout 300] [--only NAMES]
 
@@ -21,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 ESTIMATORS = ("normalized_dlt", "dlt", "fit", "gold_standard", "sampson_fit", "fns",
-              "hyper_renormalization", "hyper_least_squares")
+              "hyper_renormalization", "hyper_least_squares", "joint_weighted", "joint_ml")
 
 _CHILD = r'''
 import json, sys
@@ -49,10 +49,16 @@ fns = dict(
     hyper_renormalization=lambda a, b, p: hh.hyper_renormalization(a, b, point_cov=p),
     hyper_least_squares=lambda a, b, p: hh.hyper_least_squares(a, b, point_cov=p),
 )
+cfg = hh.synthetic.SceneConfig(n_planes=3, points_per_plane=20)
+sc = jax.vmap(lambda k: hh.synthetic.random_scene(k, cfg))(jax.random.split(jax.random.key(seed), B))
+X, XP = np.asarray(sc.x), np.asarray(sc.xp) + rng.normal(0, 1.0, sc.xp.shape)
+Pj = rng.uniform(0.5, 2.0, X.shape[:3] + (1, 1)) * np.eye(4)
+joint = lambda m: lambda a, b, p: hh.joint_homographies((a, b, np.ones(a.shape[:2], bool)), method=m, point_cov=p, throw=False)
+fns.update(joint_weighted=joint("weighted"), joint_ml=joint("ml"))
 out = {}
 for name in names:
     f = jax.jit(jax.vmap(fns[name]))
-    r = jax.block_until_ready(f(x, xp, P))
+    r = jax.block_until_ready(f(X, XP, Pj) if name.startswith("joint") else f(x, xp, P))
     leaves = jax.tree_util.tree_leaves(r)
     out[name] = bool(all(np.isfinite(np.asarray(l)).any() for l in leaves if np.asarray(l).dtype.kind == "f"))
 print(json.dumps(out))

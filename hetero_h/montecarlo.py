@@ -466,34 +466,41 @@ LAPACK_PRIMITIVES = frozenset({
 })
 
 
-def _primitives(jaxpr, acc: set) -> set:
-    """Names of every primitive of `jaxpr` and of the jaxprs inside it (loops, conds, calls)."""
+def _primitives(jaxpr, acc: set, batched_lapack: bool = False) -> set:
+    """Names of every primitive of `jaxpr` and of the jaxprs inside it (loops, conds, calls);
+    with `batched_lapack`, only the LAPACK-backed ones whose operand has a batch axis (more
+    than its two matrix axes)."""
     from jax.extend import core as jcore
 
     for eqn in jaxpr.eqns:
-        acc.add(eqn.primitive.name)
+        if not batched_lapack:
+            acc.add(eqn.primitive.name)
+        elif eqn.primitive.name in LAPACK_PRIMITIVES and eqn.invars[0].aval.ndim > 2:
+            acc.add(eqn.primitive.name)
         for v in eqn.params.values():
             for sub in v if isinstance(v, (list, tuple)) else (v,):
                 if isinstance(sub, jcore.ClosedJaxpr):
-                    _primitives(sub.jaxpr, acc)
+                    _primitives(sub.jaxpr, acc, batched_lapack)
                 elif isinstance(sub, jcore.Jaxpr):
-                    _primitives(sub, acc)
+                    _primitives(sub, acc, batched_lapack)
     return acc
 
 
 def lapack_primitives(estimator, x, xp, noise) -> list[str]:
-    """The LAPACK-backed primitives (`montecarlo.LAPACK_PRIMITIVES`: cholesky, eig, eigh, lu, qr
-    and its parts, schur, hessenberg, svd, triangular_solve, tridiagonal) that one batched trial
-    (noise model, then estimator, under `vmap`) calls, found by tracing it once (no compilation,
-    no FLOPs). Empty for the LAPACK-free estimators (e.g. `normalized_dlt` with its default
-    `solver="moments"`); `["svd"]` for `solver="svd"`."""
+    """The batched LAPACK kernels (`montecarlo.LAPACK_PRIMITIVES`: cholesky, eig, eigh, lu, qr
+    and its parts, schur, hessenberg, svd, triangular_solve, tridiagonal, with a batch axis)
+    that one batched trial (noise model, then estimator, under `vmap`) calls, found by tracing
+    it once (no compilation, no FLOPs). An unbatched LAPACK call inside the batch (on a
+    constant) runs inline and is not listed. Empty for every estimator of the library (their
+    small factorisations and SVDs have written-out batched forms, `hetero_h._linalg`); e.g.
+    `["svd"]` for a trial that calls `jnp.linalg.svd` itself."""
     key = jax.random.key(0)
 
     def trial(k):
         return ravel_pytree(estimator(*noise(k, x, xp)))[0]
 
     jaxpr = jax.make_jaxpr(jax.vmap(trial))(jax.random.split(key, 2))
-    return sorted(_primitives(jaxpr.jaxpr, set()) & LAPACK_PRIMITIVES)
+    return sorted(_primitives(jaxpr.jaxpr, set(), batched_lapack=True))
 
 
 def _check_layout(mesh, estimator, x, xp, noise) -> None:
@@ -510,8 +517,8 @@ def _check_layout(mesh, estimator, x, xp, noise) -> None:
             f"devices: this estimator calls batched LAPACK ({', '.join(found)}), which can deadlock "
             f"with several CPU devices in one process (jax 0.10.2: the devices share one thread "
             f"pool); use one CPU device per process instead (jax.distributed, e.g. `hetero-h ... "
-            f"--processes N`; README \"Running on many cores, GPUs and hosts\"), a LAPACK-free "
-            f"estimator (normalized_dlt's default solver), or devices=None"
+            f"--processes N`; README \"Running on many cores, GPUs and hosts\"), an estimator "
+            f"of the library (none calls batched LAPACK), or devices=None"
         )
 
 
