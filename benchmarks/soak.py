@@ -2,7 +2,7 @@
 `start_cpu_backend_single_threaded`), each running a `jit(vmap(...))` of every public
 single-plane estimator and of the joint fits with per-point covariances, under a watchdog.
 
-    python benchmarks/soak.py [--runs 200] [--batch 250] [--timeout 300] [--only NAMES]
+    python benchmarks/soak.py [--runs 200] [--batch 250] [--timeout 300] [--repeats 1] [--only NAMES]
 
 A run that does not finish within `--timeout` seconds is counted as a hang (its process is
 killed). The compilation cache is on (one folder for all runs), so after the first run each
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import hetero_h as hh
 hh.enable_compilation_cache()
-B, n, names, seed = %(batch)d, 30, %(names)r, %(seed)d
+B, n, names, seed, repeats = %(batch)d, 30, %(names)r, %(seed)d, %(repeats)d
 rng = np.random.default_rng(seed)
 x = rng.uniform(0, 640, (B, n, 2))
 H = np.array([[1.0, 0.1, 5.0], [0.05, 1.1, -3.0], [1e-4, 2e-4, 1.0]])
@@ -58,15 +58,18 @@ fns.update(joint_weighted=joint("weighted"), joint_ml=joint("ml"))
 out = {}
 for name in names:
     f = jax.jit(jax.vmap(fns[name]))
-    r = jax.block_until_ready(f(X, XP, Pj) if name.startswith("joint") else f(x, xp, P))
+    for i in range(repeats):  # the same program on fresh data: each execution can deadlock
+        args = (X, XP, Pj) if name.startswith("joint") else (x, xp, P)
+        args = tuple(a + 1e-3 * i for a in args[:2]) + args[2:]
+        r = jax.block_until_ready(f(*args))
     leaves = jax.tree_util.tree_leaves(r)
     out[name] = bool(all(np.isfinite(np.asarray(l)).any() for l in leaves if np.asarray(l).dtype.kind == "f"))
 print(json.dumps(out))
 '''
 
 
-def run_once(names, batch, seed, timeout, cache):
-    code = _CHILD % dict(batch=batch, names=tuple(names), seed=seed)
+def run_once(names, batch, seed, timeout, cache, repeats=1):
+    code = _CHILD % dict(batch=batch, names=tuple(names), seed=seed, repeats=repeats)
     env = dict(os.environ, HETERO_H_CACHE=str(cache), PYTHONPATH=str(ROOT))
     t0 = time.perf_counter()
     try:
@@ -83,6 +86,7 @@ def main(argv=None):
     ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--batch", type=int, default=250)
     ap.add_argument("--timeout", type=float, default=300.0)
+    ap.add_argument("--repeats", type=int, default=1, help="executions of each program per process")
     ap.add_argument("--only", default=",".join(ESTIMATORS))
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -94,13 +98,14 @@ def main(argv=None):
     times, errors = [], []
     with tempfile.TemporaryDirectory() as cache:
         for i in range(args.runs):
-            status, dt, detail = run_once(names, args.batch, i, args.timeout, cache)
+            status, dt, detail = run_once(names, args.batch, i, args.timeout, cache, args.repeats)
             counts[status] += 1
             times.append(dt)
             if status == "error":
                 errors.append(detail)
             print(f"run {i + 1}/{args.runs}: {status} in {dt:.1f} s  (so far {counts})", file=sys.stderr, flush=True)
-    res = dict(estimators=names, batch=args.batch, timeout_s=args.timeout, counts=counts,
+    res = dict(estimators=names, batch=args.batch, timeout_s=args.timeout, repeats=args.repeats,
+               executions_per_estimator=counts["ok"] * args.repeats, counts=counts,
                median_s=sorted(times)[len(times) // 2] if times else None, first_errors=errors[:3])
     print(json.dumps(res, indent=1))
     if args.json:

@@ -166,12 +166,14 @@ def _weighted_residuals(p, args):
     return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused).r)(ht, W).reshape(-1)
 
 
-class SPDSolve(lx.AbstractLinearSolver):
+class SPDSolve(lx.Cholesky):
     """A lineax solver for the small symmetric positive-definite systems of the joint fits
     (their normal equations, through `lx.Normal`): [`hetero_h._linalg.spd_solve`][], one
     LAPACK Cholesky factorisation for one fit and the written-out one under a user's `vmap`
     over scenes (`lx.Cholesky` would be a batched LAPACK kernel there, the jax 0.10.2 CPU
-    deadlock of the README). NaN where the matrix is not positive definite."""
+    deadlock of the README). NaN where the matrix is not positive definite. A subclass of
+    `lx.Cholesky` only so that `lx.Normal` materialises the operator once before forming the
+    normal matrix, as it does for Cholesky; every method is its own."""
 
     def init(self, operator, options):
         del options

@@ -256,15 +256,10 @@ class SceneConfig:
         200–350, f 400–600) seen from a wide baseline (120–220, camera 2 looking at the
         scene, i.e. a rotation of about 17–50°), `n` points in a square region 200–400 px wide."""
         image = float(image)
-        return cls(
-            n_planes=1,
-            points_per_plane=n,
-            image_size=(image, image),
+        return cls.single_plane(n=n, image=image).replace(
             focal_range=(400.0, 600.0),
             max_rotation_deg=5.0,
             translation_range=(120.0, 220.0),
-            translation_max_elevation_deg=20.0,
-            look_at=True,
             distance_range=(200.0, 350.0),
             tilt_range_deg=(45.0, 60.0),
             region_size_range=(200.0, min(400.0, image)),
