@@ -15,8 +15,7 @@ def start_cpu_backend_single_threaded(cpu: int | None = None) -> bool:
     `lapack_dgesdd_ffi → ParallelBatchMap → BlockingCounter::Wait`, with or without
     `--xla_cpu_multi_thread_eigen=false`). The pool is sized by the CPU affinity when the
     backend starts, so this pins the calling thread to one CPU for that moment and restores the
-    affinity at once. Measured here: 4 of ~8 experiment runs hung without it, none of ≥ 20 with
-    it, and the batched estimators were no slower on 2 cores.
+    affinity at once (measurements: `docs/design.md`, "Measurements behind design choices").
 
     The threads XLA creates then (its pool, the dispatch threads) inherit that one-CPU affinity;
     left so, every such process would compute on the same CPU (the lowest one) whatever the

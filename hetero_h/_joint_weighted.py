@@ -23,7 +23,7 @@ from ._linalg import block_diag, householder_basis, mm, mv, solve_small, spd_sol
 # Small products written as broadcast-multiply-and-sum (`fused=True`): for a few planes XLA fuses
 # them with their neighbours, where a `dot` per tiny product is a kernel call of its own (on CPU
 # about a microsecond each, most of the weighted fit's residual). For many planes the fused sums
-# become slow reduction kernels (8× slower at m = 200 than batched `dot`s), so the plane count
+# become slow reduction kernels (slower than batched `dot`s, `docs/design.md`), so the plane count
 # decides (`_FUSED_MAX_PLANES`). Float64 either way; the same values to rounding.
 _FUSED_MAX_PLANES = 16
 

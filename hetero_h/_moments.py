@@ -115,8 +115,8 @@ def point_sums(terms, maxima=()):
     `maxima`, in ONE pass over the points (a variadic `lax.reduce`).
 
     Under `vmap` XLA lowers separate `jnp.sum`s (or an einsum of the stacked terms) of a few
-    dozen (n,) arrays to one pass per term or to a batched small matrix product, 10–20× slower
-    than this one loop. A maximum is NaN when any of its terms is. The tangent of the sums is
+    dozen (n,) arrays to one pass per term or to a batched small matrix product, several times
+    slower than this one loop (`docs/design.md`). A maximum is NaN when any of its terms is. The tangent of the sums is
     the sum of the tangents (written with `jnp.sum`, so reverse mode works); the maxima have a
     zero tangent (use them for status checks only)."""
     terms, maxima = tuple(terms), tuple(maxima)

@@ -55,8 +55,8 @@ def _svd(A: Float[Array, "m k"]):
     Rows are zero-padded up to k, which changes neither V nor the non-zero singular values
     (the padded rows of U are dropped). Up to `_DIRECT_SVD_ROWS` rows a direct thin SVD; above,
     a blocked factorisation ([`_tall_factor`][]) followed by the SVD of the k×k factor R,
-    `U = Q U_R`, because XLA's CPU SVD has a cliff for tall matrices (jax 0.10.2, 2 cores,
-    9 columns: 1000 rows 0.12 ms, 1200 rows 10 ms, 2000 rows 64 ms). Same accuracy either way.
+    `U = Q U_R`, because XLA's CPU SVD has a cliff in run time for tall matrices (figures in
+    `docs/design.md`). Same accuracy either way.
     """
     m, k = A.shape
     if m < k:

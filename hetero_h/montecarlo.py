@@ -337,8 +337,8 @@ def _draw(noise, key, start, x, xp, chunk: int):
 def _evaluate(estimator, noisy, n_valid, ref, align, samples: bool):
     """Estimates of one chunk and its count, mean and central sums over the finite ones.
 
-    A separate executable from `_draw`: with the random-number generation fused into the same
-    XLA program the normalised DLT ran 25–30% slower on CPU (jax 0.10.2).
+    A separate executable from `_draw`: fused with the random-number generation into one XLA
+    program, the estimator ran slower on CPU (`docs/design.md`).
     `ref` (d,) and `align` (bool) are traced, so runs that differ only there share a compilation.
     """
     chunk = jax.tree_util.tree_leaves(noisy)[0].shape[0]
