@@ -1,0 +1,170 @@
+"""Issue 25 item 1 / issue 26: wrong models reported OK by `robust_homography` (defaults:
+MSAC, σ unknown) on pairs with a strong scale change.
+
+Generator (`zoomed_pair`): n = 50 matches in a 640-px image 1; view 2 sees image 1 shrunk by a
+zoom in [5, 8] (uniform), rotated (strong: uniform in ±π; else ±0.3 rad), mild perspective;
+n_in = 15 inliers (30 %) with noise σ (uniform in [0.5, 2.5] px) on all four coordinates;
+optionally a second plane (10 matches, a different homography of the same zoom); the rest
+uniform outliers in both images. Easy pairs (`easy_pair`): zoom in [1, 1.5], 30 of 50 inliers,
+σ = 1 px.
+
+Error of an estimate: RMS forward transfer error ‖x'ᵢ − H xᵢ‖ over the true inliers'
+noise-free points, in units of σ. A result is *wrong-OK* when its status is OK and its error
+is > 10 σ. `python experiments/robust/zoom_ok.py [pairs] [keys]` prints the counts.
+"""
+
+import sys
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import hetero_h as hh
+
+N = 50
+
+
+class Pair(NamedTuple):
+    """A generated pair: the matches `x`, `xp`, the true inliers' noise-free points `xt`, `xpt`,
+    the noise `sigma`, `zoom_in` (view 1 is the small one) and the second plane's noise-free
+    points (empty without one)."""
+
+    x: Any
+    xp: Any
+    xt: Any
+    xpt: Any
+    sigma: float
+    zoom_in: bool
+    second: Any
+
+
+def _homography(r, zoom, strong):
+    a = r.uniform(-np.pi, np.pi) if strong else r.uniform(-0.3, 0.3)
+    c, s = np.cos(a), np.sin(a)
+    H = np.array([[c, -s, 0], [s, c, 0], [r.normal(scale=2e-4), r.normal(scale=2e-4), 1.0]])
+    H = H @ np.diag([1 / zoom, 1 / zoom, 1])
+    t = r.uniform(-100, 100, 2)
+    return np.array([[1, 0, 320 + t[0]], [0, 1, 320 + t[1]], [0, 0, 1.0]]) @ H @ np.array(
+        [[1, 0, -320], [0, 1, -320], [0, 0, 1.0]])
+
+
+def _apply(H, x):
+    y = np.c_[x, np.ones(len(x))] @ H.T
+    return y[:, :2] / y[:, 2:]
+
+
+def zoomed_pair(seed, n=N, n_in=15, zoom=None, sigma=None, strong=None, second=None, zoom_in=None):
+    """`(x, xp, xt, xpt, sigma)`: the noisy matches and the true inliers' noise-free points
+    (module docstring); None draws the setting from the seed. `zoom_in`: view 1 is the shrunk
+    one (the forward transfer magnifies by the zoom), else view 2."""
+    r = np.random.default_rng(seed)
+    zoom_in = bool(r.integers(2)) if zoom_in is None else zoom_in
+    zoom = r.uniform(5.0, 8.0) if zoom is None else zoom
+    sigma = r.uniform(1.0, 4.0) if sigma is None else sigma
+    strong = bool(r.integers(2)) if strong is None else strong
+    second = bool(r.integers(2)) if second is None else second
+    H = _homography(r, zoom, strong)
+    x = r.uniform(0, 640, (n, 2))
+    xp = _apply(H, x)
+    n2 = 10 if second else 0
+    if n2:
+        H2 = _homography(r, zoom, strong)
+        xp[n_in:n_in + n2] = _apply(H2, x[n_in:n_in + n2])
+    xt, xpt = x[:n_in].copy(), xp[:n_in].copy()
+    x2t, xp2t = x[n_in:n_in + n2].copy(), xp[n_in:n_in + n2].copy()
+    x, xp = x + r.normal(scale=sigma, size=x.shape), xp + r.normal(scale=sigma, size=xp.shape)
+    out = np.arange(n) >= n_in + n2
+    x[out], xp[out] = r.uniform(0, 640, (out.sum(), 2)), r.uniform(0, 640, (out.sum(), 2))
+    if zoom_in:
+        return Pair(xp, x, xpt, xt, sigma, True, (xp2t, x2t))
+    return Pair(x, xp, xt, xpt, sigma, False, (x2t, xp2t))
+
+
+def easy_pair(seed, n=N, n_in=30):
+    r = np.random.default_rng(seed)
+    zoom = r.uniform(1.0, 1.5)
+    return zoomed_pair(seed + 10**6, n=n, n_in=n_in, zoom=zoom, sigma=1.0, strong=False, second=False,
+                       zoom_in=bool(r.integers(2)))
+
+
+def transfer_rms(H, xt, xpt, backward=False):
+    """RMS transfer error of `H` on the noise-free points, into view 2 (into view 1 with
+    `backward`); NaN for a NaN H."""
+    H = np.asarray(H, float)
+    if not np.all(np.isfinite(H)) or len(xt) == 0:
+        return np.nan
+    if backward:
+        return float(np.sqrt(np.mean(np.sum((_apply(np.linalg.inv(H), xpt) - xt) ** 2, axis=1))))
+    return float(np.sqrt(np.mean(np.sum((_apply(H, xt) - xpt) ** 2, axis=1))))
+
+
+def error(H, pr: Pair, plane=0):
+    """`(small, forward)`: the RMS transfer error / σ into the view where the plane is small (the
+    view whose noise the zoom does not magnify: the error measure) and into view 2."""
+    xt, xpt = (pr.xt, pr.xpt) if plane == 0 else pr.second
+    small = transfer_rms(H, xt, xpt, backward=pr.zoom_in) / pr.sigma
+    return small, transfer_rms(H, xt, xpt) / pr.sigma
+
+
+@jax.jit
+def _run(x, xp, keys):
+    f = lambda k: hh.robust_homography(x, xp, key=k, return_info=True)  # noqa: E731
+    H, _, info = jax.vmap(f)(keys)
+    return H, info.status, info.sigma, info.n_inliers
+
+
+class Row(NamedTuple):
+    """One result: pair seed, key index, status, error (small view, view 2, second plane) / σ,
+    σ̂, inlier count."""
+
+    pair: int
+    key: int
+    status: int
+    err: float
+    err_fwd: float
+    err_second: float
+    sigma_hat: float
+    k: int
+
+
+def measure(pairs, n_keys, make=zoomed_pair, seed0=0):
+    """Per (pair, key): status, error / σ, σ̂, inlier count."""
+    rows = []
+    for p in range(pairs):
+        pr = make(seed0 + p)
+        keys = jax.random.split(jax.random.key(7919 * (seed0 + p) + 1), n_keys)
+        H, st, sh, k = _run(jnp.asarray(pr.x), jnp.asarray(pr.xp), keys)
+        for j in range(n_keys):
+            e, ef = error(H[j], pr)
+            e2 = error(H[j], pr, 1)[0]
+            rows.append(Row(seed0 + p, j, int(st[j]), e, ef, e2, float(sh[j]), int(k[j])))
+    return rows
+
+
+def summary(rows, label):
+    st = np.array([r.status for r in rows])
+    e = np.array([r.err for r in rows])
+    e2 = np.array([r.err_second for r in rows])
+    ef = np.array([r.err_fwd for r in rows])
+    ok = st == hh.Status.OK
+    wrong = ok & (e > 10)
+    other = wrong & (e2 <= 10)
+    good = e <= 10
+    print(f"{label}: {len(rows)} results, OK {ok.sum()}, wrong-OK (> 10 σ) {wrong.sum()} (of them the second "
+          f"plane within 10 σ: {other.sum()}), view-2 transfer > 10 σ and OK {np.sum(ok & (ef > 10))}; "
+          f"good (≤ 10 σ) {good.sum()}, of them not OK {np.sum(good & ~ok)}; "
+          f"statuses {dict((int(a), int(b)) for a, b in zip(*np.unique(st, return_counts=True)))}")
+    return st, e
+
+
+if __name__ == "__main__":
+    pairs = int(sys.argv[1]) if len(sys.argv) > 1 else 40
+    keys = int(sys.argv[2]) if len(sys.argv) > 2 else 20
+    rows = measure(pairs, keys)
+    st, e = summary(rows, f"hard ({pairs} pairs x {keys} keys)")
+    for r in rows:
+        if r.status == hh.Status.OK and r.err > 10:
+            print("  wrong-OK", r)
+    rows = measure(pairs, keys, make=easy_pair)
+    summary(rows, f"easy ({pairs} pairs x {keys} keys)")
