@@ -213,3 +213,61 @@ def _refit_from(xn, xpn, inl, H0):
                    jnp.matmul(v.reshape(3, 3), _transform(mo.c, mo.l, inverse=False), precision=hi), precision=hi)
     H = g * jax.lax.rsqrt(jnp.sum(g * g))
     return H, (mo.k >= 5) & jnp.all(jnp.isfinite(H))
+
+
+# --------------------------------------------------------------------------------------------
+# the inliers in general position
+
+
+#: standard normal quantile of the collinearity test of the final inliers (0.999, the level
+#: of the inlier rule)
+_COLLINEAR_Z = 3.090232306167813
+
+
+def _chi2_quantile(nu, z):
+    """The quantile of χ²_ν at the standard normal quantile `z` (Wilson–Hilferty: relative
+    error < 0.5 % at ν ≥ 8 for z = 3.09; traced ν)."""
+    a = 2.0 / (9.0 * nu)
+    return nu * (1.0 - a + z * jnp.sqrt(a)) ** 3
+
+
+def _within_noise_of_a_line(pn, inl, s2n):
+    """Whether the points `pn` (n, 2) selected by `inl` are consistent with points on one line
+    (one point included) under isotropic noise of variance `s2n` (same frame as `pn`): the
+    smallest eigenvalue of their scatter matrix (the sum of squared distances to their
+    orthogonal-regression line), over `s2n`, is below the 0.999 quantile of χ²_{k−2}, its law
+    for k noisy points of one line. Such inliers do not determine a homography (the sample
+    test's collinearity, `_sample_ok`, on the final inliers and at the scale of the noise)."""
+    w = inl.astype(pn.dtype)
+    k = jnp.sum(w)
+    kk = jnp.maximum(k, 1.0)
+    m = jnp.sum(w[:, None] * pn, axis=0) / kk
+    dx, dy = pn[:, 0] - m[0], pn[:, 1] - m[1]
+    sxx, syy, sxy = jnp.sum(w * dx * dx), jnp.sum(w * dy * dy), jnp.sum(w * dx * dy)
+    lam_min = 0.5 * (sxx + syy - jnp.sqrt((sxx - syy) ** 2 + 4.0 * sxy * sxy))
+    return lam_min < s2n * _chi2_quantile(jnp.maximum(k - 2.0, 1.0), _COLLINEAR_Z)
+
+
+#: rows per block of the pairwise counts of `_largest_cluster` (memory O(block · n))
+_CLUSTER_BLOCK = 64
+
+
+def _largest_cluster(pn, inl, r2n):
+    """The most points selected by `inl` within squared distance `r2n` of one of them (itself
+    included), in the frame of `pn` (n, 2): pairwise counts in blocks of `_CLUSTER_BLOCK` rows
+    (O(n²) work, O(block · n) memory)."""
+    n = pn.shape[0]
+    b = min(_CLUSTER_BLOCK, n)
+    k = -(-n // b)
+    pad = k * b - n
+    rows = jnp.concatenate([pn, jnp.zeros((pad, 2), pn.dtype)]) if pad else pn
+    live = jnp.concatenate([inl, jnp.zeros(pad, bool)]) if pad else inl
+    w = inl.astype(jnp.int32)
+
+    def block(args):
+        p, keep = args
+        d2 = (p[:, None, 0] - pn[None, :, 0]) ** 2 + (p[:, None, 1] - pn[None, :, 1]) ** 2
+        return jnp.where(keep, jnp.sum(jnp.where(d2 < r2n, w[None, :], 0), axis=1), 0)
+
+    counts = jax.lax.map(block, (rows.reshape(k, b, 2), live.reshape(k, b)))
+    return jnp.max(counts)

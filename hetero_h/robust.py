@@ -38,11 +38,13 @@ from ._eager import compiled_when_eager
 from ._robust_kernels import (
     _distinct_ranks,
     _frame,
+    _largest_cluster,
     _refit,
     _refit_from,
     _sample_ok,
     _scores,
     _sq_errors,
+    _within_noise_of_a_line,
     four_point_homography,
 )
 from ._robust_lanes import FINISH_CHUNK, LANES, _chunked_map, _lanes
@@ -344,16 +346,35 @@ def _final_fit(ctx: _Context, st: _Settings, cfg: _Config, inl) -> _FinalFit:
     return _FinalFit(None, H, jnp.where(ok, val.Status.OK, val.Status.DEGENERATE))
 
 
-def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, inl):
+def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, inl, s2):
     """Issue 25 item 1: a model not to trust (reported as NO_CONSENSUS, H NaN): σ̂ sits at its
-    cap σ_max, or the final fit does not keep its own inliers (the inliers of `H_fit` at the
+    cap σ_max; or the final fit does not keep its own inliers (the inliers of `H_fit` at the
     final threshold differ from `inl` in more than half as many points as there are inliers:
-    most of them beyond it, or not a self-consistent set)."""
+    most of them beyond it, or not a self-consistent set); or the inliers do not determine a
+    homography: in one view they lie within the noise (σ² = `s2`, px²) of one line or one
+    point (`_within_noise_of_a_line`), or fewer than `min_inliers` distinct points support it,
+    the inliers within the noise of one point in one view counted once (`_distinct`;
+    docs/design.md, Status)."""
     capped = _estimates_sigma(st) & (cfg.lo_rounds > 0) & ~(lo.s2 < st.sigma_max**2)
     (fc, fl), (fcp, flp) = ctx.frame
     Hn_fit = _transform(fcp, flp, inverse=False) @ H_fit @ _transform(fc, fl, inverse=True)
     inl_fit = ctx.valid & (_sq_errors(Hn_fit, ctx.xn, ctx.xpn, ctx.scales, cfg.error) < lo.t2)
-    return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl))
+    l, lp = ctx.scales
+    flat = _within_noise_of_a_line(ctx.xn, inl, s2 / l**2) | _within_noise_of_a_line(ctx.xpn, inl, s2 / lp**2)
+    few = _distinct(ctx, inl, s2) < _min_inliers(st, jnp.sum(ctx.valid))
+    return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl)) | flat | few
+
+
+def _distinct(ctx: _Context, inl, s2):
+    """The inlier count with the largest group of inliers within the noise of one point in
+    either view counted as one point: within `2 c σ²` (c = χ²₂(0.999), σ² = `s2`) of one of
+    them, the inlier rule for the difference of two noisy copies of one point. Such a group
+    carries the information of one point (tight in both views: one patch) or of none (spread
+    in the other view: only a singular map sends it to one point), not one per match."""
+    l, lp = ctx.scales
+    r2 = 2.0 * ctx.c * s2
+    m = jnp.maximum(_largest_cluster(ctx.xn, inl, r2 / l**2), _largest_cluster(ctx.xpn, inl, r2 / lp**2))
+    return jnp.sum(inl) - jnp.maximum(m, 1) + 1
 
 
 def _status(ctx: _Context, st: _Settings, found, k, fit_status, suspect, drawn, need):
@@ -387,7 +408,7 @@ def _finish(x, xp, valid, st: _Settings, state: _SearchState, cfg: _Config):
     k = jnp.sum(inl)
     sig_used = jnp.where(st.sigma > 0, st.sigma, jnp.sqrt(jnp.where(_estimates_sigma(st), lo.s2, lo.t2 / ctx.c)))
     final = _final_fit(ctx, st, cfg, inl)
-    suspect = _suspect(ctx, st, cfg, lo, final.H, inl)
+    suspect = _suspect(ctx, st, cfg, lo, final.H, inl, sig_used**2)
     status = _status(ctx, st, found, k, final.status, suspect, state.drawn, need)
     usable = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
     H = jnp.where(usable, final.H, jnp.nan)

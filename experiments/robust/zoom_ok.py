@@ -5,7 +5,9 @@ Generator (`zoomed_pair`): n = 50 matches in a 640-px image 1; view 2 sees image
 zoom in [5, 8] (uniform), rotated (strong: uniform in ±π; else ±0.3 rad), mild perspective;
 n_in = 15 inliers (30 %) with noise σ (uniform in [0.5, 2.5] px) on all four coordinates;
 optionally a second plane (10 matches, a different homography of the same zoom); the rest
-uniform outliers in both images. Easy pairs (`easy_pair`): zoom in [1, 1.5], 30 of 50 inliers,
+uniform outliers in both images, of which (optionally) a *cluster* of 10–16 have their point
+in the small view within 1–4 σ of one point (at an extreme scale change many features of the
+large view are matched to the few blobs of the small one). Easy pairs (`easy_pair`): zoom in [1, 1.5], 30 of 50 inliers,
 σ = 1 px.
 
 Error of an estimate: RMS forward transfer error ‖x'ᵢ − H xᵢ‖ over the true inliers'
@@ -13,6 +15,7 @@ noise-free points, in units of σ. A result is *wrong-OK* when its status is OK 
 is > 10 σ. `python experiments/robust/zoom_ok.py [pairs] [keys]` prints the counts.
 """
 
+import json
 import sys
 from typing import Any, NamedTuple
 
@@ -54,10 +57,12 @@ def _apply(H, x):
     return y[:, :2] / y[:, 2:]
 
 
-def zoomed_pair(seed, n=N, n_in=15, zoom=None, sigma=None, strong=None, second=None, zoom_in=None):
+def zoomed_pair(seed, n=N, n_in=15, zoom=None, sigma=None, strong=None, second=None, zoom_in=None,
+                cluster=None, cluster_radius=None):
     """`(x, xp, xt, xpt, sigma)`: the noisy matches and the true inliers' noise-free points
     (module docstring); None draws the setting from the seed. `zoom_in`: view 1 is the shrunk
-    one (the forward transfer magnifies by the zoom), else view 2."""
+    one (the forward transfer magnifies by the zoom), else view 2. `cluster` outliers have their
+    small-view point within `cluster_radius` σ of one point (0: none)."""
     r = np.random.default_rng(seed)
     zoom_in = bool(r.integers(2)) if zoom_in is None else zoom_in
     zoom = r.uniform(5.0, 8.0) if zoom is None else zoom
@@ -76,6 +81,15 @@ def zoomed_pair(seed, n=N, n_in=15, zoom=None, sigma=None, strong=None, second=N
     x, xp = x + r.normal(scale=sigma, size=x.shape), xp + r.normal(scale=sigma, size=xp.shape)
     out = np.arange(n) >= n_in + n2
     x[out], xp[out] = r.uniform(0, 640, (out.sum(), 2)), r.uniform(0, 640, (out.sum(), 2))
+    rc = np.random.default_rng([seed, 1])  # the cluster: its own stream (the rest as without it)
+    if cluster is None:
+        cluster = int(rc.integers(10, 17)) if rc.integers(2) else 0
+    cluster_radius = rc.uniform(1.0, 4.0) if cluster_radius is None else cluster_radius
+    cluster = min(cluster, int(out.sum()))
+    if cluster:
+        idx = np.nonzero(out)[0][:cluster]
+        ang, rad = rc.uniform(0, 2 * np.pi, cluster), cluster_radius * sigma * np.sqrt(rc.uniform(0, 1, cluster))
+        xp[idx] = rc.uniform(100, 540, 2) + np.c_[np.cos(ang), np.sin(ang)] * rad[:, None]  # xp: the small view
     if zoom_in:
         return Pair(xp, x, xpt, xt, sigma, True, (xp2t, x2t))
     return Pair(x, xp, xt, xpt, sigma, False, (x2t, xp2t))
@@ -85,7 +99,7 @@ def easy_pair(seed, n=N, n_in=30):
     r = np.random.default_rng(seed)
     zoom = r.uniform(1.0, 1.5)
     return zoomed_pair(seed + 10**6, n=n, n_in=n_in, zoom=zoom, sigma=1.0, strong=False, second=False,
-                       zoom_in=bool(r.integers(2)))
+                       zoom_in=bool(r.integers(2)), cluster=0)
 
 
 def transfer_rms(H, xt, xpt, backward=False):
@@ -158,13 +172,35 @@ def summary(rows, label):
     return st, e
 
 
+def false_flags(rows, before):
+    """Results within 10 σ with status OK in `before` (rows of the same grid by an earlier
+    version) that are not OK in `rows`."""
+    old = {(r["pair"], r["key"]): r for r in before}
+    good = [(r.pair, r.key) for r in rows if old[(r.pair, r.key)]["status"] == hh.Status.OK
+            and old[(r.pair, r.key)]["err"] <= 10]
+    now = {(r.pair, r.key): r for r in rows}
+    return len(good), sum(now[g].status != hh.Status.OK for g in good)
+
+
 if __name__ == "__main__":
+    # zoom_ok.py [pairs] [keys] [OUT.json] [BEFORE.json]: OUT the rows; BEFORE rows of an earlier
+    # version of the library on the same grid, for the good results it reported OK and this one flags
     pairs = int(sys.argv[1]) if len(sys.argv) > 1 else 40
     keys = int(sys.argv[2]) if len(sys.argv) > 2 else 20
-    rows = measure(pairs, keys)
-    st, e = summary(rows, f"hard ({pairs} pairs x {keys} keys)")
-    for r in rows:
-        if r.status == hh.Status.OK and r.err > 10:
-            print("  wrong-OK", r)
-    rows = measure(pairs, keys, make=easy_pair)
-    summary(rows, f"easy ({pairs} pairs x {keys} keys)")
+    out = {}
+    for name, make in (("hard", zoomed_pair), ("easy", easy_pair)):
+        rows = measure(pairs, keys, make=make)
+        summary(rows, f"{name} ({pairs} pairs x {keys} keys)")
+        for r in rows:
+            if r.status == hh.Status.OK and r.err > 10:
+                print("  wrong-OK", r)
+        out[name] = [r._asdict() for r in rows]
+    if len(sys.argv) > 3:
+        with open(sys.argv[3], "w") as fh:
+            json.dump(out, fh)
+    if len(sys.argv) > 4:
+        with open(sys.argv[4]) as fh:
+            before = json.load(fh)
+        for name in out:
+            g, f = false_flags([Row(**r) for r in out[name]], before[name])
+            print(f"{name}: good results OK before: {g}, not OK now: {f}")
