@@ -16,8 +16,10 @@ the batched lanes) is written down, with the measurements behind its choices, in
 `max_hypotheses`; H kept); `NO_CONSENSUS` (fewer than `min_inliers` inliers: e.g. all outliers;
 H is NaN and no point is an inlier; also when σ̂ reached its cap `sigma_max`, or when the
 inliers of the final fit at the final threshold differ from the final inliers in more than
-half as many points: a model its own inliers do not support); `DEGENERATE` (fewer than 5 kept points, or no
-non-degenerate sample); `NONFINITE_INPUT`.
+half as many points: a model its own inliers do not support; or when the inliers do not
+determine it: in one view within the noise of one line, or fewer than 8 distinct points, a
+group within the noise of one point in one view counted once); `DEGENERATE` (fewer
+than 5 kept points, or no non-degenerate sample); `NONFINITE_INPUT`.
 """
 
 import functools
@@ -69,6 +71,9 @@ _FIRST_BATCH = 16
 _PRETEST = 16
 _PRETEST_MIN_BATCH = 8
 _PRETEST_ALPHA = 0.995
+#: fewest distinct inliers (`_distinct`) of an OK result: 2k − 8 residual degrees of freedom
+#: (those of σ̂) at least the 8 of H
+_MIN_DISTINCT = 8
 
 
 def chi2_2_quantile(p: float) -> float:
@@ -352,16 +357,16 @@ def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, in
     final threshold differ from `inl` in more than half as many points as there are inliers:
     most of them beyond it, or not a self-consistent set); or the inliers do not determine a
     homography: in one view they lie within the noise (σ² = `s2`, px²) of one line or one
-    point (`_within_noise_of_a_line`), or fewer than `min_inliers` distinct points support it,
-    the inliers within the noise of one point in one view counted once (`_distinct`;
-    docs/design.md, Status)."""
+    point (`_within_noise_of_a_line`), or fewer than `_MIN_DISTINCT` distinct points support it
+    (at most `min_inliers`), the largest group of inliers within the noise of one point in one
+    view counted once (`_distinct`; docs/design.md, Status)."""
     capped = _estimates_sigma(st) & (cfg.lo_rounds > 0) & ~(lo.s2 < st.sigma_max**2)
     (fc, fl), (fcp, flp) = ctx.frame
     Hn_fit = _transform(fcp, flp, inverse=False) @ H_fit @ _transform(fc, fl, inverse=True)
     inl_fit = ctx.valid & (_sq_errors(Hn_fit, ctx.xn, ctx.xpn, ctx.scales, cfg.error) < lo.t2)
     l, lp = ctx.scales
     flat = _within_noise_of_a_line(ctx.xn, inl, s2 / l**2) | _within_noise_of_a_line(ctx.xpn, inl, s2 / lp**2)
-    few = _distinct(ctx, inl, s2) < _min_inliers(st, jnp.sum(ctx.valid))
+    few = _distinct(ctx, inl, s2) < jnp.minimum(_MIN_DISTINCT, _min_inliers(st, jnp.sum(ctx.valid)))
     return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl)) | flat | few
 
 
@@ -595,7 +600,8 @@ def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, retur
         why = (f"σ̂ = {float(info.sigma):.3g} px reached its cap sigma_max = {float(settings.sigma_max):.3g}"
                if estimated and float(info.sigma) >= float(settings.sigma_max) else
                "the final fit does not keep its own inliers (most beyond its threshold, or not a "
-               "self-consistent set)")
+               "self-consistent set), or its inliers do not determine it (in one view within the noise of "
+               "one line, or of one point for all but a few of them)")
         msg = (f"x, xp: no consistent model: {why} ({int(info.n_inliers)} inliers); the estimate is not "
                "trustworthy (status NO_CONSENSUS, H NaN): too few inliers or too much noise for this scale change")
         if not return_info:

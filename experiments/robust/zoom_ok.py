@@ -25,6 +25,8 @@ import numpy as np
 
 import hetero_h as hh
 
+jax.config.update("jax_enable_x64", True)  # float64, as the test suite
+
 N = 50
 
 
