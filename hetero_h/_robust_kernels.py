@@ -225,8 +225,8 @@ _COLLINEAR_Z = 3.090232306167813
 
 
 def _chi2_quantile(nu, z):
-    """The quantile of χ²_ν at the standard normal quantile `z` (Wilson–Hilferty: relative
-    error < 0.5 % at ν ≥ 8 for z = 3.09; traced ν)."""
+    """The quantile of χ²_ν at the standard normal quantile `z` (Wilson–Hilferty, traced ν;
+    for z = 3.09, high by < 0.8 % at ν ≥ 8, < 0.5 % at ν ≥ 13: measured against scipy)."""
     a = 2.0 / (9.0 * nu)
     return nu * (1.0 - a + z * jnp.sqrt(a)) ** 3
 

@@ -434,6 +434,13 @@ def _zoomed_pair(seed, n=50, n_in=15, zoom=10.0, sigma=3.0):
     return x, xp, xt, xpt
 
 
+@functools.cache
+def _zoom_fn():
+    """`(H, info)` of `robust_homography` with defaults, one compiled program for the n = 50
+    pairs of the zoomed-pair tests."""
+    return jax.jit(lambda x, xp, k: hh.robust_homography(x, xp, key=k, return_info=True)[::2])
+
+
 def test_zoomed_pairs_no_wrong_model_reported_ok():
     """Issue 25 item 1 (defaults: MSAC, σ unknown, sigma_max = 3): on 20 zoomed pairs × 3 keys at
     σ = 3 px, no result with status OK has σ̂ at its cap, and none is beyond 10 σ of the truth
@@ -441,7 +448,7 @@ def test_zoomed_pairs_no_wrong_model_reported_ok():
     them with σ̂ = sigma_max; after: those 31 NO_CONSENSUS, the OK ones within 2.6 σ (measured).
     Eagerly a flagged result warns (return_info) or raises."""
     sigma = 3.0
-    f = jax.jit(lambda x, xp, k: hh.robust_homography(x, xp, key=k, return_info=True)[::2])
+    f = _zoom_fn()
     flagged = None
     n_ok = 0
     for seed in range(20):
@@ -462,3 +469,136 @@ def test_zoomed_pairs_no_wrong_model_reported_ok():
         hh.robust_homography(x, xp, key=key, return_info=True)
     with pytest.raises(ValueError, match="no consistent model"):
         hh.robust_homography(x, xp, key=key)
+
+
+def _grouped_zoom_pair(seed, n=50, n_in=15, n_group=15, zoom=6.0, sigma=2.0, radius=2.0):
+    """Issue 25 item 1, the case that remained: a 6× scale change (view 2 the small one, strong
+    rotation), 15 inliers of 50 (30 %), σ on all four coordinates, uniform outliers of which
+    `n_group` have their view-2 point within `radius` σ of one point (at an extreme scale change
+    many features of the large view match the few blobs of the small one; as in
+    `experiments/robust/zoom_ok.py`). Returns x, xp and the noise-free inliers."""
+    r = np.random.default_rng([25, seed])
+    a = r.uniform(-np.pi, np.pi)
+    c, s = np.cos(a), np.sin(a)
+    H = np.array([[c, -s, 0], [s, c, 0], [r.normal(scale=2e-4), r.normal(scale=2e-4), 1.0]]) @ np.diag([1 / zoom, 1 / zoom, 1])
+    H = np.array([[1, 0, 320], [0, 1, 320], [0, 0, 1.0]]) @ H @ np.array([[1, 0, -320], [0, 1, -320], [0, 0, 1.0]])
+    x = r.uniform(0, 640, (n, 2))
+    y = np.c_[x, np.ones(n)] @ H.T
+    xp = y[:, :2] / y[:, 2:]
+    xt, xpt = x[:n_in].copy(), xp[:n_in].copy()
+    x, xp = x + r.normal(scale=sigma, size=x.shape), xp + r.normal(scale=sigma, size=xp.shape)
+    out = np.arange(n) >= n_in
+    x[out], xp[out] = r.uniform(0, 640, (out.sum(), 2)), r.uniform(0, 640, (out.sum(), 2))
+    g = np.arange(n_in, n_in + n_group)
+    ang, rad = r.uniform(0, 2 * np.pi, n_group), radius * sigma * np.sqrt(r.uniform(0, 1, n_group))
+    xp[g] = r.uniform(100, 540, 2) + np.c_[np.cos(ang), np.sin(ang)] * rad[:, None]
+    return x, xp, xt, xpt
+
+
+def _transfer_rms(H, xt, xpt):
+    H = np.asarray(H)
+    y = np.c_[xt, np.ones(len(xt))] @ H.T
+    return float(np.sqrt(np.mean(np.sum((y[:, :2] / y[:, 2:] - xpt) ** 2, axis=1))))
+
+
+def test_grouped_zoomed_pairs_no_wrong_model_reported_ok():
+    """Issue 25 item 1 / issue 26 (defaults: MSAC, σ unknown): 10 pairs × 4 keys of
+    `_grouped_zoom_pair` (6×, 15 of 50 inliers, σ = 2 px, 15 outliers within 2 σ of one point
+    in view 2). No result with status OK is beyond 10 σ of the truth (RMS transfer error into
+    the small view on the noise-free inliers). Before the check on the inliers' distinct points
+    5 of the 40 were OK at 32–116 σ (4 true inliers and the group: any 4 points fit exactly, and
+    the group is one point's worth, or none); now NO_CONSENSUS, eagerly a RuntimeWarning naming
+    it (return_info) or a ValueError."""
+    f = _zoom_fn()
+    flagged = []
+    for seed in range(10):
+        x, xp, xt, xpt = _grouped_zoom_pair(seed)
+        for kk in range(4):
+            key = jax.random.key(100 * seed + kk)
+            H, info = f(jnp.asarray(x), jnp.asarray(xp), key)
+            if int(info.status) == hh.Status.OK:
+                assert _transfer_rms(H, xt, xpt) < 10 * 2.0, (seed, kk)
+            elif (seed, kk) in ((0, 2), (3, 1), (4, 3), (6, 1), (7, 1)):
+                assert int(info.status) == hh.Status.NO_CONSENSUS, (seed, kk)
+                flagged.append((x, xp, key))
+    assert len(flagged) == 5  # the five that were OK, 32–116 σ off
+    # eagerly (the eager route re-runs a flagged result op by op: its rounding may end the
+    # search elsewhere, e.g. at σ̂'s cap) each warns, at least one for this reason
+    msgs = []
+    for x, xp, key in flagged:
+        with pytest.warns(RuntimeWarning, match="no consistent model") as rec:
+            H, inl, info = hh.robust_homography(x, xp, key=key, return_info=True)
+        assert int(info.status) == hh.Status.NO_CONSENSUS and np.all(np.isnan(np.asarray(H)))
+        msgs += [str(w.message) for w in rec]
+    assert any("do not determine it" in m for m in msgs), msgs
+    x, xp, key = flagged[0]
+    with pytest.raises(ValueError, match="no consistent model"):
+        hh.robust_homography(x, xp, key=key)
+    # the same scene translated and its matches reordered: the same verdict
+    perm = np.random.default_rng(1).permutation(len(x))
+    _, info2 = f(jnp.asarray(x[perm] + 5000.0), jnp.asarray(xp[perm] - 700.0), key)
+    assert int(info2.status) != hh.Status.OK
+
+
+def test_easy_pairs_not_flagged():
+    """The checks of a model's inliers flag no good result on easy pairs (defaults): 20 pairs ×
+    5 keys (zoom 1–1.5, 30 of 50 inliers, σ = 1 px): at most 1 % not OK (bound; measured 0 of
+    800 in `experiments/robust/zoom_ok.py`, and 0 of the 310 good results of its hard grid),
+    every OK result within 10 σ."""
+    f = _zoom_fn()
+    bad = 0
+    for seed in range(20):
+        r = np.random.default_rng([26, seed])
+        zoom = r.uniform(1.0, 1.5)
+        a = r.uniform(-0.3, 0.3)
+        c, s = np.cos(a), np.sin(a)
+        H = np.array([[1, 0, 320], [0, 1, 320], [0, 0, 1.0]]) @ np.array(
+            [[c, -s, 0], [s, c, 0], [r.normal(scale=2e-4), r.normal(scale=2e-4), 1.0]]) @ np.diag(
+            [1 / zoom, 1 / zoom, 1]) @ np.array([[1, 0, -320], [0, 1, -320], [0, 0, 1.0]])
+        x = r.uniform(0, 640, (50, 2))
+        y = np.c_[x, np.ones(50)] @ H.T
+        xt, xpt = x[:30].copy(), y[:30, :2] / y[:30, 2:]
+        xp = y[:, :2] / y[:, 2:] + r.normal(size=(50, 2))
+        x = x + r.normal(size=(50, 2))
+        x[30:], xp[30:] = r.uniform(0, 640, (20, 2)), r.uniform(0, 640, (20, 2))
+        for kk in range(5):
+            Hk, info = f(jnp.asarray(x), jnp.asarray(xp), jax.random.key(10 * seed + kk))
+            if int(info.status) != hh.Status.OK:
+                bad += 1
+            else:
+                assert _transfer_rms(Hk, xt, xpt) < 10.0, (seed, kk)
+    assert bad <= 1, bad
+
+
+def test_inlier_determination_kernels_against_numpy():
+    """`_within_noise_of_a_line` (smallest scatter eigenvalue against χ²_{k−2}(0.999)) and
+    `_largest_cluster` (pairwise counts in blocks) against direct numpy/scipy references;
+    both invariant to reordering and translation of the points."""
+    from scipy import stats
+
+    nu = np.arange(3.0, 200.0)
+    approx = np.asarray(_robust_kernels._chi2_quantile(jnp.asarray(nu), _robust_kernels._COLLINEAR_Z))
+    assert np.max(np.abs(approx / stats.chi2.ppf(0.999, nu) - 1)) < 0.02
+    assert np.max(np.abs(approx[5:] / stats.chi2.ppf(0.999, nu[5:]) - 1)) < 0.008  # ν ≥ 8
+    assert np.max(np.abs(approx[10:] / stats.chi2.ppf(0.999, nu[10:]) - 1)) < 0.005  # ν ≥ 13
+    rng = np.random.default_rng(5)
+    n = 150  # not a multiple of the block
+    for trial in range(6):
+        p = rng.uniform(-1, 1, (n, 2))
+        if trial % 2:  # a line with noise, or a tight group
+            t = rng.uniform(-1, 1, n)
+            p = np.c_[t, 0.3 * t] + 0.01 * rng.normal(size=(n, 2))
+        p[:40] = p[40] + 0.02 * rng.normal(size=(40, 2))
+        inl = rng.uniform(size=n) < 0.7
+        s2 = 1e-4
+        q = p[inl] - p[inl].mean(0)
+        lam = np.linalg.eigvalsh(q.T @ q)[0]
+        ref = lam < s2 * stats.chi2.ppf(0.999, inl.sum() - 2)
+        r2 = 0.05**2
+        d2 = np.sum((p[inl][:, None] - p[inl][None]) ** 2, axis=-1)
+        cnt = int(np.max(np.sum(d2 < r2, axis=1)))
+        perm = rng.permutation(n)
+        for pp, ii in ((p, inl), (p[perm] + 3.0, inl[perm])):
+            got = bool(_robust_kernels._within_noise_of_a_line(jnp.asarray(pp), jnp.asarray(ii), s2))
+            assert got == ref, trial
+            assert int(_robust_kernels._largest_cluster(jnp.asarray(pp), jnp.asarray(ii), r2)) == cnt, trial
