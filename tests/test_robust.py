@@ -419,7 +419,11 @@ def _zoomed_pair(seed, n=50, n_in=15, zoom=10.0, sigma=3.0):
     """Issue 25 item 1: a pair with a 10× scale change (view 2 sees the 640-px image shrunk,
     rotated, mild perspective), 15 inliers of 50 (30 %), σ on all four coordinates of the
     inliers, outliers uniform in both images. Returns x, xp and the noise-free inliers."""
-    r = np.random.default_rng(seed)
+    return _zoom_draw(np.random.default_rng(seed), n, n_in, zoom, sigma)
+
+
+def _zoom_draw(r, n, n_in, zoom, sigma):
+    """`_zoomed_pair` from the generator `r`."""
     a = r.uniform(-np.pi, np.pi)
     c, s = np.cos(a), np.sin(a)
     H = np.array([[c, -s, 0], [s, c, 0], [r.normal(scale=2e-4), r.normal(scale=2e-4), 1.0]]) @ np.diag([1 / zoom, 1 / zoom, 1])
@@ -478,17 +482,7 @@ def _grouped_zoom_pair(seed, n=50, n_in=15, n_group=15, zoom=6.0, sigma=2.0, rad
     many features of the large view match the few blobs of the small one; as in
     `experiments/robust/zoom_ok.py`). Returns x, xp and the noise-free inliers."""
     r = np.random.default_rng([25, seed])
-    a = r.uniform(-np.pi, np.pi)
-    c, s = np.cos(a), np.sin(a)
-    H = np.array([[c, -s, 0], [s, c, 0], [r.normal(scale=2e-4), r.normal(scale=2e-4), 1.0]]) @ np.diag([1 / zoom, 1 / zoom, 1])
-    H = np.array([[1, 0, 320], [0, 1, 320], [0, 0, 1.0]]) @ H @ np.array([[1, 0, -320], [0, 1, -320], [0, 0, 1.0]])
-    x = r.uniform(0, 640, (n, 2))
-    y = np.c_[x, np.ones(n)] @ H.T
-    xp = y[:, :2] / y[:, 2:]
-    xt, xpt = x[:n_in].copy(), xp[:n_in].copy()
-    x, xp = x + r.normal(scale=sigma, size=x.shape), xp + r.normal(scale=sigma, size=xp.shape)
-    out = np.arange(n) >= n_in
-    x[out], xp[out] = r.uniform(0, 640, (out.sum(), 2)), r.uniform(0, 640, (out.sum(), 2))
+    x, xp, xt, xpt = _zoom_draw(r, n, n_in, zoom, sigma)
     g = np.arange(n_in, n_in + n_group)
     ang, rad = r.uniform(0, 2 * np.pi, n_group), radius * sigma * np.sqrt(r.uniform(0, 1, n_group))
     xp[g] = r.uniform(100, 540, 2) + np.c_[np.cos(ang), np.sin(ang)] * rad[:, None]

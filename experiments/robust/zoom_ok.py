@@ -170,7 +170,7 @@ def summary(rows, label):
     print(f"{label}: {len(rows)} results, OK {ok.sum()}, wrong-OK (> 10 σ) {wrong.sum()} (of them the second "
           f"plane within 10 σ: {other.sum()}), view-2 transfer > 10 σ and OK {np.sum(ok & (ef > 10))}; "
           f"good (≤ 10 σ) {good.sum()}, of them not OK {np.sum(good & ~ok)}; "
-          f"statuses {dict((int(a), int(b)) for a, b in zip(*np.unique(st, return_counts=True)))}")
+          f"statuses {dict((int(a), int(b)) for a, b in zip(*np.unique(st, return_counts=True), strict=True))}")
     return st, e
 
 
