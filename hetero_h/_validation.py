@@ -113,8 +113,9 @@ def _warn_x64_off(name, dtype) -> None:
         )
 
 
-def float_array(name: str, x) -> jax.Array:
-    """`x` as a floating-point JAX array; `TypeError` for any other dtype or type."""
+def float_array(name: str, x, host: bool = False) -> jax.Array:
+    """`x` as a floating-point JAX array (`host=True`: a NumPy array, for checks on the host that
+    need no device copy); `TypeError` for any other dtype or type."""
     if isinstance(x, (str, bytes)) or x is None:
         raise TypeError(f"{name} must be a floating-point array, got {type(x).__name__}")
     try:
@@ -130,7 +131,7 @@ def float_array(name: str, x) -> jax.Array:
         # float16 / bfloat16: no LAPACK kernels, and every tolerance here would be ~1.
         raise TypeError(f"{name} must be float32 or float64, got {dtype}")
     _warn_x64_off(name, dtype)
-    return jnp.asarray(x)
+    return np.asarray(x) if host else jnp.asarray(x)
 
 
 def check_finite(name: str, x) -> None:
@@ -145,9 +146,10 @@ def check_finite(name: str, x) -> None:
             )
 
 
-def points(name: str, x, *, min_points: int | None = None, check: bool = True) -> jax.Array:
-    """Validate an `(n, 2)` array of pixel coordinates (`check=False`: structure only)."""
-    x = float_array(name, x)
+def points(name: str, x, *, min_points: int | None = None, check: bool = True, host: bool = False) -> jax.Array:
+    """Validate an `(n, 2)` array of pixel coordinates (`check=False`: structure only;
+    `host=True`: returned as a NumPy array)."""
+    x = float_array(name, x, host)
     if x.ndim != 2 or x.shape[1] != 2:
         raise ValueError(f"{name} must have shape (n, 2), got {tuple(x.shape)}{_shape_hint(name, x.shape)}")
     if min_points is not None and x.shape[0] < min_points:
@@ -216,41 +218,45 @@ def _centred_singular_values(x):
     return s, scale, degeneracy_tol(_dtype_of(x))
 
 
-def check_not_coincident(name: str, x) -> None:
-    """Eager only: `ValueError` if all points of `x` coincide (a single point included)."""
+def _check_spread(name: str, x, lines: bool) -> None:
     if not is_concrete(x):
         return
     s, scale, tol = _centred_singular_values(x)
     if s[0] <= tol * scale * np.sqrt(x.shape[0]):
         raise ValueError(f"{name}: all points coincide; a homography needs points in general position")
-
-
-def check_not_collinear(name: str, x) -> None:
-    """Eager only: `ValueError` if the points of `x` are coincident or all on one line."""
-    if not is_concrete(x):
-        return
-    check_not_coincident(name, x)
-    s, _, tol = _centred_singular_values(x)
-    if s[1] <= tol * s[0]:
+    if lines and s[1] <= tol * s[0]:
         raise ValueError(
             f"{name}: all points are collinear; a homography needs at least 4 points, "
             f"no 3 of them collinear"
         )
 
 
+def check_not_coincident(name: str, x) -> None:
+    """Eager only: `ValueError` if all points of `x` coincide (a single point included)."""
+    _check_spread(name, x, lines=False)
+
+
+def check_not_collinear(name: str, x) -> None:
+    """Eager only: `ValueError` if the points of `x` are coincident or all on one line (one SVD
+    of the centred points)."""
+    _check_spread(name, x, lines=True)
+
+
 def point_pair(
-    x, xp, *, min_points: int = 4, names=("x", "xp"), general_position: bool = True, mask=None
+    x, xp, *, min_points: int = 4, names=("x", "xp"), general_position: bool = True, mask=None,
+    host: bool = False,
 ) -> tuple[jax.Array, jax.Array]:
     """Validate a correspondence set: two `(n, 2)` float arrays, same `n ≥ min_points`,
     finite, and (eager, unless `general_position=False`, e.g. for evaluating errors) not
     collinear or coincident. With a concrete `mask` ((n,) bool) the count, finiteness and
-    position checks apply to the kept points only (masked-out rows may hold any padding)."""
+    position checks apply to the kept points only (masked-out rows may hold any padding).
+    `host=True` (concrete input, checks on the host): NumPy arrays are returned."""
     if mask is None:
-        x = points(names[0], x, min_points=min_points)
-        xp = points(names[1], xp, min_points=min_points)
+        x = points(names[0], x, min_points=min_points, host=host)
+        xp = points(names[1], xp, min_points=min_points, host=host)
     else:
-        x = points(names[0], x, min_points=None, check=False)
-        xp = points(names[1], xp, min_points=None, check=False)
+        x = points(names[0], x, min_points=None, check=False, host=host)
+        xp = points(names[1], xp, min_points=None, check=False, host=host)
     if x.shape[0] != xp.shape[0]:
         raise ValueError(
             f"{names[0]} and {names[1]} must hold the same number of points, "

@@ -13,6 +13,7 @@ Methods (`method=`): the single-plane estimators of the registry [`hetero_h.esti
 (`"gold_standard"`, `"sampson"`, `"fns"`, `"hyper_renormalization"`, `"hyper_least_squares"`).
 """
 
+import dataclasses
 import warnings
 
 import equinox as eqx
@@ -198,7 +199,7 @@ def _duplicates_host(x, xp, mask):
 def _fit_checks(x, xp, *, sigma=None, sigmas=None, point_cov=None, mask=None, view_ratio=1.0, dedupe=False,
                 **options):
     """The host checks of [`fit`][] (the value checks its body skips under tracing)."""
-    x, xp = val.point_pair(x, xp, min_points=5, mask=mask)
+    x, xp = val.point_pair(x, xp, min_points=5, mask=mask, host=True)
     val.positive("view_ratio", view_ratio)
     if sigma is not None or sigmas is not None or point_cov is not None:
         point_noise_blocks(x.shape[0], x.dtype, sigma, sigmas, point_cov)
@@ -211,8 +212,9 @@ def _fit_checks(x, xp, *, sigma=None, sigmas=None, point_cov=None, mask=None, vi
 
 def unpadded(f: "Fit", n: int) -> "Fit":
     """The [`Fit`][] `f` of a padded call (masked-out rows after the first `n`) cut to `n` points."""
-    cut = jax.device_put((np.asarray(f.Xi)[:, : 4 * n], np.asarray(f.Xn)[:, : 4 * n], np.asarray(f.point_cov)[:n]))
-    return eqx.tree_at(lambda t: (t.Xi, t.Xn, t.point_cov), f, cut)
+    Xi, Xn, P = jax.device_put((np.asarray(f.Xi)[:, : 4 * n], np.asarray(f.Xn)[:, : 4 * n],
+                                np.asarray(f.point_cov)[:n]))
+    return dataclasses.replace(f, Xi=Xi, Xn=Xn, point_cov=P)
 
 
 @compiled_when_eager(checks=_fit_checks, unpad=unpadded, per_point=("point_cov",))
