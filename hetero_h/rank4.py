@@ -15,7 +15,8 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import _validation as val
 from . import wlra
-from ._linalg import adjugate, orth_complement
+from ._linalg import adjugate, singular_values
+from ._linalg_extra import eigh, orth_complement, svd_thin
 from ._nullspace import null_vector, null_vector_and_singular_values
 from .normalization import representative
 
@@ -55,10 +56,14 @@ class Rank4Info(eqx.Module):
       (weighted routes only).
     - `singular_values`: those of the matrix whose null space or range was taken (the homography
       matrix (9, m) for [`subspace_svd`][], M for [`translation_direction`][]), descending.
+    - `noise_level`: σ_c of the rank test against noise ([`subspace_svd`][] with `noise_cov`;
+      NaN without it): the first-order RMS of the noise in the block complementary to the
+      3 leading singular directions; `DEGENERATE` when `s_4 ≤ RANK_NOISE_K · σ_c`.
     """
 
     status: Int[Array, ""]
     singular_values: Float[Array, " k"]
+    noise_level: Float[Array, ""]
 
 
 def _representatives(Hs):
@@ -84,31 +89,90 @@ def homography_matrix(Hs: Float[Array, "m 3 3"]) -> Float[Array, "9 m"]:
     return _representatives(Hs).reshape(-1, 9).T
 
 
-def subspace_svd(Hs: Float[Array, "m 3 3"], *, return_info: bool = False):
+def subspace_svd(Hs: Float[Array, "m 3 3"], *, noise_cov: Float[Array, "m 9 9"] | None = None,
+                 return_info: bool = False):
     """Orthonormal basis of the rank-4 subspace by plain SVD (§3.1): the left singular vectors of
     the four largest singular values of [`homography_matrix`][]. Needs m ≥ 4 planes; with exactly
     four the subspace is their span (no denoising, §1).
 
-    **Arguments:** `Hs` (m, 3, 3), m ≥ 4, any scale and sign; `return_info`: also return a
-    [`Rank4Info`][].
+    **Arguments:** `Hs` (m, 3, 3), m ≥ 4, any scale and sign; `noise_cov` (m, 9, 9) or None:
+    the covariances of the representatives `h_i` (SPEC §1, same coordinates, absolute units), for
+    the rank test against noise below; `return_info`: also return a [`Rank4Info`][].
+
+    **Rank test.** Always: `s_4 > tol·s_1` (rounding). With `noise_cov`, also against the
+    noise: the homography matrix must have rank 4 significantly, `s_4 > RANK_NOISE_K · σ_c`, where
+    `σ_c² = Σ_i (1 − ‖V₃[i]‖²) tr((I − U₃U₃ᵀ) C_i)` is the first-order mean of
+    `‖U₃⊥ᵀ (H + E) V₃⊥‖_F² = s_4² + s_5² + …` (the noise in the block complementary to the three
+    leading singular directions, `U₃`, `V₃`) when the true rank is 3 (parallel planes: 2; planes
+    through one point: 3). See [`translation_direction`][] for the choice of `RANK_NOISE_K`.
 
     **Returns:** `U` (9, 4) with orthonormal columns (basis signs arbitrary). Eagerly, a
-    homography matrix of rank < 4 (parallel planes: rank 2) raises `ValueError`; under `jit`,
-    NaN and status `DEGENERATE`.
+    homography matrix of rank < 4 (parallel planes: rank 2), to rounding or within the noise,
+    raises `ValueError`; under `jit`, NaN and status `DEGENERATE`.
     """
     Hs = val.homographies("Hs", Hs, min_planes=4, route="svd")
     Hm = _representatives(Hs).reshape(-1, 9).T
-    U, s, _ = jnp.linalg.svd(Hm, full_matrices=False)
+    U, s, Vt = svd_thin(Hm)
     tol = val.degeneracy_tol(Hm.dtype)
-    status = _status(Hs, ~(s[3] > tol * s[0]))
+    noise = jnp.full((), jnp.nan, Hm.dtype)
+    degenerate = ~(s[3] > tol * s[0])
+    if noise_cov is not None:
+        noise_cov = val.covariance("noise_cov", noise_cov, (Hs.shape[0], 9, 9))
+        noise = _homography_matrix_noise(jax.lax.stop_gradient(U), jax.lax.stop_gradient(Vt), noise_cov, 3)
+        degenerate = degenerate | ~(jax.lax.stop_gradient(s[3]) > RANK_NOISE_K * noise)
+    status = _status(Hs, degenerate)
     if val.is_concrete(status) and int(status) == val.Status.DEGENERATE:
         raise ValueError(
-            f"Hs: the homography matrix has rank < 4 (singular values {np.asarray(s).tolist()}); "
-            "parallel planes (rank 2) or dependent planes do not determine the rank-4 subspace "
-            "(route 'svd')"
+            f"Hs: the homography matrix has rank < 4{_noise_words(s, 3, noise)}; parallel planes "
+            "(rank 2), planes through one point (rank 3) or dependent planes do not determine the "
+            "rank-4 subspace (route 'svd')"
         )
     U = jnp.where(status == val.Status.OK, U[:, :4], jnp.nan)
-    return (U, Rank4Info(status, s)) if return_info else U
+    return (U, Rank4Info(status, jax.lax.stop_gradient(s), noise)) if return_info else U
+
+
+#: the number of noise standard errors σ_c by which the last singular value of the rank a route
+#: needs must exceed the noise of the complementary block ([`translation_direction`][]):
+#: a miss rate ≤ P(χ²₁ > 9) = 0.27 % at truly rank-deficient data, for any weights
+RANK_NOISE_K = 3.0
+
+
+def _noise_words(s, r, noise):
+    """The part of a rank error message that states the singular values and the test."""
+    s = np.asarray(s)
+    if np.isfinite(np.asarray(noise)) and s[r] > val.degeneracy_tol(s.dtype) * s[0]:
+        return (f" within the noise: s{r + 1} = {s[r]:.3g} is not above {RANK_NOISE_K:g} x the noise level "
+                f"sigma_c = {float(noise):.3g} of the complementary block (singular values {s.tolist()})")
+    return f" (singular values {s.tolist()})"
+
+
+def _homography_matrix_noise(U, Vt, Cs, r):
+    """σ_c (see [`subspace_svd`][]) for the homography matrix with thin SVD `U`, `Vt`: the
+    first-order RMS of the noise outside its `r` leading singular directions."""
+    Ur = U[:, :r]
+    row = 1.0 - jnp.sum(Vt[:r].T ** 2, axis=1)  # ‖V_r⊥[i]‖² per plane
+    trC = jnp.trace(Cs, axis1=1, axis2=2) - jnp.einsum("ak,iab,bk->i", Ur, Cs, Ur, precision=_HI)
+    return jnp.sqrt(jnp.maximum(jnp.sum(row * trC), 0.0))
+
+
+def _pair_matrix_noise(J, U, V, Cs, r):
+    """σ_c (see [`translation_direction`][]) for M (3P, 6) with thin SVD `U`, `V` (columns),
+    Φ blocks `J` (P, 2, 18, 9) and plane covariances `Cs`: the first-order RMS of
+    `‖U_r⊥ᵀ E V_r⊥‖_F`, `vec(E) = Φ η`. `E‖E V⊥‖²` needs only the per-pair blocks; the part
+    along `U_r` is `Σ_{k≤r, a>r} Var(u_kᵀ E v_a)`, a linear form in η each."""
+    m = Cs.shape[0]
+    P = J.shape[0]
+    i, j = pairs(m)
+    Vp = V[:, r:]
+    G = jnp.einsum("pxrcd,ca->pxrad", J.reshape(P, 2, 3, 6, 9), Vp, precision=_HI).reshape(P, 2, -1, 9)
+    Cij = jnp.stack([Cs[i], Cs[j]], axis=1)  # (P, 2, 9, 9)
+    total = jnp.einsum("pxna,pxab,pxnb->", G, Cij, G, precision=_HI)
+    W = jnp.einsum("pyk,ca->kapyc", U[:, :r].reshape(P, 3, r), Vp, precision=_HI).reshape(r * Vp.shape[1], P, 18)
+    gi = jnp.einsum("pea,npe->npa", J[:, 0], W, precision=_HI)
+    gj = jnp.einsum("pea,npe->npa", J[:, 1], W, precision=_HI)
+    g = jnp.zeros((W.shape[0], m, 9), W.dtype).at[:, i].add(gi).at[:, j].add(gj)
+    along = jnp.einsum("nla,lab,nlb->", g, Cs, g, precision=_HI)
+    return jnp.sqrt(jnp.maximum(total - along, 0.0))
 
 
 def _status(Hs, degenerate):
@@ -314,7 +378,7 @@ class PairMatrixCovariance(eqx.Module):
 
     def plane_factors(self):
         """`L_i` (m, 9, 9) with `C_i = L_i L_iᵀ`."""
-        w, V = jnp.linalg.eigh(self.Cs)
+        w, V = jax.lax.map(eigh, self.Cs)  # one unbatched eigh per plane (written out under vmap)
         return V * jnp.sqrt(jnp.maximum(w, 0.0))[:, None, :]
 
     def factor(self, *, max_entries: float = 5e7):
@@ -408,7 +472,7 @@ def _projector_parts(A, k):
     b = A.shape[1]
     if A.shape[0] < b:
         A = jnp.concatenate([A, jnp.zeros((b - A.shape[0], b), A.dtype)])
-    U, s, Vt = jnp.linalg.svd(A, full_matrices=False)
+    U, s, Vt = svd_thin(A)
     V = Vt.T
     Vb = V[:, b - k:]
     return jnp.matmul(Vb, Vb.T, precision=_HI), U, s, V
@@ -448,12 +512,15 @@ class TranslationInfo(eqx.Module):
     - `cost`: the weighted cost at the solution (a χ² value with 9·C(m,2) − 2 degrees of freedom
       when the `Cs` are right), NaN for the plain route.
     - `steps`: solver steps (0 for the plain route).
+    - `noise_level`: σ_c of the rank test against noise (with `noise_cov`, m ≥ 3; else NaN):
+      `DEGENERATE` when `s_3 ≤ RANK_NOISE_K · σ_c` ([`translation_direction`][]).
     """
 
     status: Int[Array, ""]
     singular_values: Float[Array, " k"]
     cost: Float[Array, ""]
     steps: Int[Array, ""]
+    noise_level: Float[Array, ""]
 
 
 def _sign_fixed(t):
@@ -464,7 +531,7 @@ def _sign_fixed(t):
 
 def translation_direction(
     Hs: Float[Array, "m 3 3"], *, Cs: Float[Array, "m 9 9"] | None = None, return_info: bool = False,
-    max_steps: int = 256,
+    max_steps: int = 256, noise_cov: Float[Array, "m 9 9"] | None = None,
 ):
     """The direction of the translation from the homographies of m ≥ 2 planes (§3.2.1, eq. 9).
 
@@ -500,11 +567,28 @@ def translation_direction(
     `M − Φ(h/2) = 0` — whose cost says nothing about t (measured: 68° median error at σ = 0.3 px,
     worse than plain). The O(σ⁴) term weights the components of `M N` that vanish to first order.
 
+    **Rank test against the noise** (`noise_cov`, m ≥ 3). M must have rank 3; parallel planes
+    (all normals equal) or planes of one pencil give rank 2, and with noise `s_3` is then noise,
+    not signal, and t is arbitrary (measured: 2.07 px RMS transfer error at σ = 0.01 px, status
+    OK before this test). With `noise_cov` the covariances of the representatives `h_i` (SPEC
+    §1, the coordinates of the `Hs`, absolute units), M is also declared `DEGENERATE` when
+    `s_3 ≤ RANK_NOISE_K · σ_c`, `σ_c² = E‖U₂⊥ᵀ E V₂⊥‖_F²` the first-order mean energy of the
+    noise `vec(E) = Φ η` (eq. 41–43) in the block complementary to the two leading singular
+    directions `U₂`, `V₂` of M (`info.noise_level`). If the true rank is 2, Eckart–Young gives
+    `s_3² ≤ s_3² + … + s_6² ≈ ‖U₂⊥ᵀ E V₂⊥‖_F²`, a Gaussian quadratic form with mean `σ_c²`, and
+    for any weights `P(Σ λ_i z_i² > k² Σ λ_i) ≤ P(χ²₁ > k²)` when `k² ≥ 1.54` (Székely &
+    Bakirov 2003): with `RANK_NOISE_K = 3` a rank-2 M passes at most 0.27 % of the time, whatever
+    m. The false-alarm rate on well-conditioned scenes is measured (tests/test_rank_noise.py:
+    0 of 200 SPEC §5 scenes at σ = 1 px). The test is invariant to the scale and sign of each
+    `H_i` and to the order of the planes.
+
     **Sign convention:** `‖t‖ = 1`, its entry of largest magnitude positive.
 
     **Arguments:**
     - `Hs` (m, 3, 3), m ≥ 2, any scale and sign, no two equal up to scale, not all parallel.
     - `Cs` (m, 9, 9) or None.
+    - `noise_cov` (m, 9, 9) or None: absolute covariances of the representatives for the rank
+      test above (for the weighted route typically `Cs` itself, when the `Cs` are absolute).
     - `return_info`: also return a [`TranslationInfo`][]; `max_steps`: solver bound (weighted).
 
     **Frame (weighted route).** The weighted solution does not depend on the frame of the `Hs`
@@ -522,11 +606,14 @@ def translation_direction(
     if Cs is not None:
         Hs = val.homographies("Hs", Hs, min_planes=3, route="wlra")
         Cs = val.covariance("Cs", Cs, (Hs.shape[0], 9, 9))
+        nc = None if noise_cov is None else val.covariance("noise_cov", noise_cov, (Hs.shape[0], 9, 9))
+        if nc is not None:  # the test runs in the balanced frame: map noise_cov there too
+            _, nc, _ = _balanced_frame(Hs, nc, scale_from=Cs)
         Hs, Cs, back = _balanced_frame(Hs, Cs)
-        t, info = _translation_direction(Hs, Cs, max_steps)
+        t, info = _translation_direction(Hs, Cs, max_steps, nc)
         t = _sign_fixed(back * t)
         return (t, info) if return_info else t
-    t, info = _translation_direction(Hs, Cs, max_steps)
+    t, info = _translation_direction(Hs, Cs, max_steps, noise_cov)
     return (t, info) if return_info else t
 
 
@@ -536,11 +623,13 @@ _BALANCE = np.linalg.pinv(np.array([[2.0, -2.0, -1.0], [0.0, -2.0, -1.0], [2.0, 
 _BLOCKS = ((0, 1, 3, 4), (2, 5), (6, 7), (8,))
 
 
-def _balanced_frame(Hs, Cs):
+def _balanced_frame(Hs, Cs, scale_from=None):
     """`(Hs_f, Cs_f, back)`: the homographies and covariances of their representatives in the
     frame `x/s`, `x′/s′` of [`translation_direction`][] (exact: `Cs_f = J C Jᵀ`, J the
-    Jacobian of `h ↦ rep(D h)`), and `back = (s′, s′, 1)`."""
-    d = jnp.sum(jnp.diagonal(jax.lax.stop_gradient(Cs), axis1=1, axis2=2), axis=0)
+    Jacobian of `h ↦ rep(D h)`), and `back = (s′, s′, 1)`; the frame is chosen from
+    `scale_from` (default `Cs`)."""
+    d = jnp.sum(jnp.diagonal(jax.lax.stop_gradient(Cs if scale_from is None else scale_from), axis1=1, axis2=2),
+                axis=0)
     logv = jnp.log(jnp.stack([jnp.mean(d[np.array(b)]) for b in _BLOCKS]))
     u = jnp.asarray(_BALANCE, d.dtype) @ (-logv)
     e = jnp.round(u[:2] / np.log(2.0))
@@ -557,14 +646,15 @@ def _balanced_frame(Hs, Cs):
     return hn.reshape(-1, 3, 3), 0.5 * (Cf + jnp.swapaxes(Cf, 1, 2)), jnp.stack([sp, sp, one])
 
 
-def _translation_direction(Hs, Cs, max_steps):
+def _translation_direction(Hs, Cs, max_steps, noise_cov=None):
     route = "translation" if Cs is None else "wlra"
     Hs, h = _checked_pair_hs(Hs, route=route, min_planes=2 if Cs is None else 3)
     m = h.shape[0]
     vecM, J = _pair_blocks(h)
     M = vecM.reshape(-1, 6)
-    sM = jax.lax.stop_gradient(jnp.linalg.svd(M, compute_uv=False))
+    sM = singular_values(jax.lax.stop_gradient(M))
     tol = val.degeneracy_tol(M.dtype)
+    noise = jnp.full((), jnp.nan, M.dtype)
     if m == 2:
         t, gap = _two_plane_translation(h)
         degenerate = ~(gap > tol)
@@ -574,11 +664,16 @@ def _translation_direction(Hs, Cs, max_steps):
         t, sq = null_vector_and_singular_values(S.T)
         sq = jax.lax.stop_gradient(sq)
         degenerate = ~(sM[2] > tol * sM[0]) | ~(sq[1] > tol * sq[0])
+        if noise_cov is not None:
+            noise_cov = val.covariance("noise_cov", noise_cov, (m, 9, 9))
+            U, _, Vt = svd_thin(jax.lax.stop_gradient(M))
+            noise = _pair_matrix_noise(jax.lax.stop_gradient(J), U, Vt.T, noise_cov, 2)
+            degenerate = degenerate | ~(sM[2] > RANK_NOISE_K * noise)
     status = _status(Hs, degenerate)
     if val.is_concrete(status) and int(status) == val.Status.DEGENERATE:
         raise ValueError(
-            f"Hs: rank(M) < 3 (singular values of M {np.asarray(sM).tolist()}): the planes are "
-            f"parallel (or all but one coincide); the translation direction is not determined "
+            f"Hs: rank(M) < 3{_noise_words(sM, 2, noise)}: the planes are parallel (or of one "
+            f"pencil, or all but one coincide); the translation direction is not determined "
             f"from M (route {route!r})" if m > 2 else
             f"Hs: the two homographies do not form a planar homology with a distinct eigenvalue "
             f"(an elation, or numerically equal homographies); the translation direction is not "
@@ -616,7 +711,7 @@ def _translation_direction(Hs, Cs, max_steps):
         status = jnp.where(status == val.Status.OK, res.status, status).astype(jnp.int32)
     good = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
     t = jnp.where(good, _sign_fixed(t), jnp.nan)
-    return t, TranslationInfo(status, sM, cost, steps)
+    return t, TranslationInfo(status, sM, cost, steps, noise)
 
 
 class _TranslationChart(eqx.Module):
@@ -657,9 +752,10 @@ def _two_plane_translation(h):
     disc = jnp.maximum(tr**2 - 3.0 * c2, 0.0)
     roots = (tr + jnp.array([1.0, -1.0], G.dtype) * jnp.sqrt(disc)) / 3.0
     eye = jnp.eye(3, dtype=G.dtype)
-    s = jax.vmap(lambda mu: jnp.linalg.svd(G - mu * eye, compute_uv=False))(jax.lax.stop_gradient(roots))
+    G0, r0 = jax.lax.stop_gradient(G), jax.lax.stop_gradient(roots)
+    s = jnp.stack([singular_values(G0 - r0[k] * eye) for k in range(2)])
     mu = jnp.where(s[0, 1] / s[0, 0] <= s[1, 1] / s[1, 0], roots[0], roots[1])
-    U = jnp.linalg.svd(G - mu * eye, full_matrices=False)[0]
+    U = svd_thin(G - mu * eye)[0]
     return U[:, 0], jax.lax.stop_gradient(jnp.sqrt(disc))
 
 
@@ -694,12 +790,12 @@ def subspace_from_translation(
     t = t / jnp.linalg.norm(t)
     Ut = jnp.kron(t[:, None], jnp.eye(3, dtype=t.dtype))
     R = Hm - jnp.matmul(Ut, jnp.matmul(Ut.T, Hm, precision=_HI), precision=_HI)
-    Ur, s, _ = jnp.linalg.svd(R, full_matrices=False)
+    Ur, s, _ = svd_thin(R)
     d = Ur[:, 0]
     d = d * jnp.where(jnp.sum(jnp.matmul(d, Hm, precision=_HI)) < 0, -1.0, 1.0).astype(d.dtype)
     status = _status(Hs, ~(s[0] > val.degeneracy_tol(Hm.dtype)) | ~jnp.all(jnp.isfinite(t)))
     U = jnp.where(status == val.Status.OK, jnp.concatenate([Ut, d[:, None]], axis=1), jnp.nan)
-    return (U, Rank4Info(status, jax.lax.stop_gradient(s))) if return_info else U
+    return (U, Rank4Info(status, jax.lax.stop_gradient(s), jnp.full((), jnp.nan, s.dtype))) if return_info else U
 
 
 def subspace_from_fundamental(F: Float[Array, "3 3"], H: Float[Array, "3 3"]) -> Float[Array, "9 4"]:

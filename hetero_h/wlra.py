@@ -43,7 +43,17 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
-from ._linalg import orth_complement
+from ._linalg_extra import (
+    cho_solve,
+    cholesky,
+    eigvalsh,
+    lower_solve,
+    orth_complement,
+    svd_full_u,
+    svd_full_vt,
+    svd_thin,
+    sym_solve,
+)
 
 __all__ = ["WLRAResult", "weighted_low_rank", "DenseCovariance"]
 
@@ -112,7 +122,7 @@ def _chart(N0):
 
 
 def _orthonormal(N):
-    U, _, Vt = jnp.linalg.svd(N, full_matrices=False)
+    U, _, Vt = svd_thin(N)
     return jnp.matmul(U, Vt, precision=_HI)
 
 
@@ -120,14 +130,14 @@ def _whitened(M, Cop, N):
     """`(r, y, Ly)`: the whitened kernel residual `L_y⁻¹ vec(M N)`, `y`, and the Cholesky factor."""
     y = jnp.matmul(M, N, precision=_HI).reshape(-1)
     Cy = Cop.kernel_covariance(N)
-    Ly = jnp.linalg.cholesky(0.5 * (Cy + Cy.T))
-    r = jax.scipy.linalg.solve_triangular(Ly, y, lower=True)
+    Ly = cholesky(0.5 * (Cy + Cy.T))
+    r = lower_solve(Ly, y[:, None])[:, 0]
     return r, y, Ly
 
 
 def _correction(M, Cop, N, y, Ly):
     """`M − X = unvec(C A_Nᵀ C_y⁻¹ y)` (a, b)."""
-    w = jax.scipy.linalg.cho_solve((Ly, True), y).reshape(M.shape[0], N.shape[1])
+    w = cho_solve(Ly, y[:, None]).reshape(M.shape[0], N.shape[1])
     return Cop.mv(jnp.matmul(w, N.T, precision=_HI).reshape(-1)).reshape(M.shape)
 
 
@@ -212,7 +222,7 @@ def weighted_low_rank(
     else:
         if kernel is None:
             if N0 is None:
-                N0 = jnp.linalg.svd(jax.lax.stop_gradient(M), full_matrices=True)[2][rank:].T
+                N0 = svd_full_vt(M)[rank:].T
             else:
                 N0 = val.float_array("N0", N0)
                 if N0.shape != (b, k):
@@ -262,9 +272,10 @@ def _cost(theta, args):
 
 
 def _solve_pd(Cy, y):
-    """`C_y⁻¹ y` by an LU solve, whose derivative reuses the factors (a singular `C_y` gives
-    Inf/NaN, reported as DEGENERATE; lineax's Cholesky raises there even with `throw=False`)."""
-    return jnp.linalg.solve(0.5 * (Cy + Cy.T), y)
+    """`C_y⁻¹ y` by an LU solve (a Cholesky solve under `vmap`), whose derivative re-solves
+    with the same kernel (`hetero_h._linalg_extra.sym_solve`; a singular `C_y` gives Inf/NaN,
+    reported as DEGENERATE; lineax's Cholesky raises there even with `throw=False`)."""
+    return sym_solve(0.5 * (Cy + Cy.T), y)
 
 
 @eqx.filter_jit
@@ -294,7 +305,7 @@ def _grassmann(M, Cop, fn, theta0, max_steps, rtol, atol, backend):
     g = jax.lax.stop_gradient(jax.grad(_cost)(theta, (M, Cop, fn)))
     stationary = jnp.max(jnp.abs(g)) <= 1e3 * jnp.finfo(M.dtype).eps * (1.0 + jnp.abs(jax.lax.stop_gradient(cost)))
     res = optx.RESULTS.where(stationary, optx.RESULTS.successful, res)
-    ev = jnp.linalg.eigvalsh(jax.lax.stop_gradient(Cy))
+    ev = eigvalsh(Cy)
     regular = ev[0] > val.degeneracy_tol(M.dtype) * ev[-1]
     status = _result_status(res, finite_in, regular & jnp.isfinite(cost) & jnp.all(jnp.isfinite(X)))
     ok = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
@@ -316,7 +327,7 @@ def _alternating(M, Cop, rank, N0, max_steps, rtol):
     below `rtol`."""
     a, b = M.shape
     if N0 is None:
-        N0 = jnp.linalg.svd(jax.lax.stop_gradient(M), full_matrices=True)[2][rank:].T
+        N0 = svd_full_vt(M)[rank:].T
     N0 = _orthonormal(val.float_array("N0", N0))
 
     def right_step(N):
@@ -327,18 +338,18 @@ def _alternating(M, Cop, rank, N0, max_steps, rtol):
         # X with Nlᵀ X = 0: kernel problem of Mᵀ with the permuted covariance
         y = jnp.matmul(Nl.T, M, precision=_HI).reshape(-1)
         Cy = Cop.left_kernel_covariance(Nl)
-        Ly = jnp.linalg.cholesky(0.5 * (Cy + Cy.T))
-        w = jax.scipy.linalg.cho_solve((Ly, True), y).reshape(Nl.shape[1], b)
+        Ly = cholesky(0.5 * (Cy + Cy.T))
+        w = cho_solve(Ly, y[:, None]).reshape(Nl.shape[1], b)
         D = Cop.mv(jnp.matmul(Nl, w, precision=_HI).reshape(-1)).reshape(a, b)
-        r = jax.scipy.linalg.solve_triangular(Ly, y, lower=True)
+        r = lower_solve(Ly, y[:, None])[:, 0]
         return M - D, jnp.sum(r**2)
 
     def body(state):
         N, _, cost, it, _ = state
         X, _ = right_step(N)
-        U = jnp.linalg.svd(X, full_matrices=True)[0]
+        U = svd_full_u(X)
         X2, c2 = left_step(U[:, rank:])
-        N2 = jnp.linalg.svd(jnp.where(jnp.isfinite(X2), X2, 0.0), full_matrices=True)[2][rank:].T
+        N2 = svd_full_vt(jnp.where(jnp.isfinite(X2), X2, 0.0))[rank:].T
         _, c3 = right_step(N2)
         good = jnp.isfinite(c2) & jnp.isfinite(c3)
         return jnp.where(good, N2, N), cost, jnp.where(good, c3, cost), it + 1, ~good
