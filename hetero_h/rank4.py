@@ -570,7 +570,7 @@ def translation_direction(
     **Rank test against the noise** (`noise_cov`, m ≥ 3). M must have rank 3; parallel planes
     (all normals equal) or planes of one pencil give rank 2, and with noise `s_3` is then noise,
     not signal, and t is arbitrary (measured: 2.07 px RMS transfer error at σ = 0.01 px, status
-    OK before this test). With `noise_cov` the covariances of the representatives `h_i` (SPEC
+    OK without this test). With `noise_cov` the covariances of the representatives `h_i` (SPEC
     §1, the coordinates of the `Hs`, absolute units), M is also declared `DEGENERATE` when
     `s_3 ≤ RANK_NOISE_K · σ_c`, `σ_c² = E‖U₂⊥ᵀ E V₂⊥‖_F²` the first-order mean energy of the
     noise `vec(E) = Φ η` (eq. 41–43) in the block complementary to the two leading singular
@@ -578,9 +578,11 @@ def translation_direction(
     `s_3² ≤ s_3² + … + s_6² ≈ ‖U₂⊥ᵀ E V₂⊥‖_F²`, a Gaussian quadratic form with mean `σ_c²`, and
     for any weights `P(Σ λ_i z_i² > k² Σ λ_i) ≤ P(χ²₁ > k²)` when `k² ≥ 1.54` (Székely &
     Bakirov 2003): with `RANK_NOISE_K = 3` a rank-2 M passes at most 0.27 % of the time, whatever
-    m. The false-alarm rate on well-conditioned scenes is measured (tests/test_rank_noise.py:
-    0 of 200 SPEC §5 scenes at σ = 1 px). The test is invariant to the scale and sign of each
-    `H_i` and to the order of the planes.
+    m (measured: exactly parallel planes of the SPEC §5 protocol at σ = 0.01–1 px have
+    `s_3/σ_c ≤ 1.55`, all flagged). The test is conservative and unweighted: on the protocol's
+    random scenes at σ ≥ 0.5 px `s_3` of M is often within a few σ_c (m = 4, σ = 1 px: 75 %
+    flagged), so it is opt-in. Invariant to the scale and sign of each `H_i` and to the order
+    of the planes.
 
     **Sign convention:** `‖t‖ = 1`, its entry of largest magnitude positive.
 
