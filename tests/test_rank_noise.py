@@ -4,11 +4,15 @@ WLRA factorisations (issue 25 item 8).
 Rank test: `translation_direction(..., noise_cov=C)` / `subspace_svd(..., noise_cov=C)` flag
 `DEGENERATE` when `s_3(M)` (resp. `s_4` of the homography matrix) is at most
 `RANK_NOISE_K = 3` times σ_c, the first-order RMS noise of the block complementary to the
-leading 2 (3) singular directions. Measured (SPEC §5 scenes, `SceneConfig.szpak`, 20 seeded
-scenes per cell): exactly parallel planes (tilt 0) at σ = 0.01, 0.1, 1 px are flagged in 100 %
-of the scenes (s_3/σ_c ≤ 1.55 for m = 3, 4, 6); the false-alarm rate on the protocol's random
-scenes is NOT within 1 % at σ ≥ 0.5 px (m = 4, σ = 1: 75 %; m = 6, σ = 0.5: 15 %), so the test
-is opt-in (`noise_cov`) and these tests check only σ ≤ 0.01 px good scenes.
+leading 2 (3) singular directions. Measured (SPEC §5 scenes, `SceneConfig.szpak`, 50 points
+per plane, 100 seeded scenes per cell, the joint frame as `joint_homographies` builds it):
+
+- exactly parallel planes (tilt 0) at σ = 0.01 and 1 px: flagged in 100 % of the scenes, m = 3
+  and 4, both routes (max s_3/σ_c: 1.65 for m = 3, 1.43 for m = 4; svd s_4/σ_c ≤ 2.17);
+- false alarms on the protocol's random scenes: translation route m = 3: 44 % (σ = 0.5 px),
+  71 % (σ = 1); m = 4: 36 %, 74 %; svd route m = 4: 63 %, 84 %. NOT within 1 %: the unweighted
+  s_3 of M is near its noise level on these scenes at σ ≥ 0.5 px, so the test is opt-in
+  (`noise_cov`) and these tests check only σ = 0.01 px good scenes.
 """
 
 import jax
