@@ -16,8 +16,8 @@ Two kinds of helper live here, and which one a caller takes is a design choice:
   small to compile; a `vmap` batch takes the written-out form through a `custom_vmap` rule
   ([`batched_by`][]). [`jacobi_svd`][] is the written-out thin SVD those rules (and the null
   vector of `hetero_h._nullspace`) use; [`sqrt_psd`][] works on stacks and is written out.
-- **LAPACK only** ([`orth_complement`][]): single-instance helpers no estimator calls under
-  `vmap`.
+- The SVD and eigen helpers the rank-4 and WLRA routes need beyond these (full `U`, signed
+  eigenvalues, a complement basis) are in `hetero_h._linalg_extra`, in the same style.
 
 All helpers are pure functions of arrays of any float dtype; none changes its arithmetic with
 the dtype.
@@ -327,6 +327,13 @@ def solve_lower(L: Float[Array, "k k"], B: Float[Array, "k m"]) -> Float[Array, 
     return jax.lax.linalg.triangular_solve(L, B, left_side=True, lower=True)
 
 
+@batched_by(_back_loop)
+def solve_lower_t(L: Float[Array, "k k"], Y: Float[Array, "k m"]) -> Float[Array, "k m"]:
+    """`L⁻ᵀ Y` for one lower-triangular `L` (k, k): LAPACK for one instance, a row loop under
+    `vmap` (with [`solve_lower`][] it solves `L Lᵀ X = B`)."""
+    return jax.lax.linalg.triangular_solve(L, Y, left_side=True, lower=True, transpose_a=True, conjugate_a=True)
+
+
 def _pinv_written_out(A, rtol):
     U, s, V = jacobi_svd(A)
     cut = rtol * s[0]
@@ -388,10 +395,3 @@ def sqrt_psd(C: Float[Array, "*batch k k"]) -> Float[Array, "*batch k k"]:
     k = C.shape[-1]
     flat = C.reshape((-1, k, k))
     return jax.vmap(_sqrt_psd_written_out)(flat).reshape(C.shape)
-
-
-def orth_complement(N: Float[Array, "b k"]) -> Float[Array, "b b-k"]:
-    """Orthonormal basis (b, b − k) of `span(N)⊥` for `N` (b, k) of full column rank: the
-    trailing left singular vectors of the full SVD (LAPACK)."""
-    U, _, _ = jnp.linalg.svd(N, full_matrices=True)
-    return U[:, N.shape[1]:]

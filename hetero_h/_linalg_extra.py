@@ -18,7 +18,15 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._linalg import batched_by, householder_basis, jacobi_svd, spd_solve
+from ._linalg import (
+    batched_by,
+    cholesky_factor,
+    householder_basis,
+    jacobi_svd,
+    solve_lower,
+    solve_lower_t,
+    spd_solve,
+)
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -96,8 +104,7 @@ def _orth_complement_kernel(N):
 
 def orth_complement(N: Float[Array, "b k"]) -> Float[Array, "b b-k"]:
     """Orthonormal basis (b, b − k) of `span(N)⊥` for `N` (b, k) of full column rank: the
-    trailing left singular vectors of the full SVD for one instance (as
-    [`hetero_h._linalg.orth_complement`][]), a Householder basis (k = 1) or the complement from
+    trailing left singular vectors of the full SVD for one instance, a Householder basis (k = 1) or the complement from
     the projector's Jacobi SVD under `vmap` (another basis of the same span). Not
     differentiated (the input is stopped)."""
     return _orth_complement_kernel(jax.lax.stop_gradient(N))
@@ -197,58 +204,12 @@ def sym_solve(S: Float[Array, "k k"], y: Float[Array, " k"]) -> Float[Array, " k
         transpose_solve=lambda _, b: _lu_solve_t_kernel(S0, b))
 
 
-def _cholesky_written_out(S):
-    """Right-looking Cholesky: column j is `S[:, j] / √S[j, j]` of the updated matrix, then the
-    trailing block loses its outer product (a `lax.fori_loop` over the k columns)."""
-    k = S.shape[0]
-    idx = jnp.arange(k)
-
-    def step(j, carry):
-        A, L = carry
-        col = jax.lax.dynamic_index_in_dim(A, j, axis=1, keepdims=False)
-        col = jnp.where(idx >= j, col, 0.0) / jnp.sqrt(jax.lax.dynamic_index_in_dim(col, j, keepdims=False))
-        return A - col[:, None] * col[None, :], L.at[:, j].set(col)
-
-    return jax.lax.fori_loop(0, k, step, (S, jnp.zeros_like(S)))[1]
-
-
-@batched_by(_cholesky_written_out)
-def cholesky(S: Float[Array, "k k"]) -> Float[Array, "k k"]:
-    """Lower Cholesky factor of a symmetric positive-definite `S`: LAPACK for one instance, a
-    right-looking `fori_loop` under `vmap` (NaN where `S` is not positive definite)."""
-    return jnp.linalg.cholesky(S)
-
-
-def _tri_solve_written_out(L, B, transpose: bool):
-    """`L⁻¹ B` (or `L⁻ᵀ B` with `transpose`) for a lower-triangular L by column-oriented
-    substitution: unknown j, then its contribution removed from the rest of the right side."""
-    k = L.shape[0]
-    T = L.T if transpose else L
-    idx = jnp.arange(k)
-
-    def step(t, carry):
-        R, X = carry
-        j = k - 1 - t if transpose else t
-        xj = jax.lax.dynamic_index_in_dim(R, j, keepdims=False) / T[j, j]
-        col = jnp.where(idx < j if transpose else idx > j, jax.lax.dynamic_index_in_dim(T, j, axis=1, keepdims=False), 0.0)
-        return R - col[:, None] * xj[None, :], X.at[j].set(xj)
-
-    return jax.lax.fori_loop(0, k, step, (B, jnp.zeros_like(B)))[1]
-
-
-@batched_by(lambda L, B: _tri_solve_written_out(L, B, False))
-def lower_solve(L: Float[Array, "k k"], B: Float[Array, "k n"]) -> Float[Array, "k n"]:
-    """`L⁻¹ B` for a lower-triangular L: LAPACK `triangular_solve` for one instance, written-out
-    substitution under `vmap`."""
-    return jax.lax.linalg.triangular_solve(L, B, left_side=True, lower=True)
-
-
-@batched_by(lambda L, B: _tri_solve_written_out(L, B, True))
-def _lower_t_solve(L, B):
-    return jax.lax.linalg.triangular_solve(L, B, left_side=True, lower=True, transpose_a=True, conjugate_a=True)
+# the Cholesky pieces are `_linalg`'s (LAPACK for one instance, loops under `vmap`)
+cholesky = cholesky_factor
+lower_solve = solve_lower
 
 
 def cho_solve(L: Float[Array, "k k"], B: Float[Array, "k n"]) -> Float[Array, "k n"]:
     """`(L Lᵀ)⁻¹ B` from the lower Cholesky factor: the two triangular solves of
     `jax.scipy.linalg.cho_solve` (the same calls for one instance), written out under `vmap`."""
-    return _lower_t_solve(L, lower_solve(L, B))
+    return solve_lower_t(L, solve_lower(L, B))

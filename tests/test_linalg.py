@@ -13,6 +13,7 @@ import pytest
 import scipy.linalg
 
 from hetero_h import _linalg as la
+from hetero_h import _linalg_extra as lx
 from hetero_h import montecarlo as mc
 
 RTOL = 1e-12
@@ -218,7 +219,7 @@ def test_sqrt_psd_is_cholesky_or_the_symmetric_root():
 def test_orth_complement_is_an_orthonormal_basis_of_the_complement(shape):
     rng = np.random.default_rng([13, *shape])
     N = rng.standard_normal((5, *shape))
-    B = np.asarray(jax.vmap(la.orth_complement)(jnp.asarray(N)))
+    B = np.asarray(jax.vmap(lx.orth_complement)(jnp.asarray(N)))
     b, k = shape
     assert B.shape == (5, b, b - k)
     for Ni, Bi in zip(N, B, strict=True):
@@ -226,7 +227,8 @@ def test_orth_complement_is_an_orthonormal_basis_of_the_complement(shape):
         assert np.abs(Ni.T @ Bi).max() <= 1e-12 * np.abs(Ni).max()
         Z = scipy.linalg.null_space(Ni.T)
         _close(Bi @ Bi.T, Z @ Z.T)
-    _close(la.orth_complement(jnp.asarray(N[0])), B[0])
+    B0 = np.asarray(lx.orth_complement(jnp.asarray(N[0])))  # one instance: LAPACK, another basis
+    _close(B0 @ B0.T, B[0] @ B[0].T)
 
 
 # --------------------------------------------------------------------------------------------
