@@ -146,13 +146,13 @@ def _primitives(jaxpr):
     return out
 
 
-@pytest.mark.parametrize("method", ["independent", "weighted", "ml"])
+@pytest.mark.parametrize("method", ["independent", "svd", "translation", "wlra", "weighted", "ml"])
 def test_vmapped_joint_fits_call_no_batched_lapack(method):
-    """`vmap` over scenes of the joint fits (per-point covariances): the per-plane DLTs run in a
-    `lax.map` (one instance each), the Gauss–Newton / Levenberg–Marquardt normal equations and
-    the covariances use `_linalg.spd_solve`, the noise factors `sqrt_psd` / `pinv_stack`: no
-    batched LAPACK kernel anywhere."""
-    cfg = hh.synthetic.SceneConfig(n_planes=3, points_per_plane=12)
+    """`vmap` over scenes of every joint route (per-point covariances): the per-plane DLTs run in
+    a `lax.map` (one instance each), the Gauss–Newton / Levenberg–Marquardt normal equations and
+    the covariances use `_linalg.spd_solve`, the noise factors `sqrt_psd` / `pinv_stack`, the
+    rank-4 routes `_linalg_extra`: no batched LAPACK kernel anywhere."""
+    cfg = hh.synthetic.SceneConfig(n_planes=4, points_per_plane=12)
     scenes = [hh.synthetic.random_scene(jax.random.key(i), cfg) for i in range(2)]
     x = np.stack([np.asarray(s.x) for s in scenes])
     xp = np.stack([np.asarray(s.xp) for s in scenes]) + 0.3
