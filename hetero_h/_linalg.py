@@ -334,6 +334,13 @@ def solve_lower_t(L: Float[Array, "k k"], Y: Float[Array, "k m"]) -> Float[Array
     return jax.lax.linalg.triangular_solve(L, Y, left_side=True, lower=True, transpose_a=True, conjugate_a=True)
 
 
+def cho_solve(L: Float[Array, "k k"], B: Float[Array, "k m"]) -> Float[Array, "k m"]:
+    """`(L Lᵀ)⁻¹ B` from the lower Cholesky factor `L`: [`solve_lower`][] then
+    [`solve_lower_t`][] (the two triangular solves of `jax.scipy.linalg.cho_solve` for one
+    instance, row loops under `vmap`)."""
+    return solve_lower_t(L, solve_lower(L, B))
+
+
 def _pinv_written_out(A, rtol):
     U, s, V = jacobi_svd(A)
     cut = rtol * s[0]

@@ -10,8 +10,8 @@ SVD ([`hetero_h._linalg.jacobi_svd`][]) or the loops below, equal to rounding.
 `custom_vmap` has no reverse-mode rule, so a helper whose output is differentiated carries its
 own `custom_jvp` ([`svd_thin`][], [`sym_solve`][]: reverse mode then linearises the rule, which
 calls the kernels on primal values only); the others are for values that are not
-differentiated (their inputs are stopped: [`orth_complement`][], [`eigvalsh`][], the Cholesky
-pieces).
+differentiated (their inputs are stopped: [`orth_complement`][], [`eigvalsh`][]). The Cholesky
+pieces are `hetero_h._linalg`'s (`cholesky_factor`, `solve_lower`, `cho_solve`).
 """
 
 import jax
@@ -20,11 +20,8 @@ from jaxtyping import Array, Float
 
 from ._linalg import (
     batched_by,
-    cholesky_factor,
     householder_basis,
     jacobi_svd,
-    solve_lower,
-    solve_lower_t,
     spd_solve,
 )
 
@@ -202,14 +199,3 @@ def sym_solve(S: Float[Array, "k k"], y: Float[Array, " k"]) -> Float[Array, " k
     return jax.lax.custom_linear_solve(
         lambda x: jnp.matmul(S, x, precision=_HI), y, solve=lambda _, b: _lu_solve_kernel(S0, b),
         transpose_solve=lambda _, b: _lu_solve_t_kernel(S0, b))
-
-
-# the Cholesky pieces are `_linalg`'s (LAPACK for one instance, loops under `vmap`)
-cholesky = cholesky_factor
-lower_solve = solve_lower
-
-
-def cho_solve(L: Float[Array, "k k"], B: Float[Array, "k n"]) -> Float[Array, "k n"]:
-    """`(L Lᵀ)⁻¹ B` from the lower Cholesky factor: the two triangular solves of
-    `jax.scipy.linalg.cho_solve` (the same calls for one instance), written out under `vmap`."""
-    return solve_lower_t(L, solve_lower(L, B))

@@ -43,11 +43,10 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
+from ._linalg import cho_solve, solve_lower
+from ._linalg import cholesky_factor as cholesky
 from ._linalg_extra import (
-    cho_solve,
-    cholesky,
     eigvalsh,
-    lower_solve,
     orth_complement,
     svd_full_u,
     svd_full_vt,
@@ -131,7 +130,7 @@ def _whitened(M, Cop, N):
     y = jnp.matmul(M, N, precision=_HI).reshape(-1)
     Cy = Cop.kernel_covariance(N)
     Ly = cholesky(0.5 * (Cy + Cy.T))
-    r = lower_solve(Ly, y[:, None])[:, 0]
+    r = solve_lower(Ly, y[:, None])[:, 0]
     return r, y, Ly
 
 
@@ -341,7 +340,7 @@ def _alternating(M, Cop, rank, N0, max_steps, rtol):
         Ly = cholesky(0.5 * (Cy + Cy.T))
         w = cho_solve(Ly, y[:, None]).reshape(Nl.shape[1], b)
         D = Cop.mv(jnp.matmul(Nl, w, precision=_HI).reshape(-1)).reshape(a, b)
-        r = lower_solve(Ly, y[:, None])[:, 0]
+        r = solve_lower(Ly, y[:, None])[:, 0]
         return M - D, jnp.sum(r**2)
 
     def body(state):
