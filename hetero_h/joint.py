@@ -459,7 +459,7 @@ def _run(method, x, xp, mask, Linv, prep: _Prepared, sig2, max_steps, rtol, atol
     if method == "independent":
         return _run_independent(prep, full)
     if method in _RANK4_ROUTES:
-        return _run_rank4(method, x, xp, mask, prep, max_steps, full)
+        return _run_rank4(method, x, xp, mask, prep, sig2, max_steps, full)
     wr = _run_weighted(prep, sig2, max_steps, rtol, atol, n_starts, full)
     if method == "weighted":
         return wr.fit
@@ -467,7 +467,7 @@ def _run(method, x, xp, mask, Linv, prep: _Prepared, sig2, max_steps, rtol, atol
     return ml._replace(steps=wr.fit.steps + ml.steps, starts=wr.fit.starts)
 
 
-def _run_rank4(method, x, xp, mask, prep: _Prepared, max_steps, full) -> _FitResult:
+def _run_rank4(method, x, xp, mask, prep: _Prepared, sig2, max_steps, full) -> _FitResult:
     """The routes through [`hetero_h.rank4`][] in the joint frame (§3–4.2):
 
     - "svd": the per-plane estimates projected onto the rank-4 subspace of their plain SVD;
@@ -476,6 +476,9 @@ def _run_rank4(method, x, xp, mask, prep: _Prepared, max_steps, full) -> _FitRes
     - "wlra": the same with `t` from the weighted rank-3 approximation of M, weighted by the
       joint-frame covariances `C̃_i` (eq. 43 and its second-order term, `rank4`).
 
+    "translation" and "wlra" test the rank of the homography matrix against the noise level
+    (`rank4.translation_direction` with `noise_cov`, the absolute covariances `sig2 · C̃_i`):
+    planes parallel or of one pencil within the noise give `DEGENERATE` (t is not determined).
     Eager calls run the `rank4` functions eagerly, so their `ValueError`s (parallel, duplicate
     planes, zero baseline) reach the caller. Covariances are not propagated for these routes
     (NaN; use "weighted" or "ml")."""
@@ -489,8 +492,9 @@ def _run_rank4(method, x, xp, mask, prep: _Prepared, max_steps, full) -> _FitRes
         status, steps = info.status, jnp.zeros((), jnp.int32)
         Hn = jnp.einsum("kj,mj->mk", U, jnp.einsum("kj,mk->mj", U, ht))
     else:
-        Cs = jnp.einsum("mik,mjk->mij", Gt, Gt) if method == "wlra" else None
-        t, tinfo = rank4.translation_direction(Hs, Cs=Cs, return_info=True, max_steps=max_steps)
+        C = jnp.einsum("mik,mjk->mij", Gt, Gt)
+        Cs = C if method == "wlra" else None
+        t, tinfo = rank4.translation_direction(Hs, Cs=Cs, return_info=True, max_steps=max_steps, noise_cov=C * sig2)
         U, uinfo = rank4.subspace_from_translation(Hs, t, return_info=True)
         status = jnp.where(tinfo.status != val.Status.OK, tinfo.status, uinfo.status).astype(jnp.int32)
         steps = jnp.asarray(tinfo.steps, jnp.int32)

@@ -18,6 +18,7 @@ from . import wlra
 from ._linalg import adjugate, singular_values
 from ._linalg_extra import eigh, orth_complement, svd_thin
 from ._nullspace import null_vector, null_vector_and_singular_values
+from ._rank_test import RANK_TEST_LEVEL, is_rank_deficient, rank_dof, rank_threshold
 from .normalization import representative
 
 _HI = jax.lax.Precision.HIGHEST
@@ -56,14 +57,14 @@ class Rank4Info(eqx.Module):
       (weighted routes only).
     - `singular_values`: those of the matrix whose null space or range was taken (the homography
       matrix (9, m) for [`subspace_svd`][], M for [`translation_direction`][]), descending.
-    - `noise_level`: σ_c of the rank test against noise ([`subspace_svd`][] with `noise_cov`;
-      NaN without it): the first-order RMS of the noise in the block complementary to the
-      3 leading singular directions; `DEGENERATE` when `s_4 ≤ RANK_NOISE_K · σ_c`.
+    - `rank_chi2`: the statistic of the rank test against noise ([`subspace_svd`][] with
+      `noise_cov`; NaN without it): χ² of the weighted rank-3 approximation of the homography
+      matrix (`hetero_h._rank_test`), `(9 − 3)(m − 3)` degrees of freedom.
     """
 
     status: Int[Array, ""]
     singular_values: Float[Array, " k"]
-    noise_level: Float[Array, ""]
+    rank_chi2: Float[Array, ""]
 
 
 def _representatives(Hs):
@@ -100,11 +101,16 @@ def subspace_svd(Hs: Float[Array, "m 3 3"], *, noise_cov: Float[Array, "m 9 9"] 
     the rank test against noise below; `return_info`: also return a [`Rank4Info`][].
 
     **Rank test.** Always: `s_4 > tol·s_1` (rounding). With `noise_cov`, also against the
-    noise: the homography matrix must have rank 4 significantly, `s_4 > RANK_NOISE_K · σ_c`, where
-    `σ_c² = Σ_i (1 − ‖V₃[i]‖²) tr((I − U₃U₃ᵀ) C_i)` is the first-order mean of
-    `‖U₃⊥ᵀ (H + E) V₃⊥‖_F² = s_4² + s_5² + …` (the noise in the block complementary to the three
-    leading singular directions, `U₃`, `V₃`) when the true rank is 3 (parallel planes: 2; planes
-    through one point: 3). See [`translation_direction`][] for the choice of `RANK_NOISE_K`.
+    noise: the weighted distance χ²₃ of the homography matrix to rank 3 (its columns are
+    independent, with covariances `noise_cov`; `hetero_h._rank_test`) must exceed the χ²
+    quantile at `RANK_TEST_LEVEL = 0.9999` for `6(m − 3)` degrees of freedom, else `DEGENERATE`
+    (parallel planes: rank 2; planes through one point: 3). Calibrated: at truly rank-3 data
+    χ²₃ follows that χ² law to first order, so such data pass as rank 4 at most 0.01 % of the
+    time. A subspace not identified within the noise does not bias the projection (the true
+    homographies lie in any 4-dimensional span containing their 3-dimensional one), which is why
+    `joint_homographies(method="svd")` does not run this test. The rank-3 fit has local minima
+    (seen: 121 or 180 on one σ = 0.3 px scene, from two rounding paths; both far above the
+    threshold), so `info.rank_chi2` is an upper bound of the minimum there.
 
     **Returns:** `U` (9, 4) with orthonormal columns (basis signs arbitrary). Eagerly, a
     homography matrix of rank < 4 (parallel planes: rank 2), to rounding or within the noise,
@@ -114,65 +120,31 @@ def subspace_svd(Hs: Float[Array, "m 3 3"], *, noise_cov: Float[Array, "m 9 9"] 
     Hm = _representatives(Hs).reshape(-1, 9).T
     U, s, Vt = svd_thin(Hm)
     tol = val.degeneracy_tol(Hm.dtype)
-    noise = jnp.full((), jnp.nan, Hm.dtype)
+    chi2 = jnp.full((), jnp.nan, Hm.dtype)
     degenerate = ~(s[3] > tol * s[0])
     if noise_cov is not None:
         noise_cov = val.covariance("noise_cov", noise_cov, (Hs.shape[0], 9, 9))
-        noise = _homography_matrix_noise(jax.lax.stop_gradient(U), jax.lax.stop_gradient(Vt), noise_cov, 3)
-        degenerate = degenerate | ~(jax.lax.stop_gradient(s[3]) > RANK_NOISE_K * noise)
+        chi2, deficient = is_rank_deficient(Hm.T, noise_cov, 3)
+        degenerate = degenerate | deficient
     status = _status(Hs, degenerate)
     if val.is_concrete(status) and int(status) == val.Status.DEGENERATE:
         raise ValueError(
-            f"Hs: the homography matrix has rank < 4{_noise_words(s, 3, noise)}; parallel planes "
+            f"Hs: the homography matrix has rank < 4{_noise_words(s, 3, chi2, Hs.shape[0])}; parallel planes "
             "(rank 2), planes through one point (rank 3) or dependent planes do not determine the "
             "rank-4 subspace (route 'svd')"
         )
     U = jnp.where(status == val.Status.OK, U[:, :4], jnp.nan)
-    return (U, Rank4Info(status, jax.lax.stop_gradient(s), noise)) if return_info else U
+    return (U, Rank4Info(status, jax.lax.stop_gradient(s), chi2)) if return_info else U
 
 
-#: the number of noise standard errors σ_c by which the last singular value of the rank a route
-#: needs must exceed the noise of the complementary block ([`translation_direction`][]):
-#: a miss rate ≤ P(χ²₁ > 9) = 0.27 % at truly rank-deficient data, for any weights
-RANK_NOISE_K = 3.0
-
-
-def _noise_words(s, r, noise):
+def _noise_words(s, r, chi2, m):
     """The part of a rank error message that states the singular values and the test."""
     s = np.asarray(s)
-    if np.isfinite(np.asarray(noise)) and s[r] > val.degeneracy_tol(s.dtype) * s[0]:
-        return (f" within the noise: s{r + 1} = {s[r]:.3g} is not above {RANK_NOISE_K:g} x the noise level "
-                f"sigma_c = {float(noise):.3g} of the complementary block (singular values {s.tolist()})")
+    if np.isfinite(np.asarray(chi2)) and s[r] > val.degeneracy_tol(s.dtype) * s[0]:
+        return (f" within the noise: the weighted distance to rank {r}, chi2 = {float(chi2):.3g}, is not "
+                f"above {rank_threshold(m, r):.3g} (the {RANK_TEST_LEVEL:g} quantile for {rank_dof(m, r)} "
+                f"degrees of freedom; singular values {s.tolist()})")
     return f" (singular values {s.tolist()})"
-
-
-def _homography_matrix_noise(U, Vt, Cs, r):
-    """σ_c (see [`subspace_svd`][]) for the homography matrix with thin SVD `U`, `Vt`: the
-    first-order RMS of the noise outside its `r` leading singular directions."""
-    Ur = U[:, :r]
-    row = 1.0 - jnp.sum(Vt[:r].T ** 2, axis=1)  # ‖V_r⊥[i]‖² per plane
-    trC = jnp.trace(Cs, axis1=1, axis2=2) - jnp.einsum("ak,iab,bk->i", Ur, Cs, Ur, precision=_HI)
-    return jnp.sqrt(jnp.maximum(jnp.sum(row * trC), 0.0))
-
-
-def _pair_matrix_noise(J, U, V, Cs, r):
-    """σ_c (see [`translation_direction`][]) for M (3P, 6) with thin SVD `U`, `V` (columns),
-    Φ blocks `J` (P, 2, 18, 9) and plane covariances `Cs`: the first-order RMS of
-    `‖U_r⊥ᵀ E V_r⊥‖_F`, `vec(E) = Φ η`. `E‖E V⊥‖²` needs only the per-pair blocks; the part
-    along `U_r` is `Σ_{k≤r, a>r} Var(u_kᵀ E v_a)`, a linear form in η each."""
-    m = Cs.shape[0]
-    P = J.shape[0]
-    i, j = pairs(m)
-    Vp = V[:, r:]
-    G = jnp.einsum("pxrcd,ca->pxrad", J.reshape(P, 2, 3, 6, 9), Vp, precision=_HI).reshape(P, 2, -1, 9)
-    Cij = jnp.stack([Cs[i], Cs[j]], axis=1)  # (P, 2, 9, 9)
-    total = jnp.einsum("pxna,pxab,pxnb->", G, Cij, G, precision=_HI)
-    W = jnp.einsum("pyk,ca->kapyc", U[:, :r].reshape(P, 3, r), Vp, precision=_HI).reshape(r * Vp.shape[1], P, 18)
-    gi = jnp.einsum("pea,npe->npa", J[:, 0], W, precision=_HI)
-    gj = jnp.einsum("pea,npe->npa", J[:, 1], W, precision=_HI)
-    g = jnp.zeros((W.shape[0], m, 9), W.dtype).at[:, i].add(gi).at[:, j].add(gj)
-    along = jnp.einsum("nla,lab,nlb->", g, Cs, g, precision=_HI)
-    return jnp.sqrt(jnp.maximum(total - along, 0.0))
 
 
 def _status(Hs, degenerate):
@@ -512,15 +484,17 @@ class TranslationInfo(eqx.Module):
     - `cost`: the weighted cost at the solution (a χ² value with 9·C(m,2) − 2 degrees of freedom
       when the `Cs` are right), NaN for the plain route.
     - `steps`: solver steps (0 for the plain route).
-    - `noise_level`: σ_c of the rank test against noise (with `noise_cov`, m ≥ 3; else NaN):
-      `DEGENERATE` when `s_3 ≤ RANK_NOISE_K · σ_c` ([`translation_direction`][]).
+    - `rank_chi2`: the statistic of the rank test against noise (with `noise_cov`, m ≥ 3; else
+      NaN): χ² of the weighted rank-2 approximation of the homography matrix, `7(m − 2)` degrees
+      of freedom; `DEGENERATE` when it is not above the 0.9999 quantile
+      ([`translation_direction`][]).
     """
 
     status: Int[Array, ""]
     singular_values: Float[Array, " k"]
     cost: Float[Array, ""]
     steps: Int[Array, ""]
-    noise_level: Float[Array, ""]
+    rank_chi2: Float[Array, ""]
 
 
 def _sign_fixed(t):
@@ -567,22 +541,23 @@ def translation_direction(
     `M − Φ(h/2) = 0` — whose cost says nothing about t (measured: 68° median error at σ = 0.3 px,
     worse than plain). The O(σ⁴) term weights the components of `M N` that vanish to first order.
 
-    **Rank test against the noise** (`noise_cov`, m ≥ 3). M must have rank 3; parallel planes
-    (all normals equal) or planes of one pencil give rank 2, and with noise `s_3` is then noise,
-    not signal, and t is arbitrary (measured: 2.07 px RMS transfer error at σ = 0.01 px, status
-    OK without this test). With `noise_cov` the covariances of the representatives `h_i` (SPEC
-    §1, the coordinates of the `Hs`, absolute units), M is also declared `DEGENERATE` when
-    `s_3 ≤ RANK_NOISE_K · σ_c`, `σ_c² = E‖U₂⊥ᵀ E V₂⊥‖_F²` the first-order mean energy of the
-    noise `vec(E) = Φ η` (eq. 41–43) in the block complementary to the two leading singular
-    directions `U₂`, `V₂` of M (`info.noise_level`). If the true rank is 2, Eckart–Young gives
-    `s_3² ≤ s_3² + … + s_6² ≈ ‖U₂⊥ᵀ E V₂⊥‖_F²`, a Gaussian quadratic form with mean `σ_c²`, and
-    for any weights `P(Σ λ_i z_i² > k² Σ λ_i) ≤ P(χ²₁ > k²)` when `k² ≥ 1.54` (Székely &
-    Bakirov 2003): with `RANK_NOISE_K = 3` a rank-2 M passes at most 0.27 % of the time, whatever
-    m (measured: exactly parallel planes of the SPEC §5 protocol at σ = 0.01–1 px have
-    `s_3/σ_c ≤ 1.55`, all flagged). The test is conservative and unweighted: on the protocol's
-    random scenes at σ ≥ 0.5 px `s_3` of M is often within a few σ_c (m = 4, σ = 1 px: 75 %
-    flagged), so it is opt-in. Invariant to the scale and sign of each `H_i` and to the order
-    of the planes.
+    **Rank test against the noise** (`noise_cov`, m ≥ 3). M has rank 3 exactly when the
+    homography matrix [`homography_matrix`][] has rank ≥ 3; parallel planes (all normals equal)
+    and planes of one pencil give both rank 2, and with noise `s_3` of M is then noise, not
+    signal, and t is arbitrary (measured: 2.07 px RMS transfer error at σ = 0.01 px, status OK
+    without this test). With `noise_cov` (the covariances of the representatives `h_i`, SPEC
+    §1, the coordinates of the `Hs`, absolute units) the homography matrix is tested for rank 2
+    against the noise: `DEGENERATE` unless the weighted distance χ²₂ of its columns to the
+    nearest rank-2 matrix (`hetero_h._rank_test`: the columns are independent estimates) is
+    above the χ² quantile at `RANK_TEST_LEVEL = 0.9999` for `7(m − 2)` degrees of freedom, or
+    when that fit does not converge. Calibrated: at rank-2 data χ²₂ follows that law to first
+    order, so parallel planes pass at most 0.01 % of the time (measured on the SPEC §5 protocol,
+    exactly parallel planes, m = 3, 4, 6, σ = 0.01–2 px: mean χ²₂/dof 0.93–1.00, all flagged).
+    Scenes whose planes are not parallel but whose third direction is within the noise are
+    flagged too, as they should be: t is not determined there (README "Status" has the rates).
+    `info.rank_chi2` holds χ²₂. Invariant to the scale and sign of each `H_i` and to the order
+    of the planes. [`hetero_h.joint_homographies`][] runs it on its "translation" and "wlra"
+    routes.
 
     **Sign convention:** `‖t‖ = 1`, its entry of largest magnitude positive.
 
@@ -656,7 +631,7 @@ def _translation_direction(Hs, Cs, max_steps, noise_cov=None):
     M = vecM.reshape(-1, 6)
     sM = singular_values(jax.lax.stop_gradient(M))
     tol = val.degeneracy_tol(M.dtype)
-    noise = jnp.full((), jnp.nan, M.dtype)
+    chi2 = jnp.full((), jnp.nan, M.dtype)
     if m == 2:
         t, gap = _two_plane_translation(h)
         degenerate = ~(gap > tol)
@@ -668,13 +643,12 @@ def _translation_direction(Hs, Cs, max_steps, noise_cov=None):
         degenerate = ~(sM[2] > tol * sM[0]) | ~(sq[1] > tol * sq[0])
         if noise_cov is not None:
             noise_cov = val.covariance("noise_cov", noise_cov, (m, 9, 9))
-            U, _, Vt = svd_thin(jax.lax.stop_gradient(M))
-            noise = _pair_matrix_noise(jax.lax.stop_gradient(J), U, Vt.T, noise_cov, 2)
-            degenerate = degenerate | ~(sM[2] > RANK_NOISE_K * noise)
+            chi2, deficient = is_rank_deficient(h, noise_cov, 2)
+            degenerate = degenerate | deficient
     status = _status(Hs, degenerate)
     if val.is_concrete(status) and int(status) == val.Status.DEGENERATE:
         raise ValueError(
-            f"Hs: rank(M) < 3{_noise_words(sM, 2, noise)}: the planes are parallel (or of one "
+            f"Hs: rank(M) < 3{_noise_words(singular_values(h.T), 2, chi2, m)}: the planes are parallel (or of one "
             f"pencil, or all but one coincide); the translation direction is not determined "
             f"from M (route {route!r})" if m > 2 else
             f"Hs: the two homographies do not form a planar homology with a distinct eigenvalue "
@@ -713,7 +687,7 @@ def _translation_direction(Hs, Cs, max_steps, noise_cov=None):
         status = jnp.where(status == val.Status.OK, res.status, status).astype(jnp.int32)
     good = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
     t = jnp.where(good, _sign_fixed(t), jnp.nan)
-    return t, TranslationInfo(status, sM, cost, steps, noise)
+    return t, TranslationInfo(status, sM, cost, steps, chi2)
 
 
 class _TranslationChart(eqx.Module):
