@@ -14,6 +14,7 @@ import scipy.linalg
 
 from hetero_h import _linalg as la
 from hetero_h import _linalg_extra as lx
+from hetero_h import _mc_devices
 from hetero_h import montecarlo as mc
 
 RTOL = 1e-12
@@ -35,7 +36,7 @@ def _close(a, b, rtol=RTOL):
 def _lapack_free(f, *args):
     """No LAPACK-backed primitive in the jaxpr of `vmap(f)` (montecarlo.LAPACK_PRIMITIVES)."""
     jaxpr = jax.make_jaxpr(jax.vmap(f))(*args)
-    found = mc._primitives(jaxpr.jaxpr, set()) & mc.LAPACK_PRIMITIVES
+    found = _mc_devices.primitives(jaxpr.jaxpr, set()) & mc.LAPACK_PRIMITIVES
     assert not found, found
 
 

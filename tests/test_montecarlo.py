@@ -7,6 +7,7 @@ import pytest
 
 import hetero_h
 from hetero_h import montecarlo as mc
+from hetero_h._mc_result import StreamingMoments
 
 SIGMA = 1.0
 
@@ -73,11 +74,11 @@ def test_streaming_merge_is_exact_with_large_offsets():
     rng = np.random.default_rng(3)
     Y = rng.normal(size=(997, 3)) * [1.0, 1e-3, 10.0] + [1e4, -5.0, 3.0]
     Y[500:] += 0.5  # a shift between batches
-    acc = mc._Moments.empty(3)
+    acc = StreamingMoments.empty(3)
     for i in range(0, len(Y), 100):
         B = Y[i : i + 100]
         D = B - B.mean(0)
-        acc = acc.merge(mc._Moments(len(B), B.mean(0), D.T @ D, (D**2).T @ D, (D**2).T @ D**2))
+        acc = acc.merge(StreamingMoments(len(B), B.mean(0), D.T @ D, (D**2).T @ D, (D**2).T @ D**2))
     D = Y - Y.mean(0)
     np.testing.assert_allclose(acc.mean, Y.mean(0), rtol=1e-14)
     np.testing.assert_allclose(acc.M2, D.T @ D, rtol=1e-11)
