@@ -28,21 +28,13 @@ CHUNK = 256
 
 
 # --------------------------------------------------------------------------- one instance: LAPACK
-#
-# Every kernel below that a single-instance program inlines has a `custom_vmap` rule: one
-# instance (no batch axis on `N`) takes ONE unbatched LAPACK `eigh` (≈ 30 StableHLO ops in place
-# of the ≈ 2500 of the written-out solver, and exact eigenvalues); a batch takes the written-out
-# solver (elementwise over the batch, chunked on CPU), so nothing batched goes through LAPACK
-# (the jax 0.10.2 deadlock of `hetero_h._jaxcompat` needs a batched LAPACK kernel waiting on
-# the pool; an unbatched one runs inline). One module-level jitted program per kernel, so a
-# process compiles each once.
 
 
 @jax.jit
 def eigh_system(N: Float[Array, "9 9"]):
     """`(w, V, finite)`: all eigenpairs of the symmetric PSD `N` (9, 9) by LAPACK (`w`
-    ascending, `V` by columns), and whether they are finite. Used for ONE instance only (see
-    above).
+    ascending, `V` by columns), and whether they are finite. Used for ONE instance only (module
+    docstring).
 
     The first column is then refined by one step of inverse iteration, `v9 ← (N + δI)⁻¹ v9`
     (δ = 16 eps tr N, an unbatched LAPACK Cholesky factorisation): `eigh` determines `v9` to
