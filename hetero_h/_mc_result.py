@@ -83,7 +83,8 @@ class MCResult:
         return self._se(float(self.m4.sum() - np.trace(c) ** 2))
 
     def se_mse_trace(self) -> float | None:
-        """Standard error of `mse_trace`: `sqrt(Var(‖y − r‖²) / n)` (`docs/design.md`, "Monte Carlo engine")."""
+        """Standard error of `mse_trace`: `sqrt(Var(‖y − r‖²) / n)` (`docs/design.md`, "Monte Carlo
+        engine")."""
         if self.reference is None:
             return None
         if self.n == 0:

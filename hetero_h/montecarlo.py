@@ -240,8 +240,11 @@ def _resume(checkpoint, a: _Args, o: _Output, layout: _mc_devices.Layout, *, ali
         return _Checkpoint(None, None, writer), fresh
     path = Path(checkpoint)
     fp = ckpt.fingerprint(key=a.key, x=a.x, xp=a.xp, ref=o.ref, d=o.d, dtype=o.dtype, align=align_sign,
-                      store_samples=store_samples, noise=noise, estimator=estimator)
-    saved = ckpt.load_everywhere(path, fp) if layout.spans else (ckpt.load(path, fp) if path.exists() else None)
+                          store_samples=store_samples, noise=noise, estimator=estimator)
+    if layout.spans:
+        saved = ckpt.load_everywhere(path, fp)
+    else:
+        saved = ckpt.load(path, fp) if path.exists() else None
     ck = _Checkpoint(path, fp, writer)
     if saved is None:
         return ck, fresh
