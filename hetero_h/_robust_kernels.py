@@ -11,6 +11,7 @@ built so: `docs/design.md` ("Robust search").
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from . import _moments
@@ -36,64 +37,63 @@ def _frame(x, xp, valid):
 # geometry in the normalised frame
 
 
-def _basis_map(P):
-    """For four points `P` (4, 2) (homogeneous `(x, y, 1)`): `(M, M⁻¹ ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂)
-    adj(A))` as nested lists of scalars, `M e_k ∝ P_k` (k = 1..3) and `M (1,1,1) ∝ P_4`.
-    Scalar arithmetic throughout: under `vmap` each entry is one vector of the batch (tiny
-    batched matrix products and stacks cost several times the arithmetic on CPU)."""
-    xs, ys = [P[k, 0] for k in range(4)], [P[k, 1] for k in range(4)]
+def _basis_map(xs, ys):
+    """For four points per view, `xs`, `ys` (V, 4) (homogeneous `(x, y, 1)`, V views): `(M,
+    M⁻¹ ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂) adj(A))` (V, 3, 3), `M e_k ∝ P_k` (k = 1..3) and `M (1,1,1) ∝
+    P_4`. Elementwise over the views: under `vmap` each entry is one vector of the batch (tiny
+    batched matrix products cost several times the arithmetic on CPU)."""
+    x, y = [xs[:, k] for k in range(4)], [ys[:, k] for k in range(4)]
+
     # rows of adj(A), A = [P1 P2 P3] as columns: cross products of the columns
     def cross(i, j):
-        return (ys[i] - ys[j], xs[j] - xs[i], xs[i] * ys[j] - xs[j] * ys[i])
+        return (y[i] - y[j], x[j] - x[i], x[i] * y[j] - x[j] * y[i])
 
     adjA = [cross(1, 2), cross(2, 0), cross(0, 1)]
-    lam = [r[0] * xs[3] + r[1] * ys[3] + r[2] for r in adjA]
-    M = [[xs[k] * lam[k] for k in range(3)], [ys[k] * lam[k] for k in range(3)], list(lam)]
+    lam = [r[0] * x[3] + r[1] * y[3] + r[2] for r in adjA]
+    M = [[x[k] * lam[k] for k in range(3)], [y[k] * lam[k] for k in range(3)], list(lam)]
     d = (lam[1] * lam[2], lam[0] * lam[2], lam[0] * lam[1])
     Minv = [[d[r] * adjA[r][cidx] for cidx in range(3)] for r in range(3)]
-    return M, Minv
+    return jnp.stack([jnp.stack(r, -1) for r in M], -2), jnp.stack([jnp.stack(r, -1) for r in Minv], -2)
 
 
 def four_point_homography(p: Float[Array, "4 2"], q: Float[Array, "4 2"]) -> Float[Array, "3 3"]:
     """The homography through four correspondences `q_k ~ H p_k`, closed-form (docs/design.md,
     Hypotheses), unit Frobenius norm, sign arbitrary; not finite or singular for degenerate
     samples (three collinear points)."""
-    Mb, _ = _basis_map(q)
-    _, Ma_inv = _basis_map(p)
-    H = [[sum(Mb[r][k] * Ma_inv[k][cidx] for k in range(3)) for cidx in range(3)] for r in range(3)]
-    nrm = jax.lax.rsqrt(sum(h * h for row in H for h in row))
-    return jnp.stack([jnp.stack([h * nrm for h in row]) for row in H])
+    M, Minv = _basis_map(jnp.stack([q[:, 0], p[:, 0]]), jnp.stack([q[:, 1], p[:, 1]]))
+    t = M[0][:, :, None] * Minv[1][None, :, :]  # Mb[r, k] Ma⁻¹[k, c]
+    H = t[:, 0] + t[:, 1] + t[:, 2]
+    h2 = (H * H).reshape(9)
+    ss = h2[0]
+    for k in range(1, 9):
+        ss = ss + h2[k]
+    return H * jax.lax.rsqrt(ss)
 
 
 #: the four triangles of four points
 _TRIANGLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
+_TRI_I, _TRI_J, _TRI_K = (np.array(t) for t in zip(*_TRIANGLES, strict=True))
 
 
-def _triangles(p):
-    """The four triangles of four points: `(cross, flat)`, lists of the signed doubled areas and
-    of whether the triangle's smallest angle has a sine below `_COLLINEAR_SIN` (`|cross|` over
-    the largest product of two sides, compared squared: no square root, no division)."""
-    cr, flat = [], []
-    for i, j, k in _TRIANGLES:
-        ux, uy = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1]
-        vx, vy = p[k, 0] - p[i, 0], p[k, 1] - p[i, 1]
-        wx, wy = p[k, 0] - p[j, 0], p[k, 1] - p[j, 1]
-        c = ux * vy - uy * vx
-        nu, nv, nw = ux * ux + uy * uy, vx * vx + vy * vy, wx * wx + wy * wy
-        longest = jnp.maximum(jnp.maximum(nu * nv, nu * nw), nv * nw)
-        cr.append(c)
-        flat.append(~(c * c >= _COLLINEAR_SIN**2 * longest) | (longest <= 0))
-    return cr, flat
+def _triangles(xs, ys):
+    """The four triangles of four points per view, `xs`, `ys` (V, 4): `(cross, flat)` (V, 4),
+    the signed doubled areas and whether the triangle's smallest angle has a sine below
+    `_COLLINEAR_SIN` (`|cross|` over the largest product of two sides, compared squared: no
+    square root, no division)."""
+    ux, uy = xs[:, _TRI_J] - xs[:, _TRI_I], ys[:, _TRI_J] - ys[:, _TRI_I]
+    vx, vy = xs[:, _TRI_K] - xs[:, _TRI_I], ys[:, _TRI_K] - ys[:, _TRI_I]
+    wx, wy = xs[:, _TRI_K] - xs[:, _TRI_J], ys[:, _TRI_K] - ys[:, _TRI_J]
+    c = ux * vy - uy * vx
+    nu, nv, nw = ux * ux + uy * uy, vx * vx + vy * vy, wx * wx + wy * wy
+    longest = jnp.maximum(jnp.maximum(nu * nv, nu * nw), nv * nw)
+    return c, ~(c * c >= _COLLINEAR_SIN**2 * longest) | (longest <= 0)
 
 
 def _sample_ok(p, q):
     """Neither view has three collinear points, and the sample is orientation-consistent."""
-    c1, f1 = _triangles(p)
-    c2, f2 = _triangles(q)
-    flat = f1[0] | f1[1] | f1[2] | f1[3] | f2[0] | f2[1] | f2[2] | f2[3]
-    pos = [(a > 0) == (b > 0) for a, b in zip(c1, c2, strict=True)]  # sign(c1·c2) > 0 (zeros are flat anyway)
-    same = (pos[0] == pos[1]) & (pos[0] == pos[2]) & (pos[0] == pos[3])
-    return ~flat & same
+    c, flat = _triangles(jnp.stack([p[:, 0], q[:, 0]]), jnp.stack([p[:, 1], q[:, 1]]))
+    pos = (c[0] > 0) == (c[1] > 0)  # sign(c1·c2) > 0 (zeros are flat anyway)
+    return ~jnp.any(flat) & jnp.all(pos == pos[0])
 
 
 def _sq_errors(Hn, xn, xpn, scales, error):

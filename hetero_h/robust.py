@@ -160,20 +160,16 @@ def _kept(size):
 
 
 def _smallest(s, k):
-    """Indices (k,) of the `k` smallest entries of `s` (ties: the first), by `k` passes of
-    argmin (no sort: a batch is a few dozen entries)."""
-    out = []
-    for _ in range(k):
-        i = jnp.argmin(s)
-        out.append(i)
-        s = s.at[i].set(jnp.inf)
-    return jnp.stack(out)
+    """Indices (k,) of the `k` smallest entries of `s` (ties: the first): a stable argsort (one
+    sort op; the `k` passes of argmin it replaces were written out, ~9 ops each)."""
+    return jnp.argsort(s, stable=True)[:k]
 
 
 class _SearchState(NamedTuple):
     """The state of the hypothesis loop of one pair: the PRNG `key_data`, the samples `drawn`
     and `rejected` so far, and the best hypothesis: its `best_score`, `best_H` (normalised
-    frame) and inlier count `best_k`."""
+    frame), inlier count `best_k` and squared errors `best_d2` (n,) (the local optimisation
+    starts from them: no second trace of the error kernel)."""
 
     key_data: Any
     drawn: Any
@@ -181,12 +177,14 @@ class _SearchState(NamedTuple):
     best_score: Any
     best_H: Any
     best_k: Any
+    best_d2: Any
 
 
-def _init_state(kd, dtype) -> _SearchState:
-    """The search state before the first batch."""
+def _init_state(kd, n, dtype) -> _SearchState:
+    """The search state of `n` points before the first batch (errors ∞: no inliers)."""
     zero = jnp.zeros((), jnp.int32)
-    return _SearchState(kd, zero, zero, jnp.asarray(jnp.inf, dtype), jnp.eye(3, dtype=dtype) / jnp.sqrt(3.0), zero)
+    return _SearchState(kd, zero, zero, jnp.asarray(jnp.inf, dtype), jnp.eye(3, dtype=dtype) / jnp.sqrt(3.0), zero,
+                        jnp.full(n, jnp.inf, dtype))
 
 
 def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
@@ -220,8 +218,11 @@ def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
         H = four_point_homography(p, q)
         return H, _sample_ok(p, q) & jnp.all(jnp.isfinite(H))
 
-    def score(H, a, b, v):
-        return _scores(_sq_errors(H, a, b, scales, cfg.error), v, t2, st.method, st.sigma_max, c)
+    def errors(H, a, b):
+        return _sq_errors(H, a, b, scales, cfg.error)
+
+    def score(d2, v):
+        return _scores(d2, v, t2, st.method, st.sigma_max, c)
 
     def draw(state: _SearchState, size) -> _SearchState:
         drawn = state.drawn
@@ -237,24 +238,26 @@ def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
             up = jax.random.uniform(jax.random.fold_in(sub, 1), (_PRETEST,), dtype)
             pidx = order[jnp.minimum(jnp.floor(up * kf), kf - 1).astype(jnp.int32)]
             ones = jnp.ones(_PRETEST, bool)
-            pre = jax.vmap(lambda H: score(H, xn[pidx], xpn[pidx], ones)[0])(Hs)
+            pre = jax.vmap(lambda H: score(errors(H, xn[pidx], xpn[pidx]), ones)[0])(Hs)
             sel = _smallest(jnp.where(live & ok, pre, jnp.inf), keep)
             Hs, ok, live = Hs[sel], ok[sel], live[sel]
-        s, k = jax.vmap(lambda H: score(H, xn, xpn, valid))(Hs)
+        d2s = jax.vmap(lambda H: errors(H, xn, xpn))(Hs)
+        s, k = jax.vmap(lambda d2: score(d2, valid))(d2s)
         s = jnp.where(live & ok, s, jnp.inf)
         k = jnp.where(ok, k, 0)
         i = jnp.argmin(s)
-        cand_s, cand_H, cand_k = s[i], Hs[i], k[i]
+        cand_s, cand_H, cand_k, cand_d2 = s[i], Hs[i], k[i], d2s[i]
         if cfg.lo_rounds:
             # LO-RANSAC (Chum, Matas, Kittler 2003): the batch's best hypothesis refitted once on
             # its inliers, kept if it scores better; the stopping bound then uses the refined
             # inlier count (a 4-point fit's count is low by the noise of its four points, which
             # at 50 % outliers more than doubled the hypotheses drawn)
-            inl = valid & (_sq_errors(cand_H, xn, xpn, scales, cfg.error) < t2)
-            Hr, ok_r = _refit_from(xn, xpn, inl, cand_H)
-            sr, kr = _scores(_sq_errors(Hr, xn, xpn, scales, cfg.error), valid, t2, st.method, st.sigma_max, c)
+            Hr, ok_r = _refit_from(xn, xpn, valid & (cand_d2 < t2), cand_H)
+            d2r = errors(Hr, xn, xpn)
+            sr, kr = score(d2r, valid)
             use = ok_r & (sr < cand_s)
-            cand_s, cand_H, cand_k = jnp.where(use, sr, cand_s), jnp.where(use, Hr, cand_H), jnp.where(use, kr, cand_k)
+            cand_s, cand_H, cand_k, cand_d2 = (jnp.where(use, a, b) for a, b in
+                                               ((sr, cand_s), (Hr, cand_H), (kr, cand_k), (d2r, cand_d2)))
         better = cand_s < state.best_score
         i32 = jnp.int32
         return _SearchState(
@@ -264,16 +267,17 @@ def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
             jnp.where(better, cand_s, state.best_score),
             jnp.where(better, cand_H, state.best_H),
             jnp.where(better, cand_k, state.best_k).astype(i32),
+            jnp.where(better, cand_d2, state.best_d2),
         )
 
     return draw, more, required
 
 
-def _search(x, xp, kd, valid, st: _Settings, cfg: _Config):
+def _search(ctx: _Context, kd, st: _Settings, cfg: _Config):
     """The hypothesis loop of one pair (one traced batch body, compile time: the first batch
     uses only its first 16 draws): the final search state."""
-    draw, more, _ = _search_fns(_prepare(x, xp, valid, st), st, cfg)
-    return jax.lax.while_loop(more, lambda s: draw(s, cfg.batch), _init_state(kd, x.dtype))
+    draw, more, _ = _search_fns(ctx, st, cfg)
+    return jax.lax.while_loop(more, lambda s: draw(s, cfg.batch), _init_state(kd, ctx.x.shape[0], ctx.x.dtype))
 
 
 class _LOState(NamedTuple):
@@ -303,9 +307,10 @@ def _estimates_sigma(st: _Settings):
     return ~(st.sigma > 0) & ~(st.threshold > 0)
 
 
-def _local_optimization(ctx: _Context, st: _Settings, cfg: _Config, Hn) -> _LOState:
-    """Up to `lo_rounds` DLT rounds on the inliers from the search's best model `Hn` (σ
-    re-estimated after each when unknown): the final model, errors, threshold and σ².
+def _local_optimization(ctx: _Context, st: _Settings, cfg: _Config, Hn, d2) -> _LOState:
+    """Up to `lo_rounds` DLT rounds on the inliers from the search's best model `Hn` and its
+    squared errors `d2` (σ re-estimated after each when unknown): the final model, errors,
+    threshold and σ².
 
     One traced body; each refit by inverse iteration from the current model (`_refit_from`:
     the rounds only choose the inliers, the returned H is the full solve of `_inlier_dlt` or
@@ -331,8 +336,7 @@ def _local_optimization(ctx: _Context, st: _Settings, cfg: _Config, Hn) -> _LOSt
         fixed = jnp.all(inl == inl0) & (t2n == s.t2)
         return _LOState(s.i + 1, Hn, d2, t2n, s2n, fixed)
 
-    start = _LOState(jnp.int32(0), Hn, _sq_errors(Hn, xn, xpn, scales, cfg.error), ctx.t2, ctx.t2 / c,
-                     jnp.asarray(False))
+    start = _LOState(jnp.int32(0), Hn, d2, ctx.t2, ctx.t2 / c, jnp.asarray(False))
     if not cfg.lo_rounds:
         return start
     return jax.lax.while_loop(lambda s: (s.i < cfg.lo_rounds) & ~s.fixed, lo_round, start)
@@ -402,13 +406,13 @@ def _status(ctx: _Context, st: _Settings, found, k, fit_status, suspect, drawn, 
     ).astype(jnp.int32)
 
 
-def _finish(x, xp, valid, st: _Settings, state: _SearchState, cfg: _Config):
+def _finish(ctx: _Context, st: _Settings, state: _SearchState, cfg: _Config):
     """From the search state of one pair: the local optimisation, the final fit, the status."""
-    ctx = _prepare(x, xp, valid, st)
+    valid = ctx.valid
     _, _, required = _search_fns(ctx, st, cfg)
     need = required(state.best_k)
     found = jnp.isfinite(state.best_score)
-    lo = _local_optimization(ctx, st, cfg, state.best_H)
+    lo = _local_optimization(ctx, st, cfg, state.best_H, state.best_d2)
     inl = valid & (lo.d2 < lo.t2) & found
     k = jnp.sum(inl)
     sig_used = jnp.where(st.sigma > 0, st.sigma, jnp.sqrt(jnp.where(_estimates_sigma(st), lo.s2, lo.t2 / ctx.c)))
@@ -423,7 +427,9 @@ def _finish(x, xp, valid, st: _Settings, state: _SearchState, cfg: _Config):
 
 
 def _core(x, xp, kd, valid, st: _Settings, cfg: _Config):
-    return _finish(x, xp, valid, st, _search(x, xp, kd, valid, st, cfg), cfg)
+    """One pair: the search and its finish on one [`_Context`][] (prepared once)."""
+    ctx = _prepare(x, xp, valid, st)
+    return _finish(ctx, st, _search(ctx, kd, st, cfg), cfg)
 
 
 def _inlier_dlt(x, xp, inl):
@@ -489,10 +495,10 @@ def _batched(cfg: _Config):
                 s = draw(s, cfg.batch)
                 return s, more(s)
 
-            init_all = jax.vmap(per_pair(lambda x, xp, kd, valid, st: _init_state(kd, x.dtype)))(bat)
+            init_all = jax.vmap(per_pair(lambda x, xp, kd, valid, st: _init_state(kd, x.shape[0], x.dtype)))(bat)
             ctx_all = jax.vmap(per_pair(lambda x, xp, kd, valid, st: _prepare(x, xp, valid, st)))(bat)
             states = _lanes(axis_size, (bat, ctx_all), lambda b, s: per_pair(step)(*b, s), init_all)
-            fin = per_pair(lambda x, xp, kd, valid, st, s: _finish(x, xp, valid, st, s, cfg))
+            fin = per_pair(lambda x, xp, kd, valid, st, s: _finish(_prepare(x, xp, valid, st), st, s, cfg))
             out = _chunked_map(fin, (bat, states), axis_size, LANES if cfg.with_fit else FINISH_CHUNK)
         return out, jax.tree.map(lambda _: True, out)
 
