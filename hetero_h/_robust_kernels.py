@@ -15,7 +15,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _moments
-from .normalization import _transform, centroid_and_scale
+from .normalization import centroid_and_scale
 
 #: sine of the smallest angle of a sample triangle below which the sample is rejected
 _COLLINEAR_SIN = 1e-3
@@ -31,6 +31,23 @@ def _frame(x, xp, valid):
     xpn = jnp.where(valid[:, None], (xp - cp) / lp, 0.0)
     return xn, xpn, ((c, l), (cp, lp))
 
+
+def _affine(c, l, inverse: bool):
+    """`T = [[1/l, 0, −c₀/l], [0, 1/l, −c₁/l], [0, 0, 1]]` (3, 3), or `T⁻¹`, in a few array
+    operations (the same entries as `normalization._transform`: NaN for `l ≤ 0`)."""
+    l = jnp.where(l > 0, l, jnp.nan)
+    s, t = (l, c) if inverse else (1 / l, -c / l)
+    top = jnp.concatenate([s * np.eye(2, dtype=c.dtype), t[:, None]], axis=1)
+    return jnp.concatenate([top, np.array([[0.0, 0.0, 1.0]], c.dtype)])
+
+
+def _reframe(H, frame, inverse: bool = False):
+    """`H` (3, 3) into the frame `((c, l), (c', l'))` (`T p = (p − c)/l`): `T' H T⁻¹`, or with
+    `inverse` out of it: `T'⁻¹ H T`."""
+    (c, l), (cp, lp) = frame
+    hi = jax.lax.Precision.HIGHEST
+    return jnp.matmul(_affine(cp, lp, not inverse), jnp.matmul(H, _affine(c, l, inverse), precision=hi),
+                      precision=hi)
 
 
 # --------------------------------------------------------------------------------------------
@@ -203,14 +220,11 @@ def _refit_from(xn, xpn, inl, H0):
     the batch's best and count its inliers for the stopping bound); the local optimisation
     and the returned H use the full solver."""
     mo = _moments.normalized_moments(xn, xpn, inl)
-    hi = jax.lax.Precision.HIGHEST
+    frame = ((mo.c, mo.l), (mo.cp, mo.lp))
     # H0 in the inliers' frame, T'ᵢ H0 Tᵢ⁻¹ (Tᵢ p = (p − c)/l), as the start vector
-    v = jnp.matmul(_transform(mo.cp, mo.lp, inverse=False),
-                   jnp.matmul(H0, _transform(mo.c, mo.l, inverse=True), precision=hi), precision=hi)
-    v = _moments.inverse_iteration(mo.N, v.reshape(9), _LO_STEPS)
+    v = _moments.inverse_iteration(mo.N, _reframe(H0, frame).reshape(9), _LO_STEPS)
     # back to the global frame: T'ᵢ⁻¹ Hᵢ Tᵢ, unit norm
-    g = jnp.matmul(_transform(mo.cp, mo.lp, inverse=True),
-                   jnp.matmul(v.reshape(3, 3), _transform(mo.c, mo.l, inverse=False), precision=hi), precision=hi)
+    g = _reframe(v.reshape(3, 3), frame, inverse=True)
     H = g * jax.lax.rsqrt(jnp.sum(g * g))
     return H, (mo.k >= 5) & jnp.all(jnp.isfinite(H))
 

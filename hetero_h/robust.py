@@ -43,6 +43,7 @@ from ._robust_kernels import (
     _largest_cluster,
     _refit,
     _refit_from,
+    _reframe,
     _sample_ok,
     _scores,
     _sq_errors,
@@ -55,7 +56,6 @@ from ._robust_options import METHODS as METHODS
 from ._robust_options import SIGMA_MAX as SIGMA_MAX
 from ._robust_options import _Config, _inputs, _key_arg, _min_inliers, _options, _Settings
 from .fit import Fit, fit, unpadded
-from .normalization import _transform
 
 __all__ = ["RobustInfo", "robust_homography", "INLIER_QUANTILE", "chi2_2_quantile"]
 
@@ -169,7 +169,8 @@ class _SearchState(NamedTuple):
     """The state of the hypothesis loop of one pair: the PRNG `key_data`, the samples `drawn`
     and `rejected` so far, and the best hypothesis: its `best_score`, `best_H` (normalised
     frame), inlier count `best_k` and squared errors `best_d2` (n,) (the local optimisation
-    starts from them: no second trace of the error kernel)."""
+    starts from them: no second trace of the error kernel), and `need`, the RANSAC bound of
+    `best_k` (∞ before the first batch)."""
 
     key_data: Any
     drawn: Any
@@ -178,13 +179,14 @@ class _SearchState(NamedTuple):
     best_H: Any
     best_k: Any
     best_d2: Any
+    need: Any
 
 
 def _init_state(kd, n, dtype) -> _SearchState:
     """The search state of `n` points before the first batch (errors ∞: no inliers)."""
     zero = jnp.zeros((), jnp.int32)
     return _SearchState(kd, zero, zero, jnp.asarray(jnp.inf, dtype), jnp.eye(3, dtype=dtype) / jnp.sqrt(3.0), zero,
-                        jnp.full(n, jnp.inf, dtype))
+                        jnp.full(n, jnp.inf, dtype), jnp.asarray(jnp.inf, dtype))
 
 
 def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
@@ -209,7 +211,7 @@ def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
         return jnp.where(w4 >= 1.0, 0.0, jnp.where(p > 0, log_fail / jnp.log1p(-p), jnp.inf))
 
     def more(s: _SearchState):
-        return (s.drawn == 0) | ((s.drawn < required(s.best_k)) & (s.drawn < cfg.max_hypotheses))
+        return (s.drawn == 0) | ((s.drawn < s.need) & (s.drawn < cfg.max_hypotheses))
 
     def hypothesis(u):
         idx = order[_distinct_ranks(u, kf)]
@@ -260,14 +262,16 @@ def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
                                                ((sr, cand_s), (Hr, cand_H), (kr, cand_k), (d2r, cand_d2)))
         better = cand_s < state.best_score
         i32 = jnp.int32
+        best_k = jnp.where(better, cand_k, state.best_k).astype(i32)
         return _SearchState(
             jax.random.key_data(bkey),
             (drawn + n_live).astype(i32),
             (state.rejected + n_rejected).astype(i32),
             jnp.where(better, cand_s, state.best_score),
             jnp.where(better, cand_H, state.best_H),
-            jnp.where(better, cand_k, state.best_k).astype(i32),
+            best_k,
             jnp.where(better, cand_d2, state.best_d2),
+            required(best_k),
         )
 
     return draw, more, required
@@ -365,11 +369,9 @@ def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, in
     (at most `min_inliers`), the largest group of inliers within the noise of one point in one
     view counted once (`_distinct`; docs/design.md, Status)."""
     capped = _estimates_sigma(st) & (cfg.lo_rounds > 0) & ~(lo.s2 < st.sigma_max**2)
-    (fc, fl), (fcp, flp) = ctx.frame
-    Hn_fit = _transform(fcp, flp, inverse=False) @ H_fit @ _transform(fc, fl, inverse=True)
+    Hn_fit = _reframe(H_fit, ctx.frame)
     inl_fit = ctx.valid & (_sq_errors(Hn_fit, ctx.xn, ctx.xpn, ctx.scales, cfg.error) < lo.t2)
-    l, lp = ctx.scales
-    flat = _within_noise_of_a_line(ctx.xn, inl, s2 / l**2) | _within_noise_of_a_line(ctx.xpn, inl, s2 / lp**2)
+    flat = jnp.any(jax.vmap(_within_noise_of_a_line, (0, None, 0))(*_views(ctx, inl, s2)))
     few = _distinct(ctx, inl, s2) < jnp.minimum(_MIN_DISTINCT, _min_inliers(st, jnp.sum(ctx.valid)))
     return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl)) | flat | few
 
@@ -380,10 +382,15 @@ def _distinct(ctx: _Context, inl, s2):
     them, the inlier rule for the difference of two noisy copies of one point. Such a group
     carries the information of one point (tight in both views: one patch) or of none (spread
     in the other view: only a singular map sends it to one point), not one per match."""
-    l, lp = ctx.scales
-    r2 = 2.0 * ctx.c * s2
-    m = jnp.maximum(_largest_cluster(ctx.xn, inl, r2 / l**2), _largest_cluster(ctx.xpn, inl, r2 / lp**2))
+    m = jnp.max(jax.vmap(_largest_cluster, (0, None, 0))(*_views(ctx, inl, 2.0 * ctx.c * s2)))
     return jnp.sum(inl) - jnp.maximum(m, 1) + 1
+
+
+def _views(ctx: _Context, inl, r2):
+    """`(points, inl, r2 in each view's frame)`: the two views stacked (2, n, 2), for one `vmap`
+    of a per-view check (one trace of it) over both; `r2` in px²."""
+    l, lp = ctx.scales
+    return jnp.stack([ctx.xn, ctx.xpn]), inl, r2 / jnp.stack([l, lp]) ** 2
 
 
 def _status(ctx: _Context, st: _Settings, found, k, fit_status, suspect, drawn, need):
@@ -409,8 +416,7 @@ def _status(ctx: _Context, st: _Settings, found, k, fit_status, suspect, drawn, 
 def _finish(ctx: _Context, st: _Settings, state: _SearchState, cfg: _Config):
     """From the search state of one pair: the local optimisation, the final fit, the status."""
     valid = ctx.valid
-    _, _, required = _search_fns(ctx, st, cfg)
-    need = required(state.best_k)
+    need = state.need
     found = jnp.isfinite(state.best_score)
     lo = _local_optimization(ctx, st, cfg, state.best_H, state.best_d2)
     inl = valid & (lo.d2 < lo.t2) & found
@@ -435,9 +441,9 @@ def _core(x, xp, kd, valid, st: _Settings, cfg: _Config):
 def _inlier_dlt(x, xp, inl):
     """The normalised DLT of the inliers `inl` in their own frame (eq. 12), on the moments kernel
     of [`fit`][hetero_h.fit]'s default method: `(H, ok)`, `H` the representative (pixels)."""
-    xn, xpn, ((c, l), (cp, lp)) = _frame(x, xp, inl)
+    xn, xpn, frame = _frame(x, xp, inl)
     Hn, ok = _refit(xn, xpn, inl)
-    H = _transform(cp, lp, inverse=True) @ Hn @ _transform(c, l, inverse=False)
+    H = _reframe(Hn, frame, inverse=True)
     return val.representative(H), ok
 
 
