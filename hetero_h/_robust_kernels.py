@@ -46,7 +46,7 @@ def _reframe(H, frame, inverse: bool = False):
     `inverse` out of it: `T'⁻¹ H T`."""
     (c, l), (cp, lp) = frame
     hi = jax.lax.Precision.HIGHEST
-    return jnp.matmul(_affine(cp, lp, not inverse), jnp.matmul(H, _affine(c, l, inverse), precision=hi),
+    return jnp.matmul(_affine(cp, lp, inverse), jnp.matmul(H, _affine(c, l, not inverse), precision=hi),
                       precision=hi)
 
 
@@ -122,18 +122,20 @@ def _sq_errors(Hn, xn, xpn, scales, error):
     transfer: `rᵀ (I + D Dᵀ)⁻¹ r` in pixels. Written out in elementwise operations (tiny
     batched matrix products are slow on CPU)."""
     l, lp = scales
-    a, b, cc, d, e, f, g, h, i = (Hn[k // 3, k % 3] for k in range(9))
     x, y, u, v = xn[:, 0], xn[:, 1], xpn[:, 0], xpn[:, 1]
+    # the entries of Hn broadcast once (not at each use: a broadcast op per use otherwise)
+    a, b, cc, d, e, f, g, h, i = jnp.broadcast_to(Hn.reshape(9, 1), (9,) + x.shape)
     p = a * x + b * y + cc
     q = d * x + e * y + f
     w = g * x + h * y + i
     if error == "sampson":
-        s1, s2 = 1.0 / l**2, 1.0 / lp**2
+        s1 = jnp.broadcast_to(1.0 / l**2, x.shape)
+        ww = 1.0 / lp**2 * w * w
         e1, e2 = v * w - q, p - u * w
         j11, j12 = v * g - d, v * h - e  # ∂e1/∂(x, y); ∂e1/∂(x', y') = (0, w)
         j21, j22 = a - u * g, b - u * h  # ∂e2/∂(x, y); ∂e2/∂(x', y') = (−w, 0)
-        G11 = s1 * (j11 * j11 + j12 * j12) + s2 * w * w
-        G22 = s1 * (j21 * j21 + j22 * j22) + s2 * w * w
+        G11 = s1 * (j11 * j11 + j12 * j12) + ww
+        G22 = s1 * (j21 * j21 + j22 * j22) + ww
         G12 = s1 * (j11 * j21 + j12 * j22)
         r1, r2 = e1, e2
     else:

@@ -185,8 +185,9 @@ class _SearchState(NamedTuple):
 def _init_state(kd, n, dtype) -> _SearchState:
     """The search state of `n` points before the first batch (errors ∞: no inliers)."""
     zero = jnp.zeros((), jnp.int32)
-    return _SearchState(kd, zero, zero, jnp.asarray(jnp.inf, dtype), jnp.eye(3, dtype=dtype) / jnp.sqrt(3.0), zero,
-                        jnp.full(n, jnp.inf, dtype), jnp.asarray(jnp.inf, dtype))
+    inf = jnp.asarray(jnp.inf, dtype)
+    H0 = np.eye(3, dtype=dtype) / np.sqrt(np.asarray(3.0, dtype))
+    return _SearchState(kd, zero, zero, inf, H0, zero, jnp.full(n, jnp.inf, dtype), inf)
 
 
 def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
