@@ -564,6 +564,7 @@ def robust_homography(
     error: str = "sampson",
     sigma_max=None,
     min_inliers: int | None = None,
+    throw: bool | None = None,
 ):
     """Robust homography from matches with outliers (module docstring; design: docs/design.md).
 
@@ -587,28 +588,38 @@ def robust_homography(
       unknown); default `2σ` when σ is given, else 3 px.
     - `min_inliers`: below this many inliers the status is `NO_CONSENSUS` (default
       `max(10, ⌈0.05 n⌉)`, at most the number of kept points).
+    - `throw`: what a status other than OK does ([`hetero_h.status`][]): `None` (default) an
+      eager call raises a `ValueError` for bad input (fewer than 5 points, non-finite kept
+      points) and, without `return_info`, for no consensus or a degenerate configuration (with
+      `return_info` it warns for a model its inliers do not support), a traced one returns
+      the status; `True` raises for every non-OK status (MAX_STEPS included: `RuntimeError`),
+      also under `jit`/`vmap` (`equinox.error_if`: one failing instance fails the batch);
+      `False` never raises for a value, eagerly too: H is NaN (unless MAX_STEPS) and the status
+      says why (`return_info=True`).
 
     **Returns:** `(H, inliers)`: `H` (3, 3) the representative (SPEC §1) of the final fit, NaN
     unless the status is OK or MAX_STEPS; `inliers` (n,) bool. With `return_info`,
-    `(H, inliers, info)`. Eager calls raise `ValueError` for bad input (fewer than 5 points,
-    non-finite kept points) and, without `return_info`, when there is no consensus; under
-    `jit`/`vmap` read `info.status`.
+    `(H, inliers, info)`; under `jit`/`vmap` read `info.status`.
     """
+    throw = val.throw_arg(throw)
     x, xp, key, valid = _inputs(x, xp, key, mask)
     cfg, settings = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
                        local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
     H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
-    if val.is_concrete(info.status):
-        _report(info, settings, valid, sigma is None and threshold is None, return_info)
-    return (H, inliers, info) if return_info else (H, inliers)
+    if val.is_concrete(info.status) and throw is not False:
+        _report(info, settings, valid, sigma is None and threshold is None, return_info and throw is None, throw)
+    out = (H, inliers, info) if return_info else (H, inliers)
+    return val.error_if_not_ok(out, info.status, throw, "robust_homography")
 
 
-def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, return_info: bool):
+def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, lenient: bool, throw=None):
     """The eager messages of [`robust_homography`][] from a concrete `info`: a `ValueError`
-    for no consistent model (a `RuntimeWarning` with `return_info`) and, without `return_info`,
-    for no consensus and a degenerate configuration. `estimated`: σ was estimated (neither σ
-    nor a threshold given)."""
+    for no consistent model (a `RuntimeWarning` when `lenient`: `return_info` with the default
+    `throw`) and, unless `lenient`, for no consensus and a degenerate configuration; with
+    `throw=True` also for a non-finite kept point and a `RuntimeError` for MAX_STEPS.
+    `estimated`: σ was estimated (neither σ nor a threshold given)."""
     st, k_min = int(info.status), int(_min_inliers(settings, jnp.sum(valid)))
+    instead = "Pass throw=False" + ("" if throw else " or return_info=True") + " to get the status instead"
     if st == val.Status.NO_CONSENSUS and int(info.n_inliers) >= k_min:
         why = (f"σ̂ = {float(info.sigma):.3g} px reached its cap sigma_max = {float(settings.sigma_max):.3g}"
                if estimated and float(info.sigma) >= float(settings.sigma_max) else
@@ -617,20 +628,27 @@ def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, retur
                "one line, or of one point for all but a few of them)")
         msg = (f"x, xp: no consistent model: {why} ({int(info.n_inliers)} inliers); the estimate is not "
                "trustworthy (status NO_CONSENSUS, H NaN): too few inliers or too much noise for this scale change")
-        if not return_info:
-            raise ValueError(msg)
+        if not lenient:
+            raise ValueError(f"{msg}. {instead}")
         warnings.warn(msg, RuntimeWarning, stacklevel=3)  # = stacklevel=2 in robust_homography
-    if return_info:
+    if lenient:
         return
     if st == val.Status.NO_CONSENSUS:
         raise ValueError(
             f"x, xp: no consensus: the best model has {int(info.n_inliers)} inliers (< min_inliers = "
             f"{int(_min_inliers(settings, jnp.sum(valid)))}) after {int(info.hypotheses)} hypotheses; the matches may be "
-            "all outliers, or σ / threshold too small. Pass return_info=True to get the status instead"
+            f"all outliers, or σ / threshold too small. {instead}"
         )
     if st == val.Status.DEGENERATE:
         raise ValueError("x, xp: degenerate configuration: no sample of 4 points in general position "
-                         "(all points collinear or coincident?)")
+                         f"(all points collinear or coincident?). {instead}")
+    if st == val.Status.NONFINITE_INPUT and throw:  # the host checks raise first otherwise
+        raise ValueError(f"x, xp: a kept point is NaN or Inf. {instead}")
+    if st == val.Status.MAX_STEPS and throw:
+        raise RuntimeError(
+            f"x, xp: the RANSAC bound ({float(info.required):.4g} hypotheses) was not reached within "
+            f"max_hypotheses = {int(info.hypotheses)} (status MAX_STEPS; the estimate is kept with the default "
+            "throw=None or with throw=False)")
 
 
 #: names that moved to `hetero_h.planes` and `hetero_h.metrics`, still importable from here
