@@ -619,7 +619,7 @@ def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, lenie
     `throw=True` also for a non-finite kept point and a `RuntimeError` for MAX_STEPS.
     `estimated`: σ was estimated (neither σ nor a threshold given)."""
     st, k_min = int(info.status), int(_min_inliers(settings, jnp.sum(valid)))
-    instead = "Pass throw=False" + ("" if throw else " or return_info=True") + " to get the status instead"
+    instead = ("Pass throw=False and return_info=True" if throw else "Pass return_info=True") + " to get the status instead"
     if st == val.Status.NO_CONSENSUS and int(info.n_inliers) >= k_min:
         why = (f"σ̂ = {float(info.sigma):.3g} px reached its cap sigma_max = {float(settings.sigma_max):.3g}"
                if estimated and float(info.sigma) >= float(settings.sigma_max) else
