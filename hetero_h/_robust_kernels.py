@@ -11,10 +11,11 @@ built so: `docs/design.md` ("Robust search").
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from . import _moments
-from .normalization import _transform, centroid_and_scale
+from .normalization import centroid_and_scale
 
 #: sine of the smallest angle of a sample triangle below which the sample is rejected
 _COLLINEAR_SIN = 1e-3
@@ -31,69 +32,85 @@ def _frame(x, xp, valid):
     return xn, xpn, ((c, l), (cp, lp))
 
 
+def _affine(c, l, inverse: bool):
+    """`T = [[1/l, 0, −c₀/l], [0, 1/l, −c₁/l], [0, 0, 1]]` (3, 3), or `T⁻¹`, in a few array
+    operations (the same entries as `normalization._transform`: NaN for `l ≤ 0`)."""
+    l = jnp.where(l > 0, l, jnp.nan)
+    s, t = (l, c) if inverse else (1 / l, -c / l)
+    top = jnp.concatenate([s * np.eye(2, dtype=c.dtype), t[:, None]], axis=1)
+    return jnp.concatenate([top, np.array([[0.0, 0.0, 1.0]], c.dtype)])
+
+
+def _reframe(H, frame, inverse: bool = False):
+    """`H` (3, 3) into the frame `((c, l), (c', l'))` (`T p = (p − c)/l`): `T' H T⁻¹`, or with
+    `inverse` out of it: `T'⁻¹ H T`."""
+    (c, l), (cp, lp) = frame
+    hi = jax.lax.Precision.HIGHEST
+    return jnp.matmul(_affine(cp, lp, inverse), jnp.matmul(H, _affine(c, l, not inverse), precision=hi),
+                      precision=hi)
+
 
 # --------------------------------------------------------------------------------------------
 # geometry in the normalised frame
 
 
-def _basis_map(P):
-    """For four points `P` (4, 2) (homogeneous `(x, y, 1)`): `(M, M⁻¹ ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂)
-    adj(A))` as nested lists of scalars, `M e_k ∝ P_k` (k = 1..3) and `M (1,1,1) ∝ P_4`.
-    Scalar arithmetic throughout: under `vmap` each entry is one vector of the batch (tiny
-    batched matrix products and stacks cost several times the arithmetic on CPU)."""
-    xs, ys = [P[k, 0] for k in range(4)], [P[k, 1] for k in range(4)]
+def _basis_map(xs, ys):
+    """For four points per view, `xs`, `ys` (V, 4) (homogeneous `(x, y, 1)`, V views): `(M,
+    M⁻¹ ∝ diag(λ₂λ₃, λ₁λ₃, λ₁λ₂) adj(A))` (V, 3, 3), `M e_k ∝ P_k` (k = 1..3) and `M (1,1,1) ∝
+    P_4`. Elementwise over the views: under `vmap` each entry is one vector of the batch (tiny
+    batched matrix products cost several times the arithmetic on CPU)."""
+    x, y = [xs[:, k] for k in range(4)], [ys[:, k] for k in range(4)]
+
     # rows of adj(A), A = [P1 P2 P3] as columns: cross products of the columns
     def cross(i, j):
-        return (ys[i] - ys[j], xs[j] - xs[i], xs[i] * ys[j] - xs[j] * ys[i])
+        return (y[i] - y[j], x[j] - x[i], x[i] * y[j] - x[j] * y[i])
 
     adjA = [cross(1, 2), cross(2, 0), cross(0, 1)]
-    lam = [r[0] * xs[3] + r[1] * ys[3] + r[2] for r in adjA]
-    M = [[xs[k] * lam[k] for k in range(3)], [ys[k] * lam[k] for k in range(3)], list(lam)]
+    lam = [r[0] * x[3] + r[1] * y[3] + r[2] for r in adjA]
+    M = [[x[k] * lam[k] for k in range(3)], [y[k] * lam[k] for k in range(3)], list(lam)]
     d = (lam[1] * lam[2], lam[0] * lam[2], lam[0] * lam[1])
     Minv = [[d[r] * adjA[r][cidx] for cidx in range(3)] for r in range(3)]
-    return M, Minv
+    return jnp.stack([jnp.stack(r, -1) for r in M], -2), jnp.stack([jnp.stack(r, -1) for r in Minv], -2)
 
 
 def four_point_homography(p: Float[Array, "4 2"], q: Float[Array, "4 2"]) -> Float[Array, "3 3"]:
     """The homography through four correspondences `q_k ~ H p_k`, closed-form (docs/design.md,
     Hypotheses), unit Frobenius norm, sign arbitrary; not finite or singular for degenerate
     samples (three collinear points)."""
-    Mb, _ = _basis_map(q)
-    _, Ma_inv = _basis_map(p)
-    H = [[sum(Mb[r][k] * Ma_inv[k][cidx] for k in range(3)) for cidx in range(3)] for r in range(3)]
-    nrm = jax.lax.rsqrt(sum(h * h for row in H for h in row))
-    return jnp.stack([jnp.stack([h * nrm for h in row]) for row in H])
+    M, Minv = _basis_map(jnp.stack([q[:, 0], p[:, 0]]), jnp.stack([q[:, 1], p[:, 1]]))
+    t = M[0][:, :, None] * Minv[1][None, :, :]  # Mb[r, k] Ma⁻¹[k, c]
+    H = t[:, 0] + t[:, 1] + t[:, 2]
+    h2 = (H * H).reshape(9)
+    ss = h2[0]
+    for k in range(1, 9):
+        ss = ss + h2[k]
+    return H * jax.lax.rsqrt(ss)
 
 
 #: the four triangles of four points
 _TRIANGLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
+_TRI_I, _TRI_J, _TRI_K = (np.array(t) for t in zip(*_TRIANGLES, strict=True))
 
 
-def _triangles(p):
-    """The four triangles of four points: `(cross, flat)`, lists of the signed doubled areas and
-    of whether the triangle's smallest angle has a sine below `_COLLINEAR_SIN` (`|cross|` over
-    the largest product of two sides, compared squared: no square root, no division)."""
-    cr, flat = [], []
-    for i, j, k in _TRIANGLES:
-        ux, uy = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1]
-        vx, vy = p[k, 0] - p[i, 0], p[k, 1] - p[i, 1]
-        wx, wy = p[k, 0] - p[j, 0], p[k, 1] - p[j, 1]
-        c = ux * vy - uy * vx
-        nu, nv, nw = ux * ux + uy * uy, vx * vx + vy * vy, wx * wx + wy * wy
-        longest = jnp.maximum(jnp.maximum(nu * nv, nu * nw), nv * nw)
-        cr.append(c)
-        flat.append(~(c * c >= _COLLINEAR_SIN**2 * longest) | (longest <= 0))
-    return cr, flat
+def _triangles(xs, ys):
+    """The four triangles of four points per view, `xs`, `ys` (V, 4): `(cross, flat)` (V, 4),
+    the signed doubled areas and whether the triangle's smallest angle has a sine below
+    `_COLLINEAR_SIN` (`|cross|` over the largest product of two sides, compared squared: no
+    square root, no division)."""
+    ux, uy = xs[:, _TRI_J] - xs[:, _TRI_I], ys[:, _TRI_J] - ys[:, _TRI_I]
+    vx, vy = xs[:, _TRI_K] - xs[:, _TRI_I], ys[:, _TRI_K] - ys[:, _TRI_I]
+    wx, wy = xs[:, _TRI_K] - xs[:, _TRI_J], ys[:, _TRI_K] - ys[:, _TRI_J]
+    c = ux * vy - uy * vx
+    nu, nv, nw = ux * ux + uy * uy, vx * vx + vy * vy, wx * wx + wy * wy
+    longest = jnp.maximum(jnp.maximum(nu * nv, nu * nw), nv * nw)
+    return c, ~(c * c >= _COLLINEAR_SIN**2 * longest) | (longest <= 0)
 
 
 def _sample_ok(p, q):
     """Neither view has three collinear points, and the sample is orientation-consistent."""
-    c1, f1 = _triangles(p)
-    c2, f2 = _triangles(q)
-    flat = f1[0] | f1[1] | f1[2] | f1[3] | f2[0] | f2[1] | f2[2] | f2[3]
-    pos = [(a > 0) == (b > 0) for a, b in zip(c1, c2, strict=True)]  # sign(c1·c2) > 0 (zeros are flat anyway)
-    same = (pos[0] == pos[1]) & (pos[0] == pos[2]) & (pos[0] == pos[3])
-    return ~flat & same
+    c, flat = _triangles(jnp.stack([p[:, 0], q[:, 0]]), jnp.stack([p[:, 1], q[:, 1]]))
+    pos = (c[0] > 0) == (c[1] > 0)  # sign(c1·c2) > 0 (zeros are flat anyway)
+    return ~jnp.any(flat) & jnp.all(pos == pos[0])
 
 
 def _sq_errors(Hn, xn, xpn, scales, error):
@@ -105,18 +122,20 @@ def _sq_errors(Hn, xn, xpn, scales, error):
     transfer: `rᵀ (I + D Dᵀ)⁻¹ r` in pixels. Written out in elementwise operations (tiny
     batched matrix products are slow on CPU)."""
     l, lp = scales
-    a, b, cc, d, e, f, g, h, i = (Hn[k // 3, k % 3] for k in range(9))
     x, y, u, v = xn[:, 0], xn[:, 1], xpn[:, 0], xpn[:, 1]
+    # the entries of Hn broadcast once (not at each use: a broadcast op per use otherwise)
+    a, b, cc, d, e, f, g, h, i = jnp.broadcast_to(Hn.reshape(9, 1), (9,) + x.shape)
     p = a * x + b * y + cc
     q = d * x + e * y + f
     w = g * x + h * y + i
     if error == "sampson":
-        s1, s2 = 1.0 / l**2, 1.0 / lp**2
+        s1 = jnp.broadcast_to(1.0 / l**2, x.shape)
+        ww = 1.0 / lp**2 * w * w
         e1, e2 = v * w - q, p - u * w
         j11, j12 = v * g - d, v * h - e  # ∂e1/∂(x, y); ∂e1/∂(x', y') = (0, w)
         j21, j22 = a - u * g, b - u * h  # ∂e2/∂(x, y); ∂e2/∂(x', y') = (−w, 0)
-        G11 = s1 * (j11 * j11 + j12 * j12) + s2 * w * w
-        G22 = s1 * (j21 * j21 + j22 * j22) + s2 * w * w
+        G11 = s1 * (j11 * j11 + j12 * j12) + ww
+        G22 = s1 * (j21 * j21 + j22 * j22) + ww
         G12 = s1 * (j11 * j21 + j12 * j22)
         r1, r2 = e1, e2
     else:
@@ -203,14 +222,11 @@ def _refit_from(xn, xpn, inl, H0):
     the batch's best and count its inliers for the stopping bound); the local optimisation
     and the returned H use the full solver."""
     mo = _moments.normalized_moments(xn, xpn, inl)
-    hi = jax.lax.Precision.HIGHEST
+    frame = ((mo.c, mo.l), (mo.cp, mo.lp))
     # H0 in the inliers' frame, T'ᵢ H0 Tᵢ⁻¹ (Tᵢ p = (p − c)/l), as the start vector
-    v = jnp.matmul(_transform(mo.cp, mo.lp, inverse=False),
-                   jnp.matmul(H0, _transform(mo.c, mo.l, inverse=True), precision=hi), precision=hi)
-    v = _moments.inverse_iteration(mo.N, v.reshape(9), _LO_STEPS)
+    v = _moments.inverse_iteration(mo.N, _reframe(H0, frame).reshape(9), _LO_STEPS)
     # back to the global frame: T'ᵢ⁻¹ Hᵢ Tᵢ, unit norm
-    g = jnp.matmul(_transform(mo.cp, mo.lp, inverse=True),
-                   jnp.matmul(v.reshape(3, 3), _transform(mo.c, mo.l, inverse=False), precision=hi), precision=hi)
+    g = _reframe(v.reshape(3, 3), frame, inverse=True)
     H = g * jax.lax.rsqrt(jnp.sum(g * g))
     return H, (mo.k >= 5) & jnp.all(jnp.isfinite(H))
 

@@ -43,6 +43,7 @@ from ._robust_kernels import (
     _largest_cluster,
     _refit,
     _refit_from,
+    _reframe,
     _sample_ok,
     _scores,
     _sq_errors,
@@ -55,7 +56,6 @@ from ._robust_options import METHODS as METHODS
 from ._robust_options import SIGMA_MAX as SIGMA_MAX
 from ._robust_options import _Config, _inputs, _key_arg, _min_inliers, _options, _Settings
 from .fit import Fit, fit, unpadded
-from .normalization import _transform
 
 __all__ = ["RobustInfo", "robust_homography", "INLIER_QUANTILE", "chi2_2_quantile"]
 
@@ -160,20 +160,17 @@ def _kept(size):
 
 
 def _smallest(s, k):
-    """Indices (k,) of the `k` smallest entries of `s` (ties: the first), by `k` passes of
-    argmin (no sort: a batch is a few dozen entries)."""
-    out = []
-    for _ in range(k):
-        i = jnp.argmin(s)
-        out.append(i)
-        s = s.at[i].set(jnp.inf)
-    return jnp.stack(out)
+    """Indices (k,) of the `k` smallest entries of `s` (ties: the first): a stable argsort (one
+    sort op; the `k` passes of argmin it replaces were written out, ~9 ops each)."""
+    return jnp.argsort(s, stable=True)[:k]
 
 
 class _SearchState(NamedTuple):
     """The state of the hypothesis loop of one pair: the PRNG `key_data`, the samples `drawn`
     and `rejected` so far, and the best hypothesis: its `best_score`, `best_H` (normalised
-    frame) and inlier count `best_k`."""
+    frame), inlier count `best_k` and squared errors `best_d2` (n,) (the local optimisation
+    starts from them: no second trace of the error kernel), and `need`, the RANSAC bound of
+    `best_k` (∞ before the first batch)."""
 
     key_data: Any
     drawn: Any
@@ -181,12 +178,16 @@ class _SearchState(NamedTuple):
     best_score: Any
     best_H: Any
     best_k: Any
+    best_d2: Any
+    need: Any
 
 
-def _init_state(kd, dtype) -> _SearchState:
-    """The search state before the first batch."""
+def _init_state(kd, n, dtype) -> _SearchState:
+    """The search state of `n` points before the first batch (errors ∞: no inliers)."""
     zero = jnp.zeros((), jnp.int32)
-    return _SearchState(kd, zero, zero, jnp.asarray(jnp.inf, dtype), jnp.eye(3, dtype=dtype) / jnp.sqrt(3.0), zero)
+    inf = jnp.asarray(jnp.inf, dtype)
+    H0 = np.eye(3, dtype=dtype) / np.sqrt(np.asarray(3.0, dtype))
+    return _SearchState(kd, zero, zero, inf, H0, zero, jnp.full(n, jnp.inf, dtype), inf)
 
 
 def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
@@ -211,7 +212,7 @@ def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
         return jnp.where(w4 >= 1.0, 0.0, jnp.where(p > 0, log_fail / jnp.log1p(-p), jnp.inf))
 
     def more(s: _SearchState):
-        return (s.drawn == 0) | ((s.drawn < required(s.best_k)) & (s.drawn < cfg.max_hypotheses))
+        return (s.drawn == 0) | ((s.drawn < s.need) & (s.drawn < cfg.max_hypotheses))
 
     def hypothesis(u):
         idx = order[_distinct_ranks(u, kf)]
@@ -220,8 +221,11 @@ def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
         H = four_point_homography(p, q)
         return H, _sample_ok(p, q) & jnp.all(jnp.isfinite(H))
 
-    def score(H, a, b, v):
-        return _scores(_sq_errors(H, a, b, scales, cfg.error), v, t2, st.method, st.sigma_max, c)
+    def errors(H, a, b):
+        return _sq_errors(H, a, b, scales, cfg.error)
+
+    def score(d2, v):
+        return _scores(d2, v, t2, st.method, st.sigma_max, c)
 
     def draw(state: _SearchState, size) -> _SearchState:
         drawn = state.drawn
@@ -237,43 +241,48 @@ def _search_fns(ctx: _Context, st: _Settings, cfg: _Config):
             up = jax.random.uniform(jax.random.fold_in(sub, 1), (_PRETEST,), dtype)
             pidx = order[jnp.minimum(jnp.floor(up * kf), kf - 1).astype(jnp.int32)]
             ones = jnp.ones(_PRETEST, bool)
-            pre = jax.vmap(lambda H: score(H, xn[pidx], xpn[pidx], ones)[0])(Hs)
+            pre = jax.vmap(lambda H: score(errors(H, xn[pidx], xpn[pidx]), ones)[0])(Hs)
             sel = _smallest(jnp.where(live & ok, pre, jnp.inf), keep)
             Hs, ok, live = Hs[sel], ok[sel], live[sel]
-        s, k = jax.vmap(lambda H: score(H, xn, xpn, valid))(Hs)
+        d2s = jax.vmap(lambda H: errors(H, xn, xpn))(Hs)
+        s, k = jax.vmap(lambda d2: score(d2, valid))(d2s)
         s = jnp.where(live & ok, s, jnp.inf)
         k = jnp.where(ok, k, 0)
         i = jnp.argmin(s)
-        cand_s, cand_H, cand_k = s[i], Hs[i], k[i]
+        cand_s, cand_H, cand_k, cand_d2 = s[i], Hs[i], k[i], d2s[i]
         if cfg.lo_rounds:
             # LO-RANSAC (Chum, Matas, Kittler 2003): the batch's best hypothesis refitted once on
             # its inliers, kept if it scores better; the stopping bound then uses the refined
             # inlier count (a 4-point fit's count is low by the noise of its four points, which
             # at 50 % outliers more than doubled the hypotheses drawn)
-            inl = valid & (_sq_errors(cand_H, xn, xpn, scales, cfg.error) < t2)
-            Hr, ok_r = _refit_from(xn, xpn, inl, cand_H)
-            sr, kr = _scores(_sq_errors(Hr, xn, xpn, scales, cfg.error), valid, t2, st.method, st.sigma_max, c)
+            Hr, ok_r = _refit_from(xn, xpn, valid & (cand_d2 < t2), cand_H)
+            d2r = errors(Hr, xn, xpn)
+            sr, kr = score(d2r, valid)
             use = ok_r & (sr < cand_s)
-            cand_s, cand_H, cand_k = jnp.where(use, sr, cand_s), jnp.where(use, Hr, cand_H), jnp.where(use, kr, cand_k)
+            cand_s, cand_H, cand_k, cand_d2 = (jnp.where(use, a, b) for a, b in
+                                               ((sr, cand_s), (Hr, cand_H), (kr, cand_k), (d2r, cand_d2)))
         better = cand_s < state.best_score
         i32 = jnp.int32
+        best_k = jnp.where(better, cand_k, state.best_k).astype(i32)
         return _SearchState(
             jax.random.key_data(bkey),
             (drawn + n_live).astype(i32),
             (state.rejected + n_rejected).astype(i32),
             jnp.where(better, cand_s, state.best_score),
             jnp.where(better, cand_H, state.best_H),
-            jnp.where(better, cand_k, state.best_k).astype(i32),
+            best_k,
+            jnp.where(better, cand_d2, state.best_d2),
+            required(best_k),
         )
 
     return draw, more, required
 
 
-def _search(x, xp, kd, valid, st: _Settings, cfg: _Config):
+def _search(ctx: _Context, kd, st: _Settings, cfg: _Config):
     """The hypothesis loop of one pair (one traced batch body, compile time: the first batch
     uses only its first 16 draws): the final search state."""
-    draw, more, _ = _search_fns(_prepare(x, xp, valid, st), st, cfg)
-    return jax.lax.while_loop(more, lambda s: draw(s, cfg.batch), _init_state(kd, x.dtype))
+    draw, more, _ = _search_fns(ctx, st, cfg)
+    return jax.lax.while_loop(more, lambda s: draw(s, cfg.batch), _init_state(kd, ctx.x.shape[0], ctx.x.dtype))
 
 
 class _LOState(NamedTuple):
@@ -303,9 +312,10 @@ def _estimates_sigma(st: _Settings):
     return ~(st.sigma > 0) & ~(st.threshold > 0)
 
 
-def _local_optimization(ctx: _Context, st: _Settings, cfg: _Config, Hn) -> _LOState:
-    """Up to `lo_rounds` DLT rounds on the inliers from the search's best model `Hn` (σ
-    re-estimated after each when unknown): the final model, errors, threshold and σ².
+def _local_optimization(ctx: _Context, st: _Settings, cfg: _Config, Hn, d2) -> _LOState:
+    """Up to `lo_rounds` DLT rounds on the inliers from the search's best model `Hn` and its
+    squared errors `d2` (σ re-estimated after each when unknown): the final model, errors,
+    threshold and σ².
 
     One traced body; each refit by inverse iteration from the current model (`_refit_from`:
     the rounds only choose the inliers, the returned H is the full solve of `_inlier_dlt` or
@@ -331,8 +341,7 @@ def _local_optimization(ctx: _Context, st: _Settings, cfg: _Config, Hn) -> _LOSt
         fixed = jnp.all(inl == inl0) & (t2n == s.t2)
         return _LOState(s.i + 1, Hn, d2, t2n, s2n, fixed)
 
-    start = _LOState(jnp.int32(0), Hn, _sq_errors(Hn, xn, xpn, scales, cfg.error), ctx.t2, ctx.t2 / c,
-                     jnp.asarray(False))
+    start = _LOState(jnp.int32(0), Hn, d2, ctx.t2, ctx.t2 / c, jnp.asarray(False))
     if not cfg.lo_rounds:
         return start
     return jax.lax.while_loop(lambda s: (s.i < cfg.lo_rounds) & ~s.fixed, lo_round, start)
@@ -361,11 +370,9 @@ def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, in
     (at most `min_inliers`), the largest group of inliers within the noise of one point in one
     view counted once (`_distinct`; docs/design.md, Status)."""
     capped = _estimates_sigma(st) & (cfg.lo_rounds > 0) & ~(lo.s2 < st.sigma_max**2)
-    (fc, fl), (fcp, flp) = ctx.frame
-    Hn_fit = _transform(fcp, flp, inverse=False) @ H_fit @ _transform(fc, fl, inverse=True)
+    Hn_fit = _reframe(H_fit, ctx.frame)
     inl_fit = ctx.valid & (_sq_errors(Hn_fit, ctx.xn, ctx.xpn, ctx.scales, cfg.error) < lo.t2)
-    l, lp = ctx.scales
-    flat = _within_noise_of_a_line(ctx.xn, inl, s2 / l**2) | _within_noise_of_a_line(ctx.xpn, inl, s2 / lp**2)
+    flat = jnp.any(jax.vmap(_within_noise_of_a_line, (0, None, 0))(*_views(ctx, inl, s2)))
     few = _distinct(ctx, inl, s2) < jnp.minimum(_MIN_DISTINCT, _min_inliers(st, jnp.sum(ctx.valid)))
     return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl)) | flat | few
 
@@ -376,10 +383,15 @@ def _distinct(ctx: _Context, inl, s2):
     them, the inlier rule for the difference of two noisy copies of one point. Such a group
     carries the information of one point (tight in both views: one patch) or of none (spread
     in the other view: only a singular map sends it to one point), not one per match."""
-    l, lp = ctx.scales
-    r2 = 2.0 * ctx.c * s2
-    m = jnp.maximum(_largest_cluster(ctx.xn, inl, r2 / l**2), _largest_cluster(ctx.xpn, inl, r2 / lp**2))
+    m = jnp.max(jax.vmap(_largest_cluster, (0, None, 0))(*_views(ctx, inl, 2.0 * ctx.c * s2)))
     return jnp.sum(inl) - jnp.maximum(m, 1) + 1
+
+
+def _views(ctx: _Context, inl, r2):
+    """`(points, inl, r2 in each view's frame)`: the two views stacked (2, n, 2), for one `vmap`
+    of a per-view check (one trace of it) over both; `r2` in px²."""
+    l, lp = ctx.scales
+    return jnp.stack([ctx.xn, ctx.xpn]), inl, r2 / jnp.stack([l, lp]) ** 2
 
 
 def _status(ctx: _Context, st: _Settings, found, k, fit_status, suspect, drawn, need):
@@ -402,13 +414,12 @@ def _status(ctx: _Context, st: _Settings, found, k, fit_status, suspect, drawn, 
     ).astype(jnp.int32)
 
 
-def _finish(x, xp, valid, st: _Settings, state: _SearchState, cfg: _Config):
+def _finish(ctx: _Context, st: _Settings, state: _SearchState, cfg: _Config):
     """From the search state of one pair: the local optimisation, the final fit, the status."""
-    ctx = _prepare(x, xp, valid, st)
-    _, _, required = _search_fns(ctx, st, cfg)
-    need = required(state.best_k)
+    valid = ctx.valid
+    need = state.need
     found = jnp.isfinite(state.best_score)
-    lo = _local_optimization(ctx, st, cfg, state.best_H)
+    lo = _local_optimization(ctx, st, cfg, state.best_H, state.best_d2)
     inl = valid & (lo.d2 < lo.t2) & found
     k = jnp.sum(inl)
     sig_used = jnp.where(st.sigma > 0, st.sigma, jnp.sqrt(jnp.where(_estimates_sigma(st), lo.s2, lo.t2 / ctx.c)))
@@ -423,15 +434,17 @@ def _finish(x, xp, valid, st: _Settings, state: _SearchState, cfg: _Config):
 
 
 def _core(x, xp, kd, valid, st: _Settings, cfg: _Config):
-    return _finish(x, xp, valid, st, _search(x, xp, kd, valid, st, cfg), cfg)
+    """One pair: the search and its finish on one [`_Context`][] (prepared once)."""
+    ctx = _prepare(x, xp, valid, st)
+    return _finish(ctx, st, _search(ctx, kd, st, cfg), cfg)
 
 
 def _inlier_dlt(x, xp, inl):
     """The normalised DLT of the inliers `inl` in their own frame (eq. 12), on the moments kernel
     of [`fit`][hetero_h.fit]'s default method: `(H, ok)`, `H` the representative (pixels)."""
-    xn, xpn, ((c, l), (cp, lp)) = _frame(x, xp, inl)
+    xn, xpn, frame = _frame(x, xp, inl)
     Hn, ok = _refit(xn, xpn, inl)
-    H = _transform(cp, lp, inverse=True) @ Hn @ _transform(c, l, inverse=False)
+    H = _reframe(Hn, frame, inverse=True)
     return val.representative(H), ok
 
 
@@ -489,10 +502,10 @@ def _batched(cfg: _Config):
                 s = draw(s, cfg.batch)
                 return s, more(s)
 
-            init_all = jax.vmap(per_pair(lambda x, xp, kd, valid, st: _init_state(kd, x.dtype)))(bat)
+            init_all = jax.vmap(per_pair(lambda x, xp, kd, valid, st: _init_state(kd, x.shape[0], x.dtype)))(bat)
             ctx_all = jax.vmap(per_pair(lambda x, xp, kd, valid, st: _prepare(x, xp, valid, st)))(bat)
             states = _lanes(axis_size, (bat, ctx_all), lambda b, s: per_pair(step)(*b, s), init_all)
-            fin = per_pair(lambda x, xp, kd, valid, st, s: _finish(x, xp, valid, st, s, cfg))
+            fin = per_pair(lambda x, xp, kd, valid, st, s: _finish(_prepare(x, xp, valid, st), st, s, cfg))
             out = _chunked_map(fin, (bat, states), axis_size, LANES if cfg.with_fit else FINISH_CHUNK)
         return out, jax.tree.map(lambda _: True, out)
 
@@ -551,6 +564,7 @@ def robust_homography(
     error: str = "sampson",
     sigma_max=None,
     min_inliers: int | None = None,
+    throw: bool | None = None,
 ):
     """Robust homography from matches with outliers (module docstring; design: docs/design.md).
 
@@ -574,28 +588,38 @@ def robust_homography(
       unknown); default `2σ` when σ is given, else 3 px.
     - `min_inliers`: below this many inliers the status is `NO_CONSENSUS` (default
       `max(10, ⌈0.05 n⌉)`, at most the number of kept points).
+    - `throw`: what a status other than OK does ([`hetero_h.status`][]): `None` (default) an
+      eager call raises a `ValueError` for bad input (fewer than 5 points, non-finite kept
+      points) and, without `return_info`, for no consensus or a degenerate configuration (with
+      `return_info` it warns for a model its inliers do not support), a traced one returns
+      the status; `True` raises for every non-OK status (MAX_STEPS included: `RuntimeError`),
+      also under `jit`/`vmap` (`equinox.error_if`: one failing instance fails the batch);
+      `False` never raises for a value, eagerly too: H is NaN (unless MAX_STEPS) and the status
+      says why (`return_info=True`).
 
     **Returns:** `(H, inliers)`: `H` (3, 3) the representative (SPEC §1) of the final fit, NaN
     unless the status is OK or MAX_STEPS; `inliers` (n,) bool. With `return_info`,
-    `(H, inliers, info)`. Eager calls raise `ValueError` for bad input (fewer than 5 points,
-    non-finite kept points) and, without `return_info`, when there is no consensus; under
-    `jit`/`vmap` read `info.status`.
+    `(H, inliers, info)`; under `jit`/`vmap` read `info.status`.
     """
+    throw = val.throw_arg(throw)
     x, xp, key, valid = _inputs(x, xp, key, mask)
     cfg, settings = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
                        local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
     H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
-    if val.is_concrete(info.status):
-        _report(info, settings, valid, sigma is None and threshold is None, return_info)
-    return (H, inliers, info) if return_info else (H, inliers)
+    if val.is_concrete(info.status) and throw is not False:
+        _report(info, settings, valid, sigma is None and threshold is None, return_info and throw is None, throw)
+    out = (H, inliers, info) if return_info else (H, inliers)
+    return val.error_if_not_ok(out, info.status, throw, "robust_homography")
 
 
-def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, return_info: bool):
+def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, lenient: bool, throw=None):
     """The eager messages of [`robust_homography`][] from a concrete `info`: a `ValueError`
-    for no consistent model (a `RuntimeWarning` with `return_info`) and, without `return_info`,
-    for no consensus and a degenerate configuration. `estimated`: σ was estimated (neither σ
-    nor a threshold given)."""
+    for no consistent model (a `RuntimeWarning` when `lenient`: `return_info` with the default
+    `throw`) and, unless `lenient`, for no consensus and a degenerate configuration; with
+    `throw=True` also for a non-finite kept point and a `RuntimeError` for MAX_STEPS.
+    `estimated`: σ was estimated (neither σ nor a threshold given)."""
     st, k_min = int(info.status), int(_min_inliers(settings, jnp.sum(valid)))
+    instead = ("Pass throw=False and return_info=True" if throw else "Pass return_info=True") + " to get the status instead"
     if st == val.Status.NO_CONSENSUS and int(info.n_inliers) >= k_min:
         why = (f"σ̂ = {float(info.sigma):.3g} px reached its cap sigma_max = {float(settings.sigma_max):.3g}"
                if estimated and float(info.sigma) >= float(settings.sigma_max) else
@@ -604,20 +628,27 @@ def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, retur
                "one line, or of one point for all but a few of them)")
         msg = (f"x, xp: no consistent model: {why} ({int(info.n_inliers)} inliers); the estimate is not "
                "trustworthy (status NO_CONSENSUS, H NaN): too few inliers or too much noise for this scale change")
-        if not return_info:
-            raise ValueError(msg)
+        if not lenient:
+            raise ValueError(f"{msg}. {instead}")
         warnings.warn(msg, RuntimeWarning, stacklevel=3)  # = stacklevel=2 in robust_homography
-    if return_info:
+    if lenient:
         return
     if st == val.Status.NO_CONSENSUS:
         raise ValueError(
             f"x, xp: no consensus: the best model has {int(info.n_inliers)} inliers (< min_inliers = "
             f"{int(_min_inliers(settings, jnp.sum(valid)))}) after {int(info.hypotheses)} hypotheses; the matches may be "
-            "all outliers, or σ / threshold too small. Pass return_info=True to get the status instead"
+            f"all outliers, or σ / threshold too small. {instead}"
         )
     if st == val.Status.DEGENERATE:
         raise ValueError("x, xp: degenerate configuration: no sample of 4 points in general position "
-                         "(all points collinear or coincident?)")
+                         f"(all points collinear or coincident?). {instead}")
+    if st == val.Status.NONFINITE_INPUT and throw:  # the host checks raise first otherwise
+        raise ValueError(f"x, xp: a kept point is NaN or Inf. {instead}")
+    if st == val.Status.MAX_STEPS and throw:
+        raise RuntimeError(
+            f"x, xp: the RANSAC bound ({float(info.required):.4g} hypotheses) was not reached within "
+            f"max_hypotheses = {int(info.hypotheses)} (status MAX_STEPS; the estimate is kept with the default "
+            "throw=None or with throw=False)")
 
 
 #: names that moved to `hetero_h.planes` and `hetero_h.metrics`, still importable from here
