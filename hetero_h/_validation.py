@@ -60,8 +60,8 @@ def error_if_not_ok(value, status, throw, name: str):
     import equinox as eqx
 
     return eqx.error_if(value, status != Status.OK,
-                        f"{name}: the status is not OK (NONFINITE_INPUT, DEGENERATE, MAX_STEPS or "
-                        "NONFINITE_RESULT: hetero_h.status.MEANING); throw=False returns NaN and the status")
+                        f"{name}: the status is not OK (NONFINITE_INPUT, DEGENERATE, MAX_STEPS, "
+                        "NONFINITE_RESULT or NO_CONSENSUS: hetero_h.status.MEANING); throw=False returns NaN and the status")
 
 
 def repr_fields(name, **fields) -> str:
