@@ -15,7 +15,7 @@ from jaxtyping import Array
 from . import _validation as val
 from ._linalg import cholesky_factor, householder_basis, mm, mv, pinv_stack, solve_lower, sqrt_psd
 from .covariance import _checked, _normalized_frame_jacobian
-from .dlt import denormalize_with, representative
+from .dlt import denormalize_with
 from .noise_level import _noise_level_in_frame
 from .normalization import _transform
 
@@ -91,7 +91,7 @@ def _plane_estimate(x, xp, L, mask) -> _PlaneEstimate:
     x, xp, _, mask = _checked(x, xp, 2, mask)
     nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False)
     ok = nj.info.status == val.Status.OK
-    H = jnp.where(ok, representative(denormalize_with(nj.Ht, *nj.frame)), jnp.nan)
+    H = jnp.where(ok, _representative(denormalize_with(nj.Ht, *nj.frame)), jnp.nan)
     # the weights and the noise level are held constant under differentiation (their data
     # dependence moves the fit only in proportion to the residuals, SPEC §3)
     nj = jax.lax.stop_gradient(nj)
@@ -143,9 +143,21 @@ def _joint_frame(x, xp, mask) -> _JointNorm:
                       _transform(cp, lp, True))
 
 
+def _representative(H):
+    """[`hetero_h.normalization.representative`][] of a (3, 3) array, the determinant's sign
+    from the triple product of its rows (a few operations, not differentiated, where
+    `jnp.linalg.det` is an LU factorisation of ~70 in every program and under every `jacfwd`,
+    issue 24). The sign is the same wherever `det H` is not zero to rounding; the values are
+    those of `representative`."""
+    G = jax.lax.stop_gradient(H)
+    G2 = jnp.concatenate([G, G[:, :2]], axis=1)  # cyclic: (r₁ × r₂)_k = r₁[k+1] r₂[k+2] − r₁[k+2] r₂[k+1]
+    d = jnp.sum(G[0] * (G2[1, 1:4] * G2[2, 2:5] - G2[1, 2:5] * G2[2, 1:4]))
+    return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype) * H / jnp.linalg.norm(H)
+
+
 def _to_frame(H, Tl, Tr):
     """`rep(Tl H Tr)` as a vector (9,)."""
-    return representative(jnp.matmul(Tl, jnp.matmul(H, Tr, precision=_HI), precision=_HI)).reshape(9)
+    return _representative(jnp.matmul(Tl, jnp.matmul(H, Tr, precision=_HI), precision=_HI)).reshape(9)
 
 
 def _whitening(G, h):
