@@ -105,24 +105,22 @@ def _run_ml(x, xp, mask, Linv, prep: _Prepared, gauge: _Gauge, w, max_steps, rto
     cp, lp = _masked_centroid_scale(xp, mask)
     args = _MLData(gauge, x, xp, mask, Linv, _Centring(c, l, cp, lp), 4)
     q0 = jnp.concatenate([jnp.zeros(7, x.dtype), w.reshape(-1)])
-    q, status, steps, _ = _lm(_ml_residuals, q0, args, max_steps, rtol, atol)
+    sol = _lm(_ml_residuals, q0, args, max_steps, rtol, atol)
+    q = sol.value
 
     def out(q):
         A, b = gauge.ab(q[:7])
         Hs = jax.vmap(lambda wi: _to_frame(A + jnp.outer(b, wi), Tpi, T))(q[7:].reshape(m, 3))
         return Hs, Hs
 
-    def residuals(q):
-        r = _ml_residuals(q, args)
-        return r, r
-
-    # each function and its Jacobian from one trace (`jacfwd` evaluates the function as well)
-    J, r = jax.jacfwd(residuals, has_aux=True)(q)  # the reduced (Schur-complement) Jacobian
+    # the reduced (Schur-complement) Jacobian and the residual at the solution: the solver's last
+    # accepted evaluation (not differentiated further); `out` and its Jacobian from one trace
+    J, r = sol.J, sol.r
     O, Hs = jax.jacfwd(out, has_aux=True)(q)
     Hs, O = Hs.reshape(m, 3, 3), O.reshape(9 * m, -1)
     cov = O @ spd_solve(J.T @ J, O.T)  # m ≲ 10: the (9m, 9m) matrix is small
     if not full:
         cov = jnp.einsum("iaib->iab", cov.reshape(m, 9, m, 9))
-    return _FitResult(Hs, cov, status, steps, jnp.sum(r**2), jnp.ones((), jnp.int32))
+    return _FitResult(Hs, cov, sol.status, sol.steps, jnp.sum(r**2), jnp.ones((), jnp.int32))
 
 

@@ -8,12 +8,10 @@ Private to the joint family (`joint`, `_joint_frame`, `_joint_ml`).
 import functools
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array
 
 from . import _validation as val
@@ -38,16 +36,6 @@ class _FitResult(NamedTuple):
     steps: Array  # () int32
     cost: Array  # ()
     starts: Array  # () int32
-
-
-class _Solve(NamedTuple):
-    """A least-squares solve: the solution, its status, the steps taken and (where computed)
-    the cost `‖fn(y)‖²`."""
-
-    value: Array
-    status: Array
-    steps: Array
-    cost: Array | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -158,51 +146,197 @@ def _plane_model(A, b, u):
 @jax.jit
 def _weighted_residuals(p, args):
     """Reduced residuals (9m,; rank 8 per plane): each plane's `(μ, ω)` eliminated in closed form (variable
-    projection, exact derivative). A `jit` function, so that its uses (both solvers' steps, the
-    costs of `_gauss_newton_or_lm`) share one function of the lowered program (issue 24)."""
+    projection, exact derivative). A `jit` function: one function of the lowered program
+    wherever it is traced (issue 24)."""
     gauge, ht, W = args
     A, b = gauge.ab(p)
     fused = ht.shape[0] <= _FUSED_MAX_PLANES
     return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused).r)(ht, W).reshape(-1)
 
 
-class SPDSolve(lx.Cholesky):
-    """A lineax solver for the small symmetric positive-definite systems of the joint fits
-    (their normal equations, through `lx.Normal`): [`hetero_h._linalg.spd_solve`][], one
-    LAPACK Cholesky factorisation for one fit and the written-out one under a user's `vmap`
-    over scenes (`lx.Cholesky` would be a batched LAPACK kernel there, the jax 0.10.2 CPU
-    deadlock of the README). NaN where the matrix is not positive definite. A subclass of
-    `lx.Cholesky` only so that `lx.Normal` materialises the operator once before forming the
-    normal matrix, as it does for Cholesky; every method is its own."""
+class _Solve(NamedTuple):
+    """A least-squares solve: the solution, its status, the steps taken and (where computed)
+    the cost `‖fn(y)‖²`."""
 
-    def init(self, operator, options):
-        del options
-        return operator.as_matrix()
-
-    def compute(self, state, vector, options):
-        del options
-        flat, unflatten = jax.flatten_util.ravel_pytree(vector)
-        return unflatten(spd_solve(state, flat[:, None])[:, 0]), lx.RESULTS.successful, {}
-
-    def transpose(self, state, options):
-        return state, options  # symmetric
-
-    def conj(self, state, options):
-        return state, options  # real
-
-    def assume_full_rank(self):
-        return True
+    value: Array
+    status: Array
+    steps: Array
+    cost: Array | None = None
 
 
-def _normal_spd():
-    return lx.Normal(SPDSolve())
+class _Loop(NamedTuple):
+    """The carry of `_damped_gauss_newton`: the last accepted point `y` with its residual `r`
+    and Jacobian `J`, the point evaluated next, and the bookkeeping of the current phase
+    (Gauss–Newton, then possibly Levenberg–Marquardt from `y0`)."""
+
+    y: Array
+    r: Array  # 0 before the phase's first evaluation
+    J: Array
+    y_eval: Array
+    step_size: Array  # trust-region step size 1/λ (Levenberg–Marquardt)
+    first: Array  # the phase's first evaluation is next
+    lm: Array  # the Levenberg–Marquardt phase
+    k: Array  # steps of the phase
+    k_gn: Array  # Gauss–Newton steps before it
+    terminate: Array  # the phase converged (Cauchy test)
+    nonfinite: Array
+    c0: Array  # cost at y0
+    done: Array
 
 
-def _lm(fn, y0, args, max_steps, rtol, atol) -> _Solve:
-    """Levenberg–Marquardt on `fn(y, args)` from `y0` (no cost computed)."""
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=_normal_spd())
-    sol = optx.least_squares(fn, solver, y0, args=args, max_steps=max_steps, throw=False)
-    return _Solve(sol.value, val.solver_status(sol.result), sol.stats["num_steps"])
+class _LoopOut(NamedTuple):
+    """`_damped_gauss_newton`: `_Solve`'s fields and the residual and Jacobian at the solution
+    (the solver's last accepted evaluation)."""
+
+    value: Array
+    status: Array
+    steps: Array
+    cost: Array
+    r: Array
+    J: Array
+
+
+def _sq(r):
+    return jnp.sum(r * r)
+
+
+def _cost(r):
+    """`‖r‖²`, `inf` when `r` is not finite."""
+    return jnp.where(jnp.all(jnp.isfinite(r)), _sq(r), jnp.inf)
+
+
+def _damped_gauss_newton(fn, y0, args, max_steps, rtol, atol, gn_steps) -> _LoopOut:
+    """Gauss–Newton for at most `gn_steps` steps, kept when it converged to a finite cost no
+    larger than the start's; otherwise (or with `gn_steps = 0`) Levenberg–Marquardt from `y0`
+    for at most `max_steps` steps. One `while_loop` with one evaluation of the residual and its
+    forward-mode Jacobian per step (one trace of `fn` in the program, issue 24).
+
+    Step for step the iterates of optimistix's `GaussNewton` and `LevenbergMarquardt` (its
+    `ClassicalTrustRegion` and `DampedNewtonDescent`) with the normal equations solved by
+    [`hetero_h._linalg.spd_solve`][], to rounding: the Cauchy termination test (max norm) on
+    the last accepted step and its change of residual, the status of the last phase run (`OK`,
+    `MAX_STEPS` when its bound was hit, `NONFINITE_RESULT` when an accepted point or a step
+    was not finite) and the steps of both phases. The value is differentiable through the implicit
+    function theorem (`_at_minimum`), and so are `r` and `J` (`_at_solution`)."""
+    dt = y0.dtype
+    args_s = jax.lax.stop_gradient(args)
+    y0s = jax.lax.stop_gradient(y0)
+
+    def evaluate(y):
+        J, r = jax.jacfwd(lambda z: (fn(z, args_s),) * 2, has_aux=True)(y)
+        return r, J
+
+    r_s = jax.eval_shape(lambda: fn(y0s, args_s))
+    zero_r = jnp.zeros(r_s.shape, dt)
+    zero_J = jnp.zeros(r_s.shape + y0.shape, dt)
+    eye = jnp.eye(y0.shape[0], dtype=dt)
+    max_gn = min(max_steps, gn_steps)
+
+    def start(lm, k_gn, c0):
+        return _Loop(y0s, zero_r, zero_J, y0s, jnp.ones((), dt), jnp.array(True), lm, jnp.zeros((), jnp.int32),
+                     k_gn, jnp.array(False), ~jnp.all(jnp.isfinite(y0s)), c0, jnp.array(False))
+
+    def cauchy(y, dy, r, dr):
+        y_ok = jnp.max(jnp.abs(dy) / (atol + rtol * jnp.abs(y))) < 1
+        r_ok = jnp.max(jnp.abs(dr) / (atol + rtol * jnp.abs(r))) < 1
+        return y_ok & r_ok
+
+    def body(s: _Loop) -> _Loop:
+        nonfinite = ~jnp.all(jnp.isfinite(s.y))  # optimistix tests the point accepted before the step
+        r_e, J_e = evaluate(s.y_eval)
+        dy = s.y_eval - s.y
+        # the trust region (Levenberg–Marquardt); Gauss–Newton accepts every step
+        pred = 0.5 * (_sq(mv(s.J, dy, fused=False) + s.r) - _sq(s.r))
+        df = 0.5 * _sq(r_e) - 0.5 * _sq(s.r)
+        accept = (df <= 0.01 * pred) | s.first | ~s.lm
+        good = (df < 0.99 * pred) & (pred < 0) & ~s.first
+        mul = jnp.where(accept, jnp.where(good, 3.5, 1.0), 0.25).astype(dt)
+        step_size = jnp.where(s.lm, mul * s.step_size, s.step_size)
+        terminate = accept & cauchy(s.y_eval, dy, r_e, r_e - s.r)
+        y, r, J = (jnp.where(accept, a, b) for a, b in ((s.y_eval, s.y), (r_e, s.r), (J_e, s.J)))
+        c0 = jnp.where(s.first & ~s.lm, _cost(r_e), s.c0)
+        # the next point: (Jᵀ J + λ I) δ = Jᵀ r, λ = 0 for Gauss–Newton
+        big = step_size > jnp.finfo(dt).eps
+        lam = jnp.where(s.lm, jnp.where(big, 1 / jnp.where(big, step_size, 1), jnp.finfo(dt).max), 0).astype(dt)
+        JtJ = jnp.matmul(J.T, J, precision=_HI) + lam * eye
+        step = spd_solve(JtJ, jnp.matmul(J.T, r, precision=_HI)[:, None])[:, 0]
+        nonfinite = nonfinite | ~jnp.all(jnp.isfinite(step))  # lineax's check of a solution
+        y_eval = y - step
+        k = s.k + 1
+        stop = terminate | nonfinite | (k >= jnp.where(s.lm, max_steps, max_gn))
+        s = _Loop(y, r, J, y_eval, step_size, jnp.array(False), s.lm, k, s.k_gn, terminate, nonfinite, c0, s.done)
+        # a Gauss–Newton phase that ended without converging to a cost ≤ the start's: LM from y0
+        c = _cost(r)
+        gn_ok = terminate & ~nonfinite & (c <= c0) & jnp.isfinite(c)
+        restart = stop & ~s.lm & ~gn_ok
+        s = jax.tree.map(lambda a, b: jnp.where(restart, a, b), start(jnp.array(True), k, c0), s)
+        return s._replace(done=stop & ~restart)
+
+    init = start(jnp.array(max_gn <= 0), jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf, dt))
+    init = init._replace(done=init.nonfinite | (max_steps <= 0))
+    s = jax.lax.while_loop(lambda s: ~s.done, body, init)
+    status = jnp.where(s.nonfinite, val.Status.NONFINITE_RESULT,
+                       jnp.where(s.terminate, val.Status.OK, val.Status.MAX_STEPS)).astype(jnp.int32)
+    cost = jnp.where(s.k > 0, _cost(s.r), jnp.inf)
+    y = _at_minimum(s.y, args, fn=fn)
+    r, J = _at_solution(s.r, s.J, y, args, fn=fn)
+    return _LoopOut(y, status, s.k_gn + s.k, cost, r, J)
+
+
+@eqx.filter_custom_jvp
+def _at_minimum(y, args, *, fn):
+    """`y`, a minimiser of `‖fn(y, args)‖²`, differentiated through the implicit function
+    theorem as optimistix's `ImplicitAdjoint` does: `ẏ = −H⁻¹ ∂ₐg·ȧ` with `g = ∇_y ½‖fn‖²`
+    and `H` its Jacobian (the full Hessian). Traced only under differentiation."""
+    return y
+
+
+def _gradient(y, args, fn):
+    return jax.grad(lambda z: 0.5 * _sq(fn(z, args)))(y)
+
+
+@_at_minimum.def_jvp
+def _at_minimum_jvp(primals, tangents, *, fn):
+    y, args = primals
+    _, t_args = tangents
+    diff, nondiff = _split(args, t_args)
+    _, dg = jax.jvp(lambda d: _gradient(y, eqx.combine(d, nondiff), fn), (diff,), (t_args,))
+    H = jax.jacfwd(lambda z: _gradient(z, args, fn))(y)
+    return y, -jnp.linalg.solve(H, dg)
+
+
+def _split(tree, tangents):
+    """`(differentiated, rest)` of `tree` by where `tangents` (`filter_custom_jvp`) are not `None`."""
+    no_tangent = jax.tree.map(lambda t: t is None, tangents, is_leaf=lambda t: t is None)
+    rest, diff = eqx.partition(tree, no_tangent, is_leaf=lambda t: t is None)
+    return diff, rest
+
+
+@eqx.filter_custom_jvp
+def _at_solution(r, J, y, args, *, fn):
+    """`(r, J)`, the residual and Jacobian of `fn` at `(y, args)` that the solver formed, with
+    the derivatives of `(fn, ∂fn/∂y)` at `(y, args)`: traced only under differentiation."""
+    return r, J
+
+
+@_at_solution.def_jvp
+def _at_solution_jvp(primals, tangents, *, fn):
+    r, J, y, args = primals
+    _, _, t_y, t_args = tangents
+    (dy, da), (ry, ra) = zip(_split(y, t_y), _split(args, t_args), strict=True)
+
+    def f(d):
+        y_, a_ = eqx.combine(d[0], ry), eqx.combine(d[1], ra)
+        J_, r_ = jax.jacfwd(lambda z: (fn(z, a_),) * 2, has_aux=True)(y_)
+        return r_, J_
+
+    _, t_out = jax.jvp(f, ((dy, da),), ((t_y, t_args),))
+    return (r, J), t_out
+
+
+def _lm(fn, y0, args, max_steps, rtol, atol) -> _LoopOut:
+    """Levenberg–Marquardt on `fn(y, args)` from `y0` (`_damped_gauss_newton`)."""
+    return _damped_gauss_newton(fn, y0, args, max_steps, rtol, atol, 0)
 
 
 #: Gauss–Newton steps tried before Levenberg–Marquardt takes over (`_gauss_newton_or_lm`).
@@ -215,27 +349,13 @@ def _gauss_newton_or_lm(fn, y0, args, max_steps, rtol, atol) -> _Solve:
     starts of the weighted fit GN converges in 6–9 steps of about half the cost of an LM step
     (no trust-region bookkeeping or rejected steps), measured on the SPEC §5 protocol; the LM
     fallback keeps the damped solver's robustness for poor starts. Both are bounded
-    (`min(max_steps, GN_STEPS)`, then `max_steps`) and differentiable through the solution
-    (implicit adjoint). Under `vmap` the `cond` becomes a select and both run.
-    Returns the solution, the status of the solver whose solution is returned, the steps of
+    (`min(max_steps, GN_STEPS)`, then `max_steps`) and run in one loop
+    (`_damped_gauss_newton`), differentiable through the solution (implicit adjoint); under
+    `vmap` the loop runs until every instance is done.
+    Returns the solution, the status of the phase whose solution is returned, the steps of
     both, and the cost `‖fn(y)‖²` (`inf` when not finite)."""
-    gn = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=_normal_spd())
-    sol = optx.least_squares(fn, gn, y0, args=args, max_steps=min(max_steps, GN_STEPS), throw=False)
-
-    def cost(y):
-        r = fn(y, args)
-        return jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r**2), jnp.inf)
-
-    # `fn` is a `jit` function here (`_weighted_residuals`): every call is one function of the program
-    c, c0 = cost(sol.value), cost(y0)
-    ok = (sol.result == optx.RESULTS.successful) & (c <= c0) & jnp.isfinite(c)
-    k = jnp.asarray(sol.stats["num_steps"], jnp.int32)
-
-    def lm(_):
-        s = _lm(fn, y0, args, max_steps, rtol, atol)
-        return _Solve(s.value, s.status, k + jnp.asarray(s.steps, jnp.int32), cost(s.value))
-
-    return jax.lax.cond(ok, lambda _: _Solve(sol.value, jnp.asarray(val.Status.OK, jnp.int32), k, c), lm, None)
+    s = _damped_gauss_newton(fn, y0, args, max_steps, rtol, atol, GN_STEPS)
+    return _Solve(s.value, s.status, s.steps, s.cost)
 
 
 def _chi2_plausible(cost, dof):
@@ -300,19 +420,15 @@ def _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol) -> _WeightedFit:
     return _WeightedFit(gauge, best.status, best.steps, best.cost, tried)
 
 
-def _weighted_solution(gauge, ht, W):
-    """`(μ_i, ω_i)` (m, 4) at `p = 0`."""
-    A, b = gauge.ab(jnp.zeros(7, ht.dtype))
-    fused = ht.shape[0] <= _FUSED_MAX_PLANES
-    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused).u)(ht, W)
-
-
 def _plane_out(gauge, p, h, Wi, Tpi, T, fused=True):
-    """`(r_i, out_i)`: the reduced residual (9,) and the pixel-frame representative (9,) of
-    one plane as functions of the gauge parameters `p` and the joint-frame estimate `h̃_i`."""
+    """`((r_i, out_i), (out_i, u_i))`: the reduced residual (9,) and the pixel-frame
+    representative (9,) of one plane as functions of the gauge parameters `p` and the
+    joint-frame estimate `h̃_i`, and (for `jacfwd`'s `has_aux`) the representative and the
+    eliminated `(μ_i, ω_i)` (4,)."""
     A, b = gauge.ab(p)
     r, u = _plane_fit(A, b, h, Wi, fused)
-    return r, _to_frame(_plane_model(A, b, u), Tpi, T)
+    out = _to_frame(_plane_model(A, b, u), Tpi, T)
+    return (r, out), (out, u)
 
 
 class _CovFactors(NamedTuple):
@@ -322,6 +438,8 @@ class _CovFactors(NamedTuple):
     G: Array  # (7, 7)
     Z: Array  # (m, 7, 9)
     F: Array  # (m, 9, 9)
+    out: Array  # (m, 9) the pixel-frame representatives at the solution
+    u: Array  # (m, 4) the eliminated (μ_i, ω_i) there
 
 
 def _weighted_cov(gauge, ht, W, V, Tpi, T) -> _CovFactors:
@@ -333,22 +451,24 @@ def _weighted_cov(gauge, ht, W, V, Tpi, T) -> _CovFactors:
 
     `Cov_ij = E_i G E_jᵀ − E_i Z_j − Z_iᵀ E_jᵀ + δ_ij F_i F_iᵀ`, `G = Σ_k P_k P_kᵀ`, `Z_k = P_k F_kᵀ`.
 
-    Everything is per plane (O(m)); the (9m, 9m) matrix only when asked for.
+    Everything is per plane (O(m)); the (9m, 9m) matrix only when asked for. The solution's
+    representatives and `(μ_i, ω_i)` come from the same trace (`jacfwd`'s `has_aux`).
     """
     p = jnp.zeros(7, ht.dtype)
     fused = ht.shape[0] <= _FUSED_MAX_PLANES
 
     def blocks(h, Wi, Vi):
-        (Jp, Jh), (Ep, Eh) = jax.jacfwd(_plane_out, argnums=(1, 2))(gauge, p, h, Wi, Tpi, T, fused)
-        return Jp, jnp.matmul(Jh, Vi, precision=_HI), Ep, jnp.matmul(Eh, Vi, precision=_HI)
+        ((Jp, Jh), (Ep, Eh)), (out, u) = jax.jacfwd(_plane_out, argnums=(1, 2), has_aux=True)(
+            gauge, p, h, Wi, Tpi, T, fused)
+        return Jp, jnp.matmul(Jh, Vi, precision=_HI), Ep, jnp.matmul(Eh, Vi, precision=_HI), out, u
 
-    J, DV, E, F = jax.vmap(blocks)(ht, W, V)
+    J, DV, E, F, out, u = jax.vmap(blocks)(ht, W, V)
     S = jnp.einsum("mra,mrb->ab", J, J, precision=_HI)
     Si = spd_solve(S, jnp.eye(7, dtype=S.dtype))  # 7×7 Gauss–Newton matrix, once per fit
     P = jnp.einsum("ab,mrb,mrk->mak", Si, J, DV, precision=_HI)
     G = jnp.einsum("mak,mbk->ab", P, P, precision=_HI)
     Z = jnp.einsum("mak,mik->mai", P, F, precision=_HI)
-    return _CovFactors(E, G, Z, F)
+    return _CovFactors(E, G, Z, F, out, u)
 
 
 def _weighted_cov_assemble(f: _CovFactors, full: bool):
@@ -362,8 +482,6 @@ def _weighted_cov_assemble(f: _CovFactors, full: bool):
     Ef = E.reshape(9 * m, 7)
     EZ = Ef @ jnp.swapaxes(Z, 0, 1).reshape(7, 9 * m)
     return Ef @ G @ Ef.T - EZ - EZ.T + block_diag(FF)
-
-
 
 
 class _WeightedRun(NamedTuple):
@@ -383,11 +501,7 @@ def _run_weighted(prep: _Prepared, sig2, max_steps, rtol, atol, n_starts, full) 
     m = ht.shape[0]
     starts = jax.lax.stop_gradient(_grid_starts(ht, 256, n_starts))
     fw = _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol)
-    u = _weighted_solution(fw.gauge, ht, W)
-    A, b = fw.gauge.ab(jnp.zeros(7, ht.dtype))
-    Hs = jax.vmap(lambda ui: _to_frame(_plane_model(A, b, ui), Tpi, T))(u).reshape(m, 3, 3)
-    cov = _weighted_cov_assemble(_weighted_cov(fw.gauge, ht, W, prep.V, Tpi, T), full)
-    fit = _FitResult(Hs, cov, fw.status, fw.steps, fw.cost, fw.starts)
-    return _WeightedRun(fit, fw.gauge, u[:, 1:] / u[:, :1])
-
-
+    cf = _weighted_cov(fw.gauge, ht, W, prep.V, Tpi, T)
+    fit = _FitResult(cf.out.reshape(m, 3, 3), _weighted_cov_assemble(cf, full), fw.status, fw.steps, fw.cost,
+                     fw.starts)
+    return _WeightedRun(fit, fw.gauge, cf.u[:, 1:] / cf.u[:, :1])

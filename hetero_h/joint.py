@@ -40,8 +40,9 @@ plane of its estimate, `g_i = (μ_i A + b ω_iᵀ)` with `h̃_iᵀ g_i = 1` (the
 `g_i` to first order; the cost changes by a relative O(σ²)), so the residual `W_i (h̃_i − g_i)`
 is linear in `(μ_i, ω_i)` under one linear constraint and the 4 unknowns of each
 plane are eliminated in closed form (variable projection with the exact derivative,
-`_joint_weighted._plane_fit`). The least-squares problem (optimistix's Gauss–Newton, Levenberg–Marquardt
-when Gauss–Newton fails) has only the 7 gauge-fixed
+`_joint_weighted._plane_fit`). The least-squares problem (Gauss–Newton, Levenberg–Marquardt
+when Gauss–Newton fails; the iterates of optimistix's solvers, in one loop of our own,
+`_joint_weighted._damped_gauss_newton`) has only the 7 gauge-fixed
 unknowns of `(A, b)`: 9m residuals (8m independent), 7 unknowns, started at the best direction `b` of a
 hemisphere grid; further starts only when the cost is implausible as a χ² value. The cost of
 everything (fit and per-plane covariance blocks) is linear in `m`; no pair matrix and no
@@ -220,8 +221,8 @@ def joint_homographies(
       freedom).
     - `return_info`: also return a [`JointInfo`][].
     - `max_steps`, `rtol`, `atol`: the solvers' step bound (per solver run; "weighted" tries
-      at most `GN_STEPS` Gauss–Newton steps first) and tolerances (optimistix's
-      Cauchy test, entry by entry: every parameter change below `atol + rtol·|parameter|` and
+      at most `GN_STEPS` Gauss–Newton steps first) and tolerances (the Cauchy test of
+      optimistix, entry by entry: every parameter change below `atol + rtol·|parameter|` and
       every whitened residual's change below `atol + rtol·|residual|`; parameters and
       residuals are O(1) in the normalised frame and the whitened units). Near a minimum the
       cost resolves the parameters only to about √eps ≈ 1.5e-8 in float64 (it is quadratic
