@@ -32,8 +32,8 @@ BUDGETS = {
     "fit": 1500,
     "jacfwd(normalized_dlt)": None,
     "robust_homography": 4000,
-    "joint weighted 4x50": 2500,
-    "joint ml 4x50": 3500,
+    "joint weighted 4x50": 2500,  # session 10: 3808 (was 4932); ~1840 of it the per-plane DLTs + joint frame
+    "joint ml 4x50": 3500,  # session 10: 4947 (was 6610)
 }
 
 
