@@ -20,14 +20,14 @@ and README "Status").
 """
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
-from ._joint_weighted import SPDSolve
-from ._linalg import cholesky_factor, solve_lower
+from ._linalg import cholesky_factor, solve_lower, spd_solve
 from ._linalg_extra import orth_complement, svd_thin
 
 _HI = jax.lax.Precision.HIGHEST
@@ -48,6 +48,34 @@ def rank_threshold(m: int, r: int) -> float:
     from scipy.stats import chi2
 
     return float(chi2.ppf(RANK_TEST_LEVEL, rank_dof(m, r)))
+
+
+class SPDSolve(lx.Cholesky):
+    """A lineax solver for small symmetric positive-definite systems (here the LM normal
+    equations, through `lx.Normal`): [`hetero_h._linalg.spd_solve`][], one
+    LAPACK Cholesky factorisation for one fit and the written-out one under a user's `vmap`
+    over scenes (`lx.Cholesky` would be a batched LAPACK kernel there, the jax 0.10.2 CPU
+    deadlock of the README). NaN where the matrix is not positive definite. A subclass of
+    `lx.Cholesky` only so that `lx.Normal` materialises the operator once before forming the
+    normal matrix, as it does for Cholesky; every method is its own."""
+
+    def init(self, operator, options):
+        del options
+        return operator.as_matrix()
+
+    def compute(self, state, vector, options):
+        del options
+        flat, unflatten = jax.flatten_util.ravel_pytree(vector)
+        return unflatten(spd_solve(state, flat[:, None])[:, 0]), lx.RESULTS.successful, {}
+
+    def transpose(self, state, options):
+        return state, options  # symmetric
+
+    def conj(self, state, options):
+        return state, options  # real
+
+    def assume_full_rank(self):
+        return True
 
 
 def _residual(K, args):
