@@ -31,6 +31,7 @@ from jax import custom_batching
 from jaxtyping import Array, Float
 
 _HI = jax.lax.Precision.HIGHEST
+_SVD_CHUNK = 32  # instances per block of a batched Jacobi SVD (`batched_by`)
 
 # --------------------------------------------------------------------------------------------
 # written out: no LAPACK call
@@ -145,95 +146,107 @@ def block_diag(B: Float[Array, "m k k"]) -> Float[Array, "m*k m*k"]:
     return jnp.einsum("ij,iab->iajb", jnp.eye(m, dtype=B.dtype), B).reshape(m * k, m * k)
 
 
-def _householder_r(A):
-    """The triangular factor `R` (k, k) of `A = Q R` (m, k), m > k, by k Householder
-    reflections (a `lax.fori_loop`; Q is not formed; below the diagonal `R` holds rounding)."""
+def _householder_rt(A):
+    """`Rᵀ` (k, k) of the triangular factor of `A = Q R` (m, k), m > k, by k Householder
+    reflections (a `lax.fori_loop`; Q is not formed; above the diagonal `Rᵀ` holds rounding).
+    The reflections act on `Aᵀ` (k, m), whose rows are contiguous: each step is one reduction
+    over the minor axis and one rank-one update (2.5× faster under `vmap` than on `A`)."""
     m, k = A.shape
-    rows = jnp.arange(m)
+    cols = jnp.arange(m)
 
-    def reflect(j, R):
-        x = jnp.where(rows >= j, jax.lax.dynamic_index_in_dim(R, j, axis=1, keepdims=False), 0.0)
+    def reflect(j, At):
+        x = jnp.where(cols >= j, jax.lax.dynamic_index_in_dim(At, j, axis=0, keepdims=False), 0.0)
         nx = jnp.sqrt(jnp.sum(x * x))
         alpha = jnp.where(jax.lax.dynamic_index_in_dim(x, j, keepdims=False) >= 0, -nx, nx)
-        v = x - jnp.where(rows == j, alpha, 0.0)
+        v = x - jnp.where(cols == j, alpha, 0.0)
         nv = jnp.sum(v * v)
         v = v * jnp.where(nv > 0, jax.lax.rsqrt(jnp.where(nv > 0, nv, 1.0)), 0.0)
-        return R - 2.0 * v[:, None] * jnp.sum(v[:, None] * R, axis=0)[None, :]
+        return At - (2.0 * jnp.sum(At * v, axis=1))[:, None] * v[None, :]
 
-    return jax.lax.fori_loop(0, k, reflect, A)[:k]
+    return jax.lax.fori_loop(0, k, reflect, A.T)[:, :k]
 
 
-def _jacobi_round(carry):
-    """One round of k/2 disjoint rotations of the rows of `G` = (A V)ᵀ, slot `i` with slot
-    `k−1−i`, then the circle-method move of the slots (slot 0 fixed, the others one place on),
-    applied to `Vt` = Vᵀ too: k − 1 rounds pair every two rows once and bring every row back
-    to its slot (a sweep)."""
-    G, Vt, off, eps, tiny = carry
-    h = G.shape[0] // 2
-    gp, gq = G[:h], G[h:][::-1]
+def _jacobi_round(P, Q, k, eps):
+    """One round of h disjoint rotations, row `i` of `P` with row `i` of `Q` (slots `i` and
+    `2h−1−i` of the circle method), then the move of the slots (slot 0 fixed, the others one
+    place on). A row is `[g | vᵀ]`: a column of `A V` (its first `k` entries) and the matching
+    row of `Vᵀ`, turned together. 2h − 1 rounds pair every two slots once and bring every row
+    back to its slot (a sweep)."""
+    gp, gq = P[:, :k], Q[:, :k]
     a, b, c = jnp.sum(gp * gp, 1), jnp.sum(gq * gq, 1), jnp.sum(gp * gq, 1)
-    norm = jnp.sqrt(a) * jnp.sqrt(b)
-    turn = jnp.abs(c) > eps * norm
+    turn = jnp.abs(c) > eps * jnp.sqrt(a * b)
     zeta = (b - a) / (2.0 * jnp.where(turn, c, 1.0))
-    t = jnp.where(zeta >= 0, 1.0, -1.0) / (jnp.abs(zeta) + jnp.sqrt(1.0 + zeta * zeta))
-    t = jnp.where(turn, t, 0.0)
+    t = jnp.where(turn, jnp.where(zeta >= 0, 1.0, -1.0) / (jnp.abs(zeta) + jnp.sqrt(1.0 + zeta * zeta)), 0.0)
     cs = jax.lax.rsqrt(1.0 + t * t)
     sn = (cs * t)[:, None]
     cs = cs[:, None]
-
-    def turned(X):
-        xp, xq = X[:h], X[h:][::-1]
-        Y = jnp.concatenate([cs * xp - sn * xq, (sn * xp + cs * xq)[::-1]])
-        return jnp.concatenate([Y[:1], Y[-1:], Y[1:-1]])
-
-    off = jnp.maximum(off, jnp.max(jnp.where(norm > tiny, jnp.abs(c) / jnp.where(norm > tiny, norm, 1.0), 0.0)))
-    return turned(G), turned(Vt), off, eps, tiny
+    Pn, Qn = cs * P - sn * Q, sn * P + cs * Q
+    if P.shape[0] == 1:  # two slots: one pair, nothing moves
+        return Pn, Qn
+    return jnp.concatenate([Pn[:1], Qn[:1], Pn[1:-1]]), jnp.concatenate([Qn[1:], Pn[-1:]])
 
 
-def jacobi_svd(A: Float[Array, "m k"], max_sweeps: int = 30):
+def _off_orthogonality(G):
+    """`max_{i≠j} |g_i·g_j| / (‖g_i‖ ‖g_j‖)` over the rows of `G` (zero rows count as
+    orthogonal to everything)."""
+    Gm = jnp.matmul(G, G.T, precision=_HI)
+    d = jnp.sqrt(jnp.diagonal(Gm))
+    nrm = d[:, None] * d[None, :]
+    r = jnp.where(nrm > 0, jnp.abs(Gm) / jnp.where(nrm > 0, nrm, 1.0), 0.0)
+    return jnp.max(jnp.where(jnp.eye(G.shape[0], dtype=bool), 0.0, r))
+
+
+def jacobi_svd(A: Float[Array, "m k"], max_sweeps: int = 30, return_converged: bool = False):
     """Thin SVD `(U, s, V)` of `A` (m, k) by one-sided (Hestenes) Jacobi, written out: `U` (m, k),
-    `s` (k,) descending, `V` (k, k), `A = U diag(s) Vᵀ`.
+    `s` (k,) descending, `V` (k, k), `A = U diag(s) Vᵀ`; with `return_converged=True` also a
+    bool: whether the columns of `A V` ended orthogonal to `k·eps` (`False` only when
+    `max_sweeps` was hit; the factors are then those of the last sweep).
 
     A tall `A` is first reduced to its triangular factor `R` by Householder reflections (`A`
     and `R` have the same singular values and right vectors); then pairs of columns of `R V` are
     rotated until they are orthogonal: a sweep is k − 1 rounds of k/2 disjoint pairs (the
     circle method; one vectorised step per round, a `lax.fori_loop`), sweeps run in a
-    `lax.while_loop` until no pair is further than `k·eps` from orthogonal, at most
-    `max_sweeps`. The singular values are the column norms (one-sided Jacobi has high relative
-    accuracy, so the null vector of a design matrix is as good as by `jnp.linalg.svd`);
-    `U = A V / s` (zero columns for zero singular values). This is the batched form of the thin
-    SVD (module docstring): under `vmap` it is elementwise arithmetic and static slices, no
-    LAPACK kernel. Rows are padded to `k` when `m < k` (the padded rows of `U` are dropped).
+    `lax.while_loop` until the cosines of all pairs, measured after the sweep, are below
+    `k·eps`, at most `max_sweeps`. The singular values are the column norms (one-sided Jacobi
+    has high relative accuracy, so the null vector of a design matrix is as good as by
+    `jnp.linalg.svd`); `U = A V / s` (zero columns for zero singular values). This is the
+    batched form of the thin SVD (module docstring): under `vmap` it is elementwise arithmetic
+    and static slices, no LAPACK kernel. Rows are padded to `k` when `m < k` (the padded rows of
+    `U` are dropped).
     """
     m, k = A.shape
     A0 = A
     if m < k:
         A = jnp.concatenate([A, jnp.zeros((k - m, k), A.dtype)], axis=0)
-    R = _householder_r(A) if A.shape[0] > k else A
-    ke = k + k % 2  # an even number of columns: a zero column joins when k is odd (never turned)
-    G = jnp.zeros((ke, k), A.dtype).at[:k].set(R.T) if ke > k else R.T
-    eps, tiny = jnp.finfo(A.dtype).eps, jnp.finfo(A.dtype).tiny
+    G = _householder_rt(A) if A.shape[0] > k else A.T
+    X = jnp.concatenate([G, jnp.eye(k, dtype=A.dtype)], axis=1)  # rows [column of R V | row of Vᵀ]
+    if k % 2:  # an even number of rows: a zero row joins when k is odd (never turned)
+        X = jnp.concatenate([X, jnp.zeros((1, 2 * k), A.dtype)])
+    h = X.shape[0] // 2
+    eps = jnp.finfo(A.dtype).eps
+    tol = k * eps
 
     def sweep(carry):
-        G, Vt, _, n = carry
-        G, Vt, off, _, _ = jax.lax.fori_loop(0, ke - 1, lambda _, c: _jacobi_round(c),
-                                             (G, Vt, jnp.zeros((), A.dtype), eps, tiny))
-        return G, Vt, off, n + 1
+        P, Q, _, n = carry
+        P, Q = jax.lax.fori_loop(0, 2 * h - 1, lambda _, c: _jacobi_round(*c, k, eps), (P, Q))
+        return P, Q, _off_orthogonality(jnp.concatenate([P, Q])[:, :k]), n + 1
 
     def going(carry):
-        return (carry[2] > k * eps) & (carry[3] < max_sweeps)
+        return (carry[2] > tol) & (carry[3] < max_sweeps)
 
-    init = (G, jnp.eye(ke, k, dtype=A.dtype), jnp.asarray(jnp.inf, A.dtype), jnp.zeros((), jnp.int32))
-    G, Vt, _, _ = jax.lax.while_loop(going, sweep, init)
-    G, Vt = G[:k], Vt[:k]
+    P, Q = X[:h], X[h:][::-1]
+    init = (P, Q, _off_orthogonality(G), jnp.zeros((), jnp.int32))
+    P, Q, off, _ = jax.lax.while_loop(going, sweep, init)
+    Y = jnp.concatenate([P, Q[::-1]])[:k]  # every row back in its slot
+    G, Vt = Y[:, :k], Y[:, k:]
     s = jnp.sqrt(jnp.sum(G * G, axis=1))
     order = jnp.argsort(-s)
     s, V = s[order], Vt[order].T
     U = jnp.matmul(A0, V, precision=_HI) / jnp.where(s > 0, s, 1.0)
-    return U, s, V
+    return (U, s, V, off <= tol) if return_converged else (U, s, V)
 
 
-def batched_by(written_out):
+def batched_by(written_out, chunk: int | None = None):
     """Decorator: the LAPACK-backed single-instance function `f` gets a `custom_vmap` rule that
     computes a batch with `written_out` (same signature and outputs, no LAPACK call) instead.
 
@@ -241,7 +254,25 @@ def batched_by(written_out):
     it, whose batched LAPACK kernel could deadlock on the jax 0.10.2 CPU pool (module
     docstring), runs the written-out arithmetic elementwise over the batch. Arguments are
     arrays; unbatched ones are broadcast. Forward-mode autodiff goes through both (JAX
-    differentiates the rule under `vmap`)."""
+    differentiates the rule under `vmap`).
+
+    `chunk`: a batch larger than this runs as a `lax.map` over blocks of `chunk` instances
+    (padded with copies of the first), each a `vmap` of `written_out`: an iterative kernel's
+    working set then stays in cache, and its loop stops when the block, not the whole batch,
+    has converged (the Jacobi SVD at B = 250: 25–30 % faster with blocks of 32). Same values."""
+
+    def run(axis_size, args):
+        if chunk is None or axis_size <= chunk:
+            return jax.vmap(written_out)(*args)
+        nb = -(-axis_size // chunk)
+        pad = nb * chunk - axis_size
+
+        def blocks(a):
+            a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])]) if pad else a
+            return a.reshape((nb, chunk) + a.shape[1:])
+
+        out = jax.lax.map(lambda xs: jax.vmap(written_out)(*xs), tuple(blocks(a) for a in args))
+        return jax.tree.map(lambda o: o.reshape((nb * chunk,) + o.shape[2:])[:axis_size], out)
 
     def deco(f):
         kernel = custom_batching.custom_vmap(f)
@@ -252,7 +283,7 @@ def batched_by(written_out):
                 out = f(*args)
                 return out, jax.tree.map(lambda _: False, out)
             args = [a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, b in zip(args, in_batched, strict=True)]
-            out = jax.vmap(written_out)(*args)
+            out = run(axis_size, args)
             return out, jax.tree.map(lambda _: True, out)
 
         return functools.wraps(f)(kernel)
@@ -264,7 +295,7 @@ def _singular_values_written_out(A):
     return jacobi_svd(A)[1]
 
 
-@batched_by(_singular_values_written_out)
+@batched_by(_singular_values_written_out, chunk=_SVD_CHUNK)
 def singular_values(A: Float[Array, "m k"]) -> Float[Array, " k"]:
     """The singular values of `A` (m, k), descending, padded with zeros to k when
     m < k: LAPACK for one instance, [`jacobi_svd`][] under `vmap`."""

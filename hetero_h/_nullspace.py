@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._linalg import batched_by, jacobi_svd
+from ._linalg import _SVD_CHUNK, batched_by, jacobi_svd
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -45,7 +45,7 @@ def _tall_factor(A):
     return Q.reshape(nb * _DIRECT_SVD_ROWS, k)[:m], R
 
 
-@batched_by(jacobi_svd)
+@batched_by(jacobi_svd, chunk=_SVD_CHUNK)
 def _svd(A: Float[Array, "m k"]):
     """Thin SVD `(U, s, V)` of A, any m ≥ 1: U (m, k), s (k,), V (k, k).
 
