@@ -295,7 +295,7 @@ def _singular_values_written_out(A):
     return jacobi_svd(A)[1]
 
 
-@batched_by(_singular_values_written_out, chunk=_SVD_CHUNK)
+@batched_by(_singular_values_written_out)
 def singular_values(A: Float[Array, "m k"]) -> Float[Array, " k"]:
     """The singular values of `A` (m, k), descending, padded with zeros to k when
     m < k: LAPACK for one instance, [`jacobi_svd`][] under `vmap`."""

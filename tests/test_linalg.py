@@ -269,6 +269,32 @@ def test_jacobi_svd_null_vector_of_a_rank_deficient_matrix():
     assert min(np.abs(V[:, -1] - ref).max(), np.abs(V[:, -1] + ref).max()) <= 1e-13
 
 
+def test_jacobi_svd_reports_convergence():
+    """`return_converged=True`: True when the sweeps end with every pair of columns of `A V`
+    orthogonal to k·eps, False when `max_sweeps` stops them first (a random 9×9 needs ~7)."""
+    A = jnp.asarray(np.random.default_rng(17).standard_normal((60, 9)) * np.logspace(0, -6, 9))
+    *_, ok = la.jacobi_svd(A, return_converged=True)
+    *_, cut = la.jacobi_svd(A, max_sweeps=1, return_converged=True)
+    assert bool(ok) and not bool(cut)
+    _, okb = jax.vmap(lambda a: la.jacobi_svd(a, return_converged=True)[2:])(jnp.stack([A, 2.0 * A]))
+    assert np.asarray(okb).all()
+
+
+def test_chunked_batch_equals_one_instance():
+    """`batched_by(chunk=32)`: a batch of 70 (three blocks, the last padded) gives each
+    instance's values as the unchunked `vmap` does, and matches LAPACK one by one."""
+    from hetero_h._nullspace import _svd
+
+    rng = np.random.default_rng(18)
+    A = rng.standard_normal((70, 20, 9)) * np.logspace(0, -4, 9)
+    _, s, V = jax.jit(jax.vmap(_svd))(jnp.asarray(A))
+    _, s1, V1 = jax.vmap(la.jacobi_svd)(jnp.asarray(A))
+    _close(s, s1, rtol=1e-15)
+    _close(np.abs(V), np.abs(V1), rtol=1e-15)
+    ref = np.linalg.svd(A, compute_uv=False)
+    assert np.abs(np.asarray(s) - ref).max() <= 1e-14 * ref.max()
+
+
 def test_batched_helpers_are_lapack_free_and_match_one_instance():
     """`spd_solve`, `pinv_perp`, `singular_values` and `sqrt_psd` under `vmap` trace without
     LAPACK (their `custom_vmap` rules) and equal the single-instance LAPACK results."""
