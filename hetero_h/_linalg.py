@@ -235,7 +235,7 @@ def jacobi_svd(A: Float[Array, "m k"], max_sweeps: int = 30, return_converged: b
         return (carry[2] > tol) & (carry[3] < max_sweeps)
 
     P, Q = X[:h], X[h:][::-1]
-    init = (P, Q, _off_orthogonality(G), jnp.zeros((), jnp.int32))
+    init = (P, Q, jnp.asarray(jnp.inf, A.dtype), jnp.zeros((), jnp.int32))
     P, Q, off, _ = jax.lax.while_loop(going, sweep, init)
     Y = jnp.concatenate([P, Q[::-1]])[:k]  # every row back in its slot
     G, Vt = Y[:, :k], Y[:, k:]
