@@ -13,7 +13,6 @@ from . import scaleout as scaleout
 from . import status as status
 from . import synthetic as synthetic
 from ._jaxcompat import start_cpu_backend_single_threaded as start_cpu_backend_single_threaded
-from .status import Status as Status
 from .compile_cache import enable_compilation_cache as enable_compilation_cache
 from .covariance import RadialCorrection as RadialCorrection
 from .covariance import autodiff_noise_jacobian as autodiff_noise_jacobian
@@ -33,6 +32,7 @@ from .geometry import sampson_error as sampson_error
 from .geometry import symmetric_transfer_error as symmetric_transfer_error
 from .geometry import transfer as transfer
 from .geometry import transfer_error as transfer_error
+from .kcr import kcr_bound as kcr_bound
 from .noise_level import NoiseLevel as NoiseLevel
 from .noise_level import estimate_noise_level as estimate_noise_level
 from .normalization import normalization_inverse as normalization_inverse
@@ -40,15 +40,14 @@ from .normalization import normalization_transform as normalization_transform
 from .normalization import representative as representative
 from .parameterization import from_h33 as from_h33
 from .parameterization import to_h33 as to_h33
-from .kcr import kcr_bound as kcr_bound
+from .status import Status as Status
 
 __version__ = "0.1.0"
+from . import io as io
 from . import robust as robust
+from .io import read_matches as read_matches
 from .robust import RobustInfo as RobustInfo
 from .robust import robust_homography as robust_homography
-from . import io as io
-from .io import read_matches as read_matches
-
 
 #: imported on first use: the application modules (`hh.estimate`, `hh.plot`: matplotlib), the
 #: modules built on optimistix (the optimal, joint and rank-4 estimators, and the plane

@@ -131,6 +131,7 @@ def estimate_matches(x, xp, labels=None, *, method: str = "auto", sigma=None, k:
     joint fit's status and pooled σ̂, or None).
     """
     import hetero_h as hh
+
     from . import _validation as val
 
     if method not in METHODS:
@@ -194,6 +195,7 @@ def estimate_matches(x, xp, labels=None, *, method: str = "auto", sigma=None, k:
 
 def _versions() -> dict:
     import hetero_h
+
     from .experiment import code_version
 
     return dict(hetero_h=getattr(hetero_h, "__version__", None), jax=jax.__version__,

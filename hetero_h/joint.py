@@ -76,7 +76,6 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
-from .estimators import JOINT_ROUTES
 from ._joint_frame import _HI, _joint_frame, _noise_factors, _prepare, _Prepared, _to_frame
 from ._joint_ml import _run_ml
 from ._joint_weighted import GN_STEPS as GN_STEPS
@@ -84,6 +83,7 @@ from ._joint_weighted import _FitResult, _run_weighted
 from ._linalg import block_diag
 from ._nullspace import _svd, null_vector_and_singular_values
 from .dlt import _design_matrix, representative
+from .estimators import JOINT_ROUTES
 from .metrics import transfer_mse
 
 __all__ = ["JointInfo", "constrained_dlt", "joint_homographies", "joint_normalization", "transfer_mse", "METHODS"]
