@@ -198,7 +198,7 @@ def joint_homographies(
     rtol: float = 1e-8,
     atol: float = 1e-8,
     n_starts: int = 3,
-    throw: bool = True,
+    throw: bool | None = None,
 ):
     """Homographies of `m` planes between the same two views, estimated jointly (module docstring).
 
@@ -233,15 +233,20 @@ def joint_homographies(
       the unweighted rank-1 residual, 20° apart). The fit starts from the first; the others are
       tried only when its cost, in units of the noise level, exceeds `dof + 6√(2 dof)`
       (dof = 5m − 7: a local minimum); the fit of least cost is kept.
-    - `throw`: raise a `RuntimeError` (eager calls) if the solver did not converge or a plane
-      failed; under `jit`/`vmap` it has no effect: read `info.status` (NaN for failed fits, the
-      last iterate for `MAX_STEPS`).
+    - `throw`: `None` (default): an eager call raises a `RuntimeError` if the solver did not
+      converge or the fit failed; under `jit`/`vmap` nothing raises: read `info.status` (NaN
+      for failed fits, the last iterate for `MAX_STEPS`). `True`: the same eagerly, and under
+      `jit`/`vmap` every status but `OK` raises through `equinox.error_if` (one failed scene
+      fails the batch). `False`: no `RuntimeError` eagerly either (the last iterate and the
+      status). Input errors (`ValueError`: a degenerate plane, parallel planes, duplicates)
+      are raised eagerly whatever `throw`.
 
     **Returns:** `Hs` (m, 3, 3) pixel-frame representatives; then the covariance and/or info
     when asked for (`Hs, cov`, `Hs, info` or `Hs, cov, info`).
     Under `jit`: NaN and a status instead of errors.
     """
     _check_options(method, return_cov)
+    val.throw_arg(throw)
     from .rank4 import as_padded
 
     x, xp, mask = as_padded(planes, min_points=4, min_planes=METHODS[method], route=method)
@@ -254,10 +259,10 @@ def joint_homographies(
         _check_distinct(prep, method, sig2)
     fit = _run(method, x, xp, mask, noise.Linv, prep, sig2, max_steps, rtol, atol, n_starts, return_cov == "full")
     status = _status(method, prep.status, fit.Hs, fit.status)
-    if throw:
+    if throw is not False:
         _raise_if_failed(method, status, fit.steps, max_steps, rtol, atol)
     keep = _keep(method, prep.status, status)
-    Hs = jnp.where(keep, fit.Hs, jnp.nan)
+    Hs = val.error_if_not_ok(jnp.where(keep, fit.Hs, jnp.nan), status, throw, "joint_homographies")
     result = [Hs]
     if return_cov:
         result.append(_scaled_cov(method, fit.cov, keep, prep.status, sig2, return_cov == "full"))

@@ -5,7 +5,7 @@ members of [`Status`][]. [`MEANING`][] is the one statement of what each code me
 single-plane estimator (`dlt`, `normalized_dlt`, `fit`, the optimal estimators); the README's
 status table repeats it with what the multi-plane and robust estimators add.
 
-**Raising** (`throw=` of the single-plane estimators and `robust_homography`): with the default `throw=None` an eager
+**Raising** (`throw=` of the single-plane estimators, `robust_homography` and `joint_homographies`): with the default `throw=None` an eager
 call raises for `NONFINITE_INPUT` and `DEGENERATE` (`ValueError` naming the cause) and warns
 (`RuntimeWarning`) for `MAX_STEPS` and `NONFINITE_RESULT`; a traced call never raises.
 `throw=True` raises for every status but `OK`, eagerly (the same messages) and under

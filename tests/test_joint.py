@@ -618,3 +618,22 @@ def test_nan_point_cov_at_masked_slots_is_ignored(noisy):
         Hs = joint.joint_homographies((x, xp, jnp.asarray(mask)), method=method, point_cov=bad)
         Hf = joint.joint_homographies((x, xp, jnp.asarray(mask)), method=method, point_cov=P)
         np.testing.assert_allclose(Hs, Hf, rtol=0, atol=1e-12, err_msg=method)
+
+
+def test_throw_true_raises_under_jit_and_passes_ok_fits(noisy):
+    """`throw=True` (issue 23 step 4): under `jit` a non-OK status raises through
+    `equinox.error_if` (here NONFINITE_INPUT from one NaN point), an OK fit passes unchanged;
+    the default (`None`) never raises under `jit`; a non-bool `throw` is a TypeError."""
+    x, xp = noisy
+    mask = jnp.ones(x.shape[:2], bool)
+    f = jax.jit(lambda a, b, k: joint.joint_homographies((a, b, k), throw=True))
+    bad = x.at[1, 2, 0].set(jnp.nan)
+    with pytest.raises(Exception, match="status is not OK"):
+        jax.block_until_ready(f(bad, xp, mask))
+    Hs, info = _jit_weighted(x, xp, mask)
+    assert int(info.status) == hh.Status.OK
+    np.testing.assert_array_equal(np.asarray(f(x, xp, mask)), np.asarray(Hs))
+    _, info_bad = _jit_weighted(bad, xp, mask)
+    assert int(info_bad.status) == hh.Status.NONFINITE_INPUT
+    with pytest.raises(TypeError, match="throw must be"):
+        joint.joint_homographies(_padded(x, xp), throw="yes")
