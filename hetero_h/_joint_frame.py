@@ -17,7 +17,7 @@ from ._linalg import cholesky_factor, householder_basis, mm, mv, pinv_stack, sol
 from .covariance import _checked, _normalized_frame_jacobian
 from .dlt import denormalize_with
 from .noise_level import _noise_level_in_frame
-from .normalization import _transform
+from .normalization import Frame
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -117,30 +117,10 @@ def _plane_estimates(x, xp, L, mask) -> _PlaneEstimate:
     return jax.lax.map(lambda a: _plane_estimate(*a), (x, xp, L, mask))
 
 
-def _masked_centroid_scale(x, mask):
-    """Centroid and scale `l` of §5.2.1 over the points of all planes where `mask` is True."""
-    w = mask.astype(x.dtype)[..., None]
-    N = jnp.sum(w)
-    c = jnp.sum(w * x, axis=(0, 1)) / N
-    l = jnp.sqrt(jnp.sum(w * (x - c) ** 2) / (2 * N))
-    return c, l
-
-
-class _JointNorm(NamedTuple):
-    """The joint normalisation (§4.2): `T`, `T⁻¹` (view 1) and `T'`, `T'⁻¹` (view 2)."""
-
-    T: Array
-    Ti: Array
-    Tp: Array
-    Tpi: Array
-
-
-def _joint_frame(x, xp, mask) -> _JointNorm:
-    """The joint normalisation (§4.2) of padded matches, closed form."""
-    c, l = _masked_centroid_scale(x, mask)
-    cp, lp = _masked_centroid_scale(xp, mask)
-    return _JointNorm(_transform(c, l, False), _transform(c, l, True), _transform(cp, lp, False),
-                      _transform(cp, lp, True))
+def _joint_frame(x, xp, mask) -> Frame:
+    """The joint normalisation (§4.2) of padded matches (m, n, 2): the
+    [`hetero_h.normalization.Frame`][] of the kept points of all planes together."""
+    return Frame.of(x.reshape(-1, 2), xp.reshape(-1, 2), mask.reshape(-1))
 
 
 def _representative(H):

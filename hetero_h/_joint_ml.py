@@ -6,26 +6,16 @@ Private to the joint family (`joint`, `_joint_frame`, `_joint_weighted`).
 """
 
 import functools
-from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._joint_frame import _Gauge, _masked_centroid_scale, _Prepared, _to_frame
+from ._joint_frame import _Gauge, _joint_frame, _Prepared, _to_frame
 from ._joint_weighted import _FitResult, _lm
 from ._linalg import solve_small, spd_solve
-
-
-class _Centring(NamedTuple):
-    """Centroids and scales of the joint normalisation: view 1 `(c, l)`, view 2 `(cp, lp)`
-    (normalised `u` ↔ pixels `c + l u`)."""
-
-    c: Array
-    l: Array  # noqa: E741
-    cp: Array
-    lp: Array
+from .normalization import Frame
 
 
 class _MLData(eqx.Module):
@@ -38,7 +28,7 @@ class _MLData(eqx.Module):
     xp: Array
     mask: Array
     Li: Array
-    lv: _Centring
+    lv: Frame  # the joint normalisation: pixels `c + l u` ↔ normalised `u`, per view
     iters: int = eqx.field(static=True)
 
 
@@ -101,9 +91,7 @@ def _run_ml(x, xp, mask, Linv, prep: _Prepared, gauge: _Gauge, w, max_steps, rto
     """Joint ML started from the weighted solution `(gauge, w)` (its `p = 0`); `starts` is 1."""
     m = x.shape[0]
     T, Tpi = prep.T, prep.Tpi
-    c, l = _masked_centroid_scale(x, mask)
-    cp, lp = _masked_centroid_scale(xp, mask)
-    args = _MLData(gauge, x, xp, mask, Linv, _Centring(c, l, cp, lp), 4)
+    args = _MLData(gauge, x, xp, mask, Linv, _joint_frame(x, xp, mask), 4)
     q0 = jnp.concatenate([jnp.zeros(7, x.dtype), w.reshape(-1)])
     sol = _lm(_ml_residuals, q0, args, max_steps, rtol, atol)
     q = sol.value

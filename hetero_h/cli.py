@@ -333,7 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("matches", type=Path, metavar="MATCHES", help="the file of matches")
     es.add_argument("--plane-column", metavar="COL", default=None,
                     help="the plane-label column: a header name or a 0-based index (default: the "
-                    "5th column when there are 5); negative labels: on no plane")
+                    "5th column when there are 5); negative labels: on no plane; 'none': no labels "
+                    "(the first 4 columns are the coordinates, any others are ignored)")
     from .estimate import METHODS as _EST_METHODS
 
     es.add_argument("--method", default="auto", choices=_EST_METHODS,

@@ -336,7 +336,8 @@ def run_file(path, *, plane_column=None, method: str = "auto", sigma=None, out_d
     x, xp, labels = read_matches(path, plane_column=plane_column)
     if detect is not None:
         if np.unique(labels).size > 1:
-            raise ValueError(f"{path}: --{detect} is for unlabelled matches, but the file has plane labels")
+            raise ValueError(f"{path}: --detect {detect} is for unlabelled matches, but the file has plane "
+                             "labels (a label column); pass --plane-column none to ignore that column")
         labels = _detect(x, xp, labels, detect, seed, sigma)
     result = estimate_matches(x, xp, labels, method=method, sigma=sigma)
     result = dict(file=str(path), **result, detect=detect, versions=_versions())

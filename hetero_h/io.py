@@ -7,7 +7,9 @@ view 2, `x' ~ H x`), optionally with a plane label. Supported files:
   (detected from the first data line); an optional header line (any line whose fields are not
   all numbers, before the first data line); blank lines and lines starting with `#` are
   skipped (a header line has no numeric field). 4 columns, or 5 with the plane label last; with a header, `plane_column` may name
-  the label column (anywhere), else it is a 0-based column index.
+  the label column (anywhere), else it is a 0-based column index; `plane_column="none"`
+  reads no labels: the first 4 columns are the coordinates and any further ones are ignored
+  (a 5th column of scores or weights).
 - **NumPy** `.npy`: one (N, 4) or (N, 5) array; `.npz`: the arrays `x`, `xp` (N, 2) and
   optionally `labels` (N,), or one (N, 4) / (N, 5) array.
 - **MATLAB** `.mat` (`scipy.io.loadmat`, read lazily): the variables `x`, `xp` (N, 2) and
@@ -68,7 +70,14 @@ def _delimiter(line: str, suffix: str) -> str | None:
     return None  # whitespace
 
 
+def _no_labels(plane_column) -> bool:
+    """`plane_column="none"` (any case): no label column, extra columns ignored."""
+    return isinstance(plane_column, str) and plane_column.strip().lower() == "none"
+
+
 def _label_index(plane_column, header: list[str] | None, ncol: int, path, where: str) -> int | None:
+    if _no_labels(plane_column):
+        return None
     if plane_column is None:
         return 4 if ncol == 5 else None
     if isinstance(plane_column, str) and not plane_column.lstrip("-").isdigit():
@@ -119,12 +128,12 @@ def _read_text(path: Path, plane_column):
     where0 = f"line {hdr_line}" if header is not None else f"line {lines[0]}"
     lab = _label_index(plane_column, header, ncol, path, where0)
     n_coord = ncol - (lab is not None)
-    if n_coord != 4:
+    if n_coord != 4 and not (_no_labels(plane_column) and ncol > 4):
         raise _err(path, where0, f"{ncol} columns"
                    + (f" with the plane label in column {lab}" if lab is not None else ""),
                    f"expected 4 coordinate columns ({_COLUMNS}); with more columns name the label "
                    "column (--plane-column) and remove the others")
-    coord_cols = [j for j in range(ncol) if j != lab]
+    coord_cols = [j for j in range(ncol) if j != lab][:4]
     coords = np.empty((len(rows), 4))
     labels = np.zeros(len(rows), np.int64)
     names = header or ["x", "y", "x'", "y'", "label"]
@@ -151,7 +160,9 @@ def _label_value(s, path, where) -> int:
         v = float("nan")
     if not np.isfinite(v) or v != round(v):
         raise _err(path, where, f"plane label '{s}' is not an integer",
-                   "labels must be integers (a negative label: the match is on no plane)")
+                   "labels must be integers (a negative label: the match is on no plane); if that "
+                   "column is not a plane label, read the file with plane_column='none' "
+                   "(hetero-h: --plane-column none)")
     return int(v)
 
 
@@ -167,11 +178,11 @@ def _from_table(a, path, plane_column, what: str):
     ncol = a.shape[1]
     lab = _label_index(plane_column, None, ncol, path, "") if plane_column is not None else (
         4 if ncol == 5 else None)
-    if ncol - (lab is not None) != 4:
+    if ncol - (lab is not None) != 4 and not (_no_labels(plane_column) and ncol > 4):
         raise _err(path, "", f"{what} has {ncol} columns, expected 4 or 5",
                    f"store one correspondence per row: {_COLUMNS}"
                    + ("" if ncol in (4, 5) else "; or give the label column (--plane-column)"))
-    cols = [j for j in range(ncol) if j != lab]
+    cols = [j for j in range(ncol) if j != lab][:4]
     return _checked_arrays(a[:, cols[:2]], a[:, cols[2:]], None if lab is None else a[:, lab], path)
 
 

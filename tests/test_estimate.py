@@ -102,6 +102,28 @@ def test_read_formats_agree(tmp_path, one_plane):
     assert rl.tolist() == [0] * N
 
 
+def test_plane_column_none_ignores_a_fifth_column(tmp_path, one_plane):
+    """Issue 26: a 5th numeric column (scores) is read as labels by default; `plane_column=
+    "none"` (`--plane-column none`) reads the first 4 columns as coordinates and ignores the
+    rest, for text and array files; a non-integer 5th column names that way out; `--detect`
+    on labelled data names its flag as spelled."""
+    _, x, xp, _ = one_plane
+    score = np.linspace(0.1, 0.9, N)
+    a = np.c_[x, xp, score]
+    np.savetxt(tmp_path / "s.csv", a, delimiter=",", fmt="%.17g")
+    np.save(tmp_path / "s.npy", np.c_[a, score])  # 6 columns: both extra ones ignored
+    with pytest.raises(ValueError, match="--plane-column none"):
+        read_matches(tmp_path / "s.csv")
+    for name, kw in (("s.csv", {"plane_column": "none"}), ("s.npy", {"plane_column": "None"})):
+        rx, rxp, rl = read_matches(tmp_path / name, **kw)
+        np.testing.assert_allclose(np.c_[rx, rxp], np.c_[x, xp], rtol=1e-15, err_msg=name)
+        assert rl.tolist() == [0] * N
+    lab = np.repeat([0, 1], N // 2)
+    np.savetxt(tmp_path / "l.csv", np.c_[x, xp, lab], delimiter=",", fmt="%.17g")
+    with pytest.raises(ValueError, match="--detect robust is for unlabelled matches.*--plane-column none"):
+        est.run_file(tmp_path / "l.csv", detect="robust")
+
+
 def _bad_files(tmp_path, x, xp):
     good = [f"{a:.3f},{b:.3f},{c:.3f},{d:.3f}" for (a, b), (c, d) in zip(x, xp, strict=True)]
     cases = {}
