@@ -1,0 +1,322 @@
+"""Motion and plane from one calibrated homography: [`decompose_homography`][].
+
+**Convention.** Camera 1 is `K₁ [I | 0]`, camera 2 is `K₂ [R | t]`: a point with camera-1
+coordinates `X₁` has camera-2 coordinates `X₂ = R X₁ + t`. The plane is `nᵀ X₁ = d` in camera 1,
+with unit `n` and `d > 0` (the plane does not pass through camera 1's centre). Then for points of
+the plane `X₂ = (R + t nᵀ/d) X₁`, and the pixel homography (view 1 → view 2, SPEC §1) is
+
+$$H \\propto K_2 \\left(R + \\frac{t}{d} n^\\top\\right) K_1^{-1}.$$
+
+This is `hetero_h.synthetic`'s scene and the convention of `cv2.decomposeHomographyMat` (which
+takes one `K` for both views: pass `K1 = K2 = K`; its `translations` are `t/d` and its `normals`
+`n`, in camera 1). OpenCV returns its solutions in another order and with each sign pair in
+either order; compare them as sets.
+
+**Method.** The SVD route of Faugeras–Lustman / Zhang in the form of Ma, Soatto, Košecká &
+Sastry (*An Invitation to 3-D Vision*, 2004, §5.3.3, Alg. 5.2), not the analytic formulas of
+Malis & Vargas (2007) that OpenCV uses. Why: one thin SVD of a 3×3 matrix through
+[`hetero_h._linalg_extra.svd_thin`][] (LAPACK for one instance, a written-out Jacobi SVD under
+`vmap`, and a `custom_jvp` with the exact SVD tangent), and then only products, cross products
+and two square roots. Malis–Vargas branches on which entry of `HᵀH − I` is largest and on the
+signs of minors, which makes the solution *order* jump inside the domain; here the order is
+fixed by sign conventions that are locally constant, so `jax.jacfwd` of solution `k` is the
+derivative of one smooth branch.
+
+With `G = K₂⁻¹ H K₁ = U diag(σ₁, σ₂, σ₃) Vᵀ`, `Ĥ = sign(det G) G / σ₂` is `R + t nᵀ/d` exactly
+(its middle singular value is 1, and `det Ĥ = 1 + nᵀRᵀt/d > 0` when both cameras are on the
+same side of the plane). With `s₁ = σ₁/σ₂ ≥ 1 ≥ s₃ = σ₃/σ₂` and `v₁, v₂, v₃` the columns of `V`:
+
+$$u_\\pm = \\frac{\\sqrt{1 - s_3^2}\\, v_1 \\pm \\sqrt{s_1^2 - 1}\\, v_3}{\\sqrt{s_1^2 - s_3^2}},\\quad
+n_\\pm = v_2 \\times u_\\pm,\\quad
+R_\\pm = [\\hat H v_2,\\ \\hat H u_\\pm,\\ \\hat H v_2 \\times \\hat H u_\\pm]\\,
+         [v_2,\\ u_\\pm,\\ n_\\pm]^\\top,\\quad
+\\frac{t_\\pm}{d} = (\\hat H - R_\\pm)\\, n_\\pm .$$
+
+The four solutions are `(R₊, t₊/d, n₊)`, `(R₋, t₋/d, n₋)` with the sign of each pair chosen so
+that `n₃ > 0` (the plane faces camera 1's optical axis), then `(R₊, −t₊/d, −n₊)`,
+`(R₋, −t₋/d, −n₋)`. The signs of `v₁`, `v₃` are fixed (largest-magnitude entry positive) so the
+order does not depend on the SVD's arbitrary signs (LAPACK or Jacobi).
+
+**Cheirality** (points given). Every solution has the same `Ĥ`, so the depth in camera 2 of a
+point of the plane, `z₂ = z₁ e₃ᵀ Ĥ m₁`, is the same for all four; what separates them is the
+depth in camera 1, `z₁ = d/(nᵀ m₁) > 0`, i.e. the visibility constraint `nᵀ m₁ > 0` for the
+rays `m₁ = K₁⁻¹ (x, 1)` (with `xp`, also `m₂ᵀ Ĥ m₁ > 0`, `m₂ = K₂⁻¹ (x', 1)`: `z₂ > 0`). This
+keeps one of each `±n` pair, i.e. two solutions in general. Both can pass: the ambiguity is
+intrinsic (both explain `H` exactly with all depths positive), common when the points fill a
+narrow cone and the false normal is also roughly towards camera 1 (e.g. near fronto-parallel
+planes). `info.ambiguous` then says so, and extra knowledge (a second plane, the direction of
+gravity, a rough normal) must decide.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from . import _validation as val
+from ._eager import compiled_when_eager
+from ._linalg import adjugate
+from ._linalg_extra import svd_thin
+from .status import Status
+
+__all__ = ["PoseInfo", "decompose_homography"]
+
+_HI = jax.lax.Precision.HIGHEST
+
+
+class PoseInfo(eqx.Module):
+    """Diagnostics of [`decompose_homography`][] (a PyTree).
+
+    - `status`: `OK`; `DEGENERATE` for a pure rotation (`s₁ − s₃` below `sqrt(eps)`: `t ≈ 0`,
+      the plane is not observable; every `R` is the rotation nearest to `Ĥ`, `t/d = 0`, `n`
+      NaN) or a singular `H` or `K` (under `jit`; NaN solutions); `NONFINITE_INPUT` (under
+      `jit`: NaN or Inf in `H`, `K1`, `K2`, `x`, `xp` or `cov`; NaN solutions);
+      `NONFINITE_RESULT` (NaN solutions).
+    - `singular_values` (3,): `s = σ/σ₂` of `K₂⁻¹ H K₁` (descending, `s₂ = 1`). `s₁ = s₂` or
+      `s₂ = s₃` happens when `Rᵀt ∥ n` (motion along the normal): the two solution pairs
+      coincide and the derivative (`cov`) is infinite; near it `cov` is large and first order
+      is poor. `s₁ = s₃` is the pure rotation.
+    - `selected` (): the index of the solution kept by cheirality (the most points in front;
+      the lowest index on a tie); `-1` without points.
+    - `n_in_front` (4,): per solution, how many points pass (`None` without points).
+    - `passes` (4,): `n_in_front == n` (`None` without points).
+    - `ambiguous` (): more than one solution has the largest `n_in_front` (`None` without
+      points). Not a status code: `hetero_h.status` has none for it.
+    - `cov` (4, 9, 9): per solution, the first-order covariance of
+      `(rotation vector of R, t/d, n)` (`None` without `cov=`); `cov_selected` picks
+      `selected`'s. Rank 8 at most: `n` is a unit vector (gauge `n` itself), and `H` has 8
+      degrees of freedom.
+    """
+
+    status: Int[Array, ""]
+    singular_values: Float[Array, " 3"]
+    selected: Int[Array, ""]
+    n_in_front: Int[Array, " 4"] | None
+    passes: Bool[Array, " 4"] | None
+    ambiguous: Bool[Array, ""] | None
+    cov: Float[Array, "4 9 9"] | None
+
+    @property
+    def cov_selected(self):
+        """The (9, 9) covariance of the selected solution (`cov[selected]`)."""
+        if self.cov is None:
+            return None
+        return self.cov[jnp.maximum(self.selected, 0)]
+
+    def __repr__(self):
+        amb = {} if self.ambiguous is None else {"ambiguous": jnp.asarray(self.ambiguous, jnp.int32)}
+        return val.repr_fields("PoseInfo", status=self.status, selected=self.selected, **amb)
+
+
+def _det3(A):
+    return jnp.dot(A[0], jnp.cross(A[1], A[2]), precision=_HI)
+
+
+def _mm(A, B):
+    return jnp.matmul(A, B, precision=_HI)
+
+
+def _sign_largest(v):
+    """`v` with its largest-magnitude entry made positive (locally constant sign)."""
+    return v * jnp.where(v[jnp.argmax(jnp.abs(v))] < 0, -1.0, 1.0).astype(v.dtype)
+
+
+def _safe_sqrt(a):
+    return jnp.sqrt(jnp.maximum(a, 0.0))
+
+
+def rotation_vector(R: Float[Array, "3 3"]) -> Float[Array, " 3"]:
+    """The rotation vector `θ a` of a rotation matrix (`R = exp([θa]×)`, θ ∈ [0, π)):
+    `θ = atan2(‖w‖, (tr R − 1)/2)` with `w = vee(R − Rᵀ)/2 = sin θ · a`; differentiable at
+    `θ = 0` (where it is `w`), not at `θ = π`."""
+    w = 0.5 * jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s2 = jnp.dot(w, w)
+    small = s2 < jnp.finfo(R.dtype).eps
+    s = jnp.sqrt(jnp.where(small, 1.0, s2))
+    c = 0.5 * (jnp.trace(R) - 1.0)
+    k = jnp.where(small, 1.0 + s2 / 6.0, jnp.arctan2(s, c) / s)
+    return k * w
+
+
+def _solutions(h, K1, K2inv):
+    """The four `(R, t/d, n)` of `h` (9,) (module docstring), `Ĥ`'s singular values and the
+    pure-rotation flag; smooth in `h` away from repeated singular values."""
+    G = _mm(K2inv, _mm(h.reshape(3, 3), K1))
+    U, s, Vt = svd_thin(G)
+    sgn = jnp.where(_det3(G) < 0, -1.0, 1.0).astype(G.dtype)
+    Hn = sgn * G / s[1]
+    sn = s / s[1]
+    v1, v2, v3 = _sign_largest(Vt[0]), Vt[1], _sign_largest(Vt[2])
+    a, b = _safe_sqrt(1.0 - sn[2] ** 2), _safe_sqrt(sn[0] ** 2 - 1.0)
+    rot = sn[0] - sn[2] < jnp.sqrt(jnp.finfo(G.dtype).eps)
+    c = jnp.sqrt(jnp.where(rot, 1.0, sn[0] ** 2 - sn[2] ** 2))
+
+    def one(u):
+        n = jnp.cross(v2, u)
+        Hv2, Hu = _mm(Hn, v2), _mm(Hn, u)
+        R = jnp.outer(Hv2, v2) + jnp.outer(Hu, u) + jnp.outer(jnp.cross(Hv2, Hu), n)
+        t = _mm(Hn - R, n)
+        flip = jnp.where(n[2] < 0, -1.0, 1.0).astype(n.dtype)
+        return R, flip * t, flip * n
+
+    R1, t1, n1 = one((a * v1 + b * v3) / c)
+    R2, t2, n2 = one((a * v1 - b * v3) / c)
+    Rs = jnp.stack([R1, R2, R1, R2])
+    ts = jnp.stack([t1, t2, -t1, -t2])
+    ns = jnp.stack([n1, n2, -n1, -n2])
+    # pure rotation: the rotation nearest to Ĥ (det +1: sign(det U Vᵀ) = sgn), no t, no n
+    R0 = sgn * _mm(U, Vt)
+    Rs = jnp.where(rot, jnp.broadcast_to(R0, Rs.shape), Rs)
+    ts = jnp.where(rot, 0.0, ts)
+    ns = jnp.where(rot, jnp.nan, ns)
+    return Rs, ts, ns, sn, rot
+
+
+def _pose_vector(h, K1, K2inv):
+    """(4, 9): per solution `(rotation vector, t/d, n)`."""
+    Rs, ts, ns, _, _ = _solutions(h, K1, K2inv)
+    return jnp.concatenate([jax.vmap(rotation_vector)(Rs), ts, ns], axis=1)
+
+
+def _rays(x, Kinv):
+    xh = jnp.concatenate([x, jnp.ones_like(x[:, :1])], axis=1)
+    return _mm(xh, Kinv.T)
+
+
+def _intrinsics(name, K):
+    K = val.float_array(name, K)
+    if K.shape != (3, 3):
+        raise ValueError(f"{name} must have shape (3, 3), got {tuple(K.shape)}")
+    val.check_finite(name, K)
+    if val.is_concrete(K):
+        Kn = np.asarray(K, np.float64)
+        if Kn[2, 2] == 0 or abs(np.linalg.det(Kn)) <= val.degeneracy_tol(K.dtype) * np.abs(Kn).max() ** 3:
+            raise ValueError(f"{name} must be an invertible intrinsic matrix with {name}[2, 2] != 0, got "
+                             f"{Kn.tolist()}")
+    return K / K[2, 2]  # rays K⁻¹(x, 1) then have positive depth for the usual K (K₃₃ > 0)
+
+
+def _host_checks(H, K1, K2, *, x=None, xp=None, cov=None):
+    H = val.homography("H", H)
+    Hn = np.asarray(H, np.float64)
+    if not np.any(Hn):
+        raise ValueError("H is the zero matrix, not a homography")
+    sv = np.linalg.svd(Hn, compute_uv=False)
+    if sv[2] <= val.degeneracy_tol(H.dtype) * sv[0]:
+        raise ValueError(f"H is singular (singular values {sv.tolist()}): the plane passes through a "
+                         "camera centre, or H is not a homography")
+    _intrinsics("K1", K1)
+    _intrinsics("K2", K2)
+    _points(x, xp)
+    if cov is not None:
+        C = val.covariance("cov", cov, (9, 9))
+        h = Hn / np.linalg.norm(Hn) * (1.0 if np.linalg.det(Hn) > 0 else -1.0)
+        val.check_cov_of("cov", C, h)
+
+
+def _points(x, xp):
+    if x is None:
+        if xp is not None:
+            raise ValueError("xp needs x (the visibility test uses the rays of view 1)")
+        return None, None
+    if xp is None:
+        return val.points("x", x, min_points=1), None
+    return val.point_pair(x, xp, min_points=1, general_position=False)
+
+
+@compiled_when_eager(checks=_host_checks)
+def decompose_homography(
+    H: Float[Array, "3 3"],
+    K1: Float[Array, "3 3"],
+    K2: Float[Array, "3 3"],
+    *,
+    x: Float[Array, "n 2"] | None = None,
+    xp: Float[Array, "n 2"] | None = None,
+    cov: Float[Array, "9 9"] | None = None,
+):
+    """The four solutions `(R, t/d, n)` of `H ∝ K₂ (R + t nᵀ/d) K₁⁻¹` (module docstring: the
+    convention `X₂ = R X₁ + t`, plane `nᵀX₁ = d`, and the method), with cheirality and
+    first-order covariances.
+
+    Pure: no Python control flow on values, so it runs under `jit` and `vmap` (the SVD takes the
+    written-out Jacobi route under `vmap`, no batched LAPACK). Invariant to the scale and sign
+    of `H` (`λH`, `λ ≠ 0`, gives the same answer), and of `K1`, `K2`.
+
+    **Arguments:**
+    - `H` (3, 3): view 1 → view 2 in pixels, any non-zero scale and sign.
+    - `K1`, `K2` (3, 3): the intrinsics of views 1 and 2 (invertible).
+    - `x` (n, 2), optional: pixels in view 1 of points of the plane, for cheirality
+      (visibility `nᵀ K₁⁻¹(x, 1) > 0`). `xp` (n, 2), optional, with `x`: their matches in
+      view 2 (adds `z₂ > 0`).
+    - `cov` (9, 9), optional: the covariance of the row-major `vec` of `H`'s representative
+      (SPEC §1: `‖H‖_F = 1`, `det > 0`) in pixels, e.g. [`Fit.cov`][hetero_h.Fit].
+
+    **Returns:** `(R, t, n, info)`:
+    - `R` (4, 3, 3) rotations, `t` (4, 3) translations `t/d` (in units of the plane distance),
+      `n` (4, 3) unit normals in camera 1; order in the module docstring (`n[0, 2]`,
+      `n[1, 2] > 0`; `n[2] = −n[0]`, `n[3] = −n[1]`).
+    - `info`: a [`PoseInfo`][] (status, `selected`, `passes`, `ambiguous`, `cov`).
+
+    **Covariance.** `info.cov[k] = J_k C J_kᵀ` with `J_k` (9, 9) = `jax.jacfwd` of
+    `h ↦ (rotvec(R_k), t_k/d, n_k)` at the representative. The map is invariant to the scale
+    of `h`, so `J_k h = 0` and only `C`'s part ⟂ `h` counts. The derivative divides by the
+    gaps `s₁² − s₂²`, `s₂² − s₃²` (SVD tangent) and by `√(1 − s₃²)`, `√(s₁² − 1)`: it is
+    infinite at repeated singular values (motion along the normal, pure rotation) and large
+    near them; `info.singular_values` tells how close. For a pure rotation (`DEGENERATE`) the
+    `n` rows are NaN.
+
+    **Errors:** eagerly, `ValueError` naming the argument for a wrong shape, NaN/Inf, a zero or
+    singular `H`, a singular `K`, or a `cov` that is not a symmetric PSD covariance of `H`'s
+    representative; `TypeError` for a non-float input. Under `jit` the value errors are
+    `info.status` instead (structure errors still raise).
+    """
+    H = val.homography("H", H)
+    K1 = _intrinsics("K1", K1)
+    K2 = _intrinsics("K2", K2)
+    x, xp = _points(x, xp)
+    if cov is not None:
+        cov = val.covariance("cov", cov, (9, 9))
+    dtype = jnp.result_type(H, K1, K2)
+    H, K1, K2 = H.astype(dtype), K1.astype(dtype), K2.astype(dtype)
+    inputs = [a for a in (H, K1, K2, x, xp, cov) if a is not None]
+    finite_in = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in inputs]))
+    d1, d2 = _det3(K1), _det3(K2)
+    K1inv, K2inv = adjugate(K1) / d1, adjugate(K2) / d2
+    h = H.reshape(9)
+    nrm = jnp.linalg.norm(h)
+    singular_in = (nrm == 0) | (d1 == 0) | (d2 == 0)
+    h = jnp.where(_det3(H) < 0, -1.0, 1.0).astype(dtype) * h / jnp.where(nrm == 0, 1.0, nrm)
+    Rs, ts, ns, sn, rot = _solutions(h, K1, K2inv)
+    singular = singular_in | ~(sn[2] > val.degeneracy_tol(dtype))
+    finite_out = jnp.all(jnp.isfinite(Rs)) & jnp.all(jnp.isfinite(ts)) & (rot | jnp.all(jnp.isfinite(ns)))
+    status = jnp.where(
+        ~finite_in, Status.NONFINITE_INPUT,
+        jnp.where(singular, Status.DEGENERATE,
+                  jnp.where(~finite_out, Status.NONFINITE_RESULT,
+                            jnp.where(rot, Status.DEGENERATE, Status.OK)))).astype(jnp.int32)
+    bad = (status != Status.OK) & ~(rot & (status == Status.DEGENERATE) & ~singular)
+    Rs, ts, ns = (jnp.where(bad, jnp.nan, a) for a in (Rs, ts, ns))
+
+    selected = jnp.asarray(-1, jnp.int32)
+    n_front = passes = ambiguous = None
+    if x is not None:
+        x = x.astype(dtype)
+        m1 = _rays(x, K1inv)
+        Hn = Rs[0] + jnp.outer(ts[0], jnp.nan_to_num(ns[0]))  # Ĥ, the same for all four
+        Hm1 = _mm(m1, Hn.T)
+        z2 = Hm1[:, 2] if xp is None else jnp.sum(_rays(xp.astype(dtype), K2inv) * Hm1, axis=1)
+        front = (_mm(m1, ns.T) > 0) & (z2 > 0)[:, None]  # (n, 4)
+        n_front = jnp.sum(front, axis=0).astype(jnp.int32)
+        passes = n_front == x.shape[0]
+        best = jnp.max(n_front)
+        ambiguous = (jnp.sum(n_front == best) > 1) | bad
+        selected = jnp.where(bad, -1, jnp.argmax(n_front)).astype(jnp.int32)
+
+    C_pose = None
+    if cov is not None:
+        J = jax.jacfwd(_pose_vector)(h, K1, K2inv)  # (4, 9, 9)
+        C_pose = jnp.einsum("kij,jl,kml->kim", J, cov.astype(dtype), J, precision=_HI)
+        C_pose = jnp.where(bad, jnp.nan, 0.5 * (C_pose + jnp.swapaxes(C_pose, -1, -2)))
+    info = PoseInfo(status, sn, selected, n_front, passes, ambiguous, C_pose)
+    return Rs, ts, ns, info
