@@ -78,11 +78,13 @@ class PoseInfo(eqx.Module):
       coincide and the derivative (`cov`) is infinite; near it `cov` is large and first order
       is poor. `s₁ = s₃` is the pure rotation.
     - `selected` (): the index of the solution kept by cheirality (the most points in front;
-      the lowest index on a tie); `-1` without points.
+      the lowest index on a tie); `-1` without points or with NaN solutions; `0` for a pure
+      rotation (all four `R` are equal, `n` is undefined, so no solution `passes`).
     - `n_in_front` (4,): per solution, how many points pass (`None` without points).
     - `passes` (4,): `n_in_front == n` (`None` without points).
     - `ambiguous` (): more than one solution has the largest `n_in_front` (`None` without
-      points). Not a status code: `hetero_h.status` has none for it.
+      points; `False` for a pure rotation, `True` with NaN solutions). Not a status code:
+      `hetero_h.status` has none for it.
     - `cov` (4, 9, 9): per solution, the first-order covariance of
       `(rotation vector of R, t/d, n)` (`None` without `cov=`); `cov_selected` picks
       `selected`'s. Rank 8 at most: `n` is a unit vector (gauge `n` itself), and `H` has 8
@@ -310,8 +312,8 @@ def decompose_homography(
         n_front = jnp.sum(front, axis=0).astype(jnp.int32)
         passes = n_front == x.shape[0]
         best = jnp.max(n_front)
-        ambiguous = (jnp.sum(n_front == best) > 1) | bad
-        selected = jnp.where(bad, -1, jnp.argmax(n_front)).astype(jnp.int32)
+        ambiguous = ((jnp.sum(n_front == best) > 1) & ~rot) | bad
+        selected = jnp.where(bad, -1, jnp.where(rot, 0, jnp.argmax(n_front))).astype(jnp.int32)
 
     C_pose = None
     if cov is not None:

@@ -158,6 +158,19 @@ def test_pure_rotation_is_degenerate_with_valid_rotation():
     assert int(info.status) == Status.DEGENERATE
     assert np.abs(np.asarray(Rs) - R).max() < 1e-12
     assert np.all(np.asarray(ts) == 0) and np.all(np.isnan(np.asarray(ns)))
+    rng = np.random.default_rng(1)
+    x = rng.uniform(0, 480, (N_PTS, 2))
+    *_, info = _with_points(K @ R @ np.linalg.inv(K), K, K, x, x)
+    assert int(info.selected) == 0 and not bool(info.ambiguous) and not np.asarray(info.passes).any()
+
+
+def test_vmap_takes_no_lapack_and_equals_single(scenes):
+    args = (np.stack([s["H"] for s in scenes[:3]]), scenes[0]["K1"], scenes[0]["K2"])
+    assert "lapack" in _pose_jit.lower(args[0][0], *args[1:]).as_text().lower()  # the check sees it
+    assert "lapack" not in _pose_batch.lower(*args).as_text().lower()
+    P = np.asarray(_pose_batch(*args))
+    for i in range(3):
+        np.testing.assert_allclose(P[i], np.asarray(_pose_jit(args[0][i], *args[1:])), rtol=0, atol=1e-11)
 
 
 def test_bad_input_eager_raises_and_jit_reports():
