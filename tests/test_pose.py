@@ -151,6 +151,27 @@ def test_matches_opencv_up_to_order():
     assert worst < 1e-9, worst
 
 
+def test_cheirality_matches_opencv_filter():
+    """Our `passes` equals `cv2.filterHomographyDecompByVisibleRefpoints` on rectified points
+    (`K⁻¹(x, 1)` dehomogenised; OpenCV tests `nᵀm₁ > 0` and `(Rn)ᵀm₂ > 0`)."""
+    cv2 = pytest.importorskip("cv2", reason="OpenCV (cv2) is not installed")
+    rng = np.random.default_rng(8)
+    sizes = []
+    for _ in range(20):
+        s = _scene(rng, same_k=True)
+        Rs, ts, ns, info = _with_points(s["H"], s["K1"], s["K1"], s["x"], s["xp"])
+        _, Rc, tc, nc = cv2.decomposeHomographyMat(s["H"], s["K1"])
+        Ki = np.linalg.inv(s["K1"])
+        rect = [(np.column_stack([p, np.ones(len(p))]) @ Ki.T)[:, None, :2].astype(np.float32) for p in (s["x"], s["xp"])]
+        keep = cv2.filterHomographyDecompByVisibleRefpoints(Rc, nc, rect[0], rect[1])
+        keep = set() if keep is None else set(np.ravel(keep).tolist())
+        dist = np.abs(np.asarray(ns)[:, None] - np.reshape(nc, (-1, 3))[None]).max(-1)
+        ours = {int(np.argmin(dist[k])) for k in np.flatnonzero(np.asarray(info.passes))}
+        assert ours == keep, (ours, keep)
+        sizes.append(len(keep))
+    assert 1 in sizes and 2 in sizes, sizes  # both outcomes occur: the comparison discriminates
+
+
 def test_pure_rotation_is_degenerate_with_valid_rotation():
     K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
     R = _rot([0.3, -1.0, 0.2], 0.25)
