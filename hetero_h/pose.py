@@ -75,8 +75,10 @@ class PoseInfo(eqx.Module):
       `NONFINITE_RESULT` (NaN solutions).
     - `singular_values` (3,): `s = σ/σ₂` of `K₂⁻¹ H K₁` (descending, `s₂ = 1`). `s₁ = s₂` or
       `s₂ = s₃` happens when `Rᵀt ∥ n` (motion along the normal): the two solution pairs
-      coincide and the derivative (`cov`) is infinite; near it `cov` is large and first order
-      is poor. `s₁ = s₃` is the pure rotation.
+      coincide (`n = ±v₁` or `±v₃`), the solutions are accurate to about `sqrt(eps)` only (a
+      square root of a rounding-size gap) and the derivative is infinite, so `cov` is NaN
+      where a gap `s₁ − 1` or `1 − s₃` is below `sqrt(eps)`; near it `cov` is large and first
+      order is poor. `s₁ = s₃` is the pure rotation.
     - `selected` (): the index of the solution kept by cheirality (the most points in front;
       the lowest index on a tie); `-1` without points or with NaN solutions; `0` for a pure
       rotation (all four `R` are equal, `n` is undefined, so no solution `passes`).
@@ -265,8 +267,8 @@ def decompose_homography(
     of `h`, so `J_k h = 0` and only `C`'s part ⟂ `h` counts. The derivative divides by the
     gaps `s₁² − s₂²`, `s₂² − s₃²` (SVD tangent) and by `√(1 − s₃²)`, `√(s₁² − 1)`: it is
     infinite at repeated singular values (motion along the normal, pure rotation) and large
-    near them; `info.singular_values` tells how close. For a pure rotation (`DEGENERATE`) the
-    `n` rows are NaN.
+    near them; `info.singular_values` tells how close. `cov` is NaN where a gap is below
+    `sqrt(eps)` (and for a pure rotation, `DEGENERATE`).
 
     **Errors:** eagerly, `ValueError` naming the argument for a wrong shape, NaN/Inf, a zero or
     singular `H`, a singular `K`, or a `cov` that is not a symmetric PSD covariance of `H`'s
@@ -319,6 +321,7 @@ def decompose_homography(
     if cov is not None:
         J = jax.jacfwd(_pose_vector)(h, K1, K2inv)  # (4, 9, 9)
         C_pose = jnp.einsum("kij,jl,kml->kim", J, cov.astype(dtype), J, precision=_HI)
-        C_pose = jnp.where(bad, jnp.nan, 0.5 * (C_pose + jnp.swapaxes(C_pose, -1, -2)))
+        repeated = jnp.minimum(sn[0] - 1.0, 1.0 - sn[2]) < jnp.sqrt(jnp.finfo(dtype).eps)
+        C_pose = jnp.where(bad | repeated, jnp.nan, 0.5 * (C_pose + jnp.swapaxes(C_pose, -1, -2)))
     info = PoseInfo(status, sn, selected, n_front, passes, ambiguous, C_pose)
     return Rs, ts, ns, info

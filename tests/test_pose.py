@@ -185,6 +185,23 @@ def test_pure_rotation_is_degenerate_with_valid_rotation():
     assert int(info.selected) == 0 and not bool(info.ambiguous) and not np.asarray(info.passes).any()
 
 
+@pytest.mark.parametrize("a", [0.3, -0.3])
+def test_motion_along_the_normal(a):
+    """Rᵀt ∥ n: a repeated singular value (s₂ = s₃ for a > 0, s₁ = s₂ for a < 0); the pairs
+    coincide, the values hold to ~sqrt(eps), the covariance is NaN."""
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    R = _rot([0.3, -1.0, 0.2], 0.25)
+    n = _rot([1, 0.5, 0], 0.4) @ np.array([0, 0, 1.0])
+    t = a * R @ n
+    H = K @ (R + np.outer(t, n)) @ np.linalg.inv(K)
+    C = 1e-8 * (np.eye(9) - np.outer(H.ravel(), H.ravel()) / np.sum(H**2))
+    Rs, ts, ns, info = _with_cov(H, K, K, C)
+    e = _errors(Rs, ts, ns, dict(R=R, t=t, n=n))
+    assert int(info.status) == Status.OK
+    assert e[:2].max() < 1e-7  # both of the n₃ > 0 pair are the true solution
+    assert np.all(np.isnan(np.asarray(info.cov)))
+
+
 def test_vmap_takes_no_lapack_and_equals_single(scenes):
     args = (np.stack([s["H"] for s in scenes[:3]]), scenes[0]["K1"], scenes[0]["K2"])
     assert "lapack" in _pose_jit.lower(args[0][0], *args[1:]).as_text().lower()  # the check sees it
