@@ -89,6 +89,14 @@ def test_robust_experiment_smoke(tmp_path):
         assert cell[name]["recall"] >= 0.95 and cell[name]["precision"] >= 0.95
     claims = " ".join(r[0] for r in summary["rows"])
     assert "USAC_MAGSAC" in claims or "cv2 not installed" in " ".join(r[1] for r in summary["rows"])
+    for name, version in res["peers"].items():  # issue 26: a row per peer, run or absent
+        (row,) = [r for r in summary["rows"] if r[0].startswith(f"peer {name} ")]
+        if version is None:
+            assert row[1].startswith("absent") and name not in cell
+        else:
+            assert 0 < cell[name]["median"] < 2.0 and cell[name]["failed"] == 0 and "ahead on" in row[1]
+            if _data_present():
+                assert 0.0 <= res["adelaide"]["sequences"][0][f"{name}_5"] <= 1.0
     if _data_present():
         (seq,) = res["adelaide"]["sequences"]
         assert seq["name"] == "physics" and 0.0 <= seq["ours"] <= 1.0 and seq["found"] >= 1

@@ -46,3 +46,15 @@ def test_sequential_labels_two_planes():
     x2, xp2 = x1[:40] + 3.0, x1[:40] @ np.array([[0.9, 0.1], [-0.1, 0.9]]) + 50.0  # an affine second plane
     labels = peers.sequential(peers.WRAPPERS[name], np.r_[x1, x2], np.r_[xp1, xp2], 2.0, 10)
     assert len(set(labels[:60])) == 1 and len(set(labels[60:])) == 1 and labels[0] != labels[60] and labels.min() >= 0
+
+
+def test_absent_peers_get_an_absent_row():
+    """With no peer package (as after `pip install .` without the `peers` extra) the experiment
+    reports each one as absent and still builds its claims."""
+    mod = ex.load_experiment("robust")
+    cell = dict(ratio=0.5, sigma=1.0, **{m: dict(median=0.5, errors=[0.5], pairs_per_s=1.0) for m in mod.OURS})
+    results = dict(cells=[cell], adelaide=dict(skipped="no data"), opencv=None, peers=dict.fromkeys(peers.NEW))
+    rows, text = mod.claims(results, mod.settings(True))
+    absent = [r for r in rows if r.claim.startswith("peer ")]
+    assert [r.claim.split()[1] for r in absent] == list(peers.NEW)
+    assert all(r.measured.startswith("absent") and r.holds is None for r in absent)

@@ -27,12 +27,15 @@ reports them as absent, the tests skip them).
 """
 
 import importlib
+import importlib.metadata
 
 import numpy as np
 
 CONFIDENCE = 0.999
 MAX_ITERS = 20000
 PACKAGES = {"USAC_MAGSAC": "cv2", "pymagsac": "pymagsac", "poselib": "poselib", "pycolmap": "pycolmap"}
+DISTRIBUTIONS = {"USAC_MAGSAC": "opencv-python-headless", "pymagsac": "pymagsac", "poselib": "poselib",
+                 "pycolmap": "pycolmap"}
 NEW = ("pymagsac", "poselib", "pycolmap")  # issue 26's peers (USAC_MAGSAC was there before)
 
 
@@ -44,8 +47,14 @@ def _module(name):
 
 
 def version(name):
+    """The installed version of a peer's package, None when it does not import."""
     mod = _module(name)
-    return None if mod is None else getattr(mod, "__version__", "unknown")
+    if mod is None:
+        return None
+    try:
+        return importlib.metadata.version(DISTRIBUTIONS[name])
+    except importlib.metadata.PackageNotFoundError:
+        return getattr(mod, "__version__", "unknown")
 
 
 def available(names=NEW):

@@ -11,7 +11,7 @@ from hetero_h._experiment_plot import pyplot, save_figure, style_axes
 from hetero_h.experiment import replot_main
 
 NAME = "robust"
-METHODS = ("msac", "sigma_consensus", "msac_sigma_unknown", "RANSAC", "LMEDS", "USAC_MAGSAC")
+METHODS = ("msac", "sigma_consensus", "msac_sigma_unknown", "RANSAC", "LMEDS", "USAC_MAGSAC", "pymagsac", "poselib", "pycolmap")
 
 
 def plot(results: dict, cfg: dict, out_dir) -> list[Path]:

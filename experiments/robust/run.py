@@ -15,6 +15,10 @@ Command: `hetero-h experiment robust [--quick] [--out results]`
   labels hidden; misclassification error (best one-to-one matching of planes, outliers a
   class) against sequential `cv2.findHomography(USAC_MAGSAC)` (fit, remove the inliers,
   repeat while ≥ `min_inliers`), at two global thresholds.
+- Today's peers (issue 26; `peers.py`, each skipped and reported absent when its package is
+  missing): MAGSAC++ by its authors (`pymagsac`), PoseLib's LO-RANSAC (`poselib`) and COLMAP's
+  LO-RANSAC (`pycolmap`), with OpenCV's threshold, confidence and iteration cap, on the same
+  grid pairs (a loop: none has a batched call) and in the same sequential detection.
 - AdelaideRMF held-out error: per sequence a deterministic 2-fold split of all matches
   (`fold_split`: stratified by label, seeded by `SEED` and the sequence's index among all
   sequences). On fold A: (a) `detect_planes` (labels hidden) and its joint homographies;
@@ -51,6 +55,7 @@ CV = ("RANSAC", "LMEDS", "USAC_MAGSAC")
 BUCKETS = (512, 1024, 2560)
 SLOTS = 8  # plane slots of the held-out evaluation (≥ detect_planes' max_planes and the labelled planes)
 MIN_LABELLED = 8  # points per labelled plane in fold A for the weighted joint fit
+PEERS = ex.sibling_module(__file__, "peers")
 _COMPILED = False  # whether this process has called the batched program (compile time)
 
 
@@ -165,6 +170,15 @@ def grid_cell(cfg, cv2, s, ratio, sigma):
             cell[name] = dict(errors=err, median=float(np.median(err)),
                               pairs_per_s=len(out) / sum(o[2] for o in out),
                               failed=int(sum(o[0] is None for o in out)))
+    thr = np.sqrt(2 * robust.chi2_2_quantile(robust.INLIER_QUANTILE)) * sigma
+    for name in PEERS.available():
+        kw = dict(size=(IMAGE, IMAGE)) if name == "pymagsac" else {}
+        t0 = time.perf_counter()
+        out = [PEERS.WRAPPERS[name](x[b], xp[b], thr, SEED + b, **kw) for b in range(len(x))]
+        sec = time.perf_counter() - t0
+        err = [rms_error(o[0], s["x0"][b, :k], s["xp0"][b, :k]) for b, o in enumerate(out)]
+        cell[name] = dict(errors=err, median=float(np.median(err)), pairs_per_s=len(out) / sec,
+                          failed=int(sum(o[0] is None for o in out)))
     cell["compile_seconds"] = compile_s
     return cell
 
@@ -328,6 +342,11 @@ def adelaide_row(cfg, cv2, seq, everything):
             lab_cv = sequential_cv(cv2, x, xp, thr, max(10, int(np.ceil(0.05 * n))))
             row[f"cv_{thr:g}"] = robust.misclassification_error(lab_cv, truth)
             row[f"cv_{thr:g}_found"] = int(lab_cv.max() + 1)
+    for name in PEERS.available():
+        for thr in cfg["cv_thresholds"]:
+            lab_p = PEERS.sequential(PEERS.WRAPPERS[name], x, xp, thr, max(10, int(np.ceil(0.05 * n))), seed=SEED)
+            row[f"{name}_{thr:g}"] = robust.misclassification_error(lab_p, truth)
+            row[f"{name}_{thr:g}_found"] = int(lab_p.max() + 1)
     t0 = time.perf_counter()
     row["held_out"] = held_out(everything.index(seq.name), x, xp, truth, size)
     row["held_out"]["seconds"] = time.perf_counter() - t0
@@ -345,7 +364,8 @@ def run(cfg, ck=None):
     with ex.Progress(total, NAME, enabled=not cfg["quick"]) as bar:
         cells, compile_s = run_grid(cfg, cv2, bar, ck)
         adelaide = run_adelaide(cfg, cv2, bar, ck)
-    return dict(cells=cells, compile_seconds=compile_s, adelaide=adelaide, opencv=None if cv2 is None else cv2.__version__)
+    return dict(cells=cells, compile_seconds=compile_s, adelaide=adelaide, opencv=None if cv2 is None else cv2.__version__,
+                peers={name: PEERS.version(name) for name in PEERS.NEW})
 
 
 def claims(results, cfg):
@@ -396,7 +416,47 @@ def claims(results, cfg):
                          + f" | {r['joint']} | " + held_out_cells(r["held_out"]) + " |")
     if "skipped" not in ad:
         rows.append(held_out_claim([r["held_out"] for r in ad["sequences"]]))
-    return rows, "\n".join(lines)
+    peer_rows, peer_lines = peer_claims(results, cfg)
+    return rows + peer_rows, "\n".join(lines + peer_lines)
+
+
+def peer_claims(results, cfg):
+    """Issue 26: one row per peer (where it is ahead of hetero_h's best σ-known method and of
+    USAC_MAGSAC: grid cells by median error, AdelaideRMF by mean misclassification), "absent"
+    for a missing package; a table of median / 95th-percentile errors per cell."""
+    cells, rows = results["cells"], []
+    ad = results["adelaide"].get("sequences")
+    names = [m for m in PEERS.NEW if (results.get("peers") or {}).get(m) is not None and all(m in c for c in cells)]
+    for m in PEERS.NEW:
+        if m not in names:
+            rows.append(ClaimRow(f"peer {m} (issue 26)", f"absent: {PEERS.PACKAGES[m]} not installed (the `peers` extra); not run", None))
+    cols = ["msac", "sigma_consensus", "USAC_MAGSAC", *names]
+    lines = ["", "Median / 95th-percentile RMS transfer error (px), same pairs:", "",
+             "| outliers | σ | " + " | ".join(c for c in cols if all(c in x for x in cells)) + " |",
+             "|---|---|" + "---|" * sum(all(c in x for x in cells) for c in cols)]
+    for c in cells:
+        lines.append(f"| {c['ratio']:.0%} | {c['sigma']:g} | " + " | ".join(
+            f"{c[k]['median']:.3f} / {np.percentile(c[k]['errors'], 95):.3f}" for k in cols if all(k in x for x in cells)) + " |")
+    for m in names:
+        ours = [min(c["msac"]["median"], c["sigma_consensus"]["median"]) for c in cells]
+        r_ours = [c[m]["median"] / o for c, o in zip(cells, ours, strict=True)]
+        where = [f"{c['ratio']:.0%}/σ={c['sigma']:g}" for c, r in zip(cells, r_ours, strict=True) if r < 1]
+        text = (f"grid ({len(cells)} cells of {cfg['scenes']} pairs × {N} matches): median error / best of msac, σ-consensus "
+                f"{min(r_ours):.3f}–{max(r_ours):.3f}, ahead on {len(where)}/{len(cells)} cells ({', '.join(where) or 'none'})")
+        if "USAC_MAGSAC" in cells[0]:
+            r_cv = [c[m]["median"] / c["USAC_MAGSAC"]["median"] for c in cells]
+            text += f"; / USAC_MAGSAC {min(r_cv):.3f}–{max(r_cv):.3f}, ahead on {sum(r < 1 for r in r_cv)}/{len(cells)}"
+        pps = np.median([c[m]["pairs_per_s"] for c in cells])
+        text += f"; {pps:.0f} pairs/s (a loop); failures {sum(c[m]['failed'] for c in cells)}"
+        if ad and all(f"{m}_{t:g}" in r for r in ad for t in cfg["cv_thresholds"]):
+            best = min(cfg["cv_thresholds"], key=lambda t: np.mean([r[f"{m}_{t:g}"] for r in ad]))
+            mis = np.mean([r[f"{m}_{best:g}"] for r in ad])
+            text += (f"; AdelaideRMF sequential (best threshold {best:g} px) mean misclassification {mis:.3f} over "
+                     f"{len(ad)} sequences vs detect_planes {np.mean([r['ours'] for r in ad]):.3f}, detect_planes lower on "
+                     f"{sum(r['ours'] < r[f'{m}_{best:g}'] for r in ad)}/{len(ad)}")
+        rows.append(ClaimRow(f"peer {m} {results['peers'][m]} (issue 26): where it is ahead of hetero_h and USAC_MAGSAC "
+                             "(a measurement)", text, None))
+    return rows, lines if names else []
 
 
 def _fmt(v, spec=".3f"):
