@@ -12,6 +12,13 @@ compile time: first call minus the median). OpenCV: threshold 5.26 σ on its one
 transfer error (the same χ²₂ quantile), `maxIters = 20000`, `confidence = 0.999`, a Python loop
 over the pairs. Medians of repeated runs, interleaved (one of each implementation per round);
 the load average is printed before and after.
+
+Today's peers (issue 26; `experiments/robust/peers.py`, each left out when its package is
+absent): MAGSAC++ by its authors (`pymagsac`), PoseLib's and COLMAP's LO-RANSAC (`poselib`,
+`pycolmap`), with OpenCV's threshold, confidence and iteration cap, timed per call in a Python
+loop over the same pairs (none has a batched entry point: their "batched" figure is that loop),
+interleaved with the others; ratios against hetero_h batched and per pair and against
+USAC_MAGSAC.
 """
 
 import argparse
@@ -64,13 +71,22 @@ def _timed(f, *args):
     return time.perf_counter() - t0, out
 
 
-def measure(count, ratios, reps, cv2=None):
+def load_peers():
+    """`{name: wrapper}` of the installed peers of `experiments/robust/peers.py`."""
+    from hetero_h.experiment import sibling_module
+
+    mod = sibling_module(str(Path(__file__).resolve().parents[1] / "experiments" / "robust" / "run.py"), "peers")
+    return {name: mod.WRAPPERS[name] for name in mod.available()}
+
+
+def measure(count, ratios, reps, cv2=None, peers=None):
     """One dict per outlier ratio: hetero_h per pair (jitted, median over up to 50 pairs) and
     batched (one `jit(vmap)` over `count` pairs, median of `reps`; `(H, inliers)`, and with
     `return_info` the `Fit` too), compile times, hypotheses drawn, and with `cv2` its
     `USAC_MAGSAC` and `RANSAC` pairs/s (a loop over the same pairs). The repetitions of all
     implementations are interleaved (one of each per round), so that on a shared machine their
-    ratios come from the same minutes. Used by `main` and by the suite (`benchmarks/run.py`,
+    ratios come from the same minutes. `peers` (`load_peers()`): each peer's pairs/s, a loop
+    over the same pairs (threshold 5.26 σ, seeded per pair). Used by `main` and by the suite (`benchmarks/run.py`,
     rows `robust`)."""
     single = jax.jit(one)
     batched = jax.jit(jax.vmap(one))
@@ -98,6 +114,11 @@ def measure(count, ratios, reps, cv2=None):
                     t0 = time.perf_counter()
                     loop(name)
                     times.setdefault(name, []).append(time.perf_counter() - t0)
+            for name, fit in (peers or {}).items():
+                t0 = time.perf_counter()
+                for b in range(count):
+                    fit(x[b], xp[b], thr, b)
+                times.setdefault(f"peer {name}", []).append(time.perf_counter() - t0)
             t, out = _timed(batched_info, X, XP, keys)
             times["batched_info"].append(t)
         med = {k: statistics.median(v) for k, v in times.items()}
@@ -111,6 +132,7 @@ def measure(count, ratios, reps, cv2=None):
         for name in ("USAC_MAGSAC", "RANSAC"):
             if name in med:
                 row[f"{name}_pairs_s"] = count / med[name]
+        row["peers"] = {name: count / med[f"peer {name}"] for name in (peers or {})}
         rows.append(row)
     return rows
 
@@ -131,7 +153,8 @@ def main(argv=None):
         import cv2
     except ImportError:
         cv2 = None
-    rows = measure(count, [float(r) for r in args.ratios.split(",")], reps, cv2)
+    peers = load_peers()
+    rows = measure(count, [float(r) for r in args.ratios.split(",")], reps, cv2, peers)
     print(f"load average after: {os.getloadavg()}")
     print("\n| outliers | pairs × matches | ours per pair (ms) | ours batched (pairs/s) | with info (pairs/s) | "
           "USAC_MAGSAC (pairs/s) | RANSAC (pairs/s) | batched / USAC_MAGSAC | hypotheses median / max | "
@@ -144,6 +167,16 @@ def main(argv=None):
               f"{mag:.0f} | {r.get('RANSAC_pairs_s', float('nan')):.0f} | {r['ours_batched_pairs_s'] / mag:.2f} | "
               f"{r['hypotheses_median']:.0f} / {r['hypotheses_max']} | {r['compile_single_s']:.0f} / "
               f"{r['compile_batched_s']:.0f} |")
+    if peers:
+        print("\nPeers (issue 26): a Python loop over the same pairs, one call per pair (none is batched)\n")
+        print("| outliers | pairs × matches | peer | per call (µs) | pairs/s | ours batched / peer | "
+              "ours per jitted pair / peer | USAC_MAGSAC / peer |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            mag = r.get("USAC_MAGSAC_pairs_s", float("nan"))
+            for name, pps in r["peers"].items():
+                print(f"| {r['ratio']:.0%} | {r['pairs']} × {N} | {name} | {1e6 / pps:.0f} | {pps:.0f} | "
+                      f"{r['ours_batched_pairs_s'] / pps:.2f} | {1e3 / r['ours_pair_ms'] / pps:.2f} | {mag / pps:.2f} |")
     return rows
 
 

@@ -282,8 +282,9 @@ def bench_robust(ctx):
 
     count = (100 if ctx.quick else 1000) * ctx.scale
     cv2 = _cv2() if not ctx.one_core else None
+    peers = br.load_peers() if not ctx.one_core else {}
     rows = []
-    for r in br.measure(count, (0.3, 0.5), min(ctx.reps, 3), cv2):
+    for r in br.measure(count, (0.3, 0.5), min(ctx.reps, 3), cv2, peers):
         case = f"outliers%={round(100 * r['ratio'])}"
         group = f"robust msac ({br.N} matches)"
         hyp = f"hypotheses median {r['hypotheses_median']:.0f}, max {r['hypotheses_max']}"
@@ -298,6 +299,9 @@ def bench_robust(ctx):
             if f"{name}_pairs_s" in r:
                 rows.append(Row(group, case, f"cv2 {name}", 1.0 / r[f"{name}_pairs_s"], count, None, "opencv",
                                 "loop over the same pairs, threshold 5.26 σ, maxIters 20000, confidence 0.999"))
+        for name, pps in r["peers"].items():
+            rows.append(Row(group, case, f"peer {name}", 1.0 / pps, count, None, "peer",
+                            "loop over the same pairs (no batched call), threshold 5.26 σ, 20000 iterations, 0.999"))
     return rows
 
 
@@ -424,7 +428,8 @@ RATIOS = {  # group: (baseline impl, [impls compared with it]) -> "baseline time
                                                             "analytic exact (moments)", "analytic eq.16 (svd)",
                                                             "dispatch floor (trivial jit)"]),
     "noise_jacobian vmapped (B, 9, 4n)": ("analytic eq.16 (moments)", ["jacfwd(normalized_dlt)", "analytic exact (moments)"]),
-    "robust msac (100 matches)": ("hetero_h msac vmapped", ["cv2 USAC_MAGSAC", "cv2 RANSAC", "hetero_h msac per pair"]),
+    "robust msac (100 matches)": ("hetero_h msac vmapped", ["cv2 USAC_MAGSAC", "cv2 RANSAC", "hetero_h msac per pair",
+                                                             "peer pymagsac", "peer poselib", "peer pycolmap"]),
     "optimal n=50": ("hetero_h gold_standard", ["cv2 method=0", "hetero_h fns", "hetero_h normalized_dlt"]),
     "joint m=4 n=50": ("hetero_h ml", ["hetero_h weighted"]),  # issue 9's goal: ≤ 0.1
     "latency eager n=100": ("hetero_h eager fit", ["cv2.findHomography(method=0)"]),  # goal: fit ≤ 3× cv2
@@ -453,7 +458,7 @@ def ratio_table(rows):
                 for o in others:
                     for r in rows:
                         if (r.group, r.case, r.impl) == (group, case, o) and (
-                                r.threads in (th, "opencv", "numpy") or r.impl == "machine bound"):
+                                r.threads in (th, "opencv", "numpy", "peer") or r.impl == "machine bound"):
                             out.append(f"| {group} | {case} | {th} | {o} ({r.threads}) | {r.seconds / b[0].seconds:.3g} |")
     return "\n".join(out)
 
