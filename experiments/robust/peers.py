@@ -14,7 +14,9 @@ callers loop over pairs.
 - `pymagsac`: MAGSAC++ by its authors, `pymagsac.findHomography(correspondences (n, 4), w1, h1,
   w2, h2, probabilities, sampler=0 (uniform), use_magsac_plus_plus=True, sigma_th=threshold,
   conf, min_iters=50, max_iters, partition_num=5)`; images taken as 640 px (the synthetic
-  grid's) or the points' extent; no seed argument (its own generator).
+  grid's) or the points' extent; no seed argument (its own generator). Its time is set by the
+  iteration cap: at 20 000 it took 15–52 ms per pair of 100 matches at 50 % outliers, at its
+  own default `max_iters = 1000` 1.6–6 ms with the same errors to ±25 % (4 pairs, 2026-12-24).
 - `poselib`: LO-RANSAC with non-linear refinement on the inliers, `poselib.estimate_homography(
   x, xp, {max_reproj_error, success_prob, max_iterations, seed})` (defaults kept:
   `min_iterations = 1000`, refinement with a Cauchy loss of scale half the threshold).
