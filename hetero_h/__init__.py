@@ -53,10 +53,10 @@ from .robust import robust_homography as robust_homography
 #: modules built on optimistix (the optimal, joint and rank-4 estimators, and the plane
 #: detection, which refines with the joint fit) and the accuracy measures (`hh.metrics`:
 #: scipy), so that `import hetero_h` for a DLT or a `fit` does not load them
-_LAZY_MODULES = ("estimate", "plot", "optimal", "joint", "rank4", "wlra", "planes", "metrics")
+_LAZY_MODULES = ("estimate", "plot", "optimal", "joint", "rank4", "wlra", "planes", "metrics", "pose")
 _LAZY_NAMES = {
     "OptimalInfo": "optimal", "JointInfo": "joint", "constrained_dlt": "joint", "joint_homographies": "joint",
-    "detect_planes": "planes",
+    "detect_planes": "planes", "decompose_homography": "pose", "PoseInfo": "pose",
     "match_planes": "metrics", "misclassification_error": "metrics", "transfer_mse": "metrics",
     # the registered estimators of the lazy modules (hetero_h.estimators)
     **{e.function: e.module for e in estimators.SINGLE_PLANE.values() if e.module in _LAZY_MODULES},
