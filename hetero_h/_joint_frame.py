@@ -206,7 +206,7 @@ def _to_joint_frame(x, xp, mask, est: _PlaneEstimate) -> _InJointFrame:
     Gt = jax.lax.stop_gradient(Gt)
     W, V = jax.vmap(_whitening)(Gt, ht)
     sig2 = jnp.sum(est.rss) / jnp.sum(est.q2)
-    return _InJointFrame(ht, W, V, Gt, sig2, *fr)
+    return _InJointFrame(ht, W, V, Gt, sig2, fr.T, fr.Ti, fr.Tp, fr.Tpi)
 
 
 # --------------------------------------------------------------------------------------------
