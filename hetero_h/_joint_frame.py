@@ -12,10 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from . import _moments
 from . import _validation as val
 from ._linalg import cholesky_factor, householder_basis, mm, mv, pinv_stack, solve_lower, sqrt_psd
-from .covariance import _checked, _normalized_frame_jacobian
-from .dlt import denormalize_with
+from .covariance import _checked, _eq16_columns, _frame_moments
+from .dlt import moments_info_of
 from .noise_level import _noise_level_in_frame
 from .normalization import Frame
 
@@ -70,51 +71,104 @@ def _noise_factors(m, n, dtype, sigma, sigmas, point_cov, mask=None) -> _Noise:
 
 
 class _PlaneEstimate(NamedTuple):
-    """One plane's normalised DLT (`_plane_estimate`; (m, …) for `_plane_estimates`)."""
+    """One plane's normalised DLT (`_plane_estimates`, (m, …)): what "independent" returns."""
 
     H: Array  # (3, 3) pixel representative (NaN when the DLT failed)
-    G: Array  # (9, 4n) noise-weighted Jacobian Ξ Π^{1/2}
+    G: Array  # (9, 4n) noise-weighted Jacobian Ξ Π^{1/2} (0 when the DLT failed)
     status: Array  # ()
     rss: Array  # () eq. 40's ‖ς‖²
     q2: Array  # () eq. 40's ‖Q‖_F²
 
 
-def _plane_estimate(x, xp, L, mask) -> _PlaneEstimate:
-    """One plane (padded, `mask` (n,) its points), a `_PlaneEstimate`: the normalised
-    DLT of the kept points (pixel representative), the noise-weighted Jacobian `G = Ξ Π^{1/2}`
-    (9, 4n; zero columns at padding), status, and eq. 40's `‖ς‖²`, `‖Q‖_F²`.
+class _PlaneAnalysis(NamedTuple):
+    """`_plane_analysis`: the plane's `_PlaneEstimate` and the same estimate in the joint frame."""
 
-    One analysis of the normalised DLT in its own frame gives all three (the estimate, eq. 16's
-    Jacobian, for which the T-terms vanish with two rows, and eq. 40's terms): what
-    `normalized_dlt`, `normalized_dlt_noise_jacobian` and `estimate_noise_level` compute one
-    by one (tested equal)."""
+    est: _PlaneEstimate
+    ht: Array  # (9,) joint-frame representative h̃ (NaN when the DLT failed)
+    Gt: Array  # (9, 4n) its noise-weighted Jacobian, C̃ = Gt Gtᵀ (NaN when the DLT failed)
+
+
+def _kron(fr: Frame):
+    """`K = T'⁻¹ ⊗ Tᵀ` (9, 9) of `fr` ([`Frame.pixel_map`][hetero_h.normalization.Frame.pixel_map]),
+    from its centroids and scales in a few operations: `T⁻¹ = [[l, 0, c₁], [0, l, c₂], [0, 0, 1]]`."""
+    dt = fr.c.dtype
+
+    def similarity(c, l):
+        top = jnp.concatenate([l * jnp.eye(2, dtype=dt), c[:, None]], axis=1)
+        return jnp.concatenate([top, jnp.asarray([[0.0, 0.0, 1.0]], dt)])
+
+    A, B = similarity(fr.cp, fr.lp), similarity(-fr.c / fr.l, 1 / fr.l)  # T'⁻¹, T
+    return (A[:, None, :, None] * B.T[None, :, None, :]).reshape(9, 9)
+
+
+def _tangent_map(K, g):
+    """`R` (9, 9), the Jacobian of `rep(K h)` at `K h = g` (9,): eq. 25 and the sign of
+    [`_representative`][] after `K` (`covariance._pixel_map`)."""
+    nrm = jnp.linalg.norm(g)
+    gn = g / nrm
+    return (_det_sign(g.reshape(3, 3)) / nrm) * (K - gn[:, None] * jnp.matmul(gn, K, precision=_HI)[None, :])
+
+
+def _plane_analysis(x, xp, L, mask, joint: Frame) -> _PlaneAnalysis:
+    """One plane (padded, `mask` (n,) its points) against the joint frame `joint`: the
+    normalised DLT of the kept points in its own frame, its eq. 16 noise Jacobian (the T-terms
+    vanish with two rows) mapped to the pixel frame and to the joint frame (each the (9, 9)
+    Jacobian of the change of frame and representative, `_tangent_map`, times the
+    pseudo-inverse `X` of the normal matrix, then `covariance._eq16_columns`), times the noise
+    factors `L` (n, 4, 4), and eq. 40's `‖ς‖²`, `‖Q‖_F²` from the normalised-frame Jacobian.
+
+    What `normalized_dlt`, `normalized_dlt_noise_jacobian` and `estimate_noise_level` compute
+    one by one (tested equal), and `rep(T_J' H T_J⁻¹)` with its Jacobian in the joint frame,
+    without pixel-sized intermediates: the plane's normalised frame maps to the joint one as
+    the frame `rel` of centroids `(c − c_J)/l_J` and scales `l/l_J`."""
     x, xp, _, mask = _checked(x, xp, 2, mask)
-    nj = _normalized_frame_jacobian(x, xp, 2, False, mask, with_t_terms=False)
-    ok = nj.info.status == val.Status.OK
-    H = jnp.where(ok, _representative(denormalize_with(nj.Ht, *nj.frame)), jnp.nan)
+    n = x.shape[0]
+    w = mask.astype(x.dtype)
+    mo = _frame_moments(x, xp, mask)
+    v9, lam9, lam8, steps, conv, X = _moments.eigen_jacobian_kernel(mo.N)
+    aux = jnp.stack([lam9, lam8, steps.astype(x.dtype), conv.astype(x.dtype)])
+    status = moments_info_of(x, xp, mo, aux, v9, mask).status
+    ok = status == val.Status.OK
+    frame, Ht = Frame(mo.c, mo.l, mo.cp, mo.lp), v9.reshape(3, 3)
+    H = jnp.where(ok, _representative(frame.to_pixels(Ht)), jnp.nan)
+    Kr = _kron(Frame((mo.c - joint.c) / joint.l, mo.l / joint.l, (mo.cp - joint.cp) / joint.lp, mo.lp / joint.lp))
+    gr = jnp.matmul(Kr, v9, precision=_HI)
+    ht = jnp.where(ok, _representative(gr.reshape(3, 3)).reshape(9), jnp.nan)
     # the weights and the noise level are held constant under differentiation (their data
     # dependence moves the fit only in proportion to the residuals, SPEC §3)
-    nj = jax.lax.stop_gradient(nj)
-    n = x.shape[0]
+    xs, xps, frame, Ht, X, Kr, gr = jax.lax.stop_gradient((x, xp, frame, Ht, X, Kr, gr))
     cols = jnp.repeat(mask, 4)[None, :]
-    Xi = jnp.where(cols & ok, nj.pixel(nj.direct), 0.0)
-    # zero at padding whatever the padded noise factors hold (NaN included)
-    X3 = Xi.reshape(9, n, 4)  # Ξ_p L_p per point as four multiply-adds (a dot per point is slow)
-    G = jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(9, 4 * n), 0.0)
-    w = mask.astype(x.dtype)
-    nl = _noise_level_in_frame(x, xp, w, nj.frame, nj.Ht, nj.direct.reshape(9, -1), jnp.ones((), x.dtype),
-                               nj.info.status, nj.info.sv_ratio)
-    return _PlaneEstimate(H, G, nj.info.status, nl.rss, nl.q_norm2)
+
+    def weighted(R):
+        """`Ξ Π^{1/2}` (k, 4n) of the maps `R` (k, 9): Ξ_p L_p per point as four multiply-adds
+        (a dot per point is slow), zero at padding whatever the padded factors hold (NaN too)."""
+        k = R.shape[0]
+        X3 = _eq16_columns(xs, xps, frame, Ht, -jnp.matmul(R, X, precision=_HI), w).reshape(k, n, 4)
+        return jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(k, 4 * n), 0.0)
+
+    G = weighted(_tangent_map(frame.pixel_map(), frame.to_pixels(Ht).reshape(9)))
+    # the joint frame's Jacobian and the normalised one (for eq. 40) from one pass
+    Xi = _eq16_columns(xs, xps, frame, Ht, -jnp.matmul(jnp.concatenate([_tangent_map(Kr, gr), jnp.eye(9, dtype=x.dtype)]), X, precision=_HI), w)
+    X3 = Xi[:9].reshape(9, n, 4)
+    Gt = jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(9, 4 * n), 0.0)
+    nl = _noise_level_in_frame(xs, xps, w, frame, Ht, Xi[9:], jnp.ones((), x.dtype), status, jnp.zeros((), x.dtype))
+    est = _PlaneEstimate(H, jnp.where(ok, G, 0.0), status, nl.rss, nl.q_norm2)
+    return _PlaneAnalysis(est, ht, jnp.where(ok, Gt, jnp.nan))
 
 
 @jax.jit
-def _plane_estimates(x, xp, L, mask) -> _PlaneEstimate:
+def _plane_analyses(x, xp, L, mask, joint: Frame) -> _PlaneAnalysis:
     """All planes (m, …), eager or under `jit`/`vmap` (one compilation per padded shape):
-    `_plane_estimate` per plane on its masked points, in a `lax.map` loop over the planes, so
+    `_plane_analysis` per plane on its masked points, in a `lax.map` loop over the planes, so
     each plane is one instance (one unbatched LAPACK `eigh`, faster than the written-out
     solver for a few planes) and a user's `vmap` over scenes batches the loop body, where the
     solvers take their written-out forms (no batched LAPACK: README, jax 0.10.2)."""
-    return jax.lax.map(lambda a: _plane_estimate(*a), (x, xp, L, mask))
+    return jax.lax.map(lambda a: _plane_analysis(*a, joint), (x, xp, L, mask))
+
+
+def _plane_estimates(x, xp, L, mask) -> _PlaneEstimate:
+    """The `_PlaneEstimate`s (m, …) of `_plane_analyses` (the joint frame of these matches)."""
+    return _plane_analyses(x, xp, L, mask, _joint_frame(x, xp, mask)).est
 
 
 def _joint_frame(x, xp, mask) -> Frame:
@@ -123,16 +177,21 @@ def _joint_frame(x, xp, mask) -> Frame:
     return Frame.of(x.reshape(-1, 2), xp.reshape(-1, 2), mask.reshape(-1))
 
 
+def _det_sign(H):
+    """`±1`, the sign of `det H` (3, 3) from the triple product of its rows (not differentiated)."""
+    G = jax.lax.stop_gradient(H)
+    G2 = jnp.concatenate([G, G[:, :2]], axis=1)  # cyclic: (r₁ × r₂)_k = r₁[k+1] r₂[k+2] − r₁[k+2] r₂[k+1]
+    d = jnp.sum(G[0] * (G2[1, 1:4] * G2[2, 2:5] - G2[1, 2:5] * G2[2, 1:4]))
+    return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype)
+
+
 def _representative(H):
     """[`hetero_h.normalization.representative`][] of a (3, 3) array, the determinant's sign
     from the triple product of its rows (a few operations, not differentiated, where
     `jnp.linalg.det` is an LU factorisation of ~70 in every program and under every `jacfwd`,
     issue 24). The sign is the same wherever `det H` is not zero to rounding; the values are
     those of `representative`."""
-    G = jax.lax.stop_gradient(H)
-    G2 = jnp.concatenate([G, G[:, :2]], axis=1)  # cyclic: (r₁ × r₂)_k = r₁[k+1] r₂[k+2] − r₁[k+2] r₂[k+1]
-    d = jnp.sum(G[0] * (G2[1, 1:4] * G2[2, 2:5] - G2[1, 2:5] * G2[2, 1:4]))
-    return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype) * H / jnp.linalg.norm(H)
+    return _det_sign(H) * H / jnp.linalg.norm(H)
 
 
 def _to_frame(H, Tl, Tr):
@@ -175,8 +234,10 @@ class _Prepared(NamedTuple):
 
 def _prepare(x, xp, mask, L) -> _Prepared:
     """Per-plane estimates, the joint frame, the joint-frame estimates `h̃_i` and whitening `W_i`."""
-    est = _plane_estimates(x, xp, L, mask)
-    return _Prepared(est.H, est.G, est.status, **_to_joint_frame(x, xp, mask, est)._asdict())
+    fr = _joint_frame(x, xp, mask)
+    pa = _plane_analyses(x, xp, L, mask, fr)
+    est = pa.est
+    return _Prepared(est.H, est.G, est.status, **_to_joint_frame(pa, fr)._asdict())
 
 
 class _InJointFrame(NamedTuple):
@@ -194,19 +255,11 @@ class _InJointFrame(NamedTuple):
 
 
 @jax.jit
-def _to_joint_frame(x, xp, mask, est: _PlaneEstimate) -> _InJointFrame:
-    H, G = est.H, est.G
-    fr = _joint_frame(x, xp, mask)
-    to_joint = lambda h: _to_frame(h.reshape(3, 3), fr.Tp, fr.Ti)  # noqa: E731
-    ht = jax.vmap(to_joint)(H.reshape(-1, 9))
-    J = jax.vmap(jax.jacfwd(to_joint))(H.reshape(-1, 9))  # (m, 9, 9)
-    Gt = jnp.einsum("mij,mjk->mik", J, G, precision=_HI)
-    # The weights are held constant under differentiation: their data dependence moves the
-    # estimate only in proportion to the residuals (zero at noise-free data, SPEC §3).
-    Gt = jax.lax.stop_gradient(Gt)
-    W, V = jax.vmap(_whitening)(Gt, ht)
-    sig2 = jnp.sum(est.rss) / jnp.sum(est.q2)
-    return _InJointFrame(ht, W, V, Gt, sig2, fr.T, fr.Ti, fr.Tp, fr.Tpi)
+def _to_joint_frame(pa: _PlaneAnalysis, fr: Frame) -> _InJointFrame:
+    """The whitening of the joint-frame estimates and the pooled noise level of eq. 40."""
+    W, V = jax.vmap(_whitening)(pa.Gt, pa.ht)
+    sig2 = jnp.sum(pa.est.rss) / jnp.sum(pa.est.q2)
+    return _InJointFrame(pa.ht, W, V, pa.Gt, sig2, fr.T, fr.Ti, fr.Tp, fr.Tpi)
 
 
 # --------------------------------------------------------------------------------------------

@@ -309,7 +309,8 @@ def _eq16_columns(x, xp, frame, Ht, W, w):
     (9, 3) block of `W`. `(Q₁, Q₂)` are linear in the point features `Φ = (x̃, u x̃, v x̃)`, so
     they are one (18, 9)·(9, n) product, and the (9, 4n) result one elementwise pass of 3 flops
     per entry: no (9, 4n) `B` and no (9, 9)·(9, 4n) product, cheap under `vmap` too. `w` (n,)
-    zeroes masked points."""
+    zeroes masked points. `W` may stack several (9, 9) maps, (9k, 9): the result is then the
+    (9k, 4n) stack of their `Ξ`s, from the same per-point terms."""
     (c, l), (cp, lp) = frame
     H = Ht
     il, ilp = 1 / l, 1 / lp
@@ -324,15 +325,16 @@ def _eq16_columns(x, xp, frame, Ht, W, w):
     if w is not None:
         a, b, one = a * w, b * w, w
     # Q1 = v P2 − P1, Q2 = P0 − u P2 are linear in the point features Φ = (x̃, u x̃, v x̃):
-    # one (18, 9)·(9, n) product (a kernel of its own, so the (9, 4n) pass below does 3 flops
+    # one (2r, 9)·(9, n) product (a kernel of its own, so the (9, 4n) pass below does 3 flops
     # per element instead of recomputing P for each of the 4 columns of a point)
-    Wb = W.reshape(9, 3, 3)  # (row, block c, component of x̃)
+    r = W.shape[0]
+    Wb = W.reshape(r, 3, 3)  # (row, block c, component of x̃)
     zero = jnp.zeros_like(Wb[:, 0])
     Wq = jnp.concatenate([jnp.concatenate([-Wb[:, 1], zero, Wb[:, 2]], axis=1),
-                          jnp.concatenate([Wb[:, 0], -Wb[:, 2], zero], axis=1)])  # (18, 9)
+                          jnp.concatenate([Wb[:, 0], -Wb[:, 2], zero], axis=1)])  # (2r, 9)
     Phi = jnp.stack([a, b, one, u * a, u * b, u * one, v * a, v * b, v * one])  # (9, n)
     Q = jnp.matmul(Wq, Phi, precision=_HI)
-    return (Q[:9, :, None] * J1[None] + Q[9:, :, None] * J2[None]).reshape(9, -1)
+    return (Q[:r, :, None] * J1[None] + Q[r:, :, None] * J2[None]).reshape(r, -1)
 
 
 def _eq16_jacobian(x, xp, mask):
