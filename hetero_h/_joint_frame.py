@@ -86,6 +86,8 @@ class _PlaneAnalysis(NamedTuple):
     est: _PlaneEstimate
     ht: Array  # (9,) joint-frame representative h̃ (NaN when the DLT failed)
     Gt: Array  # (9, 4n) its noise-weighted Jacobian, C̃ = Gt Gtᵀ (NaN when the DLT failed)
+    W: Array  # (9, 9) whitening, Wᵀ W = C̃⁺ (`_whitening`)
+    V: Array  # (9, 9) V Vᵀ = C̃
 
 
 def _kron(fr: Frame):
@@ -148,12 +150,16 @@ def _plane_analysis(x, xp, L, mask, joint: Frame) -> _PlaneAnalysis:
 
     G = weighted(_tangent_map(frame.pixel_map(), frame.to_pixels(Ht).reshape(9)))
     # the joint frame's Jacobian and the normalised one (for eq. 40) from one pass
-    Xi = _eq16_columns(xs, xps, frame, Ht, -jnp.matmul(jnp.concatenate([_tangent_map(Kr, gr), jnp.eye(9, dtype=x.dtype)]), X, precision=_HI), w)
+    R = jnp.concatenate([_tangent_map(Kr, gr), jnp.eye(9, dtype=x.dtype)])
+    Xi = _eq16_columns(xs, xps, frame, Ht, -jnp.matmul(R, X, precision=_HI), w)
     X3 = Xi[:9].reshape(9, n, 4)
     Gt = jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(9, 4 * n), 0.0)
-    nl = _noise_level_in_frame(xs, xps, w, frame, Ht, Xi[9:], jnp.ones((), x.dtype), status, jnp.zeros((), x.dtype))
+    Gt = jnp.where(ok, Gt, jnp.nan)
+    one = jnp.ones((), x.dtype)
+    nl = _noise_level_in_frame(xs, xps, w, frame, Ht, Xi[9:], one, status, jnp.zeros((), x.dtype))
     est = _PlaneEstimate(H, jnp.where(ok, G, 0.0), status, nl.rss, nl.q_norm2)
-    return _PlaneAnalysis(est, ht, jnp.where(ok, Gt, jnp.nan))
+    # per plane, so one instance takes LAPACK's Cholesky factorisation (written out under `vmap`)
+    return _PlaneAnalysis(est, ht, Gt, *_whitening(Gt, ht))
 
 
 @jax.jit
@@ -256,10 +262,10 @@ class _InJointFrame(NamedTuple):
 
 @jax.jit
 def _to_joint_frame(pa: _PlaneAnalysis, fr: Frame) -> _InJointFrame:
-    """The whitening of the joint-frame estimates and the pooled noise level of eq. 40."""
-    W, V = jax.vmap(_whitening)(pa.Gt, pa.ht)
+    """The joint-frame part of `_Prepared`: the planes' estimates, their whitening, the pooled
+    noise level of eq. 40 and the frame's matrices."""
     sig2 = jnp.sum(pa.est.rss) / jnp.sum(pa.est.q2)
-    return _InJointFrame(pa.ht, W, V, pa.Gt, sig2, fr.T, fr.Ti, fr.Tp, fr.Tpi)
+    return _InJointFrame(pa.ht, pa.W, pa.V, pa.Gt, sig2, fr.T, fr.Ti, fr.Tp, fr.Tpi)
 
 
 # --------------------------------------------------------------------------------------------
