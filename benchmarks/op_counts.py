@@ -32,8 +32,8 @@ BUDGETS = {
     "fit": 1500,
     "jacfwd(normalized_dlt)": None,
     "robust_homography": 4000,
-    "joint weighted 4x50": 2500,  # session 10: 3808 (was 4932); ~1840 of it the per-plane DLTs + joint frame
-    "joint ml 4x50": 3500,  # session 10: 4947 (was 6610)
+    "joint weighted 4x50": 2500,  # session 10b: 3200 (10: 3808, 3889 after the Frame commit); per-plane step ~1230
+    "joint ml 4x50": 3500,  # session 10b: 4348 (10: 4947, 5037 after the Frame commit)
 }
 
 
