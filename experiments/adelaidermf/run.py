@@ -477,7 +477,7 @@ def sequence_table(res) -> list[str]:
         regimes = [c["regime"] for c in sel]
         big = "all" if "all" in regimes else max((r for r in regimes if r != "all"), default=None)
 
-        def ratio(meth, n):
+        def ratio(meth, n, sel=sel):
             a = {c["plane"]: c["e_median"] for c in sel if c["method"] == meth and c["regime"] == n}
             b = {c["plane"]: c["e_median"] for c in sel if c["method"] == "normalized_dlt" and c["regime"] == n}
             r = [a[j] / b[j] for j in a if j in b and np.isfinite(a[j])]
