@@ -7,8 +7,10 @@
                                                     every experiment -> DIR/report.md
     hetero-h bench [--quick] [...]                  benchmarks/run.py (the benchmark suite)
     hetero-h estimate MATCHES [--plane-column COL] [--method M] [--sigma S] [--out DIR]
-                                                    your matches -> H, covariance, σ̂, outliers
-    hetero-h show adelaidermf NAME --out FILE.png   one AdelaideRMF sequence with its planes
+                      [--images A B]                your matches -> H, covariance, σ̂, outliers
+    hetero-h show RESULT_DIR [--images A B] [--out FILE.png]   a result of estimate, drawn
+    hetero-h show MATCHES [--images A B] [--out FILE.png]      your matches by plane label
+    hetero-h show adelaidermf NAME [--out FILE.png] one AdelaideRMF sequence with its planes
 
 Scale-out (`experiment` and `reproduce`; README "Running on many cores, GPUs and hosts"):
 
@@ -247,7 +249,7 @@ def cmd_estimate(args) -> int:
     try:
         result, paths = est.run_file(args.matches, plane_column=args.plane_column, method=args.method,
                                      sigma=args.sigma, out_dir=args.out, detect=args.detect,
-                                     seed=args.seed)
+                                     seed=args.seed, images=args.images)
     except (ValueError, FileNotFoundError, RuntimeError) as err:
         print(f"hetero-h estimate: {err}", file=sys.stderr)
         return 2
@@ -258,26 +260,72 @@ def cmd_estimate(args) -> int:
 
 
 def cmd_show(args) -> int:
-    """`hetero-h show adelaidermf NAME --out FILE.png`."""
-    from ._experiment_plot import save_figure
-    from .datasets import load_adelaidermf
-    from .plot import matches_figure
+    """`hetero-h show adelaidermf NAME`, `show RESULT_DIR` or `show MATCHES [--images A B]`."""
+    from . import estimate as est
+    from ._experiment_plot import pyplot, save_figure
 
+    layout = True  # save_figure's tight layout; result_figure lays itself out
     try:
-        seq = load_adelaidermf(args.name)
+        if args.target == "adelaidermf" and not Path(args.target).exists():
+            if args.name is None:
+                raise ValueError("show adelaidermf needs a sequence name, e.g. "
+                                 "`hetero-h show adelaidermf bonhall --out bonhall.png`")
+            fig, default = _show_adelaidermf(args.name), Path(f"{args.name}.png")
+        elif args.name is not None:
+            raise ValueError(f"unexpected argument {args.name!r}: a sequence name goes with "
+                             "`show adelaidermf NAME`")
+        elif Path(args.target).is_dir():
+            result, x, xp = est.read_result(args.target)
+            paths = args.images or (result.get("config") or {}).get("images")
+            images = est.read_images(paths) if paths else None
+            from .plot import result_figure
+
+            fig = result_figure(result, x, xp, images=images, image_size=result.get("image_size"))
+            default, layout = Path(args.target) / "matches.png", False
+        else:
+            fig = _show_matches(Path(args.target), args.plane_column, args.images)
+            default = Path(args.target).with_suffix(".png")
     except (ValueError, FileNotFoundError, TypeError) as err:
         print(f"hetero-h show: {err}", file=sys.stderr)
         return 2
+    out = args.out or default
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if layout:
+        out = save_figure(fig, out)
+    else:
+        fig.savefig(out, dpi=110)
+        pyplot().close(fig)
+    print(f"wrote {out}")
+    return 0
+
+
+def _show_adelaidermf(name):
+    from .datasets import load_adelaidermf
+    from .plot import matches_figure
+
+    seq = load_adelaidermf(name)
     x, xp, labels = seq.all_points()
     labels = labels.astype(int)
     labels[labels == 0] = -1  # AdelaideRMF's gross outliers
     what = "images" if seq.images is not None else "no images: points on the image frame"
-    fig = matches_figure(x, xp, labels, images=seq.images, image_size=seq.image_size,
-                         title=f"AdelaideRMF {seq.name}: {seq.n_planes} labelled planes, "
-                         f"{seq.n_outliers} outliers (grey) ({what})")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    print(f"wrote {save_figure(fig, args.out)}")
-    return 0
+    return matches_figure(x, xp, labels, images=seq.images, image_size=seq.image_size,
+                          title=f"AdelaideRMF {seq.name}: {seq.n_planes} labelled planes, "
+                          f"{seq.n_outliers} outliers (grey) ({what})")
+
+
+def _show_matches(path, plane_column, image_paths):
+    import numpy as np
+
+    from .estimate import read_images
+    from .io import read_matches
+    from .plot import matches_figure
+
+    x, xp, labels = read_matches(path, plane_column=plane_column)
+    images = read_images(image_paths) if image_paths else None
+    planes = np.unique(labels[labels >= 0]).size
+    return matches_figure(x, xp, labels, images=images,
+                          title=f"{path}: {len(x)} matches, {planes} plane label(s), "
+                          f"{int(np.sum(labels < 0))} on no plane (grey)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -329,7 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
                         ".npz, .mat), estimate each plane's homography (jointly when there are several), "
                         "sigma-hat (eq. 40), the 9x9 covariance, residuals and outliers (symmetric "
                         "transfer error > 5 sigma-hat); print a summary and, with --out, write "
-                        "DIR/result.json and DIR/matches.png.")
+                        "DIR/result.json (with the matches, the configuration, seed and versions) "
+                        "and DIR/matches.png (on --images A B if given; `hetero-h show DIR` draws "
+                        "it again).")
     es.add_argument("matches", type=Path, metavar="MATCHES", help="the file of matches")
     es.add_argument("--plane-column", metavar="COL", default=None,
                     help="the plane-label column: a header name or a 0-based index (default: the "
@@ -348,14 +398,29 @@ def build_parser() -> argparse.ArgumentParser:
                     help="unlabelled matches with outliers: one plane by robust_homography, or "
                     "several by detect_planes (needs hetero_h.robust)")
     es.add_argument("--seed", type=int, default=0, help="random seed of --detect (default 0)")
+    es.add_argument("--images", nargs=2, metavar=("A", "B"), default=None,
+                    help="draw DIR/matches.png on these two images (view 1, view 2; PNG or JPEG): "
+                    "inliers by plane, rejected matches as crosses, the transferred points with "
+                    "their magnified 2-sigma ellipses, the worst residuals labelled")
     es.set_defaults(func=cmd_estimate)
 
-    sh = sub.add_parser("show", help="draw a data set's sequence", description="Draw one "
-                        "AdelaideRMF sequence: its image pair with the labelled planes (the points "
+    sh = sub.add_parser("show", help="draw a result, your matches or an AdelaideRMF sequence",
+                        description="Draw a result directory written by `hetero-h estimate --out "
+                        "DIR` (its figure again, on other --images if given), a file of matches "
+                        "(coloured by plane label, on --images A B if given), or one AdelaideRMF "
+                        "sequence with its labelled planes (`show adelaidermf NAME`; the points "
                         "alone on the image frame for johnsona/johnsonb, which ship no images).")
-    sh.add_argument("dataset", choices=("adelaidermf",), help="the data set")
-    sh.add_argument("name", metavar="NAME", help="sequence name (e.g. bonhall)")
-    sh.add_argument("--out", type=Path, required=True, metavar="FILE.png", help="the figure file")
+    sh.add_argument("target", metavar="RESULT_DIR|MATCHES|adelaidermf",
+                    help="a directory written by estimate, a file of matches, or 'adelaidermf'")
+    sh.add_argument("name", metavar="NAME", nargs="?", default=None,
+                    help="with adelaidermf: the sequence name (e.g. bonhall)")
+    sh.add_argument("--images", nargs=2, metavar=("A", "B"), default=None,
+                    help="the two images (view 1, view 2) to draw on")
+    sh.add_argument("--plane-column", metavar="COL", default=None,
+                    help="MATCHES: the plane-label column, as for estimate")
+    sh.add_argument("--out", type=Path, default=None, metavar="FILE.png",
+                    help="the figure file (default: RESULT_DIR/matches.png, MATCHES with .png, "
+                    "NAME.png)")
     sh.set_defaults(func=cmd_show)
 
     b = sub.add_parser("bench", help="benchmark suite (benchmarks/run.py)", add_help=False,

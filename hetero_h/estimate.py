@@ -29,7 +29,8 @@ import numpy as np
 
 from . import estimators
 
-__all__ = ["OUTLIER_K", "estimate_matches", "run_file", "trim_outliers", "write_result", "METHODS"]
+__all__ = ["OUTLIER_K", "estimate_matches", "read_images", "read_result", "run_file", "trim_outliers",
+           "write_result", "METHODS"]
 
 OUTLIER_K = 5.0
 """`k` of the outlier rule `e > k·σ̂` (module docstring)."""
@@ -101,15 +102,6 @@ def trim_outliers(x, xp, *, k: float = OUTLIER_K, sigma=None, max_rounds: int = 
 def _groups(labels):
     planes = [int(v) for v in np.unique(labels) if v >= 0]
     return planes, [np.flatnonzero(labels == k) for k in planes]
-
-
-def _transfer_cov(H, C, x, s):
-    """Covariance (q, 2, 2) of `π(H x)`: from `C` and the points' own noise σ = `s`."""
-    import hetero_h as hh
-
-    eye = np.broadcast_to(np.eye(2) * s**2, (len(x), 2, 2))
-    return np.asarray(hh.transfer_covariance(jnp.asarray(H), jnp.asarray(C), jnp.asarray(x),
-                                             point_cov=jnp.asarray(eye)))
 
 
 def estimate_matches(x, xp, labels=None, *, method: str = "auto", sigma=None, k: float = OUTLIER_K):
@@ -206,47 +198,50 @@ def _versions() -> dict:
 # output
 
 
-def _figure(result, x, xp, path, *, k_sigma: float = 2.0):
-    """The matches of view 2 with the transferred points `π(H x)` and their k-σ ellipses."""
+def _figure(result, x, xp, path, images=None):
+    """`hetero_h.plot.result_figure` of the result, saved to `path`."""
     from ._experiment_plot import pyplot
-    from .plot import uncertainty_ellipses
+    from .plot import result_figure
 
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 5.5))
-    span = float(np.ptp(np.r_[x, xp], axis=0).max()) or 1.0
-    covs, means, colors = [], [], []
-    for i, p in enumerate(result["planes"]):
-        r = np.asarray(p["rows"])
-        color = f"C{i % 10}"
-        ax.scatter(xp[r, 0], xp[r, 1], s=6, color=color, label=f"plane {p['label']} ({p['n']})")
-        if p["outliers"]:
-            o = np.asarray(p["outliers"])
-            ax.scatter(xp[o, 0], xp[o, 1], s=40, facecolors="none", edgecolors="k", lw=0.8)
-        if p["covariance"] is not None:
-            import hetero_h as hh
+    fig = result_figure(result, x, xp, images=images, image_size=result.get("image_size"))
+    fig.savefig(path, dpi=110, format="png")
+    pyplot().close(fig)
 
-            mu = np.asarray(hh.transfer(jnp.asarray(p["H"]), jnp.asarray(x[r])))
-            covs.append(_transfer_cov(np.asarray(p["H"]), np.asarray(p["covariance"]), x[r], p["sigma_used"]))
-            means.append(mu)
-            colors += [color] * len(r)
-    scale = 1.0
-    title = "matches in view 2 (black rings: flagged outliers)"
-    if covs:
-        S = np.concatenate(covs)
-        med = float(np.median(np.sqrt(np.trace(S, axis1=1, axis2=2))))
-        scale = max(1.0, 0.01 * span / max(k_sigma * med, 1e-12))
-        scale = float(10 ** math.ceil(math.log10(scale))) if scale > 1 else 1.0
-        uncertainty_ellipses(ax, np.concatenate(means), S, k=k_sigma, scale=scale, colors=colors)
-        title += f"; {k_sigma:g}σ ellipses of π(Hx)" + (f", magnified {scale:g}×" if scale > 1 else "")
-    ax.invert_yaxis()
-    ax.set_aspect("equal")
-    ax.set_xlabel("x' (px)")
-    ax.set_ylabel("y' (px)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+
+def read_images(paths) -> tuple:
+    """The two images of `--images A B` as arrays (`matplotlib.image.imread`: PNG, and JPEG
+    or TIFF through Pillow). **Raises:** `FileNotFoundError` / `ValueError` naming the file."""
+    from matplotlib import image
+
+    paths = [Path(p) for p in paths]
+    if len(paths) != 2:
+        raise ValueError(f"--images takes two files (view 1, view 2), got {len(paths)}")
+    out = []
+    for p in paths:
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: no such image file")
+        try:
+            out.append(image.imread(p))
+        except Exception as err:  # noqa: BLE001 - Pillow raises many kinds for a bad file
+            raise ValueError(f"{p}: cannot be read as an image ({err}); give PNG or JPEG files") from err
+    return tuple(out)
+
+
+def read_result(out_dir) -> tuple[dict, np.ndarray, np.ndarray]:
+    """`(result, x, xp)` of a directory written by `hetero-h estimate --out DIR` (its
+    `result.json`, which holds the matches). **Raises:** `FileNotFoundError`, `ValueError`
+    for a `result.json` without matches (written before they were kept)."""
+    path = Path(out_dir) / "result.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file (a directory written by `hetero-h estimate "
+                                "MATCHES --out DIR` holds one)")
+    with open(path, encoding="utf-8") as f:
+        result = json.load(f)
+    m = result.get("matches")
+    if not m:
+        raise ValueError(f"{path} holds no matches (written by an older hetero-h); run "
+                         f"`hetero-h estimate {result.get('file', 'MATCHES')} --out DIR` again")
+    return result, np.asarray(m["x"], float), np.asarray(m["xp"], float)
 
 
 def _json_ready(v):
@@ -267,9 +262,10 @@ def _umask() -> int:
     return mask
 
 
-def write_result(result: dict, x, xp, out_dir, *, figure: bool = True) -> list[Path]:
+def write_result(result: dict, x, xp, out_dir, *, figure: bool = True, images=None) -> list[Path]:
     """Write `out_dir/result.json` (strict JSON: non-finite numbers as null) and
-    `out_dir/matches.png` atomically: everything goes to
+    `out_dir/matches.png` (`hetero_h.plot.result_figure`, on `images` = (img1, img2) when given)
+    atomically: everything goes to
     temporary files in `out_dir` first, renamed into place only when all are complete; on any
     error the temporaries are removed, and `out_dir` too if this call created it.
     **Returns:** the paths written."""
@@ -282,7 +278,7 @@ def write_result(result: dict, x, xp, out_dir, *, figure: bool = True) -> list[P
             fd, tmp = tempfile.mkstemp(prefix=".matches.", suffix=".png", dir=out_dir)
             os.close(fd)
             temps.append(tmp)
-            _figure(result, np.asarray(x), np.asarray(xp), tmp)
+            _figure(result, np.asarray(x), np.asarray(xp), tmp, images)
             final.append(out_dir / "matches.png")
         fd, tmp = tempfile.mkstemp(prefix=".result.", suffix=".json", dir=out_dir)
         temps.append(tmp)
@@ -324,13 +320,19 @@ def _detect(x, xp, labels, mode, seed, sigma):
 
 
 def run_file(path, *, plane_column=None, method: str = "auto", sigma=None, out_dir=None,
-             detect: str | None = None, seed: int = 0, figure: bool = True) -> tuple[dict, list[Path]]:
+             detect: str | None = None, seed: int = 0, figure: bool = True,
+             images=None) -> tuple[dict, list[Path]]:
     """`hetero-h estimate`: [`read_matches`][hetero_h.io.read_matches] → (robust labelling
     when `detect` is `"robust"` or `"detect-planes"`) → [`estimate_matches`][] → (with
-    `out_dir`) [`write_result`][]. Nothing is written unless everything before succeeded.
+    `out_dir`) [`write_result`][], the figure on `images` (two image files, view 1 and 2) when
+    given. Nothing is written unless everything before succeeded. The result also holds the
+    matches and labels used, the command's `config`, `seed` and `versions`.
     **Returns:** `(result, paths written)`."""
     from .io import read_matches
 
+    if images is not None and out_dir is None:
+        raise ValueError("--images draws the result into DIR/matches.png: give --out DIR too")
+    imgs = read_images(images) if images is not None else None
     if sigma is not None and not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
         raise ValueError(f"--sigma must be a positive number of pixels, got {sigma!r}")
     x, xp, labels = read_matches(path, plane_column=plane_column)
@@ -340,8 +342,14 @@ def run_file(path, *, plane_column=None, method: str = "auto", sigma=None, out_d
                              "labels (a label column); pass --plane-column none to ignore that column")
         labels = _detect(x, xp, labels, detect, seed, sigma)
     result = estimate_matches(x, xp, labels, method=method, sigma=sigma)
-    result = dict(file=str(path), **result, detect=detect, versions=_versions())
-    paths = write_result(result, x, xp, out_dir, figure=figure) if out_dir is not None else []
+    config = dict(matches=str(Path(path).resolve()), plane_column=plane_column, method=method,
+                  sigma=sigma, detect=detect, seed=seed,
+                  images=None if images is None else [str(Path(p).resolve()) for p in images])
+    result = dict(file=str(path), **result, detect=detect, seed=seed, config=config,
+                  image_size=None if imgs is None else list(imgs[0].shape[:2]),
+                  matches=dict(x=x.tolist(), xp=xp.tolist(), labels=np.asarray(labels).tolist()),
+                  versions=_versions())
+    paths = write_result(result, x, xp, out_dir, figure=figure, images=imgs) if out_dir is not None else []
     return result, paths
 
 

@@ -60,6 +60,7 @@ SINGLE_ALL = ("normalized_dlt", "gold_standard", "sampson", "fns", "hyper_renorm
               "hyper_least_squares")
 COV_METHODS = ("normalized_dlt", "weighted", "ml")
 IDENT_REL_SE = 0.3
+COVERAGE_KEYS = ("coverage90", "coverage95", "coverage99")  # the calibration experiment's
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,6 +108,9 @@ def distinct(x, xp):
     return x[order], xp[order]
 
 
+_ARRAYS = ("x", "xp", "keep", "x_raw", "xp_raw")  # clean_sequence's arrays (not saved)
+
+
 def clean_sequence(name: str, k: float) -> dict:
     """Deduplicate and trim every labelled plane of one sequence (protocol step 1)."""
     from hetero_h.datasets import load_adelaidermf
@@ -118,7 +122,7 @@ def clean_sequence(name: str, k: float) -> dict:
         P = _bucket(len(xd), 128)
         valid = np.arange(P) < len(xd)
         keep, info = est.trim_outliers(_pad(xd, P), _pad(xpd, P), k=k, valid=valid)
-        planes.append(dict(label=i + 1, n_raw=len(x), n_distinct=len(xd), x=xd, xp=xpd,
+        planes.append(dict(label=i + 1, n_raw=len(x), n_distinct=len(xd), x=xd, xp=xpd, x_raw=x, xp_raw=xp,
                            keep=keep[:len(xd)], n_clean=int(keep.sum()), rounds=info["rounds"],
                            converged=info["converged"], sigma_raw=info["sigma_raw"], H=info["H"],
                            sigma_clean=info["sigma"]))
@@ -309,10 +313,14 @@ def run_heldout(cleaned, cfg, progress=True) -> dict:
     sizes = {(si, j): len(p["x"]) for si, _, planes, _, _ in seqs for j, p in enumerate(planes)}
     msizes = {si: len(planes) for si, _, planes, _, _ in seqs}
     n_of = {(si, regime): n for si, _, _, _, ns in seqs for regime, n in ns}
+    cal = ex.load_experiment("calibration")
     for (si, j, regime, method), a in sorted(acc.items(), key=lambda kv: tuple(map(str, kv[0]))):
         e = np.concatenate(a["e"]) if a["e"] else np.array([])
         v = np.concatenate(a["nees"]) if a["nees"] else np.array([])
         v = v[np.isfinite(v)]
+        n, m = n_of[si, regime], msizes[si]
+        k = 2 * m * n - 8 * m if method in cfg.joint else 2 * n - 8  # σ̂'s dof: pooled or the plane's
+        cov = cal.coverage(v, cal.quantiles(k)) if v.size else {c: float("nan") for c in COVERAGE_KEYS}
         cells.append(dict(
             sequence=names[si], plane=j, m=msizes[si], regime=regime, n=n_of[si, regime], method=method,
             points=sizes[si, j],
@@ -323,7 +331,7 @@ def run_heldout(cleaned, cfg, progress=True) -> dict:
             e_rms=float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
             nees_median=float(np.median(v)) if v.size else float("nan"),
             nees_mean=float(np.mean(v)) if v.size else float("nan"),
-            nees_points=int(v.size),
+            nees_points=int(v.size), nees_dof=k, **cov,
         ))
     pp = {name: {str(j): np.nanmean(a, axis=0).tolist() for j, a in d.items()} for name, d in per_point.items()}
     return dict(cells=cells, per_point=pp, seconds_joint=t_joint, seconds_single=t_single,
@@ -336,21 +344,25 @@ def run_heldout(cleaned, cfg, progress=True) -> dict:
 
 
 def calibration_rerun(cleaned, cfg) -> dict:
-    """The calibration experiment's real-data protocol on the same planes, raw and cleaned."""
+    """The calibration experiment's real-data protocol on the same planes: `duplicates` (the
+    labelled points as the files give them, exact duplicates included), `raw` (deduplicated)
+    and `cleaned` (deduplicated and trimmed at k·σ̂): the two simple remedies for heavy tails
+    measured side by side (NEES quantiles and the 90/95/99 % coverage)."""
     cal = ex.load_experiment("calibration")
     key = jax.random.key(SEED + 5)
     out = {}
     planes = [(seq["name"], p) for seq in cleaned for p in seq["planes"] if p["n_distinct"] >= cal.MIN_POINTS]
-    for variant in ("raw", "cleaned"):
+    for variant in ("duplicates", "raw", "cleaned"):
         rows = []
         for n_fit in cfg.calib_n_fits:
             q_all, h_all = [], []
             for j, (_, p) in enumerate(planes):
-                valid = np.ones(p["n_distinct"], bool) if variant == "raw" else p["keep"]
+                x, xp = (p["x_raw"], p["xp_raw"]) if variant == "duplicates" else (p["x"], p["xp"])
+                valid = p["keep"] if variant == "cleaned" else np.ones(len(x), bool)
                 if valid.sum() < max(cal.MIN_POINTS, n_fit + 1):
                     continue
                 P = cal.N_PAD
-                x, xp = p["x"][:P], p["xp"][:P]
+                x, xp = x[:P], xp[:P]
                 v = np.zeros(P, bool)
                 v[:len(x)] = valid[:P]
                 q, held, s2 = cal.run_trials(jax.random.fold_in(key, 1000 * n_fit + j), _pad(x, P),
@@ -362,7 +374,7 @@ def calibration_rerun(cleaned, cfg) -> dict:
             s = cal.summarize(np.concatenate(q_all), np.concatenate(h_all), ref)
             rows.append(dict(n_fit=n_fit, dof=k, planes=len(q_all), **{kk: s[kk] for kk in (
                 "points", "median", "median_se", "mean", "mean_se", "trimmed_mean", "trimmed_mean_se",
-                "coverage95")}, reference=ref))
+                *COVERAGE_KEYS)}, reference=ref))
         out[variant] = rows
     return out
 
@@ -405,13 +417,16 @@ def summarize(res, cfg) -> dict:
             from scipy import stats
 
             refs = [float(stats.f(2, k, scale=2.0).median()) if k > 0 else float("nan") for k in ks]
-            calib.append(dict(n=n, method=meth, planes=len(sel), nees_median=med,
+            w = np.array([c["nees_points"] for c in sel], float)
+            pooled = {kk: float(np.sum(w * np.array([c[kk] for c in sel])) / w.sum()) for kk in COVERAGE_KEYS}
+            calib.append(dict(n=n, method=meth, planes=len(sel), nees_median=med, **pooled,
                               reference_median=float(np.median(refs)),
                               ratio=float(np.median(np.array([c["nees_median"] for c in sel]) / np.array(refs)))))
     return dict(ratios=table, calibration=calib)
 
 
 def claims(res, cfg) -> list[ClaimRow]:
+    cal = ex.load_experiment("calibration")
     rows = []
     cl = res["cleanup"]
     lost = [p["n_distinct"] - p["n_clean"] for s in cl for p in s["planes"]]
@@ -446,10 +461,17 @@ def claims(res, cfg) -> list[ClaimRow]:
             f"the first-order covariance of {c['method']} is calibrated on held-out transfers "
             f"(n = {c['n']}; median NEES vs median of 2·F(2, k))",
             f"{c['planes']} planes: median of per-plane median NEES {c['nees_median']:.3f} (reference "
-            f"{c['reference_median']:.3f}); median ratio {c['ratio']:.3f}",
+            f"{c['reference_median']:.3f}); median ratio {c['ratio']:.3f}; held-out coverage 90/95/99 % "
+            f"(pooled): {cal.coverage_text(c)}",
             ex.verdict([(c["ratio"] - 1.0, 0.0)], 0.15)))
     cr = res["calibration_rerun"]
-    for raw, cln in zip(cr["raw"], cr["cleaned"], strict=True):
+    for dup, raw, cln in zip(cr["duplicates"], cr["raw"], cr["cleaned"], strict=True):
+        rows.append(ClaimRow(
+            f"heavier tails than Gaussian: held-out coverage of the 90/95/99 % ellipses of the "
+            f"transfer covariance (NEES ≤ quantile of 2·F(2, {raw['dof']}), n_fit = {raw['n_fit']}, "
+            f"{raw['planes']} planes); remedies: deduplication, trimming at k·σ̂",
+            f"with duplicates {cal.coverage_text(dup)}; deduplicated {cal.coverage_text(raw)}; "
+            f"deduplicated and trimmed {cal.coverage_text(cln)}", None))
         ref = raw["reference"]["median"]
         rows.append(ClaimRow(
             f"calibration experiment: label outliers inflate σ̂ and push the real-data median NEES "
@@ -457,7 +479,8 @@ def claims(res, cfg) -> list[ClaimRow]:
             f"on cleaned planes it is within 10 %",
             f"raw {raw['planes']} planes: {raw['median']:.3f} ± {raw['median_se']:.3f} "
             f"({100 * (raw['median'] / ref - 1):+.0f}%); cleaned: {cln['median']:.3f} ± {cln['median_se']:.3f} "
-            f"({100 * (cln['median'] / ref - 1):+.0f}%), mean {cln['mean']:.3f} (ref {raw['reference']['mean']:.3f})",
+            f"({100 * (cln['median'] / ref - 1):+.0f}%), mean {cln['mean']:.3f} (ref {raw['reference']['mean']:.3f}); "
+            f"coverage 90/95/99 %: raw {cal.coverage_text(raw)}, cleaned {cal.coverage_text(cln)}",
             ex.verdict([(cln["median"] - ref, cln["median_se"])], 0.10 * ref)))
     return rows
 
@@ -512,7 +535,7 @@ def run(cfg: Config, progress=True) -> dict:
     t0 = time.perf_counter()
     rerun = calibration_rerun(cleaned, cfg)
     t_cal = time.perf_counter() - t0
-    cleanup = [dict(name=s["name"], planes=[{k: v for k, v in p.items() if k not in ("x", "xp", "keep")}
+    cleanup = [dict(name=s["name"], planes=[{k: v for k, v in p.items() if k not in _ARRAYS}
                                             | {"kept_rows": np.flatnonzero(p["keep"]).tolist()}
                                             for p in s["planes"]]) for s in cleaned]
     res = dict(cleanup=cleanup, noise=noise, separation=sep, heldout=heldout, calibration_rerun=rerun,

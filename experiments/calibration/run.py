@@ -51,6 +51,7 @@ MIN_POINTS = 30
 TRIM = 0.05
 QQ_PROBS = np.linspace(0.005, 0.995, 199)
 HIST_EDGES = np.linspace(0.0, 16.0, 65)  # histogram of NEES (last count: ≥ 16)
+COVERAGE_LEVELS = (0.90, 0.95, 0.99)  # coverage of the reference's quantile ellipses
 
 SCENE_PRESETS = {
     "well_spread": "single_plane",
@@ -156,8 +157,31 @@ def f_reference(k: int) -> dict:
         "mean": float(dist.mean()) if k is None or k > 2 else float("inf"),
         "median": float(dist.median()),
         "trimmed_mean": float(np.trapezoid(dist.ppf(u), u) / (1 - 2 * TRIM)),
-        "q95": float(dist.ppf(0.95)),
+        **quantiles(k),
     }
+
+
+def quantiles(k: int | None) -> dict:
+    """`q90`, `q95`, `q99`: the quantiles of 2·F(2, k) (χ²₂ for k = None) bounding the 90/95/99 %
+    ellipses `NEES ≤ q` (all NaN for k ≤ 0)."""
+    if k is not None and k <= 0:
+        return {f"q{round(100 * p)}": float("nan") for p in COVERAGE_LEVELS}
+    dist = stats.chi2(2) if k is None else stats.f(2, k, scale=2.0)
+    return {f"q{round(100 * p)}": float(dist.ppf(p)) for p in COVERAGE_LEVELS}
+
+
+def coverage(nees: np.ndarray, ref: dict) -> dict:
+    """`coverage90/95/99`: the fraction of `nees` values inside the reference's 90/95/99 %
+    ellipse (`NEES ≤ q_p` of 2·F(2, k), or of χ²₂ with the true σ); a Gaussian with the right
+    covariance gives p each. Heavier tails than Gaussian show first at 99 %."""
+    v = np.asarray(nees, float)
+    return {f"coverage{round(100 * p)}": float(np.mean(v <= ref[f"q{round(100 * p)}"]))
+            for p in COVERAGE_LEVELS}
+
+
+def coverage_text(s: dict) -> str:
+    """`a / b / c`: the 90/95/99 % coverages of a `summarize` (or `coverage`) dict."""
+    return " / ".join(f"{s[f'coverage{round(100 * p)}']:.3f}" for p in COVERAGE_LEVELS)
 
 
 def summarize(nees: np.ndarray, held: np.ndarray, ref: dict) -> dict:
@@ -176,7 +200,7 @@ def summarize(nees: np.ndarray, held: np.ndarray, ref: dict) -> dict:
         "median_se": ex.batch_se(np.median, trials),
         "trimmed_mean": float(_trimmed(v)),
         "trimmed_mean_se": ex.batch_se(_trimmed, trials),
-        "coverage95": float(np.mean(v <= ref["q95"])),
+        **coverage(v, ref),
         "quantiles": np.quantile(v, QQ_PROBS).tolist(),
         "hist": np.append(np.histogram(v, HIST_EDGES)[0], np.sum(v >= HIST_EDGES[-1])).tolist(),
         "reference": ref,
@@ -348,7 +372,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
     for n_fit in cfg.n_fits:
         sel = [r for r in syn_rows if r["n_fit"] == n_fit]
         parts = [f"{r['scene']} σ={r['sigma']:g}: {r['nees_sigma_true']['mean']:.3f} ± "
-                 f"{r['nees_sigma_true']['mean_se']:.3f} (cov95 {r['nees_sigma_true']['coverage95']:.3f})"
+                 f"{r['nees_sigma_true']['mean_se']:.3f} (coverage 90/95/99 %: {coverage_text(r['nees_sigma_true'])})"
                  for r in sel]
         ok = verdict([(r["nees_sigma_true"]["mean"] - 2.0, r["nees_sigma_true"]["mean_se"])
                       for r in sel if r["scene"] == "well_spread"], 0.05 * 2.0)
@@ -375,7 +399,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
             f"{r['planes']} planes: median {a['median']:.3f} ± {a['median_se']:.3f}; "
             f"{int(100 * TRIM)}%-trimmed mean {a['trimmed_mean']:.3f} ± {a['trimmed_mean_se']:.3f} "
             f"(reference {ref['trimmed_mean']:.3f}); raw mean {a['mean']:.2f} (reference "
-            f"{ref['mean']:.3f}; outliers included); 95% coverage {a['coverage95']:.3f}",
+            f"{ref['mean']:.3f}; outliers included); coverage 90/95/99 %: {coverage_text(a)}",
             _within(a["median"], a["median_se"], ref["median"], 0.10),
         ))
         c = r.get("clean")
@@ -387,7 +411,7 @@ def claims(res: dict, cfg: Config) -> list[ClaimRow]:
                 f"{c['planes']} planes (bonhall, unihouse, …): mean {c['mean']:.3f} ± "
                 f"{c['mean_se']:.3f}, median {c['median']:.3f} ± {c['median_se']:.3f} (reference "
                 f"{ref['median']:.3f}), trimmed mean {c['trimmed_mean']:.3f} (reference "
-                f"{ref['trimmed_mean']:.3f}), 95% coverage {c['coverage95']:.3f}",
+                f"{ref['trimmed_mean']:.3f}), coverage 90/95/99 %: {coverage_text(c)}",
                 _within(c["mean"], c["mean_se"], ref["mean"], 0.10),
             ))
     return out
