@@ -105,10 +105,11 @@ def matches_figure(x, xp, labels, *, images=None, image_size=None, errors=None, 
 
 
 def ellipse_magnification(covs, *, k: float = 2.0, area: float, n: int) -> float:
-    """The factor that makes the median k-σ ellipse of `covs` (q, 2, 2) about a third of the
-    typical spacing between `n` points spread over `area` px² (`sqrt(area / n)`), rounded down
-    to 1, 2 or 5 × 10ᵏ and never below 1: ellipses large enough to see, small enough to leave
-    the points visible (500 matches on a 640 × 480 image: a median radius of ≈ 8 px).
+    """The factor that makes the median k-σ semi-major axis of `covs` (q, 2, 2) about 0.4 of the
+    typical spacing between `n` points spread over `area` px² (`sqrt(area / n)`), rounded to
+    the nearest 1, 2 or 5 × 10ᵏ (in log scale) and never below 1: ellipses large enough to see,
+    small enough to leave the points visible (500 matches on a 640 × 480 image: a median radius
+    of ≈ 10 px).
 
     **Returns:** the factor (1.0 when `covs` is empty or the ellipses are large already)."""
     covs = np.asarray(covs, float).reshape(-1, 2, 2)
@@ -116,12 +117,13 @@ def ellipse_magnification(covs, *, k: float = 2.0, area: float, n: int) -> float
         return 1.0
     semi = k * np.sqrt(np.maximum(np.linalg.eigvalsh(0.5 * (covs + covs.transpose(0, 2, 1)))[:, -1], 0.0))
     med = float(np.median(semi[np.isfinite(semi)])) if np.isfinite(semi).any() else 0.0
-    target = np.sqrt(area / n) / 3.0
+    target = 0.4 * np.sqrt(area / n)
     if not med > 0 or target <= med:
         return 1.0
     raw = target / med
     e = 10.0 ** np.floor(np.log10(raw))
-    return float(max(m * e for m in (1, 2, 5) if m * e <= raw))
+    nice = [m * e for m in (1, 2, 5, 10)]
+    return float(max(1.0, min(nice, key=lambda f: abs(np.log(f / raw)))))
 
 
 #: labels of the worst matches in [`result_figure`][]
@@ -132,8 +134,9 @@ def result_figure(result, x, xp, *, images=None, image_size=None, k: float = 2.0
                   n_worst: int = N_WORST, title=None):
     """Draw a result of `hetero_h.estimate.estimate_matches` on the two views, side by side.
 
-    View 1: the matches, inliers coloured by plane, rejected matches (flagged by the outlier
-    rule, or on no plane) as black crosses. View 2: the same, the transferred points `π(H x)`
+    View 1: the matches, inliers coloured by plane, rejected matches as crosses: black for
+    those flagged by the outlier rule, grey for those on no plane (negative label, or left out
+    by `--detect`). View 2: the same (smaller dots), the transferred points `π(H x)`
     of every inlier with its k-σ ellipse (the covariance of `π(H x)` from `H`'s and `x`'s
     noise, `hetero_h.estimate`), magnified by [`ellipse_magnification`][] (the factor is
     written on the figure), a line from `π(H x)` to `x'`; the `n_worst` largest symmetric
@@ -147,8 +150,8 @@ def result_figure(result, x, xp, *, images=None, image_size=None, k: float = 2.0
     - `k`: ellipse size in standard deviations; `n_worst`; `title` (default: a summary).
 
     **Returns:** the matplotlib figure. Its artists carry `gid`s for tests and scripts:
-    `"inliers"` and `"rejected"` (one scatter of each per view), `"ellipses"`, `"worst"` (the
-    labels of view 2).
+    `"inliers"`, `"flagged"` and `"unassigned"` (one scatter of each per view), `"ellipses"`,
+    `"worst"` (the labels of view 2).
     """
     import jax.numpy as jnp
     from matplotlib import patheffects
@@ -173,10 +176,12 @@ def result_figure(result, x, xp, *, images=None, image_size=None, k: float = 2.0
         r = np.asarray(p["rows"], int)
         plane_of[r] = i
         err[r] = p["symmetric_transfer_error"]
-    rejected = plane_of < 0
+    unassigned = plane_of < 0
+    flagged = np.zeros(N, bool)
     for p in result["planes"]:
         if p["outliers"]:
-            rejected[np.asarray(p["outliers"], int)] = True
+            flagged[np.asarray(p["outliers"], int)] = True
+    rejected = unassigned | flagged
     for i, p in enumerate(result["planes"]):
         r = np.asarray(p["rows"], int)
         r = r[~rejected[r]]
@@ -192,6 +197,7 @@ def result_figure(result, x, xp, *, images=None, image_size=None, k: float = 2.0
     n_in = int((~rejected).sum())
     size = float(np.clip(5000.0 / max(N, 1), 9.0, 30.0))
     outline = [patheffects.withStroke(linewidth=2.0, foreground="white")]
+    thin = [patheffects.withStroke(linewidth=1.6, foreground="0.9")]
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.2))
     scale = ellipse_magnification(np.concatenate(covs) if covs else np.zeros((0, 2, 2)), k=k,
                                   area=h * w, n=N)
@@ -213,10 +219,13 @@ def result_figure(result, x, xp, *, images=None, image_size=None, k: float = 2.0
                                              colors=ecolor, linewidths=0.6, alpha=0.8))
             uncertainty_ellipses(ax, m2, np.concatenate(covs), k=k, scale=scale, colors=ecolor,
                                  linewidths=0.7, gid="ellipses")
-        ax.scatter(pts[~rejected, 0], pts[~rejected, 1], s=size, c=colors[~rejected],
-                   edgecolors="white", linewidths=0.6, gid="inliers", zorder=3)
-        ax.scatter(pts[rejected, 0], pts[rejected, 1], s=1.6 * size, c="k", marker="x",
-                   linewidths=1.0, gid="rejected", zorder=4, path_effects=outline)
+        ax.scatter(pts[~rejected, 0], pts[~rejected, 1], s=size if v == 0 else 0.5 * size,
+                   c=colors[~rejected], edgecolors="white", linewidths=0.6 if v == 0 else 0.3,
+                   gid="inliers", zorder=3)
+        ax.scatter(pts[unassigned, 0], pts[unassigned, 1], s=1.2 * size, c="0.45", marker="x",
+                   linewidths=0.9, gid="unassigned", zorder=4, path_effects=thin)
+        ax.scatter(pts[flagged, 0], pts[flagged, 1], s=1.6 * size, c="k", marker="x",
+                   linewidths=1.1, gid="flagged", zorder=4, path_effects=outline)
         for j in worst:
             left = pts[j, 0] > 0.75 * w  # keep the label inside the frame
             t = ax.annotate(f"#{j}: {err[j]:.1f} px", pts[j], xytext=(-4 if left else 4, 4),
@@ -227,14 +236,17 @@ def result_figure(result, x, xp, *, images=None, image_size=None, k: float = 2.0
         ax.set_ylim(h, 0)
         ax.set_aspect("equal")
         ax.tick_params(labelsize=7)
-    axes[0].set_title(f"view 1: {n_in} inliers (coloured by plane), {int(rejected.sum())} rejected (×)",
-                      fontsize=9)
+    axes[0].set_title(f"view 1: {n_in} inliers (coloured by plane), {int(flagged.sum())} flagged, "
+                      f"{int(unassigned.sum())} on no plane", fontsize=9)
     axes[1].set_title(f"view 2: x' and π(Hx) with {k:g}σ ellipses, magnified {scale:g}×", fontsize=9)
     for i, p in enumerate(result["planes"]):
         axes[0].scatter([], [], s=20, color=f"C{i % 10}",
                         label=f"plane {p['label']}: {p['n']} matches, σ̂ {p['sigma_hat']:.2f} px")
-    axes[0].scatter([], [], s=20, c="k", marker="x", label="rejected (> outlier rule, or no plane)")
-    fig.legend(loc="lower center", bbox_to_anchor=(0.5, 0.025), ncol=min(4, len(result["planes"]) + 1),
+    rule = f"> {result.get('outlier_k', 5):g}σ" if "outlier_k" in result else "outlier rule"
+    axes[0].scatter([], [], s=20, c="k", marker="x", label=f"flagged (sym. transfer error {rule})")
+    axes[0].scatter([], [], s=20, c="0.55", marker="x", label="on no plane (label < 0, or --detect)",
+                    path_effects=thin)
+    fig.legend(loc="lower center", bbox_to_anchor=(0.5, 0.025), ncol=min(4, len(result["planes"]) + 2),
                fontsize=7, frameon=False)
     fig.text(0.5, 0.005, f"ellipses: {k:g}σ of π(Hx) (H and x noise), magnified {scale:g}× · labels: the "
              f"{len(worst)} largest symmetric transfer errors of the matches on a plane (#row in the "
