@@ -198,7 +198,7 @@ def _versions() -> dict:
 # output
 
 
-def _figure(result, x, xp, path, images=None):
+def _figure(result, x, xp, path, *, images=None):
     """`hetero_h.plot.result_figure` of the result, saved to `path`."""
     from ._experiment_plot import pyplot
     from .plot import result_figure
@@ -278,7 +278,8 @@ def write_result(result: dict, x, xp, out_dir, *, figure: bool = True, images=No
             fd, tmp = tempfile.mkstemp(prefix=".matches.", suffix=".png", dir=out_dir)
             os.close(fd)
             temps.append(tmp)
-            _figure(result, np.asarray(x), np.asarray(xp), tmp, images)
+            kw = {} if images is None else dict(images=images)  # `_figure(result, x, xp, path)` as before
+            _figure(result, np.asarray(x), np.asarray(xp), tmp, **kw)
             final.append(out_dir / "matches.png")
         fd, tmp = tempfile.mkstemp(prefix=".result.", suffix=".json", dir=out_dir)
         temps.append(tmp)

@@ -127,3 +127,152 @@ def test_reproduce_jobs_gives_the_same_report(tmp_path, monkeypatch):
     for bad in ("0", "-1", "two"):
         with pytest.raises(SystemExit):
             cli.main(["reproduce", "--jobs", bad, "--out", str(tmp_path / "bad")])
+
+
+# --------------------------------------------------------------------------------------------
+# `hetero-h bench --help`, `estimate --images`, `show RESULT_DIR`, `show MATCHES` (issue 26).
+# Compile budget: one single-plane fit of 40 points (the shape of tests/test_estimate.py).
+
+
+def test_bench_help_names_the_command(capfd):
+    """`hetero-h bench --help` runs benchmarks/run.py, whose usage names the command."""
+    assert cli.main(["bench", "--help"]) == 0
+    out = capfd.readouterr().out
+    assert out.startswith("usage: hetero-h bench ") and "usage: run.py" not in out
+    assert "--quick" in out
+
+
+N_PLANE = 40
+
+
+def _pair(tmp_path):
+    """40 matches of one plane (3 of them gross outliers), 2 more on no plane (label −1), and
+    two 480 × 640 images."""
+    import numpy as np
+    from _scenes import apply_h
+
+    rng = np.random.default_rng(26)
+    H = np.array([[0.9, 0.05, 30.0], [-0.04, 0.95, 15.0], [1e-4, -5e-5, 1.0]])
+    x = rng.uniform(40, 600, (N_PLANE + 2, 2))
+    x[:, 1] *= 0.7
+    xp = apply_h(H, x) + rng.normal(scale=0.5, size=x.shape)
+    x = x + rng.normal(scale=0.5, size=x.shape)
+    xp[[4, 9, 30]] += [[40.0, -25.0], [-30.0, 30.0], [0.0, 45.0]]
+    labels = np.r_[np.zeros(N_PLANE, int), [-1, -1]]
+    path = tmp_path / "pair.csv"
+    np.savetxt(path, np.c_[x, xp, labels], delimiter=",", header="x,y,xp,yp,plane", comments="",
+               fmt="%.10g")
+    from hetero_h._experiment_plot import pyplot
+
+    img = np.zeros((480, 640, 3))
+    img[..., 1] = np.linspace(0, 1, 640)
+    for name in ("A.png", "B.png"):
+        pyplot().imsave(tmp_path / name, img)
+    return x, xp, labels, path
+
+
+def _by_gid(fig, gid):
+    return [a for ax in fig.axes for a in ax.get_children() if a.get_gid() == gid]
+
+
+def _counts(fig):
+    """Points drawn per gid in each view, the ellipses, the labelled worst rows."""
+    out = {}
+    for v, ax in enumerate(fig.axes[:2]):
+        for gid in ("inliers", "flagged", "unassigned"):
+            (c,) = [a for a in ax.collections if a.get_gid() == gid]
+            out[gid, v] = len(c.get_offsets())
+    (ell,) = _by_gid(fig, "ellipses")
+    out["ellipses"] = len(ell.get_paths())
+    out["worst"] = sorted(int(t.get_text().split(":")[0][1:]) for t in _by_gid(fig, "worst"))
+    return out
+
+
+def test_estimate_images_figure_and_show_round_trip(tmp_path, capsys):
+    """`estimate --images A B --out DIR` draws inliers, flagged and unassigned matches apart
+    (counts from result.json), one ellipse per inlier magnified by the factor written on the
+    figure, the 5 worst rows labelled; result.json keeps the matches, configuration, seed and
+    versions, and `show DIR` redraws the same figure from it alone."""
+    import numpy as np
+
+    from hetero_h import estimate as est
+    from hetero_h.plot import N_WORST, ellipse_magnification, result_figure
+
+    x, xp, labels, path = _pair(tmp_path)
+    out = tmp_path / "res"
+    cmd = ["estimate", str(path), "--out", str(out), "--seed", "3", "--images",
+           str(tmp_path / "A.png"), str(tmp_path / "B.png")]
+    assert cli.main(cmd) == 0
+    assert (out / "matches.png").stat().st_size > 20_000
+    res, x2, xp2 = est.read_result(out)
+    np.testing.assert_allclose(x2, x, atol=1e-7)
+    np.testing.assert_allclose(xp2, xp, atol=1e-7)
+    assert res["matches"]["labels"] == labels.tolist() and res["image_size"] == [480, 640]
+    assert res["seed"] == 3 and res["config"]["seed"] == 3 and res["config"]["method"] == "auto"
+    assert res["config"]["images"] == [str((tmp_path / n).resolve()) for n in ("A.png", "B.png")]
+    assert set(res["versions"]) >= {"hetero_h", "jax", "numpy", "python", "code"}
+    (p,) = res["planes"]
+    assert p["outliers"] == [4, 9, 30] and res["n_unassigned"] == 2
+
+    fig = result_figure(res, x2, xp2, image_size=res["image_size"])
+    c = _counts(fig)
+    for v in (0, 1):
+        assert c["inliers", v] == N_PLANE - 3 and c["flagged", v] == 3 and c["unassigned", v] == 2
+    assert c["ellipses"] == N_PLANE - 3
+    e = np.asarray(p["symmetric_transfer_error"])
+    assert c["worst"] == sorted(np.argsort(-e)[:N_WORST].tolist())  # rows of the file = rows here
+    texts = " ".join(t.get_text() for t in fig.texts) + fig.axes[1].get_title()
+    # the factor on the figure is ellipse_magnification of the drawn covariances
+    (ell,) = _by_gid(fig, "ellipses")
+    import hetero_h as hh
+
+    keep = np.setdiff1d(p["rows"], p["outliers"])
+    S = hh.transfer_covariance(np.asarray(p["H"]), np.asarray(p["covariance"]), x[keep],
+                               point_cov=np.broadcast_to(p["sigma_used"] ** 2 * np.eye(2), (keep.size, 2, 2)))
+    scale = ellipse_magnification(np.asarray(S), area=480 * 640, n=len(x))
+    assert f"magnified {scale:g}×" in texts and scale >= 1
+    from hetero_h._experiment_plot import pyplot
+
+    pyplot().close(fig)
+
+    # show RESULT_DIR: the figure again (the images from the result's config), elsewhere
+    again = tmp_path / "again.png"
+    assert cli.main(["show", str(out), "--out", str(again)]) == 0
+    assert again.stat().st_size > 20_000 and "wrote" in capsys.readouterr().out
+    # a directory without result.json, or --images without --out: messages, exit status 2
+    assert cli.main(["show", str(tmp_path / "nothing")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert cli.main(["estimate", str(path), "--images", "A.png", "B.png"]) == 2
+    assert "give --out DIR" in capsys.readouterr().err
+
+
+def test_show_matches_with_images(tmp_path, monkeypatch, capsys):
+    """`show MATCHES --images A B` draws a user's pair by plane label (no estimation): every
+    match in each view, the unlabelled ones apart; default output MATCHES with .png."""
+    _, _, _, path = _pair(tmp_path)
+    fig = cli._show_matches(path, None, [tmp_path / "A.png", tmp_path / "B.png"])
+    for ax in fig.axes[:2]:
+        sizes = [len(c.get_offsets()) for c in ax.collections]
+        assert sorted(sizes) == [2, N_PLANE]  # grey: no plane; plane 0
+        assert ax.get_images()  # drawn on the image
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["show", "pair.csv", "--images", "A.png", "B.png"]) == 0
+    assert (tmp_path / "pair.png").stat().st_size > 10_000
+    assert cli.main(["show", "pair.csv", "--images", "A.png", "missing.png"]) == 2
+    assert "missing.png: no such image file" in capsys.readouterr().err
+    assert cli.main(["show", "adelaidermf"]) == 2  # a sequence name is needed
+    assert "needs a sequence name" in capsys.readouterr().err
+
+
+def test_ellipse_magnification_direct():
+    """Median 2σ semi-axis 2 px, 500 points on 640 × 480: target 0.4·sqrt(614.4) = 9.9 px,
+    ratio 4.96 → 5; never below 1; 1 for no ellipses."""
+    import numpy as np
+
+    from hetero_h.plot import ellipse_magnification
+
+    covs = np.broadcast_to(np.eye(2), (500, 2, 2))
+    assert ellipse_magnification(covs, k=2.0, area=640 * 480, n=500) == 5.0
+    assert ellipse_magnification(covs, k=2.0, area=640 * 480, n=20) == 20.0  # ratio 24.8
+    assert ellipse_magnification(400 * covs, k=2.0, area=640 * 480, n=500) == 1.0
+    assert ellipse_magnification(np.zeros((0, 2, 2)), area=1.0, n=5) == 1.0
