@@ -143,6 +143,19 @@ def test_bench_help_names_the_command(capfd):
 
 
 N_PLANE = 40
+IMAGES = ("view1.png", "view2.png")
+
+
+def _readme_commands() -> list[list[str]]:
+    """The `hetero-h` command lines of the README's section on `hetero-h estimate`."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    m = re.search(r"## Your own matches: `hetero-h estimate`.*?```bash\n(.*?)```", text, re.S)
+    assert m, "README lost its hetero-h estimate example"
+    return [shlex.split(line)[1:] for line in m.group(1).splitlines() if line.startswith("hetero-h ")]
 
 
 def _pair(tmp_path):
@@ -159,14 +172,14 @@ def _pair(tmp_path):
     x = x + rng.normal(scale=0.5, size=x.shape)
     xp[[4, 9, 30]] += [[40.0, -25.0], [-30.0, 30.0], [0.0, 45.0]]
     labels = np.r_[np.zeros(N_PLANE, int), [-1, -1]]
-    path = tmp_path / "pair.csv"
+    path = tmp_path / "matches.csv"
     np.savetxt(path, np.c_[x, xp, labels], delimiter=",", header="x,y,xp,yp,plane", comments="",
                fmt="%.10g")
     from hetero_h._experiment_plot import pyplot
 
     img = np.zeros((480, 640, 3))
     img[..., 1] = np.linspace(0, 1, 640)
-    for name in ("A.png", "B.png"):
+    for name in IMAGES:
         pyplot().imsave(tmp_path / name, img)
     return x, xp, labels, path
 
@@ -188,28 +201,30 @@ def _counts(fig):
     return out
 
 
-def test_estimate_images_figure_and_show_round_trip(tmp_path, capsys):
-    """`estimate --images A B --out DIR` draws inliers, flagged and unassigned matches apart
-    (counts from result.json), one ellipse per inlier magnified by the factor written on the
-    figure, the 5 worst rows labelled; result.json keeps the matches, configuration, seed and
-    versions, and `show DIR` redraws the same figure from it alone."""
+def test_estimate_images_figure_and_show_round_trip(tmp_path, capsys, monkeypatch):
+    """The README's `estimate --images A B --out DIR` draws inliers, flagged and unassigned
+    matches apart (counts from result.json), one ellipse per inlier magnified by the factor
+    written on the figure, the 5 worst rows labelled; result.json keeps the matches,
+    configuration, seed and versions, and `show DIR` redraws the figure from it alone."""
     import numpy as np
 
     from hetero_h import estimate as est
     from hetero_h.plot import N_WORST, ellipse_magnification, result_figure
 
     x, xp, labels, path = _pair(tmp_path)
-    out = tmp_path / "res"
-    cmd = ["estimate", str(path), "--out", str(out), "--seed", "3", "--images",
-           str(tmp_path / "A.png"), str(tmp_path / "B.png")]
-    assert cli.main(cmd) == 0
+    monkeypatch.chdir(tmp_path)
+    cmd, show, _ = _readme_commands()[3:6]
+    assert cmd[:2] == ["estimate", "matches.csv"] and cmd[cmd.index("--images") + 1:][:2] == list(IMAGES)
+    out = tmp_path / cmd[cmd.index("--out") + 1]
+    assert cli.main(cmd) == 0  # the README's example, as written
     assert (out / "matches.png").stat().st_size > 20_000
     res, x2, xp2 = est.read_result(out)
     np.testing.assert_allclose(x2, x, atol=1e-7)
     np.testing.assert_allclose(xp2, xp, atol=1e-7)
     assert res["matches"]["labels"] == labels.tolist() and res["image_size"] == [480, 640]
-    assert res["seed"] == 3 and res["config"]["seed"] == 3 and res["config"]["method"] == "auto"
-    assert res["config"]["images"] == [str((tmp_path / n).resolve()) for n in ("A.png", "B.png")]
+    assert res["seed"] == 0 and res["config"]["seed"] == 0 and res["config"]["method"] == "auto"
+    assert res["config"]["images"] == [str((tmp_path / n).resolve()) for n in IMAGES]
+    assert res["config"]["matches"] == str(path.resolve())
     assert set(res["versions"]) >= {"hetero_h", "jax", "numpy", "python", "code"}
     (p,) = res["planes"]
     assert p["outliers"] == [4, 9, 30] and res["n_unassigned"] == 2
@@ -236,29 +251,32 @@ def test_estimate_images_figure_and_show_round_trip(tmp_path, capsys):
     pyplot().close(fig)
 
     # show RESULT_DIR: the figure again (the images from the result's config), elsewhere
-    again = tmp_path / "again.png"
-    assert cli.main(["show", str(out), "--out", str(again)]) == 0
-    assert again.stat().st_size > 20_000 and "wrote" in capsys.readouterr().out
+    assert show[:2] == ["show", str(out.relative_to(tmp_path)) + "/"] and cli.main(show) == 0
+    assert (tmp_path / show[-1]).stat().st_size > 20_000 and "wrote" in capsys.readouterr().out
     # a directory without result.json, or --images without --out: messages, exit status 2
     assert cli.main(["show", str(tmp_path / "nothing")]) == 2
     assert "no such file" in capsys.readouterr().err
-    assert cli.main(["estimate", str(path), "--images", "A.png", "B.png"]) == 2
+    assert cli.main(["estimate", str(path), "--images", *IMAGES]) == 2
     assert "give --out DIR" in capsys.readouterr().err
 
 
 def test_show_matches_with_images(tmp_path, monkeypatch, capsys):
-    """`show MATCHES --images A B` draws a user's pair by plane label (no estimation): every
-    match in each view, the unlabelled ones apart; default output MATCHES with .png."""
+    """The README's `show MATCHES --images A B` draws a user's pair by plane label (no
+    estimation): every match in each view, the unlabelled ones apart; default output MATCHES
+    with .png."""
     _, _, _, path = _pair(tmp_path)
-    fig = cli._show_matches(path, None, [tmp_path / "A.png", tmp_path / "B.png"])
+    fig = cli._show_matches(path, None, [tmp_path / n for n in IMAGES])
     for ax in fig.axes[:2]:
         sizes = [len(c.get_offsets()) for c in ax.collections]
         assert sorted(sizes) == [2, N_PLANE]  # grey: no plane; plane 0
         assert ax.get_images()  # drawn on the image
     monkeypatch.chdir(tmp_path)
-    assert cli.main(["show", "pair.csv", "--images", "A.png", "B.png"]) == 0
-    assert (tmp_path / "pair.png").stat().st_size > 10_000
-    assert cli.main(["show", "pair.csv", "--images", "A.png", "missing.png"]) == 2
+    cmd = _readme_commands()[5]
+    assert cmd[:2] == ["show", "matches.csv"] and cli.main(cmd) == 0  # the README's example
+    assert (tmp_path / cmd[-1]).stat().st_size > 10_000
+    assert cli.main(["show", "matches.csv", "--images", *IMAGES]) == 0  # default: MATCHES .png
+    assert (tmp_path / "matches.png").stat().st_size > 10_000
+    assert cli.main(["show", "matches.csv", "--images", IMAGES[0], "missing.png"]) == 2
     assert "missing.png: no such image file" in capsys.readouterr().err
     assert cli.main(["show", "adelaidermf"]) == 2  # a sequence name is needed
     assert "needs a sequence name" in capsys.readouterr().err

@@ -72,6 +72,29 @@ def test_outputs_exist_and_are_finite(run):
     assert len(run["rows"]) >= 5 and all(m for _, m, _ in run["rows"])
 
 
+
+def _coverages(d):
+    return [d[f"coverage{p}"] for p in (90, 95, 99)]
+
+
+def test_coverage_fields(run):
+    """Coverage of the 90/95/99 % ellipses: in [0, 1] and ordered, per held-out cell (with the
+    σ̂ dof of the cell), pooled in the summary, and for the three variants of the calibration
+    rerun (duplicates, deduplicated, cleaned); the claim rows quote them."""
+    res = load(run["results_path"])["results"]
+    groups = [c for c in res["heldout"]["cells"] if c["nees_points"]] + res["summary"]["calibration"]
+    groups += [r for v in ("duplicates", "raw", "cleaned") for r in res["calibration_rerun"][v]]
+    for d in groups:
+        c = _coverages(d)
+        assert all(0.0 <= v <= 1.0 for v in c) and c[0] <= c[1] <= c[2], d
+    for c in res["heldout"]["cells"]:
+        assert c["nees_dof"] == (2 * c["n"] - 8 if c["method"] == "normalized_dlt" else 2 * c["m"] * (c["n"] - 4))
+    (dup,), (raw,) = res["calibration_rerun"]["duplicates"], res["calibration_rerun"]["raw"]
+    assert dup["points"] >= raw["points"]  # the duplicates are held out too
+    measured = " ".join(m for _, m, _ in run["rows"])
+    assert "coverage 90/95/99 %" in measured and "with duplicates" in measured
+
+
 def test_cleanup_subset_and_deterministic(run):
     res = load(run["results_path"])["results"]
     for s, again, distinct in zip(res["cleanup"], run["again"], run["distinct"], strict=True):

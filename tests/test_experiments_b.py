@@ -101,11 +101,46 @@ def test_calibration_tiny(runs):
     assert abs(t["median"] - 2 * math.log(2)) < K * t["median_se"]
     assert h["reference"]["median"] == pytest.approx(8 * (2 ** 0.25 - 1))
     assert abs(h["median"] - h["reference"]["median"]) < K * h["median_se"]
+    for s in (t, h):
+        _check_coverage(s)
     if "skipped" in res["real"]:
         assert "not found" in res["real"]["skipped"]
     else:
         (rr,) = res["real"]["rows"]
         assert rr["planes"] >= 1 and finite(rr["all"])
+        _check_coverage(rr["all"])
+    measured = " ".join(m for _, m, _ in runs["calibration"]["rows"])
+    assert "coverage 90/95/99 %: " in measured
+
+
+def _check_coverage(s):
+    """Coverage fractions in [0, 1], ordered 90 ≤ 95 ≤ 99 (nested ellipses), quantiles too."""
+    c = [s[f"coverage{p}"] for p in (90, 95, 99)]
+    assert all(0.0 <= v <= 1.0 for v in c) and c[0] <= c[1] <= c[2]
+    q = [s["reference"][f"q{p}"] for p in (90, 95, 99)]
+    assert q[0] < q[1] < q[2]
+
+
+def test_coverage_direct():
+    """`coverage` against a direct count on a small case: χ²₂ quantiles 4.605 / 5.991 / 9.210
+    (−2 ln(1 − p)), NEES 1, 5, 7, 10 → 1/4, 2/4, 3/4; 2·F(2, 8) has wider ellipses; and
+    `summarize` pools the held-out points only."""
+    import numpy as np
+    from scipy import stats
+
+    cal = ex.load_experiment("calibration")
+    ref = cal.quantiles(None)
+    for p in (90, 95, 99):
+        assert ref[f"q{p}"] == pytest.approx(-2 * math.log(1 - p / 100))
+    assert cal.coverage(np.array([1.0, 5.0, 7.0, 10.0]), ref) == {
+        "coverage90": 0.25, "coverage95": 0.5, "coverage99": 0.75}
+    f8 = cal.quantiles(8)
+    assert f8["q99"] == pytest.approx(2 * stats.f.ppf(0.99, 2, 8)) and f8["q99"] > ref["q99"]
+    nees = np.array([[1.0, 5.0, 50.0], [7.0, 10.0, 0.1]])
+    held = np.array([[True, True, False], [True, True, False]])
+    s = cal.summarize(nees, held, cal.f_reference(None))
+    assert (s["coverage90"], s["coverage95"], s["coverage99"]) == (0.25, 0.5, 0.75)
+    assert cal.coverage_text(s) == "0.250 / 0.500 / 0.750"
 
 
 def test_references():
