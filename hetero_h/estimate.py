@@ -227,6 +227,20 @@ def read_images(paths) -> tuple:
     return tuple(out)
 
 
+def _check_frames(x, xp, imgs, paths) -> None:
+    """A warning when more than 10 % of a view's points lie outside its image: the views or
+    the images swapped, or the coordinates scaled."""
+    import warnings
+
+    for v, (pts, img, p) in enumerate(zip((x, xp), imgs, paths, strict=True)):
+        h, w = img.shape[:2]
+        out = np.mean((pts[:, 0] < -0.5) | (pts[:, 0] > w - 0.5) | (pts[:, 1] < -0.5) | (pts[:, 1] > h - 0.5))
+        if out > 0.1:
+            warnings.warn(f"{p}: {100 * out:.0f} % of the view-{v + 1} points lie outside this "
+                          f"{w}×{h} image; check the order of --images (view 1, then view 2) and "
+                          "that the matches are in pixels of these images", stacklevel=3)
+
+
 def read_result(out_dir) -> tuple[dict, np.ndarray, np.ndarray]:
     """`(result, x, xp)` of a directory written by `hetero-h estimate --out DIR` (its
     `result.json`, which holds the matches). **Raises:** `FileNotFoundError`, `ValueError`
@@ -337,6 +351,8 @@ def run_file(path, *, plane_column=None, method: str = "auto", sigma=None, out_d
     if sigma is not None and not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
         raise ValueError(f"--sigma must be a positive number of pixels, got {sigma!r}")
     x, xp, labels = read_matches(path, plane_column=plane_column)
+    if imgs is not None:
+        _check_frames(x, xp, imgs, images)
     if detect is not None:
         if np.unique(labels).size > 1:
             raise ValueError(f"{path}: --detect {detect} is for unlabelled matches, but the file has plane "

@@ -294,3 +294,16 @@ def test_ellipse_magnification_direct():
     assert ellipse_magnification(covs, k=2.0, area=640 * 480, n=20) == 20.0  # ratio 24.8
     assert ellipse_magnification(400 * covs, k=2.0, area=640 * 480, n=500) == 1.0
     assert ellipse_magnification(np.zeros((0, 2, 2)), area=1.0, n=5) == 1.0
+
+
+def test_estimate_images_of_another_size_warn(tmp_path):
+    """Matches far outside an image given with --images: a warning that names the file."""
+    import numpy as np
+
+    from hetero_h import estimate as est
+    from hetero_h._experiment_plot import pyplot
+
+    _, _, _, path = _pair(tmp_path)
+    pyplot().imsave(tmp_path / "small.png", np.zeros((100, 120, 3)))
+    with pytest.warns(UserWarning, match=r"small\.png: \d+ % of the view-2 points lie outside"):
+        est.run_file(path, out_dir=tmp_path / "o", images=[tmp_path / IMAGES[0], tmp_path / "small.png"])
