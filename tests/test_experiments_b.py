@@ -136,8 +136,8 @@ def test_coverage_direct():
         "coverage90": 0.25, "coverage95": 0.5, "coverage99": 0.75}
     f8 = cal.quantiles(8)
     assert f8["q99"] == pytest.approx(2 * stats.f.ppf(0.99, 2, 8)) and f8["q99"] > ref["q99"]
-    nees = np.array([[1.0, 5.0, 50.0], [7.0, 10.0, 0.1]])
-    held = np.array([[True, True, False], [True, True, False]])
+    nees = np.array([[1.0, 5.0, 7.0, 10.0, 50.0], [10.0, 7.0, 5.0, 1.0, 0.1]])
+    held = np.array([[True] * 4 + [False]] * 2)
     s = cal.summarize(nees, held, cal.f_reference(None))
     assert (s["coverage90"], s["coverage95"], s["coverage99"]) == (0.25, 0.5, 0.75)
     assert cal.coverage_text(s) == "0.250 / 0.500 / 0.750"
