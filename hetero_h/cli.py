@@ -262,9 +262,8 @@ def cmd_estimate(args) -> int:
 def cmd_show(args) -> int:
     """`hetero-h show adelaidermf NAME`, `show RESULT_DIR` or `show MATCHES [--images A B]`."""
     from . import estimate as est
-    from ._experiment_plot import pyplot, save_figure
+    from ._experiment_plot import pyplot
 
-    layout = True  # save_figure's tight layout; result_figure lays itself out
     try:
         if args.target == "adelaidermf" and not Path(args.target).exists():
             if args.name is None:
@@ -281,7 +280,7 @@ def cmd_show(args) -> int:
             from .plot import result_figure
 
             fig = result_figure(result, x, xp, images=images, image_size=result.get("image_size"))
-            default, layout = Path(args.target) / "matches.png", False
+            default = Path(args.target) / "matches.png"
         else:
             fig = _show_matches(Path(args.target), args.plane_column, args.images)
             default = Path(args.target).with_suffix(".png")
@@ -290,11 +289,8 @@ def cmd_show(args) -> int:
         return 2
     out = args.out or default
     out.parent.mkdir(parents=True, exist_ok=True)
-    if layout:
-        out = save_figure(fig, out)
-    else:
-        fig.savefig(out, dpi=110)
-        pyplot().close(fig)
+    fig.savefig(out, dpi=110)  # both figures lay themselves out (a legend below the panels)
+    pyplot().close(fig)
     print(f"wrote {out}")
     return 0
 
