@@ -275,8 +275,14 @@ def cmd_show(args) -> int:
                              "`show adelaidermf NAME`")
         elif Path(args.target).is_dir():
             result, x, xp = est.read_result(args.target)
-            paths = args.images or (result.get("config") or {}).get("images")
-            images = est.read_images(paths) if paths else None
+            saved = (result.get("config") or {}).get("images")
+            images = est.read_images(args.images) if args.images else None
+            if images is None and saved:
+                try:
+                    images = est.read_images(saved)
+                except (FileNotFoundError, ValueError) as err:  # moved since: draw on the frame
+                    print(f"hetero-h show: {err}; drawing on the image frame (give --images A B)",
+                          file=sys.stderr)
             from .plot import result_figure
 
             fig = result_figure(result, x, xp, images=images, image_size=result.get("image_size"))

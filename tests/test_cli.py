@@ -253,6 +253,11 @@ def test_estimate_images_figure_and_show_round_trip(tmp_path, capsys, monkeypatc
     # show RESULT_DIR: the figure again (the images from the result's config), elsewhere
     assert show[:2] == ["show", str(out.relative_to(tmp_path)) + "/"] and cli.main(show) == 0
     assert (tmp_path / show[-1]).stat().st_size > 20_000 and "wrote" in capsys.readouterr().out
+    # the images moved since: a note, the figure on the image frame
+    (tmp_path / IMAGES[1]).rename(tmp_path / "moved.png")
+    assert cli.main(["show", str(out), "--out", str(tmp_path / "frame.png")]) == 0
+    assert "no such image file" in capsys.readouterr().err and (tmp_path / "frame.png").exists()
+    (tmp_path / "moved.png").rename(tmp_path / IMAGES[1])
     # a directory without result.json, or --images without --out: messages, exit status 2
     assert cli.main(["show", str(tmp_path / "nothing")]) == 2
     assert "no such file" in capsys.readouterr().err
