@@ -27,10 +27,13 @@ Protocol (no setting is tuned per sequence; see README.md beside this file):
 4. **Calibration of the joint estimate.** For the weighted and ML routes (`return_cov=True`,
    pooled σ̂ with `k = 2N − 8m` dof) and the normalised DLT (σ̂ of the plane, `k = 2n − 8`),
    NEES of the held-out transfers `rᵀ S⁻¹ r`, `S = transfer_covariance(H, C, x, σ̂² I) + σ̂² I`,
-   against the median of 2·F(2, k) (the calibration experiment's reference).
+   against the median of 2·F(2, k) (the calibration experiment's reference), and the coverage
+   of its 90/95/99 % ellipses (`coverage90/95/99` per cell, pooled in the summary).
 5. **The calibration claim on cleaned planes.** The calibration experiment's real-data part
    (random `n_fit`-point normalised-DLT fits, NEES of the rest of the plane) rerun on the same
-   planes raw and cleaned, with its own functions (`experiments/calibration/run.py`).
+   planes with duplicates, deduplicated ("raw") and cleaned, with its own functions
+   (`experiments/calibration/run.py`): the two simple remedies for heavy tails, measured by
+   their 90/95/99 % coverage.
 """
 
 import dataclasses

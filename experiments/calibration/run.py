@@ -24,6 +24,9 @@ held-out residual to first order), NEES_k / 2 ~ F(2, k): mean 2k/(k − 2) = 2(2
   the reference 2·F(2, k) (the raw mean is reported too). Skipped with a message if the data
   are absent.
 
+Coverage: the fraction of held-out points inside the 90/95/99 % ellipse of the reference
+(`NEES ≤` its 90/95/99 % quantile; `coverage90/95/99`), where heavier tails than Gaussian show first.
+
 Standard errors are taken over whole trials (all held-out points of a trial share σ̂ and `Ĥ`):
 for the mean from the per-trial means, for the median and trimmed mean by batch means. The whole
 run takes a few minutes at most, so it is not checkpointed.
