@@ -32,7 +32,9 @@ from .geometry import sampson_error as sampson_error
 from .geometry import symmetric_transfer_error as symmetric_transfer_error
 from .geometry import transfer as transfer
 from .geometry import transfer_error as transfer_error
+from .kcr import JointBound as JointBound
 from .kcr import kcr_bound as kcr_bound
+from .kcr import kcr_bound_joint as kcr_bound_joint
 from .noise_level import NoiseLevel as NoiseLevel
 from .noise_level import estimate_noise_level as estimate_noise_level
 from .normalization import normalization_inverse as normalization_inverse

@@ -37,7 +37,7 @@ from .normalization import Frame, representative, representative_tangent
 
 _HI = jax.lax.Precision.HIGHEST
 
-__all__ = ["kcr_bound"]
+__all__ = ["JointBound", "kcr_bound", "kcr_bound_joint"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -197,3 +197,8 @@ def _kcr(H, x, xp, w, Pi, rows):
     G = fr.tangent(ht)
     V = G @ Vt @ G.T
     return 0.5 * (V + V.T)
+
+
+# the bound of the consistent multi-plane model (its own module; it uses the blocks above)
+from ._kcr_joint import JointBound as JointBound  # noqa: E402
+from ._kcr_joint import kcr_bound_joint as kcr_bound_joint  # noqa: E402
