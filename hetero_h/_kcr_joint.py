@@ -84,7 +84,7 @@ class _Pose(eqx.Module):
     R: Array  # (3, 3)
     t: Array  # (3,) unit
     N: Array  # (m, 3)
-    residual: Array  # () max relative misfit of unit(R + t N_iᵀ) to unit(K₂⁻¹ H_i K₁)
+    residual: Array  # () ‖Y Yᵀ − I‖/2: how far the rows N_tᵀ R are from orthonormal
     violations: Array  # () planes with det(R + t N_iᵀ) ≤ 0 plus kept points behind camera 1
 
 
@@ -148,8 +148,8 @@ def kcr_bound_joint(
             raise ValueError(f"Hs: not consistent with one pair of views (H_i ≃ A + b w_iᵀ): relative misfit "
                              f"{float(out.residual):.2g} > {_CONSISTENCY_TOL:g}; pass the true homographies")
         if Ks is not None and not float(out.pose.residual) <= _CONSISTENCY_TOL:
-            raise ValueError(f"K1, K2: K2⁻¹ H_i K1 is not of the form R + t N_iᵀ (relative misfit "
-                             f"{float(out.pose.residual):.2g}): the intrinsics do not calibrate Hs")
+            raise ValueError(f"K1, K2: K2⁻¹ H_i K1 is not of the form R + t N_iᵀ (rows of N_tᵀ R off "
+                             f"orthonormal by {float(out.pose.residual):.2g}): the intrinsics do not calibrate Hs")
         if Ks is not None and int(out.pose.violations):
             raise ValueError(f"K1, K2: no pose puts every plane in front of both cameras "
                              f"({int(out.pose.violations)} violations of det(R + t N_iᵀ) > 0, N_iᵀ K1⁻¹x > 0)")
@@ -227,9 +227,11 @@ def _true_pose(Hs, b, K1, K2, x, mask) -> _Pose:
         s = jnp.einsum("ja,mjk,ak->m", Nt, G, sy * Y) / 2  # N_tᵀ G_i = s_i N_tᵀ R
         N = st * (jnp.einsum("mji,j->mi", G, t) / s[:, None] - R.T @ t)
         bad = jnp.sum(1.0 + N @ (R.T @ (st * t)) <= 0) + jnp.sum(mask & (jnp.einsum("mnk,mk->mn", rays, N) <= 0))
-        fit = jax.vmap(_representative)(R[None] + (st * t)[None, :, None] * N[:, None, :])
-        res = jnp.max(jnp.linalg.norm((fit - G * jnp.sign(s)[:, None, None]).reshape(-1, 9), axis=1))
         return _Pose(R, st * t, N, res, bad)
+
+    # the rows of Y are those of a rotation only when K1, K2 calibrate the Hs (then every G_i is
+    # s_i (R + t N_iᵀ) exactly: the t-row is absorbed by N_i whatever R is)
+    res = jnp.linalg.norm(Y @ Y.T - jnp.eye(2, dtype=Y.dtype)) / 2
 
     cands = [candidate(sy, st) for sy in (1.0, -1.0) for st in (1.0, -1.0)]
     best = jnp.argmin(jnp.stack([c.violations for c in cands]))
