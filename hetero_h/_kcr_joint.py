@@ -71,11 +71,11 @@ class JointBound(eqx.Module):
       ([`hetero_h.pose.rotation_vector`][]); rank 5 + 3m, `(0, t, 0)` in its null space.
     """
 
-    H: Float[Array, "9m 9m"]
+    H: Float[Array, "9*m 9*m"]
     per_plane: Float[Array, "m 9 9"]
-    H_normalized: Float[Array, "9m 9m"]
+    H_normalized: Float[Array, "9*m 9*m"]
     frame: Frame
-    pose: Float[Array, "p p"] | None
+    pose: Float[Array, "6+3*m 6+3*m"] | None
 
 
 class _Pose(eqx.Module):

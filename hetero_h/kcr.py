@@ -19,6 +19,10 @@ pixel-representative parameterisation).
 
 The small dense linear algebra (2×2 inverses, the tangent-space pseudo-inverse) is that of
 `hetero_h._linalg`.
+
+**Several planes.** [`kcr_bound_joint`][] is the bound of the consistent multi-plane model
+`H_i ≃ A + b w_iᵀ` (and of the calibrated pose), built on the per-point blocks below; it
+lives in `hetero_h._kcr_joint` and is re-exported here. For one plane it is `kcr_bound`.
 """
 
 import functools

@@ -1,0 +1,126 @@
+"""Efficiency of the joint estimators against the KCR bound of the consistent model (issue 27
+item 3): Monte Carlo MSE of `joint_homographies(method="ml")` and `"weighted"` over
+`trace(kcr_bound_joint)`, per scene.
+
+    python benchmarks/kcr_joint_check.py [--scenes 20] [--trials 300] [--sigma 1.0] [--seed 0]
+
+Scenes of the SPEC §5 protocol (`SceneConfig.szpak()`: 4 planes × 50 points, every point
+visible; scene `k` from `jax.random.key(seed + k)`, the invisible ones skipped), i.i.d. noise of
+`sigma` px on all four coordinates, `trials` draws per scene (the same draws for both
+estimators). Each estimator is one `jax.jit` of a `lax.map` of `joint_homographies(...,
+throw=False)` over the draws (single instances, no batched LAPACK; compiled once, all scenes
+share the shape); draws whose status is not OK are left out and counted.
+
+The error is measured in the jointly normalised frame of the noise-free points (SPEC §3: the
+Hartley frame; `JointBound.frame`, fixed per scene): `e_i = rep(T' Ĥ_i T⁻¹) − rep(T' H_i T⁻¹)`
+(unit Frobenius norm, the sign of the truth), `MSE = mean over draws of Σ_i ‖e_i‖²`, against
+`tr JointBound.H_normalized`. The same in the pixel representative (`JointBound.H`) is printed
+beside it (SPEC §3 warns that the pixel chart leaves the first-order regime). Per scene the
+ratio and its standard error `sd(Σ_i ‖e_i‖²) / √trials / tr`; over the scenes the median, the
+range, and the mean of the ratios with the standard error `√(Σ s.e.²) / scenes` (the noise of
+the Monte Carlo only; the scenes are the population, not a sample of it).
+"""
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
+
+start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see _jaxcompat)
+
+import hetero_h as hh  # noqa: E402
+from hetero_h import synthetic as syn  # noqa: E402
+
+METHODS = ("ml", "weighted")
+
+
+def _estimator(method, sigma):
+    def one(a):
+        x, xp, mask = a
+        Hs, info = hh.joint_homographies((x, xp, mask), method=method, sigma=sigma, throw=False, return_info=True)
+        return Hs, info.status
+
+    return jax.jit(lambda x, xp, mask: jax.lax.map(one, (x, xp, mask)))
+
+
+def _to_frame(Hs, fr):
+    """`rep(T' H T⁻¹)` of a stack (..., 3, 3), flattened (..., 9)."""
+    G = jnp.einsum("ab,...bc,cd->...ad", fr.Tp, Hs, fr.Ti)
+    G = G / jnp.linalg.norm(G, axis=(-2, -1), keepdims=True)
+    return (G * jnp.sign(jnp.linalg.det(G))[..., None, None]).reshape(*G.shape[:-2], 9)
+
+
+def _sq_errors(H_est, H_true):
+    """Σ_i ‖e_i‖² per draw for unit vectors (T, m, 9) against (m, 9), sign-aligned."""
+    s = jnp.sign(jnp.sum(H_est * H_true, axis=-1, keepdims=True))
+    return jnp.sum((s * H_est - H_true) ** 2, axis=(-2, -1))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=int, default=20)
+    ap.add_argument("--trials", type=int, default=300)
+    ap.add_argument("--sigma", type=float, default=1.0)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    hh.enable_compilation_cache()
+    cfg = syn.SceneConfig.szpak()
+    est = {m: _estimator(m, args.sigma) for m in METHODS}
+    t0 = time.time()
+    rows, k = [], args.seed
+    while len(rows) < args.scenes:
+        sc = syn.random_scene(jax.random.key(k), cfg)
+        k += 1
+        if not bool(np.all(sc.visible)):
+            continue
+        mask = jnp.ones(sc.x.shape[:2], bool)
+        B = hh.kcr_bound_joint(sc.Hs, (sc.x, sc.xp, mask), sigma=args.sigma)
+        noise = args.sigma * jax.random.normal(jax.random.key(10_000 + k), (args.trials, *sc.x.shape[:2], 4))
+        x, xp = sc.x + noise[..., :2], sc.xp + noise[..., 2:]
+        masks = jnp.broadcast_to(mask, (args.trials, *mask.shape))
+        ht_n = _to_frame(sc.Hs, B.frame)
+        ht_p = jax.vmap(hh.representative)(sc.Hs).reshape(-1, 9)
+        row, sqs = {"scene": k - 1}, {}
+        for m in METHODS:
+            Hs, status = est[m](x, xp, masks)
+            ok = np.asarray(status) == hh.Status.OK
+            for name, sq, tr in (("norm", _sq_errors(_to_frame(Hs, B.frame), ht_n), np.trace(B.H_normalized)),
+                                 ("pix", _sq_errors(Hs.reshape(args.trials, -1, 9), ht_p), np.trace(B.H))):
+                sqs[m, name] = np.where(ok, np.asarray(sq), np.nan)
+                sq = np.asarray(sq)[ok]
+                row[f"{m}_{name}"] = sq.mean() / tr
+                row[f"{m}_{name}_se"] = sq.std(ddof=1) / np.sqrt(sq.size) / tr
+            row[f"{m}_failed"] = int((~ok).sum())
+        d = sqs["weighted", "norm"] - sqs["ml", "norm"]  # paired: the same draws
+        d = d[np.isfinite(d)]
+        tr = np.trace(B.H_normalized)
+        row["diff"], row["diff_se"] = d.mean() / tr, d.std(ddof=1) / np.sqrt(d.size) / tr
+        rows.append(row)
+        print(f"scene {row['scene']:3d}: " + "  ".join(
+            f"{m} {row[m + '_norm']:.4f} ± {row[m + '_norm_se']:.4f} (pixels {row[m + '_pix']:.4f}, "
+            f"failed {row[m + '_failed']})" for m in METHODS) + f"  [{time.time() - t0:.0f} s]", flush=True)
+    print(f"\n{len(rows)} scenes × {args.trials} draws, σ = {args.sigma} px, {time.time() - t0:.0f} s\n")
+    print("| estimator | frame | mean MSE/tr(bound) ± s.e. | median | range | failed draws |")
+    print("|---|---|---|---|---|---|")
+    for m in METHODS:
+        for name, label in (("norm", "jointly normalised"), ("pix", "pixel representative")):
+            r = np.array([row[f"{m}_{name}"] for row in rows])
+            se = np.sqrt(np.sum(np.array([row[f"{m}_{name}_se"] for row in rows]) ** 2)) / len(rows)
+            print(f"| {m} | {label} | {r.mean():.4f} ± {se:.4f} | {np.median(r):.4f} | {r.min():.4f}–{r.max():.4f} | "
+                  f"{sum(row[m + '_failed'] for row in rows)} |")
+    d = np.array([row["diff"] for row in rows])
+    dse = np.sqrt(np.sum(np.array([row["diff_se"] for row in rows]) ** 2)) / len(rows)
+    print(f"\nweighted − ml (paired, normalised frame, in units of the bound): mean {d.mean():.4f} ± {dse:.4f}, "
+          f"median {np.median(d):.4f}, range {d.min():.4f}–{d.max():.4f}")
+    ses = np.array([row["ml_norm_se"] for row in rows])
+    print(f"\nper-scene s.e. (normalised frame, ml): median {np.median(ses):.4f}, range {ses.min():.4f}–{ses.max():.4f}")
+
+
+if __name__ == "__main__":
+    main()
