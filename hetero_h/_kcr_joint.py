@@ -24,7 +24,8 @@ points, one `T'` for all view-2 points, [`hetero_h.normalization.Frame`][]), whe
 conditioned; `D` maps to the pixel representatives (SPEC §1) or to the pose vector.
 
 **The true model from the `Hs`.** `b` is the translation direction of the `H̃_i`
-([`hetero_h.rank4.translation_direction`][], exact at consistent data), `A` the rank-1 fit of
+([`hetero_h.rank4.translation_direction`][], exact at consistent data; for parallel planes,
+where it is not defined, the planar homology of planes 0 and 1), `A` the rank-1 fit of
 the `N_bᵀ H̃_i` (`_joint_weighted._start_from_b`), `w_i` and the scales in closed form. For the
 pose (`m ≥ 2`): `t̂ ∝ K₂⁻¹ T'⁻¹ b`, and with `N_t` a basis of `t̂⊥` the rows `N_tᵀ R` are the
 rank-1 fit of the `N_tᵀ K₂⁻¹ H_i K₁` up to sign, the third row `t̂ᵀ R` their cross product; of
@@ -144,6 +145,9 @@ def kcr_bound_joint(
         Ks = (_intrinsics("K1", K1).astype(x.dtype), _intrinsics("K2", K2).astype(x.dtype))
     out = _joint_bound(Hs.astype(x.dtype), x, xp, mask, Pi, Ks)
     if val.is_concrete(out.residual):
+        if not np.isfinite(float(out.residual)):
+            raise ValueError("Hs: the translation direction is not determined (planes 0 and 1 equal, or "
+                             "no baseline: rank4.translation_direction); the bound needs it")
         if not float(out.residual) <= _CONSISTENCY_TOL:
             raise ValueError(f"Hs: not consistent with one pair of views (H_i ≃ A + b w_iᵀ): relative misfit "
                              f"{float(out.residual):.2g} > {_CONSISTENCY_TOL:g}; pass the true homographies")
@@ -195,6 +199,8 @@ def _homography_chart(ht):
 
     Ht = ht.reshape(m, 3, 3)
     b = rank4.translation_direction(Ht)
+    if m > 2:  # parallel planes: M has rank 2 (NaN), the homology of planes 0 and 1 still gives b
+        b = jnp.where(jnp.all(jnp.isfinite(b)), b, rank4._two_plane_translation(ht[:2])[0])
     gauge = _Gauge.make(b, _start_from_b(b, ht)[0])
     A0, b0 = gauge.ab(jnp.zeros(7, ht.dtype))
     s = jnp.einsum("mij,ij->m", Ht, A0, precision=_HI)  # ⟨H̃_i, A₀⟩ = s_i (A₀ unit, b₀ᵀA₀ = 0)
@@ -221,6 +227,9 @@ def _true_pose(Hs, b, K1, K2, x, mask) -> _Pose:
     Y = jnp.sqrt(2.0) * _rank1_fit(jnp.einsum("ja,mjk->mak", Nt, G).reshape(-1, 6).T)[1].reshape(2, 3)
     r3 = jnp.linalg.det(jnp.concatenate([Nt, t[:, None]], axis=1)) * jnp.cross(Y[0], Y[1])
     rays = jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1) @ K1i.T  # (m, n, 3)
+    # the rows of Y are those of a rotation only when K1, K2 calibrate the Hs (then every G_i is
+    # s_i (R + t N_iᵀ) exactly: the t-row is absorbed by N_i whatever R is)
+    res = jnp.linalg.norm(Y @ Y.T - jnp.eye(2, dtype=Y.dtype)) / 2
 
     def candidate(sy, st):
         R = Nt @ (sy * Y) + jnp.outer(t, r3)
@@ -229,9 +238,6 @@ def _true_pose(Hs, b, K1, K2, x, mask) -> _Pose:
         bad = jnp.sum(1.0 + N @ (R.T @ (st * t)) <= 0) + jnp.sum(mask & (jnp.einsum("mnk,mk->mn", rays, N) <= 0))
         return _Pose(R, st * t, N, res, bad)
 
-    # the rows of Y are those of a rotation only when K1, K2 calibrate the Hs (then every G_i is
-    # s_i (R + t N_iᵀ) exactly: the t-row is absorbed by N_i whatever R is)
-    res = jnp.linalg.norm(Y @ Y.T - jnp.eye(2, dtype=Y.dtype)) / 2
 
     cands = [candidate(sy, st) for sy in (1.0, -1.0) for st in (1.0, -1.0)]
     best = jnp.argmin(jnp.stack([c.violations for c in cands]))

@@ -208,6 +208,18 @@ def test_equals_dense_fisher_two_planes():
     assert _rel(B.pose, Vp) < 1e-8
 
 
+def test_parallel_planes_equal_dense_fisher(cov):
+    """All normals equal: the pair matrix has rank 2, yet the model is determined (b from the
+    homology of two planes)."""
+    sc = syn.random_scene(jax.random.key(5), syn.SceneConfig.szpak(n_planes=M, points_per_plane=N).replace(
+        tilt_range_deg=(0.0, 0.0)))
+    assert bool(np.all(sc.visible))
+    B = hh.kcr_bound_joint(sc.Hs, _padded(sc), point_cov=cov, K1=sc.K, K2=sc.Kp)
+    V, Vp = _dense(sc, cov)
+    assert _rel(B.H, V) < 1e-8
+    assert _rel(B.pose, Vp) < 1e-8
+
+
 def test_ranks_and_null_spaces(scene, bound):
     r = 3 * M + 7  # the rank in the jointly normalised frame (in pixels the spread is ~1e10)
     w = np.linalg.eigvalsh(np.asarray(bound.H_normalized))
