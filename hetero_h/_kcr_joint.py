@@ -127,7 +127,7 @@ def kcr_bound_joint(
     Eagerly, `ValueError` naming the argument for bad shapes, `Hs` not consistent with one
     pair of views (relative misfit above 1e-6) or not matching `planes` in number, `K1`, `K2`
     that do not calibrate the `Hs` (`K₂⁻¹ H_i K₁ ≄ R + t N_iᵀ`) or put points behind a camera.
-    Under `jit` (the core is one compiled program per shape) those checks are skipped.
+    Under `jit` or `vmap` (the core is one compiled program per shape) those checks are skipped.
     """
     Hs = val.homographies("Hs", Hs)
     x, xp, mask = val.planes(planes, min_points=4)
