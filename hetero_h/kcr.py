@@ -19,6 +19,10 @@ pixel-representative parameterisation).
 
 The small dense linear algebra (2×2 inverses, the tangent-space pseudo-inverse) is that of
 `hetero_h._linalg`.
+
+**Several planes.** [`kcr_bound_joint`][] is the bound of the consistent multi-plane model
+`H_i ≃ A + b w_iᵀ` (and of the calibrated pose), built on the per-point blocks below; it
+lives in `hetero_h._kcr_joint` and is re-exported here. For one plane it is `kcr_bound`.
 """
 
 import functools
@@ -37,7 +41,7 @@ from .normalization import Frame, representative, representative_tangent
 
 _HI = jax.lax.Precision.HIGHEST
 
-__all__ = ["kcr_bound"]
+__all__ = ["JointBound", "kcr_bound", "kcr_bound_joint"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -197,3 +201,8 @@ def _kcr(H, x, xp, w, Pi, rows):
     G = fr.tangent(ht)
     V = G @ Vt @ G.T
     return 0.5 * (V + V.T)
+
+
+# the bound of the consistent multi-plane model (its own module; it uses the blocks above)
+from ._kcr_joint import JointBound as JointBound  # noqa: E402
+from ._kcr_joint import kcr_bound_joint as kcr_bound_joint  # noqa: E402
