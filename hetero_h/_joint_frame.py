@@ -15,7 +15,7 @@ from jaxtyping import Array
 from . import _moments
 from . import _validation as val
 from ._linalg import cholesky_factor, householder_basis, mm, mv, pinv_stack, solve_lower, sqrt_psd
-from .covariance import _checked, _eq16_columns, _frame_moments
+from ._noise_jacobian import checked_points, eq16_columns, frame_moments
 from .dlt import moments_info_of
 from .noise_level import _noise_level_in_frame
 from .normalization import Frame
@@ -105,7 +105,7 @@ def _kron(fr: Frame):
 
 def _tangent_map(K, g):
     """`R` (9, 9), the Jacobian of `rep(K h)` at `K h = g` (9,): eq. 25 and the sign of
-    [`_representative`][] after `K` (`covariance._pixel_map`)."""
+    [`_representative`][] after `K` (`_noise_jacobian.pixel_map`)."""
     nrm = jnp.linalg.norm(g)
     gn = g / nrm
     return (_det_sign(g.reshape(3, 3)) / nrm) * (K - gn[:, None] * jnp.matmul(gn, K, precision=_HI)[None, :])
@@ -116,17 +116,17 @@ def _plane_analysis(x, xp, L, mask, joint: Frame) -> _PlaneAnalysis:
     normalised DLT of the kept points in its own frame, its eq. 16 noise Jacobian (the T-terms
     vanish with two rows) mapped to the pixel frame and to the joint frame (each the (9, 9)
     Jacobian of the change of frame and representative, `_tangent_map`, times the
-    pseudo-inverse `X` of the normal matrix, then `covariance._eq16_columns`), times the noise
+    pseudo-inverse `X` of the normal matrix, then `_noise_jacobian.eq16_columns`), times the noise
     factors `L` (n, 4, 4), and eq. 40's `‖ς‖²`, `‖Q‖_F²` from the normalised-frame Jacobian.
 
     What `normalized_dlt`, `normalized_dlt_noise_jacobian` and `estimate_noise_level` compute
     one by one (tested equal), and `rep(T_J' H T_J⁻¹)` with its Jacobian in the joint frame,
     without pixel-sized intermediates: the plane's normalised frame maps to the joint one as
     the frame `rel` of centroids `(c − c_J)/l_J` and scales `l/l_J`."""
-    x, xp, _, mask = _checked(x, xp, 2, mask)
+    x, xp, _, mask = checked_points(x, xp, 2, mask)
     n = x.shape[0]
     w = mask.astype(x.dtype)
-    mo = _frame_moments(x, xp, mask)
+    mo = frame_moments(x, xp, mask)
     v9, lam9, lam8, steps, conv, X = _moments.eigen_jacobian_kernel(mo.N)
     aux = jnp.stack([lam9, lam8, steps.astype(x.dtype), conv.astype(x.dtype)])
     status = moments_info_of(x, xp, mo, aux, v9, mask).status
@@ -145,13 +145,13 @@ def _plane_analysis(x, xp, L, mask, joint: Frame) -> _PlaneAnalysis:
         """`Ξ Π^{1/2}` (k, 4n) of the maps `R` (k, 9): Ξ_p L_p per point as four multiply-adds
         (a dot per point is slow), zero at padding whatever the padded factors hold (NaN too)."""
         k = R.shape[0]
-        X3 = _eq16_columns(xs, xps, frame, Ht, -jnp.matmul(R, X, precision=_HI), w).reshape(k, n, 4)
+        X3 = eq16_columns(xs, xps, frame, Ht, -jnp.matmul(R, X, precision=_HI), w).reshape(k, n, 4)
         return jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(k, 4 * n), 0.0)
 
     G = weighted(_tangent_map(frame.pixel_map(), frame.to_pixels(Ht).reshape(9)))
     # the joint frame's Jacobian and the normalised one (for eq. 40) from one pass
     R = jnp.concatenate([_tangent_map(Kr, gr), jnp.eye(9, dtype=x.dtype)])
-    Xi = _eq16_columns(xs, xps, frame, Ht, -jnp.matmul(R, X, precision=_HI), w)
+    Xi = eq16_columns(xs, xps, frame, Ht, -jnp.matmul(R, X, precision=_HI), w)
     X3 = Xi[:9].reshape(9, n, 4)
     Gt = jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(9, 4 * n), 0.0)
     Gt = jnp.where(ok, Gt, jnp.nan)

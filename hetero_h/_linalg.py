@@ -433,3 +433,11 @@ def sqrt_psd(C: Float[Array, "*batch k k"]) -> Float[Array, "*batch k k"]:
     k = C.shape[-1]
     flat = C.reshape((-1, k, k))
     return jax.vmap(_sqrt_psd_written_out)(flat).reshape(C.shape)
+
+
+def transfer_points(H, x):
+    """`π(H (x, 1))` (n, 2) for `H` (3, 3) and points `x` (n, 2): the homography applied to
+    points and dehomogenised (eq. 36), unchecked."""
+    xh = jnp.concatenate([x, jnp.ones_like(x[:, :1])], axis=1)
+    y = jnp.matmul(xh, H.T, precision=jax.lax.Precision.HIGHEST)
+    return y[:, :2] / y[:, 2:]

@@ -1,6 +1,8 @@
 """The compiled programs of one Monte Carlo chunk: the noisy points of its trials, their estimates
 and the moments of the finite ones, on one device or with the trial axis split over a 1-D mesh."""
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -9,6 +11,21 @@ from jax.flatten_util import ravel_pytree
 from jax.sharding import PartitionSpec as P
 
 _HI = jax.lax.Precision.HIGHEST
+
+
+class ChunkResult(NamedTuple):
+    """What one chunk of trials returns: `n` the count of finite estimates among the valid
+    trials, `mean` (d,) and the central sums `M2`, `S3`, `S4` (d, d) about it (one partial per
+    device, stacked (D, …), on a mesh), `bad` (chunk,) the valid trials whose estimate was not
+    finite, `Y` (chunk, d) the estimates when samples are stored, else `None`."""
+
+    n: jax.Array
+    mean: jax.Array
+    M2: jax.Array
+    S3: jax.Array
+    S4: jax.Array
+    bad: jax.Array
+    Y: jax.Array | None = None
 
 
 def _draw_block(noise, key, first, x, xp, count: int):
@@ -34,10 +51,7 @@ def _block_moments(estimator, noisy, valid, ref, align, samples: bool):
     M2 = jnp.matmul(D.T, D, precision=_HI)
     S3 = jnp.matmul(D2.T, D, precision=_HI)
     S4 = jnp.matmul(D2.T, D2, precision=_HI)
-    out = dict(n=n, mean=mean, M2=M2, S3=S3, S4=S4, bad=valid & ~ok)
-    if samples:
-        out["Y"] = Y
-    return out
+    return ChunkResult(n, mean, M2, S3, S4, valid & ~ok, Y if samples else None)
 
 
 @eqx.filter_jit
@@ -114,7 +128,8 @@ def _evaluate_sharded(estimator, noisy, n_valid, ref, align, samples: bool, mesh
         per = jax.tree_util.tree_leaves(noisy)[0].shape[0]
         pos = jax.lax.axis_index(ax) * per + jnp.arange(per)
         out = _block_moments(estimator, noisy, pos < n_valid, ref, align, samples)
-        return {k: jax.lax.all_gather(v, ax, tiled=k in ("bad", "Y")) for k, v in out.items()}
+        return ChunkResult(**{k: None if v is None else jax.lax.all_gather(v, ax, tiled=k in ("bad", "Y"))
+                              for k, v in out._asdict().items()})
 
     return _shard(local, mesh, [P(), P(ax), P(), P(), P()], P(), estimator, noisy, n_valid, ref,
                   align)

@@ -33,19 +33,21 @@ def gather_rounds(own: list, slots: int, processes: int, shapes) -> list:
     (a callable giving the result's shapes, for a process without a chunk); one all-gather."""
     from jax.experimental import multihost_utils as mh
 
-    pad = {k: np.zeros(v.shape, v.dtype) for k, v in (own[0] if own else shapes()).items()}
-    stacked = {k: np.stack([np.asarray(o[k]) for o in own] + [pad[k]] * (slots - len(own)))
+    first = own[0] if own else shapes()
+    kind = type(first)
+    pad = {k: np.zeros(v.shape, v.dtype) for k, v in first._asdict().items() if v is not None}
+    stacked = {k: np.stack([np.asarray(getattr(o, k)) for o in own] + [pad[k]] * (slots - len(own)))
                for k in pad}
     stacked["bad"] = stacked["bad"].astype(np.int8)
     allp = mh.process_allgather(stacked, tiled=False)  # (P, slots, ...)
-    return [{k: np.asarray(v)[j % processes, j // processes] for k, v in allp.items()}
+    return [kind(**{k: np.asarray(v)[j % processes, j // processes] for k, v in allp.items()})
             for j in range(slots * processes)]
 
 
 def fetch(out, sharded: bool):
     """A chunk's result on the host (a replicated sharded result: this process's first copy)."""
     if sharded:
-        out = {k: v.addressable_shards[0].data for k, v in out.items()}
+        out = jax.tree.map(lambda v: v.addressable_shards[0].data, out)
     return jax.device_get(out)
 
 

@@ -12,13 +12,18 @@ $$\\Delta v_9 = -\\sum_{i<9} v_i\\,\\frac{s_i\\,u_i^\\top \\Delta A\\, v_9
     (\\Delta A^\\top A + A^\\top \\Delta A)\\,v_9 ,$$
 
 finite whenever $s_8 > s_9$; at zero residual it is the report's eq. 16, $-A^+ \\Delta A v_9$.
+
+Also the design matrix `A` of eq. 10–11 (masked) and the status of its null vector as a DLT
+solution (`dlt_status`), shared by the estimators and their Jacobians.
 """
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-from ._linalg import _SVD_CHUNK, batched_by, jacobi_svd
+from . import _validation as val
+from ._linalg import _SVD_CHUNK, batched_by, jacobi_svd, singular_values
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -114,3 +119,55 @@ def _null_vector_jvp(primals, tangents):
     ds = jnp.sum(U[:, :k] * jnp.matmul(dA, V[:, :k], precision=_HI), axis=0)
     ds = jnp.concatenate([ds, jnp.zeros(s.shape[0] - k, s.dtype)])
     return (V[:, -1], s), (null_vector_tangent(dA, U, s, V), ds)
+
+
+def masked_design_matrix(x, xp, rows, mask=None):
+    """`A` of eq. 10–11; the rows of masked-out points are zero (they change neither the null
+    vector nor the non-zero singular values)."""
+    xh = jnp.concatenate([x, jnp.ones_like(x[:, :1])], axis=1)
+    z = jnp.zeros_like(xh)
+    u, v = xp[:, 0:1], xp[:, 1:2]
+    r1 = jnp.concatenate([z, -xh, v * xh], axis=1)
+    r2 = jnp.concatenate([xh, z, -u * xh], axis=1)
+    blocks = [r1, r2] if rows == 2 else [r1, r2, jnp.concatenate([-v * xh, u * xh, z], axis=1)]
+    A = jnp.stack(blocks, axis=1)
+    if mask is not None:
+        A = A * mask.astype(A.dtype)[:, None, None]
+    return A.reshape(-1, 9)
+
+
+def collinear(x, mask=None):
+    """Under `jit`: the (kept) points coincide or lie on one line (the eager test of
+    `_validation`), from the singular values of the centred point matrix."""
+    w = jnp.ones(x.shape[0], x.dtype) if mask is None else mask.astype(x.dtype)
+    k = jnp.maximum(jnp.sum(w), 1.0)
+    xz = x * w[:, None]
+    c = jnp.sum(xz, axis=0) / k
+    sp = singular_values((x - c) * w[:, None])
+    tol = val.degeneracy_tol(x.dtype)
+    scale = jnp.maximum(1.0, jnp.max(jnp.abs(xz)))
+    return ~(sp[0] > tol * scale * jnp.sqrt(k)) | ~(sp[1] > tol * sp[0])
+
+
+def dlt_status(x, xp, s, Hn, mask=None):
+    """`x`, `xp`: the caller's points (normalised ones are NaN when all coincide); `s`: singular
+    values of the design matrix solved; `Hn`: the solution in normalised coordinates.
+
+    DEGENERATE when the null direction is not determined (s8 ≈ 0), when the solution is a
+    singular matrix to within its accuracy (`(s8/s1)·(σ3/σ1 of Hn) ≈ 0`: the data of 3 of 4, or
+    all but one, collinear points with an unrelated partner), or when either view is collinear.
+    With a `mask`, only the kept points count (fewer than 4 kept: DEGENERATE)."""
+    x, xp = jax.lax.stop_gradient((x, xp))
+    keep = jnp.ones(x.shape[0], bool) if mask is None else mask
+    finite = jnp.all(jnp.isfinite(x) | ~keep[:, None]) & jnp.all(jnp.isfinite(xp) | ~keep[:, None])
+    if mask is not None:
+        x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
+    m = 2 * x.shape[0]
+    tol = 30.0 * np.sqrt(m) * float(jnp.finfo(s.dtype).eps)
+    sh = singular_values(Hn)
+    degenerate = (
+        ~(s[7] * sh[2] > tol * s[0] * sh[0]) | collinear(x, mask) | collinear(xp, mask) | (jnp.sum(keep) < 4)
+    )
+    return jnp.where(
+        ~finite, val.Status.NONFINITE_INPUT, jnp.where(degenerate, val.Status.DEGENERATE, val.Status.OK)
+    ).astype(jnp.int32)

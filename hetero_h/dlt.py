@@ -14,9 +14,8 @@ from jaxtyping import Array, Float, Int
 from . import _moments
 from . import _validation as val
 from ._eager import compiled_when_eager
-from ._linalg import singular_values
-from ._nullspace import null_vector_and_singular_values
-from .geometry import algebraic_residual, homogeneous
+from ._nullspace import dlt_status, masked_design_matrix, null_vector_and_singular_values
+from .geometry import algebraic_residual
 from .normalization import Frame, centroid_and_scale, normalize_points, representative
 
 _HI = jax.lax.Precision.HIGHEST
@@ -60,70 +59,18 @@ def design_matrix(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], rows: int = 2
     Any n ≥ 1 and any configuration (it is a matrix, not an estimate).
     """
     x, xp = val.point_pair(x, xp, min_points=1, general_position=False)
-    return _design_matrix(x, xp, val.rows_arg(rows))
-
-
-def _design_matrix(x, xp, rows, mask=None):
-    """`A` of eq. 10–11; the rows of masked-out points are zero (they change neither the null
-    vector nor the non-zero singular values)."""
-    xh = homogeneous(x)
-    z = jnp.zeros_like(xh)
-    u, v = xp[:, 0:1], xp[:, 1:2]
-    r1 = jnp.concatenate([z, -xh, v * xh], axis=1)
-    r2 = jnp.concatenate([xh, z, -u * xh], axis=1)
-    blocks = [r1, r2] if rows == 2 else [r1, r2, jnp.concatenate([-v * xh, u * xh, z], axis=1)]
-    A = jnp.stack(blocks, axis=1)
-    if mask is not None:
-        A = A * mask.astype(A.dtype)[:, None, None]
-    return A.reshape(-1, 9)
-
-
-def _collinear(x, mask=None):
-    """Under `jit`: the (kept) points coincide or lie on one line (the eager test of
-    `_validation`), from the singular values of the centred point matrix."""
-    w = jnp.ones(x.shape[0], x.dtype) if mask is None else mask.astype(x.dtype)
-    k = jnp.maximum(jnp.sum(w), 1.0)
-    xz = x * w[:, None]
-    c = jnp.sum(xz, axis=0) / k
-    sp = singular_values((x - c) * w[:, None])
-    tol = val.degeneracy_tol(x.dtype)
-    scale = jnp.maximum(1.0, jnp.max(jnp.abs(xz)))
-    return ~(sp[0] > tol * scale * jnp.sqrt(k)) | ~(sp[1] > tol * sp[0])
-
-
-def _status(x, xp, s, Hn, mask=None):
-    """`x`, `xp`: the caller's points (normalised ones are NaN when all coincide); `s`: singular
-    values of the design matrix solved; `Hn`: the solution in normalised coordinates.
-
-    DEGENERATE when the null direction is not determined (s8 ≈ 0), when the solution is a
-    singular matrix to within its accuracy (`(s8/s1)·(σ3/σ1 of Hn) ≈ 0`: the data of 3 of 4, or
-    all but one, collinear points with an unrelated partner), or when either view is collinear.
-    With a `mask`, only the kept points count (fewer than 4 kept: DEGENERATE)."""
-    x, xp = jax.lax.stop_gradient((x, xp))
-    keep = jnp.ones(x.shape[0], bool) if mask is None else mask
-    finite = jnp.all(jnp.isfinite(x) | ~keep[:, None]) & jnp.all(jnp.isfinite(xp) | ~keep[:, None])
-    if mask is not None:
-        x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
-    m = 2 * x.shape[0]
-    tol = 30.0 * np.sqrt(m) * float(jnp.finfo(s.dtype).eps)
-    sh = singular_values(Hn)
-    degenerate = (
-        ~(s[7] * sh[2] > tol * s[0] * sh[0]) | _collinear(x, mask) | _collinear(xp, mask) | (jnp.sum(keep) < 4)
-    )
-    return jnp.where(
-        ~finite, val.Status.NONFINITE_INPUT, jnp.where(degenerate, val.Status.DEGENERATE, val.Status.OK)
-    ).astype(jnp.int32)
+    return masked_design_matrix(x, xp, val.rows_arg(rows))
 
 
 def _solve(x, xp, rows, raw=None, mask=None):
     """Null vector of the design matrix as H (3, 3) (sign and scale of the SVD), and info.
 
     `raw`: the caller's points `(x, xp)` when `x`, `xp` are their normalised versions."""
-    v, s = null_vector_and_singular_values(_design_matrix(x, xp, rows, mask))
+    v, s = null_vector_and_singular_values(masked_design_matrix(x, xp, rows, mask))
     s = jax.lax.stop_gradient(s)
     H = v.reshape(3, 3)
     Hn = jax.lax.stop_gradient(H if raw is not None else _to_normalized(H, x, xp, mask))
-    return H, svd_info(_status(*(raw or (x, xp)), s, Hn, mask), s)
+    return H, svd_info(dlt_status(*(raw or (x, xp)), s, Hn, mask), s)
 
 
 def svd_info(status, s):
@@ -182,7 +129,7 @@ def moments_info(x, xp, xn, xpn, N, sc1, sc2, aux, v, mask=None):
 
 
 def _status_moments(n, finite, mo, lam9, lam8, converged, Hn):
-    """Status of the moments path, with no LAPACK call: as [`_status`][] but from closed forms
+    """Status of the moments path, with no LAPACK call: as [`dlt_status`][] but from closed forms
     (`n` the number of rows of the points, `finite` whether the kept points are finite, `mo`
     the [`_moments.Moments`][] of the points).
 

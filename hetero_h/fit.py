@@ -25,20 +25,18 @@ from jaxtyping import Array, Float, Int
 from . import _validation as val
 from . import estimators
 from ._eager import compiled_when_eager
-from ._linalg import adjugate
-from .covariance import (
-    _checked,
-    _inverse_transfer_jacobians,
-    _normalized_frame_jacobian,
-    _null_vector_jacobian,
-    _skip_t,
-    _transfer_jacobians,
-    homography_covariance,
-    point_noise_blocks,
-    propagate,
+from ._linalg import adjugate, transfer_points
+from ._noise_jacobian import (
+    checked_points,
+    inverse_transfer_jacobians,
+    normalized_frame_jacobian,
+    null_vector_jacobian,
+    point_transfer_jacobians,
+    skip_t,
 )
-from .dlt import _status, degenerate_message, svd_info
-from .geometry import _transfer
+from ._nullspace import dlt_status
+from .covariance import homography_covariance, point_noise_blocks, propagate
+from .dlt import degenerate_message, svd_info
 from .noise_level import NoiseLevel, _noise_level_in_frame
 from .normalization import Frame, representative, representative_tangent
 from .parameterization import to_h33
@@ -81,7 +79,7 @@ class Fit(eqx.Module):
         x = val.points("x", x, min_points=1)
         fr = self.frame.swapped() if inverse else self.frame
         Hn = self.Hn if not inverse else adjugate(self.Hn)
-        return fr.cp + fr.lp * _transfer(Hn, (x - fr.c) / fr.l)
+        return fr.cp + fr.lp * transfer_points(Hn, (x - fr.c) / fr.l)
 
     def transfer_covariance(
         self, x: Float[Array, "q 2"], *, point_noise: bool = True, inverse: bool = False, point_cov=None
@@ -105,9 +103,9 @@ class Fit(eqx.Module):
         c, l, lp = fr.c, fr.l, fr.lp  # a translation of the output view adds no variance
         xn = (x - c) / l
         if inverse:
-            G, D = _inverse_transfer_jacobians(self.Hn, xn)
+            G, D = inverse_transfer_jacobians(self.Hn, xn)
         else:
-            G, D = _transfer_jacobians(self.Hn, xn)
+            G, D = point_transfer_jacobians(self.Hn, xn)
         n = self.Xn.shape[1] // 4
         GX = jnp.einsum("qak,knc->qanc", G, self.Xn.reshape(9, n, 4), precision=_HI)
         out = lp**2 * propagate(GX, self.point_cov)
@@ -153,17 +151,17 @@ def _duplicates(x, xp, mask):
 
 def _normalized_dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
     """`(H, Xi, info, (frame, Hn, Xn))` of the normalised DLT, natively in its frame."""
-    nj = _normalized_frame_jacobian(x, xp, rows, exact, mask, with_t_terms=not _skip_t(rows, exact, False))
+    nj = normalized_frame_jacobian(x, xp, rows, exact, mask, with_t_terms=not skip_t(rows, exact, False))
     Xi = nj.pixel(nj.total)
     H = representative(nj.frame.to_pixels(nj.Ht))
     return H, Xi, nj.info, (nj.frame, nj.Ht, nj.total.reshape(9, -1))
 
 
 def _dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
-    v9, Xr, s = _null_vector_jacobian(x, xp, rows, exact, mask)
+    v9, Xr, s = null_vector_jacobian(x, xp, rows, exact, mask)
     s = jax.lax.stop_gradient(s)
     Hn = jax.lax.stop_gradient(Frame.of(x, xp, mask).to_normalized(v9.reshape(3, 3)))
-    info = svd_info(_status(x, xp, s, Hn, mask), s)
+    info = svd_info(dlt_status(x, xp, s, Hn, mask), s)
     return representative(v9.reshape(3, 3)), representative_tangent(v9, Xr).reshape(9, -1), info, None
 
 
@@ -261,7 +259,7 @@ def fit(
     est = estimators.get(method)  # the registry; the module is imported on demand
     throw = val.throw_arg(throw)
     val.point_pair(x, xp, min_points=5, mask=mask)  # first: σ̂ needs 5 points, not the DLT's 4
-    x, xp, rows, mask = _checked(x, xp, options.get("rows", 2), mask)
+    x, xp, rows, mask = checked_points(x, xp, options.get("rows", 2), mask)
     n = x.shape[0]
     dup, mask0 = _duplicates(x, xp, mask), mask
     n_dup = jnp.sum(dup).astype(jnp.int32)

@@ -3,12 +3,11 @@
 All functions take a single instance: `H` (3, 3), `x`, `xp` (n, 2) pixels, `xp ~ H x`.
 """
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _validation as val
-from ._linalg import adjugate
+from ._linalg import adjugate, transfer_points
 
 
 def homogeneous(x: Float[Array, "n 2"]) -> Float[Array, "n 3"]:
@@ -18,12 +17,7 @@ def homogeneous(x: Float[Array, "n 2"]) -> Float[Array, "n 3"]:
 
 def transfer(H: Float[Array, "3 3"], x: Float[Array, "n 2"]) -> Float[Array, "n 2"]:
     """Map points `x` through `H` (any scale and sign) and dehomogenise (eq. 36)."""
-    return _transfer(val.homography_rep("H", H), val.points("x", x, min_points=1))
-
-
-def _transfer(H, x):
-    y = jnp.matmul(homogeneous(x), H.T, precision=jax.lax.Precision.HIGHEST)
-    return y[:, :2] / y[:, 2:]
+    return transfer_points(val.homography_rep("H", H), val.points("x", x, min_points=1))
 
 
 def _checked(H, x, xp):
@@ -37,7 +31,7 @@ def _checked(H, x, xp):
 def transfer_error(H: Float[Array, "3 3"], x: Float[Array, "n 2"], xp: Float[Array, "n 2"]) -> Float[Array, " n"]:
     """One-sided transfer error `‖π(H x_i) − x'_i‖` per point (n,), in view-2 pixels."""
     H, x, xp = _checked(H, x, xp)
-    return jnp.linalg.norm(_transfer(H, x) - xp, axis=1)
+    return jnp.linalg.norm(transfer_points(H, x) - xp, axis=1)
 
 
 def symmetric_transfer_error(H: Float[Array, "3 3"], x: Float[Array, "n 2"], xp: Float[Array, "n 2"]) -> Float[Array, " n"]:
@@ -45,8 +39,8 @@ def symmetric_transfer_error(H: Float[Array, "3 3"], x: Float[Array, "n 2"], xp:
     the RMS over the two directions (the per-point, per-direction measure of SPEC §5)."""
     H, x, xp = _checked(H, x, xp)
     Hinv = adjugate(H)  # H⁻¹ up to scale; transfer is scale-invariant
-    d1 = jnp.sum((_transfer(H, x) - xp) ** 2, axis=1)
-    d2 = jnp.sum((_transfer(Hinv, xp) - x) ** 2, axis=1)
+    d1 = jnp.sum((transfer_points(H, x) - xp) ** 2, axis=1)
+    d2 = jnp.sum((transfer_points(Hinv, xp) - x) ** 2, axis=1)
     return jnp.sqrt(0.5 * (d1 + d2))
 
 

@@ -81,8 +81,8 @@ from ._joint_ml import _run_ml
 from ._joint_weighted import GN_STEPS as GN_STEPS
 from ._joint_weighted import _FitResult, _run_weighted
 from ._linalg import block_diag
-from ._nullspace import _svd, null_vector_and_singular_values
-from .dlt import _design_matrix, representative
+from ._nullspace import _svd, masked_design_matrix, null_vector_and_singular_values
+from .dlt import representative
 from .estimators import JOINT_ROUTES
 from .metrics import transfer_mse
 
@@ -178,7 +178,7 @@ def constrained_dlt(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], U: Float[Ar
     Q, s, _ = _svd(U)
     if val.is_concrete(s) and not float(s[-1]) > val.degeneracy_tol(U.dtype) * float(s[0]):
         raise ValueError("U must have full column rank")
-    A = _design_matrix(x, xp, val.rows_arg(rows))
+    A = masked_design_matrix(x, xp, val.rows_arg(rows))
     if mask is not None:
         A = jnp.where(jnp.repeat(mask, A.shape[0] // x.shape[0])[:, None], A, jnp.zeros((), A.dtype))
     beta, _ = null_vector_and_singular_values(jnp.matmul(A, Q, precision=_HI))

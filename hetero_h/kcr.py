@@ -30,8 +30,8 @@ from jaxtyping import Array, Bool, Float
 
 from . import _validation as val
 from ._linalg import inv2, pinv_perp
-from .covariance import _noise_cov_blocks
-from .dlt import _design_matrix
+from ._noise_jacobian import noise_cov_blocks
+from ._nullspace import masked_design_matrix
 from .geometry import residual_jacobian
 from .normalization import Frame, representative, representative_tangent
 
@@ -108,7 +108,7 @@ class NormalizedData(eqx.Module):
 def blocks(h, x, xp, rows: int = 2):
     """`(A, J)`: design rows (n, rows, 9) and residual Jacobians (n, rows, 4) at `h`."""
     n = x.shape[0]
-    A = _design_matrix(x, xp, rows).reshape(n, rows, 9)
+    A = masked_design_matrix(x, xp, rows).reshape(n, rows, 9)
     J = residual_jacobian(h.reshape(3, 3), x, xp, rows)
     return A, J
 
@@ -179,7 +179,7 @@ def kcr_bound(
     n = x.shape[0]
     mask = val.mask_arg(mask, n)
     w = kept(mask, n, x.dtype)
-    Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, val.masked_blocks(point_cov, mask))
+    Pi = noise_cov_blocks(n, x.dtype, sigma, sigmas, val.masked_blocks(point_cov, mask))
     return _kcr(H, x, xp, w, Pi, rows)
 
 

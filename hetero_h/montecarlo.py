@@ -282,15 +282,15 @@ def _absorb(state: ckpt.Saved, out, s, r: _Runner, d, bar) -> ckpt.Saved:
     m = min(r.chunk, r.trials - s)
     mom = state.mom
     # one partial per device, merged in device (= trial) order
-    ns = np.reshape(out["n"], -1)
-    parts = [np.reshape(np.asarray(out[k], np.float64), (len(ns), *shape))
+    ns = np.reshape(out.n, -1)
+    parts = [np.reshape(np.asarray(getattr(out, k), np.float64), (len(ns), *shape))
              for k, shape in (("mean", (d,)), ("M2", (d, d)), ("S3", (d, d)), ("S4", (d, d)))]
     for j, nj in enumerate(ns):
         mom = mom.merge(StreamingMoments(int(nj), *(a[j] for a in parts)))
-    bad = np.flatnonzero(np.asarray(out["bad"])[:m])
+    bad = np.flatnonzero(np.asarray(out.bad)[:m])
     state.failed.extend((bad + s).tolist())
     if r.samples:
-        state.samples.append(np.asarray(out["Y"][:m]))
+        state.samples.append(np.asarray(out.Y[:m]))
     if bar is not None:
         bar.update(m)
         if state.failed:

@@ -20,9 +20,9 @@ from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from ._eager import compiled_when_eager
-from .covariance import _normalized_frame_jacobian, _transfer_jacobians
+from ._linalg import transfer_points
+from ._noise_jacobian import normalized_frame_jacobian, point_transfer_jacobians
 from .dlt import normalized_dlt
-from .geometry import _transfer as transfer
 from .normalization import Frame
 from .status import Status
 
@@ -72,7 +72,7 @@ def residual_matrix_norm2(H, x, Xi, weights, scales=(1.0, 1.0)) -> Float[Array, 
     """
     n = x.shape[0]
     weights = jnp.broadcast_to(weights, (n, 4))
-    G, D = _transfer_jacobians(H, x)  # (n, 2, 9), (n, 2, 2); H at the scale Ξ belongs to
+    G, D = point_transfer_jacobians(H, x)  # (n, 2, 9), (n, 2, 2); H at the scale Ξ belongs to
     G = G * (weights[:, 3] > 0)[:, None, None]  # a masked-out point has no residual
     Xw = Xi.reshape(9, n, 4) * weights  # Ξ W
     eye = jnp.broadcast_to(jnp.eye(2, dtype=x.dtype), D.shape)
@@ -142,7 +142,7 @@ def estimate_noise_level(
         x, xp = jnp.where(mask[:, None], x, 0.0), jnp.where(mask[:, None], xp, 0.0)
     n = x.shape[0]
     w = jnp.ones(n, x.dtype) if mask is None else mask.astype(x.dtype)
-    nj = _normalized_frame_jacobian(x, xp, rows, False, mask, with_t_terms=rows == 3)
+    nj = normalized_frame_jacobian(x, xp, rows, False, mask, with_t_terms=rows == 3)
     if noise_jacobian is None:
         Hn, Xn = nj.Ht, nj.total.reshape(9, -1)
     else:
@@ -162,9 +162,9 @@ def _noise_level_in_frame(x, xp, w, frame: Frame, Hn, Xn, lam, status, sv_ratio,
     (c, l), (cp, lp) = frame
     xn, xpn = (x - c) / l * w[:, None], (xp - cp) / lp * w[:, None]
     if H is None:
-        rss = lp**2 * jnp.sum(w[:, None] * (transfer(Hn, xn) - xpn) ** 2)
+        rss = lp**2 * jnp.sum(w[:, None] * (transfer_points(Hn, xn) - xpn) ** 2)
     else:
-        rss = jnp.sum(w[:, None] * (transfer(H, x) - xp) ** 2)
+        rss = jnp.sum(w[:, None] * (transfer_points(H, x) - xp) ** 2)
     one = jnp.ones((), x.dtype)
     weights = jnp.stack([lam, lam, one, one])[None, :] * w[:, None]
     q2 = lp**2 * residual_matrix_norm2(Hn, xn, Xn, weights, scales=(1 / l, 1 / lp))

@@ -57,9 +57,8 @@ from jaxtyping import Array, Bool, Float, Int
 from . import _validation as val
 from . import kcr as K
 from ._linalg import cholesky, inv2, lower_solve, spd_solve
-from ._nullspace import _svd, null_vector, null_vector_and_singular_values
-from .covariance import _noise_cov_blocks
-from .dlt import _design_matrix
+from ._noise_jacobian import noise_cov_blocks
+from ._nullspace import _svd, masked_design_matrix, null_vector, null_vector_and_singular_values
 from .geometry import homogeneous
 from .status import Status
 
@@ -236,7 +235,7 @@ def _checked_inputs(x, xp, H0, mask, sigma, sigmas, point_cov):
     n = x.shape[0]
     mask = val.mask_arg(mask, n)
     w = K.kept(mask, n, x.dtype)
-    Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, val.masked_blocks(point_cov, mask))
+    Pi = noise_cov_blocks(n, x.dtype, sigma, sigmas, val.masked_blocks(point_cov, mask))
     H0 = None if H0 is None else val.homography("H0", H0)
     return x, xp, H0, w, Pi
 
@@ -246,7 +245,7 @@ def _setup(x, xp, H0, w, Pi):
     fr = K.NormalizedData.of(x, xp, w, Pi)
     finite = jnp.all(jnp.isfinite(jnp.where(w[:, None] > 0, jnp.concatenate([x, xp], 1), 0.0)))
     finite &= jnp.all(jnp.isfinite(jnp.where(w[:, None, None] > 0, Pi, 0.0)))
-    A = _design_matrix(fr.x, fr.xp, 2) * jnp.repeat(w, 2)[:, None]
+    A = masked_design_matrix(fr.x, fr.xp, 2) * jnp.repeat(w, 2)[:, None]
     v, s = null_vector_and_singular_values(A)
     s = jax.lax.stop_gradient(s)
     tol = 30.0 * jnp.sqrt(2.0 * n) * jnp.finfo(x.dtype).eps
@@ -416,7 +415,7 @@ def _point_row_derivatives(p: _Problem):
     """`T` (n, 2, 9, 4): `∂A_α,k/∂ξ_α` of the two design rows (data only; A is bilinear)."""
 
     def rows(xi):
-        return _design_matrix(xi[None, :2], xi[None, 2:], 2)
+        return masked_design_matrix(xi[None, :2], xi[None, 2:], 2)
 
     xi = jnp.concatenate([p.x, p.xp], axis=1)
     return jax.vmap(jax.jacfwd(rows))(xi)
@@ -499,7 +498,7 @@ def _second_order_rows(p: _Problem):
     correlated between the two views; Kanatani's `e` terms)."""
 
     def rows(xi):
-        return _design_matrix(xi[None, :2], xi[None, 2:], 2)
+        return masked_design_matrix(xi[None, :2], xi[None, 2:], 2)
 
     xi = jnp.concatenate([p.x, p.xp], axis=1)
     Hs = jax.vmap(jax.hessian(rows))(xi)  # (n, 2, 9, 4, 4)
@@ -508,7 +507,7 @@ def _second_order_rows(p: _Problem):
 
 def _hyper_matrices(W, p: _Problem, T, E):
     """`(M, N)` of hyper-renormalisation for weights `W` (n, 2, 2) (Kanatani et al. 2014)."""
-    A = _design_matrix(p.x, p.xp, 2).reshape(-1, 2, 9)
+    A = masked_design_matrix(p.x, p.xp, 2).reshape(-1, 2, 9)
     nk = jnp.sum(p.w)
     M = K.moment_matrix(A, W) / nk
     _, s, V = _svd(M)

@@ -106,6 +106,18 @@ def test_adjugate_is_det_times_inverse():
     assert np.all(np.isfinite(A)) and np.abs(Hs @ A).max() <= 1e-12 * np.abs(A).max()
 
 
+def test_transfer_points_is_the_dehomogenised_product_and_scale_free():
+    rng = np.random.default_rng(6)
+    H = rng.standard_normal((3, 3)) + 3 * np.eye(3)
+    x = rng.uniform(-2, 2, (7, 2))
+    y = np.c_[x, np.ones(7)] @ H.T
+    _close(la.transfer_points(jnp.asarray(H), jnp.asarray(x)), y[:, :2] / y[:, 2:])
+    # λH maps the same points (a sign flip too); a translated x equals H composed with the shift
+    _close(la.transfer_points(jnp.asarray(-2.5 * H), jnp.asarray(x)), y[:, :2] / y[:, 2:])
+    S = np.array([[1.0, 0, 0.3], [0, 1, -0.2], [0, 0, 1]])
+    _close(la.transfer_points(jnp.asarray(H @ np.linalg.inv(S)), jnp.asarray(x + [0.3, -0.2])), y[:, :2] / y[:, 2:])
+
+
 @pytest.mark.parametrize("fused", [True, False])
 def test_small_products_match_numpy(fused):
     rng = np.random.default_rng(6)

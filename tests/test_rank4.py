@@ -11,7 +11,7 @@ import pytest
 import scipy.linalg
 
 import hetero_h as hh
-from hetero_h import Status, rank4, synthetic, wlra
+from hetero_h import Status, _pair_matrix, rank4, synthetic, wlra
 
 S = 250.0  # a fixed joint scaling of both views (roughly the normalisation of §4.2)
 
@@ -152,7 +152,7 @@ def test_pair_jacobian_against_jacfwd_and_row_major_vec():
     J = rank4.pair_matrix_jacobian(Hs)
     h = rank4.homography_matrix(Hs).T
     Jd = np.asarray(J.as_matrix())
-    ref = jax.jacfwd(lambda h: rank4._pair_blocks(h)[0].reshape(-1))(h).reshape(Jd.shape[0], -1)
+    ref = jax.jacfwd(lambda h: _pair_matrix.pair_blocks(h)[0].reshape(-1))(h).reshape(Jd.shape[0], -1)
     np.testing.assert_allclose(Jd, ref, atol=1e-14)
     eta = rng.normal(size=36)
     v = rng.normal(size=Jd.shape[0])
@@ -188,7 +188,7 @@ def test_pair_covariance_dense_formula_operator_and_second_order():
     D = np.zeros_like(dense)
     for p in range(len(i)):
         for a, b in itertools.product(range(9), range(9)):
-            u = np.asarray(rank4._pair_blocks(jnp.stack([L[i[p]][:, a], L[j[p]][:, b]]))[0])[0]
+            u = np.asarray(_pair_matrix.pair_blocks(jnp.stack([L[i[p]][:, a], L[j[p]][:, b]]))[0])[0]
             D[18 * p:18 * p + 18, 18 * p:18 * p + 18] += np.outer(u, u)
     np.testing.assert_allclose(cov2.as_matrix(), dense + D, atol=1e-11 * np.abs(dense + D).max())
     # the covariance of vec(M N) for a kernel N (what the weighted route uses)
