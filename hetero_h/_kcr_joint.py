@@ -43,7 +43,7 @@ from . import _validation as val
 from ._joint_frame import _Gauge, _joint_frame, _representative, _to_frame
 from ._joint_weighted import _rank1_fit, _start_from_b
 from ._linalg import adjugate, householder_basis, spd_solve
-from .covariance import _noise_cov_blocks
+from ._noise_jacobian import noise_cov_blocks
 from .kcr import blocks, moment_matrix, weights
 from .normalization import Frame
 from .pose import _intrinsics, rotation_vector
@@ -163,7 +163,7 @@ def kcr_bound_joint(
 def _point_blocks(m, n, dtype, sigma, sigmas, point_cov, mask):
     """Per-point noise covariances (m, n, 4, 4), identity at masked slots."""
     if point_cov is None:
-        return _noise_cov_blocks(m * n, dtype, sigma, sigmas, None).reshape(m, n, 4, 4)
+        return noise_cov_blocks(m * n, dtype, sigma, sigmas, None).reshape(m, n, 4, 4)
     if sigma is not None or sigmas is not None:
         raise ValueError("give at most one of sigma, sigmas, point_cov")
     if isinstance(point_cov, (list, tuple)):  # one (n_i, 4, 4) per plane
