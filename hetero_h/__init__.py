@@ -57,6 +57,7 @@ _LAZY_MODULES = ("estimate", "plot", "optimal", "joint", "rank4", "wlra", "plane
 _LAZY_NAMES = {
     "OptimalInfo": "optimal", "JointInfo": "joint", "constrained_dlt": "joint", "joint_homographies": "joint",
     "detect_planes": "planes", "decompose_homography": "pose", "PoseInfo": "pose",
+    "joint_pose": "pose", "JointPoseInfo": "pose",
     "match_planes": "metrics", "misclassification_error": "metrics", "transfer_mse": "metrics",
     # the registered estimators of the lazy modules (hetero_h.estimators)
     **{e.function: e.module for e in estimators.SINGLE_PLANE.values() if e.module in _LAZY_MODULES},

@@ -67,13 +67,15 @@ def _ml_correct(H, x, xp, Li, lv, iters):
 
 @jax.jit
 def _ml_residuals(q, d: _MLData):
-    """Whitened residuals (4 per match, 0 at padding) of the parameters `q = (p (7), w (3m))`,
-    every corrected point eliminated. A `jit` function, so that its uses (the solver's steps,
+    """Whitened residuals (4 per match, 0 at padding) of the parameters `q = (p (k), w (3m))`,
+    every corrected point eliminated: `p` the `k = len(q) − 3m` parameters of `d.gauge.ab`
+    (7 for `_joint_frame._Gauge`; 5 for the calibrated `_pose_joint._PoseGauge`). A `jit` function, so that its uses (the solver's steps,
     the Jacobian at the solution) share functions of the lowered program (issue 24)."""
     x, xp, lv, iters = d.x, d.xp, d.lv, d.iters
     m = x.shape[0]
-    A, b = d.gauge.ab(q[:7])
-    Hs = A[None] + b[None, :, None] * q[7:].reshape(m, 1, 3)
+    k = q.shape[0] - 3 * m
+    A, b = d.gauge.ab(q[:k])
+    Hs = A[None] + b[None, :, None] * q[k:].reshape(m, 1, 3)
 
     def plane(H, xi, xpi, Lii):
         def point(a, ap, La):

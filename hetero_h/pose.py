@@ -60,7 +60,7 @@ from ._linalg import adjugate
 from ._linalg_extra import svd_thin
 from .status import Status
 
-__all__ = ["PoseInfo", "decompose_homography"]
+__all__ = ["JointPoseInfo", "PoseInfo", "decompose_homography", "joint_pose", "rotation_vector"]
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -325,3 +325,164 @@ def decompose_homography(
         C_pose = jnp.where(bad | repeated, jnp.nan, 0.5 * (C_pose + jnp.swapaxes(C_pose, -1, -2)))
     info = PoseInfo(status, sn, selected, n_front, passes, ambiguous, C_pose)
     return Rs, ts, ns, info
+
+
+# --------------------------------------------------------------------------------------------
+# one motion from several planes
+
+
+class JointPoseInfo(eqx.Module):
+    """Diagnostics of [`joint_pose`][] (a PyTree; under `vmap` every field gains a batch axis).
+
+    - `status`: a [`Status`][hetero_h.Status]: `OK`; `MAX_STEPS` (a solver hit `max_steps`:
+      the last iterate is returned); `DEGENERATE` (no decomposition of the joint homographies
+      was finite, e.g. a pure rotation); `NONFINITE_RESULT`; or the failure of the joint
+      homography fit it starts from ([`hetero_h.joint.JointInfo`][]'s statuses).
+    - `cov` ((6 + 3m), (6 + 3m)): the first-order covariance of
+      `θ = (rotation_vector(R), t, N_1 … N_m)` in absolute units (`sigma` given, or the pooled
+      σ̂² of eq. 40); rank `5 + 3m` (`t` is a unit vector: no variance along `t`). `None`
+      with `return_cov=False`; NaN where the fit failed.
+    - `Hs` (m, 3, 3): the homographies the pose implies, the SPEC §1 representatives of
+      `K₂ (R + t N_iᵀ) K₁⁻¹` in pixels (a consistent family with 3m + 5 degrees of freedom).
+    - `steps`: solver steps over all runs (the joint weighted fit that gives the start, the
+      calibrated weighted fit and, for "ml", the bundle adjustment).
+    - `cost`: the final cost in units of the noise factors (the weighted route's Mahalanobis
+      cost of SPEC §5; for "ml" the bundle-adjustment cost).
+    - `sigma`: the noise level of `cov` (given, pooled σ̂, or 1 for `sigmas`/`point_cov`).
+    - `chi2_per_dof`: `cost / sigma² / dof`, about 1 when the planes are consistent with one
+      calibrated motion and the noise level.
+    - `dof`: `5m − 5` for "weighted" (8 per plane estimate less the 3m + 5 parameters),
+      `2N − 3m − 5` for "ml" (N kept matches).
+    - `n_in_front` (m,): per plane, its kept points in front of both cameras for `(R, t, N_i)`
+      (`N_iᵀm₁ > 0`, `m₂ᵀ(R + tN_iᵀ)m₁ > 0`); every point for a correct solution.
+    """
+
+    status: Int[Array, ""]
+    cov: Float[Array, "p p"] | None
+    Hs: Float[Array, "m 3 3"]
+    steps: Int[Array, ""]
+    cost: Float[Array, ""]
+    sigma: Float[Array, ""]
+    chi2_per_dof: Float[Array, ""]
+    dof: Int[Array, ""]
+    n_in_front: Int[Array, " m"]
+
+    def __repr__(self):
+        return val.repr_fields("JointPoseInfo", status=self.status, steps=self.steps,
+                               chi2_per_dof=self.chi2_per_dof)
+
+
+_POSE_METHODS = ("weighted", "ml")
+
+
+def joint_pose(
+    planes,
+    K1: Float[Array, "3 3"],
+    K2: Float[Array, "3 3"],
+    *,
+    method: str = "weighted",
+    sigma=None,
+    sigmas=None,
+    point_cov=None,
+    return_cov: bool = True,
+    max_steps: int = 100,
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
+    n_starts: int = 3,
+    throw: bool | None = None,
+):
+    """One camera motion `(R, t)` shared by `m ≥ 2` planes, and each plane's `N_i`, from their
+    matches between two calibrated views:
+
+    $$H_i \\propto K_2 \\left(R + t N_i^\\top\\right) K_1^{-1},\\qquad \\lVert t\\rVert = 1,$$
+
+    so `N_i = n_i ‖t_true‖ / d_i` for the plane `n_iᵀX₁ = d_i` (the module docstring's
+    convention: `X₂ = R X₁ + t`, unit `n_i`, `d_i > 0`). The calibrated consistent model has
+    3m + 5 degrees of freedom (the uncalibrated `H_i ≃ A + b w_iᵀ` of [`hetero_h.joint`][]
+    has 3m + 7: `A` is now a rotation up to scale).
+
+    **Method.** (1) [`hetero_h.joint.joint_homographies`][]'s "weighted" fit (SPEC §5) gives
+    consistent homographies; (2) each is decomposed ([`decompose_homography`][]'s SVD route),
+    cheirality keeps each plane's solutions with its points in front of both cameras, and the
+    motion kept by *every* plane is the start (the twin solutions depend on the normal, so
+    they disagree between non-parallel planes); (3) the calibrated fit:
+
+    - `"weighted"`: SPEC §5's cost `Σ_i (h̃_i − g_i(θ))ᵀ C̃_i⁺ (h̃_i − g_i(θ))` against the
+      per-plane normalised DLT estimates and their first-order covariances (eq. 23) in the
+      joint frame, over the motion (5 parameters) with each plane's 4 unknowns eliminated in
+      closed form: the weighted joint fit's residual with `(A, b)` restricted to
+      `(T′K₂RK₁⁻¹T⁻¹, T′K₂t)`. Against the raw per-plane estimates rather than the joint
+      ones: one fit of the calibrated model to the data the joint fit sees, no (9m, 9m)
+      covariance of rank 3m + 7 to invert.
+    - `"ml"`: the calibrated bundle adjustment: the joint "ml" cost (corrected points as
+      nuisance parameters, eliminated per match) over the motion and the `N_i` (3m + 5
+      unknowns), Levenberg–Marquardt from the weighted pose.
+
+    Solvers: Gauss–Newton then Levenberg–Marquardt (the joint family's, bounded by
+    `max_steps` per run), differentiable through the solution (implicit function theorem).
+
+    **Arguments:**
+    - `planes`: as for [`hetero_h.joint.joint_homographies`][]: `(x_i, xp_i)` pairs
+      ((n_i, 2) pixels, n_i ≥ 4) or the padded `(x, xp, mask)`; at least 2 planes.
+    - `K1`, `K2` (3, 3): intrinsics of views 1 and 2 (any scale).
+    - `method`: `"weighted"` (default) or `"ml"`.
+    - at most one of `sigma`, `sigmas = (σ1, σ2)`, `point_cov`: the noise model, as for
+      `joint_homographies` (weights and covariance units; none: the pooled σ̂² of eq. 40).
+    - `return_cov`: compute `info.cov` (the fit is the same either way).
+    - `max_steps`, `rtol`, `atol`, `n_starts`: the solvers' bounds and tolerances, as for
+      `joint_homographies` (which gives the start).
+    - `throw`: as for `joint_homographies`: `None` raises `RuntimeError` eagerly when the
+      status is not OK, `True` also under `jit` (`equinox.error_if`), `False` never.
+
+    **Returns:** `(R, t, N, info)`: `R` (3, 3) a rotation, `t` (3,) unit, `N` (m, 3) in the
+    order of `planes`, `info` a [`JointPoseInfo`][]. NaN (and `info.status`) where the fit
+    failed, under `jit`/`vmap`.
+
+    **Covariance** (`info.cov`). First order, of `θ = (rotation_vector(R), t, N_1 … N_m)`
+    ((6 + 3m,), rank 5 + 3m). "weighted": the Gauss–Newton implicit derivative of the fit
+    with respect to the per-plane estimates (weights held fixed, as for the joint weighted
+    route) propagated from their covariances `C̃_i`; at noise-free data it equals
+    `jax.jacfwd` of the pose through the whole call with respect to the points. "ml": the
+    Schur complement `O (J_redᵀJ_red)⁻¹ Oᵀ` of the bundle adjustment, `O = ∂θ/∂(p, w)`.
+
+    **Errors:** eagerly, `ValueError` naming the argument for a bad `method`, `return_cov`,
+    `K1`/`K2` (shape, NaN, singular), planes (as `joint_homographies`: fewer than 2, a
+    degenerate plane, duplicates, zero baseline), noise arguments; `TypeError` for `throw`.
+    """
+    if method not in _POSE_METHODS:
+        raise ValueError(f"method must be one of {list(_POSE_METHODS)}, got {method!r}")
+    if return_cov not in (True, False):
+        raise ValueError(f"return_cov must be True or False, got {return_cov!r}")
+    val.throw_arg(throw)
+    max_steps = val.max_steps_arg(max_steps)
+    from . import _pose_joint
+    from ._joint_frame import _noise_factors, _prepare
+    from .joint import _check_distinct, _check_planes
+    from .rank4 import as_padded
+
+    K1 = _intrinsics("K1", K1)
+    K2 = _intrinsics("K2", K2)
+    x, xp, mask = as_padded(planes, min_points=4, min_planes=2, route=f"joint_pose({method!r})")
+    m, n = mask.shape
+    dtype = x.dtype
+    noise = _noise_factors(m, n, dtype, sigma, sigmas, point_cov, mask)
+    prep = _prepare(x, xp, mask, noise.L)
+    _check_planes(prep.status, method)
+    sig2 = jnp.ones((), dtype) if noise.absolute else prep.sig2
+    _check_distinct(prep, method, sig2)
+    out = _pose_joint._joint_pose_core(method, x, xp, mask, noise.Linv, prep, sig2, K1.astype(dtype),
+                                       K2.astype(dtype), max_steps, rtol, atol, n_starts)
+    status = out.status
+    if throw is not False and val.is_concrete(status) and int(status) != val.Status.OK:
+        raise RuntimeError(
+            f"joint_pose(method={method!r}): {val.Status(int(status)).name} after {int(out.steps)} solver "
+            f"steps in all (max_steps={max_steps} per solver run, rtol={rtol}, atol={atol}); pass "
+            "throw=False to get the last iterate and the status")
+    bad = jnp.where(prep.status != val.Status.OK, prep.status, 0)
+    status = jnp.where(jnp.any(bad != 0), jnp.max(bad), status).astype(jnp.int32)
+    R = val.error_if_not_ok(out.R, status, throw, "joint_pose")
+    dof = (5 * m - 5) if method == "weighted" else (2 * jnp.sum(mask) - 3 * m - 5)
+    dof = jnp.asarray(dof, jnp.int32)
+    info = JointPoseInfo(status, out.cov if return_cov else None, out.Hs, out.steps, out.cost,
+                         jnp.sqrt(sig2), out.cost / sig2 / jnp.maximum(dof, 1), dof, out.n_in_front)
+    return R, out.t, out.N, info
