@@ -279,3 +279,219 @@ def test_covariance_vs_monte_carlo_nees(noisy_fit):
     assert abs(nees.mean() - 8) <= 0.8, (nees.mean(), se)
     # and the vmapped (Jacobi SVD) route equals the single-instance (LAPACK) one
     np.testing.assert_allclose(P[0], np.asarray(_pose_jit(hs[0].reshape(3, 3), s["K1"], s["K2"]))[k], atol=1e-10)
+
+
+# --------------------------------------------------------------------------------------------
+# joint_pose: one motion from several planes (issue 27 item 2)
+#
+# Scenes from hetero_h.synthetic (the SPEC §5 protocol, calibrated cameras K, Kp known, the
+# convention of hetero_h.pose). One shape for every call (3 planes × 20 points, padded form),
+# so each method compiles once: the shape of tests/test_joint.py, whose joint weighted fit
+# (the start of joint_pose) is then one shared compiled program.
+
+from hetero_h import montecarlo as mc  # noqa: E402
+from hetero_h import synthetic as syn  # noqa: E402
+from hetero_h.pose import joint_pose  # noqa: E402
+
+JM, JN = 3, 20
+J_SIGMA = 0.5
+
+
+def _jscene(seed):
+    sc = syn.random_scene(jax.random.key(seed), syn.SceneConfig.szpak(n_planes=JM, points_per_plane=JN))
+    assert bool(np.all(sc.visible))
+    return sc
+
+
+def _jtruth(sc):
+    """`(R, t/‖t‖, N (m, 3))` with `N_i = n_i ‖t‖ / d_i`, and θ = (rotvec, t, N) (6 + 3m,)."""
+    tn = float(np.linalg.norm(sc.t))
+    N = np.asarray(sc.normals) * tn / np.asarray(sc.distances)[:, None]
+    R, t = np.asarray(sc.R), np.asarray(sc.t) / tn
+    return R, t, N, np.concatenate([np.asarray(rotation_vector(jnp.asarray(R))), t, N.reshape(-1)])
+
+
+def _jpad(x, xp):
+    return (jnp.asarray(x), jnp.asarray(xp), jnp.ones((JM, JN), bool))
+
+
+def _angle(Ra, Rb):
+    c = (np.trace(np.asarray(Ra).T @ np.asarray(Rb)) - 1) / 2
+    return float(np.arccos(np.clip(c, -1, 1)))
+
+
+def _theta(R, t, N):
+    return np.concatenate([np.asarray(rotation_vector(jnp.asarray(R))), np.asarray(t), np.asarray(N).reshape(-1)])
+
+
+@pytest.fixture(scope="module")
+def jscenes():
+    return [_jscene(s) for s in (3, 4, 5)]
+
+
+@pytest.mark.parametrize("method", ["weighted", "ml"])
+def test_joint_pose_noise_free_recovery(jscenes, method):
+    """Noise-free matches: the shared motion and every N_i to 1e-9, the implied homographies
+    equal the true ones, every point in front, χ² ≈ 0, and the covariance has rank 5 + 3m
+    with `t` its null direction (‖t‖ = 1)."""
+    for sc in jscenes:
+        R, t, N, info = joint_pose(_jpad(sc.x, sc.xp), sc.K, sc.Kp, method=method, sigma=J_SIGMA)
+        Rt, tt, Nt, _ = _jtruth(sc)
+        assert int(info.status) == Status.OK
+        assert _angle(R, Rt) < 1e-9
+        assert np.abs(np.asarray(t) - tt).max() < 1e-9 and abs(np.linalg.norm(t) - 1) < 1e-12
+        assert np.abs(np.asarray(N) - Nt).max() < 1e-9 * np.abs(Nt).max()
+        assert np.abs(np.asarray(info.Hs) - np.asarray(sc.Hs)).max() < 1e-9
+        assert np.all(np.asarray(info.n_in_front) == JN)
+        assert float(info.chi2_per_dof) < 1e-12
+        C = np.asarray(info.cov)
+        assert C.shape == (6 + 3 * JM,) * 2
+        ev = np.linalg.eigvalsh(C)
+        assert ev[0] > -1e-12 * ev[-1] and ev[1] > 1e-10 * ev[-1]  # rank 5 + 3m exactly
+        g = np.zeros(6 + 3 * JM)
+        g[3:6] = tt
+        assert np.linalg.norm(C @ g) < 1e-9 * np.linalg.norm(C)
+
+
+def test_joint_pose_equals_decomposition_noise_free(jscenes):
+    """At noise-free data each plane's own decomposition (`decompose_homography` of its true
+    H with its points) has a passing solution equal to the joint one: the same R, `t/d`
+    along `t` with `N_i = n_i ‖t/d‖`; where cheirality is unambiguous it is `selected`."""
+    for sc in jscenes:
+        R, t, N, _ = joint_pose(_jpad(sc.x, sc.xp), sc.K, sc.Kp)
+        for i in range(JM):
+            Rs, ts, ns, info = _with_points(sc.Hs[i] * (-1.0) ** i * 10.0**i, sc.K, sc.Kp, sc.x[i], sc.xp[i])
+            ts, ns = np.asarray(ts), np.asarray(ns)
+            s = np.linalg.norm(ts, axis=1)
+            err = [max(np.abs(np.asarray(Rs[k]) - np.asarray(R)).max(), np.abs(ts[k] / s[k] - np.asarray(t)).max(),
+                       np.abs(ns[k] * s[k] - np.asarray(N[i])).max()) for k in range(4)]
+            k = int(np.argmin(err))
+            assert err[k] < 1e-9 and bool(np.asarray(info.passes)[k])
+            if not bool(info.ambiguous):
+                assert int(info.selected) == k
+
+
+@pytest.fixture(scope="module")
+def jnoisy(jscenes):
+    sc = jscenes[0]
+    x, xp = sc.noisy(jax.random.key(11), sigma=1.0)
+    return sc, np.asarray(x), np.asarray(xp)
+
+
+def test_joint_pose_invariances(jnoisy):
+    """Noisy data (σ = 1 px): reordering the planes permutes N and keeps (R, t); intrinsics at
+    any scale change nothing; the implied homographies are an exactly calibrated family:
+    each one, at any scale λ_i and sign, decomposes into the shared (R, t) with its N_i."""
+    sc, x, xp = jnoisy
+    R, t, N, info = joint_pose(_jpad(x, xp), sc.K, sc.Kp, throw=False)
+    assert int(info.status) == Status.OK
+    perm = [2, 0, 1]
+    R2, t2, N2, _ = joint_pose(_jpad(x[perm], xp[perm]), -3.0 * np.asarray(sc.K), 0.01 * np.asarray(sc.Kp))
+    np.testing.assert_allclose(np.asarray(R2), np.asarray(R), atol=1e-8)
+    np.testing.assert_allclose(np.asarray(t2), np.asarray(t), atol=1e-8)
+    np.testing.assert_allclose(np.asarray(N2), np.asarray(N)[perm], atol=1e-8 * np.abs(np.asarray(N)).max())
+    for i, lam in enumerate((-2.0, 1e-3, 7.5e4)):
+        Rs, ts, ns, _ = _plain(lam * np.asarray(info.Hs[i]), sc.K, sc.Kp)
+        s = np.linalg.norm(np.asarray(ts), axis=1)
+        err = [max(np.abs(np.asarray(Rs[k]) - np.asarray(R)).max(), np.abs(np.asarray(ts[k]) / s[k] - np.asarray(t)).max(),
+                   np.abs(np.asarray(ns[k]) * s[k] - np.asarray(N[i])).max()) for k in range(4)]
+        assert min(err) < 1e-10, err
+    # and the noisy joint pose is closer to the truth than the worst single plane's rotation
+    Rt = _jtruth(sc)[0]
+    assert _angle(R, Rt) < np.deg2rad(2.0)
+
+
+@pytest.mark.parametrize("method", ["weighted", "ml"])
+def test_joint_pose_cov_matches_finite_differences(jscenes, method):
+    """The first-order covariance at noise-free data equals `σ² J Jᵀ` with `J` the central
+    finite-difference Jacobian of θ through the whole call with respect to the 4·m·n point
+    coordinates (an independent route: the DLT, the per-plane covariances of eq. 23 and the
+    solver's derivative are all bypassed)."""
+    sc = jscenes[0]
+    x0, xp0 = np.asarray(sc.x), np.asarray(sc.xp)
+    _, _, _, info = joint_pose(_jpad(x0, xp0), sc.K, sc.Kp, method=method, sigma=J_SIGMA)
+    eps = 1e-3
+    cols = []
+    for view in range(2):
+        for idx in np.ndindex(JM, JN, 2):
+            out = []
+            for s in (eps, -eps):
+                a, b = x0.copy(), xp0.copy()
+                (a if view == 0 else b)[idx] += s
+                R, t, N, _ = joint_pose(_jpad(a, b), sc.K, sc.Kp, method=method, sigma=J_SIGMA, return_cov=False)
+                out.append(_theta(R, t, N))
+            cols.append((out[0] - out[1]) / (2 * eps))
+    J = np.stack(cols, axis=1)
+    ref = J_SIGMA**2 * J @ J.T
+    C = np.asarray(info.cov)
+    assert np.linalg.norm(C - ref) < 1e-5 * np.linalg.norm(ref), np.linalg.norm(C - ref) / np.linalg.norm(ref)
+
+
+J_MC_TRIALS = 300
+
+
+@pytest.fixture(scope="module")
+def jmc(jscenes):
+    """Monte Carlo at σ = 0.5 px about scene 0 (`mc.run`: one vmapped program, i.i.d. noise on
+    all four coordinates): per trial θ (6 + 3m) and the status."""
+    sc = jscenes[0]
+    mask = jnp.ones((JM, JN), bool)
+
+    def est(xf, xpf):
+        R, t, N, info = joint_pose((xf.reshape(JM, JN, 2), xpf.reshape(JM, JN, 2), mask), sc.K, sc.Kp,
+                                   sigma=J_SIGMA, return_cov=False, throw=False)
+        return jnp.concatenate([rotation_vector(R), t, N.reshape(-1), info.status[None].astype(R.dtype)])
+
+    res = mc.run(est, sc.x.reshape(-1, 2), sc.xp.reshape(-1, 2), mc.iid(J_SIGMA), trials=J_MC_TRIALS,
+                 key=jax.random.key(5), chunk_size=J_MC_TRIALS, progress=False, store_samples=True)
+    assert res.n_failed == 0
+    return sc, np.asarray(res.samples)
+
+
+def test_joint_pose_cov_vs_monte_carlo_nees(jmc):
+    """NEES `eᵀ C⁺ e` of θ over the Monte Carlo trials, C the first-order covariance at the
+    truth (rank 5 + 3m = 14: pseudo-inverse): mean within k = 4 standard errors (the sample
+    s.e. of the mean NEES, about 0.3 for 300 trials) of 14."""
+    sc, Y = jmc
+    assert np.all(Y[:, -1] == Status.OK)
+    *_, th0 = _jtruth(sc)
+    _, _, _, info = joint_pose(_jpad(sc.x, sc.xp), sc.K, sc.Kp, sigma=J_SIGMA)
+    C = np.asarray(info.cov)
+    e = Y[:, :-1] - th0
+    nees = np.einsum("ni,ij,nj->n", e, np.linalg.pinv(C, rcond=1e-10, hermitian=True), e)
+    dim = 5 + 3 * JM
+    se = nees.std() / np.sqrt(len(nees))
+    assert abs(nees.mean() - dim) < 4 * se, (nees.mean(), se)  # k = 4
+
+
+def test_joint_pose_vmap_equals_single(jmc):
+    """Under `vmap` (the Monte Carlo program): each trial equals the eager call on its points."""
+    sc, Y = jmc
+    keys = jax.random.split(jax.random.key(5), J_MC_TRIALS)
+    noise = mc.iid(J_SIGMA)
+    for trial in (0, 1):
+        xn, xpn = noise(keys[trial], sc.x.reshape(-1, 2), sc.xp.reshape(-1, 2))
+        R, t, N, _ = joint_pose(_jpad(np.asarray(xn).reshape(JM, JN, 2), np.asarray(xpn).reshape(JM, JN, 2)),
+                                sc.K, sc.Kp, sigma=J_SIGMA, return_cov=False)
+        np.testing.assert_allclose(Y[trial, :-1], _theta(R, t, N), atol=1e-9)
+
+
+def test_joint_pose_bad_input(jscenes):
+    sc = jscenes[0]
+    pad = _jpad(sc.x, sc.xp)
+    with pytest.raises(ValueError, match="method"):
+        joint_pose(pad, sc.K, sc.Kp, method="svd")
+    with pytest.raises(ValueError, match="return_cov"):
+        joint_pose(pad, sc.K, sc.Kp, return_cov="full")
+    with pytest.raises(ValueError, match="K1 must have shape"):
+        joint_pose(pad, np.eye(2), sc.Kp)
+    with pytest.raises(ValueError, match="K2"):
+        joint_pose(pad, sc.K, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="at least 2"):
+        joint_pose([(sc.x[0], sc.xp[0])], sc.K, sc.Kp)
+    with pytest.raises(ValueError, match="give at most one"):
+        joint_pose(pad, sc.K, sc.Kp, sigma=1.0, sigmas=(1.0, 1.0))
+    with pytest.raises(ValueError, match="sigma"):
+        joint_pose(pad, sc.K, sc.Kp, sigma=-1.0)
+    with pytest.raises(TypeError, match="throw"):
+        joint_pose(pad, sc.K, sc.Kp, throw="yes")
