@@ -316,8 +316,8 @@ def _jpad(x, xp):
 
 
 def _angle(Ra, Rb):
-    c = (np.trace(np.asarray(Ra).T @ np.asarray(Rb)) - 1) / 2
-    return float(np.arccos(np.clip(c, -1, 1)))
+    """The angle of `Raᵀ Rb` (from the rotation vector: accurate near 0, unlike `arccos`)."""
+    return float(np.linalg.norm(np.asarray(rotation_vector(jnp.asarray(np.asarray(Ra).T @ np.asarray(Rb))))))
 
 
 def _theta(R, t, N):
@@ -424,7 +424,9 @@ def test_joint_pose_cov_matches_finite_differences(jscenes, method):
     J = np.stack(cols, axis=1)
     ref = J_SIGMA**2 * J @ J.T
     C = np.asarray(info.cov)
-    assert np.linalg.norm(C - ref) < 1e-5 * np.linalg.norm(ref), np.linalg.norm(C - ref) / np.linalg.norm(ref)
+    # measured 5e-10 ("weighted") and 9e-8 ("ml": its solution is resolved to ~1e-10 px)
+    tol = 1e-8 if method == "weighted" else 1e-6
+    assert np.linalg.norm(C - ref) < tol * np.linalg.norm(ref), np.linalg.norm(C - ref) / np.linalg.norm(ref)
 
 
 J_MC_TRIALS = 300
