@@ -1,19 +1,20 @@
 """Joint calibrated pose (`hetero_h.pose.joint_pose`) against the best single plane's
 decomposition, and the NEES of its first-order covariance.
 
-    python benchmarks/pose_check.py [--quick] [--ml] [--scenes S] [--trials T] [--out FILE]
+    python benchmarks/pose_check.py [--quick] [--methods weighted ml] [--scenes S] [--trials T] [--out FILE]
 
 Measurement shape: for m = 2, 4, 8 planes and σ = 0.5, 1 px, `S` scenes (default 20) of the
 SPEC §5 protocol (`SceneConfig.szpak(m, 50)`: calibrated cameras, K and K′ known, rotations
 ≤ 10°, 50 points per plane) and `T` Monte Carlo draws per scene (default 25; i.i.d. N(0, σ²)
 on all four coordinates, `sigma=σ` given). Per draw:
 
-- the joint pose ("weighted"; with `--ml` also "ml"): the rotation error `∠(R̂ᵀR)` and the
+- the joint pose (`--methods`: "weighted" by default, "ml"): the rotation error `∠(R̂ᵀR)` and the
   NEES `eᵀ C⁺ e` of `θ = (rotvec R, t, N_1 … N_m)` with `C = info.cov` *at the estimate*
   (what a caller gets), pseudo-inverse of rank 5 + 3m;
 - every plane alone: its 2-row normalised DLT, `decompose_homography` with its points, and
   the rotation error of the passing solution nearest the truth (an oracle for the twofold
-  ambiguity, so the single plane is favoured).
+  ambiguity, so the single plane is favoured; in the rare draws where no solution passes,
+  the nearest of all four, counted in `single_no_pass`).
 
 Per scene: the RMS rotation error over the draws of the joint pose and of each plane, and the
 ratio joint / best plane (the plane of least RMS error in that scene). Reported per (m, σ):
@@ -53,8 +54,8 @@ def _truth(sc):
 
 def _trial(method, sc, x, xp, sigma):
     """One draw of one scene: joint rotation error, the error of θ and its covariance, status;
-    per plane the single-plane rotation error (passing solution nearest the truth; inf when
-    none passes)."""
+    per plane the single-plane rotation error (passing solution nearest the truth; when none
+    passes, minus the error of the nearest of all four)."""
     m, n = x.shape[:2]
     mask = jnp.ones((m, n), bool)
     R, t, N, info = joint_pose((x, xp, mask), sc.K, sc.Kp, method=method, sigma=sigma, throw=False)
@@ -64,7 +65,8 @@ def _trial(method, sc, x, xp, sigma):
         H = hh.normalized_dlt(xi, xpi)
         Rs, _, _, pinfo = decompose_homography(H, sc.K, sc.Kp, x=xi, xp=xpi)
         a = jax.vmap(lambda Rk: _angle(Rk, sc.R))(Rs)
-        return jnp.min(jnp.where(pinfo.passes, a, jnp.inf))
+        # no solution passes (a noisy DLT, points near the horizon of a plane): the nearest of all four
+        return jnp.where(jnp.any(pinfo.passes), jnp.min(jnp.where(pinfo.passes, a, jnp.inf)), -jnp.min(a))
 
     singles = jax.vmap(single)(x, xp)
     return _angle(R, sc.R), e, info.cov, info.status, singles
@@ -102,13 +104,13 @@ def run(m, sigmas, scenes, trials, methods, seed=0):
             nees = _nees(e.reshape(-1, e.shape[-1]), C.reshape(-1, *C.shape[-2:])).reshape(ang.shape)
             ok = status == 0
             rms_joint = np.sqrt(np.nanmean(np.where(ok, ang, np.nan) ** 2, axis=1))  # (S,)
-            single_rms = np.sqrt(np.mean(np.where(np.isfinite(singles), singles, np.pi) ** 2, axis=1))  # (S, m)
+            single_rms = np.sqrt(np.mean(singles**2, axis=1))  # (S, m); a negative entry: no solution passed
             best = single_rms.min(axis=1)
             ratio = rms_joint / best
             dim = 5 + 3 * m
             nq = nees[ok] / dim
             row = dict(m=m, sigma=sigma, method=method, scenes=scenes, trials=trials, failed=int((~ok).sum()),
-                       single_no_pass=int((~np.isfinite(singles)).sum()),
+                       single_no_pass=int((singles < 0).sum()),
                        ratio_median=float(np.median(ratio)), ratio_min=float(ratio.min()),
                        ratio_max=float(ratio.max()),
                        rms_joint_deg=float(np.rad2deg(np.sqrt(np.mean(rms_joint**2)))),
@@ -123,13 +125,13 @@ def run(m, sigmas, scenes, trials, methods, seed=0):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="m = 2, 4 only, 5 scenes × 8 draws")
-    ap.add_argument("--ml", action="store_true", help="also method='ml'")
+    ap.add_argument("--methods", nargs="+", default=["weighted"], choices=["weighted", "ml"])
     ap.add_argument("--scenes", type=int, default=20)
     ap.add_argument("--trials", type=int, default=25)
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     ms, scenes, trials = ((2, 4), 5, 8) if a.quick else ((2, 4, 8), a.scenes, a.trials)
-    methods = ("weighted", "ml") if a.ml else ("weighted",)
+    methods = tuple(a.methods)
     t0 = time.perf_counter()
     rows = [r for m in ms for r in run(m, (0.5, 1.0), scenes, trials, methods)]
     print(f"total {time.perf_counter() - t0:.0f} s")

@@ -26,9 +26,16 @@ from jaxtyping import Array
 
 from . import _validation as val
 from ._joint_frame import _HI, _joint_frame, _Prepared, _representative
-from ._joint_ml import _MLData, _ml_residuals
-from ._joint_weighted import (_FUSED_MAX_PLANES, _FitResult, _gauss_newton_or_lm, _lm, _plane_fit, _run_weighted,
-                              _weighted_residuals)
+from ._joint_ml import _ml_residuals, _MLData
+from ._joint_weighted import (
+    _FUSED_MAX_PLANES,
+    _FitResult,
+    _gauss_newton_or_lm,
+    _lm,
+    _plane_fit,
+    _run_weighted,
+    _weighted_residuals,
+)
 from ._linalg import adjugate, householder_basis, mm, mv, spd_solve
 from .pose import _det3, _rays, _solutions, rotation_vector
 

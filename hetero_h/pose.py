@@ -1,4 +1,5 @@
-"""Motion and plane from one calibrated homography: [`decompose_homography`][].
+"""Motion and plane from one calibrated homography: [`decompose_homography`][]; one motion
+shared by several planes, estimated jointly from their matches: [`joint_pose`][].
 
 **Convention.** Camera 1 is `K₁ [I | 0]`, camera 2 is `K₂ [R | t]`: a point with camera-1
 coordinates `X₁` has camera-2 coordinates `X₂ = R X₁ + t`. The plane is `nᵀ X₁ = d` in camera 1,
@@ -391,8 +392,9 @@ def joint_pose(
     n_starts: int = 3,
     throw: bool | None = None,
 ):
-    """One camera motion `(R, t)` shared by `m ≥ 2` planes, and each plane's `N_i`, from their
-    matches between two calibrated views:
+    """One camera motion `(R, t)` (`‖t‖ = 1`) shared by `m ≥ 2` planes and each plane's `N_i`,
+    `H_i ∝ K₂ (R + t N_iᵀ) K₁⁻¹`, estimated jointly from their matches between two calibrated
+    views, with the first-order covariance of `(rotation_vector(R), t, N_1 … N_m)`.
 
     $$H_i \\propto K_2 \\left(R + t N_i^\\top\\right) K_1^{-1},\\qquad \\lVert t\\rVert = 1,$$
 
