@@ -148,7 +148,7 @@ def _start(Hs, x, xp, mask, K1, K1inv, K2inv) -> _Start:
 
 class _PoseFit(NamedTuple):
     """A calibrated fit: the pose vector (6 + 3m,), its covariance in units of the noise
-    factors ((6 + 3m)², NaN unless computed), the solver's diagnostics."""
+    factors ((6 + 3m)²), the solver's diagnostics and the solution's parameters."""
 
     theta: Array
     cov: Array
