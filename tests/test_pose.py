@@ -497,3 +497,22 @@ def test_joint_pose_bad_input(jscenes):
         joint_pose(pad, sc.K, sc.Kp, sigma=-1.0)
     with pytest.raises(TypeError, match="throw"):
         joint_pose(pad, sc.K, sc.Kp, throw="yes")
+
+
+def test_joint_pose_unequal_planes_and_mask(jnoisy):
+    """Planes of different sizes (a list of pairs, padded to the same shape with a mask) give
+    the same answer as the padded form with that mask; masked points count nowhere (NaN
+    padding included)."""
+    sc, x, xp = jnoisy
+    planes = [(x[0], xp[0]), (x[1][:14], xp[1][:14]), (x[2], xp[2])]
+    R, t, N, info = joint_pose(planes, sc.K, sc.Kp, sigma=1.0)
+    mask = np.ones((JM, JN), bool)
+    mask[1, 14:] = False
+    xn, xpn = x.copy(), xp.copy()
+    xn[1, 14:], xpn[1, 14:] = np.nan, np.nan
+    R2, t2, N2, info2 = joint_pose((jnp.asarray(xn), jnp.asarray(xpn), jnp.asarray(mask)), sc.K, sc.Kp, sigma=1.0)
+    assert np.asarray(info.n_in_front).tolist() == [JN, 14, JN] == np.asarray(info2.n_in_front).tolist()
+    np.testing.assert_allclose(_theta(R2, t2, N2), _theta(R, t, N), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(info2.cov), np.asarray(info.cov), rtol=1e-9, atol=1e-16)
+    # 10 dof: χ²₁₀/10 lies in (0.2, 3.0) with probability 0.998 (a wrong cost scale fails it)
+    assert int(info.dof) == 5 * JM - 5 and 0.2 < float(info.chi2_per_dof) < 3.0
