@@ -19,6 +19,10 @@ pixel-representative parameterisation).
 
 The small dense linear algebra (2×2 inverses, the tangent-space pseudo-inverse) is that of
 `hetero_h._linalg`.
+
+**Several planes.** [`kcr_bound_joint`][] is the bound of the consistent multi-plane model
+`H_i ≃ A + b w_iᵀ` (and of the calibrated pose), built on the per-point blocks below; it
+lives in `hetero_h._kcr_joint` and is re-exported here. For one plane it is `kcr_bound`.
 """
 
 import functools
@@ -30,14 +34,14 @@ from jaxtyping import Array, Bool, Float
 
 from . import _validation as val
 from ._linalg import inv2, pinv_perp
-from .covariance import _noise_cov_blocks
-from .dlt import _design_matrix
+from ._noise_jacobian import noise_cov_blocks
+from ._nullspace import masked_design_matrix
 from .geometry import residual_jacobian
 from .normalization import Frame, representative, representative_tangent
 
 _HI = jax.lax.Precision.HIGHEST
 
-__all__ = ["kcr_bound"]
+__all__ = ["JointBound", "kcr_bound", "kcr_bound_joint"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -108,7 +112,7 @@ class NormalizedData(eqx.Module):
 def blocks(h, x, xp, rows: int = 2):
     """`(A, J)`: design rows (n, rows, 9) and residual Jacobians (n, rows, 4) at `h`."""
     n = x.shape[0]
-    A = _design_matrix(x, xp, rows).reshape(n, rows, 9)
+    A = masked_design_matrix(x, xp, rows).reshape(n, rows, 9)
     J = residual_jacobian(h.reshape(3, 3), x, xp, rows)
     return A, J
 
@@ -179,7 +183,7 @@ def kcr_bound(
     n = x.shape[0]
     mask = val.mask_arg(mask, n)
     w = kept(mask, n, x.dtype)
-    Pi = _noise_cov_blocks(n, x.dtype, sigma, sigmas, val.masked_blocks(point_cov, mask))
+    Pi = noise_cov_blocks(n, x.dtype, sigma, sigmas, val.masked_blocks(point_cov, mask))
     return _kcr(H, x, xp, w, Pi, rows)
 
 
@@ -197,3 +201,8 @@ def _kcr(H, x, xp, w, Pi, rows):
     G = fr.tangent(ht)
     V = G @ Vt @ G.T
     return 0.5 * (V + V.T)
+
+
+# the bound of the consistent multi-plane model (its own module; it uses the blocks above)
+from ._kcr_joint import JointBound as JointBound  # noqa: E402
+from ._kcr_joint import kcr_bound_joint as kcr_bound_joint  # noqa: E402
