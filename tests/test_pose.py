@@ -516,3 +516,18 @@ def test_joint_pose_unequal_planes_and_mask(jnoisy):
     np.testing.assert_allclose(np.asarray(info2.cov), np.asarray(info.cov), rtol=1e-9, atol=1e-16)
     # 10 dof: χ²₁₀/10 lies in (0.2, 3.0) with probability 0.998 (a wrong cost scale fails it)
     assert int(info.dof) == 5 * JM - 5 and 0.2 < float(info.chi2_per_dof) < 3.0
+
+
+def test_joint_pose_cov_vs_kcr_bound(jscenes):
+    """At noise-free data the "ml" covariance (Schur complement of the calibrated bundle
+    adjustment) is the calibrated KCR bound of `kcr_bound_joint` (an independent route: the
+    per-plane information matrices of the bound, no solver), and the "weighted" one is at
+    least the bound (PSD difference, to rounding) and within 1 % of it (measured 0.02–0.16 %)."""
+    sc = jscenes[0]
+    pad = _jpad(sc.x, sc.xp)
+    B = np.asarray(hh.kcr_bound_joint(sc.Hs, pad, sigma=J_SIGMA, K1=sc.K, K2=sc.Kp).pose)
+    Cm = np.asarray(joint_pose(pad, sc.K, sc.Kp, method="ml", sigma=J_SIGMA)[3].cov)
+    Cw = np.asarray(joint_pose(pad, sc.K, sc.Kp, method="weighted", sigma=J_SIGMA)[3].cov)
+    assert np.linalg.norm(Cm - B) < 1e-9 * np.linalg.norm(B)
+    assert np.linalg.eigvalsh(Cw - B)[0] > -1e-9 * np.linalg.norm(B)
+    assert np.trace(B) < np.trace(Cw) < 1.01 * np.trace(B)
