@@ -1,0 +1,251 @@
+"""Camera motion from homographies with its uncertainty: one plane against the joint pose of m planes.
+
+Command: `hetero-h experiment pose [--quick] [--out results]`
+(or `python experiments/pose/run.py [--quick] [--out DIR]`).
+
+Synthetic protocol only (SPEC §5, `SceneConfig.szpak(m, 50)`: calibrated cameras with K, K′
+known, rotations ≤ 10°, 50 points per plane; AdelaideRMF ships no calibration, so no pose
+can be checked there). Per (m, σ, method) `scenes` scenes × `trials` Monte Carlo draws
+(i.i.d. N(0, σ²) on all four coordinates, σ given to the estimators), one jitted `vmap` per
+(m, method) with σ traced:
+
+- **one plane** (every plane of the scene alone): `hh.fit(x, xp, sigma=σ)` and
+  `decompose_homography(H, K, K′, x=, xp=, cov=fit.cov)`; the solution cheirality *selects*
+  (what a caller gets: its rotation error, NEES of its rotation-vector block, whether the pick
+  is ambiguous or wrong), and, for the comparison with the joint pose, the passing solution
+  nearest the truth (an oracle for the twofold ambiguity, which favours the single plane);
+- **joint** ([`hetero_h.pose.joint_pose`][], "weighted" and "ml"): rotation and
+  translation-direction errors, the NEES of the rotation block and of the whole
+  `θ = (rotvec R, t, N_1 … N_m)` (pseudo-inverse, rank 5 + 3m) with the covariance *at the
+  estimate*, and the mean squared error of θ against the trace of
+  [`hetero_h.kcr_bound_joint`][]'s pose bound at the truth (the same chart).
+
+Per-cell results are cached in `out_dir/checkpoints/<mode>/` (stop and rerun to resume).
+"""
+
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import hetero_h as hh
+from hetero_h import experiment as ex
+from hetero_h import synthetic as syn
+from hetero_h.experiment import ClaimRow
+from hetero_h.pose import decompose_homography, joint_pose, rotation_vector
+
+NAME = "pose"
+SEED = 2005
+METHODS = ("weighted", "ml")
+
+
+def settings(quick: bool) -> dict:
+    if quick:
+        return dict(m_values=[2], sigmas=[1.0], methods=["weighted"], scenes=2, trials=8, points=50, quick=True)
+    return dict(m_values=[2, 4, 8], sigmas=[0.25, 0.5, 1.0, 2.0, 4.0], methods=list(METHODS), scenes=10,
+                trials=100, points=50, quick=False)
+
+
+def _angle(Ra, Rb):
+    return jnp.linalg.norm(rotation_vector(Ra.T @ Rb))
+
+
+def _truth(sc):
+    tn = jnp.linalg.norm(sc.t)
+    N = sc.normals * tn / sc.distances[:, None]
+    return jnp.concatenate([rotation_vector(sc.R), sc.t / tn, N.reshape(-1)])
+
+
+def _single(sc, x, xp, sigma):
+    """One plane alone: the selected solution's rotation error, its rotation NEES, whether the
+    pick was ambiguous, and the oracle error (passing solution nearest the truth; the nearest
+    of all four, negated, when none passes)."""
+    f = hh.fit(x, xp, sigma=sigma, throw=False)
+    Rs, _, _, info = decompose_homography(f.H, sc.K, sc.Kp, x=x, xp=xp, cov=f.cov)
+    a = jax.vmap(lambda Rk: _angle(Rk, sc.R))(Rs)
+    k = jnp.maximum(info.selected, 0)
+    e = rotation_vector(Rs[k]) - rotation_vector(sc.R)
+    C = info.cov_selected[:3, :3]
+    nees = e @ jnp.linalg.solve(C, e)
+    oracle = jnp.where(jnp.any(info.passes), jnp.min(jnp.where(info.passes, a, jnp.inf)), -jnp.min(a))
+    return a[k], nees, info.ambiguous, oracle
+
+
+def _trial(method, sc, x, xp, sigma):
+    m, n = x.shape[:2]
+    R, t, N, info = joint_pose((x, xp, jnp.ones((m, n), bool)), sc.K, sc.Kp, method=method, sigma=sigma,
+                               throw=False)
+    e = jnp.concatenate([rotation_vector(R), t, N.reshape(-1)]) - _truth(sc)
+    tt = sc.t / jnp.linalg.norm(sc.t)
+    t_err = jnp.arccos(jnp.clip(t @ tt, -1.0, 1.0))
+    nees_rot = e[:3] @ jnp.linalg.solve(info.cov[:3, :3], e[:3])
+    singles = jax.vmap(lambda a, b: _single(sc, a, b, sigma))(x, xp)
+    return dict(rot=_angle(R, sc.R), t=t_err, e=e, cov=info.cov, status=info.status, nees_rot=nees_rot,
+                single_rot=singles[0], single_nees=singles[1], single_ambiguous=singles[2], single_oracle=singles[3])
+
+
+def _nees_full(e, C):
+    """`eᵀ C⁺ e` per draw, the pseudo-inverse on the 5 + 3m largest eigenvalues."""
+    out = np.full(e.shape[0], np.nan)
+    for i in range(e.shape[0]):
+        if np.all(np.isfinite(C[i])):
+            w, V = np.linalg.eigh(C[i])
+            keep = w > 1e-12 * w[-1]
+            y = V[:, keep].T @ e[i]
+            out[i] = np.sum(y**2 / w[keep])
+    return out
+
+
+def _mean_se(v):
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    return (float(v.mean()), float(v.std(ddof=1) / np.sqrt(v.size))) if v.size > 1 else (float("nan"), float("nan"))
+
+
+def scenes(m, cfg):
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(SEED), m), cfg["scenes"])
+    scs = jax.vmap(lambda k: syn.random_scene(k, syn.SceneConfig.szpak(m, cfg["points"])))(keys)
+    if not bool(np.all(np.asarray(scs.visible))):
+        raise RuntimeError(f"m = {m}: a scene without a visible placement")
+    return scs
+
+
+def _bound_traces(scs, m):
+    """`tr` of the KCR pose bound at unit σ per scene (the bound scales as σ²)."""
+    out = []
+    for s in range(scs.x.shape[0]):
+        sc = jax.tree.map(lambda a, s=s: a[s], scs)
+        b = hh.kcr_bound_joint(sc.Hs, (sc.x, sc.xp, jnp.ones(sc.x.shape[:2], bool)), sigma=1.0, K1=sc.K, K2=sc.Kp)
+        out.append(float(jnp.trace(b.pose)))
+    return np.array(out)
+
+
+def cell(m, method, sigma, scs, program, bound_tr, cfg):
+    S, T = cfg["scenes"], cfg["trials"]
+    kx = jax.random.fold_in(jax.random.key(SEED + 1), 1000 * m + int(round(100 * sigma)))
+    z = sigma * jax.random.normal(kx, (2, S, T) + scs.x.shape[1:])
+    t0 = time.perf_counter()
+    r = jax.block_until_ready(program(scs, scs.x[:, None] + z[0], scs.xp[:, None] + z[1], jnp.asarray(sigma)))
+    secs = time.perf_counter() - t0
+    r = {k: np.asarray(v) for k, v in r.items()}
+    ok = r["status"] == 0
+    dim = 5 + 3 * m
+    nees = _nees_full(r["e"].reshape(-1, r["e"].shape[-1]), r["cov"].reshape(-1, dim + 1, dim + 1)).reshape(S, T)
+    rot = np.where(ok, r["rot"], np.nan)
+    rms_joint = np.sqrt(np.nanmean(rot**2, axis=1))  # (S,)
+    oracle = np.abs(r["single_oracle"])  # (S, T, m)
+    best = np.sqrt(np.mean(oracle**2, axis=1)).min(axis=1)  # best plane per scene
+    mse = np.nanmean(np.where(ok[..., None], r["e"], np.nan) ** 2, axis=1).sum(axis=1)  # (S,) tr MSE of θ
+    eff = mse / (bound_tr * sigma**2)
+    sel = r["single_rot"]  # (S, T, m)
+    deg = float(np.rad2deg(1.0))
+    return dict(
+        m=m, method=method, sigma=sigma, scenes=S, trials=T, failed=int((~ok).sum()), seconds=secs,
+        rms_rot_joint_deg=float(deg * np.sqrt(np.nanmean(rot**2))),
+        rms_t_joint_deg=float(deg * np.sqrt(np.nanmean(np.where(ok, r["t"], np.nan) ** 2))),
+        rms_rot_best_single_deg=float(deg * np.sqrt(np.mean(best**2))),
+        gain=dict(zip(("median", "min", "max"), map(float, (np.median(rms_joint / best), np.min(rms_joint / best),
+                                                            np.max(rms_joint / best))), strict=True)),
+        nees_rot=_mean_se(np.where(ok, r["nees_rot"], np.nan) / 3),
+        nees_full=_mean_se(np.where(ok, nees, np.nan) / dim),
+        mse_over_bound=dict(median=float(np.median(eff)), mean=float(np.mean(eff)),
+                            se=float(np.std(eff, ddof=1) / np.sqrt(S)) if S > 1 else float("nan")),
+        single=dict(rms_rot_selected_deg=float(deg * np.sqrt(np.mean(sel**2))),
+                    wrong_pick=float(np.mean(sel > np.abs(r["single_oracle"]) + 1e-9)),  # not the nearest solution
+                    ambiguous=float(np.mean(r["single_ambiguous"])),
+                    nees_rot=_mean_se(r["single_nees"].reshape(-1) / 3)),
+    )
+
+
+def run(out_dir, cfg, progress=True):
+    ck = ex.checkpoint_dir(out_dir, "quick" if cfg["quick"] else "full")
+    fp = json.dumps({k: cfg[k] for k in ("scenes", "trials", "points")}, sort_keys=True)
+    jobs = [(m, meth, s) for m in cfg["m_values"] for meth in cfg["methods"] for s in cfg["sigmas"]]
+    cells, programs, scs_of, bounds = [], {}, {}, {}
+    with ex.Progress(len(jobs), NAME, enabled=progress and not cfg["quick"]) as bar:
+        for m, meth, s in jobs:
+            path = ck / f"m{m}_{meth}_s{s:g}.json"
+            if path.exists() and json.loads(path.read_text()).get("fingerprint") == fp:
+                cells.append(json.loads(path.read_text())["cell"])
+                bar.done()
+                continue
+            bar.cell(f"m={m} {meth} σ={s:g}")
+            if m not in scs_of:
+                scs_of[m] = scenes(m, cfg)
+                bounds[m] = _bound_traces(scs_of[m], m)
+            if (m, meth) not in programs:
+                one = lambda sc, x, xp, sg, meth=meth: _trial(meth, sc, x, xp, sg)  # noqa: E731
+                programs[(m, meth)] = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, None)),
+                                                       in_axes=(0, 0, 0, None)))
+            c = cell(m, meth, s, scs_of[m], programs[(m, meth)], bounds[m], cfg)
+            path.write_text(json.dumps(dict(fingerprint=fp, cell=c)))
+            cells.append(c)
+            bar.done()
+    return dict(cells=cells)
+
+
+def claims(results, cfg):
+    cells = results["cells"]
+    lines = ["| m | σ (px) | method | rot. RMS joint / best plane (°) | gain median [min, max] | t RMS (°) | "
+             "NEES rot / 3 | NEES θ / (5+3m) | MSE / KCR | one plane: NEES rot / 3, wrong pick, ambiguous |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for c in cells:
+        g, s1 = c["gain"], c["single"]
+        lines.append(
+            f"| {c['m']} | {c['sigma']:g} | {c['method']} | {c['rms_rot_joint_deg']:.3f} / {c['rms_rot_best_single_deg']:.3f} | "
+            f"{g['median']:.2f} [{g['min']:.2f}, {g['max']:.2f}] | {c['rms_t_joint_deg']:.2f} | "
+            f"{c['nees_rot'][0]:.3f} ± {c['nees_rot'][1]:.3f} | {c['nees_full'][0]:.3f} ± {c['nees_full'][1]:.3f} | "
+            f"{c['mse_over_bound']['mean']:.3f} ± {c['mse_over_bound']['se']:.3f} | "
+            f"{s1['nees_rot'][0]:.3f} ± {s1['nees_rot'][1]:.3f}, {s1['wrong_pick']:.3f}, {s1['ambiguous']:.3f} |")
+    rows = []
+    K = 2.0  # standard errors either side of a tolerance
+    low = [c for c in cells if c["sigma"] <= 1.0]
+    if low:
+        bad = [c for c in low if abs(c["nees_full"][0] - 1) > 0.10 + K * c["nees_full"][1]]
+        rows.append(ClaimRow(
+            "issue 27: first-order joint pose covariance, NEES within 10 % of its dimension at σ ≤ 1 px",
+            "; ".join(f"m={c['m']} {c['method']} σ={c['sigma']:g}: {c['nees_full'][0]:.3f}±{c['nees_full'][1]:.3f}"
+                      for c in low), None if cfg["quick"] else not bad))
+    gains = [c for c in cells]
+    if gains:
+        rows.append(ClaimRow(
+            "issue 27: the joint pose's rotation error is below the best single plane's (RMS over draws, oracle "
+            "single-plane choice)",
+            "; ".join(f"m={c['m']} {c['method']} σ={c['sigma']:g}: {c['gain']['median']:.2f}" for c in gains),
+            None if cfg["quick"] else all(c["gain"]["max"] < 1 for c in gains)))
+    at1 = [c for c in cells if np.isclose(c["sigma"], 1.0)]
+    if at1:
+        tol = {"ml": 0.01, "weighted": 0.02}
+        rows.append(ClaimRow(
+            "issue 27: at σ = 1 px the pose MSE is within 1 % (ml) / 2 % (weighted) of kcr_bound_joint",
+            "; ".join(f"m={c['m']} {c['method']}: {c['mse_over_bound']['mean']:.4f}±{c['mse_over_bound']['se']:.4f}"
+                      for c in at1),
+            None if cfg["quick"] else all(c["mse_over_bound"]["mean"] - 1 <= tol[c["method"]] + K * c["mse_over_bound"]["se"]
+                                          for c in at1)))
+    brk = {}
+    for c in sorted(cells, key=lambda c: c["sigma"]):
+        key = (c["m"], c["method"])
+        if key not in brk and c["nees_full"][0] > 1.10 + K * c["nees_full"][1]:
+            brk[key] = c["sigma"]
+    rows.append(ClaimRow(
+        "where the first-order pose covariance breaks (first σ with NEES > 1.1 × its dimension; a measurement)",
+        "; ".join(f"m={m} {meth}: {brk.get((m, meth), 'none up to ' + format(max(cfg['sigmas']), 'g'))}"
+                  for m in cfg["m_values"] for meth in cfg["methods"]), None))
+    return rows, "\n".join(lines)
+
+
+def main(out_dir, quick: bool = False, cfg: dict | None = None):
+    out_dir = ex.start(out_dir)
+    cfg = cfg or settings(quick)
+    results = ex.timed(run, out_dir, cfg)
+    rows, table = claims(results, cfg)
+    text = (f"Synthetic protocol only (SPEC §5; AdelaideRMF has no calibration). {cfg['scenes']} scenes × "
+            f"{cfg['trials']} draws per cell, seed {SEED}; angles in degrees; NEES and MSE / bound with their "
+            f"standard errors.\n\n{table}")
+    return ex.finish(NAME, out_dir, cfg, SEED, results, rows, text, plot=ex.plot_module(__file__).plot)
+
+
+if __name__ == "__main__":
+    ex.script_main(main, NAME, __doc__)
