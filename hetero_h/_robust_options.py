@@ -72,7 +72,10 @@ def _inputs(x, xp, key, mask) -> _Inputs:
 
 
 def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
-             error, sigma_max, min_inliers, dtype, with_fit=True):
+             error, sigma_max, min_inliers, dtype, with_fit=True, host=False):
+    """`(cfg, st)`: the static `_Config` and the traced `_Settings` of a search, every option
+    checked (`ValueError` naming it). `host=True`: the checks only, on the host (no device
+    array is created; returns None), for an eager call's host checks."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if error not in ERRORS:
@@ -84,13 +87,18 @@ def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, loc
         raise ValueError(f"batch must be a positive integer, got {batch!r}")
     if local_optimization not in (True, False, "gold_standard"):
         raise ValueError(f"local_optimization must be True, False or 'gold_standard', got {local_optimization!r}")
+    if min_inliers is not None and (
+            isinstance(min_inliers, bool) or not isinstance(min_inliers, (int, np.integer)) or min_inliers < 5):
+        raise ValueError(f"min_inliers must be an integer >= 5, got {min_inliers!r}")
+    if host:
+        for name, v in (("sigma", sigma), ("threshold", threshold), ("sigma_max", sigma_max)):
+            if v is not None:
+                val.sigma_arg(name, v) if hasattr(v, "sigma1") else val.positive_host(name, v)
+        return None
     sig = None if sigma is None else val.sigma_arg("sigma", sigma).astype(dtype)
     thr = None if threshold is None else val.positive("threshold", threshold).astype(dtype)
     smax = sigma_max if sigma_max is not None else (2.0 * sig if sig is not None else SIGMA_MAX)
     smax = val.positive("sigma_max", smax).astype(dtype)
-    if min_inliers is not None and (
-            isinstance(min_inliers, bool) or not isinstance(min_inliers, (int, np.integer)) or min_inliers < 5):
-        raise ValueError(f"min_inliers must be an integer >= 5, got {min_inliers!r}")
     cfg = _Config(
         error=error,
         batch=int(batch),

@@ -377,6 +377,17 @@ def positive(name: str, v, *, shape=()) -> jax.Array:
     return v
 
 
+def positive_host(name: str, v) -> None:
+    """[`positive`][] for a host check (eager entry points): a Python number is checked without
+    creating a device array; anything else goes through `positive`."""
+    if hasattr(v, "dtype"):
+        positive(name, v)
+        return
+    x = float(_scalar(name, v))
+    if not (np.isfinite(x) and x > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {x}")
+
+
 def sigma_arg(name: str, v, *, shape=()):
     """A noise level σ (standard deviation in pixels, never a variance): a positive number or
     array, or a `NoiseLevel` (its `.sigma` for a scalar, `(sigma1, sigma2)` for `shape=(2,)`)."""

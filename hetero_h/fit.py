@@ -13,7 +13,6 @@ Methods (`method=`): the single-plane estimators of the registry [`hetero_h.esti
 (`"gold_standard"`, `"sampson"`, `"fns"`, `"hyper_renormalization"`, `"hyper_least_squares"`).
 """
 
-import dataclasses
 import warnings
 
 import equinox as eqx
@@ -189,8 +188,12 @@ def _duplicates_host(x, xp, mask):
     n = z.shape[0]
     kept = np.arange(n) if mask is None else np.flatnonzero(np.asarray(mask))
     first = np.arange(n)
-    _, idx, inv = np.unique(z[kept], axis=0, return_index=True, return_inverse=True)
-    first[kept] = kept[idx[inv.reshape(-1)]]
+    zk = z[kept]
+    order = np.lexsort(zk.T[::-1])  # stable: equal rows stay in index order, the first copy leads
+    s = zk[order]
+    new = np.r_[True, np.any(s[1:] != s[:-1], axis=1)] if len(s) else np.zeros(0, bool)
+    lead = order[np.flatnonzero(new)][np.cumsum(new) - 1]  # per sorted row, its group's first copy
+    first[kept[order]] = kept[lead]
     return first != np.arange(n), first
 
 
@@ -198,7 +201,7 @@ def _fit_checks(x, xp, *, sigma=None, sigmas=None, point_cov=None, mask=None, vi
                 **options):
     """The host checks of [`fit`][] (the value checks its body skips under tracing)."""
     x, xp = val.point_pair(x, xp, min_points=5, mask=mask, host=True)
-    val.positive("view_ratio", view_ratio)
+    val.positive_host("view_ratio", view_ratio)
     if sigma is not None or sigmas is not None or point_cov is not None:
         point_noise_blocks(x.shape[0], x.dtype, sigma, sigmas, point_cov)
     if not dedupe:  # (dedupe=True runs eagerly: its mask depends on the values)
@@ -212,7 +215,11 @@ def unpadded(f: "Fit", n: int) -> "Fit":
     """The [`Fit`][] `f` of a padded call (masked-out rows after the first `n`) cut to `n` points."""
     Xi, Xn, P = jax.device_put((np.asarray(f.Xi)[:, : 4 * n], np.asarray(f.Xn)[:, : 4 * n],
                                 np.asarray(f.point_cov)[:n]))
-    return dataclasses.replace(f, Xi=Xi, Xn=Xn, point_cov=P)
+    # the same Fit with three leaves replaced (unflattening skips the dataclass' __init__)
+    leaves, tree = jax.tree_util.tree_flatten_with_path(f)
+    new = {"Xi": Xi, "Xn": Xn, "point_cov": P}
+    return jax.tree.unflatten(tree, [new.get(getattr(p[0], "name", None), a) if len(p) == 1 else a
+                                     for p, a in leaves])
 
 
 @compiled_when_eager(checks=_fit_checks, unpad=unpadded, per_point=("point_cov",))

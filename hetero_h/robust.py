@@ -525,7 +525,7 @@ def _robust_checks(x, xp, *, key=None, sigma=None, method="msac", threshold=None
     x, _ = val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
     _key_arg(key)
     _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
-             error, sigma_max, min_inliers, x.dtype)
+             error, sigma_max, min_inliers, x.dtype, host=True)
 
 
 def _robust_unpadded(out, n):

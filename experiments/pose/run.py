@@ -45,7 +45,7 @@ def settings(quick: bool) -> dict:
     if quick:
         return dict(m_values=[2], sigmas=[1.0], methods=["weighted"], scenes=2, trials=8, points=50, quick=True)
     return dict(m_values=[2, 4, 8], sigmas=[0.25, 0.5, 1.0, 2.0, 4.0], methods=list(METHODS), scenes=10,
-                trials=100, points=50, quick=False)
+                trials=50, points=50, quick=False)
 
 
 def _angle(Ra, Rb):
