@@ -40,13 +40,14 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _validation as val
+from ._decomposition import intrinsics
 from ._joint_frame import _Gauge, _joint_frame, _representative, _to_frame
 from ._joint_weighted import _rank1_fit, _start_from_b
 from ._linalg import adjugate, householder_basis, spd_solve
 from ._noise_jacobian import noise_cov_blocks
 from .kcr import blocks, moment_matrix, weights
 from .normalization import Frame
-from .pose import _intrinsics, rotation_vector
+from .pose import rotation_vector
 
 _HI = jax.lax.Precision.HIGHEST
 #: relative residual (unit vectors, joint frame) above which the `Hs` (or `K1`, `K2`) are
@@ -142,7 +143,7 @@ def kcr_bound_joint(
         if m < 2:
             raise ValueError("K1, K2: the pose bound needs m ≥ 2 planes (one homography leaves the "
                              "translation direction and a two-fold pose ambiguity open)")
-        Ks = (_intrinsics("K1", K1).astype(x.dtype), _intrinsics("K2", K2).astype(x.dtype))
+        Ks = (intrinsics("K1", K1).astype(x.dtype), intrinsics("K2", K2).astype(x.dtype))
     out = _joint_bound(Hs.astype(x.dtype), x, xp, mask, Pi, Ks)
     if val.is_concrete(out.residual):
         if not np.isfinite(float(out.residual)):

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from . import _validation as val
+from ._decomposition import det3, rays, solutions
 from ._joint_frame import _HI, _joint_frame, _Prepared, _representative
 from ._joint_ml import _ml_residuals, _MLData
 from ._joint_weighted import (
@@ -37,7 +38,7 @@ from ._joint_weighted import (
     _weighted_residuals,
 )
 from ._linalg import adjugate, householder_basis, mm, mv, spd_solve
-from .pose import _det3, _rays, _solutions, rotation_vector
+from .pose import rotation_vector
 
 
 def _so3_exp(w):
@@ -111,16 +112,16 @@ class _Start(NamedTuple):
 def _front_counts(Rs, ts, ns, x, xp, mask, K1inv, K2inv):
     """(4,): per solution of one plane, its kept points in front of both cameras
     (`nᵀm₁ > 0` and `m₂ᵀĤm₁ > 0`, `hetero_h.pose` module docstring)."""
-    m1 = _rays(x, K1inv)
+    m1 = rays(x, K1inv)
     Hn = Rs[0] + jnp.outer(ts[0], jnp.nan_to_num(ns[0]))
-    z2 = jnp.sum(_rays(xp, K2inv) * jnp.matmul(m1, Hn.T, precision=_HI), axis=1)
+    z2 = jnp.sum(rays(xp, K2inv) * jnp.matmul(m1, Hn.T, precision=_HI), axis=1)
     front = (jnp.matmul(m1, ns.T, precision=_HI) > 0) & (z2 > 0)[:, None] & mask[:, None]
     return jnp.sum(front, axis=0)
 
 
 def _start(Hs, x, xp, mask, K1, K1inv, K2inv) -> _Start:
     """The motion shared by the planes: each plane's four decompositions
-    ([`hetero_h.pose.decompose_homography`][]'s `_solutions`) are filtered by cheirality (the
+    ([`hetero_h.pose.decompose_homography`][]'s `solutions`) are filtered by cheirality (the
     solutions with the most kept points in front, usually two: the true one and its twin);
     every kept `(R, t/‖t‖)` of every plane is a candidate, scored by the sum over planes of
     the squared distance `‖R − R_ik‖_F² + ‖t̂ − t̂_ik‖²` to the nearest kept solution `k` of
@@ -128,7 +129,7 @@ def _start(Hs, x, xp, mask, K1, K1inv, K2inv) -> _Start:
     (they depend on the normal), so the least score wins. O(m²) pairs of 4 × 4 solutions."""
     m = Hs.shape[0]
     h = jax.vmap(lambda H: _representative(H).reshape(9))(Hs)
-    Rs, ts, ns, _, _ = jax.vmap(lambda hh: _solutions(hh, K1, K2inv))(h)  # (m, 4, ...)
+    Rs, ts, ns, _, _ = jax.vmap(lambda hh: solutions(hh, K1, K2inv))(h)  # (m, 4, ...)
     cnt = jax.vmap(lambda a, b, c, xi, xpi, mk: _front_counts(a, b, c, xi, xpi, mk, K1inv, K2inv))(
         Rs, ts, ns, x, xp, mask)
     keep = (cnt == jnp.max(cnt, axis=1, keepdims=True)) & jnp.all(jnp.isfinite(ns), axis=2)
@@ -271,7 +272,7 @@ def _in_front(R, t, N, x, xp, mask, K1inv, K2inv):
     """(m,): per plane, the kept points in front of both cameras for the shared `(R, t)` and
     that plane's `N_i` (`N_iᵀm₁ > 0`, `m₂ᵀ(R + tN_iᵀ)m₁ > 0`)."""
     def plane(n, a, ap, mk):
-        m1, m2 = _rays(a, K1inv), _rays(ap, K2inv)
+        m1, m2 = rays(a, K1inv), rays(ap, K2inv)
         z2 = jnp.sum(m2 * jnp.matmul(m1, (R + jnp.outer(t, n)).T, precision=_HI), axis=1)
         return jnp.sum((jnp.matmul(m1, n, precision=_HI) > 0) & (z2 > 0) & mk)
 
@@ -292,8 +293,8 @@ def _calibrated(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, sig2
                 atol) -> _PoseOut:
     """`_run_pose` from the joint fit `wr` and the outputs of [`hetero_h.pose.joint_pose`][]."""
     m = x.shape[0]
-    K1inv = adjugate(K1) / _det3(K1)
-    K2inv = adjugate(K2) / _det3(K2)
+    K1inv = adjugate(K1) / det3(K1)
+    K2inv = adjugate(K2) / det3(K2)
     run = _run_pose(method, wr, x, xp, mask, Linv, prep, K1, K1inv, K2, K2inv, max_steps, rtol, atol)
     th = run.theta
     R, t, N = _so3_exp(th[:3]), th[3:6], th[6:].reshape(m, 3)

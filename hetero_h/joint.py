@@ -72,11 +72,20 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
-from ._joint_frame import _HI, _joint_frame, _noise_factors, _prepare, _Prepared, _to_frame
+from ._joint_frame import (
+    _HI,
+    RANK4_ROUTES,
+    _joint_frame,
+    _noise_factors,
+    _prepare,
+    _Prepared,
+    _to_frame,
+    check_distinct_planes,
+    check_plane_status,
+)
 from ._joint_ml import _run_ml
 from ._joint_weighted import GN_STEPS as GN_STEPS
 from ._joint_weighted import _FitResult, _run_weighted
@@ -91,7 +100,6 @@ __all__ = ["JointInfo", "constrained_dlt", "joint_homographies", "joint_normaliz
 
 #: The routes of [`joint_homographies`][] and the fewest planes each needs.
 METHODS = JOINT_ROUTES  # the route -> least number of planes table lives in the registry
-_RANK4_ROUTES = ("svd", "translation", "wlra")
 
 
 class JointInfo(eqx.Module):
@@ -253,10 +261,10 @@ def joint_homographies(
     m, n = mask.shape
     noise = _noise_factors(m, n, x.dtype, sigma, sigmas, point_cov, mask)
     prep = _prepare(x, xp, mask, noise.L)
-    _check_planes(prep.status, method)
+    check_plane_status(prep.status, method)
     sig2 = jnp.ones((), x.dtype) if noise.absolute else prep.sig2
     if method != "independent":
-        _check_distinct(prep, method, sig2)
+        check_distinct_planes(prep, method, sig2)
     fit = _run(method, x, xp, mask, noise.Linv, prep, sig2, max_steps, rtol, atol, n_starts, return_cov == "full")
     status = _status(method, prep.status, fit.Hs, fit.status)
     if throw is not False:
@@ -280,15 +288,6 @@ def _check_options(method, return_cov):
         raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
     if return_cov not in (False, True, "full"):
         raise ValueError(f"return_cov must be False, True or 'full', got {return_cov!r}")
-
-
-def _check_planes(plane_status, method):
-    """Eager: a plane whose own DLT failed is an input error."""
-    if val.is_concrete(plane_status):
-        bad = np.flatnonzero(np.asarray(plane_status) != val.Status.OK)
-        if bad.size:
-            raise ValueError(f"planes[{int(bad[0])}]: degenerate configuration (its own DLT failed; "
-                             f"collinear or coincident points?); method={method!r}")
 
 
 def _status(method, plane_status, Hs, status):
@@ -392,67 +391,6 @@ def _sampson_cost(Hs, x, xp, mask, L):
     return jnp.sum(jax.vmap(plane)(Hs, x, xp, L, mask))
 
 
-def _check_distinct(prep: _Prepared, method, sig2):
-    """Eager checks on the per-plane estimates `h̃_i` (joint frame) with their covariances
-    `C̃_i` scaled by `sig2`:
-
-    - zero baseline: no pair of planes differs significantly, `d²_ij = Δhᵀ (C̃_i + C̃_j)⁺ Δh`
-      below the 99.9 % point of χ²₉ (27.9) for all pairs, or all equal to rounding: the pair
-      matrix is 0 and `b` (the translation) is not determined;
-    - duplicate planes: two estimates equal to rounding (`‖h̃_i ∓ h̃_j‖ ≤ 1e-9`), fatal for the
-      rank-4 routes (a zero block of the pair matrix, a repeated column) and for any route
-      left with fewer distinct planes than it needs.
-
-    Cost O(m log m) for distinct planes with a baseline (the pairs against plane 0 decide the
-    zero-baseline test unless they are all "same"; duplicates are found among neighbours in the
-    order of a fixed projection), so it stays cheap at m = 200.
-    """
-    ht, Gt = prep.ht, prep.Gt
-    if not (val.is_concrete(ht) and val.is_concrete(sig2)):
-        return
-    h, Gn, s2 = np.asarray(ht, np.float64), np.asarray(Gt, np.float64), float(sig2)
-    m = h.shape[0]
-    if m < 2:
-        return
-    C = np.einsum("mik,mjk->mij", Gn, Gn) * s2
-
-    def same(i, js):
-        """Whether plane i and each plane of `js` are equal within noise (or to rounding)."""
-        d = h[js] - np.sign(h[js] @ h[i] + 0.5 * (h[js] @ h[i] == 0))[:, None] * h[i]
-        Cs = C[js] + C[i]
-        d2 = np.einsum("ka,kab,kb->k", d, np.linalg.pinv(Cs, rcond=1e-12, hermitian=True), d)
-        d2 = np.where(np.abs(Cs).max(axis=(1, 2)) > 0, d2, np.inf)
-        return (np.linalg.norm(d, axis=1) <= 1e-9) | (d2 < 27.88)
-
-    if same(0, np.arange(1, m)).all() and all(same(i, np.arange(i + 1, m)).all() for i in range(1, m - 1)):
-        raise ValueError(
-            f"zero baseline: all {m} homographies are equal up to scale (within noise), so the "
-            f"pair matrix is 0 and the translation is not determined; method={method!r} needs two "
-            "views with a baseline (use method='independent')"
-        )
-    r = np.random.default_rng(0).normal(size=9)
-    r /= np.linalg.norm(r)
-    hs = h * np.where(h @ r < 0, -1.0, 1.0)[:, None]  # a sign fixed by the projection
-    order = np.argsort(hs @ r)
-    proj = (hs @ r)[order]
-    pairs = []
-    for a in range(m):  # neighbours within 1e-9 in the projection (|Δ(h·r)| ≤ ‖Δh‖)
-        for bb in range(a + 1, m):
-            if proj[bb] - proj[a] > 1e-9:
-                break
-            i, j = sorted((int(order[a]), int(order[bb])))
-            if min(np.linalg.norm(h[i] - h[j]), np.linalg.norm(h[i] + h[j])) <= 1e-9:
-                pairs.append((i, j))
-    pairs.sort()
-    distinct = m - len({j for _, j in pairs})
-    if pairs and (method in _RANK4_ROUTES or distinct < METHODS[method]):
-        i, j = pairs[0]
-        raise ValueError(
-            f"planes[{i}] and planes[{j}] are duplicates (the same homography); method={method!r} "
-            "needs distinct planes (merge their points into one plane)"
-        )
-
-
 # --------------------------------------------------------------------------------------------
 # dispatch
 
@@ -464,7 +402,7 @@ def _run(method, x, xp, mask, Linv, prep: _Prepared, sig2, max_steps, rtol, atol
     unused). "ml" starts from the weighted fit; its steps count both."""
     if method == "independent":
         return _run_independent(prep, full)
-    if method in _RANK4_ROUTES:
+    if method in RANK4_ROUTES:
         return _run_rank4(method, x, xp, mask, prep, sig2, max_steps, full)
     wr = _run_weighted(prep, sig2, max_steps, rtol, atol, n_starts, full)
     if method == "weighted":

@@ -56,9 +56,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import _validation as val
+from ._decomposition import det3, intrinsics, matmul, rays, solutions
 from ._eager import compiled_when_eager
 from ._linalg import adjugate
-from ._linalg_extra import svd_thin
 from .status import Status
 
 __all__ = ["JointPoseInfo", "PoseInfo", "decompose_homography", "joint_pose", "rotation_vector"]
@@ -114,23 +114,6 @@ class PoseInfo(eqx.Module):
         return val.repr_fields("PoseInfo", status=self.status, selected=self.selected, **amb)
 
 
-def _det3(A):
-    return jnp.dot(A[0], jnp.cross(A[1], A[2]), precision=_HI)
-
-
-def _mm(A, B):
-    return jnp.matmul(A, B, precision=_HI)
-
-
-def _sign_largest(v):
-    """`v` with its largest-magnitude entry made positive (locally constant sign)."""
-    return v * jnp.where(v[jnp.argmax(jnp.abs(v))] < 0, -1.0, 1.0).astype(v.dtype)
-
-
-def _safe_sqrt(a):
-    return jnp.sqrt(jnp.maximum(a, 0.0))
-
-
 def rotation_vector(R: Float[Array, "3 3"]) -> Float[Array, " 3"]:
     """The rotation vector `θ a` of a rotation matrix (`R = exp([θa]×)`, θ ∈ [0, π)):
     `θ = atan2(‖w‖, (tr R − 1)/2)` with `w = vee(R − Rᵀ)/2 = sin θ · a`; differentiable at
@@ -144,62 +127,10 @@ def rotation_vector(R: Float[Array, "3 3"]) -> Float[Array, " 3"]:
     return k * w
 
 
-def _solutions(h, K1, K2inv):
-    """The four `(R, t/d, n)` of `h` (9,) (module docstring), `Ĥ`'s singular values and the
-    pure-rotation flag; smooth in `h` away from repeated singular values."""
-    G = _mm(K2inv, _mm(h.reshape(3, 3), K1))
-    U, s, Vt = svd_thin(G)
-    sgn = jnp.where(_det3(G) < 0, -1.0, 1.0).astype(G.dtype)
-    Hn = sgn * G / s[1]
-    sn = s / s[1]
-    v1, v2, v3 = _sign_largest(Vt[0]), Vt[1], _sign_largest(Vt[2])
-    a, b = _safe_sqrt(1.0 - sn[2] ** 2), _safe_sqrt(sn[0] ** 2 - 1.0)
-    rot = sn[0] - sn[2] < jnp.sqrt(jnp.finfo(G.dtype).eps)
-    c = jnp.sqrt(jnp.where(rot, 1.0, sn[0] ** 2 - sn[2] ** 2))
-
-    def one(u):
-        n = jnp.cross(v2, u)
-        Hv2, Hu = _mm(Hn, v2), _mm(Hn, u)
-        R = jnp.outer(Hv2, v2) + jnp.outer(Hu, u) + jnp.outer(jnp.cross(Hv2, Hu), n)
-        t = _mm(Hn - R, n)
-        flip = jnp.where(n[2] < 0, -1.0, 1.0).astype(n.dtype)
-        return R, flip * t, flip * n
-
-    R1, t1, n1 = one((a * v1 + b * v3) / c)
-    R2, t2, n2 = one((a * v1 - b * v3) / c)
-    Rs = jnp.stack([R1, R2, R1, R2])
-    ts = jnp.stack([t1, t2, -t1, -t2])
-    ns = jnp.stack([n1, n2, -n1, -n2])
-    # pure rotation: the rotation nearest to Ĥ (det +1: sign(det U Vᵀ) = sgn), no t, no n
-    R0 = sgn * _mm(U, Vt)
-    Rs = jnp.where(rot, jnp.broadcast_to(R0, Rs.shape), Rs)
-    ts = jnp.where(rot, 0.0, ts)
-    ns = jnp.where(rot, jnp.nan, ns)
-    return Rs, ts, ns, sn, rot
-
-
 def _pose_vector(h, K1, K2inv):
     """(4, 9): per solution `(rotation vector, t/d, n)`."""
-    Rs, ts, ns, _, _ = _solutions(h, K1, K2inv)
+    Rs, ts, ns, _, _ = solutions(h, K1, K2inv)
     return jnp.concatenate([jax.vmap(rotation_vector)(Rs), ts, ns], axis=1)
-
-
-def _rays(x, Kinv):
-    xh = jnp.concatenate([x, jnp.ones_like(x[:, :1])], axis=1)
-    return _mm(xh, Kinv.T)
-
-
-def _intrinsics(name, K):
-    K = val.float_array(name, K)
-    if K.shape != (3, 3):
-        raise ValueError(f"{name} must have shape (3, 3), got {tuple(K.shape)}")
-    val.check_finite(name, K)
-    if val.is_concrete(K):
-        Kn = np.asarray(K, np.float64)
-        if Kn[2, 2] == 0 or abs(np.linalg.det(Kn)) <= val.degeneracy_tol(K.dtype) * np.abs(Kn).max() ** 3:
-            raise ValueError(f"{name} must be an invertible intrinsic matrix with {name}[2, 2] != 0, got "
-                             f"{Kn.tolist()}")
-    return K / K[2, 2]  # rays K⁻¹(x, 1) then have positive depth for the usual K (K₃₃ > 0)
 
 
 def _host_checks(H, K1, K2, *, x=None, xp=None, cov=None):
@@ -211,8 +142,8 @@ def _host_checks(H, K1, K2, *, x=None, xp=None, cov=None):
     if sv[2] <= val.degeneracy_tol(H.dtype) * sv[0]:
         raise ValueError(f"H is singular (singular values {sv.tolist()}): the plane passes through a "
                          "camera centre, or H is not a homography")
-    _intrinsics("K1", K1)
-    _intrinsics("K2", K2)
+    intrinsics("K1", K1)
+    intrinsics("K2", K2)
     _points(x, xp)
     if cov is not None:
         C = val.covariance("cov", cov, (9, 9))
@@ -277,8 +208,8 @@ def decompose_homography(
     `info.status` instead (structure errors still raise).
     """
     H = val.homography("H", H)
-    K1 = _intrinsics("K1", K1)
-    K2 = _intrinsics("K2", K2)
+    K1 = intrinsics("K1", K1)
+    K2 = intrinsics("K2", K2)
     x, xp = _points(x, xp)
     if cov is not None:
         cov = val.covariance("cov", cov, (9, 9))
@@ -286,13 +217,13 @@ def decompose_homography(
     H, K1, K2 = H.astype(dtype), K1.astype(dtype), K2.astype(dtype)
     inputs = [a for a in (H, K1, K2, x, xp, cov) if a is not None]
     finite_in = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in inputs]))
-    d1, d2 = _det3(K1), _det3(K2)
+    d1, d2 = det3(K1), det3(K2)
     K1inv, K2inv = adjugate(K1) / d1, adjugate(K2) / d2
     h = H.reshape(9)
     nrm = jnp.linalg.norm(h)
     singular_in = (nrm == 0) | (d1 == 0) | (d2 == 0)
-    h = jnp.where(_det3(H) < 0, -1.0, 1.0).astype(dtype) * h / jnp.where(nrm == 0, 1.0, nrm)
-    Rs, ts, ns, sn, rot = _solutions(h, K1, K2inv)
+    h = jnp.where(det3(H) < 0, -1.0, 1.0).astype(dtype) * h / jnp.where(nrm == 0, 1.0, nrm)
+    Rs, ts, ns, sn, rot = solutions(h, K1, K2inv)
     singular = singular_in | ~(sn[2] > val.degeneracy_tol(dtype))
     finite_out = jnp.all(jnp.isfinite(Rs)) & jnp.all(jnp.isfinite(ts)) & (rot | jnp.all(jnp.isfinite(ns)))
     status = jnp.where(
@@ -307,11 +238,11 @@ def decompose_homography(
     n_front = passes = ambiguous = None
     if x is not None:
         x = x.astype(dtype)
-        m1 = _rays(x, K1inv)
+        m1 = rays(x, K1inv)
         Hn = Rs[0] + jnp.outer(ts[0], jnp.nan_to_num(ns[0]))  # Ĥ, the same for all four
-        Hm1 = _mm(m1, Hn.T)
-        z2 = Hm1[:, 2] if xp is None else jnp.sum(_rays(xp.astype(dtype), K2inv) * Hm1, axis=1)
-        front = (_mm(m1, ns.T) > 0) & (z2 > 0)[:, None]  # (n, 4)
+        Hm1 = matmul(m1, Hn.T)
+        z2 = Hm1[:, 2] if xp is None else jnp.sum(rays(xp.astype(dtype), K2inv) * Hm1, axis=1)
+        front = (matmul(m1, ns.T) > 0) & (z2 > 0)[:, None]  # (n, 4)
         n_front = jnp.sum(front, axis=0).astype(jnp.int32)
         passes = n_front == x.shape[0]
         best = jnp.max(n_front)
@@ -458,20 +389,19 @@ def joint_pose(
     val.throw_arg(throw)
     max_steps = val.max_steps_arg(max_steps)
     from . import _pose_joint
-    from ._joint_frame import _noise_factors, _prepare
-    from .joint import _check_distinct, _check_planes
+    from ._joint_frame import _noise_factors, _prepare, check_distinct_planes, check_plane_status
     from .rank4 import as_padded
 
-    K1 = _intrinsics("K1", K1)
-    K2 = _intrinsics("K2", K2)
+    K1 = intrinsics("K1", K1)
+    K2 = intrinsics("K2", K2)
     x, xp, mask = as_padded(planes, min_points=4, min_planes=2, route=f"joint_pose({method!r})")
     m, n = mask.shape
     dtype = x.dtype
     noise = _noise_factors(m, n, dtype, sigma, sigmas, point_cov, mask)
     prep = _prepare(x, xp, mask, noise.L)
-    _check_planes(prep.status, method)
+    check_plane_status(prep.status, method)
     sig2 = jnp.ones((), dtype) if noise.absolute else prep.sig2
-    _check_distinct(prep, method, sig2)
+    check_distinct_planes(prep, method, sig2)
     out = _pose_joint._joint_pose_core(method, x, xp, mask, noise.Linv, prep, sig2, K1.astype(dtype),
                                        K2.astype(dtype), max_steps, rtol, atol, n_starts)
     status = out.status
