@@ -39,6 +39,7 @@ start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see 
 
 import hetero_h as hh  # noqa: E402
 from hetero_h import synthetic as syn  # noqa: E402
+from hetero_h.experiment import nees as _nees  # noqa: E402
 from hetero_h.pose import decompose_homography, joint_pose, rotation_vector  # noqa: E402
 
 
@@ -70,18 +71,6 @@ def _trial(method, sc, x, xp, sigma):
 
     singles = jax.vmap(single)(x, xp)
     return _angle(R, sc.R), e, info.cov, info.status, singles
-
-
-def _nees(e, C):
-    """`eᵀ C⁺ e` per draw, the pseudo-inverse keeping the 5 + 3m largest eigenvalues."""
-    out = np.full(e.shape[0], np.nan)
-    for i in range(e.shape[0]):
-        if np.all(np.isfinite(C[i])):
-            w, V = np.linalg.eigh(C[i])
-            keep = w > 1e-12 * w[-1]
-            y = V[:, keep].T @ e[i]
-            out[i] = np.sum(y**2 / w[keep])
-    return out
 
 
 def run(m, sigmas, scenes, trials, methods, seed=0):

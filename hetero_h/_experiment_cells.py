@@ -36,6 +36,21 @@ def single_plane_scenes(catalogue: dict, presets, per_preset: int, base_key, *, 
 
 
 
+def nees(e, C, rtol: float = 1e-12):
+    """`eᵀ C⁺ e` per draw: `e` (k, d) errors, `C` (k, d, d) their predicted covariances (PSD,
+    possibly singular, e.g. a pose covariance of rank d − 1); the pseudo-inverse keeps the
+    eigenvalues above `rtol` times the largest. NaN where `C` is not finite."""
+    e, C = np.asarray(e, float), np.asarray(C, float)
+    out = np.full(e.shape[0], np.nan)
+    for i in range(e.shape[0]):
+        if np.all(np.isfinite(C[i])):
+            w, V = np.linalg.eigh(C[i])
+            keep = w > rtol * w[-1]
+            y = V[:, keep].T @ e[i]
+            out[i] = np.sum(y**2 / w[keep])
+    return out
+
+
 def checkpoint_dir(out_dir, mode: str) -> Path:
     """`out_dir/checkpoints/<mode>` (created): where the Monte Carlo checkpoints of one run
     size (`"quick"`, `"full"`, ...) live, so that quick and full runs never share one."""

@@ -96,6 +96,7 @@ from ._experiment_cells import TruthFrame as TruthFrame
 from ._experiment_cells import align_sign as align_sign
 from ._experiment_cells import checkpoint_dir as checkpoint_dir
 from ._experiment_cells import estimator_of as estimator_of
+from ._experiment_cells import nees as nees
 from ._experiment_cells import noise_jacobian_of as noise_jacobian_of
 from ._experiment_cells import normalized_frame as normalized_frame
 from ._experiment_cells import normalized_representation as normalized_representation
@@ -141,6 +142,7 @@ __all__ = [
     "batch_se",
     "covariance_vs_mc",
     "checkpoint_dir",
+    "nees",
     "consistent_verdict",
     "finish",
     "fmt_range",

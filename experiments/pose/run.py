@@ -86,18 +86,6 @@ def _trial(method, sc, x, xp, sigma):
                 single_rot=singles[0], single_nees=singles[1], single_ambiguous=singles[2], single_oracle=singles[3])
 
 
-def _nees_full(e, C):
-    """`eᵀ C⁺ e` per draw, the pseudo-inverse on the 5 + 3m largest eigenvalues."""
-    out = np.full(e.shape[0], np.nan)
-    for i in range(e.shape[0]):
-        if np.all(np.isfinite(C[i])):
-            w, V = np.linalg.eigh(C[i])
-            keep = w > 1e-12 * w[-1]
-            y = V[:, keep].T @ e[i]
-            out[i] = np.sum(y**2 / w[keep])
-    return out
-
-
 def _mean_se(v):
     v = np.asarray(v, float)
     v = v[np.isfinite(v)]
@@ -132,7 +120,7 @@ def cell(m, method, sigma, scs, program, bound_tr, cfg):
     r = {k: np.asarray(v) for k, v in r.items()}
     ok = r["status"] == 0
     dim = 5 + 3 * m
-    nees = _nees_full(r["e"].reshape(-1, r["e"].shape[-1]), r["cov"].reshape(-1, dim + 1, dim + 1)).reshape(S, T)
+    nees = ex.nees(r["e"].reshape(-1, r["e"].shape[-1]), r["cov"].reshape(-1, dim + 1, dim + 1)).reshape(S, T)
     rot = np.where(ok, r["rot"], np.nan)
     rms_joint = np.sqrt(np.nanmean(rot**2, axis=1))  # (S,)
     oracle = np.abs(r["single_oracle"])  # (S, T, m)
