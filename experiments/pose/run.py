@@ -44,8 +44,10 @@ METHODS = ("weighted", "ml")
 def settings(quick: bool) -> dict:
     if quick:
         return dict(m_values=[2], sigmas=[1.0], methods=["weighted"], scenes=2, trials=8, points=50, quick=True)
+    # "ml" (a bundle adjustment per draw, 10–40× the cost of "weighted") over the whole σ sweep at
+    # m = 2 only; at larger m at σ = 1 px, where the bound is compared
     return dict(m_values=[2, 4, 8], sigmas=[0.25, 0.5, 1.0, 2.0, 4.0], methods=list(METHODS), scenes=10,
-                trials=50, points=50, quick=False)
+                trials=50, points=50, ml_sweep_m=[2], ml_sigmas=[1.0], quick=False)
 
 
 def _angle(Ra, Rb):
@@ -150,7 +152,8 @@ def cell(m, method, sigma, scs, program, bound_tr, cfg):
 def run(out_dir, cfg, progress=True):
     ck = ex.checkpoint_dir(out_dir, "quick" if cfg["quick"] else "full")
     fp = json.dumps({k: cfg[k] for k in ("scenes", "trials", "points")}, sort_keys=True)
-    jobs = [(m, meth, s) for m in cfg["m_values"] for meth in cfg["methods"] for s in cfg["sigmas"]]
+    jobs = [(m, meth, s) for m in cfg["m_values"] for meth in cfg["methods"] for s in cfg["sigmas"]
+            if meth != "ml" or m in cfg.get("ml_sweep_m", cfg["m_values"]) or s in cfg.get("ml_sigmas", cfg["sigmas"])]
     cells, programs, scs_of, bounds = [], {}, {}, {}
     with ex.Progress(len(jobs), NAME, enabled=progress and not cfg["quick"]) as bar:
         for m, meth, s in jobs:
