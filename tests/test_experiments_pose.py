@@ -15,7 +15,7 @@ from hetero_h import experiment as ex
 pose = ex.load_experiment("pose")
 
 
-def _stand_in(S, T, m, rot=0.01, single=(0.02, 0.04), e_val=0.1, fail=None):
+def _stand_in(S, T, m, rot=0.01, single=(0.02, 0.04), e_val=0.1, fail=None, gross=None):
     dim = 6 + 3 * m
     cov = np.broadcast_to(np.diag(np.r_[np.ones(dim - 1), 1e-20]), (S, T, dim, dim)).copy()
     status = np.zeros((S, T), np.int32)
@@ -27,8 +27,11 @@ def _stand_in(S, T, m, rot=0.01, single=(0.02, 0.04), e_val=0.1, fail=None):
         e = np.full((S, T, dim), e_val)  # the last entry lies along cov's null direction: the
         # pseudo-inverse drops it (a plain inverse would give ~1e18)
         oracle = np.broadcast_to(np.asarray(single), (S, T, m))
-        return dict(rot=np.full((S, T), rot), t=np.full((S, T), 0.03), e=e, cov=cov, status=status,
-                    nees_rot=np.full((S, T), 3.0 * 1.2), single_rot=np.where(np.arange(m) == 1, 0.5, oracle),
+        nees_rot = np.full((S, T), 3.0 * 1.2)
+        rots = np.full((S, T), rot)
+        if gross is not None:
+            nees_rot[gross], rots[gross] = 100.0, 10 * rot
+        return dict(rot=rots, t=np.full((S, T), 0.03), e=e, cov=cov, status=status, nees_rot=nees_rot, single_rot=np.where(np.arange(m) == 1, 0.5, oracle),
                     single_nees=np.full((S, T, m), 3.0), single_ambiguous=np.zeros((S, T, m), bool),
                     single_oracle=oracle)
 
@@ -43,7 +46,7 @@ def test_cell_statistics_equal_their_closed_forms():
     e_val = 0.1
     bound_tr = np.full(S, ((dim + 1) * e_val**2) / sigma**2)  # so that MSE / bound = 1 exactly
     c = pose.cell(m, "weighted", sigma, scs, _stand_in(S, T, m, e_val=e_val), bound_tr, cfg)
-    assert c["failed"] == 0
+    assert c["failed"] == 0 and c["gross"] == 0.0
     assert c["nees_full"][0] == pytest.approx(dim * e_val**2 / dim)  # the 1e-20 direction is dropped
     assert c["nees_rot"][0] == pytest.approx(1.2)
     assert c["gain"]["median"] == pytest.approx(0.01 / 0.02) and c["gain"]["max"] == pytest.approx(0.5)
@@ -61,8 +64,9 @@ def test_a_failed_draw_is_left_out_and_counted():
     assert c["failed"] == 1 and np.isfinite(c["nees_full"][0]) and c["rms_rot_joint_deg"] == pytest.approx(np.rad2deg(0.01))
 
 
-def _cell(m, method, sigma, nees, se=0.01, gain=0.5, eff=1.0):
-    return dict(m=m, method=method, sigma=sigma, rms_rot_joint_deg=0.1, rms_rot_best_single_deg=0.2,
+def _cell(m, method, sigma, nees, se=0.01, gain=0.5, eff=1.0, gross=0.0):
+    return dict(m=m, method=method, sigma=sigma, rms_rot_joint_deg=0.1, rms_rot_best_single_deg=0.2, gross=gross,
+                nees_full_median=nees, mse_over_bound_all=dict(mean=eff, median=eff, se=0.002),
                 gain=dict(median=gain, min=gain, max=gain), rms_t_joint_deg=1.0, nees_rot=(nees, se),
                 nees_full=(nees, se), mse_over_bound=dict(mean=eff, median=eff, se=0.002),
                 single=dict(nees_rot=(1.0, 0.01), wrong_pick=0.0, ambiguous=0.0))
@@ -74,15 +78,24 @@ def test_claim_verdicts():
             _cell(2, "ml", 1.0, 1.0, eff=1.005), _cell(2, "weighted", 2.0, 1.3)]
     rows, table = pose.claims(dict(cells=good), cfg)
     verdicts = [r.holds for r in rows]
-    assert verdicts[:3] == [True, True, True] and verdicts[3] is None
-    assert "m=2 weighted: 2" in rows[3].measured and "m=2 ml: none up to 2" in rows[3].measured
+    assert verdicts[:4] == [True, True, True, True] and verdicts[4] is None
+    assert "m=2 weighted: 2" in rows[4].measured and "m=2 ml: none up to 2" in rows[4].measured
     assert table.count("\n") == 1 + len(good)
-    bad = [_cell(2, "weighted", 1.0, 1.2), _cell(2, "ml", 1.0, 1.0, gain=1.1, eff=1.02)]
+    bad = [_cell(2, "weighted", 1.0, 1.2, gross=0.002), _cell(2, "ml", 1.0, 1.0, gain=1.1, eff=1.02)]
     rows, _ = pose.claims(dict(cells=bad), cfg)
-    assert [r.holds for r in rows[:3]] == [False, False, False]
+    assert [r.holds for r in rows[:4]] == [False, False, False, False]
 
 
 def test_plot_from_saved_results(tmp_path):
     cells = [_cell(m, meth, s, 1.0) for m in (2, 4) for meth in ("weighted", "ml") for s in (0.5, 1.0)]
     paths = ex.plot_module(pose.__file__).plot(dict(cells=cells), {}, tmp_path)
     assert [p.name for p in paths] == ["pose.png"] and paths[0].stat().st_size > 10_000
+
+
+def test_a_gross_draw_is_counted_and_left_out_of_the_nees_and_rms():
+    S, T, m = 2, 5, 2
+    scs = SimpleNamespace(x=np.zeros((S, m, 5, 2)), xp=np.zeros((S, m, 5, 2)))
+    c = pose.cell(m, "weighted", 2.0, scs, _stand_in(S, T, m, gross=(1, 2)), np.ones(S), dict(scenes=S, trials=T))
+    assert c["gross"] == pytest.approx(1 / (S * T)) and c["nees_rot"][0] == pytest.approx(1.2)
+    assert c["rms_rot_joint_deg"] == pytest.approx(np.rad2deg(0.01))
+    assert c["rms_rot_joint_all_deg"] == pytest.approx(np.rad2deg(0.01 * np.sqrt((S * T - 1 + 100) / (S * T))))

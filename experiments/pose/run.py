@@ -39,6 +39,8 @@ from hetero_h.pose import decompose_homography, joint_pose, rotation_vector
 NAME = "pose"
 SEED = 2005
 METHODS = ("weighted", "ml")
+GROSS = 21.108  # the 99.99 % point of χ²₃: a rotation error its own covariance calls impossible
+VERSION = 2  # of the per-cell statistics (cached cells of another version are recomputed)
 
 
 def settings(quick: bool) -> dict:
@@ -121,37 +123,46 @@ def cell(m, method, sigma, scs, program, bound_tr, cfg):
     secs = time.perf_counter() - t0
     r = {k: np.asarray(v) for k, v in r.items()}
     ok = r["status"] == 0
+    # a gross error: the rotation outside the 99.99 % ellipse of its own first-order covariance
+    # (the wrong one of the two motions, or a breakdown of first order); counted, and left out of
+    # the NEES, the RMS errors and the MSE (each is also given over all draws)
+    good = ok & (r["nees_rot"] <= GROSS)
     dim = 5 + 3 * m
     nees = ex.nees(r["e"].reshape(-1, r["e"].shape[-1]), r["cov"].reshape(-1, dim + 1, dim + 1)).reshape(S, T)
-    rot = np.where(ok, r["rot"], np.nan)
-    rms_joint = np.sqrt(np.nanmean(rot**2, axis=1))  # (S,)
+    rot, rot_all = np.where(good, r["rot"], np.nan), np.where(ok, r["rot"], np.nan)
+    rms_joint = np.sqrt(np.nanmean(rot_all**2, axis=1))  # (S,): every draw, for the gain
     oracle = np.abs(r["single_oracle"])  # (S, T, m)
     best = np.sqrt(np.mean(oracle**2, axis=1)).min(axis=1)  # best plane per scene
-    mse = np.nanmean(np.where(ok[..., None], r["e"], np.nan) ** 2, axis=1).sum(axis=1)  # (S,) tr MSE of θ
-    eff = mse / (bound_tr * sigma**2)
+    e2 = lambda w: np.nanmean(np.where(w[..., None], r["e"], np.nan) ** 2, axis=1).sum(axis=1)  # noqa: E731 (S,) tr MSE
+    eff, eff_all = e2(good) / (bound_tr * sigma**2), e2(ok) / (bound_tr * sigma**2)
     sel = r["single_rot"]  # (S, T, m)
+    right = ~(sel > oracle + 1e-9)  # cheirality picked the solution nearest the truth
     deg = float(np.rad2deg(1.0))
+    se = lambda v: float(np.std(v, ddof=1) / np.sqrt(v.size)) if v.size > 1 else float("nan")  # noqa: E731
     return dict(
         m=m, method=method, sigma=sigma, scenes=S, trials=T, failed=int((~ok).sum()), seconds=secs,
+        gross=float(np.mean(ok & ~good)),
         rms_rot_joint_deg=float(deg * np.sqrt(np.nanmean(rot**2))),
-        rms_t_joint_deg=float(deg * np.sqrt(np.nanmean(np.where(ok, r["t"], np.nan) ** 2))),
+        rms_rot_joint_all_deg=float(deg * np.sqrt(np.nanmean(rot_all**2))),
+        rms_t_joint_deg=float(deg * np.sqrt(np.nanmean(np.where(good, r["t"], np.nan) ** 2))),
         rms_rot_best_single_deg=float(deg * np.sqrt(np.mean(best**2))),
         gain=dict(zip(("median", "min", "max"), map(float, (np.median(rms_joint / best), np.min(rms_joint / best),
                                                             np.max(rms_joint / best))), strict=True)),
-        nees_rot=_mean_se(np.where(ok, r["nees_rot"], np.nan) / 3),
-        nees_full=_mean_se(np.where(ok, nees, np.nan) / dim),
-        mse_over_bound=dict(median=float(np.median(eff)), mean=float(np.mean(eff)),
-                            se=float(np.std(eff, ddof=1) / np.sqrt(S)) if S > 1 else float("nan")),
+        nees_rot=_mean_se(np.where(good, r["nees_rot"], np.nan) / 3),
+        nees_full=_mean_se(np.where(good, nees, np.nan) / dim),
+        nees_full_median=float(np.nanmedian(np.where(ok, nees, np.nan)) / dim),
+        mse_over_bound=dict(median=float(np.median(eff)), mean=float(np.mean(eff)), se=se(eff)),
+        mse_over_bound_all=dict(median=float(np.median(eff_all)), mean=float(np.mean(eff_all)), se=se(eff_all)),
         single=dict(rms_rot_selected_deg=float(deg * np.sqrt(np.mean(sel**2))),
-                    wrong_pick=float(np.mean(sel > np.abs(r["single_oracle"]) + 1e-9)),  # not the nearest solution
+                    wrong_pick=float(np.mean(~right)),
                     ambiguous=float(np.mean(r["single_ambiguous"])),
-                    nees_rot=_mean_se(r["single_nees"].reshape(-1) / 3)),
+                    nees_rot=_mean_se(r["single_nees"][right] / 3)),
     )
 
 
 def run(out_dir, cfg, progress=True):
     ck = ex.checkpoint_dir(out_dir, "quick" if cfg["quick"] else "full")
-    fp = json.dumps({k: cfg[k] for k in ("scenes", "trials", "points")}, sort_keys=True)
+    fp = json.dumps(dict({k: cfg[k] for k in ("scenes", "trials", "points")}, version=VERSION), sort_keys=True)
     jobs = [(m, meth, s) for m in cfg["m_values"] for meth in cfg["methods"] for s in cfg["sigmas"]
             if meth != "ml" or m in cfg.get("ml_sweep_m", cfg["m_values"]) or s in cfg.get("ml_sigmas", cfg["sigmas"])]
     cells, programs, scs_of, bounds = [], {}, {}, {}
@@ -180,15 +191,16 @@ def run(out_dir, cfg, progress=True):
 def claims(results, cfg):
     cells = results["cells"]
     lines = ["| m | σ (px) | method | rot. RMS joint / best plane (°) | gain median [min, max] | t RMS (°) | "
-             "NEES rot / 3 | NEES θ / (5+3m) | MSE / KCR | one plane: NEES rot / 3, wrong pick, ambiguous |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "gross | NEES rot / 3 | NEES θ / (5+3m) (median, all) | MSE / KCR (all draws) | one plane: NEES rot / 3, wrong pick, ambiguous |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in cells:
         g, s1 = c["gain"], c["single"]
         lines.append(
             f"| {c['m']} | {c['sigma']:g} | {c['method']} | {c['rms_rot_joint_deg']:.3f} / {c['rms_rot_best_single_deg']:.3f} | "
-            f"{g['median']:.2f} [{g['min']:.2f}, {g['max']:.2f}] | {c['rms_t_joint_deg']:.2f} | "
-            f"{c['nees_rot'][0]:.3f} ± {c['nees_rot'][1]:.3f} | {c['nees_full'][0]:.3f} ± {c['nees_full'][1]:.3f} | "
-            f"{c['mse_over_bound']['mean']:.3f} ± {c['mse_over_bound']['se']:.3f} | "
+            f"{g['median']:.2f} [{g['min']:.2f}, {g['max']:.2f}] | {c['rms_t_joint_deg']:.2f} | {c['gross']:.4f} | "
+            f"{c['nees_rot'][0]:.3f} ± {c['nees_rot'][1]:.3f} | {c['nees_full'][0]:.3f} ± {c['nees_full'][1]:.3f} "
+            f"({c['nees_full_median']:.3f}) | {c['mse_over_bound']['mean']:.3f} ± {c['mse_over_bound']['se']:.3f} "
+            f"({c['mse_over_bound_all']['mean']:.2f}) | "
             f"{s1['nees_rot'][0]:.3f} ± {s1['nees_rot'][1]:.3f}, {s1['wrong_pick']:.3f}, {s1['ambiguous']:.3f} |")
     rows = []
     K = 2.0  # standard errors either side of a tolerance
@@ -199,6 +211,11 @@ def claims(results, cfg):
             "issue 27: first-order joint pose covariance, NEES within 10 % of its dimension at σ ≤ 1 px",
             "; ".join(f"m={c['m']} {c['method']} σ={c['sigma']:g}: {c['nees_full'][0]:.3f}±{c['nees_full'][1]:.3f}"
                       for c in low), None if cfg["quick"] else not bad))
+    if low:
+        rows.append(ClaimRow(
+            "joint pose: no gross errors at σ ≤ 1 px (rotation outside its own 99.99 % ellipse in ≤ 0.1 % of draws)",
+            "; ".join(f"m={c['m']} {c['method']} σ={c['sigma']:g}: {c['gross']:.4f}" for c in low),
+            None if cfg["quick"] else all(c["gross"] <= 0.001 for c in low)))
     gains = [c for c in cells]
     if gains:
         rows.append(ClaimRow(
