@@ -104,9 +104,16 @@ class _PoseGauge(eqx.Module):
 
 
 class _Start(NamedTuple):
-    R: Array  # (3, 3)
-    t: Array  # (3,) unit
-    ok: Array  # () a finite start
+    """Two starting motions (`_start`): the best candidate and the best one distinct from it."""
+
+    R: Array  # (2, 3, 3)
+    t: Array  # (2, 3) unit
+    ok: Array  # (2,) a finite start (the second: a distinct candidate exists)
+
+
+#: Candidates nearer than this to the best (`‖ΔR‖_F² + ‖Δt̂‖²`: about 20° of rotation or 29° of
+#: translation direction) are the same motion seen by another plane, not an alternative.
+_DISTINCT = 0.25
 
 
 def _front_counts(Rs, ts, ns, x, xp, mask, K1inv, K2inv):
@@ -126,7 +133,10 @@ def _start(Hs, x, xp, mask, K1, K1inv, K2inv) -> _Start:
     every kept `(R, t/‖t‖)` of every plane is a candidate, scored by the sum over planes of
     the squared distance `‖R − R_ik‖_F² + ‖t̂ − t̂_ik‖²` to the nearest kept solution `k` of
     plane `i`. The true motion is kept by every plane, the twins differ from plane to plane
-    (they depend on the normal), so the least score wins. O(m²) pairs of 4 × 4 solutions."""
+    (they depend on the normal), so the least score wins; but with few planes of similar
+    normals a twin can score as well under noise, so the best candidate farther than
+    `_DISTINCT` from the winner is returned too, and the fit decides by its cost
+    (`_run_pose`). O(m²) pairs of 4 × 4 solutions."""
     m = Hs.shape[0]
     h = jax.vmap(lambda H: _representative(H).reshape(9))(Hs)
     Rs, ts, ns, _, _ = jax.vmap(lambda hh: solutions(hh, K1, K2inv))(h)  # (m, 4, ...)
@@ -136,11 +146,13 @@ def _start(Hs, x, xp, mask, K1, K1inv, K2inv) -> _Start:
     th = ts / jnp.linalg.norm(ts, axis=2, keepdims=True)
     Rf, tf, kf = Rs.reshape(4 * m, 9), th.reshape(4 * m, 3), keep.reshape(4 * m)
     d = (jnp.sum((Rf[:, None] - Rf[None]) ** 2, -1) + jnp.sum((tf[:, None] - tf[None]) ** 2, -1))
-    d = jnp.where(kf[None, :], d, jnp.inf).reshape(4 * m, m, 4)
-    score = jnp.sum(jnp.min(d, axis=2), axis=1)
+    score = jnp.sum(jnp.min(jnp.where(kf[None, :], d, jnp.inf).reshape(4 * m, m, 4), axis=2), axis=1)
     score = jnp.where(kf & jnp.isfinite(score), score, jnp.inf)
     c = jnp.argmin(score)
-    return _Start(Rf[c].reshape(3, 3), tf[c], jnp.isfinite(score[c]))
+    score2 = jnp.where(d[c] > _DISTINCT, score, jnp.inf)
+    c2 = jnp.argmin(score2)
+    pick = jnp.stack([c, c2])
+    return _Start(Rf[pick].reshape(2, 3, 3), tf[pick], jnp.stack([jnp.isfinite(score[c]), jnp.isfinite(score2[c2])]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -218,35 +230,50 @@ def _ml_pose(gauge: _PoseGauge, ws, x, xp, mask, Linv, max_steps, rtol, atol) ->
 
 class _PoseRun(NamedTuple):
     """`_run_pose`: the pose vector, its covariance (units of the noise factors), status
-    (the start's failure, else the fit's), steps of all solver runs, the cost."""
+    (the start's failure, else the fit's), steps of all solver runs, the cost, and the
+    weighted cost of the other start's motion less the kept one's (`inf` without one)."""
 
     theta: Array
     cov: Array
     status: Array
     steps: Array
     cost: Array
+    alt_cost: Array
 
 
 def _run_pose(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, K1, K1inv, K2, K2inv,
               max_steps, rtol, atol) -> _PoseRun:
     """From the joint weighted fit `wr` of [`hetero_h.joint`][] (uncalibrated,
-    `_run_weighted`): its homographies decomposed into a start (`_start`), the calibrated
-    weighted fit, and for "ml" the calibrated bundle adjustment from there."""
+    `_run_weighted`): its homographies decomposed into two starts (`_start`), the calibrated
+    weighted fit from each (one `vmap`), the one of least cost kept, and for "ml" the
+    calibrated bundle adjustment from there."""
     st = _start(wr.Hs, x, xp, mask, K1, K1inv, K2inv)
     # the reference of the parameters only: the solution does not depend on it, so it is not
     # differentiated (the implicit derivative of the fit carries everything)
-    R0, t0 = jax.lax.stop_gradient((st.R, st.t))
-    gauge = _PoseGauge.make(R0, t0, K1, K1inv, K2, prep.T, prep.Ti, prep.Tp)
-    fit = _weighted_pose(gauge, prep.ht, prep.W, prep.V, max_steps, rtol, atol)
-    steps = wr.steps + fit.steps
+    R0, t0 = jax.lax.stop_gradient((st.R, jnp.where(st.ok[:, None], st.t, st.t[:1])))
+    R0 = jnp.where(st.ok[:, None, None], R0, R0[:1])
+
+    def fit_from(R, t):
+        gauge = _PoseGauge.make(R, t, K1, K1inv, K2, prep.T, prep.Ti, prep.Tp)
+        return gauge, _weighted_pose(gauge, prep.ht, prep.W, prep.V, max_steps, rtol, atol)
+
+    gauges, fits = jax.vmap(fit_from)(R0, t0)
+    cost = jnp.where(st.ok & jnp.isfinite(fits.cost), fits.cost, jnp.inf)
+    k = jnp.where(cost[1] < cost[0], 1, 0)
+    gauge, fit = jax.tree.map(lambda a: a[k], (gauges, fits))
+    # the other start counts when it converged to another motion, not to the kept one
+    Rm, tm = jax.vmap(lambda g, p: g.motion(p))(gauges, fits.p)
+    apart = jnp.sum((Rm[0] - Rm[1]) ** 2) + jnp.sum((tm[0] - tm[1]) ** 2) > _DISTINCT
+    alt_cost = jnp.where(st.ok[1] & apart, cost[1 - k] - cost[k], jnp.inf)
+    steps = wr.steps + jnp.sum(fits.steps)
     if method == "ml":
         R, t = gauge.motion(fit.p)  # re-centred at the weighted pose: same (Â, b̂), same w_i
         gauge = _PoseGauge.make(R, t, K1, K1inv, K2, prep.T, prep.Ti, prep.Tp)
         ml = _ml_pose(gauge, fit.ws, x, xp, mask, Linv, max_steps, rtol, atol)
         fit, steps = ml, steps + ml.steps
     bad = (wr.status != val.Status.OK) & (wr.status != val.Status.MAX_STEPS)
-    status = jnp.where(bad, wr.status, jnp.where(st.ok, fit.status, val.Status.DEGENERATE)).astype(jnp.int32)
-    return _PoseRun(fit.theta, fit.cov, status, steps, fit.cost)
+    status = jnp.where(bad, wr.status, jnp.where(st.ok[0], fit.status, val.Status.DEGENERATE)).astype(jnp.int32)
+    return _PoseRun(fit.theta, fit.cov, status, steps, fit.cost, alt_cost)
 
 
 class _PoseOut(NamedTuple):
@@ -261,6 +288,7 @@ class _PoseOut(NamedTuple):
     steps: Array
     cost: Array
     n_in_front: Array  # (m,)
+    alt_cost: Array  # () the other start's weighted cost less the kept one's (inf: none)
 
 
 def _implied(R, t, N, K1inv, K2):
@@ -306,4 +334,4 @@ def _calibrated(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, sig2
     R, t, N, Hs = (jnp.where(keep, a, jnp.nan) for a in (R, t, N, Hs))
     cov = jnp.where(keep, 0.5 * (run.cov + run.cov.T) * sig2, jnp.nan)
     front = _in_front(R, t, N, x, xp, mask, K1inv, K2inv)
-    return _PoseOut(R, t, N, status, cov, Hs, run.steps, run.cost, front)
+    return _PoseOut(R, t, N, status, cov, Hs, run.steps, run.cost, front, run.alt_cost)

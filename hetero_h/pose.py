@@ -287,6 +287,15 @@ class JointPoseInfo(eqx.Module):
       `2N − 3m − 5` for "ml" (N kept matches).
     - `n_in_front` (m,): per plane, its kept points in front of both cameras for `(R, t, N_i)`
       (`N_iᵀm₁ > 0`, `m₂ᵀ(R + tN_iᵀ)m₁ > 0`); every point for a correct solution.
+    - `alt_chi2`: how much worse the best *other* motion fits, in χ² units: the calibrated
+      weighted fit is run from two starts (the motion all planes agree on and the best
+      distinct candidate, usually a twin of the decompositions), the one of least cost is
+      kept, and this is the other's weighted cost less the kept one's, over `sigma²`; `inf`
+      when there is no distinct candidate or both runs reached the same motion.
+    - `ambiguous`: `alt_chi2 < 9` (the data prefer the kept motion by less than a likelihood
+      ratio of e^4.5 ≈ 90): with two planes of similar normals the twin motion can fit almost
+      as well; more planes, or planes further apart in orientation, resolve it. The status
+      stays `OK`: the kept motion is still the better fit.
     """
 
     status: Int[Array, ""]
@@ -298,13 +307,16 @@ class JointPoseInfo(eqx.Module):
     chi2_per_dof: Float[Array, ""]
     dof: Int[Array, ""]
     n_in_front: Int[Array, " m"]
+    alt_chi2: Float[Array, ""]
+    ambiguous: Bool[Array, ""]
 
     def __repr__(self):
         return val.repr_fields("JointPoseInfo", status=self.status, steps=self.steps,
-                               chi2_per_dof=self.chi2_per_dof)
+                               chi2_per_dof=self.chi2_per_dof, ambiguous=jnp.asarray(self.ambiguous, jnp.int32))
 
 
 _POSE_METHODS = ("weighted", "ml")
+_AMBIGUOUS_CHI2 = 9.0  # JointPoseInfo.ambiguous
 
 
 def joint_pose(
@@ -338,7 +350,9 @@ def joint_pose(
     consistent homographies; (2) each is decomposed ([`decompose_homography`][]'s SVD route),
     cheirality keeps each plane's solutions with its points in front of both cameras, and the
     motion kept by *every* plane is the start (the twin solutions depend on the normal, so
-    they disagree between non-parallel planes); (3) the calibrated fit:
+    they disagree between non-parallel planes), and the best candidate distinct from it a
+    second start; (3) the calibrated weighted fit from both, the one of least cost kept
+    (`info.alt_chi2`, `info.ambiguous`: how clearly), and:
 
     - `"weighted"`: SPEC §5's cost `Σ_i (h̃_i − g_i(θ))ᵀ C̃_i⁺ (h̃_i − g_i(θ))` against the
       per-plane normalised DLT estimates and their first-order covariances (eq. 23) in the
@@ -416,5 +430,6 @@ def joint_pose(
     dof = (5 * m - 5) if method == "weighted" else (2 * jnp.sum(mask) - 3 * m - 5)
     dof = jnp.asarray(dof, jnp.int32)
     info = JointPoseInfo(status, out.cov if return_cov else None, out.Hs, out.steps, out.cost,
-                         jnp.sqrt(sig2), out.cost / sig2 / jnp.maximum(dof, 1), dof, out.n_in_front)
+                         jnp.sqrt(sig2), out.cost / sig2 / jnp.maximum(dof, 1), dof, out.n_in_front,
+                         out.alt_cost / sig2, out.alt_cost / sig2 < _AMBIGUOUS_CHI2)
     return R, out.t, out.N, info

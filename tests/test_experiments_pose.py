@@ -31,7 +31,8 @@ def _stand_in(S, T, m, rot=0.01, single=(0.02, 0.04), e_val=0.1, fail=None, gros
         rots = np.full((S, T), rot)
         if gross is not None:
             nees_rot[gross], rots[gross] = 100.0, 10 * rot
-        return dict(rot=rots, t=np.full((S, T), 0.03), e=e, cov=cov, status=status, nees_rot=nees_rot, single_rot=np.where(np.arange(m) == 1, 0.5, oracle),
+        return dict(rot=rots, t=np.full((S, T), 0.03), e=e, cov=cov, status=status, nees_rot=nees_rot,
+                    ambiguous=nees_rot > 50, single_rot=np.where(np.arange(m) == 1, 0.5, oracle),
                     single_nees=np.full((S, T, m), 3.0), single_ambiguous=np.zeros((S, T, m), bool),
                     single_oracle=oracle)
 
@@ -65,7 +66,7 @@ def test_a_failed_draw_is_left_out_and_counted():
 
 
 def _cell(m, method, sigma, nees, se=0.01, gain=0.5, eff=1.0, gross=0.0):
-    return dict(m=m, method=method, sigma=sigma, rms_rot_joint_deg=0.1, rms_rot_best_single_deg=0.2, gross=gross,
+    return dict(m=m, method=method, sigma=sigma, rms_rot_joint_deg=0.1, rms_rot_best_single_deg=0.2, gross=gross, gross_flagged=0.0, ambiguous=0.0,
                 nees_full_median=nees, mse_over_bound_all=dict(mean=eff, median=eff, se=0.002),
                 gain=dict(median=gain, min=gain, max=gain), rms_t_joint_deg=1.0, nees_rot=(nees, se),
                 nees_full=(nees, se), mse_over_bound=dict(mean=eff, median=eff, se=0.002),
@@ -97,5 +98,6 @@ def test_a_gross_draw_is_counted_and_left_out_of_the_nees_and_rms():
     scs = SimpleNamespace(x=np.zeros((S, m, 5, 2)), xp=np.zeros((S, m, 5, 2)))
     c = pose.cell(m, "weighted", 2.0, scs, _stand_in(S, T, m, gross=(1, 2)), np.ones(S), dict(scenes=S, trials=T))
     assert c["gross"] == pytest.approx(1 / (S * T)) and c["nees_rot"][0] == pytest.approx(1.2)
+    assert c["gross_flagged"] == 1.0 and c["ambiguous"] == pytest.approx(1 / (S * T))
     assert c["rms_rot_joint_deg"] == pytest.approx(np.rad2deg(0.01))
     assert c["rms_rot_joint_all_deg"] == pytest.approx(np.rad2deg(0.01 * np.sqrt((S * T - 1 + 100) / (S * T))))

@@ -344,6 +344,7 @@ def test_joint_pose_noise_free_recovery(jscenes, method):
         assert np.abs(np.asarray(info.Hs) - np.asarray(sc.Hs)).max() < 1e-9
         assert np.all(np.asarray(info.n_in_front) == JN)
         assert float(info.chi2_per_dof) < 1e-12
+        assert float(info.alt_chi2) > 9 and not bool(info.ambiguous)  # no other motion fits exact data
         C = np.asarray(info.cov)
         assert C.shape == (6 + 3 * JM,) * 2
         ev = np.linalg.eigvalsh(C)
@@ -351,6 +352,24 @@ def test_joint_pose_noise_free_recovery(jscenes, method):
         g = np.zeros(6 + 3 * JM)
         g[3:6] = tt
         assert np.linalg.norm(C @ g) < 1e-9 * np.linalg.norm(C)
+
+
+def test_joint_pose_two_planes_the_twin_start_loses_on_cost():
+    """Two planes (20 points each, σ = 1 px; scene seed 4, noise draw 3, found by search): the
+    candidate motion the planes' decompositions agree on best is a twin, and a fit from it
+    alone converges 21° from the truth (χ²/dof 55). With the second start the kept motion is
+    the true one (1.0°, well inside its own 99.99 % ellipse of χ²₃ = 21.1), the other fits
+    worse by `alt_chi2` ≈ 267 (not ambiguous). Catches a single start, or keeping the fit of
+    larger cost."""
+    m, n, sigma = 2, 20, 1.0
+    sc = syn.random_scene(jax.random.key(4), syn.SceneConfig.szpak(n_planes=m, points_per_plane=n))
+    z = sigma * jax.random.normal(jax.random.key(4003), (2,) + sc.x.shape)
+    R, _, _, info = joint_pose((sc.x + z[0], sc.xp + z[1], jnp.ones((m, n), bool)), sc.K, sc.Kp, sigma=sigma)
+    e = np.asarray(rotation_vector(R)) - np.asarray(rotation_vector(sc.R))
+    assert np.rad2deg(_angle(R, sc.R)) < 2.0
+    assert e @ np.linalg.solve(np.asarray(info.cov)[:3, :3], e) < 21.1
+    assert 100 < float(info.alt_chi2) < np.inf and not bool(info.ambiguous)
+    assert float(info.chi2_per_dof) < 3
 
 
 def test_joint_pose_equals_decomposition_noise_free(jscenes):

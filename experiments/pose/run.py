@@ -40,7 +40,7 @@ NAME = "pose"
 SEED = 2005
 METHODS = ("weighted", "ml")
 GROSS = 21.108  # the 99.99 % point of χ²₃: a rotation error its own covariance calls impossible
-VERSION = 2  # of the per-cell statistics (cached cells of another version are recomputed)
+VERSION = 3  # of the per-cell statistics (cached cells of another version are recomputed)
 
 
 def settings(quick: bool) -> dict:
@@ -87,6 +87,7 @@ def _trial(method, sc, x, xp, sigma):
     nees_rot = e[:3] @ jnp.linalg.solve(info.cov[:3, :3], e[:3])
     singles = jax.vmap(lambda a, b: _single(sc, a, b, sigma))(x, xp)
     return dict(rot=_angle(R, sc.R), t=t_err, e=e, cov=info.cov, status=info.status, nees_rot=nees_rot,
+                ambiguous=info.ambiguous,
                 single_rot=singles[0], single_nees=singles[1], single_ambiguous=singles[2], single_oracle=singles[3])
 
 
@@ -142,6 +143,9 @@ def cell(m, method, sigma, scs, program, bound_tr, cfg):
     return dict(
         m=m, method=method, sigma=sigma, scenes=S, trials=T, failed=int((~ok).sum()), seconds=secs,
         gross=float(np.mean(ok & ~good)),
+        # joint_pose's own flag (the other motion within Δχ² < 9), overall and on the gross draws
+        ambiguous=float(np.mean(r["ambiguous"][ok])),
+        gross_flagged=float(np.mean(r["ambiguous"][ok & ~good])) if np.any(ok & ~good) else float("nan"),
         rms_rot_joint_deg=float(deg * np.sqrt(np.nanmean(rot**2))),
         rms_rot_joint_all_deg=float(deg * np.sqrt(np.nanmean(rot_all**2))),
         rms_t_joint_deg=float(deg * np.sqrt(np.nanmean(np.where(good, r["t"], np.nan) ** 2))),
@@ -191,13 +195,14 @@ def run(out_dir, cfg, progress=True):
 def claims(results, cfg):
     cells = results["cells"]
     lines = ["| m | σ (px) | method | rot. RMS joint / best plane (°) | gain median [min, max] | t RMS (°) | "
-             "gross | NEES rot / 3 | NEES θ / (5+3m) (median, all) | MSE / KCR (all draws) | one plane: NEES rot / 3, wrong pick, ambiguous |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "gross (flagged) | ambiguous | NEES rot / 3 | NEES θ / (5+3m) (median, all) | MSE / KCR (all draws) | one plane: NEES rot / 3, wrong pick, ambiguous |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in cells:
         g, s1 = c["gain"], c["single"]
         lines.append(
             f"| {c['m']} | {c['sigma']:g} | {c['method']} | {c['rms_rot_joint_deg']:.3f} / {c['rms_rot_best_single_deg']:.3f} | "
-            f"{g['median']:.2f} [{g['min']:.2f}, {g['max']:.2f}] | {c['rms_t_joint_deg']:.2f} | {c['gross']:.4f} | "
+            f"{g['median']:.2f} [{g['min']:.2f}, {g['max']:.2f}] | {c['rms_t_joint_deg']:.2f} | {c['gross']:.4f} ({c['gross_flagged']:.2f}) | "
+            f"{c['ambiguous']:.4f} | "
             f"{c['nees_rot'][0]:.3f} ± {c['nees_rot'][1]:.3f} | {c['nees_full'][0]:.3f} ± {c['nees_full'][1]:.3f} "
             f"({c['nees_full_median']:.3f}) | {c['mse_over_bound']['mean']:.3f} ± {c['mse_over_bound']['se']:.3f} "
             f"({c['mse_over_bound_all']['mean']:.2f}) | "
