@@ -255,19 +255,27 @@ def _run_pose(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, K1, K1
 
     def fit_from(R, t):
         gauge = _PoseGauge.make(R, t, K1, K1inv, K2, prep.T, prep.Ti, prep.Tp)
-        return gauge, _weighted_pose(gauge, prep.ht, prep.W, prep.V, max_steps, rtol, atol)
+        f = _weighted_pose(gauge, prep.ht, prep.W, prep.V, max_steps, rtol, atol)
+        Rf, tf = gauge.motion(f.p)
+        N = f.theta[6:].reshape(-1, 3)
+        # (t, N_i) and (−t, −N_i) give the same homographies (a start from a twin can reach
+        # either): the sign with more points in front of both cameras
+        flip = jnp.sum(_in_front(Rf, -tf, -N, x, xp, mask, K1inv, K2inv)) > jnp.sum(
+            _in_front(Rf, tf, N, x, xp, mask, K1inv, K2inv))
+        sg = jnp.where(flip, -1.0, 1.0).astype(tf.dtype)
+        sv = jnp.concatenate([jnp.ones(3, tf.dtype), jnp.full(f.theta.shape[0] - 3, sg)])
+        return f._replace(theta=f.theta * sv, cov=f.cov * sv[:, None] * sv[None, :], ws=f.ws * sg), Rf, tf * sg
 
-    gauges, fits = jax.vmap(fit_from)(R0, t0)
+    fits, Rm, tm = jax.vmap(fit_from)(R0, t0)
     cost = jnp.where(st.ok & jnp.isfinite(fits.cost), fits.cost, jnp.inf)
     k = jnp.where(cost[1] < cost[0], 1, 0)
-    gauge, fit = jax.tree.map(lambda a: a[k], (gauges, fits))
+    fit, R, t = jax.tree.map(lambda a: a[k], (fits, Rm, tm))
     # the other start counts when it converged to another motion, not to the kept one
-    Rm, tm = jax.vmap(lambda g, p: g.motion(p))(gauges, fits.p)
     apart = jnp.sum((Rm[0] - Rm[1]) ** 2) + jnp.sum((tm[0] - tm[1]) ** 2) > _DISTINCT
     alt_cost = jnp.where(st.ok[1] & apart, cost[1 - k] - cost[k], jnp.inf)
     steps = wr.steps + jnp.sum(fits.steps)
     if method == "ml":
-        R, t = gauge.motion(fit.p)  # re-centred at the weighted pose: same (Â, b̂), same w_i
+        # about the weighted pose: its (Â, b̂), its w_i
         gauge = _PoseGauge.make(R, t, K1, K1inv, K2, prep.T, prep.Ti, prep.Tp)
         ml = _ml_pose(gauge, fit.ws, x, xp, mask, Linv, max_steps, rtol, atol)
         fit, steps = ml, steps + ml.steps

@@ -372,6 +372,22 @@ def test_joint_pose_two_planes_the_twin_start_loses_on_cost():
     assert float(info.chi2_per_dof) < 3
 
 
+def test_joint_pose_sign_of_t_by_cheirality():
+    """`(t, N_i)` and `(−t, −N_i)` give the same homographies, so the second start of the
+    calibrated fit can reach the mirrored solution at the same cost; the sign with the points
+    in front is kept. Scene seed 11 (3 planes × 20 points, σ = 0.5 px), noise draws 0–3 of the
+    key 11000, found by search: without the sign check `t` came out reversed (`t·t_true < 0`)
+    in 20 of 40 draws there."""
+    sc = syn.random_scene(jax.random.key(11), syn.SceneConfig.szpak(n_planes=JM, points_per_plane=JN))
+    z = J_SIGMA * jax.random.normal(jax.random.key(11000), (2, 4) + sc.x.shape)
+    Rt, tt, Nt, _ = _jtruth(sc)
+    for d in range(4):
+        R, t, N, info = joint_pose(_jpad(sc.x + z[0, d], sc.xp + z[1, d]), sc.K, sc.Kp, sigma=J_SIGMA)
+        assert float(np.asarray(t) @ tt) > np.cos(np.deg2rad(10.0)), d
+        assert np.abs(np.asarray(N) - Nt).max() < 0.2 * np.abs(Nt).max(), d
+        assert np.all(np.asarray(info.n_in_front) == JN), d
+
+
 def test_joint_pose_equals_decomposition_noise_free(jscenes):
     """At noise-free data each plane's own decomposition (`decompose_homography` of its true
     H with its points) has a passing solution equal to the joint one: the same R, `t/d`
