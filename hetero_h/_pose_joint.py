@@ -104,11 +104,16 @@ class _PoseGauge(eqx.Module):
 
 
 class _Start(NamedTuple):
-    """Two starting motions (`_start`): the best candidate and the best one distinct from it."""
+    """`N_STARTS` starting motions (`_start`), the best candidate first."""
 
-    R: Array  # (2, 3, 3)
-    t: Array  # (2, 3) unit
-    ok: Array  # (2,) a finite start (the second: a distinct candidate exists)
+    R: Array  # (N_STARTS, 3, 3)
+    t: Array  # (N_STARTS, 3) unit
+    ok: Array  # (N_STARTS,) a finite start (such a candidate exists)
+
+
+#: Starts of the calibrated fit (`_start`): the two best candidates and the two best distinct
+#: from the first (for two planes: each plane's copy of the true motion and each twin).
+N_STARTS = 4
 
 
 #: Candidates nearer than this to the best (`‖ΔR‖_F² + ‖Δt̂‖²`: about 20° of rotation or 29° of
@@ -133,10 +138,11 @@ def _start(Hs, x, xp, mask, K1, K1inv, K2inv) -> _Start:
     every kept `(R, t/‖t‖)` of every plane is a candidate, scored by the sum over planes of
     the squared distance `‖R − R_ik‖_F² + ‖t̂ − t̂_ik‖²` to the nearest kept solution `k` of
     plane `i`. The true motion is kept by every plane, the twins differ from plane to plane
-    (they depend on the normal), so the least score wins; but with few planes of similar
-    normals a twin can score as well under noise, so the best candidate farther than
-    `_DISTINCT` from the winner is returned too, and the fit decides by its cost
-    (`_run_pose`). O(m²) pairs of 4 × 4 solutions."""
+    (they depend on the normal), so the least score wins. But with few planes of similar
+    normals a twin can score as well under noise, and with few points a calibrated fit from
+    one plane's copy of the truth can end in another minimum than from another's; so the
+    starts are the two best candidates and the two best farther than `_DISTINCT` from the
+    first, and the fits decide (`_run_pose`). O(m²) pairs of 4 × 4 solutions."""
     m = Hs.shape[0]
     h = jax.vmap(lambda H: _representative(H).reshape(9))(Hs)
     Rs, ts, ns, _, _ = jax.vmap(lambda hh: solutions(hh, K1, K2inv))(h)  # (m, 4, ...)
@@ -148,11 +154,15 @@ def _start(Hs, x, xp, mask, K1, K1inv, K2inv) -> _Start:
     d = (jnp.sum((Rf[:, None] - Rf[None]) ** 2, -1) + jnp.sum((tf[:, None] - tf[None]) ** 2, -1))
     score = jnp.sum(jnp.min(jnp.where(kf[None, :], d, jnp.inf).reshape(4 * m, m, 4), axis=2), axis=1)
     score = jnp.where(kf & jnp.isfinite(score), score, jnp.inf)
-    c = jnp.argmin(score)
-    score2 = jnp.where(d[c] > _DISTINCT, score, jnp.inf)
-    c2 = jnp.argmin(score2)
-    pick = jnp.stack([c, c2])
-    return _Start(Rf[pick].reshape(2, 3, 3), tf[pick], jnp.stack([jnp.isfinite(score[c]), jnp.isfinite(score2[c2])]))
+    idx = jnp.arange(4 * m)
+    near, far = jax.lax.top_k(-score, 2)[1], d[jnp.argmin(score)] > _DISTINCT
+    s_far = jnp.where(far, score, jnp.inf)
+    c3 = jnp.argmin(s_far)
+    c4 = jnp.argmin(jnp.where(idx == c3, jnp.inf, s_far))
+    pick = jnp.concatenate([near, jnp.stack([c3, c4])])
+    ok = jnp.isfinite(jnp.concatenate([score[near], s_far[jnp.stack([c3, c4])]])) & (
+        jnp.concatenate([jnp.ones(3, bool), (c4 != c3)[None]]))
+    return _Start(Rf[pick].reshape(N_STARTS, 3, 3), tf[pick], ok)
 
 
 # --------------------------------------------------------------------------------------------
@@ -244,14 +254,16 @@ class _PoseRun(NamedTuple):
 def _run_pose(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, K1, K1inv, K2, K2inv,
               max_steps, rtol, atol) -> _PoseRun:
     """From the joint weighted fit `wr` of [`hetero_h.joint`][] (uncalibrated,
-    `_run_weighted`): its homographies decomposed into two starts (`_start`), the calibrated
-    weighted fit from each (one `vmap`), the one of least cost kept, and for "ml" the
+    `_run_weighted`): its homographies decomposed into `N_STARTS` starts (`_start`), the
+    calibrated weighted fit from each (one `vmap`), each with the sign of `(t, N_i)` that
+    puts more points in front; of the fits with (within 2 % of the kept matches, at least 1)
+    the most points in front of both cameras, the one of least cost is kept; for "ml" the
     calibrated bundle adjustment from there."""
     st = _start(wr.Hs, x, xp, mask, K1, K1inv, K2inv)
     # the reference of the parameters only: the solution does not depend on it, so it is not
     # differentiated (the implicit derivative of the fit carries everything)
-    R0, t0 = jax.lax.stop_gradient((st.R, jnp.where(st.ok[:, None], st.t, st.t[:1])))
-    R0 = jnp.where(st.ok[:, None, None], R0, R0[:1])
+    R0, t0 = jax.lax.stop_gradient((jnp.where(st.ok[:, None, None], st.R, st.R[:1]),
+                                    jnp.where(st.ok[:, None], st.t, st.t[:1])))
 
     def fit_from(R, t):
         gauge = _PoseGauge.make(R, t, K1, K1inv, K2, prep.T, prep.Ti, prep.Tp)
@@ -260,19 +272,27 @@ def _run_pose(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, K1, K1
         N = f.theta[6:].reshape(-1, 3)
         # (t, N_i) and (−t, −N_i) give the same homographies (a start from a twin can reach
         # either): the sign with more points in front of both cameras
-        flip = jnp.sum(_in_front(Rf, -tf, -N, x, xp, mask, K1inv, K2inv)) > jnp.sum(
-            _in_front(Rf, tf, N, x, xp, mask, K1inv, K2inv))
-        sg = jnp.where(flip, -1.0, 1.0).astype(tf.dtype)
+        plus = jnp.sum(_in_front(Rf, tf, N, x, xp, mask, K1inv, K2inv))
+        minus = jnp.sum(_in_front(Rf, -tf, -N, x, xp, mask, K1inv, K2inv))
+        sg = jnp.where(minus > plus, -1.0, 1.0).astype(tf.dtype)
         sv = jnp.concatenate([jnp.ones(3, tf.dtype), jnp.full(f.theta.shape[0] - 3, sg)])
-        return f._replace(theta=f.theta * sv, cov=f.cov * sv[:, None] * sv[None, :], ws=f.ws * sg), Rf, tf * sg
+        fit = f._replace(theta=f.theta * sv, cov=f.cov * sv[:, None] * sv[None, :], ws=f.ws * sg)
+        return fit, Rf, tf * sg, jnp.maximum(plus, minus)
 
-    fits, Rm, tm = jax.vmap(fit_from)(R0, t0)
+    fits, Rm, tm, front = jax.vmap(fit_from)(R0, t0)
     cost = jnp.where(st.ok & jnp.isfinite(fits.cost), fits.cost, jnp.inf)
-    k = jnp.where(cost[1] < cost[0], 1, 0)
+    # a motion with clearly more points behind a camera is not physical, whatever its cost
+    # (two planes of similar normals: the twin can fit as well); within the slack (noise near
+    # a plane's horizon), the cost decides
+    slack = jnp.maximum(1, jnp.sum(mask) // 50)
+    best_front = jnp.max(jnp.where(jnp.isfinite(cost), front, -1))
+    alike = front >= best_front - slack
+    k = jnp.argmin(jnp.where(alike, cost, jnp.inf))
     fit, R, t = jax.tree.map(lambda a: a[k], (fits, Rm, tm))
-    # the other start counts when it converged to another motion, not to the kept one
-    apart = jnp.sum((Rm[0] - Rm[1]) ** 2) + jnp.sum((tm[0] - tm[1]) ** 2) > _DISTINCT
-    alt_cost = jnp.where(st.ok[1] & apart, cost[1 - k] - cost[k], jnp.inf)
+    # the alternative: the cheapest other motion as physical as the kept one (not the same
+    # motion reached from another start)
+    apart = jnp.sum((Rm - R) ** 2, axis=(1, 2)) + jnp.sum((tm - t) ** 2, axis=1) > _DISTINCT
+    alt_cost = jnp.where(jnp.isfinite(cost[k]), jnp.min(jnp.where(alike & apart, cost, jnp.inf)) - cost[k], jnp.inf)
     steps = wr.steps + jnp.sum(fits.steps)
     if method == "ml":
         # about the weighted pose: its (Â, b̂), its w_i
@@ -296,7 +316,7 @@ class _PoseOut(NamedTuple):
     steps: Array
     cost: Array
     n_in_front: Array  # (m,)
-    alt_cost: Array  # () the other start's weighted cost less the kept one's (inf: none)
+    alt_cost: Array  # () the best alternative's weighted cost less the kept one's (inf: none)
 
 
 def _implied(R, t, N, K1inv, K2):

@@ -287,11 +287,13 @@ class JointPoseInfo(eqx.Module):
       `2N − 3m − 5` for "ml" (N kept matches).
     - `n_in_front` (m,): per plane, its kept points in front of both cameras for `(R, t, N_i)`
       (`N_iᵀm₁ > 0`, `m₂ᵀ(R + tN_iᵀ)m₁ > 0`); every point for a correct solution.
-    - `alt_chi2`: how much worse the best *other* motion fits, in χ² units: the calibrated
-      weighted fit is run from two starts (the motion all planes agree on and the best
-      distinct candidate, usually a twin of the decompositions), the one of least cost is
-      kept, and this is the other's weighted cost less the kept one's, over `sigma²`; `inf`
-      when there is no distinct candidate or both runs reached the same motion.
+    - `alt_chi2`: how much worse the best *other* motion fits, in χ² units. The calibrated
+      weighted fit is run from 4 starts (the two candidates the planes agree on best and the
+      two best distinct from the first, usually twins of the decompositions); of the runs with
+      the most points in front of both cameras (within 2 % of the matches) the one of least
+      cost is kept. This is the least weighted cost of the other such runs that reached
+      another motion, less the kept one's, over `sigma²`; `inf` when there is none (every
+      other run reached the same motion or has clearly more points behind a camera).
     - `ambiguous`: `alt_chi2 < 9` (the data prefer the kept motion by less than a likelihood
       ratio of e^4.5 ≈ 90): with two planes of similar normals the twin motion can fit almost
       as well; more planes, or planes further apart in orientation, resolve it. The status
@@ -350,9 +352,10 @@ def joint_pose(
     consistent homographies; (2) each is decomposed ([`decompose_homography`][]'s SVD route),
     cheirality keeps each plane's solutions with its points in front of both cameras, and the
     motion kept by *every* plane is the start (the twin solutions depend on the normal, so
-    they disagree between non-parallel planes), and the best candidate distinct from it a
-    second start; (3) the calibrated weighted fit from both, the one of least cost kept
-    (`info.alt_chi2`, `info.ambiguous`: how clearly), and:
+    they disagree between non-parallel planes), with three more starts (the next best
+    candidate, the two best distinct ones); (3) the calibrated weighted fit from each, the one
+    of least cost among those with the most points in front kept (`info.alt_chi2`,
+    `info.ambiguous`: how clearly), and:
 
     - `"weighted"`: SPEC §5's cost `Σ_i (h̃_i − g_i(θ))ᵀ C̃_i⁺ (h̃_i − g_i(θ))` against the
       per-plane normalised DLT estimates and their first-order covariances (eq. 23) in the

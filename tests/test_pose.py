@@ -372,6 +372,23 @@ def test_joint_pose_two_planes_the_twin_start_loses_on_cost():
     assert float(info.chi2_per_dof) < 3
 
 
+def test_joint_pose_keeps_the_motion_with_the_points_in_front():
+    """Two planes of 20 points, σ = 1 px (scene seed 44, noise draw 5 of the key 44007, found
+    by search): a twin motion fits the matches better but puts every point of one plane
+    behind a camera; keeping the cheapest fit of two starts returned it (10.9° off). Of the
+    fits from the four starts, those with the most points in front compete on cost. (Draws
+    4, 10 and 12 of this scene stay wrong, 10–11° off with no point of one plane in front:
+    no start reaches the true motion's basin of the weighted cost; measured, not tested.)"""
+    m, n, sigma = 2, 20, 1.0
+    sc = syn.random_scene(jax.random.key(44), syn.SceneConfig.szpak(n_planes=m, points_per_plane=n))
+    z = sigma * jax.random.normal(jax.random.key(44007), (2, 20) + sc.x.shape)
+    R, _, _, info = joint_pose((sc.x + z[0, 5], sc.xp + z[1, 5], jnp.ones((m, n), bool)), sc.K, sc.Kp,
+                               sigma=sigma)
+    e = np.asarray(rotation_vector(R)) - np.asarray(rotation_vector(sc.R))
+    assert e @ np.linalg.solve(np.asarray(info.cov)[:3, :3], e) < 21.1  # χ²₃ 99.99 %: the true basin (4.1°)
+    assert np.all(np.asarray(info.n_in_front) >= n - 1)
+
+
 def test_joint_pose_sign_of_t_by_cheirality():
     """`(t, N_i)` and `(−t, −N_i)` give the same homographies, so the second start of the
     calibrated fit can reach the mirrored solution at the same cost; the sign with the points
