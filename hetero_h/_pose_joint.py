@@ -284,6 +284,10 @@ def _run_pose(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, K1, K1
 
     fits, Rm, tm, front = jax.vmap(fit_from)(R0, t0)
     cost = jnp.where(st.ok & jnp.isfinite(fits.cost), fits.cost, jnp.inf)
+    # runs that converged (status OK) compete, the others only when none did: a run stopped at
+    # max_steps near the same minimum must not win on rounding
+    conv = fits.status == val.Status.OK
+    cost = jnp.where(conv | ~jnp.any(conv & jnp.isfinite(cost)), cost, jnp.inf)
     # a motion with clearly more points behind a camera is not physical, whatever its cost
     # (two planes of similar normals: the twin can fit as well); within the slack (noise near
     # a plane's horizon), the cost decides
