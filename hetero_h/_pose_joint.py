@@ -30,6 +30,7 @@ from ._joint_frame import _HI, _joint_frame, _Prepared, _representative
 from ._joint_ml import _ml_residuals, _MLData
 from ._joint_weighted import (
     _FUSED_MAX_PLANES,
+    GN_STEPS,
     _FitResult,
     _gauss_newton_or_lm,
     _lm,
@@ -268,9 +269,9 @@ def _run_pose(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, K1, K1
     R0, t0 = jax.lax.stop_gradient((jnp.where(st.ok[:, None, None], st.R, st.R[:1]),
                                     jnp.where(st.ok[:, None], st.t, st.t[:1])))
 
-    def fit_from(R, t):
+    def fit_from(R, t, steps):
         gauge = _PoseGauge.make(R, t, K1, K1inv, K2, prep.T, prep.Ti, prep.Tp)
-        f = _weighted_pose(gauge, prep.ht, prep.W, prep.V, max_steps, rtol, atol)
+        f = _weighted_pose(gauge, prep.ht, prep.W, prep.V, steps, rtol, atol)
         Rf, tf = gauge.motion(f.p)
         N = f.theta[6:].reshape(-1, 3)
         # (t, N_i) and (−t, −N_i) give the same homographies (a start from a twin can reach
@@ -282,7 +283,11 @@ def _run_pose(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, K1, K1
         fit = f._replace(theta=f.theta * sv, cov=f.cov * sv[:, None] * sv[None, :], ws=f.ws * sg)
         return fit, Rf, tf * sg, jnp.maximum(plus, minus)
 
-    fits, Rm, tm, front = jax.vmap(fit_from)(R0, t0)
+    # the extra starts get Gauss–Newton's budget only: under `vmap` every lane runs as long as
+    # the slowest, and a start that needs Levenberg–Marquardt's 100 steps is not a competitor
+    # (it ends MAX_STEPS and competes only when no run converged)
+    caps = jnp.asarray([max_steps] + [min(max_steps, GN_STEPS)] * (N_STARTS - 1), jnp.int32)
+    fits, Rm, tm, front = jax.vmap(fit_from)(R0, t0, caps)
     cost = jnp.where(st.ok & jnp.isfinite(fits.cost), fits.cost, jnp.inf)
     # runs that converged (status OK) compete, the others only when none did: a run stopped at
     # max_steps near the same minimum must not win on rounding
