@@ -230,7 +230,9 @@ def _damped_gauss_newton(fn, y0, args, max_steps, rtol, atol, gn_steps) -> _Loop
     zero_r = jnp.zeros(r_s.shape, dt)
     zero_J = jnp.zeros(r_s.shape + y0.shape, dt)
     eye = jnp.eye(y0.shape[0], dtype=dt)
-    max_gn = jnp.minimum(max_steps, gn_steps)  # max_steps may be traced: a bound per lane under vmap
+    # max_steps may be traced (a bound per lane under vmap, `_pose_joint`); a Python int keeps
+    # the bounds constants of the program
+    max_gn = min(max_steps, gn_steps) if isinstance(max_steps, int) else jnp.minimum(max_steps, gn_steps)
 
     def start(lm, k_gn, c0):
         return _Loop(y0s, zero_r, zero_J, y0s, jnp.ones((), dt), jnp.array(True), lm, jnp.zeros((), jnp.int32),
