@@ -113,8 +113,8 @@ class _Start(NamedTuple):
 
 
 #: Starts of the calibrated fit (`_start`): the two best candidates and the two best distinct
-#: from the first (for two planes: each plane's copy of the truth, each twin). Under `vmap`
-#: 4 starts cost 1.0× (m = 2) to 1.2× (m = 8) of one: one batched loop.
+#: from the first (for two planes: each plane's copy of the truth, each twin). All four run in
+#: one batched loop (`_run_pose`); their cost is in `experiments/pose/README.md`.
 N_STARTS = 4
 
 
