@@ -245,7 +245,7 @@ def _ml_pose(gauge: _PoseGauge, ws, x, xp, mask, Linv, max_steps, rtol, atol) ->
 class _PoseRun(NamedTuple):
     """`_run_pose`: the pose vector, its covariance (units of the noise factors), status
     (the start's failure, else the fit's), steps of all solver runs, the cost, and the
-    weighted cost of the other start's motion less the kept one's (`inf` without one)."""
+    weighted cost of the best alternative motion less the kept one's (`inf` without one)."""
 
     theta: Array
     cov: Array
@@ -261,8 +261,8 @@ def _run_pose(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, K1, K1
     `_run_weighted`): its homographies decomposed into `N_STARTS` starts (`_start`), the
     calibrated weighted fit from each (one `vmap`), each with the sign of `(t, N_i)` that
     puts more points in front; of the fits with (within 2 % of the kept matches, at least 1)
-    the most points in front of both cameras, the one of least cost is kept; for "ml" the
-    calibrated bundle adjustment from there."""
+    the most points in front of both cameras, the one of least cost is kept (converged runs
+    first); for "ml" the calibrated bundle adjustment from there."""
     st = _start(wr.Hs, x, xp, mask, K1, K1inv, K2inv)
     # the reference of the parameters only: the solution does not depend on it, so it is not
     # differentiated (the implicit derivative of the fit carries everything)

@@ -291,9 +291,10 @@ class JointPoseInfo(eqx.Module):
       weighted fit is run from 4 starts (the two candidates the planes agree on best and the
       two best distinct from the first, usually twins of the decompositions); of the runs with
       the most points in front of both cameras (within 2 % of the matches) the one of least
-      cost is kept. This is the least weighted cost of the other such runs that reached
-      another motion, less the kept one's, over `sigma²`; `inf` when there is none (every
-      other run reached the same motion or has clearly more points behind a camera).
+      cost is kept (runs that stopped at their step bound only when none converged). This is
+      the least weighted cost of the other such runs that reached another motion, less the
+      kept one's, over `sigma²`; `inf` when there is none (every other run reached the same
+      motion or has clearly more points behind a camera).
     - `ambiguous`: `alt_chi2 < 9` (the data prefer the kept motion by less than a likelihood
       ratio of e^4.5 ≈ 90): with two planes of similar normals the twin motion can fit almost
       as well; more planes, or planes further apart in orientation, resolve it. The status
