@@ -151,6 +151,33 @@ def test_matches_opencv_up_to_order():
     assert worst < 1e-9, worst
 
 
+def test_matches_pycolmap_up_to_its_normal_sign():
+    """`pycolmap.pose_from_homography_matrix` (COLMAP's decomposition and cheirality pick, its
+    `[R | t]` with `t = t/d`, its normal `−n`: COLMAP's plane `nᵀX + d = 0`) returns one of our
+    solutions to 1e-9, and one that passes our cheirality test; where only one passes
+    (not `ambiguous`), it is our selected solution. 40 random scenes (two intrinsics)."""
+    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is not installed")
+    rng = np.random.default_rng(11)
+    worst, unique = 0.0, 0
+    for _ in range(40):
+        s = _scene(rng)
+        Rs, ts, ns, info = _with_points(s["H"], s["K1"], s["K2"], s["x"], s["xp"])
+        rays = [np.column_stack([p, np.ones(len(p))]) @ np.linalg.inv(K).T for p, K in ((s["x"], s["K1"]), (s["xp"], s["K2"]))]
+        out = pycolmap.pose_from_homography_matrix(s["H"], s["K1"], s["K2"], rays[0], rays[1])
+        P = np.asarray(out["cam2_from_cam1"].matrix())
+        theirs = np.concatenate([P[:, :3].ravel(), P[:, 3], -np.asarray(out["normal"])])
+        ours = np.concatenate([np.asarray(Rs).reshape(4, 9), np.asarray(ts), np.asarray(ns)], 1)
+        dist = np.abs(ours - theirs).max(1)
+        k = int(np.argmin(dist))
+        worst = max(worst, dist[k])
+        assert bool(np.asarray(info.passes)[k])
+        if not bool(info.ambiguous):
+            unique += 1
+            assert k == int(info.selected)
+    assert worst < 1e-9, worst
+    assert unique >= 5, unique  # the selection is compared on enough scenes
+
+
 def test_cheirality_matches_opencv_filter():
     """Our `passes` equals `cv2.filterHomographyDecompByVisibleRefpoints` on rectified points
     (`K⁻¹(x, 1)` dehomogenised; OpenCV tests `nᵀm₁ > 0` and `(Rn)ᵀm₂ > 0`)."""
