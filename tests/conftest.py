@@ -1,4 +1,5 @@
 import jax
+import pytest
 
 from hetero_h._jaxcompat import start_cpu_backend_single_threaded
 from hetero_h.compile_cache import enable_compilation_cache
@@ -9,3 +10,17 @@ start_cpu_backend_single_threaded()
 # the persistent compilation cache outside the clone (HETERO_H_CACHE moves it or turns it off):
 # the suite's xdist workers and later runs read back what another compiled
 enable_compilation_cache()
+
+
+@pytest.fixture
+def no_cache_writes():
+    """Compile without writing the persistent compilation cache (reads stay on): programs with
+    `throw=True` under `jit` hold `equinox.error_if`'s callback, and jax 0.10.2 hung serialising
+    one into the cache (a suite worker idle in `compilation_cache.put_executable_and_time`, in
+    `test_robust_throw.py`; jax skips cache writes only for its older host callbacks). A write is
+    skipped below the minimum compile time, so that is raised for the test."""
+    key = "jax_persistent_cache_min_compile_time_secs"
+    old = getattr(jax.config, key)
+    jax.config.update(key, 1e9)
+    yield
+    jax.config.update(key, old)
