@@ -40,17 +40,9 @@ start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see 
 import hetero_h as hh  # noqa: E402
 from hetero_h import synthetic as syn  # noqa: E402
 from hetero_h.experiment import nees as _nees  # noqa: E402
+from hetero_h.experiment import pose_truth as _pose_truth  # noqa: E402
+from hetero_h.experiment import rotation_error as _rotation_error  # noqa: E402
 from hetero_h.pose import decompose_homography, joint_pose, rotation_vector  # noqa: E402
-
-
-def _angle(Ra, Rb):
-    return jnp.linalg.norm(rotation_vector(Ra.T @ Rb))
-
-
-def _truth(sc):
-    tn = jnp.linalg.norm(sc.t)
-    N = sc.normals * tn / sc.distances[:, None]
-    return jnp.concatenate([rotation_vector(sc.R), sc.t / tn, N.reshape(-1)])
 
 
 def _trial(method, sc, x, xp, sigma):
@@ -60,17 +52,17 @@ def _trial(method, sc, x, xp, sigma):
     m, n = x.shape[:2]
     mask = jnp.ones((m, n), bool)
     R, t, N, info = joint_pose((x, xp, mask), sc.K, sc.Kp, method=method, sigma=sigma, throw=False)
-    e = jnp.concatenate([rotation_vector(R), t, N.reshape(-1)]) - _truth(sc)
+    e = jnp.concatenate([rotation_vector(R), t, N.reshape(-1)]) - _pose_truth(sc)
 
     def single(xi, xpi):
         H = hh.normalized_dlt(xi, xpi)
         Rs, _, _, pinfo = decompose_homography(H, sc.K, sc.Kp, x=xi, xp=xpi)
-        a = jax.vmap(lambda Rk: _angle(Rk, sc.R))(Rs)
+        a = jax.vmap(lambda Rk: _rotation_error(Rk, sc.R))(Rs)
         # no solution passes (a noisy DLT, points near the horizon of a plane): the nearest of all four
         return jnp.where(jnp.any(pinfo.passes), jnp.min(jnp.where(pinfo.passes, a, jnp.inf)), -jnp.min(a))
 
     singles = jax.vmap(single)(x, xp)
-    return _angle(R, sc.R), e, info.cov, info.status, singles
+    return _rotation_error(R, sc.R), e, info.cov, info.status, singles
 
 
 def run(m, sigmas, scenes, trials, methods, seed=0):

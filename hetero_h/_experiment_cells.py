@@ -51,6 +51,29 @@ def nees(e, C, rtol: float = 1e-12):
     return out
 
 
+def rotation_error(R, R_true):
+    """The angle (radians) of `Rᵀ R_true` (3, 3 each), from the rotation vector: accurate near 0,
+    where `arccos` of the trace is not. Traceable (`jit`/`vmap`)."""
+    import jax.numpy as jnp
+
+    from .pose import rotation_vector
+
+    return jnp.linalg.norm(rotation_vector(R.T @ R_true))
+
+
+def pose_truth(sc):
+    """The true `θ = (rotation_vector(R), t/‖t‖, N_1 … N_m)` (6 + 3m,) of a
+    [`hetero_h.synthetic.Scene`][] in [`hetero_h.pose.joint_pose`][]'s convention,
+    `N_i = n_i ‖t‖ / d_i`. Traceable (`jit`/`vmap`)."""
+    import jax.numpy as jnp
+
+    from .pose import rotation_vector
+
+    tn = jnp.linalg.norm(sc.t)
+    N = sc.normals * tn / sc.distances[:, None]
+    return jnp.concatenate([rotation_vector(sc.R), sc.t / tn, N.reshape(-1)])
+
+
 def checkpoint_dir(out_dir, mode: str) -> Path:
     """`out_dir/checkpoints/<mode>` (created): where the Monte Carlo checkpoints of one run
     size (`"quick"`, `"full"`, ...) live, so that quick and full runs never share one."""

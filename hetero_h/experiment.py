@@ -100,6 +100,8 @@ from ._experiment_cells import nees as nees
 from ._experiment_cells import noise_jacobian_of as noise_jacobian_of
 from ._experiment_cells import normalized_frame as normalized_frame
 from ._experiment_cells import normalized_representation as normalized_representation
+from ._experiment_cells import pose_truth as pose_truth
+from ._experiment_cells import rotation_error as rotation_error
 from ._experiment_cells import scene_cell as scene_cell
 from ._experiment_cells import single_plane_scenes as single_plane_scenes
 from ._experiment_report import ClaimRow as ClaimRow
@@ -152,8 +154,10 @@ __all__ = [
     "normalized_frame",
     "normalized_representation",
     "plot_module",
+    "pose_truth",
     "ratio_of_means",
     "replot_main",
+    "rotation_error",
     "runtime_note",
     "scene_cell",
     "select",

@@ -418,3 +418,22 @@ def test_batch_se_definition_and_calibration():
     # ignoring the correlation (s.e. from all 400 points as if independent) is too small: 0.43
     naive = np.mean([v.std(ddof=1) / math.sqrt(v.size) for v in vals.reshape(reps, -1)])
     assert naive / means.std(ddof=1) < 0.6
+
+
+def test_pose_truth_and_rotation_error_against_numpy():
+    """`ex.pose_truth` equals θ = (rotvec R, t/‖t‖, n_i‖t‖/d_i) built in NumPy (the rotation
+    vector from the axis–angle of R), and `ex.rotation_error` the angle of a known rotation
+    (small, where `arccos` of the trace loses digits, and large)."""
+    from hetero_h import synthetic as syn
+
+    sc = syn.random_scene(jax.random.key(2), syn.SceneConfig.szpak(n_planes=3, points_per_plane=10))
+    R, t = np.asarray(sc.R), np.asarray(sc.t)
+    ang = np.arccos((np.trace(R) - 1) / 2)
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(ang))
+    N = np.asarray(sc.normals) * np.linalg.norm(t) / np.asarray(sc.distances)[:, None]
+    want = np.concatenate([ang * axis, t / np.linalg.norm(t), N.ravel()])
+    np.testing.assert_allclose(np.asarray(ex.pose_truth(sc)), want, rtol=0, atol=1e-12)
+    for a in (1e-9, 0.3, 2.5):
+        c, s_ = np.cos(a), np.sin(a)
+        Rz = jnp.asarray([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+        assert float(ex.rotation_error(sc.R @ Rz, sc.R)) == pytest.approx(a, rel=1e-9)

@@ -52,23 +52,13 @@ def settings(quick: bool) -> dict:
                 trials=50, points=50, ml_sweep_m=[2], ml_sigmas=[1.0], quick=False)
 
 
-def _angle(Ra, Rb):
-    return jnp.linalg.norm(rotation_vector(Ra.T @ Rb))
-
-
-def _truth(sc):
-    tn = jnp.linalg.norm(sc.t)
-    N = sc.normals * tn / sc.distances[:, None]
-    return jnp.concatenate([rotation_vector(sc.R), sc.t / tn, N.reshape(-1)])
-
-
 def _single(sc, x, xp, sigma):
     """One plane alone: the selected solution's rotation error, its rotation NEES, whether the
     pick was ambiguous, and the oracle error (passing solution nearest the truth; the nearest
     of all four, negated, when none passes)."""
     f = hh.fit(x, xp, sigma=sigma, throw=False)
     Rs, _, _, info = decompose_homography(f.H, sc.K, sc.Kp, x=x, xp=xp, cov=f.cov)
-    a = jax.vmap(lambda Rk: _angle(Rk, sc.R))(Rs)
+    a = jax.vmap(lambda Rk: ex.rotation_error(Rk, sc.R))(Rs)
     k = jnp.maximum(info.selected, 0)
     e = rotation_vector(Rs[k]) - rotation_vector(sc.R)
     C = info.cov_selected[:3, :3]
@@ -81,12 +71,12 @@ def _trial(method, sc, x, xp, sigma):
     m, n = x.shape[:2]
     R, t, N, info = joint_pose((x, xp, jnp.ones((m, n), bool)), sc.K, sc.Kp, method=method, sigma=sigma,
                                throw=False)
-    e = jnp.concatenate([rotation_vector(R), t, N.reshape(-1)]) - _truth(sc)
+    e = jnp.concatenate([rotation_vector(R), t, N.reshape(-1)]) - ex.pose_truth(sc)
     tt = sc.t / jnp.linalg.norm(sc.t)
     t_err = jnp.arccos(jnp.clip(t @ tt, -1.0, 1.0))
     nees_rot = e[:3] @ jnp.linalg.solve(info.cov[:3, :3], e[:3])
     singles = jax.vmap(lambda a, b: _single(sc, a, b, sigma))(x, xp)
-    return dict(rot=_angle(R, sc.R), t=t_err, e=e, cov=info.cov, status=info.status, nees_rot=nees_rot,
+    return dict(rot=ex.rotation_error(R, sc.R), t=t_err, e=e, cov=info.cov, status=info.status, nees_rot=nees_rot,
                 ambiguous=info.ambiguous,
                 single_rot=singles[0], single_nees=singles[1], single_ambiguous=singles[2], single_oracle=singles[3])
 
