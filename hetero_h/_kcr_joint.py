@@ -40,7 +40,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _validation as val
-from ._decomposition import intrinsics
+from ._decomposition import det3, intrinsics
 from ._joint_frame import _Gauge, _joint_frame, _representative, _to_frame
 from ._joint_weighted import _rank1_fit, _start_from_b
 from ._linalg import adjugate, householder_basis, spd_solve
@@ -219,7 +219,7 @@ def _homography_chart(ht):
 def _true_pose(Hs, b, K1, K2, x, mask) -> _Pose:
     """`(R, t, N)` of the calibrated model from the pixel `Hs`, the pixel translation direction
     `b` and the intrinsics (module docstring)."""
-    K1i, K2a = adjugate(K1) / jnp.sum(K1[0] * adjugate(K1)[:, 0]), adjugate(K2)
+    K1i, K2a = adjugate(K1) / det3(K1), adjugate(K2)
     G = jnp.einsum("ab,mbc,cd->mad", K2a, jax.vmap(_representative)(Hs), K1, precision=_HI)
     G = G / jnp.linalg.norm(G, axis=(1, 2), keepdims=True)
     t = K2a @ b
