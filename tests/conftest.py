@@ -1,3 +1,5 @@
+import os
+
 import jax
 import pytest
 
@@ -5,6 +7,10 @@ from hetero_h._jaxcompat import start_cpu_backend_single_threaded
 from hetero_h.compile_cache import enable_compilation_cache
 
 jax.config.update("jax_enable_x64", True)
+# jax 0.10.2 CPU: programs run inline, not dispatched to a second thread while the next one
+# compiles (jax-ml/jax#25861: asynchronous CPU dispatch can hang with callbacks; read when the
+# backend starts, so set before it)
+jax.config.update("jax_cpu_enable_async_dispatch", False)
 # jax 0.10.2 CPU: batched LAPACK kernels can deadlock on a multi-thread pool (see _jaxcompat)
 start_cpu_backend_single_threaded()
 # the persistent compilation cache outside the clone (HETERO_H_CACHE moves it or turns it off):
@@ -24,3 +30,16 @@ def no_cache_writes():
     jax.config.update(key, 1e9)
     yield
     jax.config.update(key, old)
+
+
+def pytest_runtest_logreport(report):
+    """Record each failed test in `$HETERO_H_FAILED` (set by `scripts/test.sh`; the controller
+    only): `crash <node id>` for a test that brought its worker down (a native crash, or the
+    `--timeout` guard ending a hang), `fail <node id>` for any other failure. The script reruns
+    the crashed ones once, serially, and only when nothing else failed."""
+    path = os.environ.get("HETERO_H_FAILED")
+    if not path or not report.failed or os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    crashed = "crashed while running" in str(report.longrepr)
+    with open(path, "a") as f:
+        f.write(f"{'crash' if crashed else 'fail'} {report.nodeid}\n")
