@@ -370,8 +370,13 @@ def _calibrated(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, sig2
     finite = jnp.all(jnp.isfinite(th)) & jnp.all(jnp.isfinite(run.cov))
     status = jnp.where(finite | (run.status != val.Status.OK), run.status,
                        val.Status.NONFINITE_RESULT).astype(jnp.int32)
-    keep = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
+    # no start reached a physical motion (a plane with most of its points behind a camera:
+    # weak planes whose decompositions are all far from the truth): not a wrong OK
+    front = _in_front(R, t, N, x, xp, mask, K1inv, K2inv)
+    behind = jnp.any(2 * front < jnp.sum(mask, axis=1))
+    found = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
+    status = jnp.where(found & behind, val.Status.DEGENERATE, status).astype(jnp.int32)
+    keep = found & ~behind
     R, t, N, Hs = (jnp.where(keep, a, jnp.nan) for a in (R, t, N, Hs))
     cov = jnp.where(keep, 0.5 * (run.cov + run.cov.T) * sig2, jnp.nan)
-    front = _in_front(R, t, N, x, xp, mask, K1inv, K2inv)
     return _PoseOut(R, t, N, status, cov, Hs, run.steps, run.cost, front, run.alt_cost)

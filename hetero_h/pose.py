@@ -268,8 +268,11 @@ class JointPoseInfo(eqx.Module):
 
     - `status`: a [`Status`][hetero_h.Status]: `OK`; `MAX_STEPS` (a solver hit `max_steps`:
       the last iterate is returned); `DEGENERATE` (no decomposition of the joint homographies
-      was finite, e.g. a pure rotation); `NONFINITE_RESULT`; or the failure of the joint
-      homography fit it starts from ([`hetero_h.joint.JointInfo`][]'s statuses).
+      was finite, e.g. a pure rotation, or no start reached a physical motion: the best fit
+      puts more than half of some plane's kept points behind a camera, `n_in_front` says
+      which; weak planes whose decompositions are all far from the truth); `NONFINITE_RESULT`;
+      or the failure of the joint homography fit it starts from
+      ([`hetero_h.joint.JointInfo`][]'s statuses).
     - `cov` ((6 + 3m), (6 + 3m)): the first-order covariance of
       `θ = (rotation_vector(R), t, N_1 … N_m)` in absolute units (`sigma` given, or the pooled
       σ̂² of eq. 40); rank `5 + 3m` (`t` is a unit vector: no variance along `t`). `None`
@@ -286,7 +289,8 @@ class JointPoseInfo(eqx.Module):
     - `dof`: `5m − 5` for "weighted" (8 per plane estimate less the 3m + 5 parameters),
       `2N − 3m − 5` for "ml" (N kept matches).
     - `n_in_front` (m,): per plane, its kept points in front of both cameras for `(R, t, N_i)`
-      (`N_iᵀm₁ > 0`, `m₂ᵀ(R + tN_iᵀ)m₁ > 0`); every point for a correct solution.
+      (`N_iᵀm₁ > 0`, `m₂ᵀ(R + tN_iᵀ)m₁ > 0`), for the fitted motion also where the status
+      is `DEGENERATE` for it; every point for a correct solution.
     - `alt_chi2`: how much worse the best *other* motion fits, in χ² units. The calibrated
       weighted fit is run from 4 starts (the two candidates the planes agree on best and the
       two best distinct from the first, usually twins of the decompositions); of the runs with
@@ -424,6 +428,13 @@ def joint_pose(
                                        K2.astype(dtype), max_steps, rtol, atol, n_starts)
     status = out.status
     if throw is not False and val.is_concrete(status) and int(status) != val.Status.OK:
+        nf, nk = np.asarray(out.n_in_front), np.asarray(jnp.sum(mask, axis=1))
+        if int(status) == val.Status.DEGENERATE and np.any(2 * nf < nk):
+            i = int(np.argmax(2 * nf < nk))
+            raise RuntimeError(
+                f"joint_pose(method={method!r}): DEGENERATE: no start reached a physical motion; the "
+                f"best fit puts plane {i}'s points behind a camera ({int(nf[i])} of {int(nk[i])} in "
+                "front of both); pass throw=False to get NaN and the status")
         raise RuntimeError(
             f"joint_pose(method={method!r}): {val.Status(int(status)).name} after {int(out.steps)} solver "
             f"steps in all (max_steps={max_steps} per solver run, rtol={rtol}, atol={atol}); pass "

@@ -403,17 +403,30 @@ def test_joint_pose_keeps_the_motion_with_the_points_in_front():
     """Two planes of 20 points, σ = 1 px (scene seed 44, noise draw 5 of the key 44007, found
     by search): a twin motion fits the matches better but puts every point of one plane
     behind a camera; keeping the cheapest fit of two starts returned it (10.9° off). Of the
-    fits from the four starts, those with the most points in front compete on cost. (Draws
-    4, 10 and 12 of this scene stay wrong, 10–11° off with no point of one plane in front:
-    no start reaches the true motion's basin of the weighted cost; measured, not tested.)"""
+    fits from the four starts, those with the most points in front compete on cost.
+
+    Draws 4, 10 and 12 of this scene: every start is 5–13° off (its planes' decompositions
+    all are) and every fit ends 10–11° off with no point of one plane in front (a fit started
+    at the truth ends 0.6–1.4° off, all points in front): returned as `DEGENERATE` with NaN,
+    eagerly a `RuntimeError` naming the plane, never as OK. Catches a cheirality check that
+    is dropped, or that counts all planes together (20 of 40 points are in front there)."""
     m, n, sigma = 2, 20, 1.0
     sc = syn.random_scene(jax.random.key(44), syn.SceneConfig.szpak(n_planes=m, points_per_plane=n))
     z = sigma * jax.random.normal(jax.random.key(44007), (2, 20) + sc.x.shape)
-    R, _, _, info = joint_pose((sc.x + z[0, 5], sc.xp + z[1, 5], jnp.ones((m, n), bool)), sc.K, sc.Kp,
-                               sigma=sigma)
+    mask = jnp.ones((m, n), bool)
+    R, _, _, info = joint_pose((sc.x + z[0, 5], sc.xp + z[1, 5], mask), sc.K, sc.Kp, sigma=sigma)
     e = np.asarray(rotation_vector(R)) - np.asarray(rotation_vector(sc.R))
     assert e @ np.linalg.solve(np.asarray(info.cov)[:3, :3], e) < 21.1  # χ²₃ 99.99 %: the true basin (4.1°)
     assert np.all(np.asarray(info.n_in_front) >= n - 1)
+    for d in (4, 10, 12):
+        R, t, N, info = joint_pose((sc.x + z[0, d], sc.xp + z[1, d], mask), sc.K, sc.Kp, sigma=sigma,
+                                   throw=False)
+        assert int(info.status) == Status.DEGENERATE, d
+        assert np.all(np.isnan(np.asarray(R))) and np.all(np.isnan(np.asarray(N))), d
+        assert np.all(np.isnan(np.asarray(info.cov))) and np.all(np.isnan(np.asarray(info.Hs))), d
+        assert sorted(np.asarray(info.n_in_front).tolist()) == [0, n], d  # the fit, reported
+    with pytest.raises(RuntimeError, match="plane 0's points behind a camera \\(0 of 20"):
+        joint_pose((sc.x + z[0, 4], sc.xp + z[1, 4], mask), sc.K, sc.Kp, sigma=sigma)
 
 
 def test_joint_pose_sign_of_t_by_cheirality():

@@ -40,7 +40,7 @@ NAME = "pose"
 SEED = 2005
 METHODS = ("weighted", "ml")
 GROSS = 21.108  # the 99.99 % point of χ²₃: a rotation error its own covariance calls impossible
-VERSION = 8  # of the per-cell statistics (cached cells of another version are recomputed)
+VERSION = 9  # of the per-cell statistics (cached cells of another version are recomputed)
 
 
 def settings(quick: bool) -> dict:
