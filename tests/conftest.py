@@ -43,3 +43,14 @@ def pytest_runtest_logreport(report):
     crashed = "crashed while running" in str(report.longrepr)
     with open(path, "a") as f:
         f.write(f"{'crash' if crashed else 'fail'} {report.nodeid}\n")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Longest first (xdist hands whole files to whichever worker is free, in collection order):
+    the notebooks and the experiment runs (`test_experiments_*.py`, one subprocess each, the
+    longest files) go to the front, so that the suite does not end waiting on one of them."""
+    def long(item):
+        path = str(item.path)
+        return path.endswith(".ipynb") or os.path.basename(path).startswith("test_experiments_")
+
+    items.sort(key=lambda item: not long(item))
