@@ -19,6 +19,13 @@ beside it (SPEC §3 warns that the pixel chart leaves the first-order regime). P
 ratio and its standard error `sd(Σ_i ‖e_i‖²) / √trials / tr`; over the scenes the median, the
 range, and the mean of the ratios with the standard error `√(Σ s.e.²) / scenes` (the noise of
 the Monte Carlo only; the scenes are the population, not a sample of it).
+
+With `--pose` the same for the calibrated pose (`joint_pose(method)` against
+`kcr_bound_joint(..., K1=, K2=).pose`): `--planes m` planes of 50 points with K and K' known
+(`SceneConfig.szpak(m, 50)`, as the `pose` experiment), `e = θ̂ − θ` for `θ = (rotation
+vector, t, N_1 … N_m)` (`experiment.pose_truth`), `MSE = mean over draws of ‖e‖²` over the
+bound's trace; each estimator one `jit` of a `vmap` of `joint_pose(..., throw=False)` over the
+draws.
 """
 
 import argparse
@@ -35,7 +42,9 @@ from hetero_h._jaxcompat import start_cpu_backend_single_threaded  # noqa: E402
 start_cpu_backend_single_threaded()  # jax 0.10.2 CPU deadlock work-around (see _jaxcompat)
 
 import hetero_h as hh  # noqa: E402
+from hetero_h import experiment as ex  # noqa: E402
 from hetero_h import synthetic as syn  # noqa: E402
+from hetero_h.pose import rotation_vector  # noqa: E402
 
 METHODS = ("ml", "weighted")
 
@@ -62,16 +71,37 @@ def _sq_errors(H_est, H_true):
     return jnp.sum((s * H_est - H_true) ** 2, axis=(-2, -1))
 
 
+def _pose_estimator(method, sigma):
+    def one(x, xp, mask, K1, K2):
+        R, t, N, info = hh.joint_pose((x, xp, mask), K1, K2, method=method, sigma=sigma, throw=False,
+                                      return_cov=False)
+        return jnp.concatenate([rotation_vector(R), t, N.reshape(-1)]), info.status
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None)))
+
+
+def _ratio(row, key, sq, ok, tr):
+    """MSE / tr and its s.e. over the draws with status OK, into `row`; `sq` with NaN elsewhere."""
+    sq = np.where(ok, np.asarray(sq), np.nan)
+    v = sq[ok]
+    row[key], row[key + "_se"] = v.mean() / tr, v.std(ddof=1) / np.sqrt(v.size) / tr
+    return sq
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=int, default=20)
     ap.add_argument("--trials", type=int, default=300)
     ap.add_argument("--sigma", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--pose", action="store_true", help="the calibrated pose (joint_pose) instead of the homographies")
+    ap.add_argument("--planes", type=int, default=4, help="planes per scene (--pose; the homographies: 4)")
     args = ap.parse_args()
     hh.enable_compilation_cache()
-    cfg = syn.SceneConfig.szpak()
-    est = {m: _estimator(m, args.sigma) for m in METHODS}
+    cfg = syn.SceneConfig.szpak(args.planes, 50) if args.pose else syn.SceneConfig.szpak()
+    est = {m: (_pose_estimator if args.pose else _estimator)(m, args.sigma) for m in METHODS}
+    frames = (("pose", "θ = (rotvec R, t, N_1 … N_m)"),) if args.pose else (
+        ("norm", "jointly normalised"), ("pix", "pixel representative"))
     t0 = time.time()
     rows, k = [], args.seed
     while len(rows) < args.scenes:
@@ -80,46 +110,55 @@ def main():
         if not bool(np.all(sc.visible)):
             continue
         mask = jnp.ones(sc.x.shape[:2], bool)
-        B = hh.kcr_bound_joint(sc.Hs, (sc.x, sc.xp, mask), sigma=args.sigma)
         noise = args.sigma * jax.random.normal(jax.random.key(10_000 + k), (args.trials, *sc.x.shape[:2], 4))
         x, xp = sc.x + noise[..., :2], sc.xp + noise[..., 2:]
         masks = jnp.broadcast_to(mask, (args.trials, *mask.shape))
-        ht_n = _to_frame(sc.Hs, B.frame)
-        ht_p = jax.vmap(hh.representative)(sc.Hs).reshape(-1, 9)
         row, sqs = {"scene": k - 1}, {}
-        for m in METHODS:
-            Hs, status = est[m](x, xp, masks)
-            ok = np.asarray(status) == hh.Status.OK
-            for name, sq, tr in (("norm", _sq_errors(_to_frame(Hs, B.frame), ht_n), np.trace(B.H_normalized)),
-                                 ("pix", _sq_errors(Hs.reshape(args.trials, -1, 9), ht_p), np.trace(B.H))):
-                sqs[m, name] = np.where(ok, np.asarray(sq), np.nan)
-                sq = np.asarray(sq)[ok]
-                row[f"{m}_{name}"] = sq.mean() / tr
-                row[f"{m}_{name}_se"] = sq.std(ddof=1) / np.sqrt(sq.size) / tr
-            row[f"{m}_failed"] = int((~ok).sum())
-        d = sqs["weighted", "norm"] - sqs["ml", "norm"]  # paired: the same draws
+        if args.pose:
+            B = hh.kcr_bound_joint(sc.Hs, (sc.x, sc.xp, mask), sigma=args.sigma, K1=sc.K, K2=sc.Kp)
+            tr, th0 = np.trace(B.pose), ex.pose_truth(sc)
+            for m in METHODS:
+                th, status = est[m](x, xp, masks, sc.K, sc.Kp)
+                ok = np.asarray(status) == hh.Status.OK
+                sqs[m] = _ratio(row, f"{m}_pose", jnp.sum((th - th0) ** 2, axis=1), ok, tr)
+                row[f"{m}_failed"] = int((~ok).sum())
+        else:
+            B = hh.kcr_bound_joint(sc.Hs, (sc.x, sc.xp, mask), sigma=args.sigma)
+            ht_n = _to_frame(sc.Hs, B.frame)
+            ht_p = jax.vmap(hh.representative)(sc.Hs).reshape(-1, 9)
+            tr = np.trace(B.H_normalized)
+            for m in METHODS:
+                Hs, status = est[m](x, xp, masks)
+                ok = np.asarray(status) == hh.Status.OK
+                sqs[m] = _ratio(row, f"{m}_norm", _sq_errors(_to_frame(Hs, B.frame), ht_n), ok, tr)
+                _ratio(row, f"{m}_pix", _sq_errors(Hs.reshape(args.trials, -1, 9), ht_p), ok, np.trace(B.H))
+                row[f"{m}_failed"] = int((~ok).sum())
+        d = sqs["weighted"] - sqs["ml"]  # paired: the same draws
         d = d[np.isfinite(d)]
-        tr = np.trace(B.H_normalized)
         row["diff"], row["diff_se"] = d.mean() / tr, d.std(ddof=1) / np.sqrt(d.size) / tr
         rows.append(row)
-        print(f"scene {row['scene']:3d}: " + "  ".join(
-            f"{m} {row[m + '_norm']:.4f} ± {row[m + '_norm_se']:.4f} (pixels {row[m + '_pix']:.4f}, "
-            f"failed {row[m + '_failed']})" for m in METHODS) + f"  [{time.time() - t0:.0f} s]", flush=True)
-    print(f"\n{len(rows)} scenes × {args.trials} draws, σ = {args.sigma} px, {time.time() - t0:.0f} s\n")
+        cols = []
+        for m in METHODS:
+            f = frames[0][0]
+            pix = "" if args.pose else f", pixels {row[m + '_pix']:.4f}"
+            cols.append(f"{m} {row[f'{m}_{f}']:.4f} ± {row[f'{m}_{f}_se']:.4f} (failed {row[m + '_failed']}{pix})")
+        print(f"scene {row['scene']:3d}: " + "  ".join(cols) + f"  [{time.time() - t0:.0f} s]", flush=True)
+    what = f"pose, {args.planes} planes × 50 points" if args.pose else "homographies, 4 planes × 50 points"
+    print(f"\n{len(rows)} scenes × {args.trials} draws ({what}), σ = {args.sigma} px, {time.time() - t0:.0f} s\n")
     print("| estimator | frame | mean MSE/tr(bound) ± s.e. | median | range | failed draws |")
     print("|---|---|---|---|---|---|")
     for m in METHODS:
-        for name, label in (("norm", "jointly normalised"), ("pix", "pixel representative")):
+        for name, label in frames:
             r = np.array([row[f"{m}_{name}"] for row in rows])
             se = np.sqrt(np.sum(np.array([row[f"{m}_{name}_se"] for row in rows]) ** 2)) / len(rows)
             print(f"| {m} | {label} | {r.mean():.4f} ± {se:.4f} | {np.median(r):.4f} | {r.min():.4f}–{r.max():.4f} | "
                   f"{sum(row[m + '_failed'] for row in rows)} |")
     d = np.array([row["diff"] for row in rows])
     dse = np.sqrt(np.sum(np.array([row["diff_se"] for row in rows]) ** 2)) / len(rows)
-    print(f"\nweighted − ml (paired, normalised frame, in units of the bound): mean {d.mean():.4f} ± {dse:.4f}, "
+    print(f"\nweighted − ml (paired, {frames[0][1]}, in units of the bound): mean {d.mean():.4f} ± {dse:.4f}, "
           f"median {np.median(d):.4f}, range {d.min():.4f}–{d.max():.4f}")
-    ses = np.array([row["ml_norm_se"] for row in rows])
-    print(f"\nper-scene s.e. (normalised frame, ml): median {np.median(ses):.4f}, range {ses.min():.4f}–{ses.max():.4f}")
+    ses = np.array([row[f"ml_{frames[0][0]}_se"] for row in rows])
+    print(f"\nper-scene s.e. ({frames[0][1]}, ml): median {np.median(ses):.4f}, range {ses.min():.4f}–{ses.max():.4f}")
 
 
 if __name__ == "__main__":

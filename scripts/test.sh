@@ -8,17 +8,17 @@ python3 -m venv "$VENV"
 "$VENV/bin/python" -m pip install -q --upgrade pip
 "$VENV/bin/python" -m pip install -q -e ".[dev,peers]"
 # Two workers on this 2-core machine (pytest-xdist; -n auto = one per core), files kept together
-# so each worker compiles a file's shared programs once; the notebooks run through nbmake.
-# --timeout (thread method) ends a test that hangs inside XLA by ending its worker, which then
-# counts as a crash (README: jax 0.10.2 CPU has hung or crashed a worker now and then,
-# never reproducibly). Tests that crashed are rerun once, serially, and only when nothing else
-# failed: an assertion that fails is never retried.
+# so each worker compiles a file's shared programs once, longest files first (tests/conftest.py:
+# pytest_collection_modifyitems; xdist's own reordering off); the notebooks run through nbmake.
+# A guard (README, "CI"): --timeout (thread method) ends a test that hangs inside XLA by ending
+# its worker, which then counts as a crash; tests that crashed a worker are rerun once,
+# serially, and only when nothing else failed: an assertion that fails is never retried.
 FAILED=$(mktemp)
 trap 'rm -f "$FAILED"' EXIT
 GUARD=(--timeout=1200 --timeout-method=thread)
 rc=0
 HETERO_H_FAILED=$FAILED "$VENV/bin/python" -m pytest tests notebooks --nbmake --nbmake-timeout=600 \
-  -n auto --dist loadfile "${GUARD[@]}" "$@" || rc=$?
+  -n auto --dist loadfile --no-loadscope-reorder "${GUARD[@]}" "$@" || rc=$?
 if [ "$rc" -eq 1 ] && [ -s "$FAILED" ] && ! grep -q '^fail ' "$FAILED"; then
   mapfile -t CRASHED < <(sed -n 's/^crash //p' "$FAILED" | sort -u)
   echo "== ${#CRASHED[@]} test(s) crashed a worker (native crash or hang); rerunning them once, serially:"

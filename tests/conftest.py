@@ -1,3 +1,4 @@
+import collections
 import os
 
 import jax
@@ -7,10 +8,6 @@ from hetero_h._jaxcompat import start_cpu_backend_single_threaded
 from hetero_h.compile_cache import enable_compilation_cache
 
 jax.config.update("jax_enable_x64", True)
-# jax 0.10.2 CPU: programs run inline, not dispatched to a second thread while the next one
-# compiles (jax-ml/jax#25861: asynchronous CPU dispatch can hang with callbacks; read when the
-# backend starts, so set before it)
-jax.config.update("jax_cpu_enable_async_dispatch", False)
 # jax 0.10.2 CPU: batched LAPACK kernels can deadlock on a multi-thread pool (see _jaxcompat)
 start_cpu_backend_single_threaded()
 # the persistent compilation cache outside the clone (HETERO_H_CACHE moves it or turns it off):
@@ -18,18 +15,16 @@ start_cpu_backend_single_threaded()
 enable_compilation_cache()
 
 
-@pytest.fixture
-def no_cache_writes():
-    """Compile without writing the persistent compilation cache (reads stay on): programs with
-    `throw=True` under `jit` hold `equinox.error_if`'s callback, and jax 0.10.2 hung serialising
-    one into the cache (a suite worker idle in `compilation_cache.put_executable_and_time`, in
-    `test_robust_throw.py`; jax skips cache writes only for its older host callbacks). A write is
-    skipped below the minimum compile time, so that is raised for the test."""
-    key = "jax_persistent_cache_min_compile_time_secs"
-    old = getattr(jax.config, key)
-    jax.config.update(key, 1e9)
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """After each test file, drop JAX's in-memory caches of compiled programs. Each compiled CPU
+    program holds ~18 memory mappings while it is cached, and a suite worker runs dozens of
+    files: late in the suite a worker reached Linux's `vm.max_map_count` (65 530 mappings;
+    64 954 in the hung one), after which XLA's compiler failed and the worker crashed or hung
+    (CI of stop 30, and three hangs here). The programs the next file shares come back from the
+    persistent compilation cache."""
     yield
-    jax.config.update(key, old)
+    jax.clear_caches()
 
 
 def pytest_runtest_logreport(report):
@@ -46,11 +41,19 @@ def pytest_runtest_logreport(report):
 
 
 def pytest_collection_modifyitems(config, items):
-    """Longest first (xdist hands whole files to whichever worker is free, in collection order):
-    the notebooks and the experiment runs (`test_experiments_*.py`, one subprocess each, the
-    longest files) go to the front, so that the suite does not end waiting on one of them."""
-    def long(item):
-        path = str(item.path)
-        return path.endswith(".ipynb") or os.path.basename(path).startswith("test_experiments_")
+    """Longest first, for xdist's `--dist loadfile` (which hands whole files to whichever worker
+    is free, in this order; `scripts/test.sh` passes `--no-loadscope-reorder` so that xdist keeps
+    it): the notebooks and the experiment runs (`test_experiments_*.py`, one subprocess each)
+    first, then the other files by their number of tests, most first (xdist's own order), so
+    that the suite does not end waiting on one long file."""
+    def file_of(item):
+        return str(item.path)
 
-    items.sort(key=lambda item: not long(item))
+    counts = collections.Counter(file_of(item) for item in items)
+
+    def key(item):
+        path = file_of(item)
+        long = path.endswith(".ipynb") or os.path.basename(path).startswith("test_experiments_")
+        return (not long, -counts[path], path)
+
+    items.sort(key=key)

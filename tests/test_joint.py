@@ -620,7 +620,7 @@ def test_nan_point_cov_at_masked_slots_is_ignored(noisy):
         np.testing.assert_allclose(Hs, Hf, rtol=0, atol=1e-12, err_msg=method)
 
 
-def test_throw_true_raises_under_jit_and_passes_ok_fits(noisy, no_cache_writes):
+def test_throw_true_raises_under_jit_and_passes_ok_fits(noisy):
     """`throw=True` (issue 23 step 4): under `jit` a non-OK status raises through
     `equinox.error_if` (here NONFINITE_INPUT from one NaN point), an OK fit passes unchanged;
     the default (`None`) never raises under `jit`; a non-bool `throw` is a TypeError."""

@@ -151,12 +151,29 @@ def test_matches_opencv_up_to_order():
     assert worst < 1e-9, worst
 
 
+def _import_without_crash_handlers(name):
+    """Import a peer (skip when absent) and put back the default handling of crash signals:
+    pycolmap installs glog's failure handler for SIGSEGV, SIGABRT, SIGBUS, SIGFPE, SIGILL and
+    SIGTERM at import, and that handler (it calls `backtrace()` inside the signal) deadlocked a
+    suite worker that crashed later in the same process, where it should have ended it.
+    Python's fault handler (pytest's) is installed again on top."""
+    import faulthandler
+    import signal
+    import sys
+
+    mod = pytest.importorskip(name, reason=f"{name} is not installed")
+    for sig in (signal.SIGSEGV, signal.SIGABRT, signal.SIGBUS, signal.SIGFPE, signal.SIGILL, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+    faulthandler.enable(file=sys.__stderr__, all_threads=True)
+    return mod
+
+
 def test_matches_pycolmap_up_to_its_normal_sign():
     """`pycolmap.pose_from_homography_matrix` (COLMAP's decomposition and cheirality pick, its
     `[R | t]` with `t = t/d`, its normal `−n`: COLMAP's plane `nᵀX + d = 0`) returns one of our
     solutions to 1e-9, and one that passes our cheirality test; where only one passes
     (not `ambiguous`), it is our selected solution. 40 random scenes (two intrinsics)."""
-    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is not installed")
+    pycolmap = _import_without_crash_handlers("pycolmap")
     rng = np.random.default_rng(11)
     worst, unique = 0.0, 0
     for _ in range(40):

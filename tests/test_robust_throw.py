@@ -16,9 +16,6 @@ import pytest
 import hetero_h as hh
 from hetero_h import synthetic as syn
 
-# programs with equinox.error_if are not written to the persistent cache (conftest.no_cache_writes)
-pytestmark = pytest.mark.usefixtures("no_cache_writes")
-
 N = 64
 SIGMA = 1.0
 

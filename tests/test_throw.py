@@ -11,9 +11,6 @@ from _scenes import scene
 
 import hetero_h as hh
 
-# programs with equinox.error_if are not written to the persistent cache (conftest.no_cache_writes)
-pytestmark = pytest.mark.usefixtures("no_cache_writes")
-
 FUNCS = ["dlt", "normalized_dlt", "fit", "sampson_fit"]
 
 
