@@ -25,10 +25,18 @@ With `--pose` the same for the calibrated pose (`joint_pose(method)` against
 (`SceneConfig.szpak(m, 50)`, as the `pose` experiment), `e = θ̂ − θ` for `θ = (rotation
 vector, t, N_1 … N_m)` (`experiment.pose_truth`), `MSE = mean over draws of ‖e‖²` over the
 bound's trace; each estimator one `jit` of a `vmap` of `joint_pose(..., throw=False)` over the
-draws.
+draws. The plain ratio needs ~2000 draws a scene to resolve 1 % (one draw's ‖e‖² has a spread
+about equal to its mean), so a second column uses the first-order error as a control variate:
+`e₁ = L n`, `L` the derivative of the estimator at the noise-free points (`jax.jacfwd`
+through the whole call, the solver differentiated implicitly), `E‖e₁‖² = tr C₁` with `C₁` the
+first-order covariance (`info.cov` at the noise-free points, = the bound for "ml"), so
+`MSE = tr C₁ + E(‖e‖² − ‖e₁‖²)`; the difference is O(σ⁴) a draw (odd moments vanish), with a
+far smaller spread than ‖e‖², and the same expectation: the estimate is unbiased for the same
+MSE, only its noise is smaller.
 """
 
 import argparse
+import functools
 import time
 
 import jax
@@ -80,6 +88,19 @@ def _pose_estimator(method, sigma):
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None)))
 
 
+def _pose_first_order(method, sigma, x0, xp0, mask, K1, K2, dx, dxp):
+    """Per draw `e₁ = L n` (the derivative of θ̂ at the noise-free points along the draw's noise)
+    and `tr C₁` (the first-order covariance at the noise-free points)."""
+    def theta(a, b):
+        R, t, N, _ = hh.joint_pose((a, b, mask), K1, K2, method=method, sigma=sigma, throw=False,
+                                   return_cov=False)
+        return jnp.concatenate([rotation_vector(R), t, N.reshape(-1)])
+
+    J = jax.jacfwd(lambda z: theta(x0 + z[..., :2], xp0 + z[..., 2:]))(jnp.zeros((*x0.shape[:2], 4), x0.dtype))
+    *_, info = hh.joint_pose((x0, xp0, mask), K1, K2, method=method, sigma=sigma, throw=False)
+    return jnp.einsum("kmnc,tmnc->tk", J, jnp.concatenate([dx, dxp], -1)), jnp.trace(info.cov)
+
+
 def _ratio(row, key, sq, ok, tr):
     """MSE / tr and its s.e. over the draws with status OK, into `row`; `sq` with NaN elsewhere."""
     sq = np.where(ok, np.asarray(sq), np.nan)
@@ -100,7 +121,8 @@ def main():
     hh.enable_compilation_cache()
     cfg = syn.SceneConfig.szpak(args.planes, 50) if args.pose else syn.SceneConfig.szpak()
     est = {m: (_pose_estimator if args.pose else _estimator)(m, args.sigma) for m in METHODS}
-    frames = (("pose", "θ = (rotvec R, t, N_1 … N_m)"),) if args.pose else (
+    first_order = {m: jax.jit(functools.partial(_pose_first_order, m, args.sigma)) for m in METHODS}
+    frames = (("pose", "θ = (rotvec R, t, N_1 … N_m)"), ("cv", "θ, first order as control variate")) if args.pose else (
         ("norm", "jointly normalised"), ("pix", "pixel representative"))
     t0 = time.time()
     rows, k = [], args.seed
@@ -120,7 +142,11 @@ def main():
             for m in METHODS:
                 th, status = est[m](x, xp, masks, sc.K, sc.Kp)
                 ok = np.asarray(status) == hh.Status.OK
-                sqs[m] = _ratio(row, f"{m}_pose", jnp.sum((th - th0) ** 2, axis=1), ok, tr)
+                sq = jnp.sum((th - th0) ** 2, axis=1)
+                sqs[m] = _ratio(row, f"{m}_pose", sq, ok, tr)
+                e1, tr1 = first_order[m](sc.x, sc.xp, mask, sc.K, sc.Kp, noise[..., :2], noise[..., 2:])
+                _ratio(row, f"{m}_cv", sq - jnp.sum(e1**2, axis=1), ok, tr)
+                row[f"{m}_cv"] += float(tr1) / tr
                 row[f"{m}_failed"] = int((~ok).sum())
         else:
             B = hh.kcr_bound_joint(sc.Hs, (sc.x, sc.xp, mask), sigma=args.sigma)
@@ -140,7 +166,8 @@ def main():
         cols = []
         for m in METHODS:
             f = frames[0][0]
-            pix = "" if args.pose else f", pixels {row[m + '_pix']:.4f}"
+            pix = f", control variate {row[m + '_cv']:.4f} ± {row[m + '_cv_se']:.4f}" if args.pose else (
+                f", pixels {row[m + '_pix']:.4f}")
             cols.append(f"{m} {row[f'{m}_{f}']:.4f} ± {row[f'{m}_{f}_se']:.4f} (failed {row[m + '_failed']}{pix})")
         print(f"scene {row['scene']:3d}: " + "  ".join(cols) + f"  [{time.time() - t0:.0f} s]", flush=True)
     what = f"pose, {args.planes} planes × 50 points" if args.pose else "homographies, 4 planes × 50 points"

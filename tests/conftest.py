@@ -1,4 +1,5 @@
 import collections
+import faulthandler
 import os
 
 import jax
@@ -27,10 +28,27 @@ def _release_compiled_programs():
     jax.clear_caches()
 
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """With `$HETERO_H_TEST_TIMEOUT` (seconds; `scripts/test.sh` sets it): a test still running
+    after that long has every thread's traceback dumped and its process ended
+    (`faulthandler.dump_traceback_later(exit=True)`: a C watchdog thread that needs no GIL, so
+    it also ends a hang inside native code that holds the GIL, which `pytest-timeout` cannot);
+    under xdist the worker's end reports the test as crashed."""
+    limit = float(os.environ.get("HETERO_H_TEST_TIMEOUT", "0") or 0)
+    if limit > 0:
+        faulthandler.dump_traceback_later(limit, exit=True)
+    try:
+        yield
+    finally:
+        if limit > 0:
+            faulthandler.cancel_dump_traceback_later()
+
+
 def pytest_runtest_logreport(report):
     """Record each failed test in `$HETERO_H_FAILED` (set by `scripts/test.sh`; the controller
     only): `crash <node id>` for a test that brought its worker down (a native crash, or the
-    `--timeout` guard ending a hang), `fail <node id>` for any other failure. The script reruns
+    `HETERO_H_TEST_TIMEOUT` guard ending a hang), `fail <node id>` for any other failure. The script reruns
     the crashed ones once, serially, and only when nothing else failed."""
     path = os.environ.get("HETERO_H_FAILED")
     if not path or not report.failed or os.environ.get("PYTEST_XDIST_WORKER"):
