@@ -329,6 +329,7 @@ class _PoseOut(NamedTuple):
     cost: Array
     n_in_front: Array  # (m,)
     alt_cost: Array  # () the best alternative's weighted cost less the kept one's (inf: none)
+    unphysical: Array  # () bool: DEGENERATE because the fit puts a plane's points behind a camera
 
 
 def _implied(R, t, N, K1inv, K2):
@@ -379,4 +380,4 @@ def _calibrated(method, wr: _FitResult, x, xp, mask, Linv, prep: _Prepared, sig2
     keep = found & ~behind
     R, t, N, Hs = (jnp.where(keep, a, jnp.nan) for a in (R, t, N, Hs))
     cov = jnp.where(keep, 0.5 * (run.cov + run.cov.T) * sig2, jnp.nan)
-    return _PoseOut(R, t, N, status, cov, Hs, run.steps, run.cost, front, run.alt_cost)
+    return _PoseOut(R, t, N, status, cov, Hs, run.steps, run.cost, front, run.alt_cost, found & behind)

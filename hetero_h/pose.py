@@ -428,8 +428,8 @@ def joint_pose(
                                        K2.astype(dtype), max_steps, rtol, atol, n_starts)
     status = out.status
     if throw is not False and val.is_concrete(status) and int(status) != val.Status.OK:
-        nf, nk = np.asarray(out.n_in_front), np.asarray(jnp.sum(mask, axis=1))
-        if int(status) == val.Status.DEGENERATE and np.any(2 * nf < nk):
+        if bool(out.unphysical):
+            nf, nk = np.asarray(out.n_in_front), np.asarray(jnp.sum(mask, axis=1))
             i = int(np.argmax(2 * nf < nk))
             raise RuntimeError(
                 f"joint_pose(method={method!r}): DEGENERATE: no start reached a physical motion; the "

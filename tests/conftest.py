@@ -48,8 +48,8 @@ def pytest_runtest_protocol(item, nextitem):
 def pytest_runtest_logreport(report):
     """Record each failed test in `$HETERO_H_FAILED` (set by `scripts/test.sh`; the controller
     only): `crash <node id>` for a test that brought its worker down (a native crash, or the
-    `HETERO_H_TEST_TIMEOUT` guard ending a hang), `fail <node id>` for any other failure. The script reruns
-    the crashed ones once, serially, and only when nothing else failed."""
+    `HETERO_H_TEST_TIMEOUT` guard ending a hang), `fail <node id>` for any other failure. The
+    script reruns the crashed ones once, serially, and only when nothing else failed."""
     path = os.environ.get("HETERO_H_FAILED")
     if not path or not report.failed or os.environ.get("PYTEST_XDIST_WORKER"):
         return
