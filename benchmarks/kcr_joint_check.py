@@ -79,24 +79,24 @@ def _sq_errors(H_est, H_true):
     return jnp.sum((s * H_est - H_true) ** 2, axis=(-2, -1))
 
 
-def _pose_estimator(method, sigma):
-    def one(x, xp, mask, K1, K2):
-        R, t, N, info = hh.joint_pose((x, xp, mask), K1, K2, method=method, sigma=sigma, throw=False,
-                                      return_cov=False)
-        return jnp.concatenate([rotation_vector(R), t, N.reshape(-1)]), info.status
+def _pose_theta(method, sigma, x, xp, mask, K1, K2):
+    """`(θ, status)` of one `joint_pose` call, `θ = (rotation vector, t, N_1 … N_m)`."""
+    R, t, N, info = hh.joint_pose((x, xp, mask), K1, K2, method=method, sigma=sigma, throw=False,
+                                  return_cov=False)
+    return jnp.concatenate([rotation_vector(R), t, N.reshape(-1)]), info.status
 
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None)))
+
+def _pose_estimator(method, sigma):
+    return jax.jit(jax.vmap(functools.partial(_pose_theta, method, sigma), in_axes=(0, 0, 0, None, None)))
 
 
 def _pose_first_order(method, sigma, x0, xp0, mask, K1, K2, dx, dxp):
     """Per draw `e₁ = L n` (the derivative of θ̂ at the noise-free points along the draw's noise)
     and `tr C₁` (the first-order covariance at the noise-free points)."""
-    def theta(a, b):
-        R, t, N, _ = hh.joint_pose((a, b, mask), K1, K2, method=method, sigma=sigma, throw=False,
-                                   return_cov=False)
-        return jnp.concatenate([rotation_vector(R), t, N.reshape(-1)])
+    def theta(z):
+        return _pose_theta(method, sigma, x0 + z[..., :2], xp0 + z[..., 2:], mask, K1, K2)[0]
 
-    J = jax.jacfwd(lambda z: theta(x0 + z[..., :2], xp0 + z[..., 2:]))(jnp.zeros((*x0.shape[:2], 4), x0.dtype))
+    J = jax.jacfwd(theta)(jnp.zeros((*x0.shape[:2], 4), x0.dtype))
     *_, info = hh.joint_pose((x0, xp0, mask), K1, K2, method=method, sigma=sigma, throw=False)
     return jnp.einsum("kmnc,tmnc->tk", J, jnp.concatenate([dx, dxp], -1)), jnp.trace(info.cov)
 
