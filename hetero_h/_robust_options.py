@@ -10,7 +10,7 @@ from typing import Any, NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from . import _validation as val
 
@@ -34,7 +34,11 @@ class _Config(eqx.Module):
 
 class _Settings(eqx.Module):
     """The traced settings: `method` index into `METHODS`, `sigma` (0 when unknown),
-    `threshold` (0 when not given), `sigma_max`, `confidence`, `min_inliers`."""
+    `threshold` (0 when not given), `sigma_max`, `confidence`, `min_inliers`, and `cap_refuses`:
+    whether σ̂ at its cap `sigma_max` refuses the model (`robust_homography`: a runaway on
+    outliers; not in `detect_planes`, whose cap is a chosen search scale), and `dedupe`: whether
+    exact copies of a match count once in the search (`robust_homography`; not in
+    `detect_planes`, where it was measured worse on AdelaideRMF, docs/design.md)."""
 
     method: Int[Array, ""]
     sigma: Float[Array, ""]
@@ -42,6 +46,8 @@ class _Settings(eqx.Module):
     sigma_max: Float[Array, ""]
     confidence: Float[Array, ""]
     min_inliers: Int[Array, ""]
+    cap_refuses: Bool[Array, ""]
+    dedupe: Bool[Array, ""]
 
 
 def _key_arg(key):
@@ -72,7 +78,8 @@ def _inputs(x, xp, key, mask) -> _Inputs:
 
 
 def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
-             error, sigma_max, min_inliers, dtype, with_fit=True, host=False):
+             error, sigma_max, min_inliers, dtype, with_fit=True, host=False, cap_refuses=True,
+             dedupe=True):
     """`(cfg, st)`: the static `_Config` and the traced `_Settings` of a search, every option
     checked (`ValueError` naming it). `host=True`: the checks only, on the host (no device
     array is created; returns None), for an eager call's host checks."""
@@ -115,6 +122,8 @@ def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, loc
         sigma_max=smax,
         confidence=jnp.asarray(confidence, dtype),
         min_inliers=jnp.asarray(-1 if min_inliers is None else int(min_inliers), jnp.int32),
+        cap_refuses=jnp.asarray(bool(cap_refuses)),
+        dedupe=jnp.asarray(bool(dedupe)),
     )
     return cfg, st
 

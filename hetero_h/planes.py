@@ -20,6 +20,7 @@ from jaxtyping import Array, Float
 from . import _validation as val
 from ._robust_kernels import _frame, _sq_errors
 from ._robust_options import _Config, _inputs, _min_inliers, _options, _Settings
+from .fit import _duplicates_host
 from .robust import _robust
 
 __all__ = ["PlanesInfo", "detect_planes"]
@@ -188,7 +189,13 @@ def detect_planes(
     [`robust_homography`][]; `min_inliers` default `max(10, ⌈0.05 n⌉)`; `sigma_max` (σ unknown)
     default `PLANES_SIGMA_MAX` = 1 px, not 3: in a multi-plane scene the search threshold must
     separate neighbouring planes (at 3 px the first fit merged neighbouring planes; the
-    measurements are in docs/design.md, "Several planes").
+    measurements are in docs/design.md, "Several planes"). A fit whose σ̂ reaches that cap is
+    kept (in `robust_homography` it is refused as a runaway on outliers): here the cap is the
+    chosen search scale, and a noisier plane is still found at it (AdelaideRMF `physics`, σ̂ ≈
+    2 px: refused on 4 of 5 keys before). Exact copies of a match count once in the
+    consensus bounds and the joint refinement and take their first copy's label, but each copy
+    counts in the sequential search (unlike `robust_homography`: counted once there, the mean
+    misclassification on AdelaideRMF over 5 keys was 0.124 against 0.111; docs/design.md).
 
     **Returns:** `(labels, Hs)`: `labels` (n,) int, −1 for outliers, `k` for plane `k` (planes
     ordered by detection); `Hs` (m, 3, 3) the representatives. With `return_info`, also a
@@ -202,14 +209,18 @@ def detect_planes(
     if sigma_max is None and sigma is None:
         sigma_max = PLANES_SIGMA_MAX
     cfg, st = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch, True, error,
-                       sigma_max, min_inliers, x.dtype, with_fit=return_info)
-    mi = int(_min_inliers(st, jnp.sum(valid), cap=False))
+                       sigma_max, min_inliers, x.dtype, with_fit=return_info, cap_refuses=False,
+                       dedupe=False)
+    # exact copies of a match count in the search but once in the consensus bounds and the joint
+    # refinement; they take their first copy's label (the same errors)
+    copy = _duplicates_host(x, xp, np.asarray(valid))[0]
+    mi = int(_min_inliers(st, int(np.sum(np.asarray(valid) & ~copy)), cap=False))
     found, infos = _sequential(x, xp, valid, key, max_planes, mi, st, cfg)
     labels = _assign(x, xp, valid, found.Hs, found.t2, error)
-    keep = [k for k in range(len(found.Hs)) if np.sum(labels == k) >= mi]
+    keep = [k for k in range(len(found.Hs)) if np.sum((labels == k) & ~copy) >= mi]
     found = _Planes(found.Hs[keep], found.t2[keep], found.sigmas[keep])
     labels = _assign(x, xp, valid, found.Hs, found.t2, error)
-    refined = _refine(x, xp, labels, found.Hs, joint, None if sigma is None else float(st.sigma))
+    refined = _refine(x, xp, np.where(copy, -1, labels), found.Hs, joint, None if sigma is None else float(st.sigma))
     if len(found.Hs) >= 1:
         labels = _assign(x, xp, valid, refined.Hs, found.t2, error)
     labels = jnp.asarray(labels, jnp.int32)

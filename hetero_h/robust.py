@@ -12,6 +12,13 @@ thresholds, the scores, σ unknown, the stopping bound and its pre-test, the loc
 the batched lanes) is written down, with the measurements behind its choices, in
 `docs/design.md` ("Robust search").
 
+**Exact duplicates** (a match `(x, x')` repeated, as real match lists hold 20–35 % of them)
+count once: the search draws, scores, estimates σ and fits the final inliers on the distinct
+matches, and the consensus bounds and checks count them; the returned `inliers` mark every
+copy of an inlier (a copy has its first copy's error). A copy carries no information of its
+own: counted twice it shrinks the covariance and can make a marginal consensus look
+self-consistent (measured: `experiments/robust/README.md`, hard pairs).
+
 **Status** (`info.status`): `OK`; `MAX_STEPS` (the bound was not reached within
 `max_hypotheses`; H kept); `NO_CONSENSUS` (fewer than `min_inliers` inliers: e.g. all outliers;
 H is NaN and no point is an inlier; also when σ̂ reached its cap `sigma_max`, or when the
@@ -55,7 +62,7 @@ from ._robust_options import ERRORS as ERRORS
 from ._robust_options import METHODS as METHODS
 from ._robust_options import SIGMA_MAX as SIGMA_MAX
 from ._robust_options import _Config, _inputs, _key_arg, _min_inliers, _options, _Settings
-from .fit import Fit, fit, unpadded
+from .fit import Fit, _duplicates, fit, unpadded
 
 __all__ = ["RobustInfo", "robust_homography", "INLIER_QUANTILE", "chi2_2_quantile"]
 
@@ -94,7 +101,8 @@ class RobustInfo(eqx.Module):
     - `hypotheses`: samples drawn (rejected ones included), ≤ `max_hypotheses`;
       `rejected`: samples rejected as degenerate or orientation-inconsistent;
       `required`: the RANSAC bound at the end (`inf` when no hypothesis had inliers).
-    - `n_inliers`: inliers of the final estimate (the consensus found, also for NO_CONSENSUS).
+    - `n_inliers`: distinct inliers of the final estimate (the consensus found, also for
+      NO_CONSENSUS; exact copies of a match counted once, module docstring).
     - `sigma`: σ behind the final threshold (the given one, or the estimate of the module
       docstring); `threshold`: the final inlier threshold on the error (px).
     - `fit`: the [`Fit`][hetero_h.Fit] of the final inliers: `H`, the noise Jacobian, the 9×9
@@ -122,7 +130,9 @@ class RobustInfo(eqx.Module):
 
 class _Context(NamedTuple):
     """What the search and the final fit of one pair need (`_prepare`): the kept points `x`, `xp`
-    (0 elsewhere), `valid`, their normalised frame (`xn`, `xpn`; `frame` = `((c, l), (c', l'))`,
+    (0 elsewhere), `given` (the kept points) and `valid` (the kept points less the exact copies
+    of an earlier kept match: what the search, σ̂, the final fit and the checks count), their
+    normalised frame (`xn`, `xpn`; `frame` = `((c, l), (c', l'))`,
     `scales` = `(l, l')`), the search threshold `t2` (given, from σ, or from σ_max), the χ²₂
     quantile `c` (`t2 = c σ²`), whether the kept points are `finite`, and `order`: the indices
     of the kept points first."""
@@ -131,6 +141,7 @@ class _Context(NamedTuple):
     xp: Any
     xn: Any
     xpn: Any
+    given: Any
     valid: Any
     scales: Any
     frame: Any
@@ -147,10 +158,11 @@ def _prepare(x, xp, valid, st: _Settings) -> _Context:
     finite = jnp.all(jnp.isfinite(x) | ~valid[:, None]) & jnp.all(jnp.isfinite(xp) | ~valid[:, None])
     x = jnp.where(valid[:, None], x, 0.0)
     xp = jnp.where(valid[:, None], xp, 0.0)
-    xn, xpn, frame = _frame(x, xp, valid)
+    given, valid = valid, valid & ~(st.dedupe & _duplicates(x, xp, valid))
+    xn, xpn, frame = _frame(x, xp, valid, given)  # copies keep their points: their errors are computed
     sigma_given, thr_given = st.sigma > 0, st.threshold > 0
     t2 = jnp.where(thr_given, st.threshold**2, c * jnp.where(sigma_given, st.sigma, st.sigma_max) ** 2)
-    return _Context(x=x, xp=xp, xn=xn, xpn=xpn, valid=valid, scales=(frame[0][1], frame[1][1]), frame=frame,
+    return _Context(x=x, xp=xp, xn=xn, xpn=xpn, given=given, valid=valid, scales=(frame[0][1], frame[1][1]), frame=frame,
                     t2=t2, c=c, finite=finite, order=jnp.argsort(~valid, stable=True))
 
 
@@ -369,7 +381,7 @@ def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, in
     point (`_within_noise_of_a_line`), or fewer than `_MIN_DISTINCT` distinct points support it
     (at most `min_inliers`), the largest group of inliers within the noise of one point in one
     view counted once (`_distinct`; docs/design.md, Status)."""
-    capped = _estimates_sigma(st) & (cfg.lo_rounds > 0) & ~(lo.s2 < st.sigma_max**2)
+    capped = st.cap_refuses & _estimates_sigma(st) & (cfg.lo_rounds > 0) & ~(lo.s2 < st.sigma_max**2)
     Hn_fit = _reframe(H_fit, ctx.frame)
     inl_fit = ctx.valid & (_sq_errors(Hn_fit, ctx.xn, ctx.xpn, ctx.scales, cfg.error) < lo.t2)
     flat = jnp.any(jax.vmap(_within_noise_of_a_line, (0, None, 0))(*_views(ctx, inl, s2)))
@@ -430,7 +442,8 @@ def _finish(ctx: _Context, st: _Settings, state: _SearchState, cfg: _Config):
     H = jnp.where(usable, final.H, jnp.nan)
     info = RobustInfo(status, state.drawn, state.rejected, need, k.astype(jnp.int32), sig_used, jnp.sqrt(lo.t2),
                       final.fit)
-    return H, inl & usable, info
+    # a copy has its first copy's coordinates, hence its error: it is an inlier with it
+    return H, ctx.given & (lo.d2 < lo.t2) & found & usable, info
 
 
 def _core(x, xp, kd, valid, st: _Settings, cfg: _Config):
@@ -586,8 +599,8 @@ def robust_homography(
     - `error`: `"sampson"` (default) or `"transfer"` (whitened one-sided transfer error).
     - `sigma_max`: the largest σ considered (σ-consensus, and the search threshold when σ is
       unknown); default `2σ` when σ is given, else 3 px.
-    - `min_inliers`: below this many inliers the status is `NO_CONSENSUS` (default
-      `max(10, ⌈0.05 n⌉)`, at most the number of kept points).
+    - `min_inliers`: below this many distinct inliers the status is `NO_CONSENSUS` (default
+      `max(10, ⌈0.05 n⌉)` of the n distinct kept matches, at most n).
     - `throw`: what a status other than OK does ([`hetero_h.status`][]): `None` (default) an
       eager call raises a `ValueError` for bad input (fewer than 5 points, non-finite kept
       points) and, without `return_info`, for no consensus or a degenerate configuration (with
@@ -607,7 +620,7 @@ def robust_homography(
                        local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
     H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
     if val.is_concrete(info.status) and throw is not False:
-        _report(info, settings, valid, sigma is None and threshold is None, return_info and throw is None, throw)
+        _report(info, settings, valid & ~_duplicates(x, xp, valid), sigma is None and threshold is None, return_info and throw is None, throw)
     out = (H, inliers, info) if return_info else (H, inliers)
     return val.error_if_not_ok(out, info.status, throw, "robust_homography")
 

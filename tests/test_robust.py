@@ -15,6 +15,7 @@ import pytest
 
 import hetero_h as hh
 from hetero_h import _robust_kernels, robust
+from hetero_h import planes as planes_mod
 from hetero_h import synthetic as syn
 
 N = 200  # matches per pair, every test
@@ -219,6 +220,49 @@ def test_deterministic_translation_invariant_and_padding():
         assert np.allclose(np.asarray(Hb[b]), np.asarray(Hu), atol=1e-12)
 
 
+def _with_copies(x, xp, n_distinct, rng):
+    """The first `n_distinct` matches of each pair with exact copies of some of them shuffled in
+    (same n as `x`), and the same distinct matches without the copies (masked padding at the
+    end): `(xd, xpd, xu, xpu, mask_u, first)`; `first[b, j]` is the row of `xu` that row `j`
+    of `xd` copies (its first copy)."""
+    B_, n = x.shape[:2]
+    xd, xpd, xu, xpu = (np.zeros_like(x) for _ in range(4))
+    first = np.zeros((B_, n), int)
+    for b in range(B_):
+        rows = np.r_[np.arange(n_distinct), rng.integers(0, n_distinct, n - n_distinct)]
+        rows = rows[rng.permutation(n)]
+        _, lead = np.unique(rows, return_index=True)  # the first position of each distinct row
+        order = np.sort(lead)  # the distinct rows in the order they first appear
+        xu[b, :n_distinct], xpu[b, :n_distinct] = x[b, rows[order]], xp[b, rows[order]]
+        xd[b], xpd[b] = x[b, rows], xp[b, rows]
+        pos = np.empty(n_distinct, int)
+        pos[rows[order]] = np.arange(n_distinct)
+        first[b] = pos[rows]
+    return xd, xpd, xu, xpu, np.broadcast_to(np.arange(n) < n_distinct, (B_, n)), first
+
+
+def test_exact_duplicates_count_once():
+    """Exact copies of matches change nothing but the mask (robust module docstring): 150
+    distinct matches (100 inliers) with 50 copies shuffled in give the same H, σ̂, inlier count
+    and final-fit covariance as the 150 alone, and every copy of an inlier is an inlier. (Counted
+    twice, a copy would raise `n_inliers` and shrink the covariance by up to the copies'
+    share; the mask without the copies' inheritance would drop them.)"""
+    x, xp, _ = contaminated(0.5)
+    xd, xpd, xu, xpu, mu, first = _with_copies(x, xp, 150, np.random.default_rng(16))
+    for known in (True, False):
+        Hd, idn, infd = batched()(jnp.asarray(xd), jnp.asarray(xpd), KEYS, jnp.asarray(ALL), known=known)
+        Hu, iu, infu = batched()(jnp.asarray(xu), jnp.asarray(xpu), KEYS, jnp.asarray(mu), known=known)
+        ok = np.asarray(infu.status) == hh.Status.OK
+        assert ok.sum() >= B - 1, np.asarray(infu.status)
+        assert np.array_equal(np.asarray(infd.status), np.asarray(infu.status))
+        assert np.array_equal(np.asarray(infd.n_inliers), np.asarray(infu.n_inliers))
+        assert np.allclose(np.asarray(Hd)[ok], np.asarray(Hu)[ok], rtol=0, atol=1e-9)
+        assert np.allclose(np.asarray(infd.sigma), np.asarray(infu.sigma), rtol=1e-9)
+        cd, cu = np.asarray(infd.fit.cov)[ok], np.asarray(infu.fit.cov)[ok]
+        assert np.max(np.abs(cd - cu)) <= 1e-7 * np.max(np.abs(cu))
+        assert np.array_equal(np.asarray(idn), np.take_along_axis(np.asarray(iu), first, axis=1))
+
+
 def test_misclassification_error():
     truth = np.array([0, 1, 1, 1, 2, 2, 2, 0, 3, 3])
     perm = {0: -1, 1: 2, 2: 0, 3: 1}
@@ -272,7 +316,7 @@ def test_match_planes_against_brute_force():
         assert robust.misclassification_error(labels, truth) == pytest.approx(1 - right / n, abs=1e-15)
 
 
-def test_detect_planes_four_planes():
+def test_detect_planes_four_planes(monkeypatch):
     """A synthetic 4-plane scene (35 points per plane, σ = 1 px) with 30 % outliers (60 of
     200): 4 planes found, each within 1 px RMS of its true plane, misclassification ≤ 5 %.
 
@@ -306,6 +350,34 @@ def test_detect_planes_four_planes():
         j = np.bincount(truth[np.asarray(labels) == k], minlength=5)[1:].argmax()
         e = hh.symmetric_transfer_error(Hs[k], sc.x[j], sc.xp[j])
         assert float(jnp.sqrt(jnp.mean(e**2))) < 1.0
+    # exact copies (30 of 200, shuffled in): each copy takes its first copy's label, and the
+    # joint refinement counts it once (it is handed the distinct matches' labels only)
+    xd, xpd, _, _, _, first = (a[0] for a in _with_copies(x[None], xp[None], 170, np.random.default_rng(17)))
+    seen = []
+    refine = planes_mod._refine
+    monkeypatch.setattr(planes_mod, "_refine", lambda x_, xp_, lab, *a: seen.append(lab) or refine(x_, xp_, lab, *a))
+    ld, Hd = robust.detect_planes(jnp.asarray(xd), jnp.asarray(xpd), key=jax.random.key(8), sigma=SIGMA)
+    ld = np.asarray(ld)
+    lead = np.unique(first, return_index=True)[1][first]  # each row's first copy in xd
+    copy = lead != np.arange(N)
+    assert np.array_equal(ld, ld[lead]) and Hd.shape == (4, 3, 3)
+    src = np.array([np.flatnonzero(np.all(x == row, axis=1))[0] for row in xd])  # xd's rows in x
+    assert robust.misclassification_error(ld, truth[src]) <= 0.05
+    (lab,) = seen
+    assert np.all(lab[copy] == -1) and np.sum(lab[~copy] >= 0) >= 100  # of ~119 distinct inliers
+
+
+def test_detect_planes_keeps_a_plane_noisier_than_its_cap():
+    """σ = 2 px above `detect_planes`' 1-px σ̂ cap (σ unknown): its search threshold stays at
+    the cap and the plane is still found (`robust_homography` refuses a σ̂ at its cap; here
+    the cap is the chosen search scale, docs/design.md; with the refusal, AdelaideRMF's
+    `physics` found no plane on 4 of 5 keys)."""
+    s = scenes()
+    x = np.where((np.arange(N) < 100)[:, None], s["x0"][0] + 2.0 * (s["x"][0] - s["x0"][0]), s["ox"][0])
+    xp = np.where((np.arange(N) < 100)[:, None], s["xp0"][0] + 2.0 * (s["xp"][0] - s["xp0"][0]), s["oxp"][0])
+    labels, Hs, info = robust.detect_planes(jnp.asarray(x), jnp.asarray(xp), key=jax.random.key(3), return_info=True)
+    assert Hs.shape[0] >= 1 and float(info.sigmas[0]) == pytest.approx(robust.PLANES_SIGMA_MAX)
+    assert np.mean(np.asarray(labels)[:100] == 0) >= 0.8  # at the 1-px scale: ~90 % of σ = 2 px inliers
 
 
 def test_errors_match_independent_routes():
