@@ -17,7 +17,7 @@ can be checked there). Per (m, σ, method) `scenes` scenes × `trials` Monte Car
 - **joint** ([`hetero_h.pose.joint_pose`][], "weighted" and "ml"): rotation and
   translation-direction errors, the NEES of the rotation block and of the whole
   `θ = (rotvec R, t, N_1 … N_m)` (pseudo-inverse, rank 5 + 3m) with the covariance *at the
-  estimate*, and the mean squared error of θ against the trace of
+  estimate* (also on the well-conditioned scenes alone, `WELL_CONDITIONED_DEG`), and the mean squared error of θ against the trace of
   [`hetero_h.kcr_bound_joint`][]'s pose bound at the truth (the same chart).
 
 Per-cell results are cached in `out_dir/checkpoints/<mode>/` (stop and rerun to resume).
@@ -40,7 +40,12 @@ NAME = "pose"
 SEED = 2005
 METHODS = ("weighted", "ml")
 GROSS = 21.108  # the 99.99 % point of χ²₃: a rotation error its own covariance calls impossible
-VERSION = 9  # of the per-cell statistics (cached cells of another version are recomputed)
+VERSION = 10  # of the per-cell statistics (cached cells of another version are recomputed)
+#: a scene is *well-conditioned* at σ when the first-order standard deviation of its translation
+#: direction (from the KCR pose bound at the truth) is at most this many degrees: beyond it the
+#: direction's error is no longer small on the sphere and the first-order NEES grows (chosen on
+#: the 10 scenes of m = 2, σ = 1 px, checked on 40 other scenes: README)
+WELL_CONDITIONED_DEG = 3.0
 
 
 def settings(quick: bool) -> dict:
@@ -96,16 +101,21 @@ def scenes(m, cfg):
 
 
 def _bound_traces(scs, m):
-    """`tr` of the KCR pose bound at unit σ per scene (the bound scales as σ²)."""
-    out = []
+    """Per scene, from the KCR pose bound at unit σ (it scales as σ²): its trace, and the
+    first-order standard deviation of the translation direction (rad; √ of the trace of its
+    3 × 3 block, the unit vector's tangent plane)."""
+    tr, t_std = [], []
     for s in range(scs.x.shape[0]):
         sc = jax.tree.map(lambda a, s=s: a[s], scs)
         b = hh.kcr_bound_joint(sc.Hs, (sc.x, sc.xp, jnp.ones(sc.x.shape[:2], bool)), sigma=1.0, K1=sc.K, K2=sc.Kp)
-        out.append(float(jnp.trace(b.pose)))
-    return np.array(out)
+        tr.append(float(jnp.trace(b.pose)))
+        t_std.append(float(jnp.sqrt(jnp.trace(b.pose[3:6, 3:6]))))
+    return np.array(tr), np.array(t_std)
 
 
-def cell(m, method, sigma, scs, program, bound_tr, cfg):
+def cell(m, method, sigma, scs, program, bound_tr, t_std, cfg):
+    """The statistics of one (m, method, σ) over `scenes × trials` draws (module docstring);
+    `bound_tr`, `t_std` (S,): `_bound_traces` of the scenes."""
     S, T = cfg["scenes"], cfg["trials"]
     kx = jax.random.fold_in(jax.random.key(SEED + 1), 1000 * m + int(round(100 * sigma)))
     z = sigma * jax.random.normal(kx, (2, S, T) + scs.x.shape[1:])
@@ -119,6 +129,7 @@ def cell(m, method, sigma, scs, program, bound_tr, cfg):
     # the NEES, the RMS errors and the MSE (each is also given over all draws)
     good = ok & (r["nees_rot"] <= GROSS)
     dim = 5 + 3 * m
+    well = np.degrees(np.asarray(t_std) * sigma) <= WELL_CONDITIONED_DEG  # (S,)
     nees = ex.nees(r["e"].reshape(-1, r["e"].shape[-1]), r["cov"].reshape(-1, dim + 1, dim + 1)).reshape(S, T)
     rot, rot_all = np.where(good, r["rot"], np.nan), np.where(ok, r["rot"], np.nan)
     rms_joint = np.sqrt(np.nanmean(rot_all**2, axis=1))  # (S,): every draw, for the gain
@@ -145,6 +156,12 @@ def cell(m, method, sigma, scs, program, bound_tr, cfg):
         nees_rot=_mean_se(np.where(good, r["nees_rot"], np.nan) / 3),
         nees_full=_mean_se(np.where(good, nees, np.nan) / dim),
         nees_full_median=float(np.nanmedian(np.where(ok, nees, np.nan)) / dim),
+        # on the well-conditioned scenes (WELL_CONDITIONED_DEG) and on the others
+        well_scenes=int(well.sum()),
+        nees_full_well=_mean_se(np.where(good & well[:, None], nees, np.nan) / dim),
+        nees_full_ill=_mean_se(np.where(good & ~well[:, None], nees, np.nan) / dim),
+        # σ at which each scene's translation-direction std reaches WELL_CONDITIONED_DEG: min, median, max
+        sigma_break=[float(f(np.radians(WELL_CONDITIONED_DEG) / np.asarray(t_std))) for f in (np.min, np.median, np.max)],
         mse_over_bound=dict(median=float(np.median(eff)), mean=float(np.mean(eff)), se=se(eff)),
         mse_over_bound_all=dict(median=float(np.median(eff_all)), mean=float(np.mean(eff_all)), se=se(eff_all)),
         single=dict(rms_rot_selected_deg=float(deg * np.sqrt(np.mean(sel**2))),
@@ -175,7 +192,7 @@ def run(out_dir, cfg, progress=True):
                 one = lambda sc, x, xp, sg, meth=meth: _trial(meth, sc, x, xp, sg)  # noqa: E731
                 programs[(m, meth)] = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, None)),
                                                        in_axes=(0, 0, 0, None)))
-            c = cell(m, meth, s, scs_of[m], programs[(m, meth)], bounds[m], cfg)
+            c = cell(m, meth, s, scs_of[m], programs[(m, meth)], *bounds[m], cfg)
             path.write_text(json.dumps(dict(fingerprint=fp, cell=c)))
             cells.append(c)
             bar.done()
@@ -185,8 +202,9 @@ def run(out_dir, cfg, progress=True):
 def claims(results, cfg):
     cells = results["cells"]
     lines = ["| m | σ (px) | method | rot. RMS joint / best plane (°) | gain median [min, max] | t RMS (°) | "
-             "gross (flagged) | ambiguous | NEES rot / 3 | NEES θ / (5+3m) (median, all) | MSE / KCR (all draws) | one plane: NEES rot / 3, wrong pick, ambiguous |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "gross (flagged) | ambiguous | NEES rot / 3 | NEES θ / (5+3m) (median, all) | NEES θ well-cond. (scenes) / others | "
+             "MSE / KCR (all draws) | one plane: NEES rot / 3, wrong pick, ambiguous |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in cells:
         g, s1 = c["gain"], c["single"]
         lines.append(
@@ -194,18 +212,25 @@ def claims(results, cfg):
             f"{g['median']:.2f} [{g['min']:.2f}, {g['max']:.2f}] | {c['rms_t_joint_deg']:.2f} | {c['gross']:.4f} ({c['gross_flagged']:.2f}) | "
             f"{c['ambiguous']:.4f} | "
             f"{c['nees_rot'][0]:.3f} ± {c['nees_rot'][1]:.3f} | {c['nees_full'][0]:.3f} ± {c['nees_full'][1]:.3f} "
-            f"({c['nees_full_median']:.3f}) | {c['mse_over_bound']['mean']:.3f} ± {c['mse_over_bound']['se']:.3f} "
+            f"({c['nees_full_median']:.3f}) | {c['nees_full_well'][0]:.3f} ± {c['nees_full_well'][1]:.3f} "
+            f"({c['well_scenes']}) / {c['nees_full_ill'][0]:.3f} | {c['mse_over_bound']['mean']:.3f} ± {c['mse_over_bound']['se']:.3f} "
             f"({c['mse_over_bound_all']['mean']:.2f}) | "
             f"{s1['nees_rot'][0]:.3f} ± {s1['nees_rot'][1]:.3f}, {s1['wrong_pick']:.3f}, {s1['ambiguous']:.3f} |")
     rows = []
     K = 2.0  # standard errors either side of a tolerance
     low = [c for c in cells if c["sigma"] <= 1.0]
     if low:
-        bad = [c for c in low if abs(c["nees_full"][0] - 1) > 0.10 + K * c["nees_full"][1]]
+        bad = [c for c in low if abs(c["nees_full_well"][0] - 1) > 0.10 + K * c["nees_full_well"][1]]
         rows.append(ClaimRow(
-            "issue 27: first-order joint pose covariance, NEES within 10 % of its dimension at σ ≤ 1 px",
-            "; ".join(f"m={c['m']} {c['method']} σ={c['sigma']:g}: {c['nees_full'][0]:.3f}±{c['nees_full'][1]:.3f}"
+            "issue 27: first-order joint pose covariance, NEES within 10 % of its dimension at σ ≤ 1 px on "
+            f"well-conditioned scenes (first-order std of the translation direction ≤ {WELL_CONDITIONED_DEG:g}°)",
+            "; ".join(f"m={c['m']} {c['method']} σ={c['sigma']:g}: {c['nees_full_well'][0]:.3f}±"
+                      f"{c['nees_full_well'][1]:.3f} ({c['well_scenes']} of {c.get('scenes', '?')} scenes)"
                       for c in low), None if cfg["quick"] else not bad))
+        rows.append(ClaimRow(
+            "first-order joint pose covariance on all scenes at σ ≤ 1 px (NEES / (5 + 3m); a measurement)",
+            "; ".join(f"m={c['m']} {c['method']} σ={c['sigma']:g}: {c['nees_full'][0]:.3f}±{c['nees_full'][1]:.3f}"
+                      for c in low), None))
     if low:
         rows.append(ClaimRow(
             "joint pose: no gross errors at σ ≤ 1 px (rotation outside its own 99.99 % ellipse in ≤ 0.1 % of draws)",
@@ -236,6 +261,13 @@ def claims(results, cfg):
         "where the first-order pose covariance breaks (first σ with NEES > 1.1 × its dimension; a measurement)",
         "; ".join(f"m={m} {meth}: {brk.get((m, meth), 'none up to ' + format(max(cfg['sigmas']), 'g'))}"
                   for m in cfg["m_values"] for meth in cfg["methods"]), None))
+    first = {c["m"]: c for c in cells if "sigma_break" in c}
+    if first:
+        rows.append(ClaimRow(
+            f"σ at which a scene's translation-direction std reaches {WELL_CONDITIONED_DEG:g}° (per-scene break; "
+            "min / median / max over the scenes, px; a measurement)",
+            "; ".join(f"m={m}: " + " / ".join(f"{v:.2f}" for v in c["sigma_break"]) for m, c in sorted(first.items())),
+            None))
     return rows, "\n".join(lines)
 
 
