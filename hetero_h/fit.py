@@ -132,17 +132,34 @@ class Fit(eqx.Module):
                      status=status) + f"\n  H = {jnp.asarray(self.H).tolist()!r}"
 
 
+#: low bits of the sort key of `_duplicates` that carry the row index (float64 route: n < 2^20)
+_DUP_INDEX_BITS = 20
+
+
 def _duplicates(x, xp, mask):
     """(n,) bool: the kept match repeats an earlier kept match exactly. In-graph: one sort of a
-    scalar key (a fixed projection of `(x, x')`; copies have equal keys and, the sort being
-    stable, stay in index order), then a comparison of the full rows of neighbours, so keys that
-    collide without the rows being equal flag nothing. (Under `vmap` ~2.4× cheaper than a
-    lexicographic sort of the four coordinates.)"""
+    scalar key (a fixed projection of `(x, x')`; copies have equal keys and stay in index
+    order), then a comparison of the full rows of neighbours, so keys that collide without the
+    rows being equal flag nothing. In float64 the key is an unsigned integer: the projection's
+    bit pattern less its lowest 20 bits, with the row index in them, so one plain integer sort
+    orders the copies by index (~4× faster than a stable argsort of a float key under `vmap`,
+    which XLA's CPU sort runs with a NaN-aware comparator; a distinct row whose projection
+    agrees to 2⁻³² relative and whose index falls between two copies can hide the later copy:
+    a missed flag, never a false one). Float32, or n ≥ 2²⁰: the stable argsort of the float key.
+    (Either is ~2.4× cheaper under `vmap` than a lexicographic sort of the four coordinates.)"""
     n = x.shape[0]
     keep = jnp.ones(n, bool) if mask is None else mask
     z = jnp.concatenate([x, xp], 1) + 0.0  # -0.0 -> +0.0
     w = jnp.asarray([1.0, 0.7548776662466927, 0.5698402909980532, 0.4301597090019468], z.dtype)
-    order = jnp.argsort(jnp.where(keep, jnp.matmul(z, w, precision=_HI), jnp.inf))  # stable
+    p = jnp.matmul(z, w, precision=_HI)
+    if p.dtype == jnp.float64 and n < 2**_DUP_INDEX_BITS:
+        u, b = jnp.uint64, _DUP_INDEX_BITS
+        hi = jax.lax.shift_right_logical(jax.lax.bitcast_convert_type(p, u), u(b))
+        hi = jnp.where(keep, hi, u(2 ** (64 - b) - 1))  # dropped rows: one group at the end
+        key = jnp.sort(jax.lax.shift_left(hi, u(b)) | jnp.arange(n, dtype=u))
+        order = (key & u(2**b - 1)).astype(jnp.int32)
+    else:
+        order = jnp.argsort(jnp.where(keep, p, jnp.inf), stable=True)
     zs, ks = z[order], keep[order]
     same = jnp.concatenate([jnp.zeros(1, bool), jnp.all(zs[1:] == zs[:-1], axis=1) & ks[1:] & ks[:-1]])
     return jnp.zeros(n, bool).at[order].set(same)

@@ -132,7 +132,7 @@ class _Context(NamedTuple):
     """What the search and the final fit of one pair need (`_prepare`): the kept points `x`, `xp`
     (0 elsewhere), `given` (the kept points) and `valid` (the kept points less the exact copies
     of an earlier kept match: what the search, σ̂, the final fit and the checks count), their
-    normalised frame (`xn`, `xpn`; `frame` = `((c, l), (c', l'))`,
+    normalised frame (the copies 0 there too) (`xn`, `xpn`; `frame` = `((c, l), (c', l'))`,
     `scales` = `(l, l')`), the search threshold `t2` (given, from σ, or from σ_max), the χ²₂
     quantile `c` (`t2 = c σ²`), whether the kept points are `finite`, and `order`: the indices
     of the kept points first."""
@@ -159,7 +159,7 @@ def _prepare(x, xp, valid, st: _Settings) -> _Context:
     x = jnp.where(valid[:, None], x, 0.0)
     xp = jnp.where(valid[:, None], xp, 0.0)
     given, valid = valid, valid & ~(st.dedupe & _duplicates(x, xp, valid))
-    xn, xpn, frame = _frame(x, xp, valid, given)  # copies keep their points: their errors are computed
+    xn, xpn, frame = _frame(x, xp, valid)
     sigma_given, thr_given = st.sigma > 0, st.threshold > 0
     t2 = jnp.where(thr_given, st.threshold**2, c * jnp.where(sigma_given, st.sigma, st.sigma_max) ** 2)
     return _Context(x=x, xp=xp, xn=xn, xpn=xpn, given=given, valid=valid, scales=(frame[0][1], frame[1][1]), frame=frame,
@@ -442,8 +442,11 @@ def _finish(ctx: _Context, st: _Settings, state: _SearchState, cfg: _Config):
     H = jnp.where(usable, final.H, jnp.nan)
     info = RobustInfo(status, state.drawn, state.rejected, need, k.astype(jnp.int32), sig_used, jnp.sqrt(lo.t2),
                       final.fit)
-    # a copy has its first copy's coordinates, hence its error: it is an inlier with it
-    return H, ctx.given & (lo.d2 < lo.t2) & found & usable, info
+    # a copy (0 in the search's frame) is an inlier with its first copy: its error under the
+    # final model, from its points (the same as its first copy's)
+    xa, xpa, _ = _frame(ctx.x, ctx.xp, valid, ctx.given)
+    d2 = jnp.where(valid, lo.d2, _sq_errors(lo.Hn, xa, xpa, ctx.scales, cfg.error))
+    return H, ctx.given & (d2 < lo.t2) & found & usable, info
 
 
 def _core(x, xp, kd, valid, st: _Settings, cfg: _Config):
@@ -518,8 +521,9 @@ def _batched(cfg: _Config):
             init_all = jax.vmap(per_pair(lambda x, xp, kd, valid, st: _init_state(kd, x.shape[0], x.dtype)))(bat)
             ctx_all = jax.vmap(per_pair(lambda x, xp, kd, valid, st: _prepare(x, xp, valid, st)))(bat)
             states = _lanes(axis_size, (bat, ctx_all), lambda b, s: per_pair(step)(*b, s), init_all)
-            fin = per_pair(lambda x, xp, kd, valid, st, s: _finish(_prepare(x, xp, valid, st), st, s, cfg))
-            out = _chunked_map(fin, (bat, states), axis_size, LANES if cfg.with_fit else FINISH_CHUNK)
+            # the prepared contexts reused (not prepared again: `_prepare`'s duplicate flags sort)
+            fin = per_pair(lambda x, xp, kd, valid, st, ctx, s: _finish(ctx, st, s, cfg))
+            out = _chunked_map(fin, (bat, ctx_all, states), axis_size, LANES if cfg.with_fit else FINISH_CHUNK)
         return out, jax.tree.map(lambda _: True, out)
 
     return f
