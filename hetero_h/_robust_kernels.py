@@ -25,13 +25,10 @@ _LO_STEPS = 2
 _SIGMA_LEVELS = 8
 
 
-def _frame(x, xp, valid, keep=None):
-    """`(xn, xpn, frame)`: the normalised frame of the `valid` points and the points in it,
-    0 outside `keep` (default `valid`)."""
-    keep = valid if keep is None else keep
+def _frame(x, xp, valid):
     (c, l), (cp, lp) = centroid_and_scale(x, valid), centroid_and_scale(xp, valid)
-    xn = jnp.where(keep[:, None], (x - c) / l, 0.0)
-    xpn = jnp.where(keep[:, None], (xp - cp) / lp, 0.0)
+    xn = jnp.where(valid[:, None], (x - c) / l, 0.0)
+    xpn = jnp.where(valid[:, None], (xp - cp) / lp, 0.0)
     return xn, xpn, ((c, l), (cp, lp))
 
 

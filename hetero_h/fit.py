@@ -137,7 +137,14 @@ _DUP_INDEX_BITS = 20
 
 
 def _duplicates(x, xp, mask):
-    """(n,) bool: the kept match repeats an earlier kept match exactly. In-graph: one sort of a
+    """(n,) bool: the kept match repeats an earlier kept match exactly ([`_first_copies`][])."""
+    first = _first_copies(x, xp, mask)
+    return first != jnp.arange(first.shape[0])
+
+
+def _first_copies(x, xp, mask):
+    """(n,) int: for each kept match the index of its first exact copy (itself unless it
+    repeats an earlier kept match; itself for a dropped one). In-graph: one sort of a
     scalar key (a fixed projection of `(x, x')`; copies have equal keys and stay in index
     order), then a comparison of the full rows of neighbours, so keys that collide without the
     rows being equal flag nothing. In float64 the key is an unsigned integer: the projection's
@@ -159,10 +166,12 @@ def _duplicates(x, xp, mask):
         key = jnp.sort(jax.lax.shift_left(hi, u(b)) | jnp.arange(n, dtype=u))
         order = (key & u(2**b - 1)).astype(jnp.int32)
     else:
-        order = jnp.argsort(jnp.where(keep, p, jnp.inf), stable=True)
+        order = jnp.argsort(jnp.where(keep, p, jnp.inf), stable=True).astype(jnp.int32)
     zs, ks = z[order], keep[order]
     same = jnp.concatenate([jnp.zeros(1, bool), jnp.all(zs[1:] == zs[:-1], axis=1) & ks[1:] & ks[:-1]])
-    return jnp.zeros(n, bool).at[order].set(same)
+    idx = jnp.arange(n, dtype=jnp.int32)
+    lead = jax.lax.cummax(jnp.where(same, 0, idx))  # per sorted row, the first row of its run
+    return jnp.zeros(n, jnp.int32).at[order].set(order[lead])
 
 
 def _normalized_dlt_method(x, xp, *, mask, rows=2, exact=False, **_):

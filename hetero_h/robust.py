@@ -62,7 +62,7 @@ from ._robust_options import ERRORS as ERRORS
 from ._robust_options import METHODS as METHODS
 from ._robust_options import SIGMA_MAX as SIGMA_MAX
 from ._robust_options import _Config, _inputs, _key_arg, _min_inliers, _options, _Settings
-from .fit import Fit, _duplicates, fit, unpadded
+from .fit import Fit, _duplicates, _first_copies, fit, unpadded
 
 __all__ = ["RobustInfo", "robust_homography", "INLIER_QUANTILE", "chi2_2_quantile"]
 
@@ -130,9 +130,9 @@ class RobustInfo(eqx.Module):
 
 class _Context(NamedTuple):
     """What the search and the final fit of one pair need (`_prepare`): the kept points `x`, `xp`
-    (0 elsewhere), `given` (the kept points) and `valid` (the kept points less the exact copies
-    of an earlier kept match: what the search, σ̂, the final fit and the checks count), their
-    normalised frame (the copies 0 there too) (`xn`, `xpn`; `frame` = `((c, l), (c', l'))`,
+    (0 elsewhere), `valid` (the kept points less the exact copies of an earlier kept match:
+    what the search, σ̂, the final fit and the checks count) and `first` (each point's first
+    copy: itself but for a copy), their normalised frame (the copies 0 there too) (`xn`, `xpn`; `frame` = `((c, l), (c', l'))`,
     `scales` = `(l, l')`), the search threshold `t2` (given, from σ, or from σ_max), the χ²₂
     quantile `c` (`t2 = c σ²`), whether the kept points are `finite`, and `order`: the indices
     of the kept points first."""
@@ -141,7 +141,7 @@ class _Context(NamedTuple):
     xp: Any
     xn: Any
     xpn: Any
-    given: Any
+    first: Any
     valid: Any
     scales: Any
     frame: Any
@@ -158,12 +158,24 @@ def _prepare(x, xp, valid, st: _Settings) -> _Context:
     finite = jnp.all(jnp.isfinite(x) | ~valid[:, None]) & jnp.all(jnp.isfinite(xp) | ~valid[:, None])
     x = jnp.where(valid[:, None], x, 0.0)
     xp = jnp.where(valid[:, None], xp, 0.0)
-    given, valid = valid, valid & ~(st.dedupe & _duplicates(x, xp, valid))
+    idx = jnp.arange(x.shape[0], dtype=jnp.int32)
+    first = jnp.where(st.dedupe, _first_copies(x, xp, valid), idx)
+    valid = valid & (first == idx)
     xn, xpn, frame = _frame(x, xp, valid)
     sigma_given, thr_given = st.sigma > 0, st.threshold > 0
     t2 = jnp.where(thr_given, st.threshold**2, c * jnp.where(sigma_given, st.sigma, st.sigma_max) ** 2)
-    return _Context(x=x, xp=xp, xn=xn, xpn=xpn, given=given, valid=valid, scales=(frame[0][1], frame[1][1]), frame=frame,
-                    t2=t2, c=c, finite=finite, order=jnp.argsort(~valid, stable=True))
+    return _Context(x=x, xp=xp, xn=xn, xpn=xpn, first=first, valid=valid, scales=(frame[0][1], frame[1][1]), frame=frame,
+                    t2=t2, c=c, finite=finite, order=_kept_first(valid))
+
+
+def _kept_first(valid):
+    """The indices (n,) of the kept points in index order, then the others: the stable argsort
+    of `~valid` from a running count and one scatter (under `vmap` on CPU ~11× cheaper than
+    the sort, measured at 500 × 100)."""
+    n = valid.shape[0]
+    c = jnp.cumsum(valid) - 1
+    pos = jnp.where(valid, c, c[-1] + jnp.arange(n) - c)  # others after the c[-1] + 1 kept ones
+    return jnp.zeros(n, jnp.int32).at[pos].set(jnp.arange(n, dtype=jnp.int32))
 
 
 def _kept(size):
@@ -442,11 +454,8 @@ def _finish(ctx: _Context, st: _Settings, state: _SearchState, cfg: _Config):
     H = jnp.where(usable, final.H, jnp.nan)
     info = RobustInfo(status, state.drawn, state.rejected, need, k.astype(jnp.int32), sig_used, jnp.sqrt(lo.t2),
                       final.fit)
-    # a copy (0 in the search's frame) is an inlier with its first copy: its error under the
-    # final model, from its points (the same as its first copy's)
-    xa, xpa, _ = _frame(ctx.x, ctx.xp, valid, ctx.given)
-    d2 = jnp.where(valid, lo.d2, _sq_errors(lo.Hn, xa, xpa, ctx.scales, cfg.error))
-    return H, ctx.given & (d2 < lo.t2) & found & usable, info
+    # a copy is an inlier with its first copy (the same points: the same error)
+    return H, (inl & usable)[ctx.first], info
 
 
 def _core(x, xp, kd, valid, st: _Settings, cfg: _Config):

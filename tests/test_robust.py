@@ -380,6 +380,17 @@ def test_detect_planes_keeps_a_plane_noisier_than_its_cap():
     assert np.mean(np.asarray(labels)[:100] == 0) >= 0.8  # at the 1-px scale: ~90 % of σ = 2 px inliers
 
 
+def test_kept_first_is_the_stable_argsort():
+    """`_kept_first` (running count + scatter) = NumPy's stable argsort of `~valid`: the kept
+    points in index order, then the others in index order (the samples draw from its head)."""
+    r = np.random.default_rng(18)
+    for n in (1, 7, 100):
+        v = r.uniform(size=(30, n)) < r.uniform(size=(30, 1))  # every fraction, all and none included
+        v[0], v[1] = True, False
+        got = np.asarray(jax.vmap(robust._kept_first)(jnp.asarray(v)))
+        assert np.array_equal(got, np.argsort(~v, axis=1, kind="stable")), n
+
+
 def test_errors_match_independent_routes():
     """The frame-based scores equal `geometry.sampson_error` in pixels (Sampson), and the
     transfer residual whitened by `I + D Dᵀ` with `D = ∂π(Hx)/∂x` from `jax.jacfwd` (transfer)."""
