@@ -132,8 +132,8 @@ class _Context(NamedTuple):
     """What the search and the final fit of one pair need (`_prepare`): the kept points `x`, `xp`
     (0 elsewhere), `valid` (the kept points less the exact copies of an earlier kept match:
     what the search, σ̂, the final fit and the checks count) and `first` (each point's first
-    copy: itself but for a copy), their normalised frame (the copies 0 there too) (`xn`, `xpn`; `frame` = `((c, l), (c', l'))`,
-    `scales` = `(l, l')`), the search threshold `t2` (given, from σ, or from σ_max), the χ²₂
+    copy: itself but for a copy), their normalised frame (`xn`, `xpn`, 0 outside `valid`;
+    `frame` = `((c, l), (c', l'))`, `scales` = `(l, l')`), the search threshold `t2` (given, from σ, or from σ_max), the χ²₂
     quantile `c` (`t2 = c σ²`), whether the kept points are `finite`, and `order`: the indices
     of the kept points first."""
 
