@@ -261,6 +261,11 @@ def test_exact_duplicates_count_once():
         cd, cu = np.asarray(infd.fit.cov)[ok], np.asarray(infu.fit.cov)[ok]
         assert np.max(np.abs(cd - cu)) <= 1e-7 * np.max(np.abs(cu))
         assert np.array_equal(np.asarray(idn), np.take_along_axis(np.asarray(iu), first, axis=1))
+    # one pair alone (the unbatched program, not the batched lanes): the same answer
+    H1, i1 = robust.robust_homography(jnp.asarray(xd[3]), jnp.asarray(xpd[3]), key=KEYS[3], sigma=SIGMA)
+    Hk, ik, _ = batched()(jnp.asarray(xd), jnp.asarray(xpd), KEYS, jnp.asarray(ALL), known=True)
+    assert np.array_equal(np.asarray(i1), np.asarray(ik)[3])
+    assert np.allclose(np.asarray(H1), np.asarray(Hk)[3], atol=1e-12)
 
 
 def test_misclassification_error():
