@@ -62,7 +62,7 @@ from ._robust_options import ERRORS as ERRORS
 from ._robust_options import METHODS as METHODS
 from ._robust_options import SIGMA_MAX as SIGMA_MAX
 from ._robust_options import _Config, _inputs, _key_arg, _min_inliers, _options, _Settings
-from .fit import Fit, _duplicates, _first_copies, fit, unpadded
+from .fit import Fit, _duplicates_host, _first_copies, fit, unpadded
 
 __all__ = ["RobustInfo", "robust_homography", "INLIER_QUANTILE", "chi2_2_quantile"]
 
@@ -633,7 +633,8 @@ def robust_homography(
                        local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
     H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
     if val.is_concrete(info.status) and throw is not False:
-        _report(info, settings, valid & ~_duplicates(x, xp, valid), sigma is None and threshold is None, return_info and throw is None, throw)
+        distinct = np.asarray(valid) & ~_duplicates_host(x, xp, valid)[0]  # on the host: no eager JAX ops
+        _report(info, settings, distinct, sigma is None and threshold is None, return_info and throw is None, throw)
     out = (H, inliers, info) if return_info else (H, inliers)
     return val.error_if_not_ok(out, info.status, throw, "robust_homography")
 
