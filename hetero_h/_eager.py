@@ -5,7 +5,11 @@ tiny XLA programs, each dispatched (and, on its first use, compiled) on its own.
 [`compiled_when_eager`][], an eager call instead
 
 1. runs the function's host-side checks (`checks`: NumPy, cheap; the same validators its body
-   calls, which skip their value checks under tracing);
+   calls, which skip their value checks under tracing). The first call of each signature
+   (static arguments, array shapes and dtypes) runs them first, so bad input raises before
+   any compilation; once a signature has passed them, later calls dispatch the program first
+   and run the checks while it runs (dispatch is asynchronous): a failed check still raises,
+   and the program's result is dropped;
 2. calls one module-level `jax.jit` of the function, keyed by its static arguments (Python
    scalars, strings, `None`, tuples of them), so a process compiles each program once per
    shape and setting;
@@ -33,6 +37,7 @@ import functools
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._validation import is_concrete
@@ -58,18 +63,58 @@ def _is_status(path) -> bool:
     return getattr(last, "name", None) == "status"
 
 
+_LEAF_CACHE_SIZE = 256
+_status_index = collections.OrderedDict()  # treedef -> indices of its `status` leaves
+
+
+def _cached(table, key, make):
+    """`table[key]`, made by `make()` on a miss; `table` an LRU of `_LEAF_CACHE_SIZE` entries."""
+    hit = table.get(key)
+    if hit is None:
+        hit = table[key] = make()
+        if len(table) > _LEAF_CACHE_SIZE:
+            table.popitem(last=False)
+    return hit
+
+
+def _paths(out):
+    return [p for p, _ in jax.tree_util.tree_flatten_with_path(out)[0]]
+
+
 def sound(out) -> bool:
     """Whether a compiled result may be returned as is: all `status` leaves OK, or (no status
-    in `out`) all floating leaves finite."""
-    leaves = jax.tree_util.tree_flatten_with_path(out)[0]
-    statuses = [np.asarray(v) for p, v in leaves if _is_status(p)]
-    if statuses:
-        return all(bool(np.all(s == Status.OK)) for s in statuses)
-    for _, v in leaves:
+    in `out`) all floating leaves finite. (The status leaves' positions are found once per
+    output structure: a flat `tree_flatten` per call.)"""
+    leaves, tree = jax.tree_util.tree_flatten(out)
+    idx = _cached(_status_index, tree, lambda: tuple(i for i, p in enumerate(_paths(out)) if _is_status(p)))
+    if idx:
+        return all(bool(np.all(np.asarray(leaves[i]) == Status.OK)) for i in idx)
+    for v in leaves:
         a = np.asarray(v)
         if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
             return False
     return True
+
+
+_cut_index = collections.OrderedDict()  # (treedef, rule) -> ((leaf index, cut), ...)
+
+
+def cut_leaves(out, n: int, rule):
+    """`out` with some array leaves cut back to `n` points, on the host: `rule(path)` gives,
+    for a leaf's key path, `None` (kept) or `cut(a, n) -> a[...]` (a NumPy slice). One flat
+    `tree_flatten`, the cut leaves copied back with `jnp.asarray` (no XLA op), one
+    `tree_unflatten`; the rule runs once per output structure."""
+    leaves, tree = jax.tree_util.tree_flatten(out)
+    idx = _cached(_cut_index, (tree, rule),
+                  lambda: tuple((i, c) for i, p in enumerate(_paths(out)) if (c := rule(p)) is not None))
+    leaves = list(leaves)
+    for i, c in idx:
+        leaves[i] = jnp.asarray(c(np.asarray(leaves[i]), n))
+    return jax.tree_util.tree_unflatten(tree, leaves)
+
+
+def _last_points(a, n):
+    return a[..., : 4 * n]
 
 
 #: the smallest bucket; above it, powers of two (at most 2× the work of the unpadded call, and
@@ -103,10 +148,21 @@ def _padded(args, kwargs, n, nb, per_point):
     return (x, xp) + tuple(args[2:]), kwargs
 
 
-def cut_points(out, n: int, per: int = 4):
-    """`out` with the last axis of every array leaf cut to its first `per·n` entries (noise
-    Jacobians (9, 4n) of a padded call), on the host (one copy, no eager XLA op)."""
-    return jax.tree.map(lambda a: jax.device_put(np.asarray(a)[..., : per * n]), out)
+def cut_points(out, n: int):
+    """`out` with the last axis of every array leaf cut to its first `4n` entries (noise
+    Jacobians (9, 4n) of a padded call), on the host ([`cut_leaves`][])."""
+    return cut_leaves(out, n, _every_leaf)
+
+
+def _every_leaf(path):
+    return _last_points
+
+
+def _signature(tree):
+    """The structure, shapes and dtypes of the array arguments of a call (what `jax.jit` keys
+    its compiled programs on, less weak types)."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, tuple((np.shape(v), getattr(v, "dtype", type(v))) for v in leaves)
 
 
 def _eye_blocks(a):
@@ -135,6 +191,8 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
                 programs.move_to_end(statics)
             return jf
 
+        checked = collections.OrderedDict()  # call signatures whose host checks passed once
+
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
             lenient = kwargs.get("throw") is False  # never raise for a value: the compiled result stands
@@ -142,22 +200,37 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
                 return fn(*args, **kwargs)
             if not (_enabled() or lenient):
                 return fn(*args, **kwargs)
-            if checks is not None and not lenient:
-                checks(*args, **kwargs)
-            call_args, call_kwargs = args, kwargs
-            n = None
-            if unpad is not None and len(args) >= 2 and np.ndim(args[0]) == 2:
-                n = np.shape(args[0])[0]
-                if np.shape(args[1])[:1] == (n,):  # always a mask: one program per bucket
-                    call_args, call_kwargs = _padded(args, call_kwargs, n, bucket(n), per_point)
-            statics = tuple(sorted((k, v) for k, v in call_kwargs.items() if _is_static(v)))
-            dynamic = {k: v for k, v in call_kwargs.items() if not _is_static(v)}
+            pending = checks is not None and not lenient  # host checks still to run
             try:
-                out = program(statics)(*call_args, **dynamic)
+                call_args, call_kwargs, n = args, kwargs, None
+                if unpad is not None and len(args) >= 2 and np.ndim(args[0]) == 2:
+                    n = np.shape(args[0])[0]
+                    if np.shape(args[1])[:1] == (n,):  # always a mask: one program per bucket
+                        call_args, call_kwargs = _padded(args, call_kwargs, n, bucket(n), per_point)
+                statics = tuple(sorted((k, v) for k, v in call_kwargs.items() if _is_static(v)))
+                dynamic = {k: v for k, v in call_kwargs.items() if not _is_static(v)}
+                signature = (statics, _signature((call_args, dynamic)))
+            except Exception:  # noqa: BLE001 - malformed input: the checks or the eager route say how
+                signature = None
+            if pending and (signature is None or signature not in checked):
+                checks(*args, **kwargs)  # a new signature: errors come before any compilation
+                pending = False
+            if signature is None:
+                return fn(*args, **kwargs)
+            try:
+                out = program(statics)(*call_args, **dynamic)  # dispatched: checks below overlap its run
+            except Exception:  # noqa: BLE001 - the eager route raises the precise error
+                out = None
+            if pending:
+                checks(*args, **kwargs)
+            if out is None:
+                return fn(*args, **kwargs)
+            _cached(checked, signature, lambda: True)
+            try:
                 if call_args is not args:
                     out = unpad(out, n)
                 ok = lenient or accept(out)
-            except Exception:  # noqa: BLE001 - the eager route raises the precise error
+            except Exception:  # noqa: BLE001
                 ok = False
             return out if ok else fn(*args, **kwargs)
 

@@ -194,8 +194,10 @@ def homography_covariance(
         raise ValueError(f"Xi must have shape (9, 4n), got {tuple(Xi.shape)}")
     n = Xi.shape[1] // 4
     Pi = noise_cov_blocks(n, Xi.dtype, sigma, sigmas, point_cov)
-    Xb = Xi.reshape(9, n, 4)
-    C = jnp.einsum("kpa,pab,lpb->kl", Xb, Pi, Xb, precision=_HI)
+    # Ξ Π (9, 4n) as a broadcast product and sum (one fused loop), then one (9, 4n)(4n, 9)
+    # matmul: XLA's CPU batched dot over n tiny 4×4 blocks costs 1.5× this alone, 3.7× under vmap
+    XP = jnp.sum(Xi.reshape(9, n, 4, 1) * Pi[None], axis=2).reshape(9, 4 * n)
+    C = jnp.matmul(XP, Xi.T, precision=_HI)
     return 0.5 * (C + C.T)
 
 

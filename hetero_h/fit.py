@@ -23,7 +23,7 @@ from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from . import estimators
-from ._eager import compiled_when_eager
+from ._eager import _last_points, compiled_when_eager, cut_leaves
 from ._linalg import adjugate, transfer_points
 from ._noise_jacobian import (
     checked_points,
@@ -239,13 +239,17 @@ def _fit_checks(x, xp, *, sigma=None, sigmas=None, point_cov=None, mask=None, vi
 
 def unpadded(f: "Fit", n: int) -> "Fit":
     """The [`Fit`][] `f` of a padded call (masked-out rows after the first `n`) cut to `n` points."""
-    Xi, Xn, P = jax.device_put((np.asarray(f.Xi)[:, : 4 * n], np.asarray(f.Xn)[:, : 4 * n],
-                                np.asarray(f.point_cov)[:n]))
-    # the same Fit with three leaves replaced (unflattening skips the dataclass' __init__)
-    leaves, tree = jax.tree_util.tree_flatten_with_path(f)
-    new = {"Xi": Xi, "Xn": Xn, "point_cov": P}
-    return jax.tree.unflatten(tree, [new.get(getattr(p[0], "name", None), a) if len(p) == 1 else a
-                                     for p, a in leaves])
+    return cut_leaves(f, n, _fit_point_leaves)
+
+
+def _fit_point_leaves(path):
+    """The cut of a [`Fit`][]'s per-point leaf at key `path` ([`cut_leaves`][]), `None` for others."""
+    name = getattr(path[-1], "name", None) if len(path) == 1 else None
+    return _last_points if name in ("Xi", "Xn") else _first_points if name == "point_cov" else None
+
+
+def _first_points(a, n):
+    return a[:n]
 
 
 @compiled_when_eager(checks=_fit_checks, unpad=unpadded, per_point=("point_cov",))

@@ -43,7 +43,7 @@ from jax import custom_batching
 from jaxtyping import Array, Float, Int
 
 from . import _validation as val
-from ._eager import compiled_when_eager
+from ._eager import compiled_when_eager, cut_leaves
 from ._robust_kernels import (
     _distinct_ranks,
     _frame,
@@ -62,7 +62,7 @@ from ._robust_options import ERRORS as ERRORS
 from ._robust_options import METHODS as METHODS
 from ._robust_options import SIGMA_MAX as SIGMA_MAX
 from ._robust_options import _Config, _inputs, _key_arg, _min_inliers, _options, _Settings
-from .fit import Fit, _duplicates_host, _first_copies, fit, unpadded
+from .fit import Fit, _duplicates_host, _first_copies, _first_points, _fit_point_leaves, fit
 
 __all__ = ["RobustInfo", "robust_homography", "INLIER_QUANTILE", "chi2_2_quantile"]
 
@@ -555,11 +555,15 @@ def _robust_checks(x, xp, *, key=None, sigma=None, method="msac", threshold=None
 
 
 def _robust_unpadded(out, n):
-    H, inl, *info = out
-    inl = jax.device_put(np.asarray(inl)[:n])
-    if info and info[0].fit is not None:
-        info = [eqx.tree_at(lambda i: i.fit, info[0], unpadded(info[0].fit, n))]
-    return (H, inl, *info)
+    return cut_leaves(out, n, _robust_point_leaves)
+
+
+def _robust_point_leaves(path):
+    """The per-point leaves of `(H, inliers[, info])` ([`cut_leaves`][]): `inliers` and the
+    per-point leaves of `info.fit`."""
+    if len(path) == 1:
+        return _first_points if getattr(path[0], "idx", None) == 1 else None
+    return _fit_point_leaves(path[2:]) if getattr(path[1], "name", None) == "fit" else None
 
 
 def _robust_accepted(out):

@@ -74,6 +74,32 @@ def test_eager_errors_are_the_eager_route_s():
         hh.fit(x, xp, sigma=jnp.asarray(-1.0))
 
 
+def test_checks_of_a_known_signature_overlap_the_program_and_still_raise():
+    """A signature that passed its checks dispatches the program before checking (`_eager`):
+    bad values of that same signature still raise the checks' errors, and a later good call
+    is unaffected. A new signature checks first: bad input raises before any compilation."""
+    _, x, xp = scene(np.random.default_rng(8), 700, sigma=1.0, perspective=True)  # bucket 1024
+    bad = np.array(x)
+    bad[9] = np.inf
+    programs_before = dict(hh.fit.programs)
+    sizes = {k: p._cache_size() for k, p in programs_before.items()}
+    with pytest.raises(ValueError, match=r"x contains NaN or Inf \(2 entries, first at index \[9, 0\]\)"):
+        hh.fit(bad, xp)  # the first call of this bucket: no program compiled for it
+    assert {k: p._cache_size() for k, p in hh.fit.programs.items() if k in sizes} == sizes
+    good = hh.fit(x, xp)
+    for _ in range(2):  # now a known signature: the checks run after the dispatch
+        with pytest.raises(ValueError, match=r"x contains NaN or Inf \(2 entries, first at index \[9, 0\]\)"):
+            hh.fit(bad, xp)
+        with pytest.warns(UserWarning, match="1 of the 700 matches are exact duplicates"):
+            dup = np.array(x)
+            dup[5], dup_p = dup[4], np.array(xp)
+            dup_p[5] = dup_p[4]
+            hh.fit(dup, dup_p)
+    again = hh.fit(x, xp)
+    np.testing.assert_array_equal(again.H, good.H)
+    np.testing.assert_array_equal(again.cov, good.cov)
+
+
 def test_one_program_per_bucket():
     """Point counts 20–60 share the bucket of 64: at most one more compiled fit (eager calls)."""
     _, x, xp = scene(np.random.default_rng(1), 50, sigma=1.0)
