@@ -38,7 +38,10 @@ class _Settings(eqx.Module):
     whether σ̂ at its cap `sigma_max` refuses the model (`robust_homography`: a runaway on
     outliers; not in `detect_planes`, whose cap is a chosen search scale), and `dedupe`: whether
     exact copies of a match count once in the search (`robust_homography`; not in
-    `detect_planes`, where it was measured worse on AdelaideRMF, docs/design.md)."""
+    `detect_planes`, where it was measured worse on AdelaideRMF, docs/design.md); `retry`:
+    whether a model refused for σ̂ at its default cap is searched for again with a larger cap
+    (`robust_homography` with σ, threshold and `sigma_max` all left to it); `gate`: the largest
+    log₁₀ number of false alarms of an OK result (`inf`: none; the second search's)."""
 
     method: Int[Array, ""]
     sigma: Float[Array, ""]
@@ -48,6 +51,8 @@ class _Settings(eqx.Module):
     min_inliers: Int[Array, ""]
     cap_refuses: Bool[Array, ""]
     dedupe: Bool[Array, ""]
+    retry: Bool[Array, ""]
+    gate: Float[Array, ""]
 
 
 def _key_arg(key):
@@ -124,6 +129,8 @@ def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, loc
         min_inliers=jnp.asarray(-1 if min_inliers is None else int(min_inliers), jnp.int32),
         cap_refuses=jnp.asarray(bool(cap_refuses)),
         dedupe=jnp.asarray(bool(dedupe)),
+        retry=jnp.asarray(bool(cap_refuses) and sigma is None and threshold is None and sigma_max is None),
+        gate=jnp.asarray(jnp.inf, dtype),
     )
     return cfg, st
 

@@ -78,6 +78,13 @@ _FIRST_BATCH = 16
 _PRETEST = 16
 _PRETEST_MIN_BATCH = 8
 _PRETEST_ALPHA = 0.995
+#: the second search after a refusal for σ̂ at its default cap (`_attempts`): the cap times
+#: `RETRY_CAP_FACTOR`, and an OK result only when its consensus is meaningful, at most
+#: 10^`NFA_LOG10_MAX` false alarms expected (`_log10_nfa`)
+RETRY_CAP_FACTOR = 2.0
+NFA_LOG10_MAX = -3.0
+#: shifted pairings of the chance-inlier rate of `_log10_nfa` (`_NFA_SHIFTS` · n pairs)
+_NFA_SHIFTS = 16
 #: fewest distinct inliers (`_distinct`) of an OK result: 2k − 8 residual degrees of freedom
 #: (those of σ̂) at least the 8 of H
 _MIN_DISTINCT = 8
@@ -384,7 +391,7 @@ def _final_fit(ctx: _Context, st: _Settings, cfg: _Config, inl) -> _FinalFit:
     return _FinalFit(None, H, jnp.where(ok, val.Status.OK, val.Status.DEGENERATE))
 
 
-def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, inl, s2):
+def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, inl, s2, drawn):
     """Issue 25 item 1: a model not to trust (reported as NO_CONSENSUS, H NaN): σ̂ sits at its
     cap σ_max; or the final fit does not keep its own inliers (the inliers of `H_fit` at the
     final threshold differ from `inl` in more than half as many points as there are inliers:
@@ -392,13 +399,43 @@ def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, in
     homography: in one view they lie within the noise (σ² = `s2`, px²) of one line or one
     point (`_within_noise_of_a_line`), or fewer than `_MIN_DISTINCT` distinct points support it
     (at most `min_inliers`), the largest group of inliers within the noise of one point in one
-    view counted once (`_distinct`; docs/design.md, Status)."""
+    view counted once (`_distinct`; docs/design.md, Status); or (the second search,
+    `st.gate` finite) its consensus is one chance could give (`_log10_nfa` above the gate)."""
     capped = st.cap_refuses & _estimates_sigma(st) & (cfg.lo_rounds > 0) & ~(lo.s2 < st.sigma_max**2)
     Hn_fit = _reframe(H_fit, ctx.frame)
     inl_fit = ctx.valid & (_sq_errors(Hn_fit, ctx.xn, ctx.xpn, ctx.scales, cfg.error) < lo.t2)
     flat = jnp.any(jax.vmap(_within_noise_of_a_line, (0, None, 0))(*_views(ctx, inl, s2)))
     few = _distinct(ctx, inl, s2) < jnp.minimum(_MIN_DISTINCT, _min_inliers(st, jnp.sum(ctx.valid)))
-    return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl)) | flat | few
+    chance = _log10_nfa(ctx, cfg, Hn_fit, lo.t2, jnp.sum(inl), drawn) > st.gate
+    return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl)) | flat | few | chance
+
+
+def _log10_nfa(ctx: _Context, cfg: _Config, Hn, t2, k, drawn):
+    """log₁₀ of the number of false alarms of a consensus of `k` distinct inliers of `Hn` at
+    the threshold `t2` after `drawn` hypotheses (a-contrario RANSAC, Moisan & Stival 2004):
+    `drawn · P(Bin(N − 4, p) ≥ k − 4)` over the `N` distinct kept matches, `p` the rate at
+    which a match that is not one falls within the threshold, measured on this model: the
+    fraction of `_NFA_SHIFTS · n` mismatched pairs `(xᵢ, x'ᵢ₊ₛ)` (fixed shifts `s`) within it.
+    The binomial tail is its Chernoff bound `exp(−(N − 4) KL(a ‖ p))`, `a = (k − 4)/(N − 4)`
+    (an upper bound: the gate it sets is conservative). Large when the inliers are as many as
+    chance puts within a wide threshold (a large σ̂, a strong zoom into a cluster)."""
+    n = ctx.x.shape[0]
+    shifts = jnp.asarray(1 + (np.arange(_NFA_SHIFTS) * max(n - 1, 1)) // _NFA_SHIFTS, jnp.int32)
+
+    def within(sh):
+        j = (jnp.arange(n) + sh) % n
+        both = ctx.valid & ctx.valid[j] & (j != jnp.arange(n))
+        return jnp.sum(both & (_sq_errors(Hn, ctx.xn, ctx.xpn[j], ctx.scales, cfg.error) < t2)), jnp.sum(both)
+
+    hits, pairs = jax.vmap(within)(shifts)
+    dt = ctx.xn.dtype
+    p = jnp.sum(hits).astype(dt) / jnp.maximum(jnp.sum(pairs), 1).astype(dt)
+    m = jnp.maximum(jnp.sum(ctx.valid) - 4, 1).astype(dt)
+    a = jnp.clip((k - 4).astype(dt) / m, 0.0, 1.0)
+    pc = jnp.clip(p, 1e-300, 1.0 - 1e-16)
+    kl = a * jnp.log(jnp.maximum(a, 1e-300) / pc) + (1 - a) * jnp.log(jnp.maximum(1 - a, 1e-300) / (1 - pc))
+    log_tail = jnp.where(a > p, -m * kl, 0.0)
+    return jnp.log10(jnp.maximum(drawn, 1).astype(dt)) + log_tail / np.log(10.0)
 
 
 def _distinct(ctx: _Context, inl, s2):
@@ -448,7 +485,7 @@ def _finish(ctx: _Context, st: _Settings, state: _SearchState, cfg: _Config):
     k = jnp.sum(inl)
     sig_used = jnp.where(st.sigma > 0, st.sigma, jnp.sqrt(jnp.where(_estimates_sigma(st), lo.s2, lo.t2 / ctx.c)))
     final = _final_fit(ctx, st, cfg, inl)
-    suspect = _suspect(ctx, st, cfg, lo, final.H, inl, sig_used**2)
+    suspect = _suspect(ctx, st, cfg, lo, final.H, inl, sig_used**2, state.drawn)
     status = _status(ctx, st, found, k, final.status, suspect, state.drawn, need)
     usable = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
     H = jnp.where(usable, final.H, jnp.nan)
@@ -500,28 +537,31 @@ def _batched(cfg: _Config):
 
     @custom_batching.custom_vmap
     def f(x, xp, kd, valid, st):
-        return plain(x, xp, kd, valid, st)
+        return _attempts(lambda s: plain(x, xp, kd, valid, s), st, ())
 
     @f.def_vmap
     def rule(axis_size, in_batched, x, xp, kd, valid, st):
         # Unbatched leaves (the settings, usually) stay unbatched: closed over, not broadcast, so
         # that `lax.switch` on the method remains one real branch (a batched index would run
-        # every score branch, σ-consensus's eight levels included, for every hypothesis).
-        leaves, tree = jax.tree.flatten((x, xp, kd, valid, st))
+        # every score branch, σ-consensus's eight levels included, for every hypothesis). The
+        # attempts (`_attempts`) loop over the whole batch, with settings of the loop's count.
         flags = jax.tree.leaves(tuple(in_batched))
-        bat = [a for a, b in zip(leaves, flags, strict=True) if b]
 
-        def per_pair(fn):
-            def g(b, *extra):
-                it = iter(b)
-                full = [next(it) if f_ else a for a, f_ in zip(leaves, flags, strict=True)]
-                return fn(*jax.tree.unflatten(tree, full), *extra)
+        def run(st_i):
+            leaves, tree = jax.tree.flatten((x, xp, kd, valid, st_i))
+            bat = [a for a, b in zip(leaves, flags, strict=True) if b]
 
-            return g
+            def per_pair(fn):
+                def g(b, *extra):
+                    it = iter(b)
+                    full = [next(it) if f_ else a for a, f_ in zip(leaves, flags, strict=True)]
+                    return fn(*jax.tree.unflatten(tree, full), *extra)
 
-        if jax.default_backend() != "cpu" or axis_size <= LANES:
-            out = jax.vmap(per_pair(plain))(bat)
-        else:
+                return g
+
+            if jax.default_backend() != "cpu" or axis_size <= LANES:
+                return jax.vmap(per_pair(plain))(bat)
+
             def step(x, xp, kd, valid, st, ctx, s):
                 draw, more, _ = _search_fns(ctx, st, cfg)
                 s = draw(s, cfg.batch)
@@ -532,10 +572,41 @@ def _batched(cfg: _Config):
             states = _lanes(axis_size, (bat, ctx_all), lambda b, s: per_pair(step)(*b, s), init_all)
             # the prepared contexts reused (not prepared again: `_prepare`'s duplicate flags sort)
             fin = per_pair(lambda x, xp, kd, valid, st, ctx, s: _finish(ctx, st, s, cfg))
-            out = _chunked_map(fin, (bat, ctx_all, states), axis_size, LANES if cfg.with_fit else FINISH_CHUNK)
+            return _chunked_map(fin, (bat, ctx_all, states), axis_size, LANES if cfg.with_fit else FINISH_CHUNK)
+
+        out = _attempts(run, st, (axis_size,))
         return out, jax.tree.map(lambda _: True, out)
 
     return f
+
+
+def _attempts(run, st: _Settings, batch: tuple):
+    """`run(st)` (one pair, `batch = ()`, or a batch `(B,)` of them: `(H, inliers, info)`), and
+    for the pairs refused because σ̂ reached its default cap (`st.retry`) a second search with
+    the cap times `RETRY_CAP_FACTOR` whose result is kept when it is OK and its consensus
+    meaningful (`_log10_nfa` ≤ `NFA_LOG10_MAX`); otherwise the first refusal stands. One
+    `while_loop` of at most two rounds whose settings depend on the round only (so `run` is
+    traced once and, in a batch, the settings stay unbatched); a batch runs the second round
+    when any of its pairs needs it, over all of them (measured: `experiments/robust/README.md`)."""
+    second = eqx.tree_at(lambda s: (s.sigma_max, s.gate), st,
+                         (RETRY_CAP_FACTOR * st.sigma_max, jnp.full_like(st.gate, NFA_LOG10_MAX)))
+    shape = jax.eval_shape(run, st)
+
+    def body(c):
+        i, out, todo = c
+        st_i = jax.tree.map(lambda a, b: jnp.where(i == 0, a, b), st, second)
+        new = run(st_i)
+        status, sigma = new[2].status, new[2].sigma
+        take = todo & ((i == 0) | (status == val.Status.OK))
+        out = jax.tree.map(lambda a, b: jnp.where(take.reshape(take.shape + (1,) * (a.ndim - take.ndim)), a, b),
+                           new, out)
+        refused_at_cap = (st_i.retry & _estimates_sigma(st_i) & (status == val.Status.NO_CONSENSUS)
+                          & ~(sigma < st_i.sigma_max))
+        return i + 1, out, todo & refused_at_cap & (i == 0)
+
+    init = (jnp.zeros((), jnp.int32), jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape),
+            jnp.ones(batch, bool))
+    return jax.lax.while_loop(lambda c: (c[0] < 2) & jnp.any(c[2]), body, init)[1]
 
 
 @functools.partial(jax.jit, static_argnames="cfg")

@@ -535,14 +535,15 @@ def _zoom_fn():
 
 def test_zoomed_pairs_no_wrong_model_reported_ok():
     """Issue 25 item 1 (defaults: MSAC, σ unknown, sigma_max = 3): on 20 zoomed pairs × 3 keys at
-    σ = 3 px, no result with status OK has σ̂ at its cap, and none is beyond 10 σ of the truth
-    (RMS Sampson distance of the noise-free inliers to the estimate). Before: 60 of 60 OK, 31 of
-    them with σ̂ = sigma_max; after: those 31 NO_CONSENSUS, the OK ones within 2.6 σ (measured).
-    Eagerly a flagged result warns (return_info) or raises."""
+    σ = 3 px, no result with status OK has σ̂ at a cap (3 px, or the second search's 6 px), and
+    none is beyond 10 σ of the truth (RMS Sampson distance of the noise-free inliers to the
+    estimate). Before issue 25: 60 of 60 OK, 31 of them with σ̂ = sigma_max; then those 31
+    NO_CONSENSUS; with the second search (issue 26) some of them OK again with σ̂ in (3, 6) px,
+    still within 10 σ. Eagerly a flagged result warns (return_info) or raises."""
     sigma = 3.0
     f = _zoom_fn()
     flagged = None
-    n_ok = 0
+    n_ok = n_second = 0
     for seed in range(20):
         x, xp, xt, xpt = _zoomed_pair(seed, sigma=sigma)
         for kk in range(3):
@@ -550,17 +551,73 @@ def test_zoomed_pairs_no_wrong_model_reported_ok():
             H, info = f(jnp.asarray(x), jnp.asarray(xp), key)
             if int(info.status) == hh.Status.OK:
                 n_ok += 1
-                assert float(info.sigma) < 3.0, (seed, kk)
+                assert float(info.sigma) < 3.0 * hh.robust.RETRY_CAP_FACTOR, (seed, kk)
+                n_second += float(info.sigma) >= 3.0
                 e = np.sqrt(np.mean(np.asarray(hh.sampson_error(H, jnp.asarray(xt), jnp.asarray(xpt))) ** 2))
                 assert e < 10 * sigma, (seed, kk, e)
             elif int(info.status) == hh.Status.NO_CONSENSUS and flagged is None:
                 flagged = (x, xp, key)
-    assert n_ok >= 20 and flagged is not None
+    assert n_ok >= 20 and n_second >= 1 and flagged is not None, (n_ok, n_second)
     x, xp, key = flagged
     with pytest.warns(RuntimeWarning, match="cap sigma_max|does not keep its own inliers"):
         hh.robust_homography(x, xp, key=key, return_info=True)
     with pytest.raises(ValueError, match="no consistent model"):
         hh.robust_homography(x, xp, key=key)
+
+
+def test_second_search_after_a_refusal_at_the_cap():
+    """Issue 26: σ = 4 px, above the default cap of 3 px (a 2× zoom, 25 inliers of 50). The first
+    search's σ̂ reaches the cap and refuses; the second, with the cap at 6 px, finds the plane:
+    status OK, σ̂ within 25 % of σ, H within 1 σ of the truth (measured 0.36–0.70 σ), all 25
+    inliers. A cap the caller sets is not exceeded: `sigma_max=3` refuses (NO_CONSENSUS)."""
+    sigma = 4.0
+    f = _zoom_fn()
+    for seed in range(4):
+        x, xp, xt, xpt = _zoom_draw(np.random.default_rng([26, seed]), 50, 25, 2.0, sigma)
+        H, info = f(jnp.asarray(x), jnp.asarray(xp), jax.random.key(seed))
+        assert int(info.status) == hh.Status.OK and int(info.n_inliers) >= 25, (seed, info)
+        assert 3.0 < float(info.sigma) < 1.25 * sigma, (seed, float(info.sigma))
+        e = np.sqrt(np.mean(np.asarray(hh.sampson_error(H, jnp.asarray(xt), jnp.asarray(xpt))) ** 2))
+        assert e < sigma, (seed, e)
+        with pytest.warns(RuntimeWarning, match="reached its cap sigma_max = 3"):
+            *_, capped = hh.robust_homography(x, xp, key=jax.random.key(seed), return_info=True,
+                                              sigma_max=jnp.asarray(3.0))
+        assert int(capped.status) == hh.Status.NO_CONSENSUS
+
+
+def test_log10_nfa_bounds_the_binomial_tail():
+    """`_log10_nfa` against its definition: with the chance rate `p` of the model measured by
+    the same shifted pairings (computed here on the host), `log10(drawn) + Chernoff bound` is
+    at least the exact binomial tail `log10 P(Bin(N − 4, p) ≥ k − 4)` (scipy), and within a
+    log10 of 2.5 of it at these sizes; a true model with its 40 inliers of 60 at a 20-px
+    threshold is far below the gate, the same count at thresholds that take in many mismatched
+    pairs above it."""
+    from scipy.stats import binom
+
+    from hetero_h import robust as R
+    from hetero_h._robust_options import _options
+
+    x, xp, xt, xpt = _zoom_draw(np.random.default_rng([26, 11]), 60, 40, 1.5, 1.0)
+    H0 = hh.normalized_dlt(xt, xpt)  # noise-free points: the true model
+    valid = jnp.ones(60, bool)
+    _, st = _options(60, None, "msac", None, 0.999, 1000, 32, True, "sampson", None, None, jnp.float64)
+    cfg, _ = _options(60, None, "msac", None, 0.999, 1000, 32, True, "sampson", None, None, jnp.float64)
+    ctx = R._prepare(jnp.asarray(x), jnp.asarray(xp), valid, st)
+    Hn = R._reframe(jnp.asarray(H0), ctx.frame)
+    for t2, k, low in ((400.0, 40, True), (4e4, 40, False), (1e6, 40, False)):
+        got = float(R._log10_nfa(ctx, cfg, Hn, jnp.asarray(t2), jnp.asarray(k), jnp.asarray(500)))
+        n = 60
+        shifts = 1 + (np.arange(R._NFA_SHIFTS) * (n - 1)) // R._NFA_SHIFTS
+        hits = pairs = 0
+        for sh in shifts:
+            j = (np.arange(n) + sh) % n
+            d2 = np.asarray(R._sq_errors(Hn, ctx.xn, ctx.xpn[j], ctx.scales, "sampson"))
+            hits += int(np.sum(d2 < t2)); pairs += n
+        p = hits / pairs
+        assert 0 < p <= 1, (t2, p)  # (a 20-px threshold already lets some mismatched pairs in)
+        exact = np.log10(500) + binom.logsf(k - 5, n - 4, p) / np.log(10)
+        assert got >= exact - 1e-9 and got <= exact + 2.5, (t2, got, exact, p)
+        assert (got < 10 * R.NFA_LOG10_MAX) if low else (got > 0), (t2, got)
 
 
 def _grouped_zoom_pair(seed, n=50, n_in=15, n_group=15, zoom=6.0, sigma=2.0, radius=2.0):
