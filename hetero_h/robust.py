@@ -44,6 +44,7 @@ from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from ._eager import compiled_when_eager, cut_leaves
+from ._linalg import adjugate, transfer_points
 from ._robust_kernels import (
     _distinct_ranks,
     _frame,
@@ -415,21 +416,24 @@ def _log10_nfa(ctx: _Context, cfg: _Config, Hn, t2, k, drawn):
     the threshold `t2` after `drawn` hypotheses (a-contrario RANSAC, Moisan & Stival 2004):
     `drawn · P(Bin(N − 4, p) ≥ k − 4)` over the `N` distinct kept matches, `p` the rate at
     which a match that is not one falls within the threshold, measured on this model: the
-    fraction of `_NFA_SHIFTS · n` mismatched pairs `(xᵢ, x'ᵢ₊ₛ)` (fixed shifts `s`) within it.
+    fraction of `_NFA_SHIFTS · n` mismatched pairs `(xᵢ, x'ᵢ₊ₛ)` (fixed shifts `s`) whose
+    smaller one-sided transfer error is within it (a few operations where the search's error
+    is a hundred; the Sampson error is at most it to first order, so this `p` may err low: the
+    gate `NFA_LOG10_MAX` was chosen on this measure, `experiments/robust/README.md`).
     The binomial tail is its Chernoff bound `exp(−(N − 4) KL(a ‖ p))`, `a = (k − 4)/(N − 4)`
     (an upper bound: the gate it sets is conservative). Large when the inliers are as many as
     chance puts within a wide threshold (a large σ̂, a strong zoom into a cluster)."""
     n = ctx.x.shape[0]
-    shifts = jnp.asarray(1 + (np.arange(_NFA_SHIFTS) * max(n - 1, 1)) // _NFA_SHIFTS, jnp.int32)
-
-    def within(sh):
-        j = (jnp.arange(n) + sh) % n
-        both = ctx.valid & ctx.valid[j] & (j != jnp.arange(n))
-        return jnp.sum(both & (_sq_errors(Hn, ctx.xn, ctx.xpn[j], ctx.scales, cfg.error) < t2)), jnp.sum(both)
-
-    hits, pairs = jax.vmap(within)(shifts)
+    shifts = 1 + (np.arange(_NFA_SHIFTS) * max(n - 1, 1)) // _NFA_SHIFTS
+    j = (np.arange(n)[None, :] + shifts[:, None]) % n  # (S, n) static: each point's mismatched partners
+    l, lp = ctx.scales
+    fwd, bwd = transfer_points(Hn, ctx.xn), transfer_points(adjugate(Hn), ctx.xpn)
+    # the one-sided transfer errors (px²) of the pair (i, j), the smaller of the two
+    d2 = jnp.minimum(lp**2 * jnp.sum((ctx.xpn[j] - fwd) ** 2, -1), l**2 * jnp.sum((ctx.xn - bwd[j]) ** 2, -1))
+    both = ctx.valid & ctx.valid[j]
+    hits, pairs = jnp.sum(both & (d2 < t2)), jnp.sum(both)
     dt = ctx.xn.dtype
-    p = jnp.sum(hits).astype(dt) / jnp.maximum(jnp.sum(pairs), 1).astype(dt)
+    p = hits.astype(dt) / jnp.maximum(pairs, 1).astype(dt)
     m = jnp.maximum(jnp.sum(ctx.valid) - 4, 1).astype(dt)
     a = jnp.clip((k - 4).astype(dt) / m, 0.0, 1.0)
     pc = jnp.clip(p, 1e-300, 1.0 - 1e-16)
