@@ -587,7 +587,8 @@ def test_second_search_after_a_refusal_at_the_cap():
 
 def test_log10_nfa_bounds_the_binomial_tail():
     """`_log10_nfa` against its definition: with the chance rate `p` of the model measured by
-    the same shifted pairings (computed here on the host), `log10(drawn) + Chernoff bound` is
+    the same shifted pairings and errors (on the host, with NumPy's inverse in place of the
+    adjugate), `log10(drawn) + Chernoff bound` is
     at least the exact binomial tail `log10 P(Bin(N − 4, p) ≥ k − 4)` (scipy), and within a
     log10 of 2.5 of it at these sizes; a true model with its 40 inliers of 60 at a 20-px
     threshold is far below the gate, the same count at thresholds that take in many mismatched
@@ -608,16 +609,24 @@ def test_log10_nfa_bounds_the_binomial_tail():
         got = float(R._log10_nfa(ctx, cfg, Hn, jnp.asarray(t2), jnp.asarray(k), jnp.asarray(500)))
         n = 60
         shifts = 1 + (np.arange(R._NFA_SHIFTS) * (n - 1)) // R._NFA_SHIFTS
+        xn, xpn, (l, lp) = np.asarray(ctx.xn), np.asarray(ctx.xpn), map(float, ctx.scales)
+        Hm = np.asarray(Hn)
+
+        def proj(M, a):
+            y = np.c_[a, np.ones(len(a))] @ M.T
+            return y[:, :2] / y[:, 2:]
+
+        fwd, bwd = proj(Hm, xn), proj(np.linalg.inv(Hm), xpn)
         hits = pairs = 0
-        for sh in shifts:
+        for sh in shifts:  # the smaller one-sided transfer error (px²) of each mismatched pair
             j = (np.arange(n) + sh) % n
-            d2 = np.asarray(R._sq_errors(Hn, ctx.xn, ctx.xpn[j], ctx.scales, "sampson"))
+            d2 = np.minimum(lp**2 * np.sum((xpn[j] - fwd) ** 2, 1), l**2 * np.sum((xn - bwd[j]) ** 2, 1))
             hits += int(np.sum(d2 < t2)); pairs += n
         p = hits / pairs
         assert 0 < p <= 1, (t2, p)  # (a 20-px threshold already lets some mismatched pairs in)
         exact = np.log10(500) + binom.logsf(k - 5, n - 4, p) / np.log(10)
         assert got >= exact - 1e-9 and got <= exact + 2.5, (t2, got, exact, p)
-        assert (got < 10 * R.NFA_LOG10_MAX) if low else (got > 0), (t2, got)
+        assert (got < 10 * R.NFA_LOG10_MAX) if low else (got > R.NFA_LOG10_MAX), (t2, got)
 
 
 def _grouped_zoom_pair(seed, n=50, n_in=15, n_group=15, zoom=6.0, sigma=2.0, radius=2.0):
