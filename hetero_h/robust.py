@@ -21,7 +21,9 @@ self-consistent (measured: `experiments/robust/README.md`, hard pairs).
 
 **Status** (`info.status`): `OK`; `MAX_STEPS` (the bound was not reached within
 `max_hypotheses`; H kept); `NO_CONSENSUS` (fewer than `min_inliers` inliers: e.g. all outliers;
-H is NaN and no point is an inlier; also when σ̂ reached its cap `sigma_max`, or when the
+H is NaN and no point is an inlier; also when σ̂ reached its cap `sigma_max` (at the default
+cap, after a second search with the cap doubled whose consensus is refused or not meaningful:
+[`_attempts`][]), or when the
 inliers of the final fit at the final threshold differ from the final inliers in more than
 half as many points: a model its own inliers do not support; or when the inliers do not
 determine it: in one view within the noise of one line, or fewer than 8 distinct points, a
@@ -690,7 +692,9 @@ def robust_homography(
     - `return_info`: also return a [`RobustInfo`][].
     - `error`: `"sampson"` (default) or `"transfer"` (whitened one-sided transfer error).
     - `sigma_max`: the largest σ considered (σ-consensus, and the search threshold when σ is
-      unknown); default `2σ` when σ is given, else 3 px.
+      unknown); default `2σ` when σ is given, else 3 px, and then a model refused for σ̂ at
+      that cap is searched for again with the cap at 6 px, kept when its consensus is
+      meaningful (module docstring, Status). A `sigma_max` given is never exceeded.
     - `min_inliers`: below this many distinct inliers the status is `NO_CONSENSUS` (default
       `max(10, ⌈0.05 n⌉)` of the n distinct kept matches, at most n).
     - `throw`: what a status other than OK does ([`hetero_h.status`][]): `None` (default) an

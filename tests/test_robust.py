@@ -621,7 +621,8 @@ def test_log10_nfa_bounds_the_binomial_tail():
         for sh in shifts:  # the smaller one-sided transfer error (px²) of each mismatched pair
             j = (np.arange(n) + sh) % n
             d2 = np.minimum(lp**2 * np.sum((xpn[j] - fwd) ** 2, 1), l**2 * np.sum((xn - bwd[j]) ** 2, 1))
-            hits += int(np.sum(d2 < t2)); pairs += n
+            hits += int(np.sum(d2 < t2))
+            pairs += n
         p = hits / pairs
         assert 0 < p <= 1, (t2, p)  # (a 20-px threshold already lets some mismatched pairs in)
         exact = np.log10(500) + binom.logsf(k - 5, n - 4, p) / np.log(10)
