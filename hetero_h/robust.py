@@ -418,7 +418,8 @@ def _log10_nfa(ctx: _Context, cfg: _Config, Hn, t2, k, drawn):
     the threshold `t2` after `drawn` hypotheses (a-contrario RANSAC, Moisan & Stival 2004):
     `drawn · P(Bin(N − 4, p) ≥ k − 4)` over the `N` distinct kept matches, `p` the rate at
     which a match that is not one falls within the threshold, measured on this model: the
-    fraction of `_NFA_SHIFTS · n` mismatched pairs `(xᵢ, x'ᵢ₊ₛ)` (fixed shifts `s`) whose
+    fraction of `_NFA_SHIFTS · N` mismatched pairs `(xᵢ, x'ᵢ₊ₛ)` of the distinct kept matches
+    (`_NFA_SHIFTS` shifts `s` spread over `1 … N − 1`, so padding changes nothing) whose
     smaller one-sided transfer error is within it (a few operations where the search's error
     is a hundred; the Sampson error is at most it to first order, so this `p` may err low: the
     gate `NFA_LOG10_MAX` was chosen on this measure, `experiments/robust/README.md`).
@@ -426,17 +427,22 @@ def _log10_nfa(ctx: _Context, cfg: _Config, Hn, t2, k, drawn):
     (an upper bound: the gate it sets is conservative). Large when the inliers are as many as
     chance puts within a wide threshold (a large σ̂, a strong zoom into a cluster)."""
     n = ctx.x.shape[0]
-    shifts = 1 + (np.arange(_NFA_SHIFTS) * max(n - 1, 1)) // _NFA_SHIFTS
-    j = (np.arange(n)[None, :] + shifts[:, None]) % n  # (S, n) static: each point's mismatched partners
+    kept = jnp.sum(ctx.valid)
+    # the r-th distinct kept match against the (r + s)-th (mod their count): the same pairs
+    # whatever padding or masked-out rows surround them
+    r = jnp.arange(n)
+    s = 1 + (jnp.arange(_NFA_SHIFTS) * jnp.maximum(kept - 1, 1)) // _NFA_SHIFTS
+    rs = (r[None, :] + s[:, None]) % jnp.maximum(kept, 1)
+    i, j = ctx.order, ctx.order[rs]  # (n,), (S, n)
     l, lp = ctx.scales
     fwd, bwd = transfer_points(Hn, ctx.xn), transfer_points(adjugate(Hn), ctx.xpn)
     # the one-sided transfer errors (px²) of the pair (i, j), the smaller of the two
-    d2 = jnp.minimum(lp**2 * jnp.sum((ctx.xpn[j] - fwd) ** 2, -1), l**2 * jnp.sum((ctx.xn - bwd[j]) ** 2, -1))
-    both = ctx.valid & ctx.valid[j]
+    d2 = jnp.minimum(lp**2 * jnp.sum((ctx.xpn[j] - fwd[i]) ** 2, -1), l**2 * jnp.sum((ctx.xn[i] - bwd[j]) ** 2, -1))
+    both = (r < kept)[None, :] & (rs != r[None, :])
     hits, pairs = jnp.sum(both & (d2 < t2)), jnp.sum(both)
     dt = ctx.xn.dtype
     p = hits.astype(dt) / jnp.maximum(pairs, 1).astype(dt)
-    m = jnp.maximum(jnp.sum(ctx.valid) - 4, 1).astype(dt)
+    m = jnp.maximum(kept - 4, 1).astype(dt)
     a = jnp.clip((k - 4).astype(dt) / m, 0.0, 1.0)
     pc = jnp.clip(p, 1e-300, 1.0 - 1e-16)
     kl = a * jnp.log(jnp.maximum(a, 1e-300) / pc) + (1 - a) * jnp.log(jnp.maximum(1 - a, 1e-300) / (1 - pc))

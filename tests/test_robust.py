@@ -592,7 +592,7 @@ def test_log10_nfa_bounds_the_binomial_tail():
     at least the exact binomial tail `log10 P(Bin(N − 4, p) ≥ k − 4)` (scipy), and within a
     log10 of 2.5 of it at these sizes; a true model with its 40 inliers of 60 at a 20-px
     threshold is far below the gate, the same count at thresholds that take in many mismatched
-    pairs above it."""
+    pairs above it; padded with masked-out rows, the same value."""
     from scipy.stats import binom
 
     from hetero_h import robust as R
@@ -628,6 +628,14 @@ def test_log10_nfa_bounds_the_binomial_tail():
         exact = np.log10(500) + binom.logsf(k - 5, n - 4, p) / np.log(10)
         assert got >= exact - 1e-9 and got <= exact + 2.5, (t2, got, exact, p)
         assert (got < 10 * R.NFA_LOG10_MAX) if low else (got > R.NFA_LOG10_MAX), (t2, got)
+        # padding (an eager call's bucket) and masked-out rows change nothing: the pairs are
+        # those of the distinct kept matches
+        pad = np.r_[np.zeros(60, bool), np.ones(14, bool)]
+        xq, xpq = np.r_[x, np.full((14, 2), 7.0)], np.r_[xp, np.full((14, 2), 9.0)]
+        ctx_p = R._prepare(jnp.asarray(xq), jnp.asarray(xpq), jnp.asarray(~pad), st)
+        padded = float(R._log10_nfa(ctx_p, cfg, R._reframe(jnp.asarray(H0), ctx_p.frame), jnp.asarray(t2),
+                                    jnp.asarray(k), jnp.asarray(500)))
+        assert abs(padded - got) <= 1e-9 * max(1.0, abs(got)), (t2, padded, got)
 
 
 def _grouped_zoom_pair(seed, n=50, n_in=15, n_group=15, zoom=6.0, sigma=2.0, radius=2.0):
