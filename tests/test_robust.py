@@ -569,7 +569,8 @@ def test_second_search_after_a_refusal_at_the_cap():
     """Issue 26: σ = 4 px, above the default cap of 3 px (a 2× zoom, 25 inliers of 50). The first
     search's σ̂ reaches the cap and refuses; the second, with the cap at 6 px, finds the plane:
     status OK, σ̂ within 25 % of σ, H within 1 σ of the truth (measured 0.36–0.70 σ), all 25
-    inliers. A cap the caller sets is not exceeded: `sigma_max=3` refuses (NO_CONSENSUS)."""
+    inliers; the eager (padded) call gives the same. A cap the caller sets is not exceeded:
+    `sigma_max=3` refuses (NO_CONSENSUS)."""
     sigma = 4.0
     f = _zoom_fn()
     for seed in range(4):
@@ -579,6 +580,10 @@ def test_second_search_after_a_refusal_at_the_cap():
         assert 3.0 < float(info.sigma) < 1.25 * sigma, (seed, float(info.sigma))
         e = np.sqrt(np.mean(np.asarray(hh.sampson_error(H, jnp.asarray(xt), jnp.asarray(xpt))) ** 2))
         assert e < sigma, (seed, e)
+        if seed == 0:  # the eager call (padded to 64 points) takes the same second search
+            He, _, ie = hh.robust_homography(x, xp, key=jax.random.key(seed), return_info=True)
+            assert int(ie.status) == hh.Status.OK and float(ie.sigma) == pytest.approx(float(info.sigma), rel=1e-9)
+            np.testing.assert_allclose(He, H, rtol=0, atol=1e-9)
         with pytest.warns(RuntimeWarning, match="reached its cap sigma_max = 3"):
             *_, capped = hh.robust_homography(x, xp, key=jax.random.key(seed), return_info=True,
                                               sigma_max=jnp.asarray(3.0))
