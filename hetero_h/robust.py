@@ -404,13 +404,22 @@ def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, in
     (at most `min_inliers`), the largest group of inliers within the noise of one point in one
     view counted once (`_distinct`; docs/design.md, Status); or (the second search,
     `st.gate` finite) its consensus is one chance could give (`_log10_nfa` above the gate)."""
-    capped = st.cap_refuses & _estimates_sigma(st) & (cfg.lo_rounds > 0) & ~(lo.s2 < st.sigma_max**2)
+    capped = _at_cap(st, cfg, lo.s2)
     Hn_fit = _reframe(H_fit, ctx.frame)
     inl_fit = ctx.valid & (_sq_errors(Hn_fit, ctx.xn, ctx.xpn, ctx.scales, cfg.error) < lo.t2)
     flat = jnp.any(jax.vmap(_within_noise_of_a_line, (0, None, 0))(*_views(ctx, inl, s2)))
     few = _distinct(ctx, inl, s2) < jnp.minimum(_MIN_DISTINCT, _min_inliers(st, jnp.sum(ctx.valid)))
     chance = _log10_nfa(ctx, cfg, Hn_fit, lo.t2, jnp.sum(inl), drawn) > st.gate
     return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl)) | flat | few | chance
+
+
+
+def _at_cap(st: _Settings, cfg: _Config, s2):
+    """Whether σ̂² = `s2` sits at its cap `σ_max²` and so refuses the model (`_suspect`; the
+    pairs `_attempts` searches again): σ estimated by the local optimisation, in
+    `robust_homography` (`st.cap_refuses`). Without local optimisation σ̂ is the cap's own
+    value, not an estimate, and refuses nothing."""
+    return st.cap_refuses & _estimates_sigma(st) & (cfg.lo_rounds > 0) & ~(s2 < st.sigma_max**2)
 
 
 def _log10_nfa(ctx: _Context, cfg: _Config, Hn, t2, k, drawn):
@@ -549,7 +558,7 @@ def _batched(cfg: _Config):
 
     @custom_batching.custom_vmap
     def f(x, xp, kd, valid, st):
-        return _attempts(lambda s: plain(x, xp, kd, valid, s), st, ())
+        return _attempts(lambda s: plain(x, xp, kd, valid, s), st, cfg, ())
 
     @f.def_vmap
     def rule(axis_size, in_batched, x, xp, kd, valid, st):
@@ -586,15 +595,15 @@ def _batched(cfg: _Config):
             fin = per_pair(lambda x, xp, kd, valid, st, ctx, s: _finish(ctx, st, s, cfg))
             return _chunked_map(fin, (bat, ctx_all, states), axis_size, LANES if cfg.with_fit else FINISH_CHUNK)
 
-        out = _attempts(run, st, (axis_size,))
+        out = _attempts(run, st, cfg, (axis_size,))
         return out, jax.tree.map(lambda _: True, out)
 
     return f
 
 
-def _attempts(run, st: _Settings, batch: tuple):
+def _attempts(run, st: _Settings, cfg: _Config, batch: tuple):
     """`run(st)` (one pair, `batch = ()`, or a batch `(B,)` of them: `(H, inliers, info)`), and
-    for the pairs refused because σ̂ reached its default cap (`st.retry`) a second search with
+    for the pairs refused because σ̂ reached its default cap (`st.retry`, [`_at_cap`][]) a second search with
     the cap times `RETRY_CAP_FACTOR` whose result is kept when it is OK and its consensus
     meaningful (`_log10_nfa` ≤ `NFA_LOG10_MAX`); otherwise the first refusal stands. One
     `while_loop` of at most two rounds whose settings depend on the round only (so `run` is
@@ -612,8 +621,7 @@ def _attempts(run, st: _Settings, batch: tuple):
         take = todo & ((i == 0) | (status == val.Status.OK))
         out = jax.tree.map(lambda a, b: jnp.where(take.reshape(take.shape + (1,) * (a.ndim - take.ndim)), a, b),
                            new, out)
-        refused_at_cap = (st_i.retry & _estimates_sigma(st_i) & (status == val.Status.NO_CONSENSUS)
-                          & ~(sigma < st_i.sigma_max))
+        refused_at_cap = st_i.retry & (status == val.Status.NO_CONSENSUS) & _at_cap(st_i, cfg, sigma**2)
         return i + 1, out, todo & refused_at_cap & (i == 0)
 
     init = (jnp.zeros((), jnp.int32), jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape),

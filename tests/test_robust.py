@@ -590,6 +590,28 @@ def test_second_search_after_a_refusal_at_the_cap():
         assert int(capped.status) == hh.Status.NO_CONSENSUS
 
 
+def test_only_a_sigma_estimated_at_its_cap_is_searched_again():
+    """`_at_cap`, the one rule behind the refusal and the second search: σ̂² at the cap refuses
+    when σ is estimated by the local optimisation in `robust_homography`; without local
+    optimisation (σ̂ is then the cap itself, not an estimate), with σ given, or in
+    `detect_planes` (no refusal) it refuses nothing, so no second search runs there."""
+    from hetero_h import robust as R
+    from hetero_h._robust_options import _options
+
+    def settings(**kw):
+        args = dict(sigma=None, threshold=None, local_optimization=True, cap_refuses=True)
+        args.update(kw)
+        return _options(50, args["sigma"], "msac", args["threshold"], 0.999, 1000, 32, args["local_optimization"],
+                        "sampson", None, None, jnp.float64, cap_refuses=args["cap_refuses"])
+
+    at, below = jnp.asarray(9.0), jnp.asarray(8.99)
+    cfg, st = settings()
+    assert bool(R._at_cap(st, cfg, at)) and not bool(R._at_cap(st, cfg, below))
+    for kw in (dict(local_optimization=False), dict(sigma=1.0), dict(threshold=2.0), dict(cap_refuses=False)):
+        cfg, st = settings(**kw)
+        assert not bool(R._at_cap(st, cfg, at)), kw
+
+
 def test_log10_nfa_bounds_the_binomial_tail():
     """`_log10_nfa` against its definition: with the chance rate `p` of the model measured by
     the same shifted pairings and errors (on the host, with NumPy's inverse in place of the
