@@ -730,23 +730,28 @@ def robust_homography(
                        local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
     H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
     if val.is_concrete(info.status) and throw is not False:
-        distinct = np.asarray(valid) & ~_duplicates_host(x, xp, valid)[0]  # on the host: no eager JAX ops
-        _report(info, settings, distinct, sigma is None and threshold is None, return_info and throw is None, throw)
+        _report(info, settings, cfg, (x, xp, valid), return_info and throw is None, throw)
     out = (H, inliers, info) if return_info else (H, inliers)
     return val.error_if_not_ok(out, info.status, throw, "robust_homography")
 
 
-def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, lenient: bool, throw=None):
+def _report(info: RobustInfo, settings: _Settings, cfg: _Config, points, lenient: bool, throw=None):
     """The eager messages of [`robust_homography`][] from a concrete `info`: a `ValueError`
     for no consistent model (a `RuntimeWarning` when `lenient`: `return_info` with the default
     `throw`) and, unless `lenient`, for no consensus and a degenerate configuration; with
-    `throw=True` also for a non-finite kept point and a `RuntimeError` for MAX_STEPS.
-    `estimated`: σ was estimated (neither σ nor a threshold given)."""
-    st, k_min = int(info.status), int(_min_inliers(settings, jnp.sum(valid)))
+    `throw=True` also for a non-finite kept point and a `RuntimeError` for MAX_STEPS. `points`:
+    `(x, xp, valid)` as the program took them; their distinct matches are counted on the host,
+    and only for a status other than OK."""
+    st = int(info.status)
+    if st == val.Status.OK:
+        return
+    x, xp, valid = points
+    distinct = np.asarray(valid) & ~_duplicates_host(x, xp, valid)[0]
+    k_min = int(_min_inliers(settings, int(np.sum(distinct))))
     instead = ("Pass throw=False and return_info=True" if throw else "Pass return_info=True") + " to get the status instead"
     if st == val.Status.NO_CONSENSUS and int(info.n_inliers) >= k_min:
         why = (f"σ̂ = {float(info.sigma):.3g} px reached its cap sigma_max = {float(settings.sigma_max):.3g}"
-               if estimated and float(info.sigma) >= float(settings.sigma_max) else
+               if bool(_at_cap(settings, cfg, info.sigma**2)) else
                "the final fit does not keep its own inliers (most beyond its threshold, or not a "
                "self-consistent set), or its inliers do not determine it (in one view within the noise of "
                "one line, or of one point for all but a few of them)")
@@ -760,7 +765,7 @@ def _report(info: RobustInfo, settings: _Settings, valid, estimated: bool, lenie
     if st == val.Status.NO_CONSENSUS:
         raise ValueError(
             f"x, xp: no consensus: the best model has {int(info.n_inliers)} inliers (< min_inliers = "
-            f"{int(_min_inliers(settings, jnp.sum(valid)))}) after {int(info.hypotheses)} hypotheses; the matches may be "
+            f"{k_min}) after {int(info.hypotheses)} hypotheses; the matches may be "
             f"all outliers, or σ / threshold too small. {instead}"
         )
     if st == val.Status.DEGENERATE:
