@@ -269,9 +269,10 @@ _CLUSTER_BLOCK = 64
 
 
 def _largest_cluster(pn, inl, r2n):
-    """The most points selected by `inl` within squared distance `r2n` of one of them (itself
-    included), in the frame of `pn` (n, 2): pairwise counts in blocks of `_CLUSTER_BLOCK` rows
-    (O(n²) work, O(block · n) memory)."""
+    """`(count, others)`: the most points selected by `inl` within squared distance `r2n` of
+    one of them, the centre (itself included), and those points but the centre (n,) bool, in
+    the frame of `pn` (n, 2): pairwise counts in blocks of `_CLUSTER_BLOCK` rows (O(n²) work,
+    O(block · n) memory)."""
     n = pn.shape[0]
     b = min(_CLUSTER_BLOCK, n)
     k = -(-n // b)
@@ -285,5 +286,7 @@ def _largest_cluster(pn, inl, r2n):
         d2 = (p[:, None, 0] - pn[None, :, 0]) ** 2 + (p[:, None, 1] - pn[None, :, 1]) ** 2
         return jnp.where(keep, jnp.sum(jnp.where(d2 < r2n, w[None, :], 0), axis=1), 0)
 
-    counts = jax.lax.map(block, (rows.reshape(k, b, 2), live.reshape(k, b)))
-    return jnp.max(counts)
+    counts = jax.lax.map(block, (rows.reshape(k, b, 2), live.reshape(k, b))).reshape(k * b)[:n]
+    centre = jnp.argmax(counts)
+    d2 = jnp.sum((pn - pn[centre]) ** 2, axis=1)
+    return counts[centre], inl & (d2 < r2n) & (jnp.arange(n) != centre)

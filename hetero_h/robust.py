@@ -395,7 +395,7 @@ def _final_fit(ctx: _Context, st: _Settings, cfg: _Config, inl) -> _FinalFit:
 
 
 def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, inl, s2, drawn):
-    """Issue 25 item 1: a model not to trust (reported as NO_CONSENSUS, H NaN): σ̂ sits at its
+    """`(suspect, group)`. Issue 25 item 1: a model not to trust (reported as NO_CONSENSUS, H NaN): σ̂ sits at its
     cap σ_max; or the final fit does not keep its own inliers (the inliers of `H_fit` at the
     final threshold differ from `inl` in more than half as many points as there are inliers:
     most of them beyond it, or not a self-consistent set); or the inliers do not determine a
@@ -403,14 +403,17 @@ def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, in
     point (`_within_noise_of_a_line`), or fewer than `_MIN_DISTINCT` distinct points support it
     (at most `min_inliers`), the largest group of inliers within the noise of one point in one
     view counted once (`_distinct`; docs/design.md, Status); or (the second search,
-    `st.gate` finite) its consensus is one chance could give (`_log10_nfa` above the gate)."""
+    `st.gate` finite) its consensus is one chance could give (`_log10_nfa` above the gate).
+    `group` (n,): when too few distinct inliers are a reason, the group of inliers `_distinct`
+    counted once, but its centre (what `_attempts` leaves out of a second search)."""
     capped = _at_cap(st, cfg, lo.s2)
     Hn_fit = _reframe(H_fit, ctx.frame)
     inl_fit = ctx.valid & (_sq_errors(Hn_fit, ctx.xn, ctx.xpn, ctx.scales, cfg.error) < lo.t2)
     flat = jnp.any(jax.vmap(_within_noise_of_a_line, (0, None, 0))(*_views(ctx, inl, s2)))
-    few = _distinct(ctx, inl, s2) < jnp.minimum(_MIN_DISTINCT, _min_inliers(st, jnp.sum(ctx.valid)))
+    distinct, others = _distinct(ctx, inl, s2)
+    few = distinct < jnp.minimum(_MIN_DISTINCT, _min_inliers(st, jnp.sum(ctx.valid)))
     chance = _log10_nfa(ctx, cfg, Hn_fit, lo.t2, jnp.sum(inl), drawn) > st.gate
-    return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl)) | flat | few | chance
+    return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl)) | flat | few | chance, few & others
 
 
 
@@ -460,13 +463,15 @@ def _log10_nfa(ctx: _Context, cfg: _Config, Hn, t2, k, drawn):
 
 
 def _distinct(ctx: _Context, inl, s2):
-    """The inlier count with the largest group of inliers within the noise of one point in
-    either view counted as one point: within `2 c σ²` (c = χ²₂(0.999), σ² = `s2`) of one of
-    them, the inlier rule for the difference of two noisy copies of one point. Such a group
-    carries the information of one point (tight in both views: one patch) or of none (spread
-    in the other view: only a singular map sends it to one point), not one per match."""
-    m = jnp.max(jax.vmap(_largest_cluster, (0, None, 0))(*_views(ctx, inl, 2.0 * ctx.c * s2)))
-    return jnp.sum(inl) - jnp.maximum(m, 1) + 1
+    """`(count, others)`: the inlier count with the largest group of inliers within the noise
+    of one point in either view counted as one point: within `2 c σ²` (c = χ²₂(0.999), σ² =
+    `s2`) of one of them, the inlier rule for the difference of two noisy copies of one point;
+    and that group but its centre (n,) bool. Such a group carries the information of one point
+    (tight in both views: one patch) or of none (spread in the other view: only a singular map
+    sends it to one point), not one per match."""
+    m, others = jax.vmap(_largest_cluster, (0, None, 0))(*_views(ctx, inl, 2.0 * ctx.c * s2))
+    v = jnp.argmax(m)
+    return jnp.sum(inl) - jnp.maximum(m[v], 1) + 1, others[v]
 
 
 def _views(ctx: _Context, inl, r2):
@@ -506,18 +511,19 @@ def _finish(ctx: _Context, st: _Settings, state: _SearchState, cfg: _Config):
     k = jnp.sum(inl)
     sig_used = jnp.where(st.sigma > 0, st.sigma, jnp.sqrt(jnp.where(_estimates_sigma(st), lo.s2, lo.t2 / ctx.c)))
     final = _final_fit(ctx, st, cfg, inl)
-    suspect = _suspect(ctx, st, cfg, lo, final.H, inl, sig_used**2, state.drawn)
+    suspect, group = _suspect(ctx, st, cfg, lo, final.H, inl, sig_used**2, state.drawn)
     status = _status(ctx, st, found, k, final.status, suspect, state.drawn, need)
     usable = (status == val.Status.OK) | (status == val.Status.MAX_STEPS)
     H = jnp.where(usable, final.H, jnp.nan)
     info = RobustInfo(status, state.drawn, state.rejected, need, k.astype(jnp.int32), sig_used, jnp.sqrt(lo.t2),
                       final.fit)
     # a copy is an inlier with its first copy (the same points: the same error)
-    return H, (inl & usable)[ctx.first], info
+    return (H, (inl & usable)[ctx.first], info), group
 
 
 def _core(x, xp, kd, valid, st: _Settings, cfg: _Config):
-    """One pair: the search and its finish on one [`_Context`][] (prepared once)."""
+    """One pair: the search and its finish on one [`_Context`][] (prepared once): `(out,
+    group)`, `out = (H, inliers, info)` and `group` as [`_suspect`][] gives it."""
     ctx = _prepare(x, xp, valid, st)
     return _finish(ctx, st, _search(ctx, kd, st, cfg), cfg)
 
@@ -558,7 +564,7 @@ def _batched(cfg: _Config):
 
     @custom_batching.custom_vmap
     def f(x, xp, kd, valid, st):
-        return _attempts(lambda s: plain(x, xp, kd, valid, s), st, cfg, ())
+        return _attempts(lambda s, left_out: plain(x, xp, kd, valid & ~left_out, s), st, cfg, (), x.shape[0])
 
     @f.def_vmap
     def rule(axis_size, in_batched, x, xp, kd, valid, st):
@@ -566,10 +572,13 @@ def _batched(cfg: _Config):
         # that `lax.switch` on the method remains one real branch (a batched index would run
         # every score branch, σ-consensus's eight levels included, for every hypothesis). The
         # attempts (`_attempts`) loop over the whole batch, with settings of the loop's count.
+        # the mask is batched: a second search leaves out points of some pairs (`_attempts`)
         flags = jax.tree.leaves(tuple(in_batched))
+        flags[3] = True
+        valid_b = valid if in_batched[3] else jnp.broadcast_to(valid, (axis_size,) + valid.shape)
 
-        def run(st_i):
-            leaves, tree = jax.tree.flatten((x, xp, kd, valid, st_i))
+        def run(st_i, left_out):
+            leaves, tree = jax.tree.flatten((x, xp, kd, valid_b & ~left_out, st_i))
             bat = [a for a, b in zip(leaves, flags, strict=True) if b]
 
             def per_pair(fn):
@@ -595,37 +604,46 @@ def _batched(cfg: _Config):
             fin = per_pair(lambda x, xp, kd, valid, st, ctx, s: _finish(ctx, st, s, cfg))
             return _chunked_map(fin, (bat, ctx_all, states), axis_size, LANES if cfg.with_fit else FINISH_CHUNK)
 
-        out = _attempts(run, st, cfg, (axis_size,))
+        out = _attempts(run, st, cfg, (axis_size,), x.shape[-2])
         return out, jax.tree.map(lambda _: True, out)
 
     return f
 
 
-def _attempts(run, st: _Settings, cfg: _Config, batch: tuple):
-    """`run(st)` (one pair, `batch = ()`, or a batch `(B,)` of them: `(H, inliers, info)`), and
-    for the pairs refused because σ̂ reached its default cap (`st.retry`, [`_at_cap`][]) a second search with
-    the cap times `RETRY_CAP_FACTOR` whose result is kept when it is OK and its consensus
-    meaningful (`_log10_nfa` ≤ `NFA_LOG10_MAX`); otherwise the first refusal stands. One
-    `while_loop` of at most two rounds whose settings depend on the round only (so `run` is
-    traced once and, in a batch, the settings stay unbatched); a batch runs the second round
-    when any of its pairs needs it, over all of them (measured: `experiments/robust/README.md`)."""
+def _attempts(run, st: _Settings, cfg: _Config, batch: tuple, n: int):
+    """`run(st, left_out)` (one pair of `n` points, `batch = ()`, or a batch `(B,)` of them:
+    `((H, inliers, info), group)`, the points `left_out` (batch + (n,)) not kept), and a second search for the
+    pairs refused (NO_CONSENSUS) because σ̂ reached its default cap (`st.retry`, [`_at_cap`][])
+    or, in `robust_homography` (`st.cap_refuses`), because too few distinct points support the
+    model: a group of its inliers within the noise of one point in one view (a cluster of
+    outliers at an extreme scale change can outnumber the plane's inliers), which the second
+    search leaves out but for its centre. The second search has the cap times
+    `RETRY_CAP_FACTOR` (with `st.retry`; a cap given is kept) and its result is kept when it is
+    OK and its consensus meaningful (`_log10_nfa` ≤ `NFA_LOG10_MAX`); otherwise the first
+    refusal stands. One `while_loop` of at most two rounds whose settings depend on the round
+    only (so `run` is traced once and, in a batch, the settings stay unbatched); a batch runs
+    the second round when any of its pairs needs it, over all of them (measured:
+    `experiments/robust/README.md`)."""
     second = eqx.tree_at(lambda s: (s.sigma_max, s.gate), st,
-                         (RETRY_CAP_FACTOR * st.sigma_max, jnp.full_like(st.gate, NFA_LOG10_MAX)))
-    shape = jax.eval_shape(run, st)
+                         (jnp.where(st.retry, RETRY_CAP_FACTOR, 1.0) * st.sigma_max,
+                          jnp.full_like(st.gate, NFA_LOG10_MAX)))
+    shape = jax.eval_shape(run, st, jnp.zeros(batch + (n,), bool))[0]
 
     def body(c):
-        i, out, todo = c
+        i, out, todo, left_out = c
         st_i = jax.tree.map(lambda a, b: jnp.where(i == 0, a, b), st, second)
-        new = run(st_i)
+        new, group = run(st_i, left_out)
         status, sigma = new[2].status, new[2].sigma
         take = todo & ((i == 0) | (status == val.Status.OK))
         out = jax.tree.map(lambda a, b: jnp.where(take.reshape(take.shape + (1,) * (a.ndim - take.ndim)), a, b),
                            new, out)
-        refused_at_cap = st_i.retry & (status == val.Status.NO_CONSENSUS) & _at_cap(st_i, cfg, sigma**2)
-        return i + 1, out, todo & refused_at_cap & (i == 0)
+        refused = todo & (i == 0) & (status == val.Status.NO_CONSENSUS)
+        at_cap = st_i.retry & _at_cap(st_i, cfg, sigma**2)
+        cluster = st_i.cap_refuses & jnp.any(group, axis=-1)
+        return i + 1, out, refused & (at_cap | cluster), group & (refused & cluster)[..., None]
 
     init = (jnp.zeros((), jnp.int32), jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape),
-            jnp.ones(batch, bool))
+            jnp.ones(batch, bool), jnp.zeros(batch + (n,), bool))
     return jax.lax.while_loop(lambda c: (c[0] < 2) & jnp.any(c[2]), body, init)[1]
 
 

@@ -688,36 +688,55 @@ def _transfer_rms(H, xt, xpt):
 def test_grouped_zoomed_pairs_no_wrong_model_reported_ok():
     """Issue 25 item 1 / issue 26 (defaults: MSAC, σ unknown): 10 pairs × 4 keys of
     `_grouped_zoom_pair` (6×, 15 of 50 inliers, σ = 2 px, 15 outliers within 2 σ of one point
-    in view 2). No result with status OK is beyond 10 σ of the truth (RMS transfer error into
-    the small view on the noise-free inliers). Before the check on the inliers' distinct points
-    5 of the 40 were OK at 32–116 σ (4 true inliers and the group: any 4 points fit exactly, and
-    the group is one point's worth, or none); now NO_CONSENSUS, eagerly a RuntimeWarning naming
-    it (return_info) or a ValueError."""
+    in view 2). Before the check on the inliers' distinct points 5 of the 40 were OK at
+    32–116 σ (4 true inliers and the group: any 4 points fit exactly, and the group is one
+    point's worth, or none). One search (`_core`) refuses each of them (NO_CONSENSUS) and names
+    the group it counted once: planted outliers. The second search (`_attempts`), with that
+    group left out but its centre, finds the plane: every one of the 40 is OK, within 10 σ of
+    the truth (RMS transfer error into the small view on the noise-free inliers). With no plane
+    (its inliers made outliers) the group's model stays refused: eagerly a RuntimeWarning
+    naming the reason (return_info) or a ValueError."""
+    from hetero_h import robust as R
+    from hetero_h._robust_options import _options
+
     f = _zoom_fn()
-    flagged = []
+    cfg, st = _options(50, None, "msac", None, 0.999, 20_000, 32, True, "sampson", None, None, jnp.float64,
+                       with_fit=True)
+    one = jax.jit(lambda x, xp, k: R._core(x, xp, jax.random.key_data(k), jnp.ones(50, bool), st, cfg))
+    flagged, n_ok = [], 0
     for seed in range(10):
         x, xp, xt, xpt = _grouped_zoom_pair(seed)
         for kk in range(4):
             key = jax.random.key(100 * seed + kk)
             H, info = f(jnp.asarray(x), jnp.asarray(xp), key)
-            if int(info.status) == hh.Status.OK:
-                assert _transfer_rms(H, xt, xpt) < 10 * 2.0, (seed, kk)
-            elif (seed, kk) in ((0, 2), (3, 1), (4, 3), (6, 1), (7, 1)):
-                assert int(info.status) == hh.Status.NO_CONSENSUS, (seed, kk)
-                flagged.append((x, xp, key))
-    assert len(flagged) == 5  # the five that were OK, 32–116 σ off
-    # eagerly (the eager route re-runs a flagged result op by op: its rounding may end the
-    # search elsewhere, e.g. at σ̂'s cap) each warns, at least one for this reason
+            ok = int(info.status) == hh.Status.OK
+            assert not ok or _transfer_rms(H, xt, xpt) < 10 * 2.0, (seed, kk)
+            n_ok += ok
+            if (seed, kk) in ((0, 2), (3, 1), (4, 3), (6, 1), (7, 1)):
+                assert ok, (seed, kk)
+                (_, _, info1), group = one(jnp.asarray(x), jnp.asarray(xp), key)
+                g = np.nonzero(np.asarray(group))[0]
+                assert int(info1.status) == hh.Status.NO_CONSENSUS and len(g) >= 8, (seed, kk, g)
+                assert np.all((g >= 15) & (g < 30)), (seed, kk, g)  # the planted group
+                flagged.append((seed, kk))
+    assert len(flagged) == 5, flagged  # the five that were OK, 32–116 σ off
+    assert n_ok >= 36, n_ok  # measured 39 of 40
     msgs = []
-    for x, xp, key in flagged:
-        with pytest.warns(RuntimeWarning, match="no consistent model") as rec:
-            H, inl, info = hh.robust_homography(x, xp, key=key, return_info=True)
-        assert int(info.status) == hh.Status.NO_CONSENSUS and np.all(np.isnan(np.asarray(H)))
-        msgs += [str(w.message) for w in rec]
+    for seed in range(3):  # no plane: the group and uniform outliers
+        x, xp, _, _ = _grouped_zoom_pair(seed, n_in=0)
+        key = jax.random.key(seed)
+        _, info = f(jnp.asarray(x), jnp.asarray(xp), key)
+        if int(info.status) == hh.Status.NO_CONSENSUS and int(info.n_inliers) >= 10:
+            with pytest.warns(RuntimeWarning, match="no consistent model") as rec:
+                H, inl, info = hh.robust_homography(x, xp, key=key, return_info=True)
+            assert int(info.status) == hh.Status.NO_CONSENSUS and np.all(np.isnan(np.asarray(H)))
+            msgs += [str(w.message) for w in rec]
+            with pytest.raises(ValueError, match="no consistent model"):
+                hh.robust_homography(x, xp, key=key)
+        assert int(info.status) != hh.Status.OK, seed
     assert any("do not determine it" in m for m in msgs), msgs
-    x, xp, key = flagged[0]
-    with pytest.raises(ValueError, match="no consistent model"):
-        hh.robust_homography(x, xp, key=key)
+    x, xp, _, _ = _grouped_zoom_pair(0, n_in=0)
+    key = jax.random.key(0)
     # the same scene translated and its matches reordered: the same verdict
     perm = np.random.default_rng(1).permutation(len(x))
     _, info2 = f(jnp.asarray(x[perm] + 5000.0), jnp.asarray(xp[perm] - 700.0), key)
@@ -785,4 +804,11 @@ def test_inlier_determination_kernels_against_numpy():
         for pp, ii in ((p, inl), (p[perm] + 3.0, inl[perm])):
             got = bool(_robust_kernels._within_noise_of_a_line(jnp.asarray(pp), jnp.asarray(ii), s2))
             assert got == ref, trial
-            assert int(_robust_kernels._largest_cluster(jnp.asarray(pp), jnp.asarray(ii), r2)) == cnt, trial
+            c, others = _robust_kernels._largest_cluster(jnp.asarray(pp), jnp.asarray(ii), r2)
+            assert int(c) == cnt, trial
+            # the others: selected points within r2 of a selected centre that has `cnt` of them
+            o = np.asarray(others)
+            assert o.sum() == cnt - 1 and not np.any(o & ~ii), trial
+            centres = [j for j in np.nonzero(ii)[0] if ~o[j] and np.all(np.sum((pp[o] - pp[j]) ** 2, 1) < r2)
+                       and np.sum(ii & (np.sum((pp - pp[j]) ** 2, 1) < r2)) == cnt]
+            assert centres, trial
