@@ -27,7 +27,8 @@ cap, after a second search with the cap doubled whose consensus is refused or no
 inliers of the final fit at the final threshold differ from the final inliers in more than
 half as many points: a model its own inliers do not support; or when the inliers do not
 determine it: in one view within the noise of one line, or fewer than 8 distinct points, a
-group within the noise of one point in one view counted once); `DEGENERATE` (fewer
+group within the noise of one point in one view counted once: then a second search leaves
+that group out but for one point, [`_attempts`][]); `DEGENERATE` (fewer
 than 5 kept points, or no non-degenerate sample); `NONFINITE_INPUT`.
 """
 
