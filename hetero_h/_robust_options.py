@@ -41,7 +41,9 @@ class _Settings(eqx.Module):
     `detect_planes`, where it was measured worse on AdelaideRMF, docs/design.md); `retry`:
     whether a model refused for σ̂ at its default cap is searched for again with a larger cap
     (`robust_homography` with σ, threshold and `sigma_max` all left to it); `gate`: the largest
-    log₁₀ number of false alarms of an OK result (`inf`: none; the second search's)."""
+    log₁₀ number of false alarms of an OK result (`inf`: none; the second search's); `lo_sigma`:
+    the σ at which the local optimisation's threshold starts when σ is estimated (`inf`: at the
+    search's; the second search's: the first cap, so that σ̂ climbs to its smallest fixed point)."""
 
     method: Int[Array, ""]
     sigma: Float[Array, ""]
@@ -53,6 +55,7 @@ class _Settings(eqx.Module):
     dedupe: Bool[Array, ""]
     retry: Bool[Array, ""]
     gate: Float[Array, ""]
+    lo_sigma: Float[Array, ""]
 
 
 def _key_arg(key):
@@ -131,6 +134,7 @@ def _options(n, sigma, method, threshold, confidence, max_hypotheses, batch, loc
         dedupe=jnp.asarray(bool(dedupe)),
         retry=jnp.asarray(bool(cap_refuses) and sigma is None and threshold is None and sigma_max is None),
         gate=jnp.asarray(jnp.inf, dtype),
+        lo_sigma=jnp.asarray(jnp.inf, dtype),
     )
     return cfg, st
 

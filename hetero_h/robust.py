@@ -27,8 +27,8 @@ cap, after a second search with the cap doubled whose consensus is refused or no
 inliers of the final fit at the final threshold differ from the final inliers in more than
 half as many points: a model its own inliers do not support; or when the inliers do not
 determine it: in one view within the noise of one line, or fewer than 8 distinct points, a
-group within the noise of one point in one view counted once: then a second search leaves
-that group out but for one point, [`_attempts`][]); `DEGENERATE` (fewer
+group within the noise of one point in one view counted once: then another search leaves
+that group out but for one point, at most twice, [`_attempts`][]); `DEGENERATE` (fewer
 than 5 kept points, or no non-degenerate sample); `NONFINITE_INPUT`.
 """
 
@@ -87,6 +87,9 @@ _PRETEST_ALPHA = 0.995
 #: 10^`NFA_LOG10_MAX` false alarms expected (`_log10_nfa`)
 RETRY_CAP_FACTOR = 2.0
 NFA_LOG10_MAX = -3.0
+#: searches of one pair at most (`_attempts`): the first, and up to two that leave out a group
+#: within the noise of one point (the first of them also the cap's second search)
+_ROUNDS = 3
 #: shifted pairings of the chance-inlier rate of `_log10_nfa` (`_NFA_SHIFTS` · n pairs)
 _NFA_SHIFTS = 16
 #: fewest distinct inliers (`_distinct`) of an OK result: 2k − 8 residual degrees of freedom
@@ -376,7 +379,8 @@ def _local_optimization(ctx: _Context, st: _Settings, cfg: _Config, Hn, d2) -> _
         fixed = jnp.all(inl == inl0) & (t2n == s.t2)
         return _LOState(s.i + 1, Hn, d2, t2n, s2n, fixed)
 
-    start = _LOState(jnp.int32(0), Hn, d2, ctx.t2, ctx.t2 / c, jnp.asarray(False))
+    t2 = jnp.where(estimate_sigma, jnp.minimum(ctx.t2, c * st.lo_sigma**2), ctx.t2)
+    start = _LOState(jnp.int32(0), Hn, d2, t2, t2 / c, jnp.asarray(False))
     if not cfg.lo_rounds:
         return start
     return jax.lax.while_loop(lambda s: (s.i < cfg.lo_rounds) & ~s.fixed, lo_round, start)
@@ -613,21 +617,21 @@ def _batched(cfg: _Config):
 
 def _attempts(run, st: _Settings, cfg: _Config, batch: tuple, n: int):
     """`run(st, left_out)` (one pair of `n` points, `batch = ()`, or a batch `(B,)` of them:
-    `((H, inliers, info), group)`, the points `left_out` (batch + (n,)) not kept), and a second search for the
-    pairs refused (NO_CONSENSUS) because σ̂ reached its default cap (`st.retry`, [`_at_cap`][])
-    or, in `robust_homography` (`st.cap_refuses`), because too few distinct points support the
-    model: a group of its inliers within the noise of one point in one view (a cluster of
-    outliers at an extreme scale change can outnumber the plane's inliers), which the second
-    search leaves out but for its centre. The second search has the cap times
-    `RETRY_CAP_FACTOR` (with `st.retry`; a cap given is kept) and its result is kept when it is
-    OK and its consensus meaningful (`_log10_nfa` ≤ `NFA_LOG10_MAX`); otherwise the first
-    refusal stands. One `while_loop` of at most two rounds whose settings depend on the round
-    only (so `run` is traced once and, in a batch, the settings stay unbatched); a batch runs
-    the second round when any of its pairs needs it, over all of them (measured:
-    `experiments/robust/README.md`)."""
-    second = eqx.tree_at(lambda s: (s.sigma_max, s.gate), st,
+    `((H, inliers, info), group)`, the points `left_out` (batch + (n,)) not kept), and another
+    search for the pairs refused (NO_CONSENSUS) by the first because σ̂ reached its default cap
+    (`st.retry`, [`_at_cap`][]) or, in `robust_homography` (`st.cap_refuses`), by any round but
+    the last because too few distinct points support the model: a group of its inliers within
+    the noise of one point in one view (a cluster of outliers at an extreme scale change can
+    outnumber the plane's inliers), which the later rounds leave out but for its centre. The
+    later rounds have the cap times `RETRY_CAP_FACTOR` (with `st.retry`; a cap given is kept)
+    and a result of theirs is kept when it is OK and its consensus meaningful (`_log10_nfa` ≤
+    `NFA_LOG10_MAX`); otherwise the first refusal stands. One `while_loop` of at most
+    `_ROUNDS` rounds whose settings depend on the round only (so `run` is traced once and, in a
+    batch, the settings stay unbatched); a batch runs another round when any of its pairs
+    needs it, over all of them (measured: `experiments/robust/README.md`)."""
+    second = eqx.tree_at(lambda s: (s.sigma_max, s.gate, s.lo_sigma), st,
                          (jnp.where(st.retry, RETRY_CAP_FACTOR, 1.0) * st.sigma_max,
-                          jnp.full_like(st.gate, NFA_LOG10_MAX)))
+                          jnp.full_like(st.gate, NFA_LOG10_MAX), jnp.where(st.retry, st.sigma_max, st.lo_sigma)))
     shape = jax.eval_shape(run, st, jnp.zeros(batch + (n,), bool))[0]
 
     def body(c):
@@ -638,14 +642,14 @@ def _attempts(run, st: _Settings, cfg: _Config, batch: tuple, n: int):
         take = todo & ((i == 0) | (status == val.Status.OK))
         out = jax.tree.map(lambda a, b: jnp.where(take.reshape(take.shape + (1,) * (a.ndim - take.ndim)), a, b),
                            new, out)
-        refused = todo & (i == 0) & (status == val.Status.NO_CONSENSUS)
-        at_cap = st_i.retry & _at_cap(st_i, cfg, sigma**2)
+        refused = todo & (status == val.Status.NO_CONSENSUS)
+        at_cap = (i == 0) & st_i.retry & _at_cap(st_i, cfg, sigma**2)
         cluster = st_i.cap_refuses & jnp.any(group, axis=-1)
-        return i + 1, out, refused & (at_cap | cluster), group & (refused & cluster)[..., None]
+        return i + 1, out, refused & (at_cap | cluster), left_out | (group & (refused & cluster)[..., None])
 
     init = (jnp.zeros((), jnp.int32), jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape),
             jnp.ones(batch, bool), jnp.zeros(batch + (n,), bool))
-    return jax.lax.while_loop(lambda c: (c[0] < 2) & jnp.any(c[2]), body, init)[1]
+    return jax.lax.while_loop(lambda c: (c[0] < _ROUNDS) & jnp.any(c[2]), body, init)[1]
 
 
 @functools.partial(jax.jit, static_argnames="cfg")

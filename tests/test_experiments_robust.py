@@ -129,3 +129,24 @@ def test_full_run_checkpoints_its_cells(tmp_path):
     assert (tmp_path / "cell_0.5_1.json").exists() and not list(tmp_path.glob("*.tmp"))
     mod._cached(None, "cell_0.5_1", cell)
     assert len(calls) == 3
+
+
+def test_zoom_claim_judges_every_kind_against_the_better_usac():
+    """Issue 26's row on hard pairs: it holds when on every kind the median is ≤ 1.05 × and
+    the 95th percentile ≤ 1.5 × the better of the two USAC_MAGSAC thresholds, and no OK result
+    is beyond 10 σ; one kind failing any of the three fails the row; quick runs judge nothing."""
+    mod = ex.load_experiment("robust")
+    cfg = dict(quick=False, zoom=dict(pairs=2, keys=5, kinds=["hard", "few"]))
+
+    def kind(median, p95, wrong_ok=0, usac=(2.0, 100.0), oracle=(1.0, 50.0)):
+        return dict(ours=dict(median=median, p95=p95), ok_fraction=0.9, wrong_ok=wrong_ok,
+                    usac_3px=dict(median=usac[0], p95=usac[1]), usac_oracle=dict(median=oracle[0], p95=oracle[1]))
+
+    good = dict(hard=kind(1.05, 75.0), few=kind(0.5, 1.0))
+    row = mod.zoom_claim(good, cfg)
+    assert row.holds is True and "hard: OK 90.0%" in row.measured and "of 9" in row.measured
+    assert "(1.05 ×)" in row.measured and "(1.500 ×)" in row.measured  # against the oracle, the better
+    for bad in (kind(1.06, 1.0), kind(0.5, 75.1), kind(0.5, 1.0, wrong_ok=1), kind(0.5, math.inf)):
+        assert mod.zoom_claim(dict(good, few=bad), cfg).holds is False
+    assert mod.zoom_claim(good, dict(cfg, quick=True)).holds is None
+    assert mod.zoom_claim({}, cfg) is None

@@ -685,6 +685,48 @@ def _transfer_rms(H, xt, xpt):
     return float(np.sqrt(np.mean(np.sum((y[:, :2] / y[:, 2:] - xpt) ** 2, axis=1))))
 
 
+@functools.cache
+def _one_search_fn():
+    """`((H, inliers, info), group)` of one search (`robust._core`, no second one) with the
+    defaults of [`_zoom_fn`][] at n = 50."""
+    from hetero_h import robust as R
+    from hetero_h._robust_options import _options
+
+    cfg, st = _options(50, None, "msac", None, 0.999, 20_000, 32, True, "sampson", None, None, jnp.float64,
+                       with_fit=True)
+    return jax.jit(lambda x, xp, k: R._core(x, xp, jax.random.key_data(k), jnp.ones(50, bool), st, cfg))
+
+
+def _two_groups_pair(seed, n=50, n_in=15, n_group=17, zoom=6.0, sigma=2.0, radius=1.0):
+    """`_grouped_zoom_pair` with two groups of `n_group` outliers, each within `radius` σ of
+    its own point in view 2 (15 inliers, 34 grouped outliers, 1 uniform)."""
+    r = np.random.default_rng([2626, seed])
+    x, xp, xt, xpt = _zoom_draw(r, n, n_in, zoom, sigma)
+    for g0 in (n_in, n_in + n_group):
+        ang, rad = r.uniform(0, 2 * np.pi, n_group), radius * sigma * np.sqrt(r.uniform(0, 1, n_group))
+        xp[g0:g0 + n_group] = r.uniform(100, 540, 2) + np.c_[np.cos(ang), np.sin(ang)] * rad[:, None]
+    return x, xp, xt, xpt
+
+
+def test_a_third_search_after_two_groups():
+    """`_attempts` leaves out a group in each round but the last (`_ROUNDS` = 3): with two
+    groups of 17 outliers, each within σ of its own point in the small view, and 15 inliers,
+    one search finds a group's model and refuses it (measured: 0 of 24 OK with one round, 0
+    with two), the second the other group's; the third, without both, finds the plane: OK and
+    within 10 σ (measured 0.46–1.17 σ)."""
+    f, one = _zoom_fn(), _one_search_fn()
+    for seed in range(4):
+        x, xp, xt, xpt = _two_groups_pair(seed)
+        for kk in range(2):
+            key = jax.random.key(10 * seed + kk)
+            (_, _, info1), group = one(jnp.asarray(x), jnp.asarray(xp), key)
+            g = np.nonzero(np.asarray(group))[0]
+            assert int(info1.status) == hh.Status.NO_CONSENSUS and len(g) >= 8 and np.all((g >= 15) & (g < 49)), g
+            H, info = f(jnp.asarray(x), jnp.asarray(xp), key)
+            assert int(info.status) == hh.Status.OK, (seed, kk, info)
+            assert _transfer_rms(H, xt, xpt) < 10 * 2.0, (seed, kk)
+
+
 def test_grouped_zoomed_pairs_no_wrong_model_reported_ok():
     """Issue 25 item 1 / issue 26 (defaults: MSAC, σ unknown): 10 pairs × 4 keys of
     `_grouped_zoom_pair` (6×, 15 of 50 inliers, σ = 2 px, 15 outliers within 2 σ of one point
@@ -696,13 +738,7 @@ def test_grouped_zoomed_pairs_no_wrong_model_reported_ok():
     the truth (RMS transfer error into the small view on the noise-free inliers). With no plane
     (its inliers made outliers) the group's model stays refused: eagerly a RuntimeWarning
     naming the reason (return_info) or a ValueError."""
-    from hetero_h import robust as R
-    from hetero_h._robust_options import _options
-
-    f = _zoom_fn()
-    cfg, st = _options(50, None, "msac", None, 0.999, 20_000, 32, True, "sampson", None, None, jnp.float64,
-                       with_fit=True)
-    one = jax.jit(lambda x, xp, k: R._core(x, xp, jax.random.key_data(k), jnp.ones(50, bool), st, cfg))
+    f, one = _zoom_fn(), _one_search_fn()
     flagged, n_ok = [], 0
     for seed in range(10):
         x, xp, xt, xpt = _grouped_zoom_pair(seed)

@@ -30,6 +30,12 @@ Command: `hetero-h experiment robust [--quick] [--out results]`
   label without a matched plane are counted as unmatched. The ratio (a)/(b) is that of the
   medians over the same (matched) points. Diagnostic: (b) with every labelled plane fitted
   on its own (the per-plane normalised DLT).
+- Hard pairs (issue 26; `zoom_ok.py compare`): the defaults (MSAC, σ unknown) on synthetic
+  pairs hard in the ways real ones are (zoom 5–8×, 30 % inliers, σ 1–4 px, a second plane, a
+  cluster of outliers; few matches; duplicates; and easy pairs), against `USAC_MAGSAC` at 3 px
+  and at an oracle threshold, over (pair, key), a refusal counted as infinitely wrong. Goals:
+  median ≤ 1.05 ×, 95th percentile ≤ 1.5 × USAC_MAGSAC's (judged against the better of the
+  two), no OK result beyond 10 σ.
 """
 
 import json
@@ -56,14 +62,17 @@ BUCKETS = (512, 1024, 2560)
 SLOTS = 8  # plane slots of the held-out evaluation (≥ detect_planes' max_planes and the labelled planes)
 MIN_LABELLED = 8  # points per labelled plane in fold A for the weighted joint fit
 PEERS = ex.sibling_module(__file__, "peers")
+ZOOM = ex.sibling_module(__file__, "zoom_ok")
 _COMPILED = False  # whether this process has called the batched program (compile time)
 
 
 def settings(quick: bool) -> dict:
     if quick:
-        return dict(ratios=[0.5], sigmas=[1.0], scenes=4, sequences=["physics"], cv_thresholds=[5.0], quick=True)
+        return dict(ratios=[0.5], sigmas=[1.0], scenes=4, sequences=["physics"], cv_thresholds=[5.0], quick=True,
+                    zoom=dict(pairs=6, keys=4, kinds=["hard"]))
     return dict(ratios=[0.0, 0.2, 0.5, 0.8], sigmas=[0.5, 1.0, 2.0, 4.0], scenes=50,
-                sequences=None, cv_thresholds=[5.0, 10.0], quick=False)
+                sequences=None, cv_thresholds=[5.0, 10.0], quick=False,
+                zoom=dict(pairs=40, keys=20, kinds=["hard", "few", "dup", "easy"]))
 
 
 # -------------------------------------------------------------------------------------------- synthetic
@@ -360,12 +369,53 @@ def run(cfg, ck=None):
         import cv2
     except ImportError:
         cv2 = None
+    zoom = cfg.get("zoom") or dict(kinds=[])
     total = len(cfg["ratios"]) * len(cfg["sigmas"]) + (len(cfg["sequences"]) if cfg["sequences"] else 19)
-    with ex.Progress(total, NAME, enabled=not cfg["quick"]) as bar:
+    with ex.Progress(total + len(zoom["kinds"]), NAME, enabled=not cfg["quick"]) as bar:
         cells, compile_s = run_grid(cfg, cv2, bar, ck)
         adelaide = run_adelaide(cfg, cv2, bar, ck)
+        hard = run_zoom(zoom, cv2, bar, ck)
     return dict(cells=cells, compile_seconds=compile_s, adelaide=adelaide, opencv=None if cv2 is None else cv2.__version__,
-                peers={name: PEERS.version(name) for name in PEERS.NEW})
+                peers={name: PEERS.version(name) for name in PEERS.NEW}, zoom=hard)
+
+
+def run_zoom(zoom, cv2, bar, ck=None):
+    """`zoom_ok.compare` per kind of hard pair (saved per kind with `ck`); {} without OpenCV or
+    without `zoom` in the configuration."""
+    out = {}
+    if cv2 is None:
+        return out
+    for kind in zoom["kinds"]:
+        bar.cell(f"hard pairs: {kind}")
+        out[kind] = _cached(ck, f"zoom_{kind}", lambda kind=kind: ZOOM.compare(zoom["pairs"], zoom["keys"], (kind,))[kind])
+        bar.done()
+    return out
+
+
+def zoom_claim(zoom: dict, cfg) -> ClaimRow | None:
+    """Issue 26's goals on the hard pairs: per kind, the defaults' median and 95th percentile
+    over those of the better `USAC_MAGSAC` (3 px or the oracle threshold), and the OK results
+    beyond 10 σ (None without results)."""
+    if not zoom:
+        return None
+    parts, holds = [], True
+    for kind, r in zoom.items():
+        ref = {m: min(r["usac_3px"][m], r["usac_oracle"][m]) for m in ("median", "p95")}
+        med, p95 = r["ours"]["median"] / ref["median"], r["ours"]["p95"] / ref["p95"]
+        holds &= bool(med <= 1.05 and p95 <= 1.5 and r["wrong_ok"] == 0)
+        n_ok = round(r["ok_fraction"] * zoom_size(cfg))
+        parts.append(f"{kind}: OK {r['ok_fraction']:.1%}, median {r['ours']['median']:.2f} σ ({med:.2f} ×), "
+                     f"p95 {r['ours']['p95']:.2f} σ ({p95:.3f} ×), OK beyond 10 σ {r['wrong_ok']} of {n_ok}")
+    z = cfg["zoom"]
+    return ClaimRow("issue 26 goals on hard synthetic pairs (defaults, σ unknown): median ≤ 1.05 ×, 95th percentile "
+                    "≤ 1.5 × the better USAC_MAGSAC's (3 px or oracle threshold), no OK result beyond 10 σ",
+                    f"{z['pairs']} pairs × {z['keys']} keys per kind, a refusal counted as ∞: " + "; ".join(parts),
+                    holds if not cfg["quick"] else None)
+
+
+def zoom_size(cfg) -> int:
+    """Results per kind of hard pair."""
+    return cfg["zoom"]["pairs"] * cfg["zoom"]["keys"]
 
 
 def claims(results, cfg):
@@ -416,6 +466,8 @@ def claims(results, cfg):
                          + f" | {r['joint']} | " + held_out_cells(r["held_out"]) + " |")
     if "skipped" not in ad:
         rows.append(held_out_claim([r["held_out"] for r in ad["sequences"]]))
+    zrow = zoom_claim(results.get("zoom") or {}, cfg)
+    rows += [zrow] if zrow else []
     peer_rows, peer_lines = peer_claims(results, cfg)
     return rows + peer_rows, "\n".join(lines + peer_lines)
 
