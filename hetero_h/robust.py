@@ -576,8 +576,8 @@ def _batched(cfg: _Config):
         # Unbatched leaves (the settings, usually) stay unbatched: closed over, not broadcast, so
         # that `lax.switch` on the method remains one real branch (a batched index would run
         # every score branch, σ-consensus's eight levels included, for every hypothesis). The
-        # attempts (`_attempts`) loop over the whole batch, with settings of the loop's count.
-        # the mask is batched: a second search leaves out points of some pairs (`_attempts`)
+        # attempts (`_attempts`) loop over the whole batch, with settings of the loop's count;
+        # the mask is batched, since a later round leaves out points of some pairs only.
         flags = jax.tree.leaves(tuple(in_batched))
         flags[3] = True
         valid_b = valid if in_batched[3] else jnp.broadcast_to(valid, (axis_size,) + valid.shape)
