@@ -673,10 +673,15 @@ def _grouped_zoom_pair(seed, n=50, n_in=15, n_group=15, zoom=6.0, sigma=2.0, rad
     `experiments/robust/zoom_ok.py`). Returns x, xp and the noise-free inliers."""
     r = np.random.default_rng([25, seed])
     x, xp, xt, xpt = _zoom_draw(r, n, n_in, zoom, sigma)
-    g = np.arange(n_in, n_in + n_group)
-    ang, rad = r.uniform(0, 2 * np.pi, n_group), radius * sigma * np.sqrt(r.uniform(0, 1, n_group))
-    xp[g] = r.uniform(100, 540, 2) + np.c_[np.cos(ang), np.sin(ang)] * rad[:, None]
+    _plant_group(r, xp, n_in, n_group, radius * sigma)
     return x, xp, xt, xpt
+
+
+def _plant_group(r, xp, start, count, radius):
+    """Rows `start … start + count − 1` of `xp` moved to uniform points of a disc of `radius`
+    px about one random point (in place)."""
+    ang, rad = r.uniform(0, 2 * np.pi, count), radius * np.sqrt(r.uniform(0, 1, count))
+    xp[start:start + count] = r.uniform(100, 540, 2) + np.c_[np.cos(ang), np.sin(ang)] * rad[:, None]
 
 
 def _transfer_rms(H, xt, xpt):
@@ -703,8 +708,7 @@ def _two_groups_pair(seed, n=50, n_in=15, n_group=17, zoom=6.0, sigma=2.0, radiu
     r = np.random.default_rng([2626, seed])
     x, xp, xt, xpt = _zoom_draw(r, n, n_in, zoom, sigma)
     for g0 in (n_in, n_in + n_group):
-        ang, rad = r.uniform(0, 2 * np.pi, n_group), radius * sigma * np.sqrt(r.uniform(0, 1, n_group))
-        xp[g0:g0 + n_group] = r.uniform(100, 540, 2) + np.c_[np.cos(ang), np.sin(ang)] * rad[:, None]
+        _plant_group(r, xp, g0, n_group, radius * sigma)
     return x, xp, xt, xpt
 
 
