@@ -421,7 +421,6 @@ def _suspect(ctx: _Context, st: _Settings, cfg: _Config, lo: _LOState, H_fit, in
     return capped | (jnp.sum(inl ^ inl_fit) > 0.5 * jnp.sum(inl)) | flat | few | chance, few & others
 
 
-
 def _at_cap(st: _Settings, cfg: _Config, s2):
     """Whether σ̂² = `s2` sits at its cap `σ_max²` and so refuses the model (`_suspect`; the
     pairs `_attempts` searches again): σ estimated by the local optimisation, in

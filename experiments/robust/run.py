@@ -398,24 +398,19 @@ def zoom_claim(zoom: dict, cfg) -> ClaimRow | None:
     beyond 10 σ (None without results)."""
     if not zoom:
         return None
+    z = cfg["zoom"]
     parts, holds = [], True
     for kind, r in zoom.items():
         ref = {m: min(r["usac_3px"][m], r["usac_oracle"][m]) for m in ("median", "p95")}
         med, p95 = r["ours"]["median"] / ref["median"], r["ours"]["p95"] / ref["p95"]
         holds &= bool(med <= 1.05 and p95 <= 1.5 and r["wrong_ok"] == 0)
-        n_ok = round(r["ok_fraction"] * zoom_size(cfg))
+        n_ok = round(r["ok_fraction"] * z["pairs"] * z["keys"])
         parts.append(f"{kind}: OK {r['ok_fraction']:.1%}, median {r['ours']['median']:.2f} σ ({med:.2f} ×), "
                      f"p95 {r['ours']['p95']:.2f} σ ({p95:.3f} ×), OK beyond 10 σ {r['wrong_ok']} of {n_ok}")
-    z = cfg["zoom"]
     return ClaimRow("issue 26 goals on hard synthetic pairs (defaults, σ unknown): median ≤ 1.05 ×, 95th percentile "
                     "≤ 1.5 × the better USAC_MAGSAC's (3 px or oracle threshold), no OK result beyond 10 σ",
                     f"{z['pairs']} pairs × {z['keys']} keys per kind, a refusal counted as ∞: " + "; ".join(parts),
                     holds if not cfg["quick"] else None)
-
-
-def zoom_size(cfg) -> int:
-    """Results per kind of hard pair."""
-    return cfg["zoom"]["pairs"] * cfg["zoom"]["keys"]
 
 
 def claims(results, cfg):
