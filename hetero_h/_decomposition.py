@@ -7,13 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _validation as val
+from ._linalg import det3
 from ._linalg_extra import svd_thin
 
 _HI = jax.lax.Precision.HIGHEST
-
-
-def det3(A):
-    return jnp.dot(A[0], jnp.cross(A[1], A[2]), precision=_HI)
 
 
 def matmul(A, B):

@@ -10,6 +10,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._eigen_scalar import FIXED_STEPS, MAX_STEPS, RESIDUAL, SHIFT, barrier, ritz2
+from ._linalg import eye, trace
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -58,10 +59,10 @@ def _mul(M, y):
 
 def block_factor_arrays(N, shift):
     """[`block_factor`][] of `N + shift·I` on (3, 3) arrays: `(F_A, M1, M2, F_C)`."""
-    eye = shift * jnp.eye(3, dtype=N.dtype)
-    FA = _chol3(N[0:3, 0:3] + eye, shift)
+    ident = shift * eye(3, dtype=N.dtype)
+    FA = _chol3(N[0:3, 0:3] + ident, shift)
     M1, M2 = _fwd3(FA, N[0:3, 6:9]), _fwd3(FA, N[3:6, 6:9])
-    C = N[6:9, 6:9] + eye - jnp.matmul(M1.T, M1, precision=_HI) - jnp.matmul(M2.T, M2, precision=_HI)
+    C = N[6:9, 6:9] + ident - jnp.matmul(M1.T, M1, precision=_HI) - jnp.matmul(M2.T, M2, precision=_HI)
     return FA, M1, M2, _chol3(C, shift)
 
 
@@ -111,7 +112,7 @@ def smallest_eigenpairs_single(N: Float[Array, "9 9"], max_steps: int = MAX_STEP
     [`smallest_eigenpairs`][hetero_h._eigen_scalar.smallest_eigenpairs] (elementwise over the batch, chunked): see `eigen_jacobian_kernel`."""
     dtype = N.dtype
     eps = jnp.finfo(dtype).eps
-    tr = jnp.trace(N)
+    tr = trace(N)
     scale = jnp.where(tr > 0, tr, 1.0)
     shift = SHIFT * eps * scale
     F = barrier(block_factor_arrays(N, shift))
@@ -138,7 +139,7 @@ def pseudo_inverse_eq16(F, shift, v9):
     from the factor `F` of `N + shift·I`: with `P = I − v9 v9ᵀ`, `X = P (N + shift·I)⁻¹ P` has
     the denominators `λ_i + shift`, and `X + shift·X²` restores `λ_i` to O((shift/λ8)²)
     (shift = 16 eps tr N). `(N + shift I)⁻¹` is applied by substitution, never formed."""
-    P = jnp.eye(9, dtype=v9.dtype) - v9[:, None] * v9[None, :]
+    P = eye(9, dtype=v9.dtype) - v9[:, None] * v9[None, :]
     Y = block_solve_arrays(F, P)
     X = Y - v9[:, None] * jnp.matmul(v9, Y, precision=_HI)[None, :]  # P Y
     X = 0.5 * (X + X.T)

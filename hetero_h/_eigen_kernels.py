@@ -20,6 +20,7 @@ from ._eigen_scalar import (
     smallest_eigenpairs,
     solve,
 )
+from ._linalg import diagonal, eye, trace
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -42,9 +43,9 @@ def eigh_system(N: Float[Array, "9 9"]):
     relative to the smallest eigenvalues, as the written-out solver is (noise-free data with
     four points, strong perspective: 1.8e-10 from `eigh` alone, 2e-11 refined)."""
     w, V = jnp.linalg.eigh(N)
-    tr = jnp.trace(N)
+    tr = trace(N)
     shift = SHIFT * jnp.finfo(N.dtype).eps * jnp.where(tr > 0, tr, 1.0)
-    L = jnp.linalg.cholesky(N + shift * jnp.eye(9, dtype=N.dtype))
+    L = jnp.linalg.cholesky(N + shift * eye(9, dtype=N.dtype))
     v = jax.scipy.linalg.cho_solve((L, True), V[:, 0])
     v = v * jax.lax.rsqrt(jnp.sum(v * v))
     V = V.at[:, 0].set(v)
@@ -77,7 +78,7 @@ def chunked(f, axis_size, N):
         return jax.vmap(f)(N)
     pad = -axis_size % CHUNK if axis_size > CHUNK else 0
     if pad:  # identity matrices (converged at once): one chunk program, no remainder program
-        N = jnp.concatenate([N, jnp.broadcast_to(jnp.eye(9, dtype=N.dtype), (pad, 9, 9))])
+        N = jnp.concatenate([N, jnp.broadcast_to(eye(9, dtype=N.dtype), (pad, 9, 9))])
     out = jax.lax.map(f, N, batch_size=min(CHUNK, axis_size))
     return jax.tree.map(lambda t: t[:axis_size], out)
 
@@ -87,9 +88,9 @@ def pseudo_solve(N, v9, lam9, shift_all: bool, B):
     """`−(I − v9 v9ᵀ) K⁻¹ B` for `B` (9, …), `K = N − lam9·(I or v9 v9ᵀ) + μ v9 v9ᵀ`, μ = tr N / 9:
     the exact derivative (`shift_all=True`, denominators λ_i − λ9) or eq. 16 (`False`, λ_i)."""
     eps = jnp.finfo(N.dtype).eps
-    mu = jnp.trace(N) / 9.0
+    mu = trace(N) / 9.0
     P = jnp.outer(v9, v9)
-    K = N + (mu - (0.0 if shift_all else lam9)) * P - (lam9 * jnp.eye(9, dtype=N.dtype) if shift_all else 0.0)
+    K = N + (mu - (0.0 if shift_all else lam9)) * P - (lam9 * eye(9, dtype=N.dtype) if shift_all else 0.0)
     L, inv = barrier(cholesky(entries(K), SHIFT * eps * mu))
     x = jnp.stack(solve(L, inv, [B[i] for i in range(9)]))
     return -(x - jnp.tensordot(v9, jnp.tensordot(v9, x, axes=1), axes=0))
@@ -104,7 +105,7 @@ def _eigh_kernel(N, shift_all: bool):
 
 def _scalar_kernel(N, shift_all: bool):
     v9, lam9, lam8, steps, ok = smallest_eigenpairs(N)
-    return v9, lam9, lam8, steps, ok, -pseudo_solve(N, v9, lam9, shift_all, jnp.eye(9, dtype=N.dtype))
+    return v9, lam9, lam8, steps, ok, -pseudo_solve(N, v9, lam9, shift_all, eye(9, dtype=N.dtype))
 
 
 def _pinv_kernel(shift_all: bool):
@@ -142,7 +143,7 @@ def pinv_kernel(N: Float[Array, "9 9"], exact: bool):
 
 def _iterate_eigh(N, v, steps: int):
     w, V, _ = eigh_system(N)
-    tr = jnp.trace(N)
+    tr = trace(N)
     d = 1.0 / (w + SHIFT * jnp.finfo(N.dtype).eps * jnp.where(tr > 0, tr, 1.0))
     d = d.reshape((9,) + (1,) * (v.ndim - 1))  # v (9, …): columns iterated separately
     for _ in range(steps):
@@ -220,16 +221,16 @@ def second_eigenvalue_iterative(N: Float[Array, "9 9"], v9: Float[Array, " 9"], 
     eigenvector itself; jit drops it when the caller does not use it (no info requested).
     """
     eps = jnp.finfo(N.dtype).eps
-    mu = jnp.trace(N) / 9.0
+    mu = trace(N) / 9.0
     P9 = jnp.outer(v9, v9)
     L, inv = barrier(cholesky(entries(N + mu * P9), SHIFT * eps * mu))
-    P = jnp.stack(solve(L, inv, [jnp.eye(9, dtype=N.dtype)[i] for i in range(9)])) - P9 / mu
+    P = jnp.stack(solve(L, inv, [eye(9, dtype=N.dtype)[i] for i in range(9)])) - P9 / mu
     P = 0.5 * (P + P.T)
     X = P
     for _ in range(squarings):
         X = jnp.matmul(X, X, precision=_HI)
-        X = X / jnp.trace(X)
-    z = jnp.matmul(P, jax.nn.one_hot(jnp.argmax(jnp.diagonal(P)), 9, dtype=N.dtype), precision=_HI)
+        X = X / trace(X)
+    z = jnp.matmul(P, jax.nn.one_hot(jnp.argmax(diagonal(P)), 9, dtype=N.dtype), precision=_HI)
     y = jnp.matmul(X, z, precision=_HI)
     y = y - v9 * jnp.dot(v9, y, precision=_HI)
     return jnp.dot(y, jnp.matmul(N, y, precision=_HI), precision=_HI) / jnp.dot(y, y, precision=_HI)

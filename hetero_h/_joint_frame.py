@@ -14,7 +14,18 @@ from jaxtyping import Array
 
 from . import _moments
 from . import _validation as val
-from ._linalg import cholesky_factor, householder_basis, mm, mv, pinv_stack, solve_lower, sqrt_psd
+from ._linalg import (
+    cholesky_factor,
+    det3,
+    eye,
+    householder_basis,
+    mm,
+    mv,
+    pinv_stack,
+    solve_lower,
+    sqrt_psd,
+    trace,
+)
 from ._noise_jacobian import checked_points, eq16_columns, frame_moments
 from .dlt import moments_info_of
 from .estimators import JOINT_ROUTES
@@ -48,7 +59,7 @@ def _noise_factors(m, n, dtype, sigma, sigmas, point_cov, mask=None) -> _Noise:
     if point_cov is not None:
         if not (hasattr(point_cov, "shape") and np.ndim(point_cov) == 4):
             point_cov = jnp.stack([jnp.concatenate(
-                [jnp.asarray(c, dtype), jnp.broadcast_to(jnp.eye(4, dtype=dtype), (n - np.shape(c)[0], 4, 4))])
+                [jnp.asarray(c, dtype), jnp.broadcast_to(eye(4, dtype=dtype), (n - np.shape(c)[0], 4, 4))])
                 for c in point_cov])
         P = val.covariance("point_cov", val.masked_blocks(point_cov, mask), (m, n, 4, 4))
         L = sqrt_psd(P.astype(dtype))
@@ -99,7 +110,7 @@ def _kron(fr: Frame):
     dt = fr.c.dtype
 
     def similarity(c, l):
-        top = jnp.concatenate([l * jnp.eye(2, dtype=dt), c[:, None]], axis=1)
+        top = jnp.concatenate([l * eye(2, dtype=dt), c[:, None]], axis=1)
         return jnp.concatenate([top, jnp.asarray([[0.0, 0.0, 1.0]], dt)])
 
     A, B = similarity(fr.cp, fr.lp), similarity(-fr.c / fr.l, 1 / fr.l)  # T'⁻¹, T
@@ -153,7 +164,7 @@ def _plane_analysis(x, xp, L, mask, joint: Frame) -> _PlaneAnalysis:
 
     G = weighted(_tangent_map(frame.pixel_map(), frame.to_pixels(Ht).reshape(9)))
     # the joint frame's Jacobian and the normalised one (for eq. 40) from one pass
-    R = jnp.concatenate([_tangent_map(Kr, gr), jnp.eye(9, dtype=x.dtype)])
+    R = jnp.concatenate([_tangent_map(Kr, gr), eye(9, dtype=x.dtype)])
     Xi = eq16_columns(xs, xps, frame, Ht, -jnp.matmul(R, X, precision=_HI), w)
     X3 = Xi[:9].reshape(9, n, 4)
     Gt = jnp.where(cols, sum(X3[:, :, a, None] * L[None, :, a, :] for a in range(4)).reshape(9, 4 * n), 0.0)
@@ -188,10 +199,7 @@ def _joint_frame(x, xp, mask) -> Frame:
 
 def _det_sign(H):
     """`±1`, the sign of `det H` (3, 3) from the triple product of its rows (not differentiated)."""
-    G = jax.lax.stop_gradient(H)
-    G2 = jnp.concatenate([G, G[:, :2]], axis=1)  # cyclic: (r₁ × r₂)_k = r₁[k+1] r₂[k+2] − r₁[k+2] r₂[k+1]
-    d = jnp.sum(G[0] * (G2[1, 1:4] * G2[2, 2:5] - G2[1, 2:5] * G2[2, 1:4]))
-    return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype)
+    return jnp.where(det3(jax.lax.stop_gradient(H)) < 0, -1.0, 1.0).astype(H.dtype)
 
 
 def _representative(H):
@@ -218,8 +226,8 @@ def _whitening(G, h):
     squares the condition number of `G`, 40–130 in the jointly normalised frame)."""
     C = jnp.matmul(G, G.T, precision=_HI)
     u = h / jnp.linalg.norm(h)
-    P = jnp.eye(9, dtype=G.dtype) - jnp.outer(u, u)
-    L = cholesky_factor(C + (jnp.trace(C) / 8) * jnp.outer(u, u))
+    P = eye(9, dtype=G.dtype) - jnp.outer(u, u)
+    L = cholesky_factor(C + (trace(C) / 8) * jnp.outer(u, u))
     return solve_lower(L, P), jnp.matmul(P, L, precision=_HI)
 
 

@@ -10,11 +10,12 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array
 
 from ._joint_frame import _Gauge, _joint_frame, _Prepared, _to_frame
 from ._joint_weighted import _FitResult, _lm
-from ._linalg import solve_small, spd_solve
+from ._linalg import eye, solve_small, spd_solve
 from .normalization import Frame
 
 
@@ -34,35 +35,72 @@ class _MLData(eqx.Module):
 
 def _ml_point_residual(H, u, x, xp, Li, lv):
     """Whitened pixel residual (4,) of one match for the corrected normalised point `u` (2,)."""
-    c, l, cp, lp = lv.c, lv.l, lv.cp, lv.lp
-    y = H @ jnp.append(u, 1.0)
-    r = jnp.concatenate([x - (c + l * u), xp - (cp + lp * y[:2] / y[2])])
+    y = jnp.matmul(H[:, :2], u) + H[:, 2]
+    r = jnp.concatenate([x - (lv.c + lv.l * u), xp - (lv.cp + lv.lp * y[:2] / y[2])])
     return Li @ r
 
 
-def _ml_point_jacobian(H, u, Li, lv):
-    """`∂r/∂u` (4, 2) of [`_ml_point_residual`][], closed form."""
-    l, lp = lv.l, lv.lp
-    y = H @ jnp.append(u, 1.0)
-    Dpi = jnp.stack([jnp.stack([1 / y[2], 0.0 * y[2], -y[0] / y[2] ** 2]),
-                     jnp.stack([0.0 * y[2], 1 / y[2], -y[1] / y[2] ** 2])])
-    J = jnp.concatenate([-l * jnp.eye(2, dtype=u.dtype), -lp * (Dpi @ H[:, :2])], axis=0)
-    return Li @ J
+def _ml_point_step(H, u, x, xp, Li, lv):
+    """One Gauss–Newton step `u − (JᵀJ)⁻¹ Jᵀ r` on the corrected point `u` (2,), with
+    `J = ∂r/∂u` (4, 2) of [`_ml_point_residual`][] in closed form from the same `y = H (u, 1)`:
+    `∂π/∂u = (H₁:₂,₁:₂ − π H₃,₁:₂) / y₃` for the projection `π = y₁:₂ / y₃`."""
+    return u - _ml_point_lsq(H, u, x, xp, Li, lv)
+
+
+def _ml_point_lsq(H, u, x, xp, Li, lv, dr=None):
+    """`J⁺ r` (2,) of one match at `u` ([`_ml_point_step`][]), or `(r, J J⁺ dr)` for given
+    residual tangents `dr` (…, 4) (the variable projection of `_ml_point_jvp`)."""
+    y = jnp.matmul(H[:, :2], u) + H[:, 2]
+    p = y[:2] / y[2]
+    r = Li @ jnp.concatenate([x - (lv.c + lv.l * u), xp - (lv.cp + lv.lp * p)])
+    J = Li @ jnp.concatenate([-lv.l * eye(2, dtype=u.dtype), (-lv.lp / y[2]) * (H[:2, :2] - p[:, None] * H[2, :2])])
+    JtJ = J.T @ J
+    if dr is None:
+        return solve_small(JtJ, J.T @ r)
+    return r, J @ solve_small(JtJ, J.T @ dr)
 
 
 def _ml_correct(H, x, xp, Li, lv, iters):
     """Corrected point of one match: Gauss–Newton on 2 unknowns (closed-form 2×2 solves),
     `iters` steps not differentiated, then one differentiable step."""
-    c, l = lv.c, lv.l
-
-    def gn(H_, u):
-        r = _ml_point_residual(H_, u, x, xp, Li, lv)
-        J = _ml_point_jacobian(H_, u, Li, lv)
-        return u - solve_small(J.T @ J, J.T @ r)
-
     Hs = jax.lax.stop_gradient(H)
-    u = jax.lax.fori_loop(0, iters, lambda _, u: gn(Hs, u), (x - c) / l)
-    return gn(H, jax.lax.stop_gradient(u))
+    u = jax.lax.fori_loop(0, iters, lambda _, u: _ml_point_step(Hs, u, x, xp, Li, lv), (x - lv.c) / lv.l)
+    return _ml_point_step(H, jax.lax.stop_gradient(u), x, xp, Li, lv)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(5,))
+def _ml_point(H, x, xp, Li, lv, iters):
+    """Whitened residual (4,) of one match with its corrected point eliminated
+    ([`_ml_correct`][]), differentiated by variable projection (below)."""
+    return _ml_point_residual(H, _ml_correct(H, x, xp, Li, lv, iters), x, xp, Li, lv)
+
+
+def _ml_point_jvp(iters, primals, tangents):
+    """Variable projection: with the corrected point `u` at its minimum (`J_uᵀ r = 0`) the
+    residual moves as `ṙ = (I − J_u J_u⁺) ∂r/∂θ · θ̇` for every other argument `θ` — Kaufman's
+    form, whose Gauss–Newton matrix is the Schur complement of the full bundle adjustment's
+    (so the covariance is that of the bundle adjustment), and whose gradient `ṙᵀ r` is exact.
+    One first-order trace of the residual at fixed `u` and the closed-form `J_u`: no second
+    derivatives of the corrected point in the solver's program (issue 24). The tangents that
+    are symbolic zeros (the matches, noise factors and frame in the solver) are not traced."""
+    u = _ml_correct(*primals, iters)
+    flat, tree = jax.tree.flatten(primals)
+    tflat = jax.tree.leaves(tangents, is_leaf=lambda t: isinstance(t, SymbolicZero))
+    moving = [i for i, t in enumerate(tflat) if not isinstance(t, SymbolicZero)]
+
+    def residual(*leaves):
+        a = list(flat)
+        for i, v in zip(moving, leaves, strict=True):
+            a[i] = v
+        H, x, xp, Li, lv = jax.tree.unflatten(tree, a)
+        return _ml_point_residual(H, u, x, xp, Li, lv)
+
+    _, dr = jax.jvp(residual, [flat[i] for i in moving], [tflat[i] for i in moving])
+    r, proj = _ml_point_lsq(*primals[:1], u, *primals[1:], dr=dr)
+    return r, dr - proj
+
+
+_ml_point.defjvp(_ml_point_jvp, symbolic_zeros=True)
 
 
 @jax.jit
@@ -78,11 +116,7 @@ def _ml_residuals(q, d: _MLData):
     Hs = A[None] + b[None, :, None] * q[k:].reshape(m, 1, 3)
 
     def plane(H, xi, xpi, Lii):
-        def point(a, ap, La):
-            u = _ml_correct(H, a, ap, La, lv, iters)
-            return _ml_point_residual(H, u, a, ap, La, lv)
-
-        return jax.vmap(point)(xi, xpi, Lii)
+        return jax.vmap(lambda a, ap, La: _ml_point(H, a, ap, La, lv, iters))(xi, xpi, Lii)
 
     r = jax.vmap(plane)(Hs, x, xp, d.Li)
     return jnp.where(d.mask[..., None], r, 0.0).reshape(-1)

@@ -16,7 +16,17 @@ from jaxtyping import Array
 
 from . import _validation as val
 from ._joint_frame import _HI, _Gauge, _Prepared, _to_frame
-from ._linalg import block_diag, householder_basis, mm, mv, solve_small, spd_solve
+from ._linalg import (
+    block_diag,
+    diagonal,
+    eye,
+    householder_basis,
+    mm,
+    mv,
+    solve_small,
+    spd_solve,
+    trace,
+)
 
 # Small products written as broadcast-multiply-and-sum (`fused=True`): for a few planes XLA fuses
 # them with their neighbours, where a `dot` per tiny product is a kernel call of its own (on CPU
@@ -54,14 +64,14 @@ def _hemisphere(k, dtype):
 def _top_eigen(S):
     """`(tr S − λ_max, unit eigenvector)` of a small PSD `S` by 8 power iterations from its
     column of largest diagonal entry."""
-    v = S[:, jnp.argmax(jnp.diagonal(S))]
+    v = S[:, jnp.argmax(diagonal(S))]
 
     def body(_, v):
         v = S @ v
         return v / jnp.linalg.norm(v)
 
     v = jax.lax.fori_loop(0, 8, body, v / jnp.linalg.norm(v), unroll=True)
-    return jnp.trace(S) - v @ S @ v, v
+    return trace(S) - v @ S @ v, v
 
 
 def _rank1_fit(Q):
@@ -229,7 +239,7 @@ def _damped_gauss_newton(fn, y0, args, max_steps, rtol, atol, gn_steps) -> _Loop
     r_s = jax.eval_shape(lambda: fn(y0s, args_s))
     zero_r = jnp.zeros(r_s.shape, dt)
     zero_J = jnp.zeros(r_s.shape + y0.shape, dt)
-    eye = jnp.eye(y0.shape[0], dtype=dt)
+    ident = eye(y0.shape[0], dtype=dt)
     # max_steps may be traced (a bound per lane under vmap, `_pose_joint`); a Python int keeps
     # the bounds constants of the program
     max_gn = min(max_steps, gn_steps) if isinstance(max_steps, int) else jnp.minimum(max_steps, gn_steps)
@@ -260,7 +270,7 @@ def _damped_gauss_newton(fn, y0, args, max_steps, rtol, atol, gn_steps) -> _Loop
         # the next point: (Jᵀ J + λ I) δ = Jᵀ r, λ = 0 for Gauss–Newton
         big = step_size > jnp.finfo(dt).eps
         lam = jnp.where(s.lm, jnp.where(big, 1 / jnp.where(big, step_size, 1), jnp.finfo(dt).max), 0).astype(dt)
-        JtJ = jnp.matmul(J.T, J, precision=_HI) + lam * eye
+        JtJ = jnp.matmul(J.T, J, precision=_HI) + lam * ident
         step = spd_solve(JtJ, jnp.matmul(J.T, r, precision=_HI)[:, None])[:, 0]
         nonfinite = nonfinite | ~jnp.all(jnp.isfinite(step))  # lineax's check of a solution
         y_eval = y - step
@@ -466,7 +476,7 @@ def _weighted_cov(gauge, ht, W, V, Tpi, T) -> _CovFactors:
 
     J, DV, E, F, out, u = jax.vmap(blocks)(ht, W, V)
     S = jnp.einsum("mra,mrb->ab", J, J, precision=_HI)
-    Si = spd_solve(S, jnp.eye(7, dtype=S.dtype))  # 7×7 Gauss–Newton matrix, once per fit
+    Si = spd_solve(S, eye(7, dtype=S.dtype))  # 7×7 Gauss–Newton matrix, once per fit
     P = jnp.einsum("ab,mrb,mrk->mak", Si, J, DV, precision=_HI)
     G = jnp.einsum("mak,mbk->ab", P, P, precision=_HI)
     Z = jnp.einsum("mak,mik->mai", P, F, precision=_HI)

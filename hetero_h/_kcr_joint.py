@@ -40,10 +40,10 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _validation as val
-from ._decomposition import det3, intrinsics
+from ._decomposition import intrinsics
 from ._joint_frame import _Gauge, _joint_frame, _representative, _to_frame
 from ._joint_weighted import _rank1_fit, _start_from_b
-from ._linalg import adjugate, householder_basis, spd_solve
+from ._linalg import adjugate, det3, eye, householder_basis, spd_solve
 from ._noise_jacobian import noise_cov_blocks
 from .kcr import blocks, moment_matrix, weights
 from .normalization import Frame
@@ -171,10 +171,10 @@ def _point_blocks(m, n, dtype, sigma, sigmas, point_cov, mask):
         if len(point_cov) != m:
             raise ValueError(f"point_cov must hold one (n_i, 4, 4) array per plane: {len(point_cov)} for {m} planes")
         k = np.asarray(mask).sum(axis=1)
-        eye = jnp.eye(4, dtype=dtype)
+        ident = eye(4, dtype=dtype)
         point_cov = jnp.stack([jnp.concatenate([
             val.covariance(f"point_cov[{i}]", c, (int(k[i]), 4, 4)).astype(dtype),
-            jnp.broadcast_to(eye, (n - int(k[i]), 4, 4))]) for i, c in enumerate(point_cov)])
+            jnp.broadcast_to(ident, (n - int(k[i]), 4, 4))]) for i, c in enumerate(point_cov)])
     return val.covariance("point_cov", val.masked_blocks(point_cov, mask), (m, n, 4, 4)).astype(dtype)
 
 
@@ -226,11 +226,11 @@ def _true_pose(Hs, b, K1, K2, x, mask) -> _Pose:
     t = t / jnp.linalg.norm(t)
     Nt = householder_basis(t)
     Y = jnp.sqrt(2.0) * _rank1_fit(jnp.einsum("ja,mjk->mak", Nt, G).reshape(-1, 6).T)[1].reshape(2, 3)
-    r3 = jnp.linalg.det(jnp.concatenate([Nt, t[:, None]], axis=1)) * jnp.cross(Y[0], Y[1])
+    r3 = det3(jnp.concatenate([Nt, t[:, None]], axis=1)) * jnp.cross(Y[0], Y[1])
     rays = jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1) @ K1i.T  # (m, n, 3)
     # the rows of Y are those of a rotation only when K1, K2 calibrate the Hs (then every G_i is
     # s_i (R + t N_iᵀ) exactly: the t-row is absorbed by N_i whatever R is)
-    res = jnp.linalg.norm(Y @ Y.T - jnp.eye(2, dtype=Y.dtype)) / 2
+    res = jnp.linalg.norm(Y @ Y.T - eye(2, dtype=Y.dtype)) / 2
 
     def candidate(sy, st):
         R = Nt @ (sy * Y) + jnp.outer(t, r3)
@@ -275,7 +275,7 @@ def _joint_bound(Hs, x, xp, mask, Pi, Ks) -> _Out:
     w = mask.astype(x.dtype)
     xn, xpn = fr.normalize(jnp.where(mask[..., None], x, fr.c), jnp.where(mask[..., None], xp, fr.cp))
     d = fr.noise_scales()
-    Pin = jnp.where(mask[..., None, None], Pi * d[:, None] * d[None, :], jnp.eye(4, dtype=x.dtype))
+    Pin = jnp.where(mask[..., None, None], Pi * d[:, None] * d[None, :], eye(4, dtype=x.dtype))
     ht = jax.vmap(lambda H: _to_frame(H, fr.Tp, fr.Ti))(Hs)  # (m, 9) unit representatives
     M = jax.vmap(_plane_information)(ht, xn, xpn, Pin, w)
     model, q0, residual, b = _homography_chart(ht)

@@ -4,8 +4,8 @@ estimators, the bound and the scene generator share.
 Two kinds of helper live here, and which one a caller takes is a design choice:
 
 - **Written out** ([`cholesky`][], [`lower_solve`][], [`upper_solve_t`][], [`inv2`][],
-  [`adjugate`][], [`solve_small`][], [`householder_basis`][], [`block_diag`][], [`mv`][],
-  [`mm`][]): closed forms and elementwise arithmetic on the trailing matrix axes, no LAPACK
+  [`adjugate`][], [`det3`][], [`diagonal`][], [`trace`][], [`solve_small`][],
+  [`householder_basis`][], [`block_diag`][], [`mv`][], [`mm`][]): closed forms and elementwise arithmetic on the trailing matrix axes, no LAPACK
   call. Under `jax.vmap` they stay elementwise array operations over the batch. Batched LAPACK
   kernels (`cholesky`, `eigh`, `svd`, `inv`, dense solves) on the jax 0.10.2 CPU backend split
   their batch over the intra-op thread pool and can wait on each other forever (see
@@ -27,7 +27,9 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import custom_batching
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Float
 
 _HI = jax.lax.Precision.HIGHEST
@@ -93,12 +95,51 @@ def inv2(C: Float[Array, "*batch 2 2"]) -> Float[Array, "*batch 2 2"]:
     return jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-c, a], -1)], -2) / det[..., None, None]
 
 
+def eye(n: int, m: int | None = None, k: int = 0, dtype=None) -> Array:
+    """`jnp.eye(n, m, k, dtype)` as a constant of the program where it is small (≤ 4096
+    entries): one operation where `jnp.eye` lowers to six (iota, compare, convert) in every
+    program and under every trace (issue 24)."""
+    cols = n if m is None else m
+    if n * cols > 4096:
+        return jnp.eye(n, m, k, dtype=dtype)
+    return jnp.asarray(np.eye(n, cols, k), dtype=jnp.result_type(float) if dtype is None else dtype)
+
+
+def diagonal(S: Float[Array, "*batch k k"]) -> Float[Array, "*batch k"]:
+    """The diagonal (..., k) of (a stack of) square matrices, as one strided slice of the
+    flattened matrix (`jnp.diagonal` lowers to a gather of ~35 operations)."""
+    k = S.shape[-1]
+    return S.reshape(*S.shape[:-2], k * k)[..., :: k + 1]
+
+
+def trace(S: Float[Array, "*batch k k"]) -> Float[Array, "*batch"]:
+    """The trace of (a stack of) square matrices ([`diagonal`][] and a sum)."""
+    return jnp.sum(diagonal(S), axis=-1)
+
+
+def _cyclic(H):
+    """`E` (5, 5) with `E[a, b] = H[a mod 3, b mod 3]`: the cross products of rows or columns
+    of `H` (3, 3) as shifted slices, `(a × b)_k = a_{k+1} b_{k+2} − a_{k+2} b_{k+1}`."""
+    E = jnp.concatenate([H, H[:2]], axis=0)
+    return jnp.concatenate([E, E[:, :2]], axis=1)
+
+
 def adjugate(H: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    """`adj(H) = det(H) H⁻¹` of a 3×3 matrix in closed form (its rows are cross products of the
-    columns of `H`). For a homography it is `H⁻¹` up to scale, which is all a projective map
-    needs, and it stays finite where `H` is singular (no `inv`, SPEC §3)."""
-    c0, c1, c2 = H[:, 0], H[:, 1], H[:, 2]
-    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)])
+    """`adj(H) = det(H) H⁻¹` of a 3×3 matrix in closed form (its rows are the cross products
+    `c₁ × c₂, c₂ × c₀, c₀ × c₁` of the columns of `H`, formed together from shifted slices:
+    ~10 operations where three `jnp.cross` are ~60). For a homography it is `H⁻¹` up to scale,
+    which is all a projective map needs, and it stays finite where `H` is singular (no `inv`,
+    SPEC §3)."""
+    E = _cyclic(H)
+    return (E[1:4, 1:4] * E[2:5, 2:5] - E[2:5, 1:4] * E[1:4, 2:5]).T
+
+
+def det3(H: Float[Array, "3 3"]) -> Float[Array, ""]:
+    """`det H` of a 3×3 matrix as the triple product `r₀ · (r₁ × r₂)` of its rows (a few
+    operations; `jnp.linalg.det` is an LU factorisation of ~50 in every program and under
+    every `jacfwd`, issue 24)."""
+    E = jnp.concatenate([H, H[:, :2]], axis=1)  # E[a, b] = H[a, b mod 3]
+    return jnp.sum(H[0] * (E[1, 1:4] * E[2, 2:5] - E[1, 2:5] * E[2, 1:4]))
 
 
 def mv(M: Float[Array, "*batch k l"], v: Float[Array, "*batch l"], fused: bool = True) -> Float[Array, "*batch k"]:
@@ -115,28 +156,66 @@ def mm(M: Float[Array, "k l"], N: Float[Array, "l j"], fused: bool = True) -> Fl
     return jnp.sum(M[:, :, None] * N[None, :, :], axis=1) if fused else jnp.matmul(M, N, precision=_HI)
 
 
-def solve_small(S: Float[Array, "k k"], v: Float[Array, " k"]) -> Float[Array, " k"]:
-    """`S⁻¹ v` for a small symmetric positive-definite `S`, `k` = 2 or 3, by Cramer's rule
-    (the adjugate over the determinant): used inside large `vmap`s, where a batched LAPACK
-    solve is to be avoided. For `k = 3` the adjugate is built from the rows of `S`, which equals
-    the one from its columns because `S` is symmetric."""
+def _adjugate_det(S):
+    """`(adj S, det S)` of a 2×2 or 3×3 matrix in closed form."""
     if S.shape[0] == 2:
-        det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-        return jnp.stack([S[1, 1] * v[0] - S[0, 1] * v[1], S[0, 0] * v[1] - S[1, 0] * v[0]]) / det
-    adj = adjugate(S.T).T
-    return mv(adj, v) / jnp.sum(S[0] * adj[:, 0])
+        adj = jnp.stack([jnp.stack([S[1, 1], -S[0, 1]]), jnp.stack([-S[1, 0], S[0, 0]])])
+    else:
+        adj = adjugate(S)
+    return adj, jnp.sum(S[0] * adj[:, 0])
 
 
+@jax.custom_jvp
+def solve_small(S: Float[Array, "k k"], v: Float[Array, " k"]) -> Float[Array, " k"]:
+    """`S⁻¹ v` for a small nonsingular `S`, `k` = 2 or 3, by Cramer's rule (the adjugate over
+    the determinant): used inside large `vmap`s, where a batched LAPACK solve is to be avoided.
+    Differentiated as `Ṡ ↦ S⁻¹ (v̇ − Ṡ S⁻¹ v)` with the primal's adjugate (a custom JVP: the
+    derivative of Cramer's rule written out is ~100 operations per trace, issue 24)."""
+    adj, det = _adjugate_det(S)
+    return mv(adj, v) / det
+
+
+def _solve_small_jvp(primals, tangents):
+    (S, v), (dS, dv) = primals, tangents
+    adj, det = _adjugate_det(S)
+    x = mv(adj, v) / det
+    rhs = dv if isinstance(dS, SymbolicZero) else (
+        -mv(dS, x) if isinstance(dv, SymbolicZero) else dv - mv(dS, x))
+    if isinstance(rhs, SymbolicZero):
+        return x, jnp.zeros_like(x)
+    return x, mv(adj, rhs) / det
+
+
+solve_small.defjvp(_solve_small_jvp, symbolic_zeros=True)
+
+
+@jax.custom_jvp
 def householder_basis(u: Float[Array, " k"]) -> Float[Array, "k k-1"]:
     """Orthonormal basis (k, k−1) of `u⊥` for a unit vector `u` (k,): the last `k − 1` columns
-    of the Householder reflection that maps `u` to `∓e₁` (the sign of `u₀` is taken so that
-    nothing cancels). Closed form and smooth in `u` away from the sign switch at `u₀ = 0`."""
+    of the Householder reflection `I − 2 w wᵀ/‖w‖²`, `w = u ± e₁`, that maps `u` to `∓e₁` (the
+    sign of `u₀` is taken so that nothing cancels). For a unit `u`, `‖w‖² = 2 (1 + |u₀|)` and
+    `w_{1:} = u_{1:}`, so the columns are `e_j − w qᵀ`, `q = u_{1:}/(1 + |u₀|)`: a dozen
+    operations, with the derivative of that formula written out (a custom JVP of a few more),
+    since it is traced in every joint program and under every `jacfwd` (issue 24). Smooth in
+    `u` away from the sign switch at `u₀ = 0`; `u` must be unit."""
+    return _householder_parts(u)[0]
+
+
+def _householder_parts(u):
     k = u.shape[0]
-    e1 = jnp.zeros_like(u).at[0].set(1.0)
     s = jnp.where(u[0] >= 0, 1.0, -1.0).astype(u.dtype)
-    w = u + s * e1
-    Hh = jnp.eye(k, dtype=u.dtype) - 2.0 * jnp.outer(w, w) / jnp.sum(w * w)
-    return Hh[:, 1:]
+    w = jnp.concatenate([u[:1] + s, u[1:]])
+    den = 1.0 + s * u[0]
+    q = u[1:] / den
+    return eye(k, k - 1, -1, dtype=u.dtype) - w[:, None] * q[None, :], (s, w, den, q)
+
+
+@householder_basis.defjvp
+def _householder_jvp(primals, tangents):
+    (u,), (du,) = primals, tangents
+    N, (s, w, den, q) = _householder_parts(u)
+    dq = (du[1:] - q * (s * du[0])) / den
+    return N, -(du[:, None] * q[None, :] + w[:, None] * dq[None, :])
 
 
 def block_diag(B: Float[Array, "m k k"]) -> Float[Array, "m*k m*k"]:
@@ -190,10 +269,10 @@ def _off_orthogonality(G):
     """`max_{i≠j} |g_i·g_j| / (‖g_i‖ ‖g_j‖)` over the rows of `G` (zero rows count as
     orthogonal to everything)."""
     Gm = jnp.matmul(G, G.T, precision=_HI)
-    d = jnp.sqrt(jnp.diagonal(Gm))
+    d = jnp.sqrt(diagonal(Gm))
     nrm = d[:, None] * d[None, :]
     r = jnp.where(nrm > 0, jnp.abs(Gm) / jnp.where(nrm > 0, nrm, 1.0), 0.0)
-    return jnp.max(jnp.where(jnp.eye(G.shape[0], dtype=bool), 0.0, r))
+    return jnp.max(jnp.where(eye(G.shape[0], dtype=bool), 0.0, r))
 
 
 def jacobi_svd(A: Float[Array, "m k"], max_sweeps: int = 30, return_converged: bool = False):
@@ -219,7 +298,7 @@ def jacobi_svd(A: Float[Array, "m k"], max_sweeps: int = 30, return_converged: b
     if m < k:
         A = jnp.concatenate([A, jnp.zeros((k - m, k), A.dtype)], axis=0)
     G = _householder_rt(A) if A.shape[0] > k else A.T
-    X = jnp.concatenate([G, jnp.eye(k, dtype=A.dtype)], axis=1)  # rows [column of R V | row of Vᵀ]
+    X = jnp.concatenate([G, eye(k, dtype=A.dtype)], axis=1)  # rows [column of R V | row of Vᵀ]
     if k % 2:  # an even number of rows: a zero row joins when k is odd (never turned)
         X = jnp.concatenate([X, jnp.zeros((1, 2 * k), A.dtype)])
     h = X.shape[0] // 2
@@ -418,9 +497,9 @@ def pinv_perp(M: Float[Array, "9 9"], h: Float[Array, " 9"]) -> Float[Array, "9 
     again, so the result does not depend on its size.
     """
     hn = h / jnp.linalg.norm(h)
-    Q = jnp.eye(9, dtype=M.dtype) - jnp.outer(hn, hn)
+    Q = eye(9, dtype=M.dtype) - jnp.outer(hn, hn)
     P = Q @ M @ Q
-    P = 0.5 * (P + P.T) + jnp.outer(hn, hn) * jnp.trace(M) / 9.0
+    P = 0.5 * (P + P.T) + jnp.outer(hn, hn) * trace(M) / 9.0
     return Q @ spd_solve(P, Q)
 
 

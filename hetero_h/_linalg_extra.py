@@ -18,12 +18,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._linalg import (
-    batched_by,
-    householder_basis,
-    jacobi_svd,
-    spd_solve,
-)
+from ._linalg import batched_by, eye, householder_basis, jacobi_svd, spd_solve
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -62,13 +57,13 @@ def _svd_thin_jvp(primals, tangents):
     V = Vt.T
     dS = jnp.matmul(U.T, jnp.matmul(dA, V, precision=_HI), precision=_HI)
     r = s.shape[0]
-    eye = jnp.eye(r, dtype=A.dtype)
+    ident = eye(r, dtype=A.dtype)
     gap = (s[None, :] + s[:, None]) * (s[None, :] - s[:, None])
-    F = 1.0 / (gap + eye) - eye
+    F = 1.0 / (gap + ident) - ident
     zero = s == 0
     s_inv = 1.0 / (s + zero) - zero
     dSS, SdS = dS * s[None, :], s[:, None] * dS
-    dU = jnp.matmul(U, F * (dSS + dSS.T) + 0.5 * (dS - dS.T) * (eye * s_inv[None, :]), precision=_HI)
+    dU = jnp.matmul(U, F * (dSS + dSS.T) + 0.5 * (dS - dS.T) * (ident * s_inv[None, :]), precision=_HI)
     dV = jnp.matmul(V, F * (SdS + SdS.T), precision=_HI)
     m, k = A.shape
     if m > k:
@@ -89,7 +84,7 @@ def _orth_complement_written_out(N):
     if k == 1:
         return householder_basis(N[:, 0] / jnp.linalg.norm(N[:, 0]))
     Q = jacobi_svd(N)[0]
-    P = jnp.eye(b, dtype=N.dtype) - jnp.matmul(Q, Q.T, precision=_HI)
+    P = eye(b, dtype=N.dtype) - jnp.matmul(Q, Q.T, precision=_HI)
     return jacobi_svd(P)[0][:, : b - k]  # the eigenvalue-1 eigenvectors of the projector
 
 

@@ -14,7 +14,7 @@ from jaxtyping import Array, Float
 
 from . import _moments
 from . import _validation as val
-from ._linalg import adjugate
+from ._linalg import adjugate, det3, eye
 from ._nullspace import _svd, dlt_status, masked_design_matrix
 from .dlt import DLTInfo, moments_info, moments_info_of, svd_info
 from .geometry import residual_jacobian
@@ -63,7 +63,7 @@ def null_vector_jacobian_moments(x, xp, exact: bool, mask=None):
     B = jnp.einsum("pri,prj->ipj", A, J9, precision=_HI)
     if exact:
         r9 = jnp.einsum("pri,i->pr", A, v9, precision=_HI)  # A v9 = s9 u9
-        basis = jnp.eye(9, dtype=x.dtype).reshape(9, 3, 3)
+        basis = eye(9, dtype=x.dtype).reshape(9, 3, 3)
         Jb = jax.vmap(lambda E: residual_jacobian(E, x, xp, 2))(basis)  # (9, n, 2, 4), linear in h
         B = B + jnp.einsum("pr,kprj->kpj", r9, Jb, precision=_HI)
     aux = jnp.stack([lam9, lam8, steps.astype(x.dtype), ok.astype(x.dtype)])
@@ -149,7 +149,7 @@ def normalized_frame_jacobian(x, xp, rows, exact, mask=None, with_t_terms=True, 
     # magnitude cancels analytically, so no pixel-sized numbers appear).
     def n_matrices(xcent, lv):  # (n, 2, 3, 3): N for each noise coordinate of one view
         a = -xcent / (2 * k * lv**2)  # l Δ(1/l) per ε_{p,a}
-        dc = -(jnp.eye(2, dtype=x.dtype) / (k * lv))[None] * w[:, None, None]  # −Δc/l
+        dc = -(eye(2, dtype=x.dtype) / (k * lv))[None] * w[:, None, None]  # −Δc/l
         z = jnp.zeros_like(a)
         r0 = jnp.stack([a, z, dc[:, :, 0]], axis=-1)
         r1 = jnp.stack([z, a, dc[:, :, 1]], axis=-1)
@@ -172,7 +172,7 @@ def pixel_map(frame, Ht):
     h = frame.to_pixels(Ht).reshape(9)
     nrm = jnp.linalg.norm(h)
     hn = h / nrm
-    sign = jnp.where(jnp.linalg.det(h.reshape(3, 3)) < 0, -1.0, 1.0).astype(h.dtype)
+    sign = jnp.where(det3(h.reshape(3, 3)) < 0, -1.0, 1.0).astype(h.dtype)
     return (sign / nrm) * (kron - hn[:, None] * jnp.matmul(hn, kron, precision=_HI)[None, :])
 
 
@@ -319,7 +319,7 @@ def point_transfer_jacobians(H, x):
 def inverse_transfer_jacobians(H, y):
     """`(G, D)` of the inverse transfer `π(H⁻¹ y)` w.r.t. `h` (n, 2, 9) and `y` (n, 2, 2):
     `Δ(H⁻¹) = −H⁻¹ ΔH H⁻¹`, i.e. `G = −G_inv (H⁻¹ ⊗ H⁻ᵀ)` on row-major `vec`."""
-    Hi = adjugate(H) / jnp.linalg.det(H)
+    Hi = adjugate(H) / det3(H)
     Gi, D = point_transfer_jacobians(Hi, y)
     K = jnp.einsum("ac,db->abcd", Hi, Hi).reshape(9, 9)  # vec(Hi ΔH Hi) = K vec(ΔH)
     return -jnp.matmul(Gi, K, precision=_HI), D

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from . import _validation as val
-from ._decomposition import det3, rays, solutions
+from ._decomposition import rays, solutions
 from ._joint_frame import _HI, _joint_frame, _Prepared, _representative
 from ._joint_ml import _ml_residuals, _MLData
 from ._joint_weighted import (
@@ -38,7 +38,7 @@ from ._joint_weighted import (
     _run_weighted,
     _weighted_residuals,
 )
-from ._linalg import adjugate, householder_basis, mm, mv, spd_solve
+from ._linalg import adjugate, det3, eye, householder_basis, mm, mv, spd_solve
 from .pose import rotation_vector
 
 
@@ -51,7 +51,7 @@ def _so3_exp(w):
     b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / jnp.where(small, 1.0, th2))
     z = jnp.zeros((), w.dtype)
     W = jnp.stack([jnp.stack([z, -w[2], w[1]]), jnp.stack([w[2], z, -w[0]]), jnp.stack([-w[1], w[0], z])])
-    return jnp.eye(3, dtype=w.dtype) + a * W + b * mm(W, W)
+    return eye(3, dtype=w.dtype) + a * W + b * mm(W, W)
 
 
 class _PoseGauge(eqx.Module):
@@ -212,13 +212,13 @@ def _weighted_pose(gauge: _PoseGauge, ht, W, V, max_steps, rtol, atol) -> _PoseF
     _, N, ws = jax.vmap(lambda h, Wi: plane(p, h, Wi))(ht, W)
     J, DV, Np, NV = jax.vmap(blocks)(ht, W, V)
     S = jnp.einsum("mra,mrb->ab", J, J, precision=_HI)
-    Pk = jnp.einsum("ab,mrb,mrk->amk", spd_solve(S, jnp.eye(5, dtype=S.dtype)), J, DV, precision=_HI)
+    Pk = jnp.einsum("ab,mrb,mrk->amk", spd_solve(S, eye(5, dtype=S.dtype)), J, DV, precision=_HI)
     Pk = Pk.reshape(5, 9 * m)  # Δp = −Pk ζ
     R, t = gauge.motion(p)
     Em = jax.jacfwd(lambda q: jnp.concatenate([rotation_vector(gauge.motion(q)[0]), gauge.motion(q)[1]]))(p)
     rows_N = -jnp.einsum("mia,ak->mik", Np, Pk, precision=_HI)  # (m, 3, 9m)
-    eye = jnp.eye(m, dtype=ht.dtype)
-    rows_N = rows_N + jnp.einsum("mn,mik->mink", eye, NV).reshape(m, 3, 9 * m)
+    ident = eye(m, dtype=ht.dtype)
+    rows_N = rows_N + jnp.einsum("mn,mik->mink", ident, NV).reshape(m, 3, 9 * m)
     Jt = jnp.concatenate([-jnp.matmul(Em, Pk, precision=_HI), rows_N.reshape(3 * m, 9 * m)])
     cov = jnp.matmul(Jt, Jt.T, precision=_HI)
     theta = jnp.concatenate([rotation_vector(R), t, N.reshape(-1)])

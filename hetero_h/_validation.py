@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._linalg import eye
 from .status import MEANING as MEANING  # the public home: hetero_h.status
 from .status import Status as Status
 
@@ -208,7 +209,7 @@ def masked_blocks(C, mask):
     C, mask = jnp.asarray(C), jnp.asarray(mask)
     if C.ndim != mask.ndim + 2 or C.shape[:mask.ndim] != mask.shape or C.shape[-1] != C.shape[-2]:
         return C
-    return jnp.where(mask[..., None, None], C, jnp.eye(C.shape[-1], dtype=C.dtype))
+    return jnp.where(mask[..., None, None], C, eye(C.shape[-1], dtype=C.dtype))
 
 
 def _centred_singular_values(x):

@@ -33,6 +33,7 @@ from jaxtyping import Array, Float
 
 from . import _validation as val
 from ._eager import compiled_when_eager, cut_points
+from ._linalg import eye, trace
 from ._noise_jacobian import (
     NormalizedJacobian,
     checked_points,
@@ -238,9 +239,9 @@ def radial_correction(C: Float[Array, "9 9"], h: Float[Array, " 9"]) -> RadialCo
         raise ValueError(f"h must have shape (9,), got {tuple(h.shape)}")
     val.check_cov_of("C", C, h, name_h="h")
     hn = h / jnp.linalg.norm(h)
-    P = jnp.eye(9, dtype=C.dtype) - jnp.outer(hn, hn)
+    P = eye(9, dtype=C.dtype) - jnp.outer(hn, hn)
     Cp = P @ C @ P  # only the 8 directions ⟂ h carry σ_j²
-    ec = 0.5 * jnp.trace(Cp)
+    ec = 0.5 * trace(Cp)
     var_c = 0.5 * jnp.sum(Cp * Cp)
     return RadialCorrection(1.0 - ec, var_c, Cp + var_c * jnp.outer(hn, hn))
 

@@ -24,7 +24,7 @@ from jaxtyping import Array, Float, Int
 from . import _validation as val
 from . import estimators
 from ._eager import _last_points, compiled_when_eager, cut_leaves
-from ._linalg import adjugate, transfer_points
+from ._linalg import adjugate, eye, transfer_points
 from ._noise_jacobian import (
     checked_points,
     inverse_transfer_jacobians,
@@ -115,7 +115,7 @@ class Fit(eqx.Module):
                 s = self.sigma[1] if inverse else self.sigma[0]
             else:
                 s = val.sigma_arg("point_noise", point_noise)
-            S = jnp.broadcast_to(s**2 * jnp.eye(2, dtype=x.dtype), (x.shape[0], 2, 2))
+            S = jnp.broadcast_to(s**2 * eye(2, dtype=x.dtype), (x.shape[0], 2, 2))
         else:
             S = None
         if S is not None:

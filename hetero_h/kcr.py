@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from . import _validation as val
-from ._linalg import inv2, pinv_perp
+from ._linalg import eye, inv2, pinv_perp
 from ._noise_jacobian import noise_cov_blocks
 from ._nullspace import masked_design_matrix
 from .geometry import residual_jacobian
@@ -79,9 +79,9 @@ class NormalizedData(eqx.Module):
         fr = Frame.of(x, xp, w > 0)
         xn, xpn = fr.normalize(sanitize(x, w, fr.c), sanitize(xp, w, fr.cp))
         d = fr.noise_scales()
-        eye = jnp.eye(4, dtype=x.dtype)
+        ident = eye(4, dtype=x.dtype)
         Pit = Pi * d[:, None] * d[None, :]
-        return cls(fr, w, xn, xpn, jnp.where(w[:, None, None] > 0, Pit, eye))  # masked: unit blocks
+        return cls(fr, w, xn, xpn, jnp.where(w[:, None, None] > 0, Pit, ident))  # masked: unit blocks
 
     @property
     def d(self):

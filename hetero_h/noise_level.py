@@ -20,7 +20,7 @@ from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from ._eager import compiled_when_eager
-from ._linalg import transfer_points
+from ._linalg import eye, transfer_points
 from ._noise_jacobian import normalized_frame_jacobian, point_transfer_jacobians
 from .dlt import normalized_dlt
 from .normalization import Frame
@@ -75,8 +75,8 @@ def residual_matrix_norm2(H, x, Xi, weights, scales=(1.0, 1.0)) -> Float[Array, 
     G, D = point_transfer_jacobians(H, x)  # (n, 2, 9), (n, 2, 2); H at the scale Ξ belongs to
     G = G * (weights[:, 3] > 0)[:, None, None]  # a masked-out point has no residual
     Xw = Xi.reshape(9, n, 4) * weights  # Ξ W
-    eye = jnp.broadcast_to(jnp.eye(2, dtype=x.dtype), D.shape)
-    local = jnp.concatenate([scales[0] * D, -scales[1] * eye], axis=2)
+    ident = jnp.broadcast_to(eye(2, dtype=x.dtype), D.shape)
+    local = jnp.concatenate([scales[0] * D, -scales[1] * ident], axis=2)
     local = local * weights[:, None, :]  # (n, 2, 4): [D_i, −I] W_i
     K = jnp.einsum("kpa,lpa->kl", Xw, Xw, precision=_HI)  # Ξ W² Ξᵀ
     GX_own = jnp.einsum("pak,kpb->pab", G, Xw, precision=_HI)  # G_i Ξ_i W_i (n, 2, 4)

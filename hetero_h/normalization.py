@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _validation as val
+from ._linalg import det3
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -176,7 +177,7 @@ def normalize_points(x: Float[Array, "n 2"], mask=None) -> Float[Array, "n 2"]:
 
 def representative(H: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     """The representative of SPEC §1 (`‖H‖_F = 1`, `det H > 0`) of a (3, 3) array."""
-    d = jnp.linalg.det(H)
+    d = det3(H)
     return jnp.where(d < 0, -1.0, 1.0).astype(H.dtype) * H / jnp.linalg.norm(H)
 
 
@@ -185,7 +186,7 @@ def representative_tangent(h: Float[Array, " 9"], dh):
     `h ↦ sign(det)·h/‖h‖`) applied to `dh` (9, …)."""
     nrm = jnp.linalg.norm(h)
     hn = h / nrm
-    sign = jnp.where(jnp.linalg.det(h.reshape(3, 3)) < 0, -1.0, 1.0).astype(h.dtype)
+    sign = jnp.where(det3(h.reshape(3, 3)) < 0, -1.0, 1.0).astype(h.dtype)
     flat = dh.reshape(9, -1)
     proj = flat - hn[:, None] * (hn @ flat)[None, :]
     return (sign / nrm * proj).reshape(dh.shape)

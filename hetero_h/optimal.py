@@ -56,7 +56,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import _validation as val
 from . import kcr as K
-from ._linalg import cholesky, inv2, lower_solve, spd_solve
+from ._linalg import cholesky, eye, inv2, lower_solve, spd_solve
 from ._noise_jacobian import noise_cov_blocks
 from ._nullspace import _svd, masked_design_matrix, null_vector, null_vector_and_singular_values
 from .geometry import homogeneous
@@ -116,7 +116,7 @@ def _structured_blocks(mv, y):
     def tan_h(e):
         return e if X is None else (e, jnp.zeros_like(X))
 
-    Rh, Gh = jax.vmap(lambda e: mv(tan_h(e)))(jnp.eye(9, dtype=dt))
+    Rh, Gh = jax.vmap(lambda e: mv(tan_h(e)))(eye(9, dtype=dt))
     Jh = jnp.moveaxis(Rh, 0, -1)
     Jx = None
     if X is not None:
@@ -128,10 +128,10 @@ def _structured_blocks(mv, y):
 def _schur_parts(Jh, Jx, gh, lam):
     """`(S, Vinv, Wm)`: Schur complement S (9, 9) of the (damped) Gauss–Newton matrix over the
     per-point unknowns, the inverse per-point blocks V_α⁻¹ (n, 2, 2), and W_α = J_hᵀ J_x (n, 9, 2)."""
-    U = jnp.einsum("pqi,pqj->ij", Jh, Jh, precision=_HI) + jnp.outer(gh, gh) + lam * jnp.eye(9, dtype=Jh.dtype)
+    U = jnp.einsum("pqi,pqj->ij", Jh, Jh, precision=_HI) + jnp.outer(gh, gh) + lam * eye(9, dtype=Jh.dtype)
     if Jx is None:
         return U, None, None
-    V = jnp.einsum("pqa,pqb->pab", Jx, Jx, precision=_HI) + lam * jnp.eye(2, dtype=Jh.dtype)
+    V = jnp.einsum("pqa,pqb->pab", Jx, Jx, precision=_HI) + lam * eye(2, dtype=Jh.dtype)
     Vinv = inv2(V)
     Wm = jnp.einsum("pqi,pqa->pia", Jh, Jx, precision=_HI)
     S = U - jnp.einsum("pia,pab,pjb->ij", Wm, Vinv, Wm, precision=_HI)
@@ -289,7 +289,7 @@ def _info(status_in, result, steps, h, cost, w):
 def _chol_factor_inverse(Pi):
     """`L_α⁻¹` (n, 4, 4) with `L_α L_αᵀ = Σ_α`."""
     L = cholesky(Pi)
-    return lower_solve(L, jnp.broadcast_to(jnp.eye(Pi.shape[-1], dtype=Pi.dtype), Pi.shape))
+    return lower_solve(L, jnp.broadcast_to(eye(Pi.shape[-1], dtype=Pi.dtype), Pi.shape))
 
 
 def _sampson_cost(h, p: _Problem):
@@ -301,7 +301,7 @@ def _sampson_cost(h, p: _Problem):
 
 def _algebraic_xi(h, p: _Problem, unweighted: bool = False):
     A, J = K.blocks(h, p.x, p.xp)
-    W = p.w[:, None, None] * jnp.eye(2, dtype=h.dtype) if unweighted else K.weights(J, p.Pi, p.w)
+    W = p.w[:, None, None] * eye(2, dtype=h.dtype) if unweighted else K.weights(J, p.Pi, p.w)
     return K.first_order_xi(h, A, J, W)
 
 
@@ -395,7 +395,7 @@ def _sampson_residual(h, p: _Problem):
     A, J = K.blocks(h, p.x, p.xp)
     e = jnp.einsum("pqi,i->pq", A, h, precision=_HI)
     C = jnp.einsum("pai,pij,pbj->pab", J, p.Pi, J, precision=_HI)
-    C = jnp.where(p.w[:, None, None] > 0, C, jnp.eye(2, dtype=h.dtype))
+    C = jnp.where(p.w[:, None, None] > 0, C, eye(2, dtype=h.dtype))
     r = lower_solve(cholesky(C), e[:, :, None])[:, :, 0] * p.w[:, None]
     return r, (h @ h - 1.0)[None]
 
@@ -546,7 +546,7 @@ def _hyper_renorm_map(h, args):
 
 
 def _hyper_ls_solve(p, T, E, max_steps, rtol, atol):
-    W = p.w[:, None, None] * jnp.eye(2, dtype=p.x.dtype)
+    W = p.w[:, None, None] * eye(2, dtype=p.x.dtype)
     M, N = _hyper_matrices(W, p, T, E)
     return _fixed_point(_hyper_ls_map, p.h0, (M, N), max_steps, rtol, atol)
 

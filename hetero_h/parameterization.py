@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _validation as val
+from ._linalg import eye
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -52,7 +53,7 @@ def to_h33(H: Float[Array, "3 3"], C: Float[Array, "9 9"] | None = None):
     C = val.covariance("C", C, (9, 9))
     val.check_cov_of("C", C, h)
     e9 = jnp.zeros(9, h.dtype).at[8].set(1.0)
-    J = (jnp.eye(9, dtype=h.dtype) - jnp.outer(h / h9, e9)) / h9
+    J = (eye(9, dtype=h.dtype) - jnp.outer(h / h9, e9)) / h9
     C33 = jnp.matmul(jnp.matmul(J, C, precision=_HI), J.T, precision=_HI)
     return H33, 0.5 * (C33 + C33.T)
 
@@ -86,7 +87,7 @@ def from_h33(H33: Float[Array, "3 3"], C33: Float[Array, "9 9"] | None = None):
             )
     hn = H.reshape(9)
     sign = jnp.sign(jnp.vdot(hn, g))
-    J = sign / jnp.linalg.norm(g) * (jnp.eye(9, dtype=g.dtype) - jnp.outer(hn, hn))
+    J = sign / jnp.linalg.norm(g) * (eye(9, dtype=g.dtype) - jnp.outer(hn, hn))
     C = jnp.matmul(jnp.matmul(J, C33, precision=_HI), J.T, precision=_HI)
     return H, 0.5 * (C + C.T)
 

@@ -56,9 +56,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import _validation as val
-from ._decomposition import det3, intrinsics, matmul, rays, solutions
+from ._decomposition import intrinsics, matmul, rays, solutions
 from ._eager import compiled_when_eager
-from ._linalg import adjugate
+from ._linalg import adjugate, det3
 from .status import Status
 
 __all__ = ["JointPoseInfo", "PoseInfo", "decompose_homography", "joint_pose", "rotation_vector"]

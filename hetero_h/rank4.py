@@ -17,7 +17,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import _validation as val
 from . import wlra
-from ._linalg import adjugate, singular_values
+from ._linalg import adjugate, diagonal, eye, singular_values, trace
 from ._linalg_extra import orth_complement, svd_thin
 from ._nullspace import null_vector, null_vector_and_singular_values
 from ._pair_matrix import (
@@ -365,8 +365,7 @@ def _balanced_frame(Hs, Cs, scale_from=None):
     frame `x/s`, `x′/s′` of [`translation_direction`][] (exact: `Cs_f = J C Jᵀ`, J the
     Jacobian of `h ↦ rep(D h)`), and `back = (s′, s′, 1)`; the frame is chosen from
     `scale_from` (default `Cs`)."""
-    d = jnp.sum(jnp.diagonal(jax.lax.stop_gradient(Cs if scale_from is None else scale_from), axis1=1, axis2=2),
-                axis=0)
+    d = jnp.sum(diagonal(jax.lax.stop_gradient(Cs if scale_from is None else scale_from)), axis=0)
     logv = jnp.log(jnp.stack([jnp.mean(d[np.array(b)]) for b in _BLOCKS]))
     u = jnp.asarray(_BALANCE, d.dtype) @ (-logv)
     e = jnp.round(u[:2] / np.log(2.0))
@@ -378,7 +377,7 @@ def _balanced_frame(Hs, Cs, scale_from=None):
     h = representatives(Hs).reshape(-1, 9) * k
     nrm = jnp.linalg.norm(h, axis=1, keepdims=True)
     hn = h / nrm
-    J = (jnp.eye(9, dtype=d.dtype) - hn[:, :, None] * hn[:, None, :]) * (k / nrm)[:, None, :]
+    J = (eye(9, dtype=d.dtype) - hn[:, :, None] * hn[:, None, :]) * (k / nrm)[:, None, :]
     Cf = jnp.einsum("kab,kbc,kdc->kad", J, Cs, J, precision=_HI)
     return hn.reshape(-1, 3, 3), 0.5 * (Cf + jnp.swapaxes(Cf, 1, 2)), jnp.stack([sp, sp, one])
 
@@ -483,15 +482,15 @@ def _two_plane_translation(h):
     H1, H2 = h[0].reshape(3, 3), h[1].reshape(3, 3)
     G = jnp.matmul(H2, adjugate(H1), precision=_HI)
     G = G / jnp.linalg.norm(G)
-    tr = jnp.trace(G)
+    tr = trace(G)
     c2 = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0] + G[0, 0] * G[2, 2] - G[0, 2] * G[2, 0] + G[1, 1] * G[2, 2] - G[1, 2] * G[2, 1]
     disc = jnp.maximum(tr**2 - 3.0 * c2, 0.0)
     roots = (tr + jnp.array([1.0, -1.0], G.dtype) * jnp.sqrt(disc)) / 3.0
-    eye = jnp.eye(3, dtype=G.dtype)
+    ident = eye(3, dtype=G.dtype)
     G0, r0 = jax.lax.stop_gradient(G), jax.lax.stop_gradient(roots)
-    s = jnp.stack([singular_values(G0 - r0[k] * eye) for k in range(2)])
+    s = jnp.stack([singular_values(G0 - r0[k] * ident) for k in range(2)])
     mu = jnp.where(s[0, 1] / s[0, 0] <= s[1, 1] / s[1, 0], roots[0], roots[1])
-    U = svd_thin(G - mu * eye)[0]
+    U = svd_thin(G - mu * ident)[0]
     return U[:, 0], jax.lax.stop_gradient(jnp.sqrt(disc))
 
 
@@ -524,7 +523,7 @@ def subspace_from_translation(
         raise ValueError("t must be non-zero")
     Hm = representatives(Hs).reshape(-1, 9).T
     t = t / jnp.linalg.norm(t)
-    Ut = jnp.kron(t[:, None], jnp.eye(3, dtype=t.dtype))
+    Ut = jnp.kron(t[:, None], eye(3, dtype=t.dtype))
     R = Hm - jnp.matmul(Ut, jnp.matmul(Ut.T, Hm, precision=_HI), precision=_HI)
     Ur, s, _ = svd_thin(R)
     d = Ur[:, 0]

@@ -47,7 +47,7 @@ from jaxtyping import Array, Float, Int
 
 from . import _validation as val
 from ._eager import compiled_when_eager, cut_leaves
-from ._linalg import adjugate, transfer_points
+from ._linalg import adjugate, eye, transfer_points
 from ._robust_kernels import (
     _distinct_ranks,
     _frame,
@@ -544,7 +544,7 @@ def _inlier_dlt(x, xp, inl):
 def _with_sigma(F: Fit, sigma, given):
     """`F` with its covariance, σ and point noise from the known σ (eq. 24) where `given`."""
     n = F.Xi.shape[1] // 4
-    Pi = jnp.broadcast_to(sigma**2 * jnp.eye(4, dtype=F.Xi.dtype), (n, 4, 4))
+    Pi = jnp.broadcast_to(sigma**2 * eye(4, dtype=F.Xi.dtype), (n, 4, 4))
     Xb = F.Xi.reshape(9, n, 4)
     cov = sigma**2 * jnp.einsum("kpa,lpa->kl", Xb, Xb, precision=_HI)
     cov = jnp.where(jnp.isfinite(F.H[0, 0]), 0.5 * (cov + cov.T), jnp.nan)

@@ -47,7 +47,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from . import _validation as val
-from ._linalg import block_diag, sqrt_psd
+from ._linalg import block_diag, eye, sqrt_psd
 from .geometry import homogeneous
 from .normalization import representative
 
@@ -370,8 +370,8 @@ def _rodrigues(axis, angle):
     a1, a2, a3 = axis
     z = jnp.zeros_like(a1)
     S = jnp.stack([jnp.stack([z, -a3, a2]), jnp.stack([a3, z, -a1]), jnp.stack([-a2, a1, z])])
-    eye = jnp.eye(3, dtype=axis.dtype)
-    return eye + jnp.sin(angle) * S + (1 - jnp.cos(angle)) * (S @ S)
+    ident = eye(3, dtype=axis.dtype)
+    return ident + jnp.sin(angle) * S + (1 - jnp.cos(angle)) * (S @ S)
 
 
 def _look_at(C, target):
@@ -563,7 +563,7 @@ def noise_covariance(n: int, *, sigma=None, sigmas=None, point_cov=None, dense: 
     kind, p = _noise_args(n, sigma, sigmas, point_cov, "noise_covariance")
     dtype = jnp.result_type(float)
     if kind == "sigma":
-        C = jnp.broadcast_to(p**2 * jnp.eye(4, dtype=dtype), (n, 4, 4))
+        C = jnp.broadcast_to(p**2 * eye(4, dtype=dtype), (n, 4, 4))
     elif kind == "sigmas":
         s1, s2 = p
         C = jnp.broadcast_to(jnp.diag(jnp.stack([s1, s1, s2, s2]) ** 2).astype(dtype), (n, 4, 4))
