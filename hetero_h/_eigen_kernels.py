@@ -156,9 +156,8 @@ def _iterate_scalar(N, v, steps: int):
     a = entries(N)
     tr = sum(a[i][i] for i in range(9))
     F = barrier(block_factor(a, SHIFT * jnp.finfo(N.dtype).eps * jnp.where(tr > 0, tr, 1.0)))
-    p = [v[i] for i in range(9)]
-    for _ in range(steps):
-        p = scaled(block_solve(F, p))
+    # a loop of a static trip count: one copy of the written-out solve in the program
+    p = jax.lax.fori_loop(0, steps, lambda _, p: scaled(block_solve(F, p)), [v[i] for i in range(9)])
     return jnp.stack(p)
 
 

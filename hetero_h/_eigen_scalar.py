@@ -170,9 +170,14 @@ def barrier(tree):
     return jax.lax.optimization_barrier(tree)
 
 
-#: inverse-iteration steps taken (unrolled) before the loop with its Ritz step and residual
-#: test; at typical noise (λ9/λ8 ≈ 1e-4) the start solve and 3 steps pass the test
+#: inverse-iteration steps taken before the loop with its Ritz step and residual test; at
+#: typical noise (λ9/λ8 ≈ 1e-4) the start solve and 3 steps pass the test
 FIXED_STEPS = 2
+
+
+def _step(F, p, q):
+    """One step of subspace inverse iteration on the pair `(p, q)` (lists of 9)."""
+    return _orthogonalised(block_solve(F, p), block_solve(F, q))
 
 
 @functools.partial(jax.jit, static_argnames="max_steps")
@@ -202,19 +207,17 @@ def smallest_eigenpairs(N: Float[Array, "9 9"], max_steps: int = MAX_STEPS):
     scale = jnp.where(tr > 0, tr, 1.0)
     F = barrier(block_factor(a, SHIFT * eps * scale))
     one = jnp.ones_like(tr)
-    p, q = _orthogonalised(block_solve(F, [one] * 9), block_solve(F, [one, -one] * 4 + [one]))
+    # the start solve on two sign patterns and the fixed steps: one loop of a static trip count
+    # (its counter stays unbatched under `vmap`), one copy of the solve in the program
     fixed = min(FIXED_STEPS, max_steps - 1)
-    for _ in range(fixed):
-        p, q = barrier((p, q))
-        p, q = _orthogonalised(block_solve(F, p), block_solve(F, q))
+    p, q = jax.lax.fori_loop(0, 1 + fixed, lambda _, pq: _step(F, *pq), ([one] * 9, [one, -one] * 4 + [one]))
     tol2 = (RESIDUAL * eps * scale) ** 2
 
     def cond(state):
         return (state[4] > tol2) & (state[5] < max_steps)
 
     def body(state):
-        p, q = _orthogonalised(block_solve(F, state[0]), block_solve(F, state[1]))
-        return (*_ritz(a, p, q), state[5] + 1)
+        return (*_ritz(a, *_step(F, state[0], state[1])), state[5] + 1)
 
     inf = jnp.full_like(tr, jnp.inf)
     state = jax.lax.while_loop(cond, body, (p, q, inf, inf, inf, jnp.asarray(fixed, jnp.int32)))

@@ -104,19 +104,6 @@ class _PlaneAnalysis(NamedTuple):
     V: Array  # (9, 9) V Vᵀ = C̃
 
 
-def _kron(fr: Frame):
-    """`K = T'⁻¹ ⊗ Tᵀ` (9, 9) of `fr` ([`Frame.pixel_map`][hetero_h.normalization.Frame.pixel_map]),
-    from its centroids and scales in a few operations: `T⁻¹ = [[l, 0, c₁], [0, l, c₂], [0, 0, 1]]`."""
-    dt = fr.c.dtype
-
-    def similarity(c, l):
-        top = jnp.concatenate([l * eye(2, dtype=dt), c[:, None]], axis=1)
-        return jnp.concatenate([top, jnp.asarray([[0.0, 0.0, 1.0]], dt)])
-
-    A, B = similarity(fr.cp, fr.lp), similarity(-fr.c / fr.l, 1 / fr.l)  # T'⁻¹, T
-    return (A[:, None, :, None] * B.T[None, :, None, :]).reshape(9, 9)
-
-
 def _tangent_map(K, g):
     """`R` (9, 9), the Jacobian of `rep(K h)` at `K h = g` (9,): eq. 25 and the sign of
     [`_representative`][] after `K` (`_noise_jacobian.pixel_map`)."""
@@ -147,7 +134,7 @@ def _plane_analysis(x, xp, L, mask, joint: Frame) -> _PlaneAnalysis:
     ok = status == val.Status.OK
     frame, Ht = Frame(mo.c, mo.l, mo.cp, mo.lp), v9.reshape(3, 3)
     H = jnp.where(ok, _representative(frame.to_pixels(Ht)), jnp.nan)
-    Kr = _kron(Frame((mo.c - joint.c) / joint.l, mo.l / joint.l, (mo.cp - joint.cp) / joint.lp, mo.lp / joint.lp))
+    Kr = Frame((mo.c - joint.c) / joint.l, mo.l / joint.l, (mo.cp - joint.cp) / joint.lp, mo.lp / joint.lp).pixel_map()
     gr = jnp.matmul(Kr, v9, precision=_HI)
     ht = jnp.where(ok, _representative(gr.reshape(3, 3)).reshape(9), jnp.nan)
     # the weights and the noise level are held constant under differentiation (their data
@@ -197,6 +184,7 @@ def _joint_frame(x, xp, mask) -> Frame:
     return Frame.of(x.reshape(-1, 2), xp.reshape(-1, 2), mask.reshape(-1))
 
 
+@jax.jit
 def _det_sign(H):
     """`±1`, the sign of `det H` (3, 3) from the triple product of its rows (not differentiated)."""
     return jnp.where(det3(jax.lax.stop_gradient(H)) < 0, -1.0, 1.0).astype(H.dtype)
@@ -293,6 +281,7 @@ class _Gauge(eqx.Module):
     NY: Array  # (6, 5)
 
     @staticmethod
+    @jax.jit
     def make(b, A):
         b0 = b / jnp.linalg.norm(b)
         Nb = householder_basis(b0)

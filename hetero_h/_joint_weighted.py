@@ -64,7 +64,7 @@ def _hemisphere(k, dtype):
 def _top_eigen(S):
     """`(tr S − λ_max, unit eigenvector)` of a small PSD `S` by 8 power iterations from its
     column of largest diagonal entry."""
-    v = S[:, jnp.argmax(diagonal(S))]
+    v = jnp.matmul(S, jax.nn.one_hot(jnp.argmax(diagonal(S)), S.shape[0], dtype=S.dtype), precision=_HI)
 
     def body(_, v):
         v = S @ v
@@ -79,6 +79,7 @@ def _rank1_fit(Q):
     return _top_eigen(jnp.matmul(Q, Q.T, precision=_HI))
 
 
+@jax.jit
 def _start_from_b(b, ht):
     """`(A, b)` for a direction `b`: `A = N_b Y` with `Y` the rank-1 fit of the `N_bᵀ H̃_i`
     (every `H̃_i ∝ A + b w_iᵀ` projects to a multiple of `N_bᵀ A`)."""
@@ -107,9 +108,9 @@ def _grid_starts(ht, k_grid: int, n_starts: int):
     picks = []
     cos_sep = np.cos(np.deg2rad(20.0))
     for _ in range(n_starts):
-        i = jnp.argmin(r)
-        picks.append(B[i])
-        r = jnp.where(jnp.abs(B @ B[i]) > cos_sep, jnp.inf, r)
+        b = jnp.matmul(jax.nn.one_hot(jnp.argmin(r), k_grid, dtype=B.dtype), B, precision=_HI)
+        picks.append(b)
+        r = jnp.where(jnp.abs(B @ b) > cos_sep, jnp.inf, r)
     return jnp.stack(picks)
 
 

@@ -126,6 +126,7 @@ class Moments(NamedTuple):
     amax2: Array
 
 
+@jax.jit
 def normalized_moments(x: Float[Array, "n 2"], xp: Float[Array, "n 2"], mask=None) -> Moments:
     """The normalised DLT's normal matrix from the pixel points in two passes: the centroids
     (and the largest |coordinate|), then the 24 moments of [`normal_matrix`][] (and the

@@ -9,6 +9,8 @@ CPU), and nothing here calls LAPACK (the whole search runs inside `jit(vmap)`). 
 built so: `docs/design.md` ("Robust search").
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,6 +115,7 @@ def _sample_ok(p, q):
     return ~jnp.any(flat) & jnp.all(pos == pos[0])
 
 
+@functools.partial(jax.jit, static_argnames="error")
 def _sq_errors(Hn, xn, xpn, scales, error):
     """Squared errors in pixels² (n,) of `Hn` (normalised frame) for every point.
 

@@ -501,7 +501,7 @@ def planes(planes, *, min_points: int = 4, min_planes: int = 1, route: str | Non
         pad = lambda a: jnp.concatenate([a.astype(dtype), jnp.zeros((n_max - a.shape[0], 2), dtype)])  # noqa: E731
         x = jnp.stack([pad(a) for a, _ in pairs])
         xp = jnp.stack([pad(b) for _, b in pairs])
-        mask = jnp.stack([jnp.arange(n_max) < a.shape[0] for a, _ in pairs])
+        mask = jnp.asarray(np.arange(n_max)[None, :] < np.array([a.shape[0] for a, _ in pairs])[:, None])
     if m < min_planes:
         raise ValueError(f"{m} plane(s) given; at least {min_planes} are needed{where}")
     z = jnp.zeros((), x.dtype)

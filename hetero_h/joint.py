@@ -297,7 +297,8 @@ def _status(method, plane_status, Hs, status):
     if method == "independent":  # planes are separate: only the failed ones are NaN
         return jnp.max(plane_status).astype(jnp.int32)
     bad = plane_status != val.Status.OK
-    status = jnp.where(jnp.any(bad), plane_status[jnp.argmax(bad)], status).astype(jnp.int32)
+    first = jnp.arange(bad.shape[0]) == jnp.argmax(bad)  # the first failed plane (a one-hot: no gather)
+    status = jnp.where(jnp.any(bad), jnp.sum(jnp.where(first, plane_status, 0)), status).astype(jnp.int32)
     return jnp.where(jnp.all(jnp.isfinite(Hs)) | (status != val.Status.OK), status,
                      val.Status.NONFINITE_RESULT).astype(jnp.int32)
 

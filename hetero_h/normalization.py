@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _validation as val
-from ._linalg import det3
+from ._linalg import det3, eye
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -47,14 +47,13 @@ def fill_masked(x: Float[Array, "n 2"], mask, c) -> Float[Array, "n 2"]:
 
 
 def _transform(c, l, inverse: bool):
-    """`T` (3, 3) of the view with centroid `c` and scale `l`, or `T⁻¹` in closed form."""
+    """`T` (3, 3) of the view with centroid `c` and scale `l`, or `T⁻¹` in closed form
+    (`[[l I, c], [0, 1]]`), from two concatenations (a stack of nine scalars lowers to ~25
+    operations, in every program that maps a frame, issue 24)."""
     l = jnp.where(l > 0, l, jnp.nan)  # coincident points under jit: NaN, not a singular T⁻¹
-    one, zero = jnp.ones_like(l), jnp.zeros_like(l)
-    if inverse:
-        rows = [[l, zero, c[0]], [zero, l, c[1]], [zero, zero, one]]
-    else:
-        rows = [[1 / l, zero, -c[0] / l], [zero, 1 / l, -c[1] / l], [zero, zero, one]]
-    return jnp.stack([jnp.stack(r) for r in rows])
+    s, t = (l, c) if inverse else (1 / l, -c / l)
+    top = jnp.concatenate([s * eye(2, dtype=c.dtype), t[:, None]], axis=1)
+    return jnp.concatenate([top, eye(3, dtype=c.dtype)[2:]])
 
 
 class Frame(eqx.Module):

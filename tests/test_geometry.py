@@ -126,10 +126,12 @@ def test_jit_and_vmap_agree_with_eager():
     Hs = np.stack([s[0] for s in scenes])
     X = np.stack([s[1] for s in scenes])
     XP = np.stack([s[2] for s in scenes])
+    # to rounding: the symmetric transfer error maps through H⁻¹ (its adjugate), where eager and
+    # fused arithmetic differ by ~cond(H)·eps (measured 1.8e-13 relative)
     for f in ERRORS.values():
         eb = jax.jit(jax.vmap(f))(Hs, X, XP)
         for k in range(3):
-            np.testing.assert_allclose(eb[k], f(Hs[k], X[k], XP[k]), rtol=1e-13)
+            np.testing.assert_allclose(eb[k], f(Hs[k], X[k], XP[k]), rtol=1e-12)
 
 
 def test_singular_H_gives_nonfinite_not_wrong_numbers():
