@@ -5,10 +5,10 @@ Two kinds of helper live here, and which one a caller takes is a design choice:
 
 - **Written out** ([`cholesky`][], [`lower_solve`][], [`upper_solve_t`][], [`inv2`][],
   [`adjugate`][], [`det3`][], [`diagonal`][], [`trace`][], [`solve_small`][],
-  [`householder_basis`][], [`block_diag`][], [`mv`][], [`mm`][]): closed forms and elementwise arithmetic on the trailing matrix axes, no LAPACK
-  call. Under `jax.vmap` they stay elementwise array operations over the batch. Batched LAPACK
-  kernels (`cholesky`, `eigh`, `svd`, `inv`, dense solves) on the jax 0.10.2 CPU backend split
-  their batch over the intra-op thread pool and can wait on each other forever (see
+  [`householder_basis`][], [`block_diag`][], [`mv`][], [`mm`][]): closed forms and
+  elementwise arithmetic on the trailing matrix axes, no LAPACK call. Under `jax.vmap` they
+  stay elementwise array operations over the batch. Batched LAPACK kernels (`cholesky`,
+  `eigh`, `svd`, `inv`, dense solves) on the jax 0.10.2 CPU backend split their batch over the intra-op thread pool and can wait on each other forever (see
   `hetero_h._jaxcompat`), and a tiny factorisation per instance costs far more as a kernel call
   than as its arithmetic. Keep these in scalar form.
 - **LAPACK for one instance, written out under `vmap`** ([`spd_solve`][], [`pinv_perp`][]):
@@ -179,11 +179,10 @@ def _solve_small_jvp(primals, tangents):
     (S, v), (dS, dv) = primals, tangents
     adj, det = _adjugate_det(S)
     x = mv(adj, v) / det
-    rhs = dv if isinstance(dS, SymbolicZero) else (
-        -mv(dS, x) if isinstance(dv, SymbolicZero) else dv - mv(dS, x))
-    if isinstance(rhs, SymbolicZero):
-        return x, jnp.zeros_like(x)
-    return x, mv(adj, rhs) / det
+    rhs = None if isinstance(dv, SymbolicZero) else dv  # v̇ − Ṡ x, without its symbolic zeros
+    if not isinstance(dS, SymbolicZero):
+        rhs = -mv(dS, x) if rhs is None else rhs - mv(dS, x)
+    return x, jnp.zeros_like(x) if rhs is None else mv(adj, rhs) / det
 
 
 solve_small.defjvp(_solve_small_jvp, symbolic_zeros=True)
