@@ -28,13 +28,6 @@ from ._linalg import (
     trace,
 )
 
-# Small products written as broadcast-multiply-and-sum (`fused=True`): for a few planes XLA fuses
-# them with their neighbours, where a `dot` per tiny product is a kernel call of its own (on CPU
-# about a microsecond each, most of the weighted fit's residual). For many planes the fused sums
-# become slow reduction kernels (slower than batched `dot`s, `docs/design.md`), so the plane count
-# decides (`_FUSED_MAX_PLANES`). Float64 either way; the same values to rounding.
-_FUSED_MAX_PLANES = 16
-
 
 class _FitResult(NamedTuple):
     """A route's fit (`joint._run`): pixel-frame homographies and their first-order covariance
@@ -125,7 +118,7 @@ class _PlaneFit(NamedTuple):
     u: Array  # (4,) (μ, ω)
 
 
-def _plane_fit(A, b, ht, W, fused=True) -> _PlaneFit:
+def _plane_fit(A, b, ht, W) -> _PlaneFit:
     """One plane for fixed `(A, b)`, in closed form: `g = μ A + b ωᵀ` (4 unknowns `u = (μ, ω)`)
     minimising `‖W (h̃ − g)‖²` subject to `h̃ᵀ g = 1` (the model in the tangent plane of `h̃`).
     With `y = W h̃` (0 at the data, since `W h̃ = 0`, but not under differentiation: `W` is held
@@ -133,10 +126,10 @@ def _plane_fit(A, b, ht, W, fused=True) -> _PlaneFit:
     `cᵀ u = 1`: `u = c/‖c‖² + N_c v` with `N_c` (4, 3) an orthonormal basis of `c⊥` and `v` the
     least-squares solution of `(Z N_c) v ≈ y − Z c/‖c‖²` (3×3 normal equations, closed form).
     This stays well conditioned at consistent data, where `Z` has a null vector (the exact
-    model) and `Zᵀ Z` is singular. Returns `r = y − Z u` and `u`. `fused`: how the
-    small products are formed (`_linalg.mv`)."""
-    mvf = functools.partial(mv, fused=fused)
-    mmf = functools.partial(mm, fused=fused)
+    model) and `Zᵀ Z` is singular. Returns `r = y − Z u` and `u`. The small products are
+    `dot`s (`_linalg.mv`'s `fused=False`): fewer ops than fused sums, and no slower."""
+    mvf = functools.partial(mv, fused=False)
+    mmf = functools.partial(mm, fused=False)
     WB = mvf(jnp.swapaxes(W.reshape(-1, 3, 3), 1, 2), b)  # W (b ⊗ I₃), row-major vec
     Z = jnp.concatenate([mvf(W, A.reshape(9))[:, None], WB], axis=1)
     c = jnp.concatenate([jnp.sum(ht * A.reshape(9))[None], jnp.sum(b[:, None] * ht.reshape(3, 3), axis=0)])
@@ -161,8 +154,7 @@ def _weighted_residuals(p, args):
     wherever it is traced (issue 24)."""
     gauge, ht, W = args
     A, b = gauge.ab(p)
-    fused = ht.shape[0] <= _FUSED_MAX_PLANES
-    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi, fused).r)(ht, W).reshape(-1)
+    return jax.vmap(lambda h, Wi: _plane_fit(A, b, h, Wi).r)(ht, W).reshape(-1)
 
 
 class _Solve(NamedTuple):
@@ -216,6 +208,11 @@ def _cost(r):
     return jnp.where(jnp.all(jnp.isfinite(r)), _sq(r), jnp.inf)
 
 
+#: A bound on the rounding of the cost `‖r‖²` near a minimum, in units of `eps ‖r‖²`, with a
+#: margin of ~10 over the noise of its change between two nearby points (`_damped_gauss_newton`).
+_COST_ROUNDING = 64.0
+
+
 def _damped_gauss_newton(fn, y0, args, max_steps, rtol, atol, gn_steps) -> _LoopOut:
     """Gauss–Newton for at most `gn_steps` steps, kept when it converged to a finite cost no
     larger than the start's; otherwise (or with `gn_steps = 0`) Levenberg–Marquardt from `y0`
@@ -225,7 +222,11 @@ def _damped_gauss_newton(fn, y0, args, max_steps, rtol, atol, gn_steps) -> _Loop
     Step for step the iterates of optimistix's `GaussNewton` and `LevenbergMarquardt` (its
     `ClassicalTrustRegion` and `DampedNewtonDescent`) with the normal equations solved by
     [`hetero_h._linalg.spd_solve`][], to rounding: the Cauchy termination test (max norm) on
-    the last accepted step and its change of residual, the status of the last phase run (`OK`,
+    the last accepted step and its change of residual. One addition: a rejected step below the
+    parameter tolerance whose predicted and actual changes of the cost are within the cost's
+    rounding (`_COST_ROUNDING`) also ends the solve, at the last accepted point: there the
+    cost no longer resolves the step, and optimistix's trust region would shrink on rounding
+    noise for many steps (`benchmarks/README.md`, stop 36). The status of the last phase run (`OK`,
     `MAX_STEPS` when its bound was hit, `NONFINITE_RESULT` when an accepted point or a step
     was not finite) and the steps of both phases. The value is differentiable through the implicit
     function theorem (`_at_minimum`), and so are `r` and `J` (`_at_solution`)."""
@@ -249,10 +250,8 @@ def _damped_gauss_newton(fn, y0, args, max_steps, rtol, atol, gn_steps) -> _Loop
         return _Loop(y0s, zero_r, zero_J, y0s, jnp.ones((), dt), jnp.array(True), lm, jnp.zeros((), jnp.int32),
                      k_gn, jnp.array(False), ~jnp.all(jnp.isfinite(y0s)), c0, jnp.array(False))
 
-    def cauchy(y, dy, r, dr):
-        y_ok = jnp.max(jnp.abs(dy) / (atol + rtol * jnp.abs(y))) < 1
-        r_ok = jnp.max(jnp.abs(dr) / (atol + rtol * jnp.abs(r))) < 1
-        return y_ok & r_ok
+    def small(d, v):  # optimistix's Cauchy test of one quantity (max norm)
+        return jnp.max(jnp.abs(d) / (atol + rtol * jnp.abs(v))) < 1
 
     def body(s: _Loop) -> _Loop:
         nonfinite = ~jnp.all(jnp.isfinite(s.y))  # optimistix tests the point accepted before the step
@@ -265,7 +264,12 @@ def _damped_gauss_newton(fn, y0, args, max_steps, rtol, atol, gn_steps) -> _Loop
         good = (df < 0.99 * pred) & (pred < 0) & ~s.first
         mul = jnp.where(accept, jnp.where(good, 3.5, 1.0), 0.25).astype(dt)
         step_size = jnp.where(s.lm, mul * s.step_size, s.step_size)
-        terminate = accept & cauchy(s.y_eval, dy, r_e, r_e - s.r)
+        # converged: an accepted step passes the Cauchy test (its size and its change of
+        # residual), or a rejected step passes it in size and its predicted and actual changes
+        # of the cost are within the cost's rounding (`_COST_ROUNDING`)
+        y_ok = small(dy, s.y_eval)
+        unresolved = jnp.maximum(-pred, jnp.abs(df)) <= _COST_ROUNDING * jnp.finfo(dt).eps * _sq(s.r)
+        terminate = jnp.where(accept, y_ok & small(r_e - s.r, r_e), unresolved & y_ok)
         y, r, J = (jnp.where(accept, a, b) for a, b in ((s.y_eval, s.y), (r_e, s.r), (J_e, s.J)))
         c0 = jnp.where(s.first & ~s.lm, _cost(r_e), s.c0)
         # the next point: (Jᵀ J + λ I) δ = Jᵀ r, λ = 0 for Gauss–Newton
@@ -433,13 +437,13 @@ def _fit_weighted(ht, W, starts, sig2, max_steps, rtol, atol) -> _WeightedFit:
     return _WeightedFit(gauge, best.status, best.steps, best.cost, tried)
 
 
-def _plane_out(gauge, p, h, Wi, Tpi, T, fused=True):
+def _plane_out(gauge, p, h, Wi, Tpi, T):
     """`((r_i, out_i), (out_i, u_i))`: the reduced residual (9,) and the pixel-frame
     representative (9,) of one plane as functions of the gauge parameters `p` and the
     joint-frame estimate `h̃_i`, and (for `jacfwd`'s `has_aux`) the representative and the
     eliminated `(μ_i, ω_i)` (4,)."""
     A, b = gauge.ab(p)
-    r, u = _plane_fit(A, b, h, Wi, fused)
+    r, u = _plane_fit(A, b, h, Wi)
     out = _to_frame(_plane_model(A, b, u), Tpi, T)
     return (r, out), (out, u)
 
@@ -468,11 +472,10 @@ def _weighted_cov(gauge, ht, W, V, Tpi, T) -> _CovFactors:
     representatives and `(μ_i, ω_i)` come from the same trace (`jacfwd`'s `has_aux`).
     """
     p = jnp.zeros(7, ht.dtype)
-    fused = ht.shape[0] <= _FUSED_MAX_PLANES
 
     def blocks(h, Wi, Vi):
         ((Jp, Jh), (Ep, Eh)), (out, u) = jax.jacfwd(_plane_out, argnums=(1, 2), has_aux=True)(
-            gauge, p, h, Wi, Tpi, T, fused)
+            gauge, p, h, Wi, Tpi, T)
         return Jp, jnp.matmul(Jh, Vi, precision=_HI), Ep, jnp.matmul(Eh, Vi, precision=_HI), out, u
 
     J, DV, E, F, out, u = jax.vmap(blocks)(ht, W, V)

@@ -29,7 +29,6 @@ from ._decomposition import rays, solutions
 from ._joint_frame import _HI, _joint_frame, _Prepared, _representative
 from ._joint_ml import _ml_residuals, _MLData
 from ._joint_weighted import (
-    _FUSED_MAX_PLANES,
     GN_STEPS,
     _FitResult,
     _gauss_newton_or_lm,
@@ -194,14 +193,13 @@ def _weighted_pose(gauge: _PoseGauge, ht, W, V, max_steps, rtol, atol) -> _PoseF
     with `J_i = ∂r_i/∂p`, `D_i = ∂r_i/∂h̃_i`, `S = Σ J_iᵀJ_i`, `P_k = S⁻¹ J_kᵀ D_k V_k`,
     `Δp = −Σ_k P_k ζ_k` and `ΔN_i = (∂N_i/∂p) Δp + (∂N_i/∂h̃_i) V_i ζ_i` (`ζ` white)."""
     m = ht.shape[0]
-    fused = m <= _FUSED_MAX_PLANES
 
     sol = _gauss_newton_or_lm(_weighted_residuals, jnp.zeros(5, ht.dtype), (gauge, ht, W), max_steps, rtol, atol)
     p = sol.value
 
     def plane(p_, h, Wi):
         A, b = gauge.ab(p_)
-        r, u = _plane_fit(A, b, h, Wi, fused)
+        r, u = _plane_fit(A, b, h, Wi)
         w = u[1:] / u[0]
         return r, gauge.normal(p_, w), w
 

@@ -569,6 +569,24 @@ def test_grid_residual_equals_the_rank1_fit(noisy):
     assert grid[np.argmin(np.abs(B @ pick - 1.0))] == grid.min()
 
 
+def test_ml_stops_when_the_cost_cannot_resolve_the_step(scene):
+    """"ml"'s Levenberg–Marquardt stops at the minimum the cost resolves: a step below the
+    parameter tolerance whose predicted and actual cost changes are rounding
+    (`_joint_weighted._COST_ROUNDING`) ends the solve, where the trust region used to shrink on
+    that noise until the step's change of residual passed the test too. Measured on these 10
+    draws: 7–11 "ml" steps after the weighted fit's with the rule, 7–38 (five above 12)
+    without it; the fits are OK and agree with "weighted" to first order."""
+    extra = []
+    for s in range(10):
+        data = _padded(*scene.noisy(jax.random.key(50 + s), sigma=0.7))
+        Hw, iw = joint.joint_homographies(data, method="weighted", return_info=True)
+        Hm, im = joint.joint_homographies(data, method="ml", return_info=True)
+        assert int(im.status) == hh.Status.OK
+        assert _err(Hm, Hw) < 1e-2  # σ = 0.7 px: the two differ by O(σ²)
+        extra.append(int(im.steps) - int(iw.steps))
+    assert max(extra) <= 12, extra
+
+
 def test_gauss_newton_falls_back_to_levenberg_marquardt():
     """`log y = 1` from y = 10: the undamped Gauss–Newton step overshoots to y < 0 (NaN), so
     Levenberg–Marquardt from the start is used; a benign problem keeps the Gauss–Newton result."""
