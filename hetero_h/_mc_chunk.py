@@ -35,10 +35,16 @@ def _draw_block(noise, key, first, x, xp, count: int):
     return jax.vmap(noise, in_axes=(0, None, None))(keys, x, xp)
 
 
-def _block_moments(estimator, noisy, valid, ref, align, samples: bool):
+#: Chunks of at most this many trials (on one device) are estimated trial by trial (`_evaluate`).
+MAP_MAX_TRIALS = 16
+
+
+def _block_moments(estimator, noisy, valid, ref, align, samples: bool, mapped: bool = False):
     """Estimates of a block of trials and the count, mean and central sums of the finite ones
-    among `valid` (about the block's own mean, two passes), and which valid ones failed."""
-    Y = jax.vmap(lambda a, b: ravel_pytree(estimator(a, b))[0])(*noisy)  # (block, d)
+    among `valid` (about the block's own mean, two passes), and which valid ones failed.
+    `mapped`: the one-instance estimator in a `lax.map` over the trials, not its `vmap`."""
+    one = lambda a, b: ravel_pytree(estimator(a, b))[0]  # noqa: E731
+    Y = jax.lax.map(lambda ab: one(*ab), noisy) if mapped else jax.vmap(one)(*noisy)  # (block, d)
     flip = align & (jnp.matmul(Y, ref.astype(Y.dtype), precision=_HI) < 0)
     Y = jnp.where(flip[:, None], -Y, Y)
     ok = valid & jnp.all(jnp.isfinite(Y), axis=1)
@@ -67,9 +73,15 @@ def _evaluate(estimator, noisy, n_valid, ref, align, samples: bool):
     A separate executable from `_draw`: fused with the random-number generation into one XLA
     program, the estimator ran slower on CPU (`docs/design.md`).
     `ref` (d,) and `align` (bool) are traced, so runs that differ only there share a compilation.
+    A chunk of at most `MAP_MAX_TRIALS` trials runs the one-instance estimator trial by trial
+    (`lax.map`), a larger one its `vmap`: the one-instance programs use the LAPACK kernels and
+    are several times smaller than the batched rules' written-out solvers, and for a few
+    trials compilation, not the run, is the cost (`docs/design.md`). The sharded chunk keeps
+    `vmap` on every device (no LAPACK call on several CPU devices).
     """
     chunk = jax.tree_util.tree_leaves(noisy)[0].shape[0]
-    return _block_moments(estimator, noisy, jnp.arange(chunk) < n_valid, ref, align, samples)
+    return _block_moments(estimator, noisy, jnp.arange(chunk) < n_valid, ref, align, samples,
+                          mapped=chunk <= MAP_MAX_TRIALS)
 
 
 def chunk_on_device(estimator, noise, key, start, n_valid, x, xp, ref, align, chunk: int, samples: bool):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import hetero_h
+from hetero_h import _mc_chunk
 from hetero_h import montecarlo as mc
 from hetero_h._mc_result import StreamingMoments
 
@@ -68,6 +69,11 @@ def test_moments_equal_numpy_on_stored_samples():
     np.testing.assert_allclose(r.se_mean(), np.sqrt(np.diag(np.cov(r.samples.T)) / 500), rtol=1e-10)
     np.testing.assert_allclose(r.bias, r.samples.mean(0) - H_VEC, atol=1e-12)
     assert r.unravel(jnp.asarray(r.mean)).shape == (9,)
+    # a chunk of at most MAP_MAX_TRIALS trials runs the one-instance estimator trial by trial
+    # (LAPACK), a larger one its vmap (the written-out batched solvers): the same trials to rounding
+    small = mc.run(est_ndlt, X, XP, mc.iid(SIGMA), trials=20, key=jax.random.key(1),
+                   chunk_size=_mc_chunk.MAP_MAX_TRIALS, store_samples=True, progress=False)
+    np.testing.assert_allclose(small.samples, r.samples[:20], rtol=0, atol=1e-12)
 
 
 def test_streaming_merge_is_exact_with_large_offsets():
