@@ -667,29 +667,40 @@ def _robust_checks(x, xp, *, key=None, sigma=None, method="msac", threshold=None
              error, sigma_max, min_inliers, x.dtype, host=True)
 
 
-def _robust_unpadded(out, n):
-    return cut_leaves(out, n, _robust_point_leaves)
+def _entry_unpadded(out, n):
+    return cut_leaves(out, n, _entry_point_leaves)
 
 
-def _robust_point_leaves(path):
-    """The per-point leaves of `(H, inliers[, info])` ([`cut_leaves`][]): `inliers` and the
-    per-point leaves of `info.fit`."""
+def _entry_point_leaves(path):
+    """The per-point leaves of [`_robust_entry`][]'s `(H, inliers, info, valid, settings, at_cap)`
+    ([`cut_leaves`][]): `inliers`, `valid` and the per-point leaves of `info.fit`."""
     if len(path) == 1:
-        return _first_points if getattr(path[0], "idx", None) == 1 else None
+        return _first_points if getattr(path[0], "idx", None) in (1, 3) else None
     return _fit_point_leaves(path[2:]) if getattr(path[1], "name", None) == "fit" else None
 
 
-def _robust_accepted(out):
-    """A compiled result stands when it has a model (OK or MAX_STEPS: the eager route returns
-    those too); anything else is recomputed eagerly for its message. Without `return_info`
-    (no status in the output) the model must be finite. (The two settings are two programs:
-    the info's fit costs several times the search, see Local optimisation.)"""
-    if len(out) > 2:
-        return int(out[2].status) in (val.Status.OK, val.Status.MAX_STEPS)
-    return bool(np.all(np.isfinite(np.asarray(out[0]))))
+def _returned(out):
+    """Every compiled result of [`_robust_entry`][] stands: the eager messages are made from it
+    ([`_report`][]), so a refused pair is not searched again op by op."""
+    return True
 
 
-@compiled_when_eager(checks=_robust_checks, unpad=_robust_unpadded, accept=_robust_accepted)
+@compiled_when_eager(checks=_robust_checks, unpad=_entry_unpadded, accept=_returned)
+def _robust_entry(x, xp, *, key, sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
+            mask, return_info, error, sigma_max, min_inliers, throw):
+    """The traced body of [`robust_homography`][]: `(H, inliers, info, valid, settings,
+    at_cap)`, everything its eager messages need (the kept points `valid`, the traced settings
+    and whether σ̂ sits at its cap), so that an eager call is one compiled program also when
+    the pair is refused. `throw` only tells `_eager` whether the host checks run (`False`:
+    never raise for a value)."""
+    del throw
+    x, xp, key, valid = _inputs(x, xp, key, mask)
+    cfg, settings = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
+                             local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
+    H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
+    return H, inliers, info, valid, settings, _at_cap(settings, cfg, info.sigma**2)
+
+
 def robust_homography(
     x: Float[Array, "n 2"],
     xp: Float[Array, "n 2"],
@@ -747,23 +758,23 @@ def robust_homography(
     `(H, inliers, info)`; under `jit`/`vmap` read `info.status`.
     """
     throw = val.throw_arg(throw)
-    x, xp, key, valid = _inputs(x, xp, key, mask)
-    cfg, settings = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
-                       local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
-    H, inliers, info = _robust(x, xp, key, valid, settings, cfg)
+    H, inliers, info, valid, settings, at_cap = _robust_entry(
+        x, xp, key=key, sigma=sigma, method=method, threshold=threshold, confidence=confidence,
+        max_hypotheses=max_hypotheses, batch=batch, local_optimization=local_optimization, mask=mask,
+        return_info=return_info, error=error, sigma_max=sigma_max, min_inliers=min_inliers, throw=throw)
     if val.is_concrete(info.status) and throw is not False:
-        _report(info, settings, cfg, (x, xp, valid), return_info and throw is None, throw)
+        _report(info, settings, at_cap, (x, xp, valid), return_info and throw is None, throw)
     out = (H, inliers, info) if return_info else (H, inliers)
     return val.error_if_not_ok(out, info.status, throw, "robust_homography")
 
 
-def _report(info: RobustInfo, settings: _Settings, cfg: _Config, points, lenient: bool, throw=None):
+def _report(info: RobustInfo, settings: _Settings, at_cap, points, lenient: bool, throw=None):
     """The eager messages of [`robust_homography`][] from a concrete `info`: a `ValueError`
     for no consistent model (a `RuntimeWarning` when `lenient`: `return_info` with the default
     `throw`) and, unless `lenient`, for no consensus and a degenerate configuration; with
     `throw=True` also for a non-finite kept point and a `RuntimeError` for MAX_STEPS. `points`:
     `(x, xp, valid)` as the program took them; their distinct matches are counted on the host,
-    and only for a status other than OK."""
+    and only for a status other than OK. `at_cap`: whether σ̂ sits at its cap ([`_at_cap`][])."""
     st = int(info.status)
     if st == val.Status.OK:
         return
@@ -773,7 +784,7 @@ def _report(info: RobustInfo, settings: _Settings, cfg: _Config, points, lenient
     instead = ("Pass throw=False and return_info=True" if throw else "Pass return_info=True") + " to get the status instead"
     if st == val.Status.NO_CONSENSUS and int(info.n_inliers) >= k_min:
         why = (f"σ̂ = {float(info.sigma):.3g} px reached its cap sigma_max = {float(settings.sigma_max):.3g}"
-               if bool(_at_cap(settings, cfg, info.sigma**2)) else
+               if bool(at_cap) else
                "the final fit does not keep its own inliers (most beyond its threshold, or not a "
                "self-consistent set), or its inliers do not determine it (in one view within the noise of "
                "one line, or of one point for all but a few of them)")

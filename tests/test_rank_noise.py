@@ -81,7 +81,9 @@ def test_rank_statistic_is_calibrated_on_parallel_planes(m):
         Hs, C = _joint_frame_inputs(x, xp, jnp.asarray(sigma))
         return _chi2(Hs, C, 2)
 
-    chi2, status = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(7), 200))
+    # one draw at a time (`lax.map`): the one-instance program compiles several times faster than
+    # the vmapped one, and 200 draws run in well under a second either way
+    chi2, status = jax.jit(lambda k: jax.lax.map(one, k))(jax.random.split(jax.random.PRNGKey(7), 200))
     assert np.all(np.asarray(status) == Status.OK)
     dof = rank_dof(m, 2)
     assert dof == 7 * (m - 2)

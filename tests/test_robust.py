@@ -161,6 +161,23 @@ def test_all_outliers_say_so():
         robust.robust_homography(x, xp, key=jax.random.key(1), sigma=SIGMA)
 
 
+def test_refusal_is_reported_from_the_compiled_program():
+    """An eager call that is refused raises from the compiled program's own outputs
+    (`robust._robust_entry` returns what the messages need): another point count in the same
+    bucket (200 and 190 → 256) compiles nothing and searches nothing op by op (the jitted
+    search `_robust` gains no cached program; before, each refused n compiled it anew, ~6 s)."""
+    s = scenes()
+    x, xp = jnp.asarray(s["ox"][0]), jnp.asarray(s["oxp"][0])
+    with pytest.raises(ValueError, match="no consensus"):
+        robust.robust_homography(x, xp, key=jax.random.key(1), sigma=SIGMA)
+    sizes = {k: p._cache_size() for k, p in robust._robust_entry.programs.items()}
+    searched = robust._robust._cache_size()
+    with pytest.raises(ValueError, match="no consensus: the best model has"):
+        robust.robust_homography(x[:190], xp[:190], key=jax.random.key(1), sigma=SIGMA)
+    assert robust._robust._cache_size() == searched
+    assert {k: p._cache_size() for k, p in robust._robust_entry.programs.items()} == sizes
+
+
 def test_bad_input():
     s = scenes()
     with pytest.raises(ValueError, match="at least 5"):
