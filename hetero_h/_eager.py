@@ -169,12 +169,15 @@ def _eye_blocks(a):
     return np.eye(a.shape[-1], dtype=a.dtype)
 
 
-def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
+def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, takes_throw=True):
     """Decorator: eager calls of the function run its host `checks(*args, **kwargs)` and then one
     cached compiled program (module docstring); `accept(out)` decides whether the compiled
     result stands (default [`sound`][]) or the call is repeated eagerly. `unpad(out, n)`:
     pad the two leading point arrays to [`bucket`][] sizes and cut the result back;
-    `per_point`: names of (n, ...) keyword arrays padded alongside (identity blocks)."""
+    `per_point`: names of (n, ...) keyword arrays padded alongside (identity blocks).
+    `takes_throw=False`: the `throw` keyword only tells the wrapper whether the host checks run
+    and is not passed on (the function's program does not depend on it: one program for every
+    `throw`)."""
     per_point = {name: _eye_blocks for name in (per_point or ())}
 
     def deco(fn):
@@ -196,6 +199,8 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None):
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
             lenient = kwargs.get("throw") is False  # never raise for a value: the compiled result stands
+            if not takes_throw:
+                kwargs = {k: v for k, v in kwargs.items() if k != "throw"}
             if not is_concrete(args, kwargs) or any(_is_static(a) for a in args):
                 return fn(*args, **kwargs)
             if not (_enabled() or lenient):

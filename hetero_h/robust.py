@@ -685,15 +685,14 @@ def _returned(out):
     return True
 
 
-@compiled_when_eager(checks=_robust_checks, unpad=_entry_unpadded, accept=_returned)
-def _robust_entry(x, xp, *, key, sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
-            mask, return_info, error, sigma_max, min_inliers, throw):
+@compiled_when_eager(checks=_robust_checks, unpad=_entry_unpadded, accept=_returned, takes_throw=False)
+def _robust_entry(x, xp, *, key, sigma, method, threshold, confidence, max_hypotheses, batch,
+                  local_optimization, mask, return_info, error, sigma_max, min_inliers):
     """The traced body of [`robust_homography`][]: `(H, inliers, info, valid, settings,
     at_cap)`, everything its eager messages need (the kept points `valid`, the traced settings
     and whether σ̂ sits at its cap), so that an eager call is one compiled program also when
-    the pair is refused. `throw` only tells `_eager` whether the host checks run (`False`:
-    never raise for a value)."""
-    del throw
+    the pair is refused. Called with `throw`, which only tells `_eager` whether the host checks
+    run (`False`: never raise for a value): one program for every `throw`."""
     x, xp, key, valid = _inputs(x, xp, key, mask)
     cfg, settings = _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch,
                              local_optimization, error, sigma_max, min_inliers, x.dtype, with_fit=return_info)
