@@ -26,7 +26,11 @@ tiny XLA programs, each dispatched (and, on its first use, compiled) on its own.
 With `throw=False` (a function that takes it: never raise for a value) the host checks are
 skipped and the compiled result is returned whatever its status (the value checks become
 statuses, as under `jit`), also with `HETERO_H_EAGER_JIT=0`; only a compiled call that raises
-(a structural error) is repeated eagerly.
+(a structural error) is repeated eagerly. Every `throw` runs the program of the default
+`None` (traced, it returns NaN and the status, [`hetero_h.status`][]): `throw=False` returns
+its result as is, `throw=True` an OK result, and a result that is not OK goes to `report` or
+the eager route, which raise as `throw` says. One compilation serves the three (and an eager
+`throw=True` call never runs `equinox.error_if`'s callback, which would log a traceback).
 
 Inside `jit`, `vmap` or autodiff (any argument a tracer) the function runs as written. The
 environment variable `HETERO_H_EAGER_JIT=0` turns the compiled route off (debugging).
@@ -34,6 +38,7 @@ environment variable `HETERO_H_EAGER_JIT=0` turns the compiled route off (debugg
 
 import collections
 import functools
+import inspect
 import os
 
 import jax
@@ -169,7 +174,7 @@ def _eye_blocks(a):
     return np.eye(a.shape[-1], dtype=a.dtype)
 
 
-def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, takes_throw=True):
+def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, takes_throw=True, report=None):
     """Decorator: eager calls of the function run its host `checks(*args, **kwargs)` and then one
     cached compiled program (module docstring); `accept(out)` decides whether the compiled
     result stands (default [`sound`][]) or the call is repeated eagerly. `unpad(out, n)`:
@@ -177,11 +182,15 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, t
     `per_point`: names of (n, ...) keyword arrays padded alongside (identity blocks).
     `takes_throw=False`: the `throw` keyword only tells the wrapper whether the host checks run
     and is not passed on (the function's program does not depend on it: one program for every
-    `throw`)."""
+    `throw`). `report(out, *args, **kwargs)`: for a compiled result that is not accepted, raise or
+    warn what the eager route would and return the result, or return `None` for the eager route
+    (so a status whose message needs no op-by-op run costs no second run)."""
     per_point = {name: _eye_blocks for name in (per_point or ())}
 
     def deco(fn):
         programs = collections.OrderedDict()
+        param = inspect.signature(fn).parameters.get("throw")
+        one_program = takes_throw and param is not None and param.default is None
 
         def program(statics):
             jf = programs.get(statics)
@@ -201,13 +210,17 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, t
             lenient = kwargs.get("throw") is False  # never raise for a value: the compiled result stands
             if not takes_throw:
                 kwargs = {k: v for k, v in kwargs.items() if k != "throw"}
+            program_kwargs = kwargs
+            if one_program and any(kwargs.get("throw") is t for t in (None, False, True)):  # (others: the body's TypeError)
+                # every throw runs the default's program; the wrapper does the raising
+                program_kwargs = {k: v for k, v in kwargs.items() if k != "throw"}
             if not is_concrete(args, kwargs) or any(_is_static(a) for a in args):
                 return fn(*args, **kwargs)
             if not (_enabled() or lenient):
                 return fn(*args, **kwargs)
             pending = checks is not None and not lenient  # host checks still to run
             try:
-                call_args, call_kwargs, n = args, kwargs, None
+                call_args, call_kwargs, n = args, program_kwargs, None
                 if unpad is not None and len(args) >= 2 and np.ndim(args[0]) == 2:
                     n = np.shape(args[0])[0]
                     if np.shape(args[1])[:1] == (n,):  # always a mask: one program per bucket
@@ -237,7 +250,10 @@ def compiled_when_eager(checks=None, accept=sound, unpad=None, per_point=None, t
                 ok = lenient or accept(out)
             except Exception:  # noqa: BLE001
                 ok = False
-            return out if ok else fn(*args, **kwargs)
+            if ok:
+                return out
+            said = None if report is None else report(out, *args, **kwargs)
+            return fn(*args, **kwargs) if said is None else said
 
         wrapper.__wrapped_eager__ = fn
         wrapper.programs = programs  # statics -> jitted function (tests, op counts)

@@ -295,11 +295,16 @@ def noise_cov_blocks(n, dtype, sigma, sigmas, point_cov):
         return val.covariance("point_cov", point_cov, (n, 4, 4))
     if sigmas is not None:
         s = val.positive("sigmas", jnp.asarray(sigmas, dtype) if not hasattr(sigmas, "dtype") else sigmas, shape=(2,))
-        d = jnp.stack([s[0], s[0], s[1], s[1]]) ** 2
-    else:
-        s = jnp.asarray(1.0, dtype) if sigma is None else val.sigma_arg("sigma", sigma)
-        d = jnp.full((4,), s**2, dtype)
-    return jnp.broadcast_to(jnp.diag(d.astype(dtype)), (n, 4, 4))
+        return view_noise_blocks(n, dtype, s)
+    s = jnp.asarray(1.0, dtype) if sigma is None else val.sigma_arg("sigma", sigma)
+    return view_noise_blocks(n, dtype, jnp.stack([s, s]))
+
+
+def view_noise_blocks(n, dtype, s):
+    """`Π_p = diag(σ1², σ1², σ2², σ2²)` (n, 4, 4) from the per-view levels `s` (2,), unchecked:
+    for levels the library computed (σ̂ of eq. 40, NaN when the fit failed), not arguments."""
+    d = jnp.stack([s[0], s[0], s[1], s[1]]).astype(dtype) ** 2
+    return jnp.broadcast_to(jnp.diag(d), (n, 4, 4))
 
 
 def point_transfer_jacobians(H, x):

@@ -194,7 +194,13 @@ def homography_covariance(
     if Xi.ndim != 2 or Xi.shape[0] != 9 or Xi.shape[1] % 4:
         raise ValueError(f"Xi must have shape (9, 4n), got {tuple(Xi.shape)}")
     n = Xi.shape[1] // 4
-    Pi = noise_cov_blocks(n, Xi.dtype, sigma, sigmas, point_cov)
+    return covariance_product(Xi, noise_cov_blocks(n, Xi.dtype, sigma, sigmas, point_cov))
+
+
+def covariance_product(Xi: Float[Array, "9 4n"], Pi: Float[Array, "n 4 4"]) -> Float[Array, "9 9"]:
+    """`Ξ Π Ξᵀ` (eq. 23), symmetrised, of arrays the caller has checked (or computed: a failed
+    fit's NaN blocks give a NaN covariance, not an error)."""
+    n = Xi.shape[1] // 4
     # Ξ Π (9, 4n) as a broadcast product and sum (one fused loop), then one (9, 4n)(4n, 9)
     # matmul: XLA's CPU batched dot over n tiny 4×4 blocks costs 1.5× this alone, 3.7× under vmap
     XP = jnp.sum(Xi.reshape(9, n, 4, 1) * Pi[None], axis=2).reshape(9, 4 * n)

@@ -32,9 +32,10 @@ from ._noise_jacobian import (
     null_vector_jacobian,
     point_transfer_jacobians,
     skip_t,
+    view_noise_blocks,
 )
 from ._nullspace import dlt_status
-from .covariance import homography_covariance, point_noise_blocks, propagate
+from .covariance import covariance_product, point_noise_blocks, propagate
 from .dlt import degenerate_message, svd_info
 from .noise_level import NoiseLevel, _noise_level_in_frame
 from .normalization import Frame, representative, representative_tangent
@@ -252,7 +253,20 @@ def _first_points(a, n):
     return a[:n]
 
 
-@compiled_when_eager(checks=_fit_checks, unpad=unpadded, per_point=("point_cov",))
+def _fit_report(out: "Fit", x, xp, *, method="normalized_dlt", throw=None, **_):
+    """The eager statement of a compiled [`fit`][] whose iterative estimator stopped without
+    converging (`MAX_STEPS`, `NONFINITE_RESULT`): that estimator's `RuntimeWarning`, pointing at
+    the caller, and the compiled result (NaN estimate, the status), as the op-by-op route gives.
+    `None` for other statuses: the eager route raises their messages in order."""
+    entry = estimators.get(method).fit_method()
+    if not hasattr(entry, "report") or int(out.info.status) not in (val.Status.MAX_STEPS,
+                                                                     val.Status.NONFINITE_RESULT):
+        return None
+    entry.report(out.info, val.throw_arg(throw), stacklevel=4)  # the caller of the wrapper
+    return out
+
+
+@compiled_when_eager(checks=_fit_checks, unpad=unpadded, per_point=("point_cov",), report=_fit_report)
 def fit(
     x: Float[Array, "n 2"],
     xp: Float[Array, "n 2"],
@@ -336,7 +350,7 @@ def fit(
     nl = eqx.tree_at(lambda v: v.dof, nl, (2 * n_distinct - 8).astype(jnp.asarray(nl.dof).dtype))
     if sigma is None and sigmas is None and point_cov is None:
         sig = jnp.stack([nl.sigma1, nl.sigma2])
-        Pi = point_noise_blocks(n, x.dtype, sigmas=sig)
+        Pi = view_noise_blocks(n, x.dtype, sig)  # NaN when the fit failed: not an argument to check
     else:
         Pi = point_noise_blocks(n, x.dtype, sigma, sigmas, point_cov)
         sig = (
@@ -350,7 +364,7 @@ def fit(
         st = val.Status(int(info.status))
         raise (RuntimeError if st in (val.Status.MAX_STEPS, val.Status.NONFINITE_RESULT) else ValueError)(
             f"fit(method={method!r}): status {st.name} ({val.MEANING[st]}); throw=False returns NaN and the status")
-    cov = homography_covariance(Xi, point_cov=Pi)
+    cov = covariance_product(Xi, Pi)
     return Fit(H, Xi, cov, sig, nl, info, Pi, frame, Hn, Xn, n_dup)
 
 

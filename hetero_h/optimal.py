@@ -271,14 +271,21 @@ def _finish(H, Xi, info, return_info, name, throw=None):
                              "(fewer than 4 kept points, or collinear points?)")
         if st == Status.NONFINITE_INPUT and throw:
             raise ValueError("x, xp: a kept point (or noise block) is NaN or Inf")
-        what = ("max_steps reached ({} steps) before convergence; the estimate is NaN (raise max_steps)"
-                if st == Status.MAX_STEPS else "an iterate became non-finite ({} steps); the estimate is NaN")
-        val.solver_failure(st, throw, f"{name}: " + what.format(int(info.steps)), stacklevel=4)
+        _solver_report(info, name, throw, stacklevel=4)  # the caller of the public estimator
     ok = info.status == Status.OK
     H = val.error_if_not_ok(jnp.where(ok, H, jnp.nan), info.status, throw, name)
     if Xi is not None:
         return H, jnp.where(ok, Xi, jnp.nan), info
     return (H, info) if return_info else H
+
+
+def _solver_report(info, name, throw, stacklevel):
+    """Eager `MAX_STEPS` / `NONFINITE_RESULT` of a concrete `info`: `RuntimeWarning` (its frame
+    `stacklevel` up), `RuntimeError` with `throw=True` (`_validation.solver_failure`)."""
+    st = int(info.status)
+    what = ("max_steps reached ({} steps) before convergence; the estimate is NaN (raise max_steps)"
+            if st == Status.MAX_STEPS else "an iterate became non-finite ({} steps); the estimate is NaN")
+    val.solver_failure(st, throw, f"{name}: " + what.format(int(info.steps)), stacklevel=stacklevel)
 
 
 def _info(status_in, result, steps, h, cost, w):
@@ -627,6 +634,12 @@ def _fit_entry(impl, defaults):
         H, Xi, info = impl(x, xp, H0, w, Pi, max_steps, float(rtol), float(atol), with_xi=True)
         return _finish(H, Xi, info, True, impl.__name__.lstrip("_"), throw)
 
+    def report(info, throw, stacklevel):
+        """What `fn` says eagerly of a solver failure in `info` (`hh.fit` reads it from its
+        compiled result: `fit._fit_report`)."""
+        _solver_report(info, impl.__name__.lstrip("_"), throw, stacklevel + 1)
+
+    fn.report = report
     fn.__doc__ = (f"`(H, Xi, info)` of `{impl.__name__.lstrip('_')}`: `Xi` (9, 4n) its Gauss–Newton "
                   "noise Jacobian at the estimate in the representative's parameterisation (module "
                   "docstring), masked columns zero; `info` an [`OptimalInfo`][].")

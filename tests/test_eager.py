@@ -113,6 +113,33 @@ def test_one_program_per_bucket():
     assert program._cache_size() == before
 
 
+def test_every_throw_runs_one_program():
+    """`throw=None`, `False` and `True` run the same compiled program (`_eager`): no program
+    keyed on `throw`, no second compilation of the bucket, and each still means what
+    `hetero_h.status` says (a non-OK result: NaN and the status with False, an error with
+    True, through the eager route)."""
+    _, x, xp = scene(np.random.default_rng(1), 50, sigma=1.0)
+    ref = hh.fit(x, xp)
+    program = hh.fit.programs[()]
+    before = program._cache_size()
+    for throw in (False, True):
+        f = hh.fit(x, xp, throw=throw)
+        np.testing.assert_array_equal(f.cov, ref.cov)
+    assert program._cache_size() == before
+    assert not any("throw" in dict(k) for k in hh.fit.programs)
+    bad = np.array(x)
+    bad[4] = bad[3]  # 49 distinct: fine; now make 4 of 5 kept points distinct only
+    mask = np.zeros(50, bool)
+    mask[:6] = True
+    bad[5], xp5 = bad[3], np.array(xp)
+    xp5[4], xp5[5] = xp5[3], xp5[3]
+    f = hh.fit(bad, xp5, mask=mask, throw=False)  # 4 distinct of 6 kept: DEGENERATE, no error
+    assert int(f.info.status) == hh.Status.DEGENERATE and np.all(np.isnan(np.asarray(f.H)))
+    with pytest.raises(ValueError, match="4 distinct matches"):
+        hh.fit(bad, xp5, mask=mask, throw=True)
+    assert program._cache_size() == before
+
+
 def test_robust_eager_equals_traced_unpadded():
     """robust_homography eagerly (padded to 64; with and without its info) equals the traced
     unpadded call: H to 1e-12, the same inliers."""

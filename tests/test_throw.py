@@ -1,6 +1,7 @@
 """`throw=` of the single-plane estimators (`hetero_h.status`): `None` (default) eager raise,
 traced NaN; `True` raise also under `jit`/`vmap` (`equinox.error_if`); `False` never raise."""
 
+import os
 import warnings
 
 import jax
@@ -83,8 +84,9 @@ def test_max_steps_one_meaning(data):
     x, xp, _ = data
     rng = np.random.default_rng(6)
     xn, xpn = x + 2 * rng.normal(size=x.shape), xp + 2 * rng.normal(size=x.shape)
-    with pytest.warns(RuntimeWarning, match="max_steps"):
+    with pytest.warns(RuntimeWarning, match="max_steps") as rec:
         H = hh.fns(xn, xpn, max_steps=1)
+    assert [w.filename for w in rec if "fns:" in str(w.message)] == [__file__]  # at the caller
     assert np.all(np.isnan(np.asarray(H)))
     with pytest.raises(RuntimeError, match="MAX_STEPS"):
         hh.fns(xn, xpn, max_steps=1, throw=True)
@@ -94,12 +96,27 @@ def test_max_steps_one_meaning(data):
     assert int(info.status) == hh.Status.MAX_STEPS and np.all(np.isnan(np.asarray(H)))
     with pytest.raises(RuntimeError, match="MAX_STEPS"):
         hh.fit(xn, xpn, method="fns", max_steps=1, throw=True)
+    # fit's default: the estimator's warning (at the caller) and a NaN Fit with the status; its
+    # NaN σ̂ is not an argument to check (it raised "sigmas must be finite and > 0" before)
+    for route in ("1", "0"):  # the compiled call (its report), then op by op
+        os.environ["HETERO_H_EAGER_JIT"] = route
+        try:
+            with pytest.warns(RuntimeWarning, match="fns: max_steps reached") as rec:
+                f = hh.fit(xn, xpn, method="fns", max_steps=1)
+        finally:
+            del os.environ["HETERO_H_EAGER_JIT"]
+        if route == "1":  # (op by op, the warning points into the wrapper)
+            assert [w.filename for w in rec if "fns:" in str(w.message)] == [__file__]
+        assert int(f.info.status) == hh.Status.MAX_STEPS
+        assert all(np.all(np.isnan(np.asarray(a))) for a in (f.H, f.cov, f.sigma, f.noise_level.sigma))
 
 
 def test_throw_argument_is_checked(data):
     x, xp, _ = data
     with pytest.raises(TypeError, match="throw must be"):
         hh.normalized_dlt(x, xp, throw="yes")
+    with pytest.raises(TypeError, match="throw must be"):
+        hh.fit(x, xp, throw=0)  # not False: the compiled route keeps it, and the body says so
 
 
 def test_status_home_and_meanings():
