@@ -2,6 +2,8 @@
 the traced (unpadded) call, errors stay those of the eager route, and a session over many point
 counts compiles a handful of programs."""
 
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,6 +45,20 @@ def test_fit_eager_equals_traced_unpadded():
     # the transfer covariance (uses Xn and point_cov of the cut Fit)
     q = np.array([[100.0, 200.0], [500.0, 50.0]])
     np.testing.assert_allclose(fe.transfer_covariance(q), ft.transfer_covariance(q), rtol=1e-10)
+
+
+def test_device_cut_equals_host_cut(monkeypatch):
+    """After `JIT_CUT_AFTER` calls at one point count the cut runs as one jitted program: the
+    same arrays (bit for bit), still `jax.Array`s, as the host copies of the first calls."""
+    _, x, xp = scene(np.random.default_rng(3), 37, sigma=1.0, perspective=True)
+    monkeypatch.setattr(_eager, "JIT_CUT_AFTER", 1)
+    host, device = hh.fit(x, xp), hh.fit(x, xp)
+    for name in ("Xi", "Xn", "point_cov"):
+        a, b = getattr(host, name), getattr(device, name)
+        assert isinstance(b, jax.Array) and b.shape == a.shape
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    plan = next(v for k, v in _eager._cut_index.items() if k[1] is sys.modules["hetero_h.fit"]._fit_point_leaves)
+    assert plan[2]._cache_size() >= 1  # the jitted cut did run
 
 
 def test_fit_eager_with_mask_and_point_cov_equals_traced():
