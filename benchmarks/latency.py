@@ -14,7 +14,8 @@ Rows (each measured in its own fresh Python process, so imports and compiles are
   (30 % outliers), wall time, cold and warm cache;
 - `warm eager`: `hh.fit` against `cv2.findHomography(method=0)` at n = 100 per call, and
   `hh.robust_homography` against `cv2.findHomography(method=cv2.USAC_MAGSAC)` per pair
-  (100 matches, 30 % outliers), in the same process, all programs compiled.
+  (100 matches, 30 % outliers), in the same process, all programs compiled; then again past
+  `hetero_h._eager.JIT_CUT_AFTER` calls at that n, where the outputs are cut on the device.
 """
 
 import argparse
@@ -96,8 +97,14 @@ def med(f, reps):
     return statistics.median(ts)
 x, xp = pair(100, outliers=0.0)
 xo, xpo = pair(100, outliers=0.3)
-out = dict(fit_s=med(lambda: jax.block_until_ready(hh.fit(x, xp).cov), %(reps)d),
-           robust_s=med(lambda: jax.block_until_ready(hh.robust_homography(xo, xpo, key=jax.random.key(0))[0]), %(reps)d))
+fit_call = lambda: jax.block_until_ready(hh.fit(x, xp).cov)
+robust_call = lambda: jax.block_until_ready(hh.robust_homography(xo, xpo, key=jax.random.key(0))[0])
+out = dict(fit_s=med(fit_call, %(reps)d), robust_s=med(robust_call, %(reps)d))
+# steady state: past hetero_h._eager.JIT_CUT_AFTER calls at this n the outputs are cut on the device
+from hetero_h import _eager
+for _ in range(_eager.JIT_CUT_AFTER):
+    fit_call(); robust_call()
+out.update(fit_steady_s=med(fit_call, %(reps)d), robust_steady_s=med(robust_call, %(reps)d))
 try:
     import cv2
     out["cv2_dlt_s"] = med(lambda: cv2.findHomography(x, xp, 0), %(reps)d)
@@ -181,14 +188,16 @@ def table(res: dict) -> str:
         new_rob = [r["robust_s"] for r in s["rows"]]
         lines.append(f"| {len(s['rows'])} point counts ({mode} cache): compiles of fit / robust_homography; "
                      f"slowest first call fit / robust, s | — | "
-                     f"{comp.get('jit(fit)', 0)} / {comp.get('jit(robust_homography)', 0)}; {max(new_fit):.2f} / {max(new_rob):.2f} | | "
+                     f"{comp.get('jit(fit)', 0)} / {comp.get('jit(_robust_entry)', 0)}; {max(new_fit):.2f} / {max(new_rob):.2f} | | "
                      "≤ 4 compiles each; ≤ 2 s / ≤ 5 s per new bucket |")
     w = res["warm_eager"]
     if "cv2_dlt_s" in w:
-        lines.append(f"| warm eager `hh.fit` / `cv2.findHomography(method=0)`, n = 100 | "
-                     f"{w['fit_s'] * 1e3:.3f} / {w['cv2_dlt_s'] * 1e3:.3f} ms = {w['fit_s'] / w['cv2_dlt_s']:.1f}× | | | ≤ 3× |")
-        lines.append(f"| warm eager `robust_homography` / `USAC_MAGSAC`, 100 matches | "
-                     f"{w['robust_s'] * 1e3:.3f} / {w['cv2_magsac_s'] * 1e3:.3f} ms = {w['robust_s'] / w['cv2_magsac_s']:.1f}× | | | ≤ 2× |")
+        for tag, suffix in (("", "_s"), (" (after 512 calls: the device cut)", "_steady_s")):
+            f, r = w["fit" + suffix], w["robust" + suffix]
+            lines.append(f"| warm eager `hh.fit` / `cv2.findHomography(method=0)`, n = 100{tag} | "
+                         f"{f * 1e3:.3f} / {w['cv2_dlt_s'] * 1e3:.3f} ms = {f / w['cv2_dlt_s']:.1f}× | | | ≤ 3× |")
+            lines.append(f"| warm eager `robust_homography` / `USAC_MAGSAC`, 100 matches{tag} | "
+                         f"{r * 1e3:.3f} / {w['cv2_magsac_s'] * 1e3:.3f} ms = {r / w['cv2_magsac_s']:.1f}× | | | ≤ 2× |")
     else:
         lines.append(f"| warm eager `hh.fit` (n = 100) / `robust_homography` | {w['fit_s'] * 1e3:.3f} / "
                      f"{w['robust_s'] * 1e3:.3f} ms (OpenCV absent) | | | |")

@@ -175,14 +175,15 @@ def _shape_hint(name, shape) -> str:
     return ""
 
 
-def mask_arg(mask, n: int, name: str = "mask"):
-    """Validate an optional `(n,)` bool mask of the points to use (`None`: all points)."""
+def mask_arg(mask, n: int, name: str = "mask", host: bool = False):
+    """Validate an optional `(n,)` bool mask of the points to use (`None`: all points);
+    `host=True` (concrete input): a NumPy array, no device op."""
     if mask is None:
         return None
     dtype = _dtype_of(mask)
     if dtype != np.bool_:
         raise TypeError(f"{name} must be a bool array of shape ({n},), got dtype {dtype}; use x_valid.astype(bool)")
-    mask = jnp.asarray(mask)
+    mask = np.asarray(mask) if host else jnp.asarray(mask)
     if mask.shape != (n,):
         raise ValueError(f"{name} must have shape ({n},) (one flag per point), got {tuple(mask.shape)}")
     return mask
@@ -264,7 +265,7 @@ def point_pair(
             f"got {x.shape[0]} and {xp.shape[0]}"
         )
     if mask is not None:
-        mask = mask_arg(mask, x.shape[0])
+        mask = mask_arg(mask, x.shape[0], host=host)
         if not is_concrete(mask, x, xp):  # a constant mask with traced points: structure only
             return x, xp
         if int(np.sum(np.asarray(mask))) < min_points:

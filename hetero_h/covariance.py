@@ -57,7 +57,7 @@ class PrecisionWarning(UserWarning):
 
 def _host_checks(x, xp, *, mask=None, **_):
     """The value checks of the noise Jacobians, on the host (`_eager`)."""
-    val.point_pair(x, xp, mask=mask)
+    val.point_pair(x, xp, mask=mask, host=True)
 
 
 def _nan_unless_ok(Xi, status, estimator, x, xp, mask, normalized):

@@ -210,7 +210,7 @@ def _finish(H, info, return_info, x=None, xp=None, mask=None, normalized=False, 
     return (H, info) if return_info else H
 
 
-@compiled_when_eager(checks=lambda x, xp, mask=None, **_: val.point_pair(x, xp, mask=mask), unpad=lambda out, n: out)
+@compiled_when_eager(checks=lambda x, xp, mask=None, **_: val.point_pair(x, xp, mask=mask, host=True), unpad=lambda out, n: out)
 def dlt(
     x: Float[Array, "n 2"], xp: Float[Array, "n 2"], *, rows: int = 2, mask=None, return_info: bool = False,
     throw: bool | None = None,
@@ -242,7 +242,7 @@ def dlt(
     return _finish(representative(Ht), info, return_info, x, xp, mask, throw=throw)
 
 
-@compiled_when_eager(checks=lambda x, xp, mask=None, **_: val.point_pair(x, xp, mask=mask), unpad=lambda out, n: out)
+@compiled_when_eager(checks=lambda x, xp, mask=None, **_: val.point_pair(x, xp, mask=mask, host=True), unpad=lambda out, n: out)
 def normalized_dlt(
     x: Float[Array, "n 2"],
     xp: Float[Array, "n 2"],

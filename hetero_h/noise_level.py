@@ -89,8 +89,8 @@ def residual_matrix_norm2(H, x, Xi, weights, scales=(1.0, 1.0)) -> Float[Array, 
 
 def _host_checks(x, xp, H=None, *, mask=None, view_ratio=1.0, rows=2, noise_jacobian=None, **_):
     """The value checks of [`estimate_noise_level`][] its body skips under tracing (`_eager`)."""
-    x, xp = val.point_pair(x, xp, min_points=5, mask=mask)
-    val.positive("view_ratio", view_ratio)
+    x, xp = val.point_pair(x, xp, min_points=5, mask=mask, host=True)
+    val.positive_host("view_ratio", view_ratio)
     if H is not None:
         H = val.homography_rep("H", H)
     if noise_jacobian is not None:

@@ -661,7 +661,7 @@ def _robust_checks(x, xp, *, key=None, sigma=None, method="msac", threshold=None
                    sigma_max=None, min_inliers=None, **_):
     """The host checks of [`robust_homography`][] (`_eager`): the points, the key and the
     options (value checks its body skips under tracing)."""
-    x, _ = val.point_pair(x, xp, min_points=5, mask=mask, general_position=False)
+    x, _ = val.point_pair(x, xp, min_points=5, mask=mask, general_position=False, host=True)
     _key_arg(key)
     _options(x.shape[0], sigma, method, threshold, confidence, max_hypotheses, batch, local_optimization,
              error, sigma_max, min_inliers, x.dtype, host=True)
