@@ -234,8 +234,7 @@ def _fit_checks(x, xp, *, sigma=None, sigmas=None, point_cov=None, mask=None, vi
     if not dedupe:  # (dedupe=True runs eagerly: its mask depends on the values)
         dup, first = _duplicates_host(x, xp, mask)
         n_kept = x.shape[0] if mask is None else int(np.sum(np.asarray(mask)))
-        if n_kept - int(dup.sum()) >= 5:  # fewer: DEGENERATE, and the eager route raises in order
-            _check_distinct(dup, first, n_kept - int(dup.sum()), n_kept, warn=True, stacklevel=5)
+        _check_distinct(dup, first, n_kept - int(dup.sum()), n_kept, warn=True, stacklevel=5)
 
 
 def unpadded(f: "Fit", n: int) -> "Fit":
@@ -321,6 +320,9 @@ def fit(
             raise ValueError("dedupe=True needs concrete inputs (an eager call); under jit, pass a "
                              "mask that excludes the duplicates")
         mask = (jnp.ones(n, bool) if mask is None else mask) & ~dup
+    eager_raise = throw is not False
+    if eager_raise and val.is_concrete(dup):  # first: fewer than 5 distinct is said as such
+        _check_distinct(*_duplicates_host(x, xp, mask0), int(n_distinct), int(n_kept), warn=not dedupe)
     if est.noise_model:
         out = est.fit_method()(x, xp, mask=mask, sigma=sigma, sigmas=sigmas, point_cov=point_cov, throw=throw,
                                **options)
@@ -330,12 +332,9 @@ def fit(
     extra = out[3] if len(out) > 3 else None
     if mask is not None:  # masked-out columns exactly 0
         Xi = (Xi.reshape(9, n, 4) * mask.astype(Xi.dtype)[None, :, None]).reshape(9, -1)
-    eager_raise = throw is not False
     if (eager_raise and val.is_concrete(info.status) and int(info.status) == val.Status.DEGENERATE
             and hasattr(info, "singular_values")):
         raise ValueError(degenerate_message(info, x, xp, mask, normalized=method != "dlt"))
-    if eager_raise and val.is_concrete(dup):
-        _check_distinct(*_duplicates_host(x, xp, mask0), int(n_distinct), int(n_kept), warn=not dedupe)
     info = eqx.tree_at(lambda i: i.status, info,
                        jnp.where((n_distinct < 5) & (info.status == val.Status.OK), val.Status.DEGENERATE,
                                  info.status).astype(jnp.asarray(info.status).dtype))

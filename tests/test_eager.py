@@ -97,11 +97,15 @@ def test_checks_of_a_known_signature_overlap_the_program_and_still_raise():
     _, x, xp = scene(np.random.default_rng(8), 700, sigma=1.0, perspective=True)  # bucket 1024
     bad = np.array(x)
     bad[9] = np.inf
+    hh.fit(x[:50], xp[:50])  # the default program exists (bucket 64), so its cache size is watched
     programs_before = dict(hh.fit.programs)
     sizes = {k: p._cache_size() for k, p in programs_before.items()}
     with pytest.raises(ValueError, match=r"x contains NaN or Inf \(2 entries, first at index \[9, 0\]\)"):
         hh.fit(bad, xp)  # the first call of this bucket: no program compiled for it
-    assert {k: p._cache_size() for k, p in hh.fit.programs.items() if k in sizes} == sizes
+    x4, xp4 = (np.r_[a[:4], np.repeat(a[3:4], 696, 0)] for a in (np.asarray(x), np.asarray(xp)))
+    with pytest.raises(ValueError, match=r"4 distinct matches \(700 given"):
+        hh.fit(x4, xp4)  # fewer than 5 distinct: said by the host checks, not after an op-by-op fit
+    assert {k: p._cache_size() for k, p in hh.fit.programs.items() if k in sizes} == sizes and sizes
     good = hh.fit(x, xp)
     for _ in range(2):  # now a known signature: the checks run after the dispatch
         with pytest.raises(ValueError, match=r"x contains NaN or Inf \(2 entries, first at index \[9, 0\]\)"):
@@ -142,7 +146,7 @@ def test_every_throw_runs_one_program():
         f = hh.fit(x, xp, throw=throw)
         np.testing.assert_array_equal(f.cov, ref.cov)
     assert program._cache_size() == before
-    assert not any("throw" in dict(k) for k in hh.fit.programs)
+    assert not any(isinstance(dict(k).get("throw"), bool) for k in hh.fit.programs)  # (0 is refused)
     bad = np.array(x)
     bad[4] = bad[3]  # 49 distinct: fine; now make 4 of 5 kept points distinct only
     mask = np.zeros(50, bool)
