@@ -42,7 +42,6 @@ import inspect
 import os
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ._validation import is_concrete
@@ -106,17 +105,18 @@ _cut_calls = collections.OrderedDict()  # (treedef, rule, n) -> calls so far (up
 
 #: calls of one output structure at one point count after which [`cut_leaves`][] slices on the
 #: device, in one jitted program: it compiles in ~50 ms per count and then saves ~80 µs a call
-#: against copying each leaf through the host (whose `jnp.asarray` compiles a ~12 ms staging
-#: program per new shape itself). Switching near the break-even count bounds the cost of the
-#: switch at about twice the best choice made in hindsight (the ski-rental rule): a loop over
-#: many point counts compiles no cut program, a long loop at one count compiles one.
+#: against copying each leaf through the host (`jax.device_put`, which compiles nothing:
+#: `jnp.asarray` would compile a ~20 ms staging program per new shape). Switching near the
+#: break-even count bounds the cost of the switch at about twice the best choice made in
+#: hindsight (the ski-rental rule): a loop over many point counts compiles nothing for its
+#: cuts, a long loop at one count compiles one.
 JIT_CUT_AFTER = 512
 
 
 def cut_leaves(out, n: int, rule):
     """`out` with some array leaves cut back to `n` points: `rule(path)` gives, for a leaf's key
     path, `None` (kept) or `cut(a, n) -> a[...]` (a basic slice). One flat `tree_flatten`, the
-    cut leaves copied through the host (`np.asarray`, sliced, `jnp.asarray`) or, once
+    cut leaves copied through the host (`np.asarray`, sliced, `jax.device_put`) or, once
     the same structure and `n` have been cut [`JIT_CUT_AFTER`][] times, sliced by one jitted
     program; one `tree_unflatten`. The rule runs once per output structure. (Either route gives
     the same arrays.)"""
@@ -131,7 +131,7 @@ def cut_leaves(out, n: int, rule):
         _cut_calls[key] = calls + 1
         if len(_cut_calls) > _LEAF_CACHE_SIZE:
             _cut_calls.popitem(last=False)
-        new = [jnp.asarray(c(np.asarray(leaves[i]), n)) for i, c in zip(idx, cuts, strict=True)]
+        new = [jax.device_put(c(np.asarray(leaves[i]), n)) for i, c in zip(idx, cuts, strict=True)]
     for i, a in zip(idx, new, strict=True):
         leaves[i] = a
     return jax.tree_util.tree_unflatten(tree, leaves)

@@ -2,6 +2,7 @@
 the traced (unpadded) call, errors stay those of the eager route, and a session over many point
 counts compiles a handful of programs."""
 
+import logging
 import sys
 
 import jax
@@ -158,6 +159,43 @@ def test_every_throw_runs_one_program():
     with pytest.raises(ValueError, match="4 distinct matches"):
         hh.fit(bad, xp5, mask=mask, throw=True)
     assert program._cache_size() == before
+
+
+class _Compiles(logging.Handler):
+    """Counts the programs JAX compiles while attached (`jax_log_compiles`)."""
+
+    def __init__(self):
+        super().__init__()
+        self.names = []
+
+    def emit(self, record):
+        if record.getMessage().startswith("Compiling "):
+            self.names.append(record.getMessage().split()[1])
+
+    def __enter__(self):
+        self._was = jax.config.jax_log_compiles
+        logging.getLogger("jax").addHandler(self)
+        jax.config.update("jax_log_compiles", True)
+        return self
+
+    def __exit__(self, *exc):
+        jax.config.update("jax_log_compiles", self._was)
+        logging.getLogger("jax").removeHandler(self)
+
+
+def test_a_new_point_count_of_a_seen_bucket_compiles_nothing():
+    """Padding and the cut back to n compile no program per n: not the entry's (one per bucket),
+    and not a staging copy of each cut leaf (`jnp.asarray` compiles one per new shape; 2–4 per
+    call, 20–50 ms, before)."""
+    x, xp = _outlier_pair(64, seed=11)
+    hh.fit(x[15:], xp[15:])
+    hh.robust_homography(x, xp, key=jax.random.key(0), return_info=True)
+    with _Compiles() as c:
+        for n in (41, 57):
+            f = hh.fit(x[:n][15:], xp[:n][15:])
+            H, inl, info = hh.robust_homography(x[:n], xp[:n], key=jax.random.key(0), return_info=True)
+            assert f.Xi.shape == (9, 4 * (n - 15)) and inl.shape == (n,) and info.fit.Xi.shape == (9, 4 * n)
+    assert c.names == []
 
 
 def test_robust_eager_equals_traced_unpadded():
