@@ -133,28 +133,42 @@ class Fit(eqx.Module):
                      status=status) + f"\n  H = {jnp.asarray(self.H).tolist()!r}"
 
 
-#: low bits of the sort key of `_duplicates` that carry the row index (float64 route: n < 2^20)
+#: low bits of the sort key of `_sorted_repeats` that carry the row index (float64 route: n < 2^20)
 _DUP_INDEX_BITS = 20
 
 
-def _duplicates(x, xp, mask):
-    """(n,) bool: the kept match repeats an earlier kept match exactly ([`_first_copies`][])."""
-    first = _first_copies(x, xp, mask)
-    return first != jnp.arange(first.shape[0])
+def _duplicate_count(x, xp, mask):
+    """The number of kept matches that repeat an earlier kept match exactly (`Fit.n_duplicates`):
+    [`_sorted_repeats`][] counted, with no scatter back to the points. Which matches are the
+    copies is found on the host, where it is needed ([`_duplicates_host`][]: eager messages and
+    `dedupe=True`)."""
+    return jnp.sum(_sorted_repeats(x, xp, mask)[1]).astype(jnp.int32)
 
 
 def _first_copies(x, xp, mask):
     """(n,) int: for each kept match the index of its first exact copy (itself unless it
-    repeats an earlier kept match; itself for a dropped one). In-graph: one sort of a
-    scalar key (a fixed projection of `(x, x')`; copies have equal keys and stay in index
-    order), then a comparison of the full rows of neighbours, so keys that collide without the
-    rows being equal flag nothing. In float64 the key is an unsigned integer: the projection's
-    bit pattern less its lowest 20 bits, with the row index in them, so one plain integer sort
-    orders the copies by index (~4× faster than a stable argsort of a float key under `vmap`,
-    which XLA's CPU sort runs with a NaN-aware comparator; a distinct row whose projection
-    agrees to 2⁻³² relative and whose index falls between two copies can hide the later copy:
-    a missed flag, never a false one). Float32, or n ≥ 2²⁰: the stable argsort of the float key.
-    (Either is ~2.4× cheaper under `vmap` than a lexicographic sort of the four coordinates.)"""
+    repeats an earlier kept match; itself for a dropped one), from [`_sorted_repeats`][]."""
+    order, same = _sorted_repeats(x, xp, mask)
+    n = x.shape[0]
+    idx = jnp.arange(n, dtype=jnp.int32)
+    same = jnp.concatenate([jnp.zeros(1, bool), same])
+    lead = jax.lax.cummax(jnp.where(same, 0, idx))  # per sorted row, the first row of its run
+    return jnp.zeros(n, jnp.int32).at[order].set(order[lead])
+
+
+def _sorted_repeats(x, xp, mask):
+    """`(order, same)`: the kept matches sorted so that exact copies are neighbours in index
+    order (the dropped ones last), and (n − 1,) whether each sorted row equals the one before
+    (both kept). In-graph: one sort of a scalar key (a fixed projection of `(x, x')`; copies
+    have equal keys and stay in index order), then a comparison of the full rows of neighbours,
+    so keys that collide without the rows being equal flag nothing. In float64 the key is an
+    unsigned integer: the projection's bit pattern less its lowest 20 bits, with the row index in
+    them, so one plain integer sort orders the copies by index (~4× faster than a stable argsort
+    of a float key under `vmap`, which XLA's CPU sort runs with a NaN-aware comparator; a
+    distinct row whose projection agrees to 2⁻³² relative and whose index falls between two
+    copies can hide the later copy: a missed flag, never a false one). Float32, or n ≥ 2²⁰: the
+    stable argsort of the float key. (Either is ~2.4× cheaper under `vmap` than a lexicographic
+    sort of the four coordinates.)"""
     n = x.shape[0]
     keep = jnp.ones(n, bool) if mask is None else mask
     z = jnp.concatenate([x, xp], 1) + 0.0  # -0.0 -> +0.0
@@ -169,10 +183,7 @@ def _first_copies(x, xp, mask):
     else:
         order = jnp.argsort(jnp.where(keep, p, jnp.inf), stable=True).astype(jnp.int32)
     zs, ks = z[order], keep[order]
-    same = jnp.concatenate([jnp.zeros(1, bool), jnp.all(zs[1:] == zs[:-1], axis=1) & ks[1:] & ks[:-1]])
-    idx = jnp.arange(n, dtype=jnp.int32)
-    lead = jax.lax.cummax(jnp.where(same, 0, idx))  # per sorted row, the first row of its run
-    return jnp.zeros(n, jnp.int32).at[order].set(order[lead])
+    return order, jnp.all(zs[1:] == zs[:-1], axis=1) & ks[1:] & ks[:-1]
 
 
 def _normalized_dlt_method(x, xp, *, mask, rows=2, exact=False, **_):
@@ -311,17 +322,16 @@ def fit(
     val.point_pair(x, xp, min_points=5, mask=mask)  # first: σ̂ needs 5 points, not the DLT's 4
     x, xp, rows, mask = checked_points(x, xp, options.get("rows", 2), mask)
     n = x.shape[0]
-    dup, mask0 = _duplicates(x, xp, mask), mask
-    n_dup = jnp.sum(dup).astype(jnp.int32)
+    n_dup, mask0 = _duplicate_count(x, xp, mask), mask
     n_kept = n if mask is None else jnp.sum(mask)
     n_distinct = n_kept - n_dup
     if dedupe:
-        if not val.is_concrete(x, xp, dup):
+        if not val.is_concrete(x, xp, mask):
             raise ValueError("dedupe=True needs concrete inputs (an eager call); under jit, pass a "
                              "mask that excludes the duplicates")
-        mask = (jnp.ones(n, bool) if mask is None else mask) & ~dup
+        mask = (jnp.ones(n, bool) if mask is None else mask) & ~jnp.asarray(_duplicates_host(x, xp, mask)[0])
     eager_raise = throw is not False
-    if eager_raise and val.is_concrete(dup):  # first: fewer than 5 distinct is said as such
+    if eager_raise and val.is_concrete(n_dup):  # first: fewer than 5 distinct is said as such
         _check_distinct(*_duplicates_host(x, xp, mask0), int(n_distinct), int(n_kept), warn=not dedupe)
     if est.noise_model:
         out = est.fit_method()(x, xp, mask=mask, sigma=sigma, sigmas=sigmas, point_cov=point_cov, throw=throw,

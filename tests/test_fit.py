@@ -1,6 +1,8 @@
 """`hh.fit` / `Fit`, `to_h33` / `from_h33`, masks, λH invariance of every function that takes H,
 and translation invariance of σ̂ and of the transfer covariance through Ξ (issue 8)."""
 
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -339,6 +341,26 @@ def test_fewer_than_five_distinct_matches_is_degenerate(data):
     m[4] = False
     fm = jax.jit(hh.fit)(x5, xp5, mask=m)
     assert int(fm.info.status) == Status.DEGENERATE and int(fm.n_duplicates) == 0
+
+
+def test_in_graph_duplicate_count_equals_the_host_search():
+    """`Fit.n_duplicates` (a sort and a neighbour count in the program) against the host's
+    lexicographic search: a triple counts 2, a copy with a signed zero counts, a masked-out copy
+    does not, a row equal in view 1 only does not, and the order of the matches is irrelevant."""
+    fit_mod = sys.modules["hetero_h.fit"]
+    rng = np.random.default_rng(21)
+    x, xp = rng.uniform(0, 640, (40, 2)), rng.uniform(0, 640, (40, 2))
+    x[[5, 6]], xp[[5, 6]] = x[1], xp[1]  # a triple
+    x[2, 0], xp[2] = 0.0, xp[30]
+    x[30], x[30, 0] = x[2], -0.0  # a copy of row 2 up to the sign of zero
+    x[11], xp[11] = x[12], xp[12] + 1.0  # equal in view 1 only
+    count = jax.jit(fit_mod._duplicate_count)
+    for mask in (None, np.arange(40) != 6):
+        host = int(fit_mod._duplicates_host(x, xp, mask)[0].sum())
+        assert host == (3 if mask is None else 2)
+        assert int(count(x, xp, mask)) == host
+        perm = rng.permutation(40)
+        assert int(count(x[perm], xp[perm], None if mask is None else mask[perm])) == host
 
 
 def test_duplicates_warn_dedupe_and_dof_counts_distinct(data):
