@@ -198,6 +198,18 @@ def test_a_new_point_count_of_a_seen_bucket_compiles_nothing():
     assert c.names == []
 
 
+@pytest.mark.parametrize("name", ["fit", "normalized_dlt", "dlt"])
+def test_throw_false_and_none_trace_to_one_program(name):
+    """What lets every `throw` share one eager program: traced, `throw=False` and the default
+    lower to the same program (a traced body that depended on `throw=False` would need its own)."""
+    import functools
+
+    body = getattr(hh, name).__wrapped_eager__
+    x = np.random.default_rng(0).uniform(0, 500, (20, 2))
+    text = {t: jax.jit(functools.partial(body, throw=t)).lower(x, x + 3.0).as_text() for t in (None, False)}
+    assert text[None] == text[False]
+
+
 def test_robust_eager_equals_traced_unpadded():
     """robust_homography eagerly (padded to 64; with and without its info) equals the traced
     unpadded call: H to 1e-12, the same inliers."""
